@@ -1,0 +1,19 @@
+//! flowactor-runtime: what runs on the robot.
+//!
+//! This crate loads a model artifact and executes the 3D FlowMatch Actor policy with every buffer
+//! planned at load time. It also owns everything that training and inference must compute
+//! identically, so that a policy sees at deployment exactly the preprocessing it was trained with:
+//!
+//! - [`geometry`]: depth to world points, lifting point maps to the token grid, rotation
+//!   representations (quaternion xyzw, matrix, 6D) and workspace normalisation;
+//! - [`config`]: the typed robot, policy and training configurations read from `configs/`.
+//!
+//! It must never depend on a training framework (Burn) or a transport (Zenoh, iceoryx2): the
+//! `export` and `bridge` crates depend on it, never the reverse.
+//!
+//! Panics: functions here return errors for anything a file, a sensor or a user can get wrong
+//! (wrong buffer size, invalid depth, degenerate rotation, impossible configuration). A panic is a
+//! bug in flowactor.
+
+pub mod config;
+pub mod geometry;

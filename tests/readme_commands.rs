@@ -1,0 +1,60 @@
+//! End-to-end: the `flowactor` command as the README tells a newcomer to run it.
+
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
+use std::path::Path;
+use std::process::Command;
+
+fn flowactor() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_flowactor"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+#[test]
+fn demo_runs_every_check_and_reports_parity() {
+    let out = flowactor().arg("demo").output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "demo failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("configs/aloha-sim.toml"), "{stdout}");
+    assert!(stdout.contains("scene-token positions"), "{stdout}");
+    // CI lays shared/ beside the checkout, so the reference case must be found and pass.
+    assert!(stdout.contains("unprojection rel. L2 error"), "reference parity did not run:\n{stdout}");
+    assert!(stdout.contains("all checks passed"), "{stdout}");
+}
+
+#[test]
+fn demo_library_report_is_consistent() {
+    let report = flowactor::demo::run(Path::new(env!("CARGO_MANIFEST_DIR"))).unwrap();
+    assert_eq!(report.configs_checked, 5);
+    assert_eq!(report.tokens, 1024);
+    assert!(report.cube_tokens >= 1);
+    assert!(report.synthetic_invalid_pixels >= 256, "the dead column alone is 256 invalid pixels");
+    assert!(report.synthetic_max_error_m < 1e-4);
+    let (pcd, xyz) = report.reference.expect("reference case present");
+    assert!(pcd < 1e-5 && xyz < 1e-5);
+}
+
+#[test]
+fn check_names_the_file_and_key_of_a_broken_config() {
+    let dir = std::env::temp_dir().join(format!("flowactor-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/policy/peract2.toml")).unwrap();
+    let bad = dir.join("bad-policy.toml");
+    std::fs::write(&bad, text.replace("num_attn_heads = 8", "num_attn_heads = 7")).unwrap();
+    let out = flowactor().arg("check").arg(&bad).output().unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("bad-policy.toml") && stderr.contains("num_attn_heads"), "{stderr}");
+}
+
+#[test]
+fn check_accepts_the_shipped_configs() {
+    let out = flowactor()
+        .args(["check", "configs/aloha-sim.toml", "configs/mobile-aloha.toml", "configs/policy/peract2.toml"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(String::from_utf8_lossy(&out.stdout).lines().count(), 3);
+}
