@@ -39,7 +39,8 @@ fn demo_library_report_is_consistent() {
 fn check_names_the_file_and_key_of_a_broken_config() {
     let dir = std::env::temp_dir().join(format!("flowactor-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/policy/peract2.toml")).unwrap();
+    let text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/policy/peract2.toml")).unwrap();
     let bad = dir.join("bad-policy.toml");
     std::fs::write(&bad, text.replace("num_attn_heads = 8", "num_attn_heads = 7")).unwrap();
     let out = flowactor().arg("check").arg(&bad).output().unwrap();

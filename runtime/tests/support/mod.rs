@@ -1,6 +1,5 @@
 //! Helpers shared by the runtime's integration tests.
 #![allow(dead_code)]
-
 #![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
 
 use std::path::PathBuf;
