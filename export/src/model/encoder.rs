@@ -1,0 +1,193 @@
+//! The 3DFA encoder, run once per observation (`3dfa/modeling/encoder/multimodal/encoder3d.py`).
+//!
+//! images -> backbone (CLIP RN50 + truncated FPN, or the compact backbone) -> stride-8 scene
+//! tokens (B, N, C), camera-major then row-major; instruction features (B, Lt, 512) -> Linear ->
+//! (B, Lt, C); scene tokens cross-attend to the instruction (`vl_attention`, no positions);
+//! proprioception: one learned query per (history, hand) slot, positioned at that slot's xyz,
+//! cross-attends with 3D rotary to all scene tokens (`gripper_context_head`); density-biased
+//! sampling keeps N / f scene tokens for the denoiser's self-attention.
+//!
+//! Token positions come in already lifted (B, N, 3): the runtime geometry core computes them,
+//! the same code at training and at deployment.
+
+use burn::module::{Module, Param};
+use burn::nn::Linear;
+use burn::tensor::{Int, Tensor};
+
+use super::clip_rn50::{ModifiedResNet, RES_CHANNELS};
+use super::compact::CompactBackbone;
+use super::dbs;
+use super::fpn::FeaturePyramid;
+use super::layers::{AttentionModule, AttentionModuleConfig, Context, Inputs};
+use super::position::Rotary3d;
+use super::vars::{Init, Vars};
+use crate::import::ImportError;
+use flowactor_runtime::config::PolicyConfig;
+use flowactor_runtime::config::policy::{Backbone, TOKEN_STRIDE};
+
+/// CLIP's image normalisation.
+const CLIP_MEAN: [f64; 3] = [0.48145466, 0.4578275, 0.40821073];
+const CLIP_STD: [f64; 3] = [0.26862954, 0.26130258, 0.27577711];
+/// Cross-attention layers of the proprioception head (official value).
+const PROPRIO_LAYERS: usize = 3;
+
+/// One observation batch as the network takes it.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    /// (B, ncam, 3, H, W), values in [0, 1].
+    pub rgb: Tensor<5>,
+    /// (B, N, 3) token positions in world metres (lifted point maps).
+    pub scene_xyz: Tensor<3>,
+    /// (B, Lt, text_dim) instruction features.
+    pub text: Tensor<3>,
+    /// (B, nhist, nhand, 8): xyz, quaternion xyzw, openness (only xyz is used).
+    pub proprio: Tensor<4>,
+}
+
+/// What the denoiser reuses at every step.
+#[derive(Debug, Clone)]
+pub struct EncoderOutput {
+    /// (B, N, C) scene tokens after vision-language attention.
+    pub scene_feats: Tensor<3>,
+    /// (B, N, 3).
+    pub scene_xyz: Tensor<3>,
+    /// (B, Lt, C).
+    pub instr_feats: Tensor<3>,
+    /// (B, nhist * nhand, C).
+    pub proprio_feats: Tensor<3>,
+    /// (B, M, C) density-biased sample.
+    pub sampled_feats: Tensor<3>,
+    /// (B, M, 3).
+    pub sampled_xyz: Tensor<3>,
+    /// (B, M) indices of the sample into the scene tokens.
+    pub sampled_indices: Tensor<2, Int>,
+}
+
+#[derive(Module, Debug)]
+pub struct Encoder {
+    backbone: Option<ModifiedResNet>,
+    feature_pyramid: Option<FeaturePyramid>,
+    compact_backbone: Option<CompactBackbone>,
+    normalize_mean: Param<Tensor<4>>,
+    normalize_std: Param<Tensor<4>>,
+    instruction_encoder: Linear,
+    vl_attention: AttentionModule,
+    curr_gripper_embed: Param<Tensor<2>>,
+    gripper_context_head: AttentionModule,
+    dim: usize,
+    keep: usize,
+}
+
+impl Encoder {
+    /// At `vars` (`encoder`).
+    pub(crate) fn new(vars: &Vars, cfg: &PolicyConfig) -> Result<Self, ImportError> {
+        let c = cfg.embedding_dim;
+        let device = vars.device().clone();
+        let (backbone, feature_pyramid, compact_backbone) = match cfg.backbone {
+            Backbone::ClipRn50 => (
+                Some(ModifiedResNet::new(&vars.pp("backbone"))?),
+                Some(FeaturePyramid::new(&vars.pp("feature_pyramid"), RES_CHANNELS, c)?),
+                None,
+            ),
+            Backbone::Compact => {
+                let widths = cfg.compact_backbone.as_ref().map(|b| b.widths).unwrap_or([16, 32, 64]);
+                (None, None, Some(CompactBackbone::new(&vars.pp("compact_backbone"), widths, c)?))
+            }
+        };
+        // Buffers with fixed values: taken from the checkpoint when importing (they must be
+        // there), CLIP's constants otherwise.
+        let norm = vars.pp("normalize");
+        let (normalize_mean, normalize_std) = if vars.is_checkpoint() {
+            (norm.frozen("mean", [1, 3, 1, 1], Init::Zeros)?, norm.frozen("std", [1, 3, 1, 1], Init::Ones)?)
+        } else {
+            let to = |v: [f64; 3]| Tensor::<1>::from_floats(v.map(|x| x as f32), &device).reshape([1, 3, 1, 1]);
+            (
+                Param::from_tensor(to(CLIP_MEAN)).set_require_grad(false),
+                Param::from_tensor(to(CLIP_STD)).set_require_grad(false),
+            )
+        };
+        let text = |layers, ffn| AttentionModuleConfig {
+            layers,
+            dim: c,
+            heads: cfg.num_attn_heads,
+            ffn_dim: ffn,
+            adaln: false,
+        };
+        let slots = cfg.nhist * cfg.nhand;
+        Ok(Self {
+            backbone,
+            feature_pyramid,
+            compact_backbone,
+            normalize_mean,
+            normalize_std,
+            instruction_encoder: vars.pp("instruction_encoder").linear(cfg.text_dim, c)?,
+            vl_attention: AttentionModule::new(&vars.pp("vl_attention"), text(cfg.num_vis_instr_attn_layers, 4 * c))?,
+            curr_gripper_embed: vars.pp("curr_gripper_embed").param("weight", [slots, c], Init::Normal(1.0))?,
+            gripper_context_head: AttentionModule::new(&vars.pp("gripper_context_head"), text(PROPRIO_LAYERS, c))?,
+            dim: c,
+            keep: cfg.sampled_tokens(),
+        })
+    }
+
+    /// Stride-8 features of every camera as scene tokens (B, ncam * h * w, C).
+    fn scene_tokens(&self, rgb: Tensor<5>) -> Tensor<3> {
+        let [b, ncam, _, h, w] = rgb.dims();
+        let x = rgb.reshape([b * ncam, 3, h, w]);
+        let x = (x - self.normalize_mean.val()) / self.normalize_std.val();
+        let feats = match (&self.backbone, &self.feature_pyramid, &self.compact_backbone) {
+            (Some(trunk), Some(fpn), _) => fpn.forward(trunk.forward(x)),
+            (_, _, Some(compact)) => compact.forward(x),
+            _ => unreachable!("Encoder::new builds exactly one backbone"),
+        };
+        let [_, c, fh, fw] = feats.dims();
+        debug_assert_eq!((fh * TOKEN_STRIDE, fw * TOKEN_STRIDE), (h, w));
+        // (B*ncam, C, fh, fw) -> (B, ncam * fh * fw, C), camera-major then row-major.
+        feats.reshape([b, ncam, c, fh * fw]).swap_dims(2, 3).reshape([b, ncam * fh * fw, c])
+    }
+
+    pub(crate) fn forward(&self, obs: &Observation) -> EncoderOutput {
+        let scene = self.scene_tokens(obs.rgb.clone());
+        let [b, n, _] = scene.dims();
+        let instr_feats = self.instruction_encoder.forward(obs.text.clone());
+        let scene_feats = self.vl_attention.forward(
+            scene,
+            &Inputs { context: Some(Context { tokens: &instr_feats, rope: None }), ..Default::default() },
+        );
+        let scene_rope = Rotary3d::new(obs.scene_xyz.clone(), self.dim);
+
+        let [_, nhist, nhand, _] = obs.proprio.dims();
+        let slots = nhist * nhand;
+        let proprio_xyz = obs.proprio.clone().narrow(3, 0, 3).reshape([b, slots, 3]);
+        let proprio_rope = Rotary3d::new(proprio_xyz, self.dim);
+        let queries = self.curr_gripper_embed.val().unsqueeze_dim::<3>(0).expand([b, slots, self.dim]);
+        let proprio_feats = self.gripper_context_head.forward(
+            queries,
+            &Inputs {
+                rope: Some(&proprio_rope),
+                context: Some(Context { tokens: &scene_feats, rope: Some(&scene_rope) }),
+                ..Default::default()
+            },
+        );
+
+        debug_assert!(self.keep <= n);
+        let idx = dbs::sample_indices(&scene_feats, self.keep);
+        EncoderOutput {
+            sampled_feats: dbs::gather_tokens(scene_feats.clone(), &idx),
+            sampled_xyz: dbs::gather_tokens(obs.scene_xyz.clone(), &idx),
+            sampled_indices: idx,
+            scene_feats,
+            scene_xyz: obs.scene_xyz.clone(),
+            instr_feats,
+            proprio_feats,
+        }
+    }
+}
+
+impl Encoder {
+    /// Parameters that training never updates: the CLIP trunk and the normalisation buffers.
+    pub(crate) fn frozen_parameters(&self) -> usize {
+        self.backbone.as_ref().map_or(0, |b| b.num_params())
+            + self.normalize_mean.num_params()
+            + self.normalize_std.num_params()
+    }
+}

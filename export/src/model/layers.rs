@@ -1,0 +1,220 @@
+//! The attention building blocks of 3DFA (`3dfa/modeling/utils/layers.py`,
+//! `multihead_custom_attention.py`), post-norm throughout:
+//!
+//! - attention layer: `q = x (+ query embedding)`, AdaLN(a) on q if enabled; keys/values are the
+//!   context (cross-attention, unmodulated) or AdaLN(x) (self-attention); packed in-projection,
+//!   3D rotary on q and k over the full C vector, then heads; `x <- LayerNorm(x + out_proj(...))`
+//!   with the un-modulated residual;
+//! - feed-forward layer: `y = AdaLN(a)(x)` if enabled, `x <- LayerNorm(y + W2 ReLU(W1 y))` with the
+//!   modulated residual;
+//! - [`AttentionModule`]: `num_layers` pairs of the two (`attn_layers.i`, `ffw_layers.i`).
+//!
+//! Dropout (0.1 in training) is not applied here: this is the inference model; training adds it.
+
+use burn::module::Module;
+use burn::nn::{LayerNorm, Linear};
+use burn::tensor::Tensor;
+use burn::tensor::activation::{relu, silu, softmax};
+
+use super::position::Rotary3d;
+use super::vars::{Init, Vars};
+use crate::import::ImportError;
+
+/// AdaLN: `[scale, shift] = Linear(SiLU(a))`, `x (1 + scale) + shift`, zero-initialised.
+#[derive(Module, Debug)]
+pub struct AdaLn {
+    modulation: Linear,
+}
+
+impl AdaLn {
+    fn new(vars: &Vars, dim: usize) -> Result<Self, ImportError> {
+        Ok(Self { modulation: vars.pp("modulation.1").linear_zeros(dim, 2 * dim)? })
+    }
+
+    fn forward(&self, x: Tensor<3>, cond: &Tensor<2>) -> Tensor<3> {
+        let [b, c] = cond.dims();
+        let m = self.modulation.forward(silu(cond.clone()));
+        let scale = m.clone().narrow(1, 0, c).reshape([b, 1, c]);
+        let shift = m.narrow(1, c, c).reshape([b, 1, c]);
+        x * (scale + 1.0) + shift
+    }
+}
+
+/// Multi-head attention with a packed in-projection (`in_proj_weight` (3C, C), `in_proj_bias`)
+/// and rotary positions applied before the head split.
+#[derive(Module, Debug)]
+pub struct Attention {
+    in_proj: Linear,
+    out_proj: Linear,
+    heads: usize,
+}
+
+impl Attention {
+    fn new(vars: &Vars, dim: usize, heads: usize) -> Result<Self, ImportError> {
+        let xavier = (6.0 / (4 * dim) as f64).sqrt(); // fan_in C, fan_out 3C
+        let in_proj = vars.linear_named(
+            "in_proj_weight",
+            "in_proj_bias",
+            dim,
+            3 * dim,
+            Some(Init::Uniform(xavier)),
+            Some(Init::Zeros),
+        )?;
+        let out_proj = vars.pp("out_proj").linear_named("weight", "bias", dim, dim, None, Some(Init::Zeros))?;
+        Ok(Self { in_proj, out_proj, heads })
+    }
+
+    fn project(&self, x: Tensor<3>, part: usize) -> Tensor<3> {
+        let [_, c3] = self.in_proj.weight.dims();
+        let c = c3 / 3;
+        let w = self.in_proj.weight.val().narrow(1, part * c, c);
+        let b = self.in_proj.bias.as_ref().map(|b| b.val().narrow(0, part * c, c));
+        burn::tensor::module::linear(x, w, b)
+    }
+
+    fn forward(
+        &self,
+        q_in: Tensor<3>,
+        kv_in: Tensor<3>,
+        rope_q: Option<&Rotary3d>,
+        rope_k: Option<&Rotary3d>,
+    ) -> Tensor<3> {
+        let [b, lq, c] = q_in.dims();
+        let [_, lk, _] = kv_in.dims();
+        let mut q = self.project(q_in, 0);
+        let mut k = self.project(kv_in.clone(), 1);
+        let v = self.project(kv_in, 2);
+        if let Some(r) = rope_q {
+            q = r.apply(q);
+        }
+        if let Some(r) = rope_k {
+            k = r.apply(k);
+        }
+        let h = self.heads;
+        let hd = c / h;
+        let q = q.reshape([b, lq, h, hd]).swap_dims(1, 2) * (1.0 / (hd as f64).sqrt());
+        let k = k.reshape([b, lk, h, hd]).swap_dims(1, 2);
+        let v = v.reshape([b, lk, h, hd]).swap_dims(1, 2);
+        let weights = softmax(q.matmul(k.swap_dims(2, 3)), 3);
+        let out = weights.matmul(v).swap_dims(1, 2).reshape([b, lq, c]);
+        self.out_proj.forward(out)
+    }
+}
+
+/// The keys and values a cross-attention layer attends to.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Context<'a> {
+    pub tokens: &'a Tensor<3>,
+    pub rope: Option<&'a Rotary3d>,
+}
+
+/// What one call of an [`AttentionModule`] sees besides its input sequence.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Inputs<'a> {
+    /// Rotary encoding of the input sequence.
+    pub rope: Option<&'a Rotary3d>,
+    /// Added to the queries only (not to the residual).
+    pub query_embed: Option<&'a Tensor<3>>,
+    /// Cross-attention context; `None` makes the module self-attention.
+    pub context: Option<Context<'a>>,
+    /// AdaLN signal (B, C), for modules built with AdaLN.
+    pub cond: Option<&'a Tensor<2>>,
+}
+
+#[derive(Module, Debug)]
+pub struct AttentionLayer {
+    attention: Attention,
+    norm_q: LayerNorm,
+    adaln: Option<AdaLn>,
+}
+
+impl AttentionLayer {
+    fn forward(&self, x: Tensor<3>, inputs: &Inputs<'_>) -> Tensor<3> {
+        let mut q = match inputs.query_embed {
+            Some(e) => x.clone() + e.clone(),
+            None => x.clone(),
+        };
+        let cond = inputs.cond;
+        if let (Some(ada), Some(a)) = (&self.adaln, cond) {
+            q = ada.forward(q, a);
+        }
+        let out = match inputs.context {
+            Some(ctx) => self.attention.forward(q, ctx.tokens.clone(), inputs.rope, ctx.rope),
+            None => {
+                let kv = match (&self.adaln, cond) {
+                    (Some(ada), Some(a)) => ada.forward(x.clone(), a),
+                    _ => x.clone(),
+                };
+                self.attention.forward(q, kv, inputs.rope, inputs.rope)
+            }
+        };
+        self.norm_q.forward(x + out)
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct FeedForwardLayer {
+    linear1: Linear,
+    linear2: Linear,
+    norm: LayerNorm,
+    adaln: Option<AdaLn>,
+}
+
+impl FeedForwardLayer {
+    fn forward(&self, x: Tensor<3>, cond: Option<&Tensor<2>>) -> Tensor<3> {
+        let y = match (&self.adaln, cond) {
+            (Some(ada), Some(a)) => ada.forward(x, a),
+            _ => x,
+        };
+        let h = self.linear2.forward(relu(self.linear1.forward(y.clone())));
+        self.norm.forward(y + h)
+    }
+}
+
+/// Configuration of an [`AttentionModule`].
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct AttentionModuleConfig {
+    pub layers: usize,
+    pub dim: usize,
+    pub heads: usize,
+    pub ffn_dim: usize,
+    pub adaln: bool,
+}
+
+/// `layers` attention + feed-forward pairs.
+#[derive(Module, Debug)]
+pub struct AttentionModule {
+    attn_layers: Vec<AttentionLayer>,
+    ffw_layers: Vec<FeedForwardLayer>,
+}
+
+impl AttentionModule {
+    pub(crate) fn new(vars: &Vars, cfg: AttentionModuleConfig) -> Result<Self, ImportError> {
+        let mut attn_layers = Vec::with_capacity(cfg.layers);
+        let mut ffw_layers = Vec::with_capacity(cfg.layers);
+        for i in 0..cfg.layers {
+            let a = vars.pp("attn_layers").pp(i);
+            attn_layers.push(AttentionLayer {
+                attention: Attention::new(&a.pp("attention"), cfg.dim, cfg.heads)?,
+                norm_q: a.pp("norm_q").layer_norm(cfg.dim)?,
+                adaln: if cfg.adaln { Some(AdaLn::new(&a.pp("adaln"), cfg.dim)?) } else { None },
+            });
+            let f = vars.pp("ffw_layers").pp(i);
+            ffw_layers.push(FeedForwardLayer {
+                linear1: f.pp("ffn.0").linear_xavier(cfg.dim, cfg.ffn_dim)?,
+                linear2: f.pp("ffn.3").linear_xavier(cfg.ffn_dim, cfg.dim)?,
+                norm: f.pp("norm").layer_norm(cfg.dim)?,
+                adaln: if cfg.adaln { Some(AdaLn::new(&f.pp("adaln"), cfg.dim)?) } else { None },
+            });
+        }
+        Ok(Self { attn_layers, ffw_layers })
+    }
+
+    pub(crate) fn forward(&self, mut x: Tensor<3>, inputs: &Inputs<'_>) -> Tensor<3> {
+        for (attn, ffw) in self.attn_layers.iter().zip(&self.ffw_layers) {
+            x = attn.forward(x, inputs);
+            x = ffw.forward(x, inputs.cond);
+        }
+        x
+    }
+}
