@@ -6,4 +6,18 @@
 //! zarr. It depends on `flowactor-runtime` (robot configuration, geometry, the policy) and never
 //! on the training crate.
 //!
-//! Not built yet beyond this crate boundary: the bridge issue (7) fills it.
+//! Built so far (issue 7, in part):
+//!
+//! - [`kinematics`]: vx300s forward kinematics in the world frame and a damped-least-squares IK
+//!   that reports unreachable targets instead of dropping them;
+//! - [`safety`]: the filter between any joint target and an arm (NaN, joint limits, joint and tool
+//!   speed, workspace box, gripper mapping), returning the command and the reasons it intervened;
+//! - [`codecs`]: CDR for the ROS 2 messages the ALOHA drivers speak, rmw_zenoh key expressions and
+//!   the rmw_zenoh sample attachment.
+//!
+//! Not built yet: transports (Zenoh, iceoryx2), observation assembly, the control loop and its
+//! watchdogs, recording and replay.
+
+pub mod codecs;
+pub mod kinematics;
+pub mod safety;
