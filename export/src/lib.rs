@@ -12,3 +12,20 @@
 pub mod import;
 pub mod language;
 pub mod model;
+
+/// The Burn device called `name`: `cpu` (the flex backend), or `cuda` / `wgpu` when built with
+/// that cargo feature.
+pub fn device(name: &str) -> Result<burn::tensor::Device, String> {
+    match name {
+        "cpu" | "flex" => Ok(burn::tensor::Device::flex()),
+        #[cfg(feature = "cuda")]
+        "cuda" => Ok(burn::tensor::Device::cuda(0)),
+        #[cfg(feature = "wgpu")]
+        "wgpu" => Ok(burn::tensor::Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+        other => Err(format!(
+            "device `{other}` is not available: this build has `cpu`{}{}",
+            if cfg!(feature = "cuda") { ", `cuda`" } else { " (rebuild with --features cuda for `cuda`)" },
+            if cfg!(feature = "wgpu") { ", `wgpu`" } else { " (--features wgpu for `wgpu`)" },
+        )),
+    }
+}

@@ -4,8 +4,8 @@
 //! Three stages, each a stride-2 3x3 convolution and a 3x3 convolution, ReLU after both
 //! (widths w0, w1, w2 at strides 2, 4, 8), then a 1x1 projection to C. No normalisation layer:
 //! the network is shallow enough to train without one, and it keeps the traced graph to
-//! Conv + Relu. For widths (16, 32, 64) and C = 60: 79,548 parameters and 0.65 GFLOP (multiply-adds
-//! counted as 2) per 256x256 image, about 1/15 of the RN50 trunk up to layer4.
+//! Conv + Relu. For widths (16, 32, 64) and C = 60: 75,980 parameters and 0.32 GFLOP (a
+//! multiply-add counted as 2) per 256x256 image, 1/45 of the RN50 trunk and FPN (14.5 GFLOP).
 
 use burn::module::Module;
 use burn::tensor::Tensor;

@@ -22,6 +22,7 @@ pub mod clip_rn50;
 pub mod compact;
 pub mod dbs;
 pub mod encoder;
+pub mod flops;
 pub mod fpn;
 pub mod head;
 pub mod layers;
@@ -53,6 +54,8 @@ pub enum ModelError {
     Shape { what: &'static str, expected: Vec<usize>, got: Vec<usize> },
     #[error("predicted rotation of step {step}, hand {hand} is degenerate: {reason}")]
     Rotation { step: usize, hand: usize, reason: String },
+    #[error("model record: {0}")]
+    Record(String),
     #[error("reading a tensor back from the device failed: {0}")]
     Readback(String),
 }
@@ -109,6 +112,25 @@ impl FlowMatchActor {
             steps: cfg.denoising_steps,
             scene_tokens: cfg.scene_tokens(),
         })
+    }
+
+    /// Saves the weights (and workspace bounds) as a Burn record (burnpack).
+    pub fn save(&self, path: impl AsRef<std::path::Path>) -> Result<(), ModelError> {
+        self.clone()
+            .save_file(path.as_ref())
+            .map_err(|e| ModelError::Record(format!("{}: {e}", path.as_ref().display())))
+    }
+
+    /// Loads a record saved by [`FlowMatchActor::save`] for the same policy config.
+    pub fn load(cfg: &PolicyConfig, path: impl AsRef<std::path::Path>, device: &Device) -> Result<Self, ModelError> {
+        let path = path.as_ref();
+        let err = |e: String| ModelError::Record(format!("{}: {e}", path.display()));
+        // Read the whole file now: a record loaded lazily from disk fails later, mid-run, if the
+        // file is replaced or removed.
+        let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
+        let record = burn::store::ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+            .map_err(|e| err(e.to_string()))?;
+        Self::random(cfg, ([-1.0; 3], [1.0; 3]), device).try_load_record(record).map_err(|e| err(e.to_string()))
     }
 
     /// Replaces the workspace bounds (computed from a training set).
