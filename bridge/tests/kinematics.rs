@@ -175,7 +175,7 @@ fn ik_statistics_warm_and_cold() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 512, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 512, failure_persistence: None, ..ProptestConfig::default() })]
 
     /// IK(FK(q)) from a seed near q reaches FK(q) within 1 mm and 0.01 rad, inside the limits.
     #[test]
