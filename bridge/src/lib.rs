@@ -13,11 +13,24 @@
 //! - [`safety`]: the filter between any joint target and an arm (NaN, joint limits, joint and tool
 //!   speed, workspace box, gripper mapping), returning the command and the reasons it intervened;
 //! - [`codecs`]: CDR for the ROS 2 messages the ALOHA drivers speak, rmw_zenoh key expressions and
-//!   the rmw_zenoh sample attachment.
+//!   the rmw_zenoh sample attachment;
+//! - [`transport`]: Zenoh sessions from the robot file, typed publishers and newest-only
+//!   subscribers for every configured topic, our status and enable topics; iceoryx2 RGB-D frames
+//!   for same-host cameras (and the `flowactor-frames` publisher);
+//! - [`observation`]: newest frame per camera, joint states, FK poses, proprioception history,
+//!   alignment and staleness;
+//! - [`control`]: the policy thread, chunk scheduling and blending, the control tick with its
+//!   watchdogs; [`handoff`]: the lock-free mailbox and newest-sample slots between threads;
+//!   [`clock`]: the injectable time base.
 //!
-//! Not built yet: transports (Zenoh, iceoryx2), observation assembly, the control loop and its
-//! watchdogs, recording and replay.
+//! Not built yet: the `flowactor run` loop that wires transports, worker and controller together
+//! (all parts exist), rmw_zenoh liveliness tokens, temporal ensembling, recording and replay.
 
+pub mod clock;
 pub mod codecs;
+pub mod control;
+pub mod handoff;
 pub mod kinematics;
+pub mod observation;
 pub mod safety;
+pub mod transport;

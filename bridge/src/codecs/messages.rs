@@ -281,3 +281,67 @@ impl RosMessage for JointSingleCommand {
         Ok(())
     }
 }
+
+/// `std_msgs/msg/String`: our status/heartbeat topic (see docs/PROTOCOL.md).
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct StringMsg {
+    pub data: String,
+}
+
+/// `std_msgs/msg/Bool`: the operator enable/disable input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct BoolMsg {
+    pub data: bool,
+}
+
+impl RosMessage for StringMsg {
+    const ROS_TYPE: &'static str = "std_msgs/msg/String";
+    const DDS_TYPE: &'static str = "std_msgs::msg::dds_::String_";
+    const TYPE_HASH: &'static str = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18";
+
+    fn encode(&self, out: &mut Vec<u8>) -> Result<(), CodecError> {
+        let mut w = CdrWriter::new(out, Self::ROS_TYPE);
+        w.string("data", &self.data);
+        w.finish()
+    }
+
+    fn decode_into(&mut self, bytes: &[u8]) -> Result<(), CodecError> {
+        let mut r = CdrReader::new(bytes, Self::ROS_TYPE)?;
+        r.string_into("data", &mut self.data)
+    }
+}
+
+impl RosMessage for BoolMsg {
+    const ROS_TYPE: &'static str = "std_msgs/msg/Bool";
+    const DDS_TYPE: &'static str = "std_msgs::msg::dds_::Bool_";
+    const TYPE_HASH: &'static str = "RIHS01_feb91e995ff9ebd09c0cb3d2aed18b11077585839fb5db80193b62d74528f6c9";
+
+    fn encode(&self, out: &mut Vec<u8>) -> Result<(), CodecError> {
+        let mut w = CdrWriter::new(out, Self::ROS_TYPE);
+        w.bool(self.data);
+        w.finish()
+    }
+
+    fn decode_into(&mut self, bytes: &[u8]) -> Result<(), CodecError> {
+        let mut r = CdrReader::new(bytes, Self::ROS_TYPE)?;
+        self.data = r.bool("data")?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod std_msgs_tests {
+    use super::*;
+
+    #[test]
+    fn std_msgs_bytes_equal_rosbags() {
+        // rosbags 0.11 `serialize_cdr` (Stores.ROS2_JAZZY), run once by hand: Bool(True), String("hold").
+        let mut out = Vec::new();
+        BoolMsg { data: true }.encode(&mut out).unwrap();
+        assert_eq!(out, [0x00, 0x01, 0x00, 0x00, 0x01]);
+        StringMsg { data: "hold".into() }.encode(&mut out).unwrap();
+        assert_eq!(out, [0, 1, 0, 0, 5, 0, 0, 0, b'h', b'o', b'l', b'd', 0]);
+        assert_eq!(StringMsg::decode(&out).unwrap().data, "hold");
+        assert!(BoolMsg::decode(&[0, 1, 0, 0]).is_err());
+    }
+}

@@ -18,7 +18,8 @@ mod messages;
 pub use attachment::{ATTACHMENT_LEN, Attachment};
 pub use keyexpr::{KeyError, TypeHashMode, dds_type_name, rmw_zenoh_key, ros2dds_key};
 pub use messages::{
-    CameraInfo, Header, Image, JointGroupCommand, JointSingleCommand, JointState, RegionOfInterest, RosMessage, Time,
+    BoolMsg, CameraInfo, Header, Image, JointGroupCommand, JointSingleCommand, JointState, RegionOfInterest,
+    RosMessage, StringMsg, Time,
 };
 
 /// Bytes that are not a valid encoding of the expected message.

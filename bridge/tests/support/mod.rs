@@ -11,3 +11,5 @@ pub fn sim_robot() -> RobotConfig {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/aloha-sim.toml");
     flowactor_runtime::config::load(&path).unwrap()
 }
+
+pub mod control;

@@ -1,0 +1,447 @@
+//! One control tick: watchdogs, schedule, IK, safety. Pure logic, driven by the caller's clock.
+//!
+//! What it is for: given the time and the newest inputs, decide each arm's command for this tick
+//! and the status to publish. Running: the schedule's pose at `now` -> IK (warm-started from the
+//! last command) -> [`SafetyLayer::limit`] -> command. Holding: the safety layer is asked to go to
+//! the *measured* position, so no target lies beyond where the arm is, and every step still obeys
+//! the joint and velocity limits.
+//!
+//! Watchdogs (any one holds both arms; all are re-checked every tick, so a hold starts at the
+//! first tick after the threshold is crossed, one control period at most):
+//! operator disable; a joint state missing, stale or non-finite; a camera frame missing or stale;
+//! no chunk, a chunk older than `heartbeat_timeout_ms`, a chunk run out, a non-finite chunk; IK
+//! failing on a scheduled pose. Entering a hold drops the plan; control resumes only with a chunk
+//! whose observation was taken after the hold began, and only on a tick where every watchdog is
+//! clear. The reasons are in every [`Status`].
+//!
+//! What it must never do: panic, allocate per tick, block, publish a non-finite command, or
+//! publish a command that did not pass the safety layer.
+
+use flowactor_runtime::config::robot::{GripperConfig, RobotConfig};
+
+use super::chunk::{ActionChunk, ChunkError, Pose, Schedule};
+use crate::clock::{Nanos, ms_to_nanos};
+use crate::kinematics::Joints;
+use crate::observation::{ArmSample, HandPose, MAX_ARMS, MAX_CAMERAS};
+use crate::safety::{ArmState, Interventions, SafetyError, SafetyLayer, Target};
+
+/// Why the arms hold. A bitset: several can be true at once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u16)]
+pub enum HoldReason {
+    OperatorDisabled = 1 << 0,
+    JointStateMissing = 1 << 1,
+    JointStateStale = 1 << 2,
+    JointStateNonFinite = 1 << 3,
+    CameraMissing = 1 << 4,
+    CameraStale = 1 << 5,
+    NoChunk = 1 << 6,
+    ChunkTimedOut = 1 << 7,
+    ChunkRanOut = 1 << 8,
+    PolicyNonFinite = 1 << 9,
+    IkFailed = 1 << 10,
+}
+
+impl HoldReason {
+    pub const ALL: [HoldReason; 11] = [
+        HoldReason::OperatorDisabled,
+        HoldReason::JointStateMissing,
+        HoldReason::JointStateStale,
+        HoldReason::JointStateNonFinite,
+        HoldReason::CameraMissing,
+        HoldReason::CameraStale,
+        HoldReason::NoChunk,
+        HoldReason::ChunkTimedOut,
+        HoldReason::ChunkRanOut,
+        HoldReason::PolicyNonFinite,
+        HoldReason::IkFailed,
+    ];
+
+    /// The name on the status topic.
+    pub fn name(self) -> &'static str {
+        match self {
+            HoldReason::OperatorDisabled => "operator_disabled",
+            HoldReason::JointStateMissing => "joint_state_missing",
+            HoldReason::JointStateStale => "joint_state_stale",
+            HoldReason::JointStateNonFinite => "joint_state_non_finite",
+            HoldReason::CameraMissing => "camera_missing",
+            HoldReason::CameraStale => "camera_stale",
+            HoldReason::NoChunk => "no_chunk",
+            HoldReason::ChunkTimedOut => "chunk_timed_out",
+            HoldReason::ChunkRanOut => "chunk_ran_out",
+            HoldReason::PolicyNonFinite => "policy_non_finite",
+            HoldReason::IkFailed => "ik_failed",
+        }
+    }
+}
+
+/// A set of [`HoldReason`]s.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct HoldReasons(u16);
+
+impl HoldReasons {
+    pub fn bits(self) -> u16 {
+        self.0
+    }
+    pub fn contains(self, r: HoldReason) -> bool {
+        self.0 & r as u16 != 0
+    }
+    pub fn is_empty(self) -> bool {
+        self.0 == 0
+    }
+    pub fn iter(self) -> impl Iterator<Item = HoldReason> {
+        HoldReason::ALL.into_iter().filter(move |&r| self.contains(r))
+    }
+    fn insert(&mut self, r: HoldReason) {
+        self.0 |= r as u16;
+    }
+}
+
+/// Timing of the controller.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlSettings {
+    /// The servo period (1 / `control_hz`).
+    pub period: Nanos,
+    pub stale_camera: Nanos,
+    pub stale_joint_state: Nanos,
+    /// A chunk accepted longer ago than this holds the arms (`heartbeat_timeout_ms`).
+    pub chunk_timeout: Nanos,
+    /// How long a new chunk takes to blend in.
+    pub blend: Nanos,
+}
+
+impl ControlSettings {
+    /// From the robot file; `blend` as given (the file has no key for it yet).
+    pub fn from_robot(robot: &RobotConfig, blend: Nanos) -> Self {
+        Self {
+            period: ms_to_nanos(1000.0 / robot.rates.control_hz),
+            stale_camera: ms_to_nanos(robot.safety.stale_camera_ms),
+            stale_joint_state: ms_to_nanos(robot.safety.stale_joint_state_ms),
+            chunk_timeout: ms_to_nanos(robot.safety.heartbeat_timeout_ms),
+            blend,
+        }
+    }
+}
+
+/// The newest inputs, as the control thread sees them.
+#[derive(Debug, Clone, Copy)]
+pub struct ControlInputs<'a> {
+    /// Newest joint state per arm (robot-file order).
+    pub arms: &'a [Option<ArmSample>],
+    /// When the newest frame of each camera was received (bridge time).
+    pub cameras_received: &'a [Option<Nanos>],
+    pub operator_enabled: bool,
+}
+
+/// One arm's command for this tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ArmCommand {
+    pub arm: usize,
+    /// Six joint angles and the gripper motor angle (radians), through the safety layer.
+    pub command: ArmState,
+    pub interventions: Interventions,
+}
+
+/// What the status topic carries after each tick.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Status {
+    pub time: Nanos,
+    /// Ticks so far.
+    pub tick: u64,
+    pub holding: bool,
+    pub reasons: HoldReasons,
+    /// Bit i: arm i's joint state is missing, stale or non-finite.
+    pub arms_affected: u8,
+    /// Bit i: camera i's frame is missing or stale.
+    pub cameras_affected: u8,
+    /// Safety-layer interventions per arm this tick.
+    pub interventions: [Interventions; MAX_ARMS],
+    /// Chunks accepted and refused so far.
+    pub chunks_accepted: u64,
+    pub chunks_refused: u64,
+}
+
+struct ArmControl {
+    safety: SafetyLayer,
+    gripper: GripperConfig,
+    previous: Option<ArmState>,
+}
+
+impl std::fmt::Debug for ArmControl {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ArmControl").field("arm", &self.safety.kinematics().arm()).finish_non_exhaustive()
+    }
+}
+
+/// The control loop's state between ticks.
+#[derive(Debug)]
+pub struct Controller {
+    settings: ControlSettings,
+    arms: Vec<ArmControl>,
+    cameras: usize,
+    schedule: Option<Schedule>,
+    /// When the newest chunk was accepted.
+    chunk_accepted_at: Option<Nanos>,
+    /// Set by a non-finite chunk, cleared by the next good one.
+    policy_fault: bool,
+    /// Start of the current hold; `Some(0)` before the first chunk.
+    hold_since: Option<Nanos>,
+    last_tick: Option<Nanos>,
+    status: Status,
+}
+
+impl Controller {
+    pub fn new(robot: &RobotConfig, settings: ControlSettings) -> Result<Self, SafetyError> {
+        let arms = robot
+            .arms
+            .iter()
+            .take(MAX_ARMS)
+            .map(|a| Ok(ArmControl { safety: SafetyLayer::new(a, &robot.safety)?, gripper: a.gripper, previous: None }))
+            .collect::<Result<Vec<_>, SafetyError>>()?;
+        Ok(Self {
+            settings,
+            arms,
+            cameras: robot.cameras.len().min(MAX_CAMERAS),
+            schedule: None,
+            chunk_accepted_at: None,
+            policy_fault: false,
+            hold_since: Some(0),
+            last_tick: None,
+            status: Status { holding: true, ..Status::default() },
+        })
+    }
+
+    /// The safety layer of arm `i` (for tests and for limits on the status topic).
+    pub fn safety(&self, i: usize) -> Option<&SafetyLayer> {
+        self.arms.get(i).map(|a| &a.safety)
+    }
+
+    /// The last status.
+    pub fn status(&self) -> &Status {
+        &self.status
+    }
+
+    /// Offers a new chunk at `now`. A non-finite chunk raises [`HoldReason::PolicyNonFinite`]
+    /// until a good one arrives; a chunk observed before the current hold began (or before the
+    /// chunk in flight) is refused, so a hold ends only on a plan made after it.
+    pub fn offer_chunk(&mut self, chunk: Box<ActionChunk>, now: Nanos) -> Result<(), ChunkError> {
+        if let Err(e) = chunk.validate(self.arms.len()) {
+            if matches!(e, ChunkError::NonFinite { .. } | ChunkError::DegenerateRotation { .. }) {
+                self.policy_fault = true;
+            }
+            self.status.chunks_refused += 1;
+            return Err(e);
+        }
+        let newest = match (&self.schedule, self.hold_since) {
+            (_, Some(h)) => Some(h),
+            (Some(s), None) => Some(s.chunk().observation_time),
+            (None, None) => None,
+        };
+        if let Some(newest) = newest
+            && chunk.observation_time <= newest
+        {
+            self.status.chunks_refused += 1;
+            return Err(ChunkError::NotNewer { observation_time: chunk.observation_time, newest });
+        }
+        self.policy_fault = false;
+        self.chunk_accepted_at = Some(now);
+        self.status.chunks_accepted += 1;
+        self.schedule = Some(match self.schedule.take() {
+            Some(s) => s.replace(chunk, now),
+            None => Schedule::from_still(self.commanded_poses(), chunk, now, self.settings.blend),
+        });
+        Ok(())
+    }
+
+    /// Poses of the last commands (FK), for blending from stillness.
+    fn commanded_poses(&self) -> [Option<Pose>; MAX_ARMS] {
+        let mut out = [None; MAX_ARMS];
+        for (i, a) in self.arms.iter().enumerate() {
+            if let Some(p) = a.previous {
+                let pose = a.safety.kinematics().forward(&p.joints);
+                let openness = gripper_openness(&a.gripper, p.gripper);
+                out[i] = Some(Pose::from_hand_pose(&HandPose { pose, gripper_openness: openness }));
+            }
+        }
+        out
+    }
+
+    fn watchdogs(&self, now: Nanos, inputs: &ControlInputs<'_>) -> (HoldReasons, u8, u8) {
+        let st = &self.settings;
+        let mut r = HoldReasons::default();
+        let (mut arms_bad, mut cams_bad) = (0u8, 0u8);
+        if !inputs.operator_enabled {
+            r.insert(HoldReason::OperatorDisabled);
+        }
+        for i in 0..self.arms.len() {
+            match inputs.arms.get(i).copied().flatten() {
+                None => {
+                    r.insert(HoldReason::JointStateMissing);
+                    arms_bad |= 1 << i;
+                }
+                Some(s) => {
+                    if now.saturating_sub(s.received) > st.stale_joint_state {
+                        r.insert(HoldReason::JointStateStale);
+                        arms_bad |= 1 << i;
+                    }
+                    if !(s.joints.iter().all(|x| x.is_finite()) && s.gripper_joint.is_finite()) {
+                        r.insert(HoldReason::JointStateNonFinite);
+                        arms_bad |= 1 << i;
+                    }
+                }
+            }
+        }
+        for i in 0..self.cameras {
+            match inputs.cameras_received.get(i).copied().flatten() {
+                None => {
+                    r.insert(HoldReason::CameraMissing);
+                    cams_bad |= 1 << i;
+                }
+                Some(t) if now.saturating_sub(t) > st.stale_camera => {
+                    r.insert(HoldReason::CameraStale);
+                    cams_bad |= 1 << i;
+                }
+                Some(_) => {}
+            }
+        }
+        if self.policy_fault {
+            r.insert(HoldReason::PolicyNonFinite);
+        }
+        match (&self.schedule, self.chunk_accepted_at) {
+            (Some(s), Some(at)) => {
+                if now.saturating_sub(at) > st.chunk_timeout {
+                    r.insert(HoldReason::ChunkTimedOut);
+                }
+                if now > s.chunk().end_time() {
+                    r.insert(HoldReason::ChunkRanOut);
+                }
+            }
+            _ => r.insert(HoldReason::NoChunk),
+        }
+        (r, arms_bad, cams_bad)
+    }
+
+    /// Runs one tick at `now`; returns the commands to publish (possibly none for an arm that has
+    /// never reported a finite state) and the status.
+    pub fn tick(&mut self, now: Nanos, inputs: &ControlInputs<'_>) -> (heapless::Vec<ArmCommand, MAX_ARMS>, Status) {
+        let dt_ns = self.last_tick.map_or(self.settings.period, |t| now.saturating_sub(t));
+        self.last_tick = Some(now);
+        let dt = dt_ns as f64 * 1e-9;
+        let (mut reasons, arms_bad, cams_bad) = self.watchdogs(now, inputs);
+
+        let mut targets = [None::<Target>; MAX_ARMS];
+        if reasons.is_empty()
+            && let Some(schedule) = &self.schedule
+        {
+            for (i, a) in self.arms.iter().enumerate() {
+                let Some(pose) = schedule.sample(i, now) else {
+                    reasons.insert(HoldReason::ChunkRanOut);
+                    break;
+                };
+                let seed = a.previous.map(|p| p.joints).or(inputs.arms.get(i).copied().flatten().map(|s| s.joints));
+                match a.safety.kinematics().inverse(&pose.matrix(), &seed.unwrap_or_else(Joints::zeros)) {
+                    Ok(sol) => {
+                        targets[i] = Some(Target { joints: sol.joints, gripper_openness: pose.gripper_openness })
+                    }
+                    Err(_) => {
+                        reasons.insert(HoldReason::IkFailed);
+                        break;
+                    }
+                }
+            }
+        }
+
+        let holding = !reasons.is_empty();
+        if holding {
+            if self.hold_since.is_none() {
+                self.hold_since = Some(now);
+            }
+            // A hold ends only with a plan made after it began.
+            self.schedule = None;
+            self.chunk_accepted_at = None;
+        } else {
+            self.hold_since = None;
+        }
+
+        let mut commands = heapless::Vec::new();
+        let mut interventions = [Interventions::default(); MAX_ARMS];
+        for (i, a) in self.arms.iter_mut().enumerate() {
+            let measured = inputs.arms.get(i).copied().flatten();
+            let measured_state = measured.map(|m| ArmState { joints: m.joints, gripper: m.gripper_joint });
+            let target = match (holding, targets[i], measured) {
+                (false, Some(t), _) => t,
+                // Hold: go (within the limits) to where the arm is measured to be.
+                (_, _, Some(m)) => {
+                    Target { joints: m.joints, gripper_openness: gripper_openness(&a.gripper, m.gripper_joint) }
+                }
+                // Nothing measured: the previous command is the only safe thing to repeat.
+                (_, _, None) => match a.previous {
+                    Some(p) => Target { joints: p.joints, gripper_openness: gripper_openness(&a.gripper, p.gripper) },
+                    None => continue,
+                },
+            };
+            let reference = measured_state.or(a.previous);
+            let Some(reference) = reference else { continue };
+            match a.safety.limit(a.previous.as_ref(), &reference, &target, dt) {
+                Ok(safe) if safe.command.joints.iter().all(|x| x.is_finite()) && safe.command.gripper.is_finite() => {
+                    a.previous = Some(safe.command);
+                    interventions[i] = safe.interventions;
+                    // Capacity: at most MAX_ARMS arms were configured.
+                    let _ =
+                        commands.push(ArmCommand { arm: i, command: safe.command, interventions: safe.interventions });
+                }
+                // No safe reference (never had a finite state): publish nothing for this arm.
+                _ => {}
+            }
+        }
+
+        self.status = Status {
+            time: now,
+            tick: self.status.tick + 1,
+            holding,
+            reasons,
+            arms_affected: arms_bad,
+            cameras_affected: cams_bad,
+            interventions,
+            chunks_accepted: self.status.chunks_accepted,
+            chunks_refused: self.status.chunks_refused,
+        };
+        (commands, self.status)
+    }
+}
+
+/// The openness a gripper motor angle corresponds to (inverse of the safety layer's mapping).
+fn gripper_openness(g: &GripperConfig, joint: f64) -> f64 {
+    (joint - g.joint_close) / (g.joint_open - g.joint_close)
+}
+
+/// Writes `status` as one line of `key=value` pairs (what the status topic carries), reusing
+/// `out`'s buffer:
+/// `tick=812 time_ns=16240000000 state=hold reasons=joint_state_stale,no_chunk arms=01 cameras=0
+/// interventions=0000,0010 chunks_accepted=80 chunks_refused=1`.
+pub fn status_text(status: &Status, out: &mut String) {
+    use std::fmt::Write as _;
+    out.clear();
+    let state = if status.holding { "hold" } else { "run" };
+    // Writing to a String cannot fail.
+    let _ = write!(out, "tick={} time_ns={} state={state} reasons=", status.tick, status.time);
+    let mut first = true;
+    for r in status.reasons.iter() {
+        if !first {
+            out.push(',');
+        }
+        out.push_str(r.name());
+        first = false;
+    }
+    if first {
+        out.push_str("none");
+    }
+    let _ = write!(out, " arms={:02b} cameras={:b} interventions=", status.arms_affected, status.cameras_affected);
+    for (i, iv) in status.interventions.iter().enumerate() {
+        if i > 0 {
+            out.push(',');
+        }
+        let _ = write!(out, "{:04x}", iv.bits());
+    }
+    let _ = write!(out, " chunks_accepted={} chunks_refused={}", status.chunks_accepted, status.chunks_refused);
+}

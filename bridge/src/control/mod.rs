@@ -1,0 +1,20 @@
+//! Execution: from action chunks to safe joint commands at the servo rate.
+//!
+//! What it is for: the policy runs on its own thread ([`worker`]) and leaves chunks in a
+//! lock-free [`crate::handoff::Mailbox`]; the control thread, every servo period, takes the
+//! newest chunk, schedules it against its observation time and blends it with the plan in flight
+//! ([`chunk`]), and turns the pose due now into commands through IK and the safety layer, under
+//! the watchdogs of [`controller`].
+//!
+//! What it must never do: let the control thread wait on the policy, publish anything that did
+//! not pass [`crate::safety::SafetyLayer::limit`], or panic.
+
+pub mod chunk;
+pub mod controller;
+pub mod worker;
+
+pub use chunk::{ActionChunk, ChunkError, HandAction, MAX_HORIZON, Pose, Schedule};
+pub use controller::{
+    ArmCommand, ControlInputs, ControlSettings, Controller, HoldReason, HoldReasons, Status, status_text,
+};
+pub use worker::{Feed, Policy, PolicyError, PolicyWorker, WorkerSettings, WorkerStats};

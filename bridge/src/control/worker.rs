@@ -1,0 +1,129 @@
+//! The policy thread: observations in, action chunks out, never in the control thread's way.
+//!
+//! What it is for: running [`Policy::step`] (slow: tens to hundreds of milliseconds) on its own
+//! thread, paced to at most `policy_hz`, each time on an observation newer than the last one, and
+//! leaving each chunk in a [`Mailbox`] that the control thread empties without waiting.
+//!
+//! What it must never do: share a lock with the control thread, spin (it sleeps while inputs are
+//! not ready), or outlive its [`PolicyWorker`] handle (dropping it stops and joins the thread).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use super::chunk::ActionChunk;
+use crate::clock::{Clock, Nanos};
+use crate::handoff::Mailbox;
+use crate::observation::{Observation, ObservationAssembler};
+
+/// A policy failed to produce a chunk.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("policy step failed: {0}")]
+pub struct PolicyError(pub String);
+
+/// What the bridge needs from a policy (the runtime's artifact implements it; tests use doubles).
+pub trait Policy: Send {
+    /// One inference on `observation`. The chunk's `observation_time` must be `observation.time`.
+    fn step(&mut self, observation: &Observation<'_>) -> Result<ActionChunk, PolicyError>;
+}
+
+/// Moves new inputs (from the transports) into the assembler; called before each attempt.
+pub type Feed = Box<dyn FnMut(&mut ObservationAssembler) + Send>;
+
+/// Counters the worker keeps, readable from any thread.
+#[derive(Debug, Default)]
+pub struct WorkerStats {
+    pub steps: AtomicU64,
+    pub errors: AtomicU64,
+    /// Attempts where the observation was not ready (stale, missing, misaligned).
+    pub not_ready: AtomicU64,
+    /// Duration of the last step (nanoseconds).
+    pub last_step_ns: AtomicU64,
+}
+
+/// Timing of the worker.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WorkerSettings {
+    /// At least this long between the starts of two steps (1 / `policy_hz`).
+    pub min_period: Duration,
+    /// Sleep while the observation is not ready or not new.
+    pub poll: Duration,
+}
+
+/// A running policy thread.
+#[derive(Debug)]
+pub struct PolicyWorker {
+    stop: Arc<AtomicBool>,
+    stats: Arc<WorkerStats>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl PolicyWorker {
+    /// Starts the thread. Chunks land in `chunks`.
+    pub fn spawn(
+        mut policy: Box<dyn Policy>,
+        mut assembler: ObservationAssembler,
+        mut feed: Feed,
+        clock: Arc<dyn Clock>,
+        chunks: Arc<Mailbox<ActionChunk>>,
+        settings: WorkerSettings,
+    ) -> std::io::Result<Self> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let stats = Arc::new(WorkerStats::default());
+        let (stop2, stats2) = (stop.clone(), stats.clone());
+        let thread = std::thread::Builder::new().name("flowactor-policy".into()).spawn(move || {
+            let mut last_obs: Option<Nanos> = None;
+            while !stop2.load(Ordering::Acquire) {
+                let started = std::time::Instant::now();
+                feed(&mut assembler);
+                let now = clock.now();
+                let outcome = match assembler.assemble(now) {
+                    Ok(obs) if last_obs.is_none_or(|t| obs.time > t) => {
+                        last_obs = Some(obs.time);
+                        Some(policy.step(&obs))
+                    }
+                    Ok(_) => None,
+                    Err(_) => {
+                        stats2.not_ready.fetch_add(1, Ordering::Relaxed);
+                        None
+                    }
+                };
+                match outcome {
+                    Some(Ok(chunk)) => {
+                        stats2.steps.fetch_add(1, Ordering::Relaxed);
+                        stats2.last_step_ns.store(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+                        chunks.put(Box::new(chunk));
+                        let rest = settings.min_period.saturating_sub(started.elapsed());
+                        std::thread::sleep(rest);
+                    }
+                    Some(Err(_)) => {
+                        stats2.errors.fetch_add(1, Ordering::Relaxed);
+                        std::thread::sleep(settings.poll);
+                    }
+                    None => std::thread::sleep(settings.poll),
+                }
+            }
+        })?;
+        Ok(Self { stop, stats, thread: Some(thread) })
+    }
+
+    pub fn stats(&self) -> &WorkerStats {
+        &self.stats
+    }
+
+    /// Stops the thread after its current step and waits for it.
+    pub fn stop(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            // A panicking policy has already stopped producing chunks; the watchdog holds the arms.
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for PolicyWorker {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}

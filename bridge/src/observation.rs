@@ -1,0 +1,360 @@
+//! Observation assembly: what the policy sees at one step.
+//!
+//! What it is for: collecting, on the policy thread, the newest frame of every camera and the
+//! newest joint state of every arm, adding the end-effector poses from forward kinematics and a
+//! fixed-capacity proprioception history, and deciding whether they may be used together: every
+//! input present, none stale (bridge time, see [`crate::clock`]), all captured within the
+//! alignment tolerance of each other (source stamps), every joint finite.
+//!
+//! Timing rules:
+//! - staleness: `now - received` against the robot file's `stale_camera_ms` and
+//!   `stale_joint_state_ms`;
+//! - alignment: the spread (max - min) of the capture stamps of all frames and joint states must be
+//!   at most the tolerance;
+//! - the observation's time is the oldest `received` of its inputs (bridge time): the control
+//!   loop schedules the resulting chunk against it, so a late chunk starts part-way in.
+//! - history: one entry (all arms' tool poses and gripper openness) per `history_period`, taken
+//!   when a joint state arrives; until the ring is full the oldest entry is repeated, as 3DFA does
+//!   at the start of an episode.
+//!
+//! What it must never do: hand out a stale, misaligned or non-finite observation (each refusal is
+//! a [`NotReady`] naming the input), grow without bound (history is a `heapless::HistoryBuf`), or
+//! panic on a malformed joint state from the network.
+
+use flowactor_runtime::config::robot::{DepthEncoding, GripperConfig, RobotConfig};
+use heapless::HistoryBuf;
+use nalgebra::Matrix4;
+
+use crate::clock::{MS, Nanos};
+use crate::codecs::JointState;
+use crate::kinematics::{ArmKinematics, JOINT_COUNT, Joints, KinematicsError};
+
+/// Arms the bridge drives at most (Mobile ALOHA: two).
+pub const MAX_ARMS: usize = 2;
+/// Cameras one observation holds at most.
+pub const MAX_CAMERAS: usize = 4;
+/// Proprioception history entries kept at most.
+pub const MAX_HISTORY: usize = 16;
+
+/// One arm's measured state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ArmSample {
+    pub joints: Joints,
+    /// Gripper motor angle (radians), comparable with commands.
+    pub gripper_joint: f64,
+    /// 0 closed, 1 open, from the left finger position (ALOHA's normalisation).
+    pub gripper_openness: f64,
+    /// Capture stamp from the driver (nanoseconds, the source's clock).
+    pub stamp: Nanos,
+    /// When the bridge received it (bridge time).
+    pub received: Nanos,
+}
+
+/// One RGB-D frame, whatever transport brought it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Index into the robot file's camera list.
+    pub camera: u16,
+    pub sequence: u64,
+    /// Capture stamp (nanoseconds, the source's clock).
+    pub stamp: Nanos,
+    /// When the bridge received it (bridge time).
+    pub received: Nanos,
+    pub width: u32,
+    pub height: u32,
+    /// `width * height * 3` bytes, rgb8.
+    pub rgb: Vec<u8>,
+    /// `width * height` pixels in `depth_encoding`, little-endian bytes.
+    pub depth: Vec<u8>,
+    pub depth_encoding: DepthEncoding,
+}
+
+/// A tool pose in the world frame and the gripper's openness.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HandPose {
+    pub pose: Matrix4<f64>,
+    pub gripper_openness: f64,
+}
+
+impl Default for HandPose {
+    fn default() -> Self {
+        Self { pose: Matrix4::identity(), gripper_openness: 0.0 }
+    }
+}
+
+/// One proprioception history entry.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct HistoryEntry {
+    /// Bridge time of the joint state that completed it.
+    pub time: Nanos,
+    /// Arms in robot-file order; entries past the arm count are unused.
+    pub hands: [HandPose; MAX_ARMS],
+}
+
+/// Timing settings of the assembler.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObservationSettings {
+    pub stale_camera: Nanos,
+    pub stale_joint_state: Nanos,
+    /// Largest spread of capture stamps in one observation.
+    pub alignment_tolerance: Nanos,
+    /// History entries per observation (the policy's `nhist`), 1..=[`MAX_HISTORY`].
+    pub history_len: usize,
+    /// Time between history entries.
+    pub history_period: Nanos,
+}
+
+impl ObservationSettings {
+    /// Staleness from the robot file; alignment and history as given (the robot file has no keys
+    /// for them yet).
+    pub fn from_robot(robot: &RobotConfig, alignment_tolerance: Nanos, history_len: usize) -> Self {
+        Self {
+            stale_camera: crate::clock::ms_to_nanos(robot.safety.stale_camera_ms),
+            stale_joint_state: crate::clock::ms_to_nanos(robot.safety.stale_joint_state_ms),
+            alignment_tolerance,
+            history_len,
+            history_period: crate::clock::ms_to_nanos(1000.0 / robot.rates.policy_hz),
+        }
+    }
+}
+
+/// The assembler cannot be built, or an input cannot be accepted.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ObservationError {
+    #[error("observation: {what} is {got}, at most {max} are supported")]
+    TooMany { what: &'static str, got: usize, max: usize },
+    #[error("observation: history_len {0} must be in 1..={MAX_HISTORY}")]
+    HistoryLen(usize),
+    #[error("observation: no camera with index {0}")]
+    NoSuchCamera(u16),
+    #[error("observation: no arm with index {0}")]
+    NoSuchArm(usize),
+    #[error(transparent)]
+    Kinematics(#[from] KinematicsError),
+    #[error("arm `{arm}`: joint state has no position for `{joint}` ({reason})")]
+    MissingJoint { arm: String, joint: String, reason: &'static str },
+}
+
+/// Why no observation can be assembled now.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum NotReady {
+    #[error("camera `{camera}`: no frame yet")]
+    MissingCamera { camera: String },
+    #[error("camera `{camera}`: newest frame is {age_ms:.1} ms old (limit {limit_ms:.1} ms)")]
+    StaleCamera { camera: String, age_ms: f64, limit_ms: f64 },
+    #[error("arm `{arm}`: no joint state yet")]
+    MissingJointState { arm: String },
+    #[error("arm `{arm}`: newest joint state is {age_ms:.1} ms old (limit {limit_ms:.1} ms)")]
+    StaleJointState { arm: String, age_ms: f64, limit_ms: f64 },
+    #[error("arm `{arm}`: joint state contains a non-finite number")]
+    NonFiniteJointState { arm: String },
+    #[error("inputs captured {spread_ms:.1} ms apart (tolerance {tolerance_ms:.1} ms)")]
+    Misaligned { spread_ms: f64, tolerance_ms: f64 },
+}
+
+/// What the policy sees at one step.
+#[derive(Debug)]
+pub struct Observation<'a> {
+    /// The oldest `received` of the inputs (bridge time): chunks are scheduled against it.
+    pub time: Nanos,
+    /// Newest frame per camera, robot-file order.
+    pub frames: heapless::Vec<&'a Frame, MAX_CAMERAS>,
+    /// Newest joint state per arm, robot-file order.
+    pub arms: heapless::Vec<ArmSample, MAX_ARMS>,
+    /// Tool pose per arm from FK of `arms`.
+    pub hands: heapless::Vec<HandPose, MAX_ARMS>,
+    /// `history_len` entries, oldest first; the last is at most one period old.
+    pub history: heapless::Vec<HistoryEntry, MAX_HISTORY>,
+}
+
+fn age_ms(now: Nanos, then: Nanos) -> f64 {
+    now.saturating_sub(then) as f64 / MS as f64
+}
+
+/// Keeps the newest inputs and assembles observations from them.
+#[derive(Debug)]
+pub struct ObservationAssembler {
+    settings: ObservationSettings,
+    camera_names: Vec<String>,
+    arm_names: Vec<String>,
+    kinematics: Vec<ArmKinematics>,
+    frames: Vec<Option<Frame>>,
+    arms: Vec<Option<ArmSample>>,
+    history: HistoryBuf<HistoryEntry, MAX_HISTORY>,
+    last_history: Option<Nanos>,
+}
+
+impl ObservationAssembler {
+    pub fn new(robot: &RobotConfig, settings: ObservationSettings) -> Result<Self, ObservationError> {
+        if robot.cameras.len() > MAX_CAMERAS {
+            return Err(ObservationError::TooMany { what: "cameras", got: robot.cameras.len(), max: MAX_CAMERAS });
+        }
+        if robot.arms.len() > MAX_ARMS {
+            return Err(ObservationError::TooMany { what: "arms", got: robot.arms.len(), max: MAX_ARMS });
+        }
+        if !(1..=MAX_HISTORY).contains(&settings.history_len) {
+            return Err(ObservationError::HistoryLen(settings.history_len));
+        }
+        let kinematics =
+            robot.arms.iter().map(|a| ArmKinematics::new(a, &robot.safety)).collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            settings,
+            camera_names: robot.cameras.iter().map(|c| c.name.clone()).collect(),
+            arm_names: robot.arms.iter().map(|a| a.name.clone()).collect(),
+            kinematics,
+            frames: vec![None; robot.cameras.len()],
+            arms: vec![None; robot.arms.len()],
+            history: HistoryBuf::new(),
+            last_history: None,
+        })
+    }
+
+    /// Replaces camera `frame.camera`'s newest frame; returns the old one so its buffers can be reused.
+    pub fn push_frame(&mut self, frame: Frame) -> Result<Option<Frame>, ObservationError> {
+        let slot =
+            self.frames.get_mut(usize::from(frame.camera)).ok_or(ObservationError::NoSuchCamera(frame.camera))?;
+        Ok(slot.replace(frame))
+    }
+
+    /// Replaces arm `arm`'s newest joint state, and takes a history entry when one is due.
+    pub fn push_arm(&mut self, arm: usize, sample: ArmSample) -> Result<(), ObservationError> {
+        *self.arms.get_mut(arm).ok_or(ObservationError::NoSuchArm(arm))? = Some(sample);
+        let due = self.last_history.is_none_or(|t| sample.received.saturating_sub(t) >= self.settings.history_period);
+        if due && let Some(entry) = self.current_entry(sample.received) {
+            self.history.write(entry);
+            self.last_history = Some(sample.received);
+        }
+        Ok(())
+    }
+
+    /// Every arm's tool pose now, if every arm has a finite joint state.
+    fn current_entry(&self, time: Nanos) -> Option<HistoryEntry> {
+        let mut entry = HistoryEntry { time, ..HistoryEntry::default() };
+        for (i, (s, k)) in self.arms.iter().zip(&self.kinematics).enumerate() {
+            let s = s.as_ref()?;
+            if !is_finite(s) {
+                return None;
+            }
+            entry.hands[i] = HandPose { pose: k.forward(&s.joints), gripper_openness: s.gripper_openness };
+        }
+        Some(entry)
+    }
+
+    /// The observation at `now`, or why there is none.
+    pub fn assemble(&self, now: Nanos) -> Result<Observation<'_>, NotReady> {
+        let st = &self.settings;
+        let mut obs = Observation {
+            time: now,
+            frames: heapless::Vec::new(),
+            arms: heapless::Vec::new(),
+            hands: heapless::Vec::new(),
+            history: heapless::Vec::new(),
+        };
+        let (mut lo, mut hi) = (Nanos::MAX, Nanos::MIN);
+        for (f, name) in self.frames.iter().zip(&self.camera_names) {
+            let f = f.as_ref().ok_or_else(|| NotReady::MissingCamera { camera: name.clone() })?;
+            if now.saturating_sub(f.received) > st.stale_camera {
+                return Err(NotReady::StaleCamera {
+                    camera: name.clone(),
+                    age_ms: age_ms(now, f.received),
+                    limit_ms: st.stale_camera as f64 / MS as f64,
+                });
+            }
+            (lo, hi) = (lo.min(f.stamp), hi.max(f.stamp));
+            obs.time = obs.time.min(f.received);
+            // Capacity was checked in `new`.
+            let _ = obs.frames.push(f);
+        }
+        for ((s, name), k) in self.arms.iter().zip(&self.arm_names).zip(&self.kinematics) {
+            let s = s.as_ref().ok_or_else(|| NotReady::MissingJointState { arm: name.clone() })?;
+            if now.saturating_sub(s.received) > st.stale_joint_state {
+                return Err(NotReady::StaleJointState {
+                    arm: name.clone(),
+                    age_ms: age_ms(now, s.received),
+                    limit_ms: st.stale_joint_state as f64 / MS as f64,
+                });
+            }
+            if !is_finite(s) {
+                return Err(NotReady::NonFiniteJointState { arm: name.clone() });
+            }
+            (lo, hi) = (lo.min(s.stamp), hi.max(s.stamp));
+            obs.time = obs.time.min(s.received);
+            let _ = obs.arms.push(*s);
+            let _ = obs.hands.push(HandPose { pose: k.forward(&s.joints), gripper_openness: s.gripper_openness });
+        }
+        if hi > lo && hi - lo > st.alignment_tolerance {
+            return Err(NotReady::Misaligned {
+                spread_ms: (hi - lo) as f64 / MS as f64,
+                tolerance_ms: st.alignment_tolerance as f64 / MS as f64,
+            });
+        }
+        // The newest entry comes from the current joint states, so history never lags them.
+        let mut newest = HistoryEntry { time: obs.time, ..HistoryEntry::default() };
+        for (i, h) in obs.hands.iter().enumerate() {
+            newest.hands[i] = *h;
+        }
+        let past: heapless::Vec<HistoryEntry, MAX_HISTORY> = self.history.oldest_ordered().copied().collect();
+        let want_past = st.history_len - 1;
+        // Entries older than the newest, skipping one taken at (almost) the same instant.
+        let usable = past.iter().filter(|e| newest.time.saturating_sub(e.time) >= st.history_period / 2);
+        let mut chosen: heapless::Vec<HistoryEntry, MAX_HISTORY> = heapless::Vec::new();
+        for e in usable.rev().take(want_past) {
+            let _ = chosen.push(*e);
+        }
+        chosen.reverse();
+        let pad = chosen.first().copied().unwrap_or(newest);
+        for _ in chosen.len()..want_past {
+            let _ = obs.history.push(pad);
+        }
+        for e in chosen {
+            let _ = obs.history.push(e);
+        }
+        let _ = obs.history.push(newest);
+        Ok(obs)
+    }
+}
+
+fn is_finite(s: &ArmSample) -> bool {
+    s.joints.iter().all(|x| x.is_finite()) && s.gripper_joint.is_finite() && s.gripper_openness.is_finite()
+}
+
+/// Names of the vx300s gripper entries in ALOHA joint states.
+const GRIPPER_JOINT: &str = "gripper";
+const LEFT_FINGER: &str = "left_finger";
+
+/// Reads an Interbotix joint state: the configured arm joints by name (or, if the message has no
+/// names, in driver order: six arm joints, `gripper`, `left_finger`), the gripper motor angle and
+/// the openness from the left finger position.
+pub fn arm_sample_from_joint_state(
+    msg: &JointState,
+    arm: &flowactor_runtime::config::robot::ArmConfig,
+    received: Nanos,
+) -> Result<ArmSample, ObservationError> {
+    let missing =
+        |joint: &str, reason| ObservationError::MissingJoint { arm: arm.name.clone(), joint: joint.to_owned(), reason };
+    let index = |name: &str, fallback: usize| -> Result<usize, ObservationError> {
+        let i = if msg.name.is_empty() {
+            fallback
+        } else {
+            msg.name.iter().position(|n| n == name).ok_or_else(|| missing(name, "not in `name`"))?
+        };
+        if i < msg.position.len() { Ok(i) } else { Err(missing(name, "`position` too short")) }
+    };
+    let mut joints = Joints::zeros();
+    for (k, j) in arm.joints.iter().enumerate().take(JOINT_COUNT) {
+        joints[k] = msg.position[index(&j.name, k)?];
+    }
+    let gripper_joint = msg.position[index(GRIPPER_JOINT, JOINT_COUNT)?];
+    let finger = msg.position[index(LEFT_FINGER, JOINT_COUNT + 1)?];
+    let stamp = msg.header.stamp;
+    let stamp = (i64::from(stamp.sec) * 1_000_000_000 + i64::from(stamp.nanosec)).max(0) as Nanos;
+    Ok(ArmSample { joints, gripper_joint, gripper_openness: openness(&arm.gripper, finger), stamp, received })
+}
+
+/// ALOHA's gripper position normalisation, unclamped (a finger past its calibrated range reads
+/// slightly outside [0, 1], which the policy saw in training too).
+pub fn openness(g: &GripperConfig, finger_position: f64) -> f64 {
+    (finger_position - g.position_close) / (g.position_open - g.position_close)
+}

@@ -1,0 +1,192 @@
+//! Every Zenoh topic of one robot file, declared once: what `flowactor run` talks through.
+//!
+//! What it is for: subscribing to each arm's joint states and each camera's colour, depth and
+//! camera info (newest only), publishing each arm's joint-group and gripper commands (blocking
+//! congestion control), our status line and reading the operator enable input
+//! ([`STATUS_TOPIC`], [`ENABLE_TOPIC`], see docs/PROTOCOL.md). Also the conversions between
+//! these messages and the bridge's types: ROS images to a [`Frame`], an [`ArmCommand`] to the two
+//! Interbotix commands.
+//!
+//! What it must never do: publish a command that is not an [`ArmCommand`] from the controller
+//! (which passed the safety layer), or accept an image whose encoding, size or byte count differs
+//! from the robot file.
+
+use std::sync::Arc;
+
+use flowactor_runtime::config::robot::{CameraConfig, DepthEncoding, RobotConfig};
+
+use super::zenoh_io::{Delivery, Keys, LatestSubscriber, RosPublisher, ZenohError};
+use crate::clock::{Clock, Nanos};
+use crate::codecs::{BoolMsg, CameraInfo, Image, JointGroupCommand, JointSingleCommand, JointState, StringMsg};
+use crate::control::{ArmCommand, Status, status_text};
+use crate::observation::Frame;
+
+/// Our status/heartbeat topic: one `std_msgs/String` line per control tick.
+pub const STATUS_TOPIC: &str = "/flowactor/status";
+/// Operator input: `std_msgs/Bool`, `true` enables motion. Absent or `false` holds the arms.
+pub const ENABLE_TOPIC: &str = "/flowactor/enable";
+
+/// One camera's subscriptions.
+#[derive(Debug)]
+pub struct CameraIo {
+    pub color: LatestSubscriber<Image>,
+    pub depth: LatestSubscriber<Image>,
+    pub info: LatestSubscriber<CameraInfo>,
+}
+
+/// One arm's subscription and publishers.
+#[derive(Debug)]
+pub struct ArmIo {
+    pub joint_states: LatestSubscriber<JointState>,
+    joint_group: RosPublisher<JointGroupCommand>,
+    joint_single: RosPublisher<JointSingleCommand>,
+    group_msg: JointGroupCommand,
+    single_msg: JointSingleCommand,
+}
+
+/// All of a robot's topics on one session.
+#[derive(Debug)]
+pub struct RobotIo {
+    pub cameras: Vec<CameraIo>,
+    pub arms: Vec<ArmIo>,
+    pub enable: LatestSubscriber<BoolMsg>,
+    status: RosPublisher<StringMsg>,
+    status_msg: StringMsg,
+}
+
+impl RobotIo {
+    /// Declares every topic of `robot` on `session`.
+    pub fn declare(
+        session: &zenoh::Session,
+        robot: &RobotConfig,
+        keys: &Keys,
+        clock: Arc<dyn Clock>,
+    ) -> Result<Self, ZenohError> {
+        let mut entity = 0u32;
+        let mut next = || {
+            entity += 1;
+            entity
+        };
+        let cameras = robot
+            .cameras
+            .iter()
+            .map(|c| {
+                Ok(CameraIo {
+                    color: LatestSubscriber::declare(session, keys, &c.topics.color, clock.clone())?,
+                    depth: LatestSubscriber::declare(session, keys, &c.topics.depth, clock.clone())?,
+                    info: LatestSubscriber::declare(session, keys, &c.topics.info, clock.clone())?,
+                })
+            })
+            .collect::<Result<Vec<_>, ZenohError>>()?;
+        let arms = robot
+            .arms
+            .iter()
+            .map(|a| {
+                Ok(ArmIo {
+                    joint_states: LatestSubscriber::declare(session, keys, &a.topics.joint_states, clock.clone())?,
+                    joint_group: RosPublisher::declare(session, keys, &a.topics.joint_group, next(), Delivery::Block)?,
+                    joint_single: RosPublisher::declare(
+                        session,
+                        keys,
+                        &a.topics.joint_single,
+                        next(),
+                        Delivery::Block,
+                    )?,
+                    group_msg: JointGroupCommand { name: "arm".into(), cmd: vec![0.0; 6] },
+                    single_msg: JointSingleCommand { name: "gripper".into(), cmd: 0.0 },
+                })
+            })
+            .collect::<Result<Vec<_>, ZenohError>>()?;
+        Ok(Self {
+            cameras,
+            arms,
+            enable: LatestSubscriber::declare(session, keys, ENABLE_TOPIC, clock)?,
+            status: RosPublisher::declare(session, keys, STATUS_TOPIC, next(), Delivery::Drop)?,
+            status_msg: StringMsg::default(),
+        })
+    }
+
+    /// Publishes one arm's command: six joints (`joint_group`, name `arm`) then the gripper
+    /// angle (`joint_single`, name `gripper`). `unix_ns` stamps the attachments.
+    pub fn publish_command(&mut self, c: &ArmCommand, unix_ns: i64) -> Result<(), ZenohError> {
+        let Some(arm) = self.arms.get_mut(c.arm) else { return Ok(()) };
+        for (dst, src) in arm.group_msg.cmd.iter_mut().zip(c.command.joints.iter()) {
+            *dst = *src as f32;
+        }
+        arm.joint_group.publish(&arm.group_msg, unix_ns)?;
+        arm.single_msg.cmd = c.command.gripper as f32;
+        arm.joint_single.publish(&arm.single_msg, unix_ns)
+    }
+
+    /// Publishes the status line.
+    pub fn publish_status(&mut self, status: &Status, unix_ns: i64) -> Result<(), ZenohError> {
+        status_text(status, &mut self.status_msg.data);
+        self.status.publish(&self.status_msg, unix_ns)
+    }
+
+    /// Whether the operator's newest input enables motion (none yet: disabled).
+    pub fn operator_enabled(&self) -> bool {
+        self.enable.latest().try_read(0, |r| r.message.data).is_some_and(|(_, on)| on)
+    }
+}
+
+/// An image that does not match its camera's configuration.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("camera `{camera}`: {what} image: {reason}")]
+pub struct ImageError {
+    pub camera: String,
+    pub what: &'static str,
+    pub reason: String,
+}
+
+/// Seconds and nanoseconds of a ROS stamp as nanoseconds (negative stamps read as 0).
+fn stamp_ns(h: &crate::codecs::Header) -> Nanos {
+    (i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec)).max(0) as Nanos
+}
+
+/// Pairs a colour and a depth image of camera `index` into a [`Frame`], checking them against the
+/// configuration (rgb8; `16UC1` or `32FC1` as configured; little endian; the configured size;
+/// rows without padding). The stamp is the colour image's, `received` the later arrival.
+pub fn frame_from_images(
+    index: u16,
+    cfg: &CameraConfig,
+    color: &Image,
+    depth: &Image,
+    received: Nanos,
+) -> Result<Frame, ImageError> {
+    let bad = |what, reason: String| ImageError { camera: cfg.name.clone(), what, reason };
+    let (w, h) = (cfg.width, cfg.height);
+    let (enc, bpp) = match cfg.depth.encoding {
+        DepthEncoding::U16Millimetres => ("16UC1", 2),
+        DepthEncoding::F32Metres => ("32FC1", 4),
+    };
+    for (what, img, want_enc, b) in [("colour", color, "rgb8", 3u32), ("depth", depth, enc, bpp)] {
+        if img.encoding != want_enc {
+            return Err(bad(what, format!("encoding `{}`, expected `{want_enc}`", img.encoding)));
+        }
+        if img.width != w || img.height != h {
+            return Err(bad(what, format!("{}x{}, expected {w}x{h}", img.width, img.height)));
+        }
+        if img.is_bigendian != 0 {
+            return Err(bad(what, "big endian data is not supported".into()));
+        }
+        let row = w as usize * b as usize;
+        if img.step as usize != row || img.data.len() != row * h as usize {
+            return Err(bad(
+                what,
+                format!("step {} and {} bytes, expected {row} and {}", img.step, img.data.len(), row * h as usize),
+            ));
+        }
+    }
+    Ok(Frame {
+        camera: index,
+        sequence: 0,
+        stamp: stamp_ns(&color.header),
+        received,
+        width: w,
+        height: h,
+        rgb: color.data.clone(),
+        depth: depth.data.clone(),
+        depth_encoding: cfg.depth.encoding,
+    })
+}

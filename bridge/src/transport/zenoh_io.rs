@@ -1,0 +1,292 @@
+//! Zenoh sessions, publishers and subscribers for the ROS 2 topics of the robot file.
+//!
+//! What it is for: one helper ([`session_config`]) that turns the robot file's
+//! `[transport.zenoh]` into a Zenoh config, so every session the bridge opens (and every test) is
+//! configured the same way: the mode from the file (`peer`, the embedded default, needs no
+//! router), exactly the configured `connect` and `listen` endpoints (an empty `listen` list means
+//! no listener, not Zenoh's default of every interface), multicast scouting only when the file
+//! asks for it. On top: typed publishers ([`RosPublisher`]) that CDR-encode with the existing
+//! codecs, key the topic in the configured style and add the rmw_zenoh attachment, and
+//! newest-only subscribers ([`LatestSubscriber`]) that decode on Zenoh's thread into a
+//! [`Latest`] slot and count what they overwrite unread and what they cannot decode.
+//!
+//! What it must never do: open a session with Zenoh's defaults (multicast on, listening on
+//! `[::]`), drop a command silently (command publishers use blocking congestion control), or
+//! panic in a Zenoh callback on bytes from the network.
+
+use std::marker::PhantomData;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use flowactor_runtime::config::robot::{KeyStyle, TransportConfig, ZenohConfig, ZenohMode};
+use zenoh::Wait;
+use zenoh::qos::{CongestionControl, Priority};
+
+use crate::clock::{Clock, Nanos};
+use crate::codecs::{Attachment, CodecError, KeyError, RosMessage, TypeHashMode, rmw_zenoh_key, ros2dds_key};
+use crate::handoff::Latest;
+
+/// A Zenoh operation that failed, naming what it was for.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ZenohError {
+    #[error("zenoh config `{key}` = {value}: {reason}")]
+    Config { key: &'static str, value: String, reason: String },
+    #[error("zenoh session could not be opened: {0}")]
+    Open(String),
+    #[error("zenoh: declaring `{key}` failed: {reason}")]
+    Declare { key: String, reason: String },
+    #[error("zenoh: publishing on `{key}` failed: {reason}")]
+    Put { key: String, reason: String },
+    #[error(transparent)]
+    Key(#[from] KeyError),
+    #[error(transparent)]
+    Codec(#[from] CodecError),
+}
+
+fn json_list(items: &[String]) -> String {
+    let quoted: Vec<String> = items.iter().map(|s| format!("{s:?}")).collect();
+    format!("[{}]", quoted.join(","))
+}
+
+/// The Zenoh config for the robot file's `[transport.zenoh]`.
+pub fn session_config(z: &ZenohConfig) -> Result<zenoh::Config, ZenohError> {
+    let mut c = zenoh::Config::default();
+    let mode = match z.mode {
+        ZenohMode::Peer => "\"peer\"",
+        ZenohMode::Client => "\"client\"",
+    };
+    let entries: [(&'static str, String); 4] = [
+        ("mode", mode.to_owned()),
+        ("connect/endpoints", json_list(&z.connect)),
+        ("listen/endpoints", json_list(&z.listen)),
+        ("scouting/multicast/enabled", z.multicast_scouting.to_string()),
+    ];
+    for (key, value) in entries {
+        c.insert_json5(key, &value).map_err(|e| ZenohError::Config { key, value, reason: e.to_string() })?;
+    }
+    Ok(c)
+}
+
+/// Opens a session for the robot file's `[transport.zenoh]`.
+pub fn open_session(z: &ZenohConfig) -> Result<zenoh::Session, ZenohError> {
+    zenoh::open(session_config(z)?).wait().map_err(|e| ZenohError::Open(e.to_string()))
+}
+
+/// How topic names become keys for this robot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Keys {
+    pub style: KeyStyle,
+    pub domain: u32,
+    /// The ROS 2 distribution's hash mode for keys we publish (subscriptions accept both).
+    pub hash: TypeHashMode,
+}
+
+impl Keys {
+    pub fn new(t: &TransportConfig, hash: TypeHashMode) -> Self {
+        Self { style: t.key_style, domain: t.ros_domain_id, hash }
+    }
+
+    /// The key we publish `M` on.
+    pub fn publish<M: RosMessage>(&self, topic: &str) -> Result<String, KeyError> {
+        match self.style {
+            KeyStyle::RmwZenoh => rmw_zenoh_key::<M>(self.domain, topic, self.hash),
+            KeyStyle::Ros2dds => ros2dds_key(topic),
+        }
+    }
+
+    /// The key we subscribe to `M` on: in rmw_zenoh style any type hash, so a Humble and a Jazzy
+    /// driver are both heard.
+    pub fn subscribe<M: RosMessage>(&self, topic: &str) -> Result<String, KeyError> {
+        match self.style {
+            KeyStyle::RmwZenoh => rmw_zenoh_key::<M>(self.domain, topic, TypeHashMode::Any),
+            KeyStyle::Ros2dds => ros2dds_key(topic),
+        }
+    }
+}
+
+/// How a publisher treats a full transmit queue.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Delivery {
+    /// Wait for room: joint commands, whose loss would leave an arm on an old goal.
+    Block,
+    /// Drop: status and other best-effort data that must not stall the control loop.
+    Drop,
+}
+
+/// A typed publisher on one topic.
+pub struct RosPublisher<M> {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    key: String,
+    attach: bool,
+    sequence: i64,
+    gid: [u8; 16],
+    encoded_len: usize,
+    _message: PhantomData<fn(&M)>,
+}
+
+impl<M> std::fmt::Debug for RosPublisher<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RosPublisher").field("key", &self.key).field("sequence", &self.sequence).finish()
+    }
+}
+
+/// A GID unique to (session, `entity`): the session id's first 12 bytes, then `entity`.
+fn gid(session: &zenoh::Session, entity: u32) -> [u8; 16] {
+    let mut g = session.zid().to_le_bytes();
+    g[12..].copy_from_slice(&entity.to_le_bytes());
+    g
+}
+
+impl<M: RosMessage> RosPublisher<M> {
+    /// Declares a publisher of `M` on `topic`. `entity` distinguishes publishers of one session
+    /// in the attachment's GID.
+    pub fn declare(
+        session: &zenoh::Session,
+        keys: &Keys,
+        topic: &str,
+        entity: u32,
+        delivery: Delivery,
+    ) -> Result<Self, ZenohError> {
+        let key = keys.publish::<M>(topic)?;
+        let (cc, priority) = match delivery {
+            Delivery::Block => (CongestionControl::Block, Priority::RealTime),
+            Delivery::Drop => (CongestionControl::Drop, Priority::Data),
+        };
+        let publisher = session
+            .declare_publisher(key.clone())
+            .congestion_control(cc)
+            .priority(priority)
+            // Commands are small and latency-critical: do not wait to batch them.
+            .express(true)
+            .wait()
+            .map_err(|e| ZenohError::Declare { key: key.clone(), reason: e.to_string() })?;
+        Ok(Self {
+            publisher,
+            key,
+            attach: keys.style == KeyStyle::RmwZenoh,
+            sequence: 0,
+            gid: gid(session, entity),
+            encoded_len: 64,
+            _message: PhantomData,
+        })
+    }
+
+    /// The key expression published on.
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    /// Whether a subscriber matches (for waiting out discovery before the first sample).
+    pub fn has_subscribers(&self) -> bool {
+        self.publisher.matching_status().wait().map(|m| m.matching()).unwrap_or(false)
+    }
+
+    /// Encodes and publishes `msg`; `source_time_ns` (Unix epoch) goes into the attachment.
+    pub fn publish(&mut self, msg: &M, source_time_ns: i64) -> Result<(), ZenohError> {
+        // Zenoh takes ownership of the payload, so each sample needs its own buffer; sizing it
+        // from the last one avoids regrowth.
+        let mut buf = Vec::with_capacity(self.encoded_len);
+        msg.encode(&mut buf)?;
+        self.encoded_len = buf.len();
+        self.sequence += 1;
+        let put = self.publisher.put(buf);
+        let put = if self.attach {
+            let a = Attachment { sequence_number: self.sequence, source_timestamp_ns: source_time_ns, gid: self.gid };
+            put.attachment(a.encode().to_vec())
+        } else {
+            put
+        };
+        put.wait().map_err(|e| ZenohError::Put { key: self.key.clone(), reason: e.to_string() })
+    }
+}
+
+/// A decoded sample and when it arrived.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Received<M> {
+    pub message: M,
+    /// Bridge time of arrival.
+    pub received: Nanos,
+    /// The rmw_zenoh attachment, when the sample had a valid one.
+    pub attachment: Option<Attachment>,
+}
+
+/// Counters of one subscription.
+#[derive(Debug, Default)]
+pub struct SubscriberStats {
+    /// Samples whose payload did not decode as the topic's type.
+    pub decode_errors: AtomicU64,
+    /// Samples received.
+    pub received: AtomicU64,
+}
+
+/// A subscription that keeps only the newest decoded sample.
+pub struct LatestSubscriber<M> {
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+    key: String,
+    latest: Arc<Latest<Received<M>>>,
+    stats: Arc<SubscriberStats>,
+}
+
+impl<M> std::fmt::Debug for LatestSubscriber<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LatestSubscriber").field("key", &self.key).finish_non_exhaustive()
+    }
+}
+
+impl<M: RosMessage + Send + Sync + 'static> LatestSubscriber<M> {
+    /// Subscribes to `topic`; arrival times come from `clock`.
+    pub fn declare(
+        session: &zenoh::Session,
+        keys: &Keys,
+        topic: &str,
+        clock: Arc<dyn Clock>,
+    ) -> Result<Self, ZenohError> {
+        let key = keys.subscribe::<M>(topic)?;
+        let latest = Arc::new(Latest::<Received<M>>::new());
+        let stats = Arc::new(SubscriberStats::default());
+        let (slot, counters) = (latest.clone(), stats.clone());
+        // The previous sample's buffers, reused for the next decode: no allocation once warm.
+        let mut spare: Option<Received<M>> = None;
+        let subscriber = session
+            .declare_subscriber(key.clone())
+            .callback_mut(move |sample: zenoh::sample::Sample| {
+                let received = clock.now();
+                counters.received.fetch_add(1, Ordering::Relaxed);
+                let mut r = spare.take().unwrap_or_default();
+                let payload = sample.payload().to_bytes();
+                if r.message.decode_into(&payload).is_err() {
+                    counters.decode_errors.fetch_add(1, Ordering::Relaxed);
+                    spare = Some(r);
+                    return;
+                }
+                r.received = received;
+                r.attachment = sample.attachment().and_then(|a| Attachment::decode(&a.to_bytes()).ok());
+                spare = slot.write(r);
+            })
+            .wait()
+            .map_err(|e| ZenohError::Declare { key: key.clone(), reason: e.to_string() })?;
+        Ok(Self { _subscriber: subscriber, key, latest, stats })
+    }
+}
+
+impl<M> LatestSubscriber<M> {
+    /// The key expression subscribed to.
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    /// The slot the newest sample lands in.
+    pub fn latest(&self) -> &Arc<Latest<Received<M>>> {
+        &self.latest
+    }
+
+    /// Samples overwritten before they were read.
+    pub fn dropped(&self) -> u64 {
+        self.latest.dropped()
+    }
+
+    pub fn stats(&self) -> &SubscriberStats {
+        &self.stats
+    }
+}
