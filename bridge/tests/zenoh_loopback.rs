@@ -173,3 +173,16 @@ fn session_config_is_exactly_the_robot_file() {
     let err = session_config(&bad).map(|_| ()).unwrap_err().to_string();
     assert!(err.contains("connect/endpoints"), "{err}");
 }
+
+#[test]
+fn attachment_bytes_equal_zenoh_ext_serialization() {
+    use flowactor_bridge::codecs::Attachment;
+    // rmw_zenoh builds its attachment with zenoh-ext's serializer from (i64, i64, [u8; 16]).
+    for (seq, ts, gid) in [(1i64, 0x0102_0304_0506_0708i64, [0xabu8; 16]), (i64::MAX, -1, [0; 16])] {
+        let ours = Attachment { sequence_number: seq, source_timestamp_ns: ts, gid }.encode();
+        let theirs = zenoh_ext::z_serialize(&(seq, ts, gid));
+        assert_eq!(theirs.to_bytes().as_ref(), &ours[..]);
+        let back: (i64, i64, [u8; 16]) = zenoh_ext::z_deserialize(&zenoh::bytes::ZBytes::from(ours.to_vec())).unwrap();
+        assert_eq!(back, (seq, ts, gid));
+    }
+}

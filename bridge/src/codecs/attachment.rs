@@ -4,8 +4,8 @@
 //! serialisation of `(i64, i64, [u8; 16])`): sequence number (i64 little endian), source
 //! timestamp in nanoseconds since the Unix epoch (i64 little endian), the GID's length as one
 //! byte (`0x10`, a LEB128 varint), then the 16 GID bytes: 33 bytes. An rmw_zenoh subscriber
-//! drops samples without it ("Unable to obtain attachment"). Not yet checked against zenoh-ext
-//! itself or a ROS 2 node here (see docs/PROTOCOL.md).
+//! drops samples without it ("Unable to obtain attachment"). Checked against zenoh-ext 1.10.2's
+//! serializer (`bridge/tests/zenoh_loopback.rs`), not yet against a ROS 2 node (see docs/PROTOCOL.md).
 //!
 //! Must never panic on received bytes: a wrong size or prefix is a [`CodecError`].
 

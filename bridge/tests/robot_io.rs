@@ -1,0 +1,119 @@
+#![allow(clippy::unwrap_used)]
+//! The robot-level Zenoh wiring: a bridge session with every topic of `configs/aloha-sim.toml`
+//! and a driver stand-in session on 127.0.0.1. Commands arrive as the Interbotix messages the
+//! drivers take, the status line arrives on `/flowactor/status`, the operator input is read, and
+//! ROS images become observation frames only when they match the camera's configuration.
+
+mod support;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use flowactor_bridge::clock::{Clock, MonotonicClock};
+use flowactor_bridge::codecs::{BoolMsg, Image, JointGroupCommand, JointSingleCommand, StringMsg, TypeHashMode};
+use flowactor_bridge::control::{ArmCommand, Status};
+use flowactor_bridge::kinematics::{Joints, START_ARM_POSE};
+use flowactor_bridge::safety::{ArmState, Interventions};
+use flowactor_bridge::transport::robot_io::{ENABLE_TOPIC, RobotIo, STATUS_TOPIC, frame_from_images};
+use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, LatestSubscriber, RosPublisher, open_session};
+use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
+
+fn wait_for(what: &str, mut ok: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !ok() {
+        assert!(start.elapsed() < Duration::from_secs(10), "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+#[test]
+fn commands_status_and_operator_input_reach_the_other_side() {
+    let robot = support::sim_robot();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let bridge_cfg =
+        ZenohConfig { mode: ZenohMode::Peer, connect: vec![], listen: vec![ep.clone()], multicast_scouting: false };
+    let driver_cfg =
+        ZenohConfig { mode: ZenohMode::Peer, connect: vec![ep], listen: vec![], multicast_scouting: false };
+    let (bridge, driver) = (open_session(&bridge_cfg).unwrap(), open_session(&driver_cfg).unwrap());
+    let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
+    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
+    let mut io = RobotIo::declare(&bridge, &robot, &keys, clock.clone()).unwrap();
+    assert_eq!((io.arms.len(), io.cameras.len()), (2, 1));
+
+    let group = LatestSubscriber::<JointGroupCommand>::declare(
+        &driver,
+        &keys,
+        &robot.arms[1].topics.joint_group,
+        clock.clone(),
+    )
+    .unwrap();
+    let single = LatestSubscriber::<JointSingleCommand>::declare(
+        &driver,
+        &keys,
+        &robot.arms[1].topics.joint_single,
+        clock.clone(),
+    )
+    .unwrap();
+    let status = LatestSubscriber::<StringMsg>::declare(&driver, &keys, STATUS_TOPIC, clock.clone()).unwrap();
+    let mut enable = RosPublisher::<BoolMsg>::declare(&driver, &keys, ENABLE_TOPIC, 1, Delivery::Block).unwrap();
+
+    assert!(!io.operator_enabled(), "no operator input yet: disabled");
+    wait_for("the enable subscriber", || enable.has_subscribers());
+    enable.publish(&BoolMsg { data: true }, 0).unwrap();
+    wait_for("enable", || io.operator_enabled());
+
+    let cmd = ArmCommand {
+        arm: 1,
+        command: ArmState { joints: Joints::from(START_ARM_POSE), gripper: 0.25 },
+        interventions: Interventions::default(),
+    };
+    // Publish until the driver has heard it (discovery of the new subscribers takes a moment).
+    let mut got = None;
+    wait_for("the commands", || {
+        io.publish_command(&cmd, 0).unwrap();
+        io.publish_status(&Status { tick: 7, holding: true, ..Status::default() }, 0).unwrap();
+        let g = group.latest().read_if_newer(0, |r| r.message.clone());
+        let s = single.latest().read_if_newer(0, |r| r.message.clone());
+        let t = status.latest().read_if_newer(0, |r| r.message.data.clone());
+        if let (Some((_, g)), Some((_, s)), Some((_, t))) = (g, s, t) {
+            got = Some((g, s, t));
+        }
+        got.is_some()
+    });
+    let (g, s, t) = got.unwrap();
+    assert_eq!(g.name, "arm");
+    assert_eq!(g.cmd, START_ARM_POSE.map(|x| x as f32));
+    assert_eq!((s.name.as_str(), s.cmd), ("gripper", 0.25));
+    assert!(t.starts_with("tick=7 ") && t.contains("state=hold") && t.contains("reasons=none"), "{t}");
+    assert!(io.publish_command(&ArmCommand { arm: 5, ..cmd }, 0).is_ok(), "an unknown arm publishes nothing");
+}
+
+#[test]
+fn images_become_frames_only_when_they_match_the_camera() {
+    let robot = support::sim_robot();
+    let cam = &robot.cameras[0]; // 256x256, depth 32FC1
+    let color = Image {
+        width: 256,
+        height: 256,
+        encoding: "rgb8".into(),
+        step: 768,
+        data: vec![7; 256 * 768],
+        ..Image::default()
+    };
+    let depth = Image {
+        width: 256,
+        height: 256,
+        encoding: "32FC1".into(),
+        step: 1024,
+        data: vec![0; 256 * 1024],
+        ..Image::default()
+    };
+    let f = frame_from_images(0, cam, &color, &depth, 99).unwrap();
+    assert_eq!((f.width, f.received, f.rgb.len(), f.depth.len()), (256, 99, 196_608, 262_144));
+    let wrong = Image { encoding: "16UC1".into(), step: 512, data: vec![0; 256 * 512], ..depth.clone() };
+    let e = frame_from_images(0, cam, &color, &wrong, 0).unwrap_err().to_string();
+    assert!(e.contains("depth") && e.contains("32FC1"), "{e}");
+    let short = Image { data: vec![0; 10], ..color.clone() };
+    assert!(frame_from_images(0, cam, &short, &depth, 0).unwrap_err().to_string().contains("colour"));
+}
