@@ -21,10 +21,11 @@
 //!   alignment and staleness;
 //! - [`control`]: the policy thread, chunk scheduling and blending, the control tick with its
 //!   watchdogs; [`handoff`]: the lock-free mailbox and newest-sample slots between threads;
-//!   [`clock`]: the injectable time base.
+//!   [`clock`]: the injectable time base;
+//! - [`run`]: the robot loop `flowactor run` calls: Zenoh topics, policy thread, control ticks.
 //!
-//! Not built yet: the `flowactor run` loop that wires transports, worker and controller together
-//! (all parts exist), rmw_zenoh liveliness tokens, temporal ensembling, recording and replay.
+//! Not built yet: iceoryx2 frames inside the robot loop, rmw_zenoh liveliness tokens, temporal
+//! ensembling, recording and replay.
 
 pub mod clock;
 pub mod codecs;
@@ -32,5 +33,6 @@ pub mod control;
 pub mod handoff;
 pub mod kinematics;
 pub mod observation;
+pub mod run;
 pub mod safety;
 pub mod transport;

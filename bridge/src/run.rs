@@ -1,0 +1,211 @@
+//! The robot loop: Zenoh topics in, policy on its own thread, safe commands out at the servo rate.
+//!
+//! What it is for: what `flowactor run` calls. It declares every topic of the robot file
+//! ([`RobotIo`]), feeds the policy thread's [`ObservationAssembler`] from the newest joint states
+//! and camera images, and runs the [`Controller`] every servo period on the calling thread:
+//! newest chunk from the mailbox, newest joint states and camera arrival times (never waiting for
+//! a lock), one tick, the arms' commands and the status line published.
+//!
+//! Camera frames come over Zenoh here. iceoryx2 frames (`transport.shared_memory_frames`) are
+//! not wired into this loop yet: its ports are not `Send`, so they must be created on the policy
+//! thread, which needs a feed constructor rather than a feed closure.
+//!
+//! What it must never do: publish anything but the controller's commands, stop without the
+//! policy thread joined, or let a publish error stop the loop (it is counted; the watchdogs on the
+//! driver side and ours cover a dead link).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use flowactor_runtime::config::robot::RobotConfig;
+
+use crate::clock::{Clock, MonotonicClock, Nanos};
+use crate::codecs::TypeHashMode;
+use crate::control::{ControlInputs, ControlSettings, Controller, Feed, Policy, PolicyWorker, WorkerSettings};
+use crate::handoff::Mailbox;
+use crate::observation::{
+    ArmSample, MAX_ARMS, MAX_CAMERAS, ObservationAssembler, ObservationError, ObservationSettings,
+    arm_sample_from_joint_state,
+};
+use crate::safety::SafetyError;
+use crate::transport::robot_io::{RobotIo, frame_from_images};
+use crate::transport::zenoh_io::{Keys, ZenohError};
+
+/// Settings the robot file has no keys for yet.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunSettings {
+    /// Type-hash mode of the drivers' ROS 2 distribution (ALOHA 2 runs Humble).
+    pub hash: TypeHashMode,
+    /// How long a new chunk takes to blend in.
+    pub blend: Nanos,
+    /// Largest spread of capture stamps in one observation.
+    pub alignment_tolerance: Nanos,
+    /// Proprioception history entries per observation (the policy's `nhist`).
+    pub history_len: usize,
+    /// Stop after this long (`None`: until `stop` is set).
+    pub duration: Option<Duration>,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RunReport {
+    pub ticks: u64,
+    pub held_ticks: u64,
+    pub commands: u64,
+    pub publish_errors: u64,
+    pub chunks_accepted: u64,
+    pub chunks_refused: u64,
+    pub policy_steps: u64,
+    pub policy_errors: u64,
+}
+
+/// The loop could not start.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum RunError {
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
+    #[error(transparent)]
+    Safety(#[from] SafetyError),
+    #[error(transparent)]
+    Observation(#[from] ObservationError),
+    #[error("the policy thread could not be started: {0}")]
+    Spawn(#[from] std::io::Error),
+}
+
+fn unix_ns() -> i64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX))
+}
+
+/// The policy thread's feed: newest joint states and colour+depth pairs into the assembler.
+fn feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
+    let arms_cfg = robot.arms.clone();
+    let cams_cfg = robot.cameras.clone();
+    let joints: Vec<_> = io.arms.iter().map(|a| a.joint_states.latest().clone()).collect();
+    let cams: Vec<_> = io.cameras.iter().map(|c| (c.color.latest().clone(), c.depth.latest().clone())).collect();
+    let mut seen_joints = vec![0u64; joints.len()];
+    let mut seen_color = vec![0u64; cams.len()];
+    Box::new(move |asm: &mut ObservationAssembler| {
+        for (i, slot) in joints.iter().enumerate() {
+            if let Some((s, sample)) = slot
+                .read_if_newer(seen_joints[i], |r| arm_sample_from_joint_state(&r.message, &arms_cfg[i], r.received))
+            {
+                seen_joints[i] = s;
+                // A malformed joint state is skipped: the previous one ages and trips staleness.
+                if let Ok(sample) = sample {
+                    let _ = asm.push_arm(i, sample);
+                }
+            }
+        }
+        for (i, (color, depth)) in cams.iter().enumerate() {
+            let Some((s, c)) = color.read_if_newer(seen_color[i], |r| (r.message.clone(), r.received)) else {
+                continue;
+            };
+            // The depth image that goes with this colour image: the newest, if captured close enough.
+            let Some((_, d)) = depth.read_if_newer(0, |r| (r.message.clone(), r.received)) else { continue };
+            let stamp = |h: &crate::codecs::Header| i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec);
+            if stamp(&c.0.header).abs_diff(stamp(&d.0.header)) > alignment {
+                continue;
+            }
+            seen_color[i] = s;
+            let index = u16::try_from(i).unwrap_or(u16::MAX);
+            if let Ok(frame) = frame_from_images(index, &cams_cfg[i], &c.0, &d.0, c.1.max(d.1)) {
+                let _ = asm.push_frame(frame);
+            }
+        }
+    })
+}
+
+/// Runs the robot until `stop` is set (or `settings.duration` passes). The calling thread is the
+/// control thread.
+pub fn run(
+    robot: &RobotConfig,
+    session: &zenoh::Session,
+    policy: Box<dyn Policy>,
+    settings: &RunSettings,
+    stop: &AtomicBool,
+) -> Result<RunReport, RunError> {
+    let clock = Arc::new(MonotonicClock::new());
+    let keys = Keys::new(&robot.transport, settings.hash);
+    let mut io = RobotIo::declare(session, robot, &keys, clock.clone())?;
+    let obs_settings = ObservationSettings::from_robot(robot, settings.alignment_tolerance, settings.history_len);
+    let assembler = ObservationAssembler::new(robot, obs_settings)?;
+    let mut ctl = Controller::new(robot, ControlSettings::from_robot(robot, settings.blend))?;
+    let mailbox = Arc::new(Mailbox::new());
+    let worker_settings = WorkerSettings {
+        min_period: Duration::from_secs_f64(1.0 / robot.rates.policy_hz),
+        poll: Duration::from_millis(2),
+    };
+    let feed = feed(robot, &io, settings.alignment_tolerance);
+    let mut worker = PolicyWorker::spawn(policy, assembler, feed, clock.clone(), mailbox.clone(), worker_settings)?;
+
+    let period = Duration::from_secs_f64(1.0 / robot.rates.control_hz);
+    let n_arms = robot.arms.len().min(MAX_ARMS);
+    let n_cams = robot.cameras.len().min(MAX_CAMERAS);
+    let mut arms: [Option<ArmSample>; MAX_ARMS] = [None; MAX_ARMS];
+    let mut cams: [Option<Nanos>; MAX_CAMERAS] = [None; MAX_CAMERAS];
+    let (mut seen_arms, mut seen_cams) = ([0u64; MAX_ARMS], [0u64; MAX_CAMERAS]);
+    let mut report = RunReport::default();
+    let start = Instant::now();
+    let mut next = start;
+    while !stop.load(Ordering::Acquire) && settings.duration.is_none_or(|d| start.elapsed() < d) {
+        let now = clock.now();
+        while let Some(chunk) = mailbox.take() {
+            let _ = ctl.offer_chunk(chunk, now);
+        }
+        for (i, a) in io.arms.iter().enumerate().take(n_arms) {
+            let arm_cfg = &robot.arms[i];
+            if let Some((s, sample)) = a
+                .joint_states
+                .latest()
+                .try_read(seen_arms[i], |r| arm_sample_from_joint_state(&r.message, arm_cfg, r.received))
+            {
+                seen_arms[i] = s;
+                if let Ok(sample) = sample {
+                    arms[i] = Some(sample);
+                }
+            }
+        }
+        for (i, c) in io.cameras.iter().enumerate().take(n_cams) {
+            if let Some((s, received)) = c.color.latest().try_read(seen_cams[i], |r| r.received) {
+                seen_cams[i] = s;
+                cams[i] = Some(received);
+            }
+        }
+        let inputs = ControlInputs {
+            arms: &arms[..n_arms],
+            cameras_received: &cams[..n_cams],
+            operator_enabled: io.operator_enabled(),
+        };
+        let (commands, status) = ctl.tick(now, &inputs);
+        let unix = unix_ns();
+        for c in &commands {
+            match io.publish_command(c, unix) {
+                Ok(()) => report.commands += 1,
+                Err(_) => report.publish_errors += 1,
+            }
+        }
+        if io.publish_status(&status, unix).is_err() {
+            report.publish_errors += 1;
+        }
+        report.ticks += 1;
+        report.held_ticks += u64::from(status.holding);
+        next += period;
+        let now_i = Instant::now();
+        if next > now_i {
+            std::thread::sleep(next - now_i);
+        } else {
+            // Overran: do not try to catch up with a burst of ticks.
+            next = now_i;
+        }
+    }
+    worker.stop();
+    let s = ctl.status();
+    report.chunks_accepted = s.chunks_accepted;
+    report.chunks_refused = s.chunks_refused;
+    report.policy_steps = worker.stats().steps.load(Ordering::Relaxed);
+    report.policy_errors = worker.stats().errors.load(Ordering::Relaxed);
+    // The last status said hold or run; on the way out the arms keep their last (safe) goal.
+    Ok(report)
+}

@@ -1,0 +1,244 @@
+#![allow(clippy::unwrap_used)]
+//! The whole robot loop over Zenoh on 127.0.0.1: a driver stand-in (its own session) publishes
+//! joint states that track the commands, camera images and the operator enable; the bridge runs
+//! `run::run` with a test-double policy. Every command the driver receives is counted and checked
+//! against the limits; when the joint states stop, the status line reports the hold.
+
+mod support;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use flowactor_bridge::clock::MS;
+use flowactor_bridge::codecs::{
+    BoolMsg, Header, Image, JointGroupCommand, JointState, RosMessage, StringMsg, Time, TypeHashMode,
+};
+use flowactor_bridge::control::{ActionChunk, HandAction, Policy, PolicyError};
+use flowactor_bridge::kinematics::{ArmKinematics, START_ARM_POSE};
+use flowactor_bridge::observation::Observation;
+use flowactor_bridge::run::{RunSettings, run};
+use flowactor_bridge::safety::MAX_DT;
+use flowactor_bridge::transport::robot_io::{ENABLE_TOPIC, STATUS_TOPIC};
+use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher, open_session};
+use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
+use zenoh::Wait;
+
+/// (arm index, joint-group values) as the driver received it.
+type Command = (usize, Vec<f32>);
+
+/// Moves each tool 2 cm up over the chunk from where it is observed.
+struct Lift;
+
+impl Policy for Lift {
+    fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk, PolicyError> {
+        let mut actions = heapless::Vec::new();
+        for i in 0..20 {
+            let mut step =
+                [HandAction { position: [0.0; 3], rotation_xyzw: [0.0, 0.0, 0.0, 1.0], gripper_openness: 0.5 }; 2];
+            for (h, pose) in step.iter_mut().zip(&obs.hands) {
+                *h = HandAction::from_hand_pose(pose);
+                h.position[2] += 0.02 * f64::from(i) / 20.0;
+                h.gripper_openness = 0.8;
+            }
+            actions.push(step).map_err(|_| PolicyError("horizon".into()))?;
+        }
+        Ok(ActionChunk { observation_time: obs.time, step: 20 * MS, hands: 2, actions })
+    }
+}
+
+fn stamp() -> Time {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap();
+    Time { sec: t.as_secs() as i32, nanosec: t.subsec_nanos() }
+}
+
+#[test]
+fn the_loop_runs_on_zenoh_inputs_publishes_safe_commands_and_holds_when_joints_stop() {
+    let robot = support::sim_robot();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let bridge = open_session(&ZenohConfig {
+        mode: ZenohMode::Peer,
+        connect: vec![],
+        listen: vec![ep.clone()],
+        multicast_scouting: false,
+    })
+    .unwrap();
+    let driver = open_session(&ZenohConfig {
+        mode: ZenohMode::Peer,
+        connect: vec![ep],
+        listen: vec![],
+        multicast_scouting: false,
+    })
+    .unwrap();
+    let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
+
+    // Driver side: every command and status line, in arrival order.
+    let commands: Arc<Mutex<Vec<Command>>> = Arc::default();
+    let statuses: Arc<Mutex<Vec<String>>> = Arc::default();
+    let positions: Arc<Mutex<[Vec<f64>; 2]>> = Arc::new(Mutex::new([0, 1].map(|_| {
+        let mut p = START_ARM_POSE.to_vec();
+        p.extend([0.0, 0.04, -0.04]);
+        p
+    })));
+    let mut subs = Vec::new();
+    for (i, arm) in robot.arms.iter().enumerate() {
+        let (c, pos) = (commands.clone(), positions.clone());
+        let key = keys.subscribe::<JointGroupCommand>(&arm.topics.joint_group).unwrap();
+        subs.push(
+            driver
+                .declare_subscriber(key)
+                .callback(move |s| {
+                    let m = JointGroupCommand::decode(&s.payload().to_bytes()).unwrap();
+                    // An ideal servo: the arm is where it was told to be.
+                    pos.lock().unwrap()[i][..6]
+                        .copy_from_slice(&m.cmd.iter().map(|&x| f64::from(x)).collect::<Vec<_>>());
+                    c.lock().unwrap().push((i, m.cmd));
+                })
+                .wait()
+                .unwrap(),
+        );
+    }
+    let st = statuses.clone();
+    subs.push(
+        driver
+            .declare_subscriber(keys.subscribe::<StringMsg>(STATUS_TOPIC).unwrap())
+            .callback(move |s| st.lock().unwrap().push(StringMsg::decode(&s.payload().to_bytes()).unwrap().data))
+            .wait()
+            .unwrap(),
+    );
+    let stop_joints = Arc::new(AtomicBool::new(false));
+    let done = Arc::new(AtomicBool::new(false));
+    let driver_thread = {
+        let (robot, keys, positions, stop_joints, done) =
+            (robot.clone(), keys, positions.clone(), stop_joints.clone(), done.clone());
+        std::thread::spawn(move || {
+            let names: Vec<String> = robot.arms[0]
+                .joints
+                .iter()
+                .map(|j| j.name.clone())
+                .chain(["gripper", "left_finger", "right_finger"].map(String::from))
+                .collect();
+            let mut js: Vec<_> = robot
+                .arms
+                .iter()
+                .enumerate()
+                .map(|(i, a)| {
+                    RosPublisher::<JointState>::declare(
+                        &driver,
+                        &keys,
+                        &a.topics.joint_states,
+                        10 + i as u32,
+                        Delivery::Block,
+                    )
+                    .unwrap()
+                })
+                .collect();
+            let cam = &robot.cameras[0];
+            let mut color =
+                RosPublisher::<Image>::declare(&driver, &keys, &cam.topics.color, 20, Delivery::Drop).unwrap();
+            let mut depth =
+                RosPublisher::<Image>::declare(&driver, &keys, &cam.topics.depth, 21, Delivery::Drop).unwrap();
+            let mut enable =
+                RosPublisher::<BoolMsg>::declare(&driver, &keys, ENABLE_TOPIC, 22, Delivery::Block).unwrap();
+            let (w, h) = (cam.width, cam.height);
+            let mut img_c = Image {
+                width: w,
+                height: h,
+                encoding: "rgb8".into(),
+                step: w * 3,
+                data: vec![90; (w * h * 3) as usize],
+                ..Image::default()
+            };
+            let mut img_d = Image {
+                width: w,
+                height: h,
+                encoding: "32FC1".into(),
+                step: w * 4,
+                data: 0.7f32.to_le_bytes().repeat((w * h) as usize),
+                ..Image::default()
+            };
+            let mut tick = 0u64;
+            while !done.load(Ordering::Acquire) {
+                let header = Header { stamp: stamp(), frame_id: String::new() };
+                if !stop_joints.load(Ordering::Acquire) {
+                    for (i, p) in js.iter_mut().enumerate() {
+                        let position = positions.lock().unwrap()[i].clone();
+                        let m = JointState {
+                            header: header.clone(),
+                            name: names.clone(),
+                            position,
+                            ..JointState::default()
+                        };
+                        p.publish(&m, 0).unwrap();
+                    }
+                }
+                if tick.is_multiple_of(3) {
+                    img_c.header = header.clone();
+                    img_d.header = header.clone();
+                    color.publish(&img_c, 0).unwrap();
+                    depth.publish(&img_d, 0).unwrap();
+                    enable.publish(&BoolMsg { data: true }, 0).unwrap();
+                }
+                tick += 1;
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        })
+    };
+
+    let settings = RunSettings {
+        hash: TypeHashMode::Humble,
+        blend: 100 * MS,
+        alignment_tolerance: 60 * MS,
+        history_len: 2,
+        duration: Some(Duration::from_millis(2500)),
+    };
+    let stopper = {
+        let s = stop_joints.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(1800));
+            s.store(true, Ordering::Release);
+        })
+    };
+    let started = Instant::now();
+    let report = run(&robot, &bridge, Box::new(Lift), &settings, &AtomicBool::new(false)).unwrap();
+    assert!(started.elapsed() >= Duration::from_millis(2500));
+    stopper.join().unwrap();
+    done.store(true, Ordering::Release);
+    driver_thread.join().unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    eprintln!("{report:?}");
+
+    assert!(report.policy_steps >= 3 && report.chunks_accepted >= 3, "{report:?}");
+    assert_eq!(report.publish_errors, 0);
+    let commands = commands.lock().unwrap();
+    assert!(
+        commands.len() as u64 >= report.commands * 9 / 10,
+        "the driver got the commands: {} of {}",
+        commands.len(),
+        report.commands
+    );
+    let mut last: [Option<Vec<f32>>; 2] = [None, None];
+    for (arm, cmd) in commands.iter() {
+        let k = ArmKinematics::new(&robot.arms[*arm], &robot.safety).unwrap();
+        for j in 0..6 {
+            let (lo, hi) = (k.lower_limits()[j] as f32, k.upper_limits()[j] as f32);
+            assert!(
+                cmd[j] >= lo - 1e-6 && cmd[j] <= hi + 1e-6,
+                "arm {arm} joint {j} = {} outside [{lo}, {hi}]",
+                cmd[j]
+            );
+            if let Some(prev) = &last[*arm] {
+                let v = robot.safety.velocity_scale * robot.arms[*arm].joints[j].max_velocity;
+                assert!((cmd[j] - prev[j]).abs() as f64 <= v * MAX_DT + 1e-5, "arm {arm} joint {j} jumped");
+            }
+        }
+        last[*arm] = Some(cmd.clone());
+    }
+    let statuses = statuses.lock().unwrap();
+    assert!(statuses.iter().any(|s| s.contains("state=run")), "the arms ran");
+    let last_status = statuses.last().unwrap();
+    assert!(last_status.contains("state=hold") && last_status.contains("joint_state_stale"), "{last_status}");
+    // The lift moved the tools: the last running command differs from the start pose.
+    assert!(commands.iter().any(|(_, c)| (c[1] - START_ARM_POSE[1] as f32).abs() > 1e-3), "the arms moved");
+}
