@@ -12,6 +12,7 @@
 pub mod import;
 pub mod language;
 pub mod model;
+pub mod onnx;
 
 /// The Burn device called `name`: `cpu` (the flex backend), or `cuda` / `wgpu` when built with
 /// that cargo feature.

@@ -35,6 +35,30 @@ enum Command {
         out: PathBuf,
     },
     /// Print a policy's parameter count and FLOPs per observation.
+    /// Trace a Burn record to a model artifact: encoder.onnx, denoiser.onnx, manifest.toml.
+    Export {
+        /// Burn record (from `import` or `train`).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// The policy file the record was made with.
+        #[arg(long)]
+        config: PathBuf,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Instruction tokens the encoder takes (static shape; CLIP features of the deployed
+        /// instruction, or the fallback's 8).
+        #[arg(long, default_value_t = flowactor_export::language::FALLBACK_TOKENS)]
+        text_tokens: usize,
+    },
+    /// Open an artifact with tract, run it on random inputs, and optionally compare with Burn.
+    Check {
+        /// The artifact directory.
+        artifact: PathBuf,
+        /// Also run this Burn record (made with the artifact's policy config) and compare.
+        #[arg(long)]
+        compare: Option<PathBuf>,
+    },
     Info {
         #[arg(long)]
         config: PathBuf,
@@ -72,6 +96,46 @@ fn run(cli: Cli) -> Result<()> {
                 model.trainable_parameters(),
                 out.display()
             );
+        }
+        Command::Export { checkpoint, config, out, text_tokens } => {
+            let cfg: PolicyConfig = load(&config)?;
+            let model = FlowMatchActor::load(&cfg, &checkpoint, &device)?;
+            let m = flowactor_export::onnx::export(&model, &cfg, text_tokens, &out)?;
+            println!(
+                "exported policy `{}` to {}: {} cameras, {} instruction tokens, encoder {} inputs / {} outputs, denoiser {} inputs",
+                cfg.name,
+                out.display(),
+                m.cameras.len(),
+                m.text_tokens,
+                m.graphs.encoder.inputs.len(),
+                m.graphs.encoder.outputs.len(),
+                m.graphs.denoiser.inputs.len()
+            );
+        }
+        Command::Check { artifact, compare } => {
+            let burn = match &compare {
+                Some(record) => {
+                    let m = flowactor_runtime::artifact::Artifact::open(&artifact)?.manifest;
+                    Some(FlowMatchActor::load(&m.policy, record, &device)?)
+                }
+                None => None,
+            };
+            let report = flowactor_export::onnx::check::check(&artifact, None, burn.as_ref())?;
+            println!(
+                "{}: manifest, checksums and declared shapes verified; tract ran encoder + {} denoising steps in {:.0} ms, all outputs finite",
+                artifact.display(),
+                report.manifest.denoising_steps,
+                report.tract_ms
+            );
+            if let Some(c) = &report.comparison {
+                for (what, err) in &c.errors {
+                    println!("  {what:<28} relative L2 error vs Burn {err:.2e}");
+                }
+                println!("  density-biased sample: {} of {} tokens shared with Burn", c.shared_samples, c.samples);
+                if c.worst() > 1e-4 {
+                    anyhow::bail!("tract and Burn differ by {:.2e} (bound 1e-4)", c.worst());
+                }
+            }
         }
         Command::Info { config, text_len } => {
             let cfg: PolicyConfig = load(&config)?;

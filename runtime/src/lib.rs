@@ -6,6 +6,7 @@
 //!
 //! - [`geometry`]: depth to world points, lifting point maps to the token grid, rotation
 //!   representations (quaternion xyzw, matrix, 6D) and workspace normalisation;
+//! - [`artifact`]: the model artifact (manifest and ONNX graphs), verified, and run by tract;
 //! - [`config`]: the typed robot, policy and training configurations read from `configs/`.
 //!
 //! It must never depend on a training framework (Burn) or a transport (Zenoh, iceoryx2): the
@@ -15,5 +16,6 @@
 //! (wrong buffer size, invalid depth, degenerate rotation, impossible configuration). A panic is a
 //! bug in flowactor.
 
+pub mod artifact;
 pub mod config;
 pub mod geometry;

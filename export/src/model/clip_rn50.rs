@@ -24,9 +24,9 @@ const BN_EPS: f64 = 1e-5;
 /// A bias-free convolution with frozen weights.
 #[derive(Module, Debug)]
 pub struct FrozenConv {
-    weight: Param<Tensor<4>>,
-    stride: usize,
-    padding: usize,
+    pub(crate) weight: Param<Tensor<4>>,
+    pub(crate) stride: usize,
+    pub(crate) padding: usize,
 }
 
 impl FrozenConv {
@@ -44,10 +44,10 @@ impl FrozenConv {
 /// BatchNorm with running statistics, frozen.
 #[derive(Module, Debug)]
 pub struct FrozenBatchNorm {
-    weight: Param<Tensor<1>>,
-    bias: Param<Tensor<1>>,
-    running_mean: Param<Tensor<1>>,
-    running_var: Param<Tensor<1>>,
+    pub(crate) weight: Param<Tensor<1>>,
+    pub(crate) bias: Param<Tensor<1>>,
+    pub(crate) running_mean: Param<Tensor<1>>,
+    pub(crate) running_var: Param<Tensor<1>>,
 }
 
 impl FrozenBatchNorm {
@@ -76,21 +76,21 @@ fn avg_pool(x: Tensor<4>, k: usize) -> Tensor<4> {
 
 #[derive(Module, Debug)]
 pub struct Downsample {
-    conv: FrozenConv,
-    bn: FrozenBatchNorm,
-    stride: usize,
+    pub(crate) conv: FrozenConv,
+    pub(crate) bn: FrozenBatchNorm,
+    pub(crate) stride: usize,
 }
 
 #[derive(Module, Debug)]
 pub struct Bottleneck {
-    conv1: FrozenConv,
-    bn1: FrozenBatchNorm,
-    conv2: FrozenConv,
-    bn2: FrozenBatchNorm,
-    conv3: FrozenConv,
-    bn3: FrozenBatchNorm,
-    downsample: Option<Downsample>,
-    stride: usize,
+    pub(crate) conv1: FrozenConv,
+    pub(crate) bn1: FrozenBatchNorm,
+    pub(crate) conv2: FrozenConv,
+    pub(crate) bn2: FrozenBatchNorm,
+    pub(crate) conv3: FrozenConv,
+    pub(crate) bn3: FrozenBatchNorm,
+    pub(crate) downsample: Option<Downsample>,
+    pub(crate) stride: usize,
 }
 
 impl Bottleneck {
@@ -132,16 +132,16 @@ impl Bottleneck {
 /// The trunk up to layer4.
 #[derive(Module, Debug)]
 pub struct ModifiedResNet {
-    conv1: FrozenConv,
-    bn1: FrozenBatchNorm,
-    conv2: FrozenConv,
-    bn2: FrozenBatchNorm,
-    conv3: FrozenConv,
-    bn3: FrozenBatchNorm,
-    layer1: Vec<Bottleneck>,
-    layer2: Vec<Bottleneck>,
-    layer3: Vec<Bottleneck>,
-    layer4: Vec<Bottleneck>,
+    pub(crate) conv1: FrozenConv,
+    pub(crate) bn1: FrozenBatchNorm,
+    pub(crate) conv2: FrozenConv,
+    pub(crate) bn2: FrozenBatchNorm,
+    pub(crate) conv3: FrozenConv,
+    pub(crate) bn3: FrozenBatchNorm,
+    pub(crate) layer1: Vec<Bottleneck>,
+    pub(crate) layer2: Vec<Bottleneck>,
+    pub(crate) layer3: Vec<Bottleneck>,
+    pub(crate) layer4: Vec<Bottleneck>,
 }
 
 /// Channels of res3, res4, res5.

@@ -17,8 +17,8 @@ use crate::import::ImportError;
 
 #[derive(Module, Debug)]
 pub struct CompactBackbone {
-    stages: Vec<Conv>,
-    proj: Conv,
+    pub(crate) stages: Vec<Conv>,
+    pub(crate) proj: Conv,
 }
 
 impl CompactBackbone {

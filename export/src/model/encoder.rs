@@ -65,17 +65,17 @@ pub struct EncoderOutput {
 
 #[derive(Module, Debug)]
 pub struct Encoder {
-    backbone: Option<ModifiedResNet>,
-    feature_pyramid: Option<FeaturePyramid>,
-    compact_backbone: Option<CompactBackbone>,
-    normalize_mean: Param<Tensor<4>>,
-    normalize_std: Param<Tensor<4>>,
-    instruction_encoder: Linear,
-    vl_attention: AttentionModule,
-    curr_gripper_embed: Param<Tensor<2>>,
-    gripper_context_head: AttentionModule,
-    dim: usize,
-    keep: usize,
+    pub(crate) backbone: Option<ModifiedResNet>,
+    pub(crate) feature_pyramid: Option<FeaturePyramid>,
+    pub(crate) compact_backbone: Option<CompactBackbone>,
+    pub(crate) normalize_mean: Param<Tensor<4>>,
+    pub(crate) normalize_std: Param<Tensor<4>>,
+    pub(crate) instruction_encoder: Linear,
+    pub(crate) vl_attention: AttentionModule,
+    pub(crate) curr_gripper_embed: Param<Tensor<2>>,
+    pub(crate) gripper_context_head: AttentionModule,
+    pub(crate) dim: usize,
+    pub(crate) keep: usize,
 }
 
 impl Encoder {

@@ -16,10 +16,10 @@ use crate::import::ImportError;
 /// A convolution with bias (trainable).
 #[derive(Module, Debug)]
 pub struct Conv {
-    weight: Param<Tensor<4>>,
-    bias: Param<Tensor<1>>,
-    stride: usize,
-    padding: usize,
+    pub(crate) weight: Param<Tensor<4>>,
+    pub(crate) bias: Param<Tensor<1>>,
+    pub(crate) stride: usize,
+    pub(crate) padding: usize,
 }
 
 impl Conv {
@@ -48,10 +48,10 @@ fn up2(x: Tensor<4>) -> Tensor<4> {
 
 #[derive(Module, Debug)]
 pub struct FeaturePyramid {
-    inner3: Conv,
-    inner4: Conv,
-    inner5: Conv,
-    layer3: Conv,
+    pub(crate) inner3: Conv,
+    pub(crate) inner4: Conv,
+    pub(crate) inner5: Conv,
+    pub(crate) layer3: Conv,
 }
 
 impl FeaturePyramid {

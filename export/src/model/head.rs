@@ -26,8 +26,8 @@ const BRANCH_LAYERS: usize = 2;
 /// Linear -> ReLU -> Linear (keys `.0` and `.2`).
 #[derive(Module, Debug)]
 pub struct Mlp {
-    fc1: Linear,
-    fc2: Linear,
+    pub(crate) fc1: Linear,
+    pub(crate) fc2: Linear,
 }
 
 impl Mlp {
@@ -49,23 +49,23 @@ impl Mlp {
 
 #[derive(Module, Debug)]
 pub struct PredictionHead {
-    time_emb: Mlp,
-    curr_gripper_emb: Mlp,
-    hand_embed: Option<Param<Tensor<2>>>,
-    traj_lang_attention: AttentionModule,
-    cross_attn: AttentionModule,
-    self_attn: AttentionModule,
-    rotation_self_attn: AttentionModule,
-    rotation_proj: Linear,
-    rotation_predictor: Mlp,
-    position_self_attn: AttentionModule,
-    position_proj: Linear,
-    position_predictor: Mlp,
-    openess_predictor: Mlp,
-    dim: usize,
-    horizon: usize,
-    nhand: usize,
-    tiled_time_index: bool,
+    pub(crate) time_emb: Mlp,
+    pub(crate) curr_gripper_emb: Mlp,
+    pub(crate) hand_embed: Option<Param<Tensor<2>>>,
+    pub(crate) traj_lang_attention: AttentionModule,
+    pub(crate) cross_attn: AttentionModule,
+    pub(crate) self_attn: AttentionModule,
+    pub(crate) rotation_self_attn: AttentionModule,
+    pub(crate) rotation_proj: Linear,
+    pub(crate) rotation_predictor: Mlp,
+    pub(crate) position_self_attn: AttentionModule,
+    pub(crate) position_proj: Linear,
+    pub(crate) position_predictor: Mlp,
+    pub(crate) openess_predictor: Mlp,
+    pub(crate) dim: usize,
+    pub(crate) horizon: usize,
+    pub(crate) nhand: usize,
+    pub(crate) tiled_time_index: bool,
 }
 
 impl PredictionHead {
@@ -117,7 +117,7 @@ impl PredictionHead {
     }
 
     /// Sinusoidal embedding of the trajectory index for every token, (1, T * nhand, C).
-    fn time_index_embedding(&self, device: &burn::tensor::Device) -> Tensor<3> {
+    pub(crate) fn time_index_embedding(&self, device: &burn::tensor::Device) -> Tensor<3> {
         let (t, h) = (self.horizon, self.nhand);
         // Tokens are in (t, hand) order, token k = t * nhand + hand. The official code tiles the
         // sequence [e_0 .. e_{T-1}] nhand times, so token k gets e_{k mod T} (misaligned for two

@@ -23,7 +23,7 @@ use crate::import::ImportError;
 /// AdaLN: `[scale, shift] = Linear(SiLU(a))`, `x (1 + scale) + shift`, zero-initialised.
 #[derive(Module, Debug)]
 pub struct AdaLn {
-    modulation: Linear,
+    pub(crate) modulation: Linear,
 }
 
 impl AdaLn {
@@ -44,9 +44,9 @@ impl AdaLn {
 /// and rotary positions applied before the head split.
 #[derive(Module, Debug)]
 pub struct Attention {
-    in_proj: Linear,
-    out_proj: Linear,
-    heads: usize,
+    pub(crate) in_proj: Linear,
+    pub(crate) out_proj: Linear,
+    pub(crate) heads: usize,
 }
 
 impl Attention {
@@ -123,9 +123,9 @@ pub(crate) struct Inputs<'a> {
 
 #[derive(Module, Debug)]
 pub struct AttentionLayer {
-    attention: Attention,
-    norm_q: LayerNorm,
-    adaln: Option<AdaLn>,
+    pub(crate) attention: Attention,
+    pub(crate) norm_q: LayerNorm,
+    pub(crate) adaln: Option<AdaLn>,
 }
 
 impl AttentionLayer {
@@ -154,10 +154,10 @@ impl AttentionLayer {
 
 #[derive(Module, Debug)]
 pub struct FeedForwardLayer {
-    linear1: Linear,
-    linear2: Linear,
-    norm: LayerNorm,
-    adaln: Option<AdaLn>,
+    pub(crate) linear1: Linear,
+    pub(crate) linear2: Linear,
+    pub(crate) norm: LayerNorm,
+    pub(crate) adaln: Option<AdaLn>,
 }
 
 impl FeedForwardLayer {
@@ -184,8 +184,8 @@ pub(crate) struct AttentionModuleConfig {
 /// `layers` attention + feed-forward pairs.
 #[derive(Module, Debug)]
 pub struct AttentionModule {
-    attn_layers: Vec<AttentionLayer>,
-    ffw_layers: Vec<FeedForwardLayer>,
+    pub(crate) attn_layers: Vec<AttentionLayer>,
+    pub(crate) ffw_layers: Vec<FeedForwardLayer>,
 }
 
 impl AttentionModule {

@@ -63,15 +63,15 @@ pub enum ModelError {
 /// The whole policy.
 #[derive(Module, Debug)]
 pub struct FlowMatchActor {
-    encoder: encoder::Encoder,
-    traj_encoder: Linear,
-    prediction_head: head::PredictionHead,
+    pub(crate) encoder: encoder::Encoder,
+    pub(crate) traj_encoder: Linear,
+    pub(crate) prediction_head: head::PredictionHead,
     /// (2, 3): workspace min and max, world metres. Not trained.
-    workspace_normalizer: Param<Tensor<2>>,
-    nhand: usize,
-    horizon: usize,
-    steps: usize,
-    scene_tokens: usize,
+    pub(crate) workspace_normalizer: Param<Tensor<2>>,
+    pub(crate) nhand: usize,
+    pub(crate) horizon: usize,
+    pub(crate) steps: usize,
+    pub(crate) scene_tokens: usize,
 }
 
 /// A sampled trajectory (B, T, nhand, 8): xyz metres, quaternion xyzw, openness in [0, 1].

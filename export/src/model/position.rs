@@ -13,12 +13,18 @@ use burn::tensor::{Device, Tensor, TensorData};
 /// Sinusoidal embedding of scalars `x` (B,) into (B, dim).
 pub(crate) fn sinusoid(x: Tensor<1>, dim: usize) -> Tensor<2> {
     let half = dim / 2;
-    let scale = (10000f64).ln() / (half as f64 - 1.0);
-    let freqs: Vec<f32> = (0..half).map(|j| (j as f32 * -(scale as f32)).exp()).collect();
+    let freqs = sinusoid_frequencies(dim);
     let device = x.device();
     let w = Tensor::<2>::from_data(TensorData::new(freqs, [1, half]), &device);
     let angles = x.unsqueeze_dim::<2>(1) * w; // (B, half)
     Tensor::cat(vec![angles.clone().sin(), angles.cos()], 1)
+}
+
+/// The `dim / 2` frequencies of [`sinusoid`], computed in f32 as the official code does.
+pub(crate) fn sinusoid_frequencies(dim: usize) -> Vec<f32> {
+    let half = dim / 2;
+    let scale = (10000f64).ln() / (half as f64 - 1.0);
+    (0..half).map(|j| (j as f32 * -(scale as f32)).exp()).collect()
 }
 
 /// Cosines and sines of the 3D rotary encoding for a set of positions, (B, L, C) each.
@@ -58,6 +64,11 @@ impl Rotary3d {
 /// (3, C): row `a` holds the angular frequency of every channel that axis `a` drives, 0 elsewhere,
 /// so `positions @ M` gives each channel's angle with one exact product per entry.
 fn frequency_matrix(dim: usize, device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(rotary_frequency_matrix(dim), [3, dim]), device)
+}
+
+/// The values of the (3, C) rotary frequency matrix, row-major.
+pub(crate) fn rotary_frequency_matrix(dim: usize) -> Vec<f32> {
     let mut d = dim / 3;
     if d % 2 == 1 {
         d -= 1;
@@ -74,5 +85,5 @@ fn frequency_matrix(dim: usize, device: &Device) -> Tensor<2> {
         }
         offset += w;
     }
-    Tensor::from_data(TensorData::new(m, [3, dim]), device)
+    m
 }

@@ -4,7 +4,7 @@
 //! holds the official PerAct2 configuration (for imported checkpoints) and a compact one trained
 //! from scratch on a CPU.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::{Invalid, Validate, at_least, fraction, positive, unique_names};
 
@@ -12,7 +12,7 @@ use super::{Invalid, Validate, at_least, fraction, positive, unique_names};
 pub const TOKEN_STRIDE: usize = 8;
 
 /// Which image backbone turns a camera image into stride-8, C-dim features.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Backbone {
     /// CLIP ResNet-50 trunk (frozen) and a truncated feature pyramid: official checkpoints.
@@ -22,14 +22,14 @@ pub enum Backbone {
 }
 
 /// Channel widths of the compact backbone's three stages (strides 2, 4 and 8).
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct CompactBackbone {
     pub widths: [usize; 3],
 }
 
 /// Official quirks that change numbers; `true` replicates the official code.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Quirks {
     /// Tile the trajectory-index embedding across hands instead of interleaving it (matters only
@@ -38,7 +38,7 @@ pub struct Quirks {
 }
 
 /// The 3DFA network configuration.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
     /// A name for artifacts and logs.

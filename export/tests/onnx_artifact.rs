@@ -1,0 +1,166 @@
+//! The traced model artifact: tract runs it and matches the Burn model, the official reference
+//! case survives import -> export -> tract, and `check` rejects broken artifacts by name.
+
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use flowactor_export::import::Checkpoint;
+use flowactor_export::model::FlowMatchActor;
+use flowactor_export::onnx::check::{Inputs, check, rel_l2};
+use flowactor_export::onnx::export;
+use flowactor_runtime::config::{PolicyConfig, load};
+use flowactor_runtime::geometry::lift_point_map;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn shared() -> PathBuf {
+    std::env::var_os("FLOWACTOR_SHARED").map(PathBuf::from).unwrap_or_else(|| root().join("../shared"))
+}
+
+fn config(name: &str) -> PolicyConfig {
+    load(root().join(format!("configs/policy/{name}.toml"))).unwrap()
+}
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("flowactor-{name}-{}", std::process::id()));
+    std::fs::remove_dir_all(&d).ok();
+    d
+}
+
+fn compact_artifact(dir: &Path) -> (FlowMatchActor, PolicyConfig) {
+    let device = Device::flex();
+    device.seed(3);
+    let cfg = config("compact");
+    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    export(&model, &cfg, 8, dir).unwrap();
+    (model, cfg)
+}
+
+#[test]
+fn compact_model_matches_burn_on_tract() {
+    let dir = temp("artifact-compact");
+    let (model, _) = compact_artifact(&dir);
+    let report = check(&dir, None, Some(&model)).unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+    let c = report.comparison.unwrap();
+    for (what, err) in &c.errors {
+        println!("{what:<30} {err:.2e}");
+    }
+    println!("sample: {} of {} shared", c.shared_samples, c.samples);
+    assert!(c.shared_samples * 100 >= c.samples * 97, "sample overlap {} / {}", c.shared_samples, c.samples);
+    for (what, err) in &c.errors {
+        assert!(*err < 1e-4, "{what}: {err:.3e}");
+    }
+}
+
+#[test]
+fn reference_case_survives_import_export_and_tract() {
+    let case_dir = shared().join("fixtures/3dfa-reference/cam1-keypose");
+    let device = Device::flex();
+    let mut cfg = config("peract2");
+    cfg.cameras = vec!["front".into()];
+    let model =
+        FlowMatchActor::from_checkpoint(&cfg, Checkpoint::from_pth(case_dir.join("checkpoint.pth")).unwrap(), &device)
+            .unwrap();
+    let dir = temp("artifact-reference");
+    export(&model, &cfg, 12, &dir).unwrap();
+
+    let bytes = std::fs::read(case_dir.join("case.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let get = |n: &str| -> Vec<f32> {
+        st.tensor(n).unwrap().data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+    };
+    let mut scene_xyz = vec![0.0f32; 1024 * 3];
+    lift_point_map(&get("input.pcd"), 256, 256, 8, &mut scene_xyz).unwrap();
+    let inputs = Inputs {
+        rgb: get("input.rgb"),
+        scene_xyz,
+        text: get("input.text_features"),
+        proprio: get("input.proprio"),
+        noise: get("input.noise"),
+    };
+    let report = check(&dir, Some(&inputs), Some(&model)).unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+    let scene = report.rollout.cache.iter().find(|(n, _)| n == "scene_feats").unwrap();
+    let e_scene = rel_l2(&scene.1, &get("encoder.scene_feats"));
+    let mut traj = report.rollout.trajectory.clone();
+    let reference = get("output.trajectory");
+    for (o, r) in traj.chunks_mut(8).zip(reference.chunks(8)) {
+        if o[3..7].iter().zip(&r[3..7]).map(|(a, b)| a * b).sum::<f32>() < 0.0 {
+            o[3..7].iter_mut().for_each(|x| *x = -*x);
+        }
+    }
+    let e_traj = rel_l2(&traj, &reference);
+    println!("tract vs official: scene_feats {e_scene:.2e}, output.trajectory {e_traj:.2e}");
+    for (what, err) in &report.comparison.as_ref().unwrap().errors {
+        println!("tract vs Burn: {what:<30} {err:.2e}");
+    }
+    assert!(e_scene < 1e-4, "scene_feats {e_scene:.3e}");
+    assert!(e_traj < 1e-4, "output.trajectory {e_traj:.3e}");
+}
+
+/// Exports a compact artifact, lets `corrupt` damage it, and returns the check's error message.
+fn broken(name: &str, corrupt: impl FnOnce(&Path)) -> String {
+    let dir = temp(name);
+    compact_artifact(&dir);
+    corrupt(&dir);
+    let err = check(&dir, None, None).unwrap_err().to_string();
+    std::fs::remove_dir_all(&dir).ok();
+    err
+}
+
+#[test]
+fn corrupted_graph_is_rejected_by_checksum() {
+    let msg = broken("artifact-corrupt", |d| {
+        let p = d.join("denoiser.onnx");
+        let mut b = std::fs::read(&p).unwrap();
+        let i = b.len() / 2;
+        b[i] ^= 0xff;
+        std::fs::write(&p, b).unwrap();
+    });
+    assert!(msg.contains("denoiser.onnx") && msg.contains("sha256"), "{msg}");
+}
+
+#[test]
+fn graph_that_is_not_onnx_is_rejected_even_with_a_matching_checksum() {
+    let msg = broken("artifact-garbage", |d| {
+        let garbage = vec![0xffu8; 64];
+        std::fs::write(d.join("encoder.onnx"), &garbage).unwrap();
+        let m = std::fs::read_to_string(d.join("manifest.toml")).unwrap();
+        let sha = flowactor_runtime::artifact::sha256_hex(&garbage);
+        let start = m.find("[graphs.encoder]").unwrap();
+        let line = m[start..].find("sha256 = \"").unwrap() + start + 10;
+        let fixed = format!("{}{}{}", &m[..line], sha, &m[line + 64..]);
+        std::fs::write(d.join("manifest.toml"), fixed).unwrap();
+    });
+    assert!(msg.contains("encoder.onnx") && msg.contains("not an ONNX model"), "{msg}");
+}
+
+#[test]
+fn manifest_shape_that_disagrees_with_the_graph_is_named() {
+    let msg = broken("artifact-shape", |d| {
+        let m = std::fs::read_to_string(d.join("manifest.toml")).unwrap();
+        assert!(m.contains("text_tokens = 8"));
+        std::fs::write(d.join("manifest.toml"), m.replace("text_tokens = 8", "text_tokens = 9")).unwrap();
+    });
+    assert!(msg.contains("graphs.encoder.inputs[text].shape"), "{msg}");
+}
+
+#[test]
+fn missing_graph_file_is_named() {
+    let msg = broken("artifact-missing", |d| std::fs::remove_file(d.join("denoiser.onnx")).unwrap());
+    assert!(msg.contains("denoiser.onnx") && msg.contains("cannot read"), "{msg}");
+}
+
+#[test]
+fn manifest_of_another_format_version_is_refused() {
+    let msg = broken("artifact-version", |d| {
+        let m = std::fs::read_to_string(d.join("manifest.toml")).unwrap();
+        std::fs::write(d.join("manifest.toml"), m.replace("format_version = 1", "format_version = 2")).unwrap();
+    });
+    assert!(msg.contains("format_version"), "{msg}");
+}

@@ -1,0 +1,125 @@
+//! The traced artifact checked by the ONNX reference tools: `onnx.checker` and onnxruntime
+//! (Python, from PyPI; `.ci/run` installs them). Fails, never skips, when they are missing.
+
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use flowactor_export::import::Checkpoint;
+use flowactor_export::model::FlowMatchActor;
+use flowactor_export::onnx::check::{Inputs, check};
+use flowactor_export::onnx::export;
+use flowactor_runtime::config::{PolicyConfig, load};
+use flowactor_runtime::geometry::lift_point_map;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn config(name: &str) -> PolicyConfig {
+    load(root().join(format!("configs/policy/{name}.toml"))).unwrap()
+}
+
+/// Runs tract and Burn on `inputs`, writes everything the Python check needs, runs it.
+fn python_check(dir: &Path, model: &FlowMatchActor, inputs: &Inputs, expected_trajectory: Option<Vec<f32>>) {
+    let report = check(dir, Some(inputs), Some(model)).unwrap();
+    let c = report.comparison.unwrap();
+    let mut tensors: HashMap<String, (Vec<f32>, Vec<usize>)> = HashMap::new();
+    let m = &report.manifest;
+    let shapes: HashMap<String, Vec<usize>> = m
+        .graphs
+        .encoder
+        .inputs
+        .iter()
+        .chain(&m.graphs.encoder.outputs)
+        .map(|t| (t.name.clone(), t.shape.clone()))
+        .collect();
+    for (name, v) in
+        [("rgb", &inputs.rgb), ("scene_xyz", &inputs.scene_xyz), ("text", &inputs.text), ("proprio", &inputs.proprio)]
+    {
+        tensors.insert(format!("input/{name}"), (v.clone(), shapes[name].clone()));
+    }
+    tensors.insert("input/noise".into(), (inputs.noise.clone(), vec![1, m.horizon, m.nhand, 9]));
+    for (name, v) in &report.rollout.cache {
+        tensors.insert(format!("tract/{name}"), (v.clone(), shapes[name].clone()));
+    }
+    for (name, v) in &c.burn {
+        let len = v.len();
+        tensors.insert(format!("burn/{name}"), (v.clone(), vec![len]));
+    }
+    let expect =
+        expected_trajectory.unwrap_or_else(|| c.burn.iter().find(|(n, _)| n == "trajectory").unwrap().1.clone());
+    let len = expect.len();
+    tensors.insert("expect/trajectory".into(), (expect, vec![len]));
+    let bytes: HashMap<String, Vec<u8>> =
+        tensors.iter().map(|(k, (v, _))| (k.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())).collect();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
+        .iter()
+        .map(|(k, (_, shape))| {
+            (
+                k.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), &bytes[k]).unwrap(),
+            )
+        })
+        .collect();
+    safetensors::serialize_to_file(views, None, &dir.join("check.safetensors")).unwrap();
+
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/onnx_onnxruntime.py");
+    let out = std::process::Command::new("python3").arg(&script).arg(dir).output();
+    let out = out
+        .unwrap_or_else(|e| panic!("cannot run python3 ({e}): install Python 3 with onnx, onnxruntime, safetensors"));
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    println!("{text}");
+    assert!(out.status.success(), "the onnx/onnxruntime check failed:\n{text}");
+    assert!(text.contains("onnx.checker: both graphs pass"), "{text}");
+}
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("flowactor-{name}-{}", std::process::id()));
+    std::fs::remove_dir_all(&d).ok();
+    d
+}
+
+#[test]
+fn onnxruntime_matches_burn_on_a_random_compact_model() {
+    let device = Device::flex();
+    device.seed(5);
+    let cfg = config("compact");
+    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    let dir = temp("ort-compact");
+    let m = export(&model, &cfg, 8, &dir).unwrap();
+    python_check(&dir, &model, &Inputs::random(&m, 11), None);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn onnxruntime_reproduces_the_official_reference_case() {
+    let shared = std::env::var_os("FLOWACTOR_SHARED").map(PathBuf::from).unwrap_or_else(|| root().join("../shared"));
+    let case_dir = shared.join("fixtures/3dfa-reference/cam1-keypose");
+    let device = Device::flex();
+    let mut cfg = config("peract2");
+    cfg.cameras = vec!["front".into()];
+    let model =
+        FlowMatchActor::from_checkpoint(&cfg, Checkpoint::from_pth(case_dir.join("checkpoint.pth")).unwrap(), &device)
+            .unwrap();
+    let dir = temp("ort-reference");
+    export(&model, &cfg, 12, &dir).unwrap();
+    let bytes = std::fs::read(case_dir.join("case.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let get = |n: &str| -> Vec<f32> {
+        st.tensor(n).unwrap().data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+    };
+    let mut scene_xyz = vec![0.0f32; 1024 * 3];
+    lift_point_map(&get("input.pcd"), 256, 256, 8, &mut scene_xyz).unwrap();
+    let inputs = Inputs {
+        rgb: get("input.rgb"),
+        scene_xyz,
+        text: get("input.text_features"),
+        proprio: get("input.proprio"),
+        noise: get("input.noise"),
+    };
+    python_check(&dir, &model, &inputs, Some(get("output.trajectory")));
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,0 +1,241 @@
+//! The model artifact: a directory with `manifest.toml` and the ONNX graphs it names
+//! (`encoder.onnx`, run once per observation; `denoiser.onnx`, one denoising step). See
+//! docs/ARTIFACT.md for the contract.
+//!
+//! [`Artifact::open`] refuses an artifact whose manifest and graphs disagree, with an error naming
+//! the field or file: wrong format version, a missing or corrupted graph (sha256), inputs or
+//! outputs whose names or shapes differ from the graph's. [`tract`] runs the graphs with tract, the
+//! reference executor (it allocates per run; the robot's hot path is the runtime's own plan).
+
+pub mod tract;
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::config::{PolicyConfig, Validate};
+
+/// The manifest format this runtime reads and the exporter writes.
+pub const FORMAT_VERSION: u32 = 1;
+/// Name of the manifest inside an artifact directory.
+pub const MANIFEST: &str = "manifest.toml";
+
+/// Element types of graph inputs and outputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DType {
+    F32,
+    I64,
+}
+
+/// One named tensor of a graph.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TensorSpec {
+    pub name: String,
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+}
+
+impl TensorSpec {
+    /// Number of elements.
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    /// Whether the tensor has no elements.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// One ONNX graph of the artifact.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GraphSpec {
+    /// File name inside the artifact directory.
+    pub file: String,
+    /// Hex sha256 of the file.
+    pub sha256: String,
+    pub inputs: Vec<TensorSpec>,
+    pub outputs: Vec<TensorSpec>,
+}
+
+/// The two graphs.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Graphs {
+    /// Once per observation: images, token positions, instruction, proprioception -> the cache.
+    pub encoder: GraphSpec,
+    /// One denoising step: `x_t`, `t` and every other input an encoder output of the same name.
+    pub denoiser: GraphSpec,
+}
+
+/// Workspace bounds the positions are normalised with (world metres).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorkspaceBounds {
+    pub min: [f32; 3],
+    pub max: [f32; 3],
+}
+
+/// `manifest.toml`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub format_version: u32,
+    /// Camera names in the order the encoder takes them.
+    pub cameras: Vec<String>,
+    /// Height, width of every image.
+    pub image_size: [usize; 2],
+    /// Instruction tokens the encoder takes (static shape).
+    pub text_tokens: usize,
+    pub nhist: usize,
+    pub nhand: usize,
+    pub horizon: usize,
+    pub denoising_steps: usize,
+    pub workspace: WorkspaceBounds,
+    /// Quaternion order of proprioception and actions.
+    pub rotation_format: String,
+    pub graphs: Graphs,
+    /// The policy configuration the graphs were traced from.
+    pub policy: PolicyConfig,
+}
+
+/// Why an artifact cannot be used.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ArtifactError {
+    #[error("{}: cannot read: {source}", .path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: {message}", .path.display())]
+    Manifest { path: PathBuf, message: String },
+    #[error("{}: `{field}`: {reason}", .path.display())]
+    Field { path: PathBuf, field: String, reason: String },
+    #[error("{}: sha256 {found} does not match the manifest's {expected} (file corrupted or replaced)", .path.display())]
+    Checksum { path: PathBuf, expected: String, found: String },
+    #[error("{}: {reason}", .path.display())]
+    Graph { path: PathBuf, reason: String },
+}
+
+/// An opened, verified artifact.
+#[derive(Debug, Clone)]
+pub struct Artifact {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+    /// Bytes of encoder.onnx and denoiser.onnx, verified against their sha256.
+    pub encoder: Vec<u8>,
+    pub denoiser: Vec<u8>,
+}
+
+/// Hex sha256 of `bytes`.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+impl Artifact {
+    /// Reads `dir/manifest.toml`, checks it, reads and verifies both graphs.
+    pub fn open(dir: impl AsRef<Path>) -> Result<Self, ArtifactError> {
+        let dir = dir.as_ref().to_path_buf();
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path).map_err(|source| ArtifactError::Io { path: path.clone(), source })?;
+        let manifest: Manifest = toml::from_str(&text).map_err(|e| ArtifactError::Manifest {
+            path: path.clone(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        manifest.check(&path)?;
+        let read_graph = |spec: &GraphSpec| -> Result<Vec<u8>, ArtifactError> {
+            let p = dir.join(&spec.file);
+            let bytes = std::fs::read(&p).map_err(|source| ArtifactError::Io { path: p.clone(), source })?;
+            let found = sha256_hex(&bytes);
+            if found != spec.sha256 {
+                return Err(ArtifactError::Checksum { path: p, expected: spec.sha256.clone(), found });
+            }
+            tract::check_declared(&p, &bytes, spec)?;
+            Ok(bytes)
+        };
+        let encoder = read_graph(&manifest.graphs.encoder)?;
+        let denoiser = read_graph(&manifest.graphs.denoiser)?;
+        Ok(Self { dir, manifest, encoder, denoiser })
+    }
+}
+
+impl Manifest {
+    /// Consistency of the manifest with itself and its policy configuration.
+    pub fn check(&self, path: &Path) -> Result<(), ArtifactError> {
+        let field = |field: &str, reason: String| ArtifactError::Field {
+            path: path.to_path_buf(),
+            field: field.into(),
+            reason,
+        };
+        if self.format_version != FORMAT_VERSION {
+            return Err(field(
+                "format_version",
+                format!("{} is not the format this runtime reads ({FORMAT_VERSION})", self.format_version),
+            ));
+        }
+        self.policy.validate().map_err(|e| field(&format!("policy.{}", e.key), e.reason))?;
+        let p = &self.policy;
+        let agree = [
+            ("cameras", self.cameras == p.cameras),
+            ("image_size", self.image_size == p.image_size),
+            ("nhist", self.nhist == p.nhist),
+            ("nhand", self.nhand == p.nhand),
+            ("horizon", self.horizon == p.horizon),
+            ("denoising_steps", self.denoising_steps == p.denoising_steps),
+        ];
+        for (name, ok) in agree {
+            if !ok {
+                return Err(field(name, "disagrees with the policy configuration in the same manifest".into()));
+            }
+        }
+        if self.rotation_format != "quat_xyzw" {
+            return Err(field("rotation_format", format!("`{}` is not `quat_xyzw`", self.rotation_format)));
+        }
+        let ws = &self.workspace;
+        if (0..3).any(|a| !(ws.min[a].is_finite() && ws.max[a].is_finite() && ws.min[a] < ws.max[a])) {
+            return Err(field(
+                "workspace",
+                format!("bounds {:?} .. {:?} are not finite with min < max", ws.min, ws.max),
+            ));
+        }
+        let [h, w] = self.image_size;
+        let ncam = self.cameras.len();
+        let n = p.scene_tokens();
+        let expect = |g: &str, list: &[TensorSpec], name: &str, shape: Vec<usize>| -> Result<(), ArtifactError> {
+            match list.iter().find(|t| t.name == name) {
+                Some(t) if t.shape == shape => Ok(()),
+                Some(t) => Err(field(
+                    &format!("graphs.{g}.inputs[{name}].shape"),
+                    format!("{:?} disagrees with the configuration, which implies {shape:?}", t.shape),
+                )),
+                None => Err(field(&format!("graphs.{g}.inputs"), format!("no input `{name}`"))),
+            }
+        };
+        let enc = &self.graphs.encoder.inputs;
+        expect("encoder", enc, "rgb", vec![1, ncam, 3, h, w])?;
+        expect("encoder", enc, "scene_xyz", vec![1, n, 3])?;
+        expect("encoder", enc, "text", vec![1, self.text_tokens, p.text_dim])?;
+        expect("encoder", enc, "proprio", vec![1, self.nhist, self.nhand, 8])?;
+        let den = &self.graphs.denoiser.inputs;
+        expect("denoiser", den, "x_t", vec![1, self.horizon, self.nhand, 9])?;
+        expect("denoiser", den, "t", vec![1])?;
+        for input in den.iter().filter(|t| t.name != "x_t" && t.name != "t") {
+            match self.graphs.encoder.outputs.iter().find(|o| o.name == input.name) {
+                Some(o) if o.shape == input.shape => {}
+                _ => {
+                    return Err(field(
+                        &format!("graphs.denoiser.inputs[{}]", input.name),
+                        "is not an encoder output of the same name and shape".into(),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
