@@ -24,8 +24,8 @@
 //!   [`clock`]: the injectable time base;
 //! - [`run`]: the robot loop `flowactor run` calls: Zenoh topics, policy thread, control ticks.
 //!
-//! Not built yet: iceoryx2 frames inside the robot loop, rmw_zenoh liveliness tokens, temporal
-//! ensembling, recording and replay.
+//! Not built yet: rmw_zenoh liveliness tokens, temporal ensembling, recording and replay, the
+//! runtime's real policy behind [`control::Policy`].
 
 pub mod clock;
 pub mod codecs;

@@ -6,29 +6,33 @@
 //! newest chunk from the mailbox, newest joint states and camera arrival times (never waiting for
 //! a lock), one tick, the arms' commands and the status line published.
 //!
-//! Camera frames come over Zenoh here. iceoryx2 frames (`transport.shared_memory_frames`) are
-//! not wired into this loop yet: its ports are not `Send`, so they must be created on the policy
-//! thread, which needs a feed constructor rather than a feed closure.
+//! Camera frames come over Zenoh, or, with `transport.shared_memory_frames`, from iceoryx2: the
+//! frame subscribers are created on the policy thread (iceoryx2 ports are not `Send`), which
+//! also records each camera's newest arrival time in an atomic for the control thread's
+//! staleness watchdog. The policy thread polls them every `poll` (2 ms) between steps.
 //!
 //! What it must never do: publish anything but the controller's commands, stop without the
 //! policy thread joined, or let a publish error stop the loop (it is counted; the watchdogs on the
 //! driver side and ours cover a dead link).
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use flowactor_runtime::config::robot::RobotConfig;
 
 use crate::clock::{Clock, MonotonicClock, Nanos};
 use crate::codecs::TypeHashMode;
-use crate::control::{ControlInputs, ControlSettings, Controller, Feed, Policy, PolicyWorker, WorkerSettings};
+use crate::control::{
+    ControlInputs, ControlSettings, Controller, Feed, FeedFactory, LocalFeed, Policy, PolicyWorker, WorkerSettings,
+};
 use crate::handoff::Mailbox;
 use crate::observation::{
     ArmSample, MAX_ARMS, MAX_CAMERAS, ObservationAssembler, ObservationError, ObservationSettings,
     arm_sample_from_joint_state,
 };
 use crate::safety::SafetyError;
+use crate::transport::frames::FrameSubscriber;
 use crate::transport::robot_io::{RobotIo, frame_from_images};
 use crate::transport::zenoh_io::{Keys, ZenohError};
 
@@ -78,26 +82,38 @@ fn unix_ns() -> i64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX))
 }
 
-/// The policy thread's feed: newest joint states and colour+depth pairs into the assembler.
-fn feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
+type JointSlots = Vec<Arc<crate::handoff::Latest<crate::transport::zenoh_io::Received<crate::codecs::JointState>>>>;
+
+/// Moves the newest joint states into the assembler.
+fn feed_joints(
+    asm: &mut ObservationAssembler,
+    joints: &JointSlots,
+    arms_cfg: &[flowactor_runtime::config::robot::ArmConfig],
+    seen: &mut [u64],
+) {
+    for (i, slot) in joints.iter().enumerate() {
+        if let Some((s, sample)) =
+            slot.read_if_newer(seen[i], |r| arm_sample_from_joint_state(&r.message, &arms_cfg[i], r.received))
+        {
+            seen[i] = s;
+            // A malformed joint state is skipped: the previous one ages and trips staleness.
+            if let Ok(sample) = sample {
+                let _ = asm.push_arm(i, sample);
+            }
+        }
+    }
+}
+
+/// The policy thread's feed over Zenoh: newest joint states and colour+depth pairs.
+fn zenoh_feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
     let arms_cfg = robot.arms.clone();
     let cams_cfg = robot.cameras.clone();
-    let joints: Vec<_> = io.arms.iter().map(|a| a.joint_states.latest().clone()).collect();
+    let joints: JointSlots = io.arms.iter().map(|a| a.joint_states.latest().clone()).collect();
     let cams: Vec<_> = io.cameras.iter().map(|c| (c.color.latest().clone(), c.depth.latest().clone())).collect();
     let mut seen_joints = vec![0u64; joints.len()];
     let mut seen_color = vec![0u64; cams.len()];
     Box::new(move |asm: &mut ObservationAssembler| {
-        for (i, slot) in joints.iter().enumerate() {
-            if let Some((s, sample)) = slot
-                .read_if_newer(seen_joints[i], |r| arm_sample_from_joint_state(&r.message, &arms_cfg[i], r.received))
-            {
-                seen_joints[i] = s;
-                // A malformed joint state is skipped: the previous one ages and trips staleness.
-                if let Ok(sample) = sample {
-                    let _ = asm.push_arm(i, sample);
-                }
-            }
-        }
+        feed_joints(asm, &joints, &arms_cfg, &mut seen_joints);
         for (i, (color, depth)) in cams.iter().enumerate() {
             let Some((s, c)) = color.read_if_newer(seen_color[i], |r| (r.message.clone(), r.received)) else {
                 continue;
@@ -114,6 +130,46 @@ fn feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
                 let _ = asm.push_frame(frame);
             }
         }
+    })
+}
+
+/// When each camera's newest frame arrived (bridge time, 0 = none yet), written by the policy
+/// thread's iceoryx2 feed, read by the control thread.
+type CameraArrivals = Arc<[AtomicU64; MAX_CAMERAS]>;
+
+/// The policy thread's feed with same-host frames: joint states over Zenoh, frames from
+/// iceoryx2 (subscribers created on the policy thread, where they stay).
+fn iceoryx2_feed(
+    robot: &RobotConfig,
+    io: &RobotIo,
+    clock: Arc<MonotonicClock>,
+    arrivals: CameraArrivals,
+) -> FeedFactory {
+    let arms_cfg = robot.arms.clone();
+    let cams_cfg = robot.cameras.clone();
+    let joints: JointSlots = io.arms.iter().map(|a| a.joint_states.latest().clone()).collect();
+    Box::new(move || {
+        let mut subs = Vec::new();
+        for c in &cams_cfg {
+            subs.push(FrameSubscriber::create(&c.name, "bridge").map_err(|e| e.to_string())?);
+        }
+        let mut seen_joints = vec![0u64; joints.len()];
+        let mut spare: Vec<Option<crate::observation::Frame>> = vec![None; subs.len()];
+        let feed: LocalFeed = Box::new(move |asm: &mut ObservationAssembler| {
+            feed_joints(asm, &joints, &arms_cfg, &mut seen_joints);
+            for (i, sub) in subs.iter_mut().enumerate() {
+                let now = clock.now();
+                if let Ok(Some(mut frame)) = sub.take_newest(|f| f.to_frame(now, spare[i].take())) {
+                    // The service is per camera name: its index in this robot file is `i`.
+                    frame.camera = u16::try_from(i).unwrap_or(u16::MAX);
+                    if let Some(a) = arrivals.get(i) {
+                        a.store(now.max(1), Ordering::Release);
+                    }
+                    spare[i] = asm.push_frame(frame).ok().flatten();
+                }
+            }
+        });
+        Ok(feed)
     })
 }
 
@@ -137,8 +193,16 @@ pub fn run(
         min_period: Duration::from_secs_f64(1.0 / robot.rates.policy_hz),
         poll: Duration::from_millis(2),
     };
-    let feed = feed(robot, &io, settings.alignment_tolerance);
-    let mut worker = PolicyWorker::spawn(policy, assembler, feed, clock.clone(), mailbox.clone(), worker_settings)?;
+    let shm = robot.transport.shared_memory_frames;
+    let arrivals: CameraArrivals = Arc::new(std::array::from_fn(|_| AtomicU64::new(0)));
+    let factory: FeedFactory = if shm {
+        iceoryx2_feed(robot, &io, clock.clone(), arrivals.clone())
+    } else {
+        let feed = zenoh_feed(robot, &io, settings.alignment_tolerance);
+        Box::new(move || Ok(feed as LocalFeed))
+    };
+    let mut worker =
+        PolicyWorker::spawn_with(policy, assembler, factory, clock.clone(), mailbox.clone(), worker_settings)?;
 
     let period = Duration::from_secs_f64(1.0 / robot.rates.control_hz);
     let n_arms = robot.arms.len().min(MAX_ARMS);
@@ -168,7 +232,10 @@ pub fn run(
             }
         }
         for (i, c) in io.cameras.iter().enumerate().take(n_cams) {
-            if let Some((s, received)) = c.color.latest().try_read(seen_cams[i], |r| r.received) {
+            if shm {
+                let t = arrivals[i].load(Ordering::Acquire);
+                cams[i] = (t != 0).then_some(t);
+            } else if let Some((s, received)) = c.color.latest().try_read(seen_cams[i], |r| r.received) {
                 seen_cams[i] = s;
                 cams[i] = Some(received);
             }

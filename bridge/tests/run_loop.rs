@@ -2,7 +2,8 @@
 //! The whole robot loop over Zenoh on 127.0.0.1: a driver stand-in (its own session) publishes
 //! joint states that track the commands, camera images and the operator enable; the bridge runs
 //! `run::run` with a test-double policy. Every command the driver receives is counted and checked
-//! against the limits; when the joint states stop, the status line reports the hold.
+//! against the limits; when the joint states stop, the status line reports the hold. Run twice:
+//! camera frames over Zenoh, and over iceoryx2 (`transport.shared_memory_frames = true`).
 
 mod support;
 
@@ -19,9 +20,10 @@ use flowactor_bridge::kinematics::{ArmKinematics, START_ARM_POSE};
 use flowactor_bridge::observation::Observation;
 use flowactor_bridge::run::{RunSettings, run};
 use flowactor_bridge::safety::MAX_DT;
+use flowactor_bridge::transport::frames::{FrameData, FramePublisher};
 use flowactor_bridge::transport::robot_io::{ENABLE_TOPIC, STATUS_TOPIC};
 use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher, open_session};
-use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
+use flowactor_runtime::config::robot::{DepthEncoding, ZenohConfig, ZenohMode};
 use zenoh::Wait;
 
 /// (arm index, joint-group values) as the driver received it.
@@ -54,7 +56,23 @@ fn stamp() -> Time {
 
 #[test]
 fn the_loop_runs_on_zenoh_inputs_publishes_safe_commands_and_holds_when_joints_stop() {
-    let robot = support::sim_robot();
+    scenario(false);
+}
+
+#[test]
+fn the_loop_runs_on_iceoryx2_frames() {
+    scenario(true);
+}
+
+/// With `shm`, camera frames come from iceoryx2 (`flowactor_bridge::transport::frames`) instead
+/// of Zenoh images.
+fn scenario(shm: bool) {
+    let mut robot = support::sim_robot();
+    if shm {
+        robot.transport.shared_memory_frames = true;
+        // iceoryx2 services are host-wide: a name of this process's own.
+        robot.cameras[0].name = format!("top{}", std::process::id());
+    }
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let ep = format!("tcp/127.0.0.1:{port}");
     let bridge = open_session(&ZenohConfig {
@@ -158,6 +176,7 @@ fn the_loop_runs_on_zenoh_inputs_publishes_safe_commands_and_holds_when_joints_s
                 data: 0.7f32.to_le_bytes().repeat((w * h) as usize),
                 ..Image::default()
             };
+            let mut frames = shm.then(|| FramePublisher::create(&cam.name, 0).unwrap());
             let mut tick = 0u64;
             while !done.load(Ordering::Acquire) {
                 let header = Header { stamp: stamp(), frame_id: String::new() };
@@ -173,7 +192,19 @@ fn the_loop_runs_on_zenoh_inputs_publishes_safe_commands_and_holds_when_joints_s
                         p.publish(&m, 0).unwrap();
                     }
                 }
-                if tick.is_multiple_of(3) {
+                if let (Some(f), true) = (frames.as_mut(), tick.is_multiple_of(3)) {
+                    let t = u64::from(header.stamp.sec as u32) * 1_000_000_000 + u64::from(header.stamp.nanosec);
+                    let data = FrameData {
+                        width: w,
+                        height: h,
+                        rgb: &img_c.data,
+                        depth: &img_d.data,
+                        depth_encoding: DepthEncoding::F32Metres,
+                        capture_time_ns: t,
+                    };
+                    f.publish(&data).unwrap();
+                    enable.publish(&BoolMsg { data: true }, 0).unwrap();
+                } else if tick.is_multiple_of(3) {
                     img_c.header = header.clone();
                     img_d.header = header.clone();
                     color.publish(&img_c, 0).unwrap();

@@ -17,4 +17,4 @@ pub use chunk::{ActionChunk, ChunkError, HandAction, MAX_HORIZON, Pose, Schedule
 pub use controller::{
     ArmCommand, ControlInputs, ControlSettings, Controller, HoldReason, HoldReasons, Status, status_text,
 };
-pub use worker::{Feed, Policy, PolicyError, PolicyWorker, WorkerSettings, WorkerStats};
+pub use worker::{Feed, FeedFactory, LocalFeed, Policy, PolicyError, PolicyWorker, WorkerSettings, WorkerStats};

@@ -31,6 +31,14 @@ pub trait Policy: Send {
 /// Moves new inputs (from the transports) into the assembler; called before each attempt.
 pub type Feed = Box<dyn FnMut(&mut ObservationAssembler) + Send>;
 
+/// A feed that lives on the policy thread only (for handles that are not `Send`, like iceoryx2
+/// ports).
+pub type LocalFeed = Box<dyn FnMut(&mut ObservationAssembler)>;
+
+/// Builds a [`LocalFeed`] on the policy thread; an error stops the worker (the control loop's
+/// watchdog then holds the arms for want of chunks).
+pub type FeedFactory = Box<dyn FnOnce() -> Result<LocalFeed, String> + Send>;
+
 /// Counters the worker keeps, readable from any thread.
 #[derive(Debug, Default)]
 pub struct WorkerStats {
@@ -38,6 +46,8 @@ pub struct WorkerStats {
     pub errors: AtomicU64,
     /// Attempts where the observation was not ready (stale, missing, misaligned).
     pub not_ready: AtomicU64,
+    /// Why the feed factory failed (the worker then stopped at once).
+    pub feed_error: std::sync::Mutex<Option<String>>,
     /// Duration of the last step (nanoseconds).
     pub last_step_ns: AtomicU64,
 }
@@ -62,9 +72,22 @@ pub struct PolicyWorker {
 impl PolicyWorker {
     /// Starts the thread. Chunks land in `chunks`.
     pub fn spawn(
+        policy: Box<dyn Policy>,
+        assembler: ObservationAssembler,
+        feed: Feed,
+        clock: Arc<dyn Clock>,
+        chunks: Arc<Mailbox<ActionChunk>>,
+        settings: WorkerSettings,
+    ) -> std::io::Result<Self> {
+        let factory: FeedFactory = Box::new(move || Ok(feed as LocalFeed));
+        Self::spawn_with(policy, assembler, factory, clock, chunks, settings)
+    }
+
+    /// As [`PolicyWorker::spawn`], with the feed built on the policy thread.
+    pub fn spawn_with(
         mut policy: Box<dyn Policy>,
         mut assembler: ObservationAssembler,
-        mut feed: Feed,
+        make_feed: FeedFactory,
         clock: Arc<dyn Clock>,
         chunks: Arc<Mailbox<ActionChunk>>,
         settings: WorkerSettings,
@@ -73,6 +96,13 @@ impl PolicyWorker {
         let stats = Arc::new(WorkerStats::default());
         let (stop2, stats2) = (stop.clone(), stats.clone());
         let thread = std::thread::Builder::new().name("flowactor-policy".into()).spawn(move || {
+            let mut feed = match make_feed() {
+                Ok(f) => f,
+                Err(e) => {
+                    *stats2.feed_error.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(e);
+                    return;
+                }
+            };
             let mut last_obs: Option<Nanos> = None;
             while !stop2.load(Ordering::Acquire) {
                 let started = std::time::Instant::now();
