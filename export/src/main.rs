@@ -8,6 +8,7 @@ use burn::tensor::Device;
 use clap::{Parser, Subcommand};
 use flowactor_export::import::Checkpoint;
 use flowactor_export::model::{FlowMatchActor, flops};
+use flowactor_export::train::{self, TrainOptions};
 use flowactor_runtime::config::{PolicyConfig, load};
 
 #[derive(Debug, Parser)]
@@ -33,6 +34,34 @@ enum Command {
         /// Where to write the Burn record (burnpack).
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Train a policy as a training file describes it (checkpoints, log.csv and loss.png go to
+    /// its output_dir).
+    Train {
+        /// The training file (e.g. configs/train/compact-sim.toml).
+        #[arg(long)]
+        config: PathBuf,
+        /// Continue from the latest checkpoint in the output folder.
+        #[arg(long)]
+        resume: bool,
+        /// Hide the progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Time training steps of a policy on random inputs: median and p99 step time, samples/s.
+    BenchTrain {
+        /// Policy file (e.g. configs/policy/compact.toml).
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+        /// Keep only the first N cameras of the policy.
+        #[arg(long, default_value_t = 1)]
+        cameras: usize,
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        #[arg(long, default_value_t = 3)]
+        warmup: usize,
     },
     /// Print a policy's parameter count and FLOPs per observation.
     /// Trace a Burn record to a model artifact: encoder.onnx, denoiser.onnx, manifest.toml.
@@ -136,6 +165,32 @@ fn run(cli: Cli) -> Result<()> {
                     anyhow::bail!("tract and Burn differ by {:.2e} (bound 1e-4)", c.worst());
                 }
             }
+        }
+        Command::Train { config, resume, quiet } => {
+            let opts = TrainOptions { device, progress: !quiet, resume, stop_at: None };
+            let report = train::train(&config, &opts).with_context(|| format!("training {}", config.display()))?;
+            let first = report.losses.first().copied().unwrap_or(f32::NAN);
+            let last = report.losses.last().copied().unwrap_or(f32::NAN);
+            println!(
+                "trained to step {}: loss {first:.4} -> {last:.4}, {:.1} samples/s (median)",
+                report.step, report.samples_per_s
+            );
+            if let Some((step, v)) = report.validations.last() {
+                println!(
+                    "validation at step {step}: loss {:.4}, positions within 1 cm {:.1}%",
+                    v.loss,
+                    100.0 * v.pos_acc_1cm
+                );
+            }
+            if let Some(c) = &report.checkpoint {
+                println!("checkpoint {}; log and loss curve in {}", c.display(), report.output_dir.display());
+            }
+        }
+        Command::BenchTrain { config, batch, cameras, steps, warmup } => {
+            let mut cfg: PolicyConfig = load(&config)?;
+            cfg.cameras.truncate(cameras.max(1));
+            let r = train::bench::bench(&cfg, batch, warmup, steps, &device)?;
+            println!("{}", r.summary(&format!("{} ({} camera)", cfg.name, cfg.cameras.len())));
         }
         Command::Info { config, text_len } => {
             let cfg: PolicyConfig = load(&config)?;

@@ -7,7 +7,8 @@
 //! - [`geometry`]: depth to world points, lifting point maps to the token grid, rotation
 //!   representations (quaternion xyzw, matrix, 6D) and workspace normalisation;
 //! - [`artifact`]: the model artifact (manifest and ONNX graphs), verified, and run by tract;
-//! - [`config`]: the typed robot, policy and training configurations read from `configs/`.
+//! - [`config`]: the typed robot, policy and training configurations read from `configs/`;
+//! - `episode` (cargo feature `episodes`): the recorded-episode store the bridge writes and training reads.
 //!
 //! It must never depend on a training framework (Burn) or a transport (Zenoh, iceoryx2): the
 //! `export` and `bridge` crates depend on it, never the reverse.
@@ -19,3 +20,5 @@
 pub mod artifact;
 pub mod config;
 pub mod geometry;
+#[cfg(feature = "episodes")]
+pub mod episode;

@@ -1,0 +1,44 @@
+//! Training refuses unusable datasets with errors that name the path or the field: a missing
+//! store, a camera set that does not match the policy, an empty split.
+
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
+mod train_support;
+
+use burn::tensor::Device;
+use flowactor_export::data::DataError;
+use flowactor_export::train::{TrainError, TrainOptions, train};
+use train_support::*;
+
+fn opts() -> TrainOptions {
+    TrainOptions { device: Device::flex(), progress: false, resume: false, stop_at: None }
+}
+
+#[test]
+fn a_missing_dataset_names_its_path() {
+    let dir = scratch("train_errors_missing");
+    std::fs::write(dir.join("tiny-policy.toml"), TINY_POLICY).unwrap();
+    std::fs::write(dir.join("train.toml"), tiny_train_file(2, 1, 1, 1e-3)).unwrap();
+    let e = train(&dir.join("train.toml"), &opts()).unwrap_err();
+    assert!(matches!(e, TrainError::Data(DataError::Missing { .. })), "{e}");
+    assert!(e.to_string().contains("episodes.zarr") && e.to_string().contains("not found"), "{e}");
+}
+
+#[test]
+fn a_policy_camera_missing_from_the_store_is_named() {
+    let config = tiny_setup("train_errors_cameras", 2, &tiny_train_file(2, 1, 1, 1e-3));
+    let policy = TINY_POLICY.replace(r#"cameras = ["top"]"#, r#"cameras = ["front"]"#);
+    std::fs::write(config.parent().unwrap().join("tiny-policy.toml"), policy).unwrap();
+    let e = train(&config, &opts()).unwrap_err();
+    assert!(matches!(e, TrainError::Data(DataError::Mismatch { field: "cameras", .. })), "{e}");
+    assert!(e.to_string().contains("`front`") && e.to_string().contains("top"), "{e}");
+}
+
+#[test]
+fn an_empty_validation_split_is_refused() {
+    // One episode cannot be split: the validation share rounds to none.
+    let config = tiny_setup("train_errors_split", 1, &tiny_train_file(2, 1, 1, 1e-3));
+    let e = train(&config, &opts()).unwrap_err();
+    assert!(matches!(e, TrainError::Data(DataError::EmptySplit { split: "validation", .. })), "{e}");
+    assert!(e.to_string().contains("validation_fraction"), "{e}");
+}

@@ -1,0 +1,133 @@
+//! The episode store: what the writer appends reads back exactly, a process that dies
+//! mid-episode leaves the finished episodes readable, and misuse is an error naming the field.
+
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
+use flowactor_runtime::episode::{EpisodeError, EpisodeLayout, EpisodeStore, EpisodeWriter, Frame};
+use half::f16;
+
+const H: usize = 8;
+const W: usize = 16;
+
+fn layout() -> EpisodeLayout {
+    EpisodeLayout {
+        cameras: vec!["top".into(), "wrist_left".into()],
+        image_size: [H, W],
+        nhand: 2,
+        joints_per_arm: 7,
+        fps: 50.0,
+        depth_range: [0.05, 2.0],
+    }
+}
+
+struct Owned {
+    rgb: Vec<u8>,
+    depth: Vec<f16>,
+    intrinsics: Vec<f32>,
+    extrinsics: Vec<f32>,
+    joints: Vec<f32>,
+    ee_pose: Vec<f32>,
+}
+
+fn frame(t: usize) -> Owned {
+    Owned {
+        rgb: (0..2 * 3 * H * W).map(|i| ((i * 7 + t * 13) % 256) as u8).collect(),
+        depth: (0..2 * H * W).map(|i| f16::from_f32(0.5 + (i + t) as f32 * 1e-3)).collect(),
+        intrinsics: (0..18).map(|i| i as f32 + t as f32).collect(),
+        extrinsics: (0..32).map(|i| i as f32 * 0.5 - t as f32).collect(),
+        joints: (0..14).map(|i| i as f32 * 0.01 * t as f32).collect(),
+        ee_pose: (0..16).map(|i| i as f32 + 100.0 * t as f32).collect(),
+    }
+}
+
+fn push(w: &mut EpisodeWriter, t: usize) {
+    let f = frame(t);
+    w.push(&Frame {
+        rgb: &f.rgb,
+        depth: &f.depth,
+        intrinsics: &f.intrinsics,
+        extrinsics: &f.extrinsics,
+        joints: &f.joints,
+        ee_pose: &f.ee_pose,
+    })
+    .unwrap();
+}
+
+fn scratch(name: &str) -> std::path::PathBuf {
+    let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+#[test]
+fn episodes_read_back_exactly_and_a_cut_off_episode_is_not_counted() {
+    let path = scratch("episode_store_roundtrip");
+    let mut w = EpisodeWriter::create(&path, layout()).unwrap();
+    w.begin_episode("open the drawer").unwrap();
+    for t in 0..5 {
+        push(&mut w, t);
+    }
+    assert_eq!(w.end_episode().unwrap(), 5);
+    w.begin_episode("close the drawer").unwrap();
+    for t in 5..8 {
+        push(&mut w, t);
+    }
+    w.end_episode().unwrap();
+    // A third episode the process never finishes: dropping the writer is what a crash leaves.
+    w.begin_episode("cut off").unwrap();
+    push(&mut w, 8);
+    push(&mut w, 9);
+    drop(w);
+
+    let s = EpisodeStore::open(&path).unwrap();
+    assert_eq!(s.layout(), &layout());
+    assert_eq!(s.episodes(), &[0..5, 5..8]);
+    assert_eq!((s.instruction(0), s.instruction(1)), ("open the drawer", "close the drawer"));
+    assert_eq!(s.unfinished_frames(), 2);
+    for t in 0..8 {
+        let f = frame(t);
+        assert_eq!(s.rgb(t).unwrap(), f.rgb, "rgb {t}");
+        let bits = |v: &[f16]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&s.depth(t).unwrap()), bits(&f.depth), "depth {t}");
+        assert_eq!(s.intrinsics(t), f.intrinsics.as_slice());
+        assert_eq!(s.extrinsics(t), f.extrinsics.as_slice());
+        assert_eq!(s.joints(t), f.joints.as_slice());
+        assert_eq!(s.ee_pose(t), f.ee_pose.as_slice());
+    }
+    assert!(s.rgb(8).is_err(), "frames of the unfinished episode are not served");
+    // What Diffusion Policy's replay buffer reads: time-major arrays and the episode ends.
+    let zarray = std::fs::read_to_string(path.join("data/rgb/.zarray")).unwrap();
+    assert!(zarray.contains("\"zarr_format\":2") || zarray.contains("\"zarr_format\": 2"), "{zarray}");
+    assert!(zarray.contains("blosc"), "{zarray}");
+}
+
+#[test]
+fn misuse_and_bad_stores_are_errors_naming_the_problem() {
+    let path = scratch("episode_store_errors");
+    let mut bad = layout();
+    bad.nhand = 3;
+    let e = EpisodeWriter::create(&path, bad).unwrap_err();
+    assert!(matches!(e, EpisodeError::Layout { field: "nhand", .. }), "{e}");
+
+    let mut w = EpisodeWriter::create(&path, layout()).unwrap();
+    assert!(matches!(w.end_episode(), Err(EpisodeError::State { what: "end_episode", .. })));
+    w.begin_episode("x").unwrap();
+    let f = frame(0);
+    let e = w
+        .push(&Frame {
+            rgb: &f.rgb[1..],
+            depth: &f.depth,
+            intrinsics: &f.intrinsics,
+            extrinsics: &f.extrinsics,
+            joints: &f.joints,
+            ee_pose: &f.ee_pose,
+        })
+        .unwrap_err();
+    assert!(matches!(e, EpisodeError::FrameSize { field: "rgb", .. }), "{e}");
+    drop(w);
+    assert!(EpisodeWriter::create(&path, layout()).is_err(), "an existing store is never overwritten");
+
+    let missing = scratch("episode_store_missing");
+    let e = EpisodeStore::open(&missing).unwrap_err();
+    assert!(e.to_string().contains("episode_store_missing"), "{e}");
+}
