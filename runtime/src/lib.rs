@@ -19,6 +19,6 @@
 
 pub mod artifact;
 pub mod config;
-pub mod geometry;
 #[cfg(feature = "episodes")]
 pub mod episode;
+pub mod geometry;
