@@ -29,7 +29,10 @@ fn weights(model: &FlowMatchActor) -> Vec<(usize, Vec<f32>)> {
     v.0
 }
 
-fn run(name: &str, split: bool) -> (Vec<(usize, Vec<f32>)>, Vec<u8>, Vec<u8>, Vec<f32>) {
+/// Weights (rank, values), optimiser file, state file, logged losses.
+type Outcome = (Vec<(usize, Vec<f32>)>, Vec<u8>, Vec<u8>, Vec<f32>);
+
+fn run(name: &str, split: bool) -> Outcome {
     let config = tiny_setup(name, 3, &tiny_train_file(N, N / 2, N, 1e-3));
     let opts = |stop_at, resume| TrainOptions { device: Device::flex(), progress: false, resume, stop_at };
     let report = if split {

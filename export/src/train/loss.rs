@@ -1,8 +1,9 @@
 //! The rectified-flow training loss of 3DFA (spec section 4): t = 0 is data, t = 1 is noise.
 //!
-//! x_t = (1 - t) x_0 + t eps, target velocity eps - x_0; loss = w_pos mean|v_pos - v*_pos|
-//! + w_rot mean|v_rot - v*_rot| + w_open BCEWithLogits(open logit, open). The noise and times come
-//! from the run's host generator (see `rng`), never from the device, so a step is reproducible.
+//! x_t = (1 - t) x_0 + t eps, target velocity eps - x_0, and the loss is
+//! `w_pos mean|v_pos - v*_pos| + w_rot mean|v_rot - v*_rot| + w_open BCEWithLogits(logit, open)`.
+//! The noise and times come from the run's host generator (see `rng`), never from the device, so
+//! a step is reproducible.
 
 use burn::tensor::{Device, Tensor, TensorData};
 use flowactor_runtime::config::train::LossConfig;
