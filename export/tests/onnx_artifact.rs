@@ -3,27 +3,16 @@
 
 #![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
 
+mod onnx_support;
+
 use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
-use flowactor_export::import::Checkpoint;
 use flowactor_export::model::FlowMatchActor;
-use flowactor_export::onnx::check::{Inputs, check, rel_l2};
+use flowactor_export::onnx::check::{check, rel_l2};
 use flowactor_export::onnx::export;
-use flowactor_runtime::config::{PolicyConfig, load};
-use flowactor_runtime::geometry::lift_point_map;
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn shared() -> PathBuf {
-    std::env::var_os("FLOWACTOR_SHARED").map(PathBuf::from).unwrap_or_else(|| root().join("../shared"))
-}
-
-fn config(name: &str) -> PolicyConfig {
-    load(root().join(format!("configs/policy/{name}.toml"))).unwrap()
-}
+use flowactor_runtime::config::PolicyConfig;
+use onnx_support::{ReferenceCase, config};
 
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("flowactor-{name}-{}", std::process::id()));
@@ -59,31 +48,13 @@ fn compact_model_matches_burn_on_tract() {
 
 #[test]
 fn reference_case_survives_import_export_and_tract() {
-    let case_dir = shared().join("fixtures/3dfa-reference/cam1-keypose");
-    let device = Device::flex();
-    let mut cfg = config("peract2");
-    cfg.cameras = vec!["front".into()];
-    let model =
-        FlowMatchActor::from_checkpoint(&cfg, Checkpoint::from_pth(case_dir.join("checkpoint.pth")).unwrap(), &device)
-            .unwrap();
+    let case = ReferenceCase::load(&Device::flex());
+    let (model, cfg) = (&case.model, &case.cfg);
     let dir = temp("artifact-reference");
-    export(&model, &cfg, 12, &dir).unwrap();
-
-    let bytes = std::fs::read(case_dir.join("case.safetensors")).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let get = |n: &str| -> Vec<f32> {
-        st.tensor(n).unwrap().data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
-    };
-    let mut scene_xyz = vec![0.0f32; 1024 * 3];
-    lift_point_map(&get("input.pcd"), 256, 256, 8, &mut scene_xyz).unwrap();
-    let inputs = Inputs {
-        rgb: get("input.rgb"),
-        scene_xyz,
-        text: get("input.text_features"),
-        proprio: get("input.proprio"),
-        noise: get("input.noise"),
-    };
-    let report = check(&dir, Some(&inputs), Some(&model)).unwrap();
+    export(model, cfg, 12, &dir).unwrap();
+    let inputs = case.inputs();
+    let get = |n: &str| case.get(n);
+    let report = check(&dir, Some(&inputs), Some(model)).unwrap();
     std::fs::remove_dir_all(&dir).ok();
     let scene = report.rollout.cache.iter().find(|(n, _)| n == "scene_feats").unwrap();
     let e_scene = rel_l2(&scene.1, &get("encoder.scene_feats"));

@@ -3,24 +3,16 @@
 
 #![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
 
+mod onnx_support;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
-use flowactor_export::import::Checkpoint;
 use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::check::{Inputs, check};
 use flowactor_export::onnx::export;
-use flowactor_runtime::config::{PolicyConfig, load};
-use flowactor_runtime::geometry::lift_point_map;
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn config(name: &str) -> PolicyConfig {
-    load(root().join(format!("configs/policy/{name}.toml"))).unwrap()
-}
+use onnx_support::{ReferenceCase, config};
 
 /// Runs tract and Burn on `inputs`, writes everything the Python check needs, runs it.
 fn python_check(dir: &Path, model: &FlowMatchActor, inputs: &Inputs, expected_trajectory: Option<Vec<f32>>) {
@@ -96,30 +88,10 @@ fn onnxruntime_matches_burn_on_a_random_compact_model() {
 
 #[test]
 fn onnxruntime_reproduces_the_official_reference_case() {
-    let shared = std::env::var_os("FLOWACTOR_SHARED").map(PathBuf::from).unwrap_or_else(|| root().join("../shared"));
-    let case_dir = shared.join("fixtures/3dfa-reference/cam1-keypose");
-    let device = Device::flex();
-    let mut cfg = config("peract2");
-    cfg.cameras = vec!["front".into()];
-    let model =
-        FlowMatchActor::from_checkpoint(&cfg, Checkpoint::from_pth(case_dir.join("checkpoint.pth")).unwrap(), &device)
-            .unwrap();
+    let case = ReferenceCase::load(&Device::flex());
     let dir = temp("ort-reference");
-    export(&model, &cfg, 12, &dir).unwrap();
-    let bytes = std::fs::read(case_dir.join("case.safetensors")).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let get = |n: &str| -> Vec<f32> {
-        st.tensor(n).unwrap().data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
-    };
-    let mut scene_xyz = vec![0.0f32; 1024 * 3];
-    lift_point_map(&get("input.pcd"), 256, 256, 8, &mut scene_xyz).unwrap();
-    let inputs = Inputs {
-        rgb: get("input.rgb"),
-        scene_xyz,
-        text: get("input.text_features"),
-        proprio: get("input.proprio"),
-        noise: get("input.noise"),
-    };
-    python_check(&dir, &model, &inputs, Some(get("output.trajectory")));
+    export(&case.model, &case.cfg, 12, &dir).unwrap();
+    let inputs = case.inputs();
+    python_check(&dir, &case.model, &inputs, Some(case.get("output.trajectory")));
     std::fs::remove_dir_all(&dir).ok();
 }

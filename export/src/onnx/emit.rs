@@ -11,6 +11,7 @@ use super::graph::{Graph, attr_float, attr_int, attr_ints};
 use crate::model::clip_rn50::{Bottleneck, FrozenBatchNorm, FrozenConv, ModifiedResNet};
 use crate::model::compact::CompactBackbone;
 use crate::model::fpn::{Conv, FeaturePyramid};
+use crate::model::head::Mlp;
 use crate::model::layers::{AdaLn, Attention, AttentionModule};
 use crate::model::position::rotary_frequency_matrix;
 
@@ -30,6 +31,15 @@ pub(crate) fn linear(g: &mut Graph, name: &str, l: &Linear, x: &str) -> Result<S
             }
             None => y,
         })
+    })
+}
+
+/// `Linear -> ReLU -> Linear` (the head's MLPs), its two layers under `keys` in scope `name`.
+pub(crate) fn mlp(g: &mut Graph, name: &str, keys: (&str, &str), m: &Mlp, x: &str) -> Result<String, ExportError> {
+    g.scoped(name, |g| {
+        let a = linear(g, keys.0, &m.fc1, x)?;
+        let a = g.relu(&a);
+        linear(g, keys.1, &m.fc2, &a)
     })
 }
 

@@ -30,7 +30,7 @@ use prost::Message;
 
 use crate::model::position::sinusoid_frequencies;
 use crate::model::{FlowMatchActor, ModelError, read};
-use emit::{Ctx, Rope, attention_module, keys_values, linear, values};
+use emit::{Ctx, Rope, attention_module, keys_values, linear, mlp, values};
 use graph::Graph;
 
 /// Why an export failed.
@@ -192,11 +192,7 @@ fn trace_encoder(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize)
             kv.push((format!("cache/cross_attn.{i}.values"), v, vec![1, heads, n, hd]));
         }
         let flat = g.reshape(&proprio_feats, &[1, slots * c]);
-        let p = g.scoped("curr_gripper_emb", |g| -> Result<String, ExportError> {
-            let a = linear(g, "0", &head.curr_gripper_emb.fc1, &flat)?;
-            let a = g.relu(&a);
-            linear(g, "2", &head.curr_gripper_emb.fc2, &a)
-        })?;
+        let p = mlp(g, "curr_gripper_emb", ("0", "2"), &head.curr_gripper_emb, &flat)?;
         kv.push(("cache/proprio_condition".to_string(), p, vec![1, c]));
         Ok(kv)
     })?;
@@ -328,11 +324,7 @@ fn trace_denoiser(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize
             )?;
             let rot = g.slice(&rot, 1, 0, l);
             let rot = linear(g, "rotation_proj", &head.rotation_proj, &rot)?;
-            let rot = g.scoped("rotation_predictor", |g| -> Result<String, ExportError> {
-                let a = linear(g, "0", &head.rotation_predictor.fc1, &rot)?;
-                let a = g.relu(&a);
-                linear(g, "2", &head.rotation_predictor.fc2, &a)
-            })?;
+            let rot = mlp(g, "rotation_predictor", ("0", "2"), &head.rotation_predictor, &rot)?;
             let pos = attention_module(
                 g,
                 "position_self_attn",
@@ -346,16 +338,8 @@ fn trace_denoiser(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize
             )?;
             let pos = g.slice(&pos, 1, 0, l);
             let p = linear(g, "position_proj", &head.position_proj, &pos)?;
-            let pos = g.scoped("position_predictor", |g| -> Result<String, ExportError> {
-                let a = linear(g, "0", &head.position_predictor.fc1, &p)?;
-                let a = g.relu(&a);
-                linear(g, "2", &head.position_predictor.fc2, &a)
-            })?;
-            let open = g.scoped("openess_predictor", |g| -> Result<String, ExportError> {
-                let a = linear(g, "0", &head.openess_predictor.fc1, &p)?;
-                let a = g.relu(&a);
-                linear(g, "2", &head.openess_predictor.fc2, &a)
-            })?;
+            let pos = mlp(g, "position_predictor", ("0", "2"), &head.position_predictor, &p)?;
+            let open = mlp(g, "openess_predictor", ("0", "2"), &head.openess_predictor, &p)?;
             let v = g.concat(&[&pos, &rot], 2);
             let v = g.reshape(&v, &[1, horizon, nhand, 9]);
             let open = g.reshape(&open, &[1, horizon, nhand, 1]);

@@ -1,0 +1,66 @@
+//! The official reference case as the ONNX tests use it: the imported 1-camera model and the
+//! case's inputs with token positions lifted by the runtime geometry core.
+#![allow(dead_code, clippy::unwrap_used)]
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use burn::tensor::Device;
+use flowactor_export::import::Checkpoint;
+use flowactor_export::model::FlowMatchActor;
+use flowactor_export::onnx::check::Inputs;
+use flowactor_runtime::config::{PolicyConfig, load};
+use flowactor_runtime::geometry::lift_point_map;
+
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+pub fn config(name: &str) -> PolicyConfig {
+    load(root().join(format!("configs/policy/{name}.toml"))).unwrap()
+}
+
+/// `cam1-keypose`: the imported PerAct2 1-camera model, its config, and every case tensor.
+pub struct ReferenceCase {
+    pub model: FlowMatchActor,
+    pub cfg: PolicyConfig,
+    pub tensors: HashMap<String, Vec<f32>>,
+}
+
+impl ReferenceCase {
+    pub fn load(device: &Device) -> Self {
+        let shared =
+            std::env::var_os("FLOWACTOR_SHARED").map(PathBuf::from).unwrap_or_else(|| root().join("../shared"));
+        let dir = shared.join("fixtures/3dfa-reference/cam1-keypose");
+        let mut cfg = config("peract2");
+        cfg.cameras = vec!["front".into()];
+        let model =
+            FlowMatchActor::from_checkpoint(&cfg, Checkpoint::from_pth(dir.join("checkpoint.pth")).unwrap(), device)
+                .unwrap();
+        let bytes = std::fs::read(dir.join("case.safetensors")).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let tensors = st
+            .tensors()
+            .into_iter()
+            .map(|(n, v)| (n, v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()))
+            .collect();
+        Self { model, cfg, tensors }
+    }
+
+    pub fn get(&self, name: &str) -> Vec<f32> {
+        self.tensors.get(name).unwrap_or_else(|| panic!("case has no {name}")).clone()
+    }
+
+    /// The case's inputs, token positions lifted from `input.pcd`.
+    pub fn inputs(&self) -> Inputs {
+        let mut scene_xyz = vec![0.0f32; 1024 * 3];
+        lift_point_map(&self.get("input.pcd"), 256, 256, 8, &mut scene_xyz).unwrap();
+        Inputs {
+            rgb: self.get("input.rgb"),
+            scene_xyz,
+            text: self.get("input.text_features"),
+            proprio: self.get("input.proprio"),
+            noise: self.get("input.noise"),
+        }
+    }
+}
