@@ -1,59 +1,18 @@
 //! FK, IK, the safety layer, the attachment and CDR into grown buffers allocate nothing: proved
-//! with a counting global allocator (as runtime/tests/no_allocation.rs does). Only the measuring
+//! with the counting global allocator of `flowactor_runtime::alloc_counter`. Only the measuring
 //! thread's allocations while counting is on are counted.
 
 #![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
 
 mod support;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use flowactor_bridge::codecs::{Attachment, Image, JointGroupCommand, JointState, RosMessage};
 use flowactor_bridge::kinematics::{ArmKinematics, Joints, START_ARM_POSE};
 use flowactor_bridge::safety::{ArmState, SafetyLayer, Target};
-
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-// SAFETY: every call is forwarded unchanged to the system allocator; the counter only reads a
-// const-initialised thread-local (which never allocates) and bumps an atomic.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as our caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as our caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as our caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+use flowactor_runtime::alloc_counter::{CountingAllocator, count};
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn count<R>(f: impl FnOnce() -> R) -> (R, usize) {
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
-    COUNTING.with(|c| c.set(true));
-    let r = f();
-    COUNTING.with(|c| c.set(false));
-    (r, ALLOCATIONS.load(Ordering::Relaxed) - before)
-}
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn kinematics_and_safety_allocate_nothing() {

@@ -17,6 +17,7 @@
 //! (wrong buffer size, invalid depth, degenerate rotation, impossible configuration). A panic is a
 //! bug in flowactor.
 
+pub mod alloc_counter;
 pub mod artifact;
 pub mod config;
 #[cfg(feature = "episodes")]
