@@ -2,7 +2,8 @@
 //!
 //! Tests and benchmarks install [`CountingAllocator`] as their `#[global_allocator]` and wrap the
 //! code under test in [`count`]. Only allocations made by the calling thread while [`count`] runs
-//! are counted, so a test harness's other threads cannot disturb the figure. It forwards every
+//! are counted, so a test harness's other threads cannot disturb the figure; [`count_all_threads`]
+//! counts every thread (for code that runs on a thread pool). It forwards every
 //! call to the system allocator unchanged; it must never be installed in the robot's binaries.
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -10,6 +11,8 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+/// Set by [`count_all_threads`]: every thread's allocations count.
+static EVERY_THREAD: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 thread_local! {
     static COUNTING: Cell<bool> = const { Cell::new(false) };
@@ -23,7 +26,7 @@ pub struct CountingAllocator;
 // const-initialised thread-local (which never allocates) and bumps an atomic.
 unsafe impl GlobalAlloc for CountingAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
+        if EVERY_THREAD.load(Ordering::Relaxed) || COUNTING.with(Cell::get) {
             ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: same contract as our caller's.
@@ -36,7 +39,7 @@ unsafe impl GlobalAlloc for CountingAllocator {
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
+        if EVERY_THREAD.load(Ordering::Relaxed) || COUNTING.with(Cell::get) {
             ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: same contract as our caller's.
@@ -52,4 +55,15 @@ pub fn count<R>(f: impl FnOnce() -> R) -> (R, usize) {
     let r = f();
     COUNTING.with(|c| c.set(false));
     (r, ALLOCATIONS.load(Ordering::Relaxed) - before)
+}
+
+/// As [`count`], but counting the allocations of every thread of the process while `f` runs:
+/// worker threads (the native plan's pool) included. Use it only where no other thread of the
+/// process is active (a test binary with one test, a benchmark).
+pub fn count_all_threads<R>(f: impl FnOnce() -> R) -> (R, usize) {
+    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    EVERY_THREAD.store(true, Ordering::SeqCst);
+    let r = f();
+    EVERY_THREAD.store(false, Ordering::SeqCst);
+    (r, ALLOCATIONS.load(Ordering::SeqCst) - before)
 }

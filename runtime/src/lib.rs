@@ -6,7 +6,10 @@
 //!
 //! - [`geometry`]: depth to world points, lifting point maps to the token grid, rotation
 //!   representations (quaternion xyzw, matrix, 6D) and workspace normalisation;
-//! - [`artifact`]: the model artifact (manifest and ONNX graphs), verified, and run by tract;
+//! - [`policy`]: [`Policy::load`] an artifact and [`Policy::step`] observations into action chunks,
+//!   on the native static plan (`native`: no allocation per step) or on tract;
+//! - [`artifact`]: the model artifact (manifest and ONNX graphs), verified; tract runs it as the
+//!   reference executor;
 //! - [`config`]: the typed robot, policy and training configurations read from `configs/`;
 //! - `episode` (cargo feature `episodes`): the recorded-episode store the bridge writes and training reads.
 //!
@@ -23,3 +26,10 @@ pub mod config;
 #[cfg(feature = "episodes")]
 pub mod episode;
 pub mod geometry;
+pub(crate) mod native;
+pub mod policy;
+
+pub use native::{KernelKind, PlanError, RunError};
+pub use policy::{
+    ActionChunk, CameraFrame, Depth, Engine, LoadError, Observation, Policy, RuntimeOptions, StepError, StepReport,
+};

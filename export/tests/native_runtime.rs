@@ -1,0 +1,256 @@
+//! The native static plan (runtime `Policy`, engine `native`) against tract and Burn: every
+//! stage on a random compact artifact, the official reference case through import -> export ->
+//! native, bit-identical repeats, and each bad observation as its own `StepError`.
+
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
+mod onnx_support;
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use flowactor_export::model::FlowMatchActor;
+use flowactor_export::onnx::check::{Inputs, compare, rel_l2};
+use flowactor_export::onnx::export;
+use flowactor_runtime::artifact::Artifact;
+use flowactor_runtime::artifact::tract::TractPolicy;
+use flowactor_runtime::{ActionChunk, CameraFrame, Depth, Engine, Observation, Policy, RuntimeOptions, StepError};
+use onnx_support::{ReferenceCase, config};
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("flowactor-native-{name}-{}", std::process::id()));
+    std::fs::remove_dir_all(&d).ok();
+    d
+}
+
+fn compact_artifact(dir: &Path) -> FlowMatchActor {
+    let device = Device::flex();
+    device.seed(5);
+    let cfg = config("compact");
+    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    export(&model, &cfg, 8, dir).unwrap();
+    model
+}
+
+fn native(dir: &Path, threads: usize) -> Policy {
+    Policy::load(dir, RuntimeOptions { threads, ..Default::default() }).unwrap()
+}
+
+#[test]
+fn native_plan_matches_tract_and_burn_on_every_stage() {
+    let dir = temp("compact");
+    let model = compact_artifact(&dir);
+    let artifact = Artifact::open(&dir).unwrap();
+    let m = artifact.manifest.clone();
+    let tract = TractPolicy::new(&artifact).unwrap();
+    for seed in [1, 2, 3] {
+        let inputs = Inputs::random(&m, seed);
+        let reference =
+            tract.rollout(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
+        for threads in [1, 2] {
+            let mut policy = native(&dir, threads);
+            assert_eq!(policy.engines(), ["native", "native"]);
+            let ours = policy
+                .rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise)
+                .unwrap();
+            // Density-biased sampling may pick a different token where two scores tie to float
+            // rounding (docs/MODEL.md): compare the sample as a set, the sampled rows that both
+            // chose, and everything downstream only when the samples agree (Burn checks the
+            // denoiser on our sample below either way).
+            let get = |r: &flowactor_runtime::artifact::tract::Rollout, n: &str| {
+                r.cache.iter().find(|(k, _)| k == n).unwrap().1.clone()
+            };
+            let (ox, rx) = (get(&ours, "sampled_xyz"), get(&reference, "sampled_xyz"));
+            let (of, rf) = (get(&ours, "sampled_feats"), get(&reference, "sampled_feats"));
+            let dim = of.len() / (ox.len() / 3);
+            let mut shared = 0;
+            let (mut a_rows, mut b_rows) = (Vec::new(), Vec::new());
+            for (i, p) in ox.chunks(3).enumerate() {
+                if let Some(j) = rx.chunks(3).position(|q| q == p) {
+                    shared += 1;
+                    a_rows.extend_from_slice(&of[i * dim..(i + 1) * dim]);
+                    b_rows.extend_from_slice(&rf[j * dim..(j + 1) * dim]);
+                }
+            }
+            let samples = ox.len() / 3;
+            let same_sample = shared == samples;
+            println!("seed {seed} threads {threads}: sample {shared} of {samples} tokens shared with tract");
+            assert!(shared * 100 >= samples * 97, "sample overlap {shared} / {samples}");
+            let e = rel_l2(&a_rows, &b_rows);
+            println!("seed {seed} threads {threads}: native vs tract {:<28} {e:.2e}", "sampled_feats (shared rows)");
+            assert!(e < 1e-4, "sampled_feats on shared tokens: {e:.3e}");
+            for ((name, a), (_, b)) in ours.cache.iter().zip(&reference.cache) {
+                if name.starts_with("sampled") || (!same_sample && name.starts_with("cache/cross_attn")) {
+                    continue;
+                }
+                let e = rel_l2(a, b);
+                println!("seed {seed} threads {threads}: native vs tract {name:<28} {e:.2e}");
+                assert!(e < 1e-4, "{name}: {e:.3e}");
+            }
+            if same_sample {
+                for (what, a, b) in [
+                    ("first velocity", &ours.first_velocity, &reference.first_velocity),
+                    ("first open logit", &ours.first_open_logit, &reference.first_open_logit),
+                    ("trajectory", &ours.trajectory, &reference.trajectory),
+                ] {
+                    let e = rel_l2(a, b);
+                    println!("seed {seed} threads {threads}: native vs tract {what:<28} {e:.2e}");
+                    assert!(e < 1e-4, "{what}: {e:.3e}");
+                }
+            }
+            let c = compare(&model, &m, &inputs, &ours).unwrap();
+            for (what, e) in &c.errors {
+                println!("seed {seed} threads {threads}: native vs Burn  {what:<28} {e:.2e}");
+                // The end-to-end trajectory includes Burn's own sample: only comparable when it is ours.
+                if what != "trajectory" || c.shared_samples == c.samples {
+                    assert!(*e < 1e-4, "vs Burn {what}: {e:.3e}");
+                }
+            }
+            assert!(c.shared_samples * 100 >= c.samples * 97, "sample overlap {} / {}", c.shared_samples, c.samples);
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn reference_case_survives_import_export_and_the_native_plan() {
+    let case = ReferenceCase::load(&Device::flex());
+    let dir = temp("reference");
+    export(&case.model, &case.cfg, 12, &dir).unwrap();
+    let inputs = case.inputs();
+    let mut policy = native(&dir, 2);
+    let out = policy.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+    let scene = &out.cache.iter().find(|(n, _)| n == "scene_feats").unwrap().1;
+    let e_scene = rel_l2(scene, &case.get("encoder.scene_feats"));
+    let reference = case.get("output.trajectory");
+    let mut traj = out.trajectory.clone();
+    for (o, r) in traj.chunks_mut(8).zip(reference.chunks(8)) {
+        if o[3..7].iter().zip(&r[3..7]).map(|(a, b)| a * b).sum::<f32>() < 0.0 {
+            o[3..7].iter_mut().for_each(|x| *x = -*x);
+        }
+    }
+    let e_traj = rel_l2(&traj, &reference);
+    println!("native vs official: scene_feats {e_scene:.2e}, output.trajectory {e_traj:.2e}");
+    println!("macs per step {:?}, plan sizes {:?}", policy.macs_per_step(), policy.plan_sizes());
+    assert!(e_scene < 1e-4, "scene_feats {e_scene:.3e}");
+    assert!(e_traj < 1e-4, "output.trajectory {e_traj:.3e}");
+}
+
+/// A plausible observation for the compact artifact: a flat table 0.8 m below a downward camera.
+struct Scene {
+    rgb: Vec<u8>,
+    depth: Vec<f32>,
+    proprio: Vec<f32>,
+    text: Vec<f32>,
+}
+
+impl Scene {
+    fn new(m: &flowactor_runtime::artifact::Manifest) -> Self {
+        let [h, w] = m.image_size;
+        let rgb = (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let depth = (0..h * w).map(|i| 0.75 + 0.05 * ((i % w) as f32 / w as f32)).collect();
+        let mut proprio = Vec::new();
+        for i in 0..m.nhist * m.nhand {
+            proprio.extend_from_slice(&[0.1 * (i % 2) as f32 - 0.05, 0.5, 0.2, 0.0, 0.0, 0.0, 1.0, 1.0]);
+        }
+        let text = (0..m.text_tokens * 512).map(|i| ((i % 13) as f32 - 6.0) / 10.0).collect();
+        Self { rgb, depth, proprio, text }
+    }
+
+    fn frame<'a>(&'a self, m: &'a flowactor_runtime::artifact::Manifest) -> CameraFrame<'a> {
+        let [h, w] = m.image_size;
+        CameraFrame {
+            name: &m.cameras[0],
+            width: w,
+            height: h,
+            rgb: &self.rgb,
+            depth: Depth::F32Metres(&self.depth),
+            intrinsics: [[158.0, 0.0, 127.5], [0.0, 158.0, 127.5], [0.0, 0.0, 1.0]],
+            camera_to_world: [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.6], [0.0, 0.0, -1.0, 0.8], [0.0, 0.0, 0.0, 1.0]],
+        }
+    }
+}
+
+#[test]
+fn same_seed_gives_bit_identical_chunks_and_engines_agree() {
+    let dir = temp("repeat");
+    compact_artifact(&dir);
+    let mut policy = native(&dir, 2);
+    let m = policy.manifest().clone();
+    let scene = Scene::new(&m);
+    let frames = [scene.frame(&m)];
+    let obs = Observation { cameras: &frames, proprioception: &scene.proprio, instruction: &scene.text };
+    let mut first = ActionChunk::for_policy(&policy);
+    policy.reseed(11);
+    let report = policy.step(&obs, &mut first).unwrap();
+    println!("{report:?}");
+    assert!(first.as_slice().iter().all(|v| v.is_finite()));
+    let mut chunk = ActionChunk::for_policy(&policy);
+    for i in 0..100 {
+        policy.reseed(11);
+        policy.step(&obs, &mut chunk).unwrap();
+        let same = chunk.as_slice().iter().zip(first.as_slice()).all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(same, "repeat {i} differs");
+    }
+    // Another seed moves the chunk; a fresh policy with the first seed reproduces it exactly.
+    policy.reseed(12);
+    policy.step(&obs, &mut chunk).unwrap();
+    assert_ne!(chunk.as_slice(), first.as_slice());
+    let mut again = Policy::load(&dir, RuntimeOptions { threads: 1, seed: 11, ..Default::default() }).unwrap();
+    again.step(&obs, &mut chunk).unwrap();
+    assert!(chunk.as_slice().iter().zip(first.as_slice()).all(|(a, b)| a.to_bits() == b.to_bits()), "1 thread vs 2");
+    // tract runs the same step to within float rounding.
+    let mut tract =
+        Policy::load(&dir, RuntimeOptions { engine: Engine::Tract, seed: 11, ..Default::default() }).unwrap();
+    assert_eq!(tract.engines(), ["tract", "tract"]);
+    tract.step(&obs, &mut chunk).unwrap();
+    let e = rel_l2(chunk.as_slice(), first.as_slice());
+    println!("native vs tract, full step: {e:.2e}");
+    assert!(e < 1e-4, "{e:.3e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_observations_are_named_errors_and_the_next_step_still_works() {
+    let dir = temp("errors");
+    compact_artifact(&dir);
+    let mut policy = native(&dir, 1);
+    let m = policy.manifest().clone();
+    let scene = Scene::new(&m);
+    let good = scene.frame(&m);
+    let mut chunk = ActionChunk::for_policy(&policy);
+    let step = |policy: &mut Policy, frames: &[CameraFrame<'_>], proprio: &[f32], chunk: &mut ActionChunk| {
+        let obs = Observation { cameras: frames, proprioception: proprio, instruction: &scene.text };
+        policy.step(&obs, chunk)
+    };
+    let err = step(&mut policy, &[], &scene.proprio, &mut chunk).unwrap_err();
+    assert!(matches!(err, StepError::CameraCount { expected: 1, got: 0 }), "{err}");
+    let err = step(&mut policy, &[CameraFrame { name: "wrist", ..good }], &scene.proprio, &mut chunk).unwrap_err();
+    assert!(matches!(err, StepError::CameraOrder { .. }) && err.to_string().contains("wrist"), "{err}");
+    let err = step(&mut policy, &[CameraFrame { width: 128, ..good }], &scene.proprio, &mut chunk).unwrap_err();
+    assert!(matches!(err, StepError::Resolution { .. }), "{err}");
+    let mut k = good.intrinsics;
+    k[0][0] = f32::NAN;
+    let err = step(&mut policy, &[CameraFrame { intrinsics: k, ..good }], &scene.proprio, &mut chunk).unwrap_err();
+    assert!(matches!(err, StepError::Calibration { .. }) && err.to_string().contains("top"), "{err}");
+    let nan_depth = vec![f32::NAN; scene.depth.len()];
+    let err =
+        step(&mut policy, &[CameraFrame { depth: Depth::F32Metres(&nan_depth), ..good }], &scene.proprio, &mut chunk)
+            .unwrap_err();
+    assert!(matches!(err, StepError::NoValidDepth { .. }), "{err}");
+    let short = &scene.proprio[..scene.proprio.len() - 8];
+    let err = step(&mut policy, &[good], short, &mut chunk).unwrap_err();
+    assert!(matches!(err, StepError::Proprioception { .. }) && err.to_string().contains("history"), "{err}");
+    let mut nan_proprio = scene.proprio.clone();
+    nan_proprio[3] = f32::INFINITY;
+    let err = step(&mut policy, &[good], &nan_proprio, &mut chunk).unwrap_err();
+    assert!(matches!(err, StepError::NonFinite { field: "proprioception", index: 3 }), "{err}");
+    // Millimetre depth works as well as metres, and a good step follows the errors.
+    let mm: Vec<u16> = scene.depth.iter().map(|d| (d * 1000.0) as u16).collect();
+    step(&mut policy, &[CameraFrame { depth: Depth::U16Millimetres(&mm), ..good }], &scene.proprio, &mut chunk)
+        .unwrap();
+    step(&mut policy, &[good], &scene.proprio, &mut chunk).unwrap();
+    assert!(chunk.as_slice().iter().all(|v| v.is_finite()));
+    std::fs::remove_dir_all(&dir).ok();
+}

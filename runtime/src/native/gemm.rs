@@ -1,0 +1,504 @@
+//! Matrix multiplication for the native plan: `C = A B` (+ bias, residual, ReLU) in f32, blocked
+//! for the caches, with a register-tiled micro-kernel per instruction set (AVX-512, AVX2+FMA,
+//! NEON, portable) chosen once at load.
+//!
+//! Why our own: the `gemm` and `matrixmultiply` crates allocate their packing buffers on every
+//! call, and the plan's contract is no allocation per step. Here constant operands (weights) are
+//! packed once at load ([`Packed`]), and the packing buffers for activations are per thread and
+//! sized at load ([`Scratch`]).
+//!
+//! It must never allocate in [`gemm`] and never read outside the operands it was given: every
+//! pointer passed in is checked by the plan against the arena at load.
+
+use super::pool::Pool;
+
+/// Depth of one packed block: a `KC x NR` panel of B and an `MR x KC` panel of A stay in L1.
+pub(crate) const KC: usize = 256;
+/// Rows of A per task block (a multiple of every MR).
+pub(crate) const MC: usize = 96;
+/// Columns of B per task block (a multiple of every NR).
+pub(crate) const NC: usize = 512;
+/// Below this many multiply-adds a product runs on the calling thread only.
+const PARALLEL_MIN: usize = 1 << 18;
+
+/// The micro-kernel of this machine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KernelKind {
+    /// 12 x 32 tile, 24 zmm accumulators.
+    Avx512,
+    /// 6 x 16 tile, 12 ymm accumulators.
+    Avx2,
+    /// 8 x 8 tile, 16 q accumulators.
+    Neon,
+    /// 4 x 8 tile, whatever the compiler makes of it.
+    Portable,
+}
+
+impl KernelKind {
+    /// The best kernel this CPU runs.
+    pub fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Self::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                return Self::Avx2;
+            }
+        }
+        #[cfg(target_arch = "aarch64")]
+        {
+            return Self::Neon;
+        }
+        #[allow(unreachable_code)]
+        Self::Portable
+    }
+
+    pub(crate) fn mr(self) -> usize {
+        match self {
+            Self::Avx512 => 12,
+            Self::Avx2 => 6,
+            Self::Neon => 8,
+            Self::Portable => 4,
+        }
+    }
+
+    pub(crate) fn nr(self) -> usize {
+        match self {
+            Self::Avx512 => 32,
+            Self::Avx2 => 16,
+            Self::Neon => 8,
+            Self::Portable => 8,
+        }
+    }
+
+    /// `out[MR x NR] = a_panel(kc x MR)^T b_panel(kc x NR)`.
+    #[inline]
+    fn tile(self, kc: usize, a: *const f32, b: *const f32, out: &mut [f32; MAX_TILE]) {
+        // SAFETY: the callers pass panels of `kc * mr` and `kc * nr` packed values (see `pack`),
+        // and `out` holds MAX_TILE >= mr * nr values; the target features were detected at load.
+        unsafe {
+            match self {
+                #[cfg(target_arch = "x86_64")]
+                Self::Avx512 => tile_avx512(kc, a, b, out.as_mut_ptr()),
+                #[cfg(target_arch = "x86_64")]
+                Self::Avx2 => tile_avx2(kc, a, b, out.as_mut_ptr()),
+                #[cfg(target_arch = "aarch64")]
+                Self::Neon => body::<8, 8, true>(kc, a, b, out.as_mut_ptr()),
+                _ => body::<4, 8, false>(kc, a, b, out.as_mut_ptr()),
+            }
+        }
+    }
+}
+
+const MAX_TILE: usize = 12 * 32;
+
+/// The micro-kernel, written once: the compiler keeps `c` in vector registers when MR and NR fit
+/// the register file of the target features it is compiled for.
+#[inline(always)]
+unsafe fn body<const MR: usize, const NR: usize, const FMA: bool>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    out: *mut f32,
+) {
+    let mut c = [[0.0f32; NR]; MR];
+    for p in 0..kc {
+        // SAFETY: p < kc, panels hold kc rows of MR (resp. NR) values.
+        let (ap, bp) = unsafe { (&*(a.add(p * MR) as *const [f32; MR]), &*(b.add(p * NR) as *const [f32; NR])) };
+        for i in 0..MR {
+            for j in 0..NR {
+                c[i][j] = if FMA { ap[i].mul_add(bp[j], c[i][j]) } else { c[i][j] + ap[i] * bp[j] };
+            }
+        }
+    }
+    for (i, row) in c.iter().enumerate() {
+        // SAFETY: out holds at least MR * NR values.
+        unsafe { std::ptr::copy_nonoverlapping(row.as_ptr(), out.add(i * NR), NR) };
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn tile_avx512(kc: usize, a: *const f32, b: *const f32, out: *mut f32) {
+    // SAFETY: forwarded from `tile`.
+    unsafe { body::<12, 32, true>(kc, a, b, out) }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tile_avx2(kc: usize, a: *const f32, b: *const f32, out: *mut f32) {
+    // SAFETY: forwarded from `tile`.
+    unsafe { body::<6, 16, true>(kc, a, b, out) }
+}
+
+/// A 64-byte aligned f32 buffer (aligned loads of packed panels), allocated once.
+#[derive(Debug, Default)]
+pub(crate) struct Aligned {
+    raw: Vec<f32>,
+    offset: usize,
+    len: usize,
+}
+
+impl Aligned {
+    pub(crate) fn zeroed(len: usize) -> Self {
+        let raw = vec![0.0f32; len + 16];
+        let offset = raw.as_ptr().align_offset(64).min(16);
+        Self { raw, offset, len }
+    }
+
+    pub(crate) fn as_slice(&self) -> &[f32] {
+        &self.raw[self.offset..self.offset + self.len]
+    }
+
+    pub(crate) fn as_mut_ptr(&mut self) -> *mut f32 {
+        self.raw[self.offset..].as_mut_ptr()
+    }
+}
+
+/// Packs `count` rows (along the output dimension) of depth `k0..k0 + kc` into panels of `r` rows,
+/// zero-padding the last panel: `dst[(panel * kc + kk) * r + i]`. `outer` is the stride between
+/// rows, `depth` the stride along k.
+///
+/// # Safety
+/// `src` must be readable at every `row * outer + kk * depth` used, `dst` writable for
+/// `ceil(count / r) * r * kc` values.
+#[allow(clippy::too_many_arguments)]
+unsafe fn pack(
+    dst: *mut f32,
+    src: *const f32,
+    outer: isize,
+    depth: isize,
+    count: usize,
+    r: usize,
+    k0: usize,
+    kc: usize,
+) {
+    let panels = count.div_ceil(r);
+    for p in 0..panels {
+        let rows = r.min(count - p * r);
+        for kk in 0..kc {
+            // SAFETY: within the ranges the caller guarantees.
+            unsafe {
+                let d = dst.add((p * kc + kk) * r);
+                let s = src.offset((k0 + kk) as isize * depth + (p * r) as isize * outer);
+                if outer == 1 {
+                    std::ptr::copy_nonoverlapping(s, d, rows);
+                } else {
+                    for i in 0..rows {
+                        *d.add(i) = *s.offset(i as isize * outer);
+                    }
+                }
+                for i in rows..r {
+                    *d.add(i) = 0.0;
+                }
+            }
+        }
+    }
+}
+
+/// A constant operand packed once for one kernel: A as `MR` panels or B as `NR` panels, per
+/// `KC` block.
+#[derive(Debug)]
+pub(crate) struct Packed {
+    data: Aligned,
+    rows: usize,
+    k: usize,
+    r: usize,
+}
+
+impl Packed {
+    /// Packs row-major `a (m x k)` as the left operand.
+    pub(crate) fn lhs(kind: KernelKind, a: &[f32], m: usize, k: usize) -> Self {
+        Self::new(a, m, k, kind.mr(), k as isize, 1)
+    }
+
+    /// Packs row-major `b (k x n)` as the right operand.
+    pub(crate) fn rhs(kind: KernelKind, b: &[f32], k: usize, n: usize) -> Self {
+        Self::new(b, n, k, kind.nr(), 1, n as isize)
+    }
+
+    fn new(src: &[f32], rows: usize, k: usize, r: usize, outer: isize, depth: isize) -> Self {
+        assert_eq!(src.len(), rows * k, "packed operand size");
+        let pad = rows.div_ceil(r) * r;
+        let mut data = Aligned::zeroed(pad * k);
+        let base = data.as_mut_ptr();
+        for kb in 0..k.div_ceil(KC) {
+            let k0 = kb * KC;
+            let kc = KC.min(k - k0);
+            // SAFETY: block kb starts at k0 * pad and holds pad * kc values; src is rows x k.
+            unsafe { pack(base.add(k0 * pad), src.as_ptr(), outer, depth, rows, r, k0, kc) };
+        }
+        Self { data, rows, k, r }
+    }
+
+    /// The panels of block `kb` starting at row `row` (a multiple of `r`).
+    fn block(&self, kb: usize, row: usize) -> *const f32 {
+        let pad = self.rows.div_ceil(self.r) * self.r;
+        let k0 = kb * KC;
+        let kc = KC.min(self.k - k0);
+        self.data.as_slice()[k0 * pad + row * kc..].as_ptr()
+    }
+}
+
+/// One operand of a product.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Operand<'a> {
+    Packed(&'a Packed),
+    /// Element (row, kk) of A at `ptr + row * outer + kk * depth`; of B (kk, col) at
+    /// `ptr + col * outer + kk * depth`.
+    Strided {
+        ptr: *const f32,
+        outer: isize,
+        depth: isize,
+    },
+}
+
+// SAFETY: operands are read-only views the plan checked against the arena; tasks only read them.
+unsafe impl Sync for Operand<'_> {}
+// SAFETY: as above.
+unsafe impl Send for Operand<'_> {}
+
+/// What is applied to each output element after the last block, in this order.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Epilogue {
+    /// One value per row of C (a convolution's bias)...
+    pub(crate) row_bias: Option<*const f32>,
+    /// ... or per column (a linear layer's bias).
+    pub(crate) col_bias: Option<*const f32>,
+    /// Added element-wise: same layout as C with row stride `.1`.
+    pub(crate) residual: Option<(*const f32, usize)>,
+    pub(crate) relu: bool,
+}
+
+// SAFETY: read-only pointers into constants or the arena, see `Operand`.
+unsafe impl Sync for Epilogue {}
+// SAFETY: as above.
+unsafe impl Send for Epilogue {}
+
+/// Per-thread packing buffers, sized at load for the largest product of a plan.
+#[derive(Debug)]
+pub(crate) struct Scratch {
+    slots: Vec<std::cell::UnsafeCell<(Aligned, Aligned)>>,
+}
+
+// SAFETY: slot `t` is only touched by the pool task running with thread index `t`, and the pool
+// never runs two tasks with the same index at once.
+unsafe impl Sync for Scratch {}
+
+impl Scratch {
+    pub(crate) fn new(threads: usize) -> Self {
+        let slots = (0..threads.max(1))
+            .map(|_| std::cell::UnsafeCell::new((Aligned::zeroed(MC * KC), Aligned::zeroed(KC * NC))))
+            .collect();
+        Self { slots }
+    }
+}
+
+/// `C (m x n, row stride ldc) = A (m x k) B (k x n)`, then `ep`.
+///
+/// # Safety
+/// Every strided operand must be readable over `m x k` (resp. `k x n`) with its strides, `c`
+/// writable over `m` rows of `n` with stride `ldc`, epilogue pointers readable likewise; packed
+/// operands must have been packed with `kind` and match `m`, `n`, `k`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm(
+    kind: KernelKind,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Operand<'_>,
+    b: Operand<'_>,
+    c: *mut f32,
+    ldc: usize,
+    ep: &Epilogue,
+    pool: &Pool,
+    scratch: &Scratch,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let (mr, nr) = (kind.mr(), kind.nr());
+    let mut mc = MC;
+    let mut nc = NC;
+    let threads = pool.threads();
+    let parallel = m * n * k >= PARALLEL_MIN && threads > 1;
+    if parallel {
+        // Enough blocks for every thread (twice over, for balance), never below one panel.
+        while m.div_ceil(mc) * n.div_ceil(nc) < 2 * threads && nc > nr {
+            nc = (nc / 2).div_ceil(nr) * nr;
+        }
+        while m.div_ceil(mc) * n.div_ceil(nc) < 2 * threads && mc > mr {
+            mc = (mc / 2).div_ceil(mr) * mr;
+        }
+    }
+    let nb = n.div_ceil(nc);
+    let tasks = m.div_ceil(mc) * nb;
+    let c = SendPtr(c);
+    let task = |t: usize, th: usize| {
+        let (i0, j0) = ((t / nb) * mc, (t % nb) * nc);
+        let (ml, nl) = (mc.min(m - i0), nc.min(n - j0));
+        // SAFETY: slot `th` belongs to this task's thread (see `Scratch`).
+        let slot = unsafe { &mut *scratch.slots[th].get() };
+        let kbs = k.div_ceil(KC).max(1);
+        let mut acc = [0.0f32; MAX_TILE];
+        for kb in 0..kbs {
+            let k0 = kb * KC;
+            let kc = KC.min(k - k0);
+            let ap = match a {
+                Operand::Packed(p) => p.block(kb, i0),
+                Operand::Strided { ptr, outer, depth } => {
+                    let dst = slot.0.as_mut_ptr();
+                    // SAFETY: rows i0..i0 + ml of A are readable (caller); the slot holds MC * KC.
+                    unsafe { pack(dst, ptr.offset(i0 as isize * outer), outer, depth, ml, mr, k0, kc) };
+                    dst as *const f32
+                }
+            };
+            let bp = match b {
+                Operand::Packed(p) => p.block(kb, j0),
+                Operand::Strided { ptr, outer, depth } => {
+                    let dst = slot.1.as_mut_ptr();
+                    // SAFETY: columns j0..j0 + nl of B are readable (caller); the slot holds KC * NC.
+                    unsafe { pack(dst, ptr.offset(j0 as isize * outer), outer, depth, nl, nr, k0, kc) };
+                    dst as *const f32
+                }
+            };
+            let last = kb + 1 == kbs;
+            for jr in (0..nl).step_by(nr) {
+                for ir in (0..ml).step_by(mr) {
+                    // SAFETY: panel offsets stay inside the packed blocks of ml x kc and kc x nl.
+                    let (pa, pb) = unsafe { (ap.add(ir * kc), bp.add(jr * kc)) };
+                    if kc > 0 {
+                        kind.tile(kc, pa, pb, &mut acc);
+                    } else {
+                        acc.fill(0.0);
+                    }
+                    let rows = mr.min(ml - ir);
+                    let cols = nr.min(nl - jr);
+                    // SAFETY: the tile lies inside C (caller).
+                    unsafe { store(&acc, nr, c.get(), ldc, i0 + ir, j0 + jr, rows, cols, kb > 0, last, ep) };
+                }
+            }
+        }
+    };
+    if parallel { pool.run(tasks, &task) } else { (0..tasks).for_each(|t| task(t, 0)) }
+}
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+
+impl SendPtr {
+    /// Through a method, so closures capture the `Sync` wrapper and not its raw field.
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+// SAFETY: tasks write disjoint tiles of C.
+unsafe impl Sync for SendPtr {}
+// SAFETY: as above.
+unsafe impl Send for SendPtr {}
+
+#[allow(clippy::too_many_arguments)]
+#[inline]
+unsafe fn store(
+    acc: &[f32; MAX_TILE],
+    nr: usize,
+    c: *mut f32,
+    ldc: usize,
+    i: usize,
+    j: usize,
+    rows: usize,
+    cols: usize,
+    accumulate: bool,
+    last: bool,
+    ep: &Epilogue,
+) {
+    for r in 0..rows {
+        // SAFETY: inside C and the epilogue operands (caller).
+        unsafe {
+            let dst = c.add((i + r) * ldc + j);
+            let src = &acc[r * nr..r * nr + cols];
+            for (x, &v) in src.iter().enumerate() {
+                let mut y = if accumulate { *dst.add(x) + v } else { v };
+                if last {
+                    if let Some(b) = ep.row_bias {
+                        y += *b.add(i + r);
+                    }
+                    if let Some(b) = ep.col_bias {
+                        y += *b.add(j + x);
+                    }
+                    if let Some((res, ld)) = ep.residual {
+                        y += *res.add((i + r) * ld + j + x);
+                    }
+                    if ep.relu {
+                        y = y.max(0.0);
+                    }
+                }
+                *dst.add(x) = y;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(a: &[f32], b: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
+        let mut c = vec![0.0f64; m * n];
+        for i in 0..m {
+            for p in 0..k {
+                for j in 0..n {
+                    c[i * n + j] += a[i * k + p] as f64 * b[p * n + j] as f64;
+                }
+            }
+        }
+        c.into_iter().map(|x| x as f32).collect()
+    }
+
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2654435761).max(1);
+        (0..len)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn every_kernel_and_operand_form_matches_the_reference() {
+        let pool = Pool::new(2).unwrap();
+        let scratch = Scratch::new(2);
+        let mut kinds = vec![KernelKind::Portable, KernelKind::detect()];
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            kinds.push(KernelKind::Avx2);
+        }
+        for kind in kinds {
+            for &(m, n, k) in &[(1, 1, 1), (5, 7, 3), (13, 33, 257), (100, 600, 300), (64, 1024, 27), (2, 120, 9)] {
+                let a = values(m * k, 1);
+                let b = values(k * n, 2);
+                let bias = values(n, 3);
+                let want: Vec<f32> =
+                    reference(&a, &b, m, n, k).iter().enumerate().map(|(i, x)| (x + bias[i % n]).max(0.0)).collect();
+                let pa = Packed::lhs(kind, &a, m, k);
+                let pb = Packed::rhs(kind, &b, k, n);
+                let forms = [
+                    (Operand::Packed(&pa), Operand::Strided { ptr: b.as_ptr(), outer: 1, depth: n as isize }),
+                    (Operand::Strided { ptr: a.as_ptr(), outer: k as isize, depth: 1 }, Operand::Packed(&pb)),
+                ];
+                for (fa, fb) in forms {
+                    let mut c = vec![f32::NAN; m * n];
+                    let ep = Epilogue { col_bias: Some(bias.as_ptr()), relu: true, ..Default::default() };
+                    // SAFETY: operands sized m x k and k x n, c is m x n.
+                    unsafe { gemm(kind, m, n, k, fa, fb, c.as_mut_ptr(), n, &ep, &pool, &scratch) };
+                    let err = c.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                    assert!(err < 1e-4, "{kind:?} {m}x{n}x{k}: max error {err}");
+                }
+            }
+        }
+    }
+}

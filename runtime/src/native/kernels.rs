@@ -1,0 +1,461 @@
+//! The non-matmul kernels of the native plan. Each works on raw pointers into the arena or the
+//! constants, with shapes fixed at load; none allocates.
+//!
+//! Shapes are carried as [`Dims`]: up to [`MAX_RANK`] extents with element strides, already
+//! coalesced by the planner so the innermost loop is as long as the layout allows.
+
+/// The highest rank a planned tensor may have (our graphs reach 6).
+pub(crate) const MAX_RANK: usize = 8;
+
+/// Contiguous row-major strides of `shape`.
+pub(crate) fn contiguous(shape: &[usize]) -> [isize; MAX_RANK] {
+    let mut s = [0isize; MAX_RANK];
+    let mut acc = 1isize;
+    for i in (0..shape.len()).rev() {
+        s[i] = acc;
+        acc *= shape[i] as isize;
+    }
+    s
+}
+
+/// Merges adjacent dimensions wherever every operand's strides allow it, drops extent-1
+/// dimensions: fewer, longer loops. Returns the new rank.
+pub(crate) fn coalesce(shape: &mut [usize; MAX_RANK], rank: usize, strides: &mut [&mut [isize; MAX_RANK]]) -> usize {
+    let mut out = 0;
+    for i in 0..rank {
+        if shape[i] == 1 {
+            continue;
+        }
+        if out > 0 && strides.iter().all(|s| s[out - 1] == s[i] * shape[i] as isize) {
+            shape[out - 1] *= shape[i];
+            for s in strides.iter_mut() {
+                s[out - 1] = s[i];
+            }
+            continue;
+        }
+        shape[out] = shape[i];
+        for s in strides.iter_mut() {
+            s[out] = s[i];
+        }
+        out += 1;
+    }
+    if out == 0 {
+        shape[0] = 1;
+        for s in strides.iter_mut() {
+            s[0] = 1;
+        }
+        out = 1;
+    }
+    out
+}
+
+/// Calls `f(offsets)` for every index of the outer `rank - 1` dimensions, with the element
+/// offset of that index in each of the `N` operands.
+#[inline]
+fn for_outer<const N: usize>(
+    shape: &[usize; MAX_RANK],
+    rank: usize,
+    strides: [&[isize; MAX_RANK]; N],
+    mut f: impl FnMut([isize; N]),
+) {
+    let outer = rank - 1;
+    let mut idx = [0usize; MAX_RANK];
+    let mut off = [0isize; N];
+    loop {
+        f(off);
+        let mut d = outer;
+        loop {
+            if d == 0 {
+                return;
+            }
+            d -= 1;
+            idx[d] += 1;
+            for (o, s) in off.iter_mut().zip(&strides) {
+                *o += s[d];
+            }
+            if idx[d] < shape[d] {
+                break;
+            }
+            for (o, s) in off.iter_mut().zip(&strides) {
+                *o -= s[d] * shape[d] as isize;
+            }
+            idx[d] = 0;
+        }
+    }
+}
+
+/// A strided copy: transpose, slice, expand and concatenation are all this.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Copy {
+    pub(crate) shape: [usize; MAX_RANK],
+    pub(crate) rank: usize,
+    pub(crate) src: [isize; MAX_RANK],
+    pub(crate) dst: [isize; MAX_RANK],
+}
+
+impl Copy {
+    /// # Safety
+    /// `src` and `dst` must cover every offset the strides reach.
+    pub(crate) unsafe fn run(&self, src: *const f32, dst: *mut f32) {
+        let r = self.rank;
+        let (n, ss, ds) = (self.shape[r - 1], self.src[r - 1], self.dst[r - 1]);
+        for_outer(&self.shape, r, [&self.src, &self.dst], |[so, doff]| {
+            // SAFETY: offsets inside both buffers (caller).
+            unsafe {
+                let (s, d) = (src.offset(so), dst.offset(doff));
+                if ss == 1 && ds == 1 {
+                    std::ptr::copy_nonoverlapping(s, d, n);
+                } else {
+                    for i in 0..n as isize {
+                        *d.offset(i * ds) = *s.offset(i * ss);
+                    }
+                }
+            }
+        });
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum BinaryOp {
+    Add,
+    Sub,
+    Mul,
+    Div,
+    Max,
+}
+
+/// `out = a op b` with broadcasting expressed as zero strides; `out` is contiguous.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Binary {
+    pub(crate) op: BinaryOp,
+    pub(crate) shape: [usize; MAX_RANK],
+    pub(crate) rank: usize,
+    pub(crate) a: [isize; MAX_RANK],
+    pub(crate) b: [isize; MAX_RANK],
+    pub(crate) out: [isize; MAX_RANK],
+}
+
+#[inline(always)]
+fn apply(op: BinaryOp, x: f32, y: f32) -> f32 {
+    match op {
+        BinaryOp::Add => x + y,
+        BinaryOp::Sub => x - y,
+        BinaryOp::Mul => x * y,
+        BinaryOp::Div => x / y,
+        BinaryOp::Max => x.max(y),
+    }
+}
+
+#[inline(always)]
+unsafe fn binary_row<const OP: u8>(a: *const f32, sa: isize, b: *const f32, sb: isize, out: *mut f32, n: usize) {
+    let op = match OP {
+        0 => BinaryOp::Add,
+        1 => BinaryOp::Sub,
+        2 => BinaryOp::Mul,
+        3 => BinaryOp::Div,
+        _ => BinaryOp::Max,
+    };
+    // SAFETY: the caller guarantees n elements at the given strides.
+    unsafe {
+        if sa == 1 && sb == 1 {
+            let (a, b, o) = (
+                std::slice::from_raw_parts(a, n),
+                std::slice::from_raw_parts(b, n),
+                std::slice::from_raw_parts_mut(out, n),
+            );
+            for i in 0..n {
+                o[i] = apply(op, a[i], b[i]);
+            }
+        } else if sa == 1 && sb == 0 {
+            let (a, y, o) = (std::slice::from_raw_parts(a, n), *b, std::slice::from_raw_parts_mut(out, n));
+            for i in 0..n {
+                o[i] = apply(op, a[i], y);
+            }
+        } else if sa == 0 && sb == 1 {
+            let (x, b, o) = (*a, std::slice::from_raw_parts(b, n), std::slice::from_raw_parts_mut(out, n));
+            for i in 0..n {
+                o[i] = apply(op, x, b[i]);
+            }
+        } else {
+            for i in 0..n as isize {
+                *out.offset(i) = apply(op, *a.offset(i * sa), *b.offset(i * sb));
+            }
+        }
+    }
+}
+
+impl Binary {
+    /// # Safety
+    /// Operands must cover every offset their strides reach; `out` may alias `a` or `b` only
+    /// where the element read and written are the same.
+    pub(crate) unsafe fn run(&self, a: *const f32, b: *const f32, out: *mut f32) {
+        let r = self.rank;
+        let (n, sa, sb) = (self.shape[r - 1], self.a[r - 1], self.b[r - 1]);
+        let row = match self.op {
+            BinaryOp::Add => binary_row::<0>,
+            BinaryOp::Sub => binary_row::<1>,
+            BinaryOp::Mul => binary_row::<2>,
+            BinaryOp::Div => binary_row::<3>,
+            BinaryOp::Max => binary_row::<4>,
+        };
+        for_outer(&self.shape, r, [&self.a, &self.b, &self.out], |[oa, ob, oo]| {
+            // SAFETY: offsets inside the operands (caller); out rows are contiguous.
+            unsafe { row(a.offset(oa), sa, b.offset(ob), sb, out.offset(oo), n) };
+        });
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum UnaryOp {
+    Relu,
+    Neg,
+    Sqrt,
+    Sin,
+    Cos,
+    Sigmoid,
+}
+
+/// # Safety
+/// `x` and `out` hold `n` elements (they may be the same buffer).
+pub(crate) unsafe fn unary(op: UnaryOp, x: *const f32, out: *mut f32, n: usize) {
+    // SAFETY: caller.
+    unsafe {
+        for i in 0..n {
+            let v = *x.add(i);
+            *out.add(i) = match op {
+                UnaryOp::Relu => v.max(0.0),
+                UnaryOp::Neg => -v,
+                UnaryOp::Sqrt => v.sqrt(),
+                UnaryOp::Sin => v.sin(),
+                UnaryOp::Cos => v.cos(),
+                UnaryOp::Sigmoid => 1.0 / (1.0 + (-v).exp()),
+            };
+        }
+    }
+}
+
+/// Softmax over contiguous rows of `cols`.
+///
+/// # Safety
+/// `x` and `out` hold `rows * cols` elements.
+pub(crate) unsafe fn softmax(x: *const f32, out: *mut f32, rows: usize, cols: usize) {
+    for r in 0..rows {
+        // SAFETY: caller.
+        let (x, o) = unsafe {
+            (std::slice::from_raw_parts(x.add(r * cols), cols), std::slice::from_raw_parts_mut(out.add(r * cols), cols))
+        };
+        let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0f32;
+        for (o, &v) in o.iter_mut().zip(x) {
+            *o = (v - max).exp();
+            sum += *o;
+        }
+        let inv = 1.0 / sum;
+        o.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+/// Layer normalisation over contiguous rows of `cols`, then `* scale + bias`.
+///
+/// # Safety
+/// `x` and `out` hold `rows * cols` elements, `scale` and `bias` `cols`.
+pub(crate) unsafe fn layer_norm(
+    x: *const f32,
+    out: *mut f32,
+    rows: usize,
+    cols: usize,
+    scale: *const f32,
+    bias: *const f32,
+    eps: f32,
+) {
+    // SAFETY: caller.
+    let (scale, bias) = unsafe { (std::slice::from_raw_parts(scale, cols), std::slice::from_raw_parts(bias, cols)) };
+    for r in 0..rows {
+        // SAFETY: caller.
+        let (x, o) = unsafe {
+            (std::slice::from_raw_parts(x.add(r * cols), cols), std::slice::from_raw_parts_mut(out.add(r * cols), cols))
+        };
+        let mean = x.iter().sum::<f32>() / cols as f32;
+        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / cols as f32;
+        let inv = 1.0 / (var + eps).sqrt();
+        for i in 0..cols {
+            o[i] = (x[i] - mean) * inv * scale[i] + bias[i];
+        }
+    }
+}
+
+/// Sum over the middle axis of `(outer, axis, inner)`.
+///
+/// # Safety
+/// `x` holds `outer * axis * inner`, `out` `outer * inner` elements.
+pub(crate) unsafe fn reduce_sum(x: *const f32, out: *mut f32, outer: usize, axis: usize, inner: usize) {
+    for o in 0..outer {
+        // SAFETY: caller.
+        unsafe {
+            let dst = std::slice::from_raw_parts_mut(out.add(o * inner), inner);
+            dst.fill(0.0);
+            for a in 0..axis {
+                let src = std::slice::from_raw_parts(x.add((o * axis + a) * inner), inner);
+                dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+            }
+        }
+    }
+}
+
+/// The `k` largest (or smallest) of each contiguous row of `len`, in order, ties to the lower
+/// index (as onnxruntime and tract order them).
+///
+/// # Safety
+/// `x` holds `rows * len`, `values` and `indices` `rows * k` elements; `k <= len`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn top_k(
+    x: *const f32,
+    values: *mut f32,
+    indices: *mut i64,
+    rows: usize,
+    len: usize,
+    k: usize,
+    largest: bool,
+) {
+    for r in 0..rows {
+        // SAFETY: caller.
+        let (x, vals, idx) = unsafe {
+            (
+                std::slice::from_raw_parts(x.add(r * len), len),
+                std::slice::from_raw_parts_mut(values.add(r * k), k),
+                std::slice::from_raw_parts_mut(indices.add(r * k), k),
+            )
+        };
+        let better = |a: f32, b: f32| if largest { a > b } else { a < b };
+        let mut count = 0usize;
+        for (i, &v) in x.iter().enumerate() {
+            if count == k && !better(v, vals[k - 1]) {
+                continue;
+            }
+            // Insertion point: after every kept value at least as good (ties keep the lower index).
+            let mut at = count.min(k - 1);
+            while at > 0 && better(v, vals[at - 1]) {
+                at -= 1;
+            }
+            let end = count.min(k - 1);
+            let mut j = end;
+            while j > at {
+                vals[j] = vals[j - 1];
+                idx[j] = idx[j - 1];
+                j -= 1;
+            }
+            vals[at] = v;
+            idx[at] = i as i64;
+            count = (count + 1).min(k);
+        }
+    }
+}
+
+/// 2-D average pooling without padding over `planes` planes of `h x w`.
+///
+/// # Safety
+/// `x` holds `planes * h * w`, `out` `planes * ho * wo` elements.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn average_pool(
+    x: *const f32,
+    out: *mut f32,
+    planes: usize,
+    h: usize,
+    w: usize,
+    k: [usize; 2],
+    s: [usize; 2],
+    ho: usize,
+    wo: usize,
+) {
+    let inv = 1.0 / (k[0] * k[1]) as f32;
+    for p in 0..planes {
+        for oy in 0..ho {
+            for ox in 0..wo {
+                let mut sum = 0.0f32;
+                for ky in 0..k[0] {
+                    for kx in 0..k[1] {
+                        // SAFETY: (oy * s + ky, ox * s + kx) is inside the plane by the output size.
+                        sum += unsafe { *x.add(p * h * w + (oy * s[0] + ky) * w + ox * s[1] + kx) };
+                    }
+                }
+                // SAFETY: caller.
+                unsafe { *out.add((p * ho + oy) * wo + ox) = sum * inv };
+            }
+        }
+    }
+}
+
+/// Convolution geometry (2-D, one group, no dilation).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ConvShape {
+    pub(crate) cin: usize,
+    pub(crate) h: usize,
+    pub(crate) w: usize,
+    pub(crate) k: [usize; 2],
+    pub(crate) stride: [usize; 2],
+    /// top, left
+    pub(crate) pad: [usize; 2],
+    pub(crate) ho: usize,
+    pub(crate) wo: usize,
+}
+
+/// Unfolds one image `(cin, h, w)` into columns `(cin * kh * kw, ho * wo)`, zeros for padding.
+///
+/// # Safety
+/// `x` holds `cin * h * w`, `col` `cin * kh * kw * ho * wo` elements.
+pub(crate) unsafe fn im2col(x: *const f32, col: *mut f32, c: &ConvShape) {
+    let n = c.ho * c.wo;
+    for ci in 0..c.cin {
+        for ky in 0..c.k[0] {
+            for kx in 0..c.k[1] {
+                let row = (ci * c.k[0] + ky) * c.k[1] + kx;
+                // SAFETY: caller.
+                let dst = unsafe { std::slice::from_raw_parts_mut(col.add(row * n), n) };
+                for oy in 0..c.ho {
+                    let y = (oy * c.stride[0] + ky) as isize - c.pad[0] as isize;
+                    let line = &mut dst[oy * c.wo..(oy + 1) * c.wo];
+                    if y < 0 || y >= c.h as isize {
+                        line.fill(0.0);
+                        continue;
+                    }
+                    // SAFETY: row y of plane ci exists.
+                    let src = unsafe { std::slice::from_raw_parts(x.add((ci * c.h + y as usize) * c.w), c.w) };
+                    for (ox, d) in line.iter_mut().enumerate() {
+                        let xx = (ox * c.stride[1] + kx) as isize - c.pad[1] as isize;
+                        *d = if xx < 0 || xx >= c.w as isize { 0.0 } else { src[xx as usize] };
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn top_k_orders_values_and_breaks_ties_by_index() {
+        let x = [1.0f32, 5.0, 3.0, 5.0, -1.0, 4.0];
+        let (mut v, mut i) = ([0.0f32; 3], [0i64; 3]);
+        // SAFETY: sizes match.
+        unsafe { top_k(x.as_ptr(), v.as_mut_ptr(), i.as_mut_ptr(), 1, 6, 3, true) };
+        assert_eq!(v, [5.0, 5.0, 4.0]);
+        assert_eq!(i, [1, 3, 5]);
+        // SAFETY: sizes match.
+        unsafe { top_k(x.as_ptr(), v.as_mut_ptr(), i.as_mut_ptr(), 1, 6, 3, false) };
+        assert_eq!(v, [-1.0, 1.0, 3.0]);
+        assert_eq!(i, [4, 0, 2]);
+    }
+
+    #[test]
+    fn coalescing_merges_contiguous_dimensions_only() {
+        let mut shape = [2, 3, 4, 1, 1, 1, 1, 1];
+        let mut a = contiguous(&[2, 3, 4]);
+        let mut b = [0, 4, 1, 0, 0, 0, 0, 0];
+        let r = coalesce(&mut shape, 3, &mut [&mut a, &mut b]);
+        assert_eq!(r, 2);
+        assert_eq!(&shape[..2], &[2, 12]);
+        assert_eq!((a[0], a[1], b[0], b[1]), (12, 1, 0, 1));
+    }
+}

@@ -1,0 +1,290 @@
+//! The native engine: each ONNX graph of an artifact compiled into a static plan (see [`plan`])
+//! and run over one arena allocated at load, on a persistent thread pool.
+//!
+//! What it is for: the control step on the robot, deterministic and without heap allocation.
+//! What it must never do: allocate, lock or panic in [`NativeGraph::run`]; every shape, offset
+//! and operator was checked when the plan was built.
+
+pub(crate) mod gemm;
+pub(crate) mod kernels;
+pub(crate) mod plan;
+pub(crate) mod pool;
+
+use std::sync::Arc;
+
+pub use gemm::KernelKind;
+pub use plan::PlanError;
+
+use gemm::{Aligned, Epilogue, Scratch, gemm};
+use plan::{Loc, Plan, Step, operand};
+use pool::Pool;
+
+/// The pool and packing buffers that every graph of one policy shares.
+#[derive(Debug)]
+pub(crate) struct Threads {
+    pool: Pool,
+    scratch: Scratch,
+    kind: KernelKind,
+}
+
+impl Threads {
+    pub(crate) fn new(threads: usize) -> std::io::Result<Arc<Self>> {
+        let pool = Pool::new(threads)?;
+        let scratch = Scratch::new(pool.threads());
+        Ok(Arc::new(Self { pool, scratch, kind: KernelKind::detect() }))
+    }
+
+    pub(crate) fn kind(&self) -> KernelKind {
+        self.kind
+    }
+
+    pub(crate) fn count(&self) -> usize {
+        self.pool.threads()
+    }
+}
+
+/// A value read outside its range at run time (only Gather can, with indices from the data).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("node `{node}`: index {index} outside an axis of {len}")]
+pub struct RunError {
+    pub node: String,
+    pub index: i64,
+    pub len: usize,
+}
+
+/// One compiled graph with its arena.
+#[derive(Debug)]
+pub(crate) struct NativeGraph {
+    plan: Plan,
+    arena: Aligned,
+    index: Vec<i64>,
+    threads: Arc<Threads>,
+}
+
+impl NativeGraph {
+    /// Plans `model` for `inputs` (name, shape) with the kernels of `threads`.
+    pub(crate) fn new(
+        model: &tract_onnx::pb::ModelProto,
+        inputs: &[(String, Vec<usize>)],
+        threads: Arc<Threads>,
+    ) -> Result<Self, PlanError> {
+        let plan = plan::compile(model, inputs, threads.kind())?;
+        let arena = Aligned::zeroed(plan.arena_len);
+        let index = vec![0i64; plan.index_len];
+        Ok(Self { plan, arena, index, threads })
+    }
+
+    /// Bytes of the arena (activations and temporaries).
+    pub(crate) fn arena_bytes(&self) -> usize {
+        self.plan.arena_len * 4 + self.plan.index_len * 8
+    }
+
+    pub(crate) fn macs(&self) -> u64 {
+        self.plan.macs
+    }
+
+    pub(crate) fn steps(&self) -> usize {
+        self.plan.steps.len()
+    }
+
+    /// The arena slice of input `i`, to be filled before [`Self::run`].
+    pub(crate) fn input_mut(&mut self, i: usize) -> &mut [f32] {
+        let (_, loc, len) = self.plan.inputs[i];
+        match loc {
+            Loc::Arena(off) => {
+                let ptr = self.arena.as_mut_ptr();
+                // SAFETY: inputs are placed in the arena with `len` values and live for the run.
+                unsafe { std::slice::from_raw_parts_mut(ptr.add(off), len) }
+            }
+            _ => &mut [],
+        }
+    }
+
+    /// Output `i` after [`Self::run`].
+    pub(crate) fn output(&self, i: usize) -> &[f32] {
+        let (_, loc, len) = self.plan.outputs[i];
+        match loc {
+            Loc::Arena(off) => &self.arena.as_slice()[off..off + len],
+            Loc::Const(c) => &self.plan.consts[c][..len],
+            Loc::Index(_) => &[],
+        }
+    }
+
+    /// Runs every step. Allocates nothing.
+    pub(crate) fn run(&mut self) -> Result<(), RunError> {
+        let arena = self.arena.as_mut_ptr();
+        let index = self.index.as_mut_ptr();
+        let consts = &self.plan.consts;
+        let th = &*self.threads;
+        let r = |l: Loc| -> *const f32 {
+            match l {
+                // SAFETY: offsets were planned inside the arena.
+                Loc::Arena(o) => unsafe { arena.add(o) as *const f32 },
+                Loc::Const(c) => consts[c].as_ptr(),
+                Loc::Index(_) => std::ptr::null(),
+            }
+        };
+        let w = |l: Loc| r(l) as *mut f32;
+        let ix = |l: Loc| -> *mut i64 {
+            match l {
+                // SAFETY: planned inside the index arena.
+                Loc::Index(o) => unsafe { index.add(o) },
+                _ => std::ptr::null_mut(),
+            }
+        };
+        for (name, step) in &self.plan.steps {
+            // SAFETY (whole match): every location, extent and stride below was computed by the
+            // planner from the graph's checked shapes, and no step's output overlaps its inputs.
+            unsafe {
+                match step {
+                    Step::MatMul { m, n, k, a, b, c, batch, strides, col_bias, relu } => {
+                        let ep = Epilogue { col_bias: col_bias.map(r), relu: *relu, ..Default::default() };
+                        for i0 in 0..batch[0] {
+                            for i1 in 0..batch[1] {
+                                for i2 in 0..batch[2] {
+                                    for i3 in 0..batch[3] {
+                                        let at = |s: &[isize; 4]| {
+                                            i0 as isize * s[0]
+                                                + i1 as isize * s[1]
+                                                + i2 as isize * s[2]
+                                                + i3 as isize * s[3]
+                                        };
+                                        gemm(
+                                            th.kind,
+                                            *m,
+                                            *n,
+                                            *k,
+                                            operand(a, r, at(&strides[0])),
+                                            operand(b, r, at(&strides[1])),
+                                            w(*c).offset(at(&strides[2])),
+                                            *n,
+                                            &ep,
+                                            &th.pool,
+                                            &th.scratch,
+                                        );
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    Step::Conv { shape, batch, cout, weights, bias, relu, x, out, col } => {
+                        conv(th, shape, *batch, *cout, weights, *bias, None, *relu, r(*x), w(*out), col.map(w), &r);
+                    }
+                    Step::ConvResidual { shape, batch, cout, weights, bias, relu, x, out, col, residual } => {
+                        conv(
+                            th,
+                            shape,
+                            *batch,
+                            *cout,
+                            weights,
+                            *bias,
+                            Some(r(*residual)),
+                            *relu,
+                            r(*x),
+                            w(*out),
+                            col.map(w),
+                            &r,
+                        );
+                    }
+                    Step::Binary { k, a, b, out } => k.run(r(*a), r(*b), w(*out)),
+                    Step::Unary { op, x, out, len } => kernels::unary(*op, r(*x), w(*out), *len),
+                    Step::Softmax { x, out, rows, cols } => kernels::softmax(r(*x), w(*out), *rows, *cols),
+                    Step::LayerNorm { x, out, rows, cols, scale, bias, eps } => {
+                        kernels::layer_norm(r(*x), w(*out), *rows, *cols, r(*scale), r(*bias), *eps)
+                    }
+                    Step::Copy { k, src, src_offset, dst } => k.run(r(*src).offset(*src_offset), w(*dst)),
+                    Step::Concat { parts, dst } => {
+                        for (k, src, off) in parts {
+                            k.run(r(*src), w(*dst).offset(*off));
+                        }
+                    }
+                    Step::ReduceSum { x, out, outer, axis, inner } => {
+                        kernels::reduce_sum(r(*x), w(*out), *outer, *axis, *inner)
+                    }
+                    Step::TopK { x, values, indices, rows, len, k, largest } => {
+                        kernels::top_k(r(*x), w(*values), ix(*indices), *rows, *len, *k, *largest)
+                    }
+                    Step::Gather { data, indices, out, outer, axis, count, inner } => {
+                        let idx = std::slice::from_raw_parts(ix(*indices), *count);
+                        for &i in idx {
+                            if i < -(*axis as i64) || i >= *axis as i64 {
+                                return Err(RunError { node: name.clone(), index: i, len: *axis });
+                            }
+                        }
+                        let (d, o) = (r(*data), w(*out));
+                        for oi in 0..*outer {
+                            for (j, &i) in idx.iter().enumerate() {
+                                let i = if i < 0 { i + *axis as i64 } else { i } as usize;
+                                std::ptr::copy_nonoverlapping(
+                                    d.add((oi * axis + i) * inner),
+                                    o.add((oi * count + j) * inner),
+                                    *inner,
+                                );
+                            }
+                        }
+                    }
+                    Step::AveragePool { x, out, planes, h, w: width, k, s, ho, wo } => {
+                        kernels::average_pool(r(*x), w(*out), *planes, *h, *width, *k, *s, *ho, *wo)
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One convolution: im2col (unless 1x1) then the packed-weights product, per image.
+///
+/// # Safety
+/// Pointers as planned for this step.
+#[allow(clippy::too_many_arguments)]
+unsafe fn conv(
+    th: &Threads,
+    shape: &kernels::ConvShape,
+    batch: usize,
+    cout: usize,
+    weights: &gemm::Packed,
+    bias: Option<Loc>,
+    residual: Option<*const f32>,
+    relu: bool,
+    x: *const f32,
+    out: *mut f32,
+    col: Option<*mut f32>,
+    r: &dyn Fn(Loc) -> *const f32,
+) {
+    let hw = shape.h * shape.w;
+    let howo = shape.ho * shape.wo;
+    let k = shape.cin * shape.k[0] * shape.k[1];
+    for i in 0..batch {
+        // SAFETY: image i of the planned batch.
+        unsafe {
+            let xi = x.add(i * shape.cin * hw);
+            let src = match col {
+                Some(c) => {
+                    kernels::im2col(xi, c, shape);
+                    c as *const f32
+                }
+                None => xi,
+            };
+            let ep = Epilogue {
+                row_bias: bias.map(r),
+                residual: residual.map(|p| (p.add(i * cout * howo), howo)),
+                relu,
+                ..Default::default()
+            };
+            gemm(
+                th.kind,
+                cout,
+                howo,
+                k,
+                gemm::Operand::Packed(weights),
+                gemm::Operand::Strided { ptr: src, outer: 1, depth: howo as isize },
+                out.add(i * cout * howo),
+                howo,
+                &ep,
+                &th.pool,
+                &th.scratch,
+            );
+        }
+    }
+}

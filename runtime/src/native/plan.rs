@@ -1,0 +1,1264 @@
+//! Compiling one ONNX graph of an artifact into a static plan: concrete shapes for every value,
+//! one arena with offsets planned by lifetime, weights packed for the kernels, and a list of
+//! steps that run without allocating.
+//!
+//! The planner reads the same `ModelProto` tract checked (see `artifact::tract`); it accepts the
+//! operator set the exporter writes and refuses anything else at load with the node's name and op,
+//! never at run time.
+
+use std::collections::HashMap;
+
+use tract_onnx::pb::{self, ModelProto, NodeProto, TensorProto};
+
+use super::gemm::{KernelKind, Operand, Packed};
+use super::kernels::{Binary, BinaryOp, ConvShape, Copy, MAX_RANK, UnaryOp, coalesce, contiguous};
+
+/// Why a graph could not be planned.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PlanError {
+    #[error("node `{node}` ({op}): no native kernel for this operator")]
+    Unsupported { node: String, op: String },
+    #[error("node `{node}` ({op}): {reason}")]
+    Node { node: String, op: String, reason: String },
+    #[error("{0}")]
+    Graph(String),
+}
+
+/// Where a value lives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Loc {
+    /// Offset into the f32 arena.
+    Arena(usize),
+    /// Index into the constants.
+    Const(usize),
+    /// Offset into the i64 arena.
+    Index(usize),
+}
+
+#[derive(Debug, Clone)]
+struct Value {
+    shape: Vec<usize>,
+    int: bool,
+    /// Filled by planning (aliases share their root's location).
+    loc: Option<Loc>,
+    /// Set for values that are a view of another value (reshape, identity).
+    alias_of: Option<usize>,
+    /// Constant i64 contents (shape and index operands).
+    ints: Option<Vec<i64>>,
+}
+
+impl Value {
+    fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
+/// One operand of a matrix product in a step.
+#[derive(Debug)]
+pub(crate) enum MatOperand {
+    Packed(Packed),
+    Strided { loc: Loc, outer: isize, depth: isize },
+}
+
+/// One step of the plan.
+#[derive(Debug)]
+pub(crate) enum Step {
+    MatMul {
+        m: usize,
+        n: usize,
+        k: usize,
+        a: MatOperand,
+        b: MatOperand,
+        c: Loc,
+        /// Batch extents and element offsets per batch step of A, B and C.
+        batch: [usize; 4],
+        strides: [[isize; 4]; 3],
+        col_bias: Option<Loc>,
+        relu: bool,
+    },
+    Conv {
+        shape: ConvShape,
+        batch: usize,
+        cout: usize,
+        weights: Packed,
+        bias: Option<Loc>,
+        relu: bool,
+        x: Loc,
+        out: Loc,
+        /// im2col buffer; none for 1x1 stride-1 unpadded convolutions.
+        col: Option<Loc>,
+    },
+    /// A convolution whose output gets a same-shape value added before the ReLU (ResNet blocks).
+    ConvResidual {
+        shape: ConvShape,
+        batch: usize,
+        cout: usize,
+        weights: Packed,
+        bias: Option<Loc>,
+        relu: bool,
+        x: Loc,
+        out: Loc,
+        col: Option<Loc>,
+        residual: Loc,
+    },
+    Binary {
+        k: Binary,
+        a: Loc,
+        b: Loc,
+        out: Loc,
+    },
+    Unary {
+        op: UnaryOp,
+        x: Loc,
+        out: Loc,
+        len: usize,
+    },
+    Softmax {
+        x: Loc,
+        out: Loc,
+        rows: usize,
+        cols: usize,
+    },
+    LayerNorm {
+        x: Loc,
+        out: Loc,
+        rows: usize,
+        cols: usize,
+        scale: Loc,
+        bias: Loc,
+        eps: f32,
+    },
+    Copy {
+        k: Copy,
+        src: Loc,
+        src_offset: isize,
+        dst: Loc,
+    },
+    Concat {
+        parts: Vec<(Copy, Loc, isize)>,
+        dst: Loc,
+    },
+    ReduceSum {
+        x: Loc,
+        out: Loc,
+        outer: usize,
+        axis: usize,
+        inner: usize,
+    },
+    TopK {
+        x: Loc,
+        values: Loc,
+        indices: Loc,
+        rows: usize,
+        len: usize,
+        k: usize,
+        largest: bool,
+    },
+    Gather {
+        data: Loc,
+        indices: Loc,
+        out: Loc,
+        outer: usize,
+        axis: usize,
+        count: usize,
+        inner: usize,
+    },
+    AveragePool {
+        x: Loc,
+        out: Loc,
+        planes: usize,
+        h: usize,
+        w: usize,
+        k: [usize; 2],
+        s: [usize; 2],
+        ho: usize,
+        wo: usize,
+    },
+}
+
+/// A compiled graph: steps, where inputs and outputs live, the arena sizes and the constants.
+#[derive(Debug)]
+pub(crate) struct Plan {
+    pub(crate) steps: Vec<(String, Step)>,
+    pub(crate) inputs: Vec<(String, Loc, usize)>,
+    pub(crate) outputs: Vec<(String, Loc, usize)>,
+    pub(crate) arena_len: usize,
+    pub(crate) index_len: usize,
+    pub(crate) consts: Vec<Vec<f32>>,
+    /// Multiply-adds of the matrix products and convolutions, for GFLOP/s.
+    pub(crate) macs: u64,
+}
+
+fn attr<'a>(node: &'a NodeProto, name: &str) -> Option<&'a pb::AttributeProto> {
+    node.attribute.iter().find(|a| a.name == name)
+}
+
+fn attr_i(node: &NodeProto, name: &str, default: i64) -> i64 {
+    attr(node, name).map(|a| a.i).unwrap_or(default)
+}
+
+fn attr_ints(node: &NodeProto, name: &str) -> Option<Vec<i64>> {
+    attr(node, name).map(|a| a.ints.clone())
+}
+
+fn tensor_f32(t: &TensorProto) -> Result<Vec<f32>, String> {
+    if !t.float_data.is_empty() {
+        return Ok(t.float_data.clone());
+    }
+    if !t.raw_data.len().is_multiple_of(4) {
+        return Err(format!("initializer `{}`: raw data is not a whole number of f32", t.name));
+    }
+    Ok(t.raw_data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+}
+
+fn tensor_i64(t: &TensorProto) -> Result<Vec<i64>, String> {
+    if !t.int64_data.is_empty() {
+        return Ok(t.int64_data.clone());
+    }
+    if !t.raw_data.len().is_multiple_of(8) {
+        return Err(format!("initializer `{}`: raw data is not a whole number of i64", t.name));
+    }
+    Ok(t.raw_data
+        .chunks_exact(8)
+        .map(|b| i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]))
+        .collect())
+}
+
+/// Right-aligned broadcast strides of `shape` against an output of `rank` dimensions.
+fn broadcast_strides(shape: &[usize], out: &[usize]) -> [isize; MAX_RANK] {
+    let own = contiguous(shape);
+    let mut s = [0isize; MAX_RANK];
+    let lead = out.len() - shape.len();
+    for (i, &d) in shape.iter().enumerate() {
+        s[lead + i] = if d == 1 && out[lead + i] != 1 { 0 } else { own[i] };
+    }
+    s
+}
+
+fn broadcast_shape(a: &[usize], b: &[usize]) -> Option<Vec<usize>> {
+    let rank = a.len().max(b.len());
+    let mut out = vec![0; rank];
+    for i in 0..rank {
+        let x = if i + a.len() >= rank { a[i + a.len() - rank] } else { 1 };
+        let y = if i + b.len() >= rank { b[i + b.len() - rank] } else { 1 };
+        out[i] = match (x, y) {
+            (x, y) if x == y => x,
+            (1, y) => y,
+            (x, 1) => x,
+            _ => return None,
+        };
+    }
+    Some(out)
+}
+
+fn axis(a: i64, rank: usize) -> Option<usize> {
+    let a = if a < 0 { a + rank as i64 } else { a };
+    (0..rank as i64).contains(&a).then_some(a as usize)
+}
+
+type Build = Box<dyn FnOnce(&dyn Fn(usize) -> Loc) -> Step>;
+
+/// A step before locations are known: it is built from value ids once they are placed.
+struct Draft {
+    name: String,
+    build: Build,
+    ins: Vec<usize>,
+    outs: Vec<usize>,
+    temps: Vec<usize>,
+}
+
+struct Builder {
+    values: Vec<Value>,
+    names: HashMap<String, usize>,
+    consts: Vec<Vec<f32>>,
+    steps: Vec<Draft>,
+    kind: KernelKind,
+    macs: u64,
+}
+
+impl Builder {
+    fn add(&mut self, name: &str, shape: Vec<usize>, int: bool) -> usize {
+        let id = self.values.len();
+        self.values.push(Value { shape, int, loc: None, alias_of: None, ints: None });
+        self.names.insert(name.to_string(), id);
+        id
+    }
+
+    fn temp(&mut self, len: usize) -> usize {
+        let id = self.values.len();
+        self.values.push(Value { shape: vec![len], int: false, loc: None, alias_of: None, ints: None });
+        id
+    }
+
+    fn const_f32(&self, id: usize) -> Option<&[f32]> {
+        match self.values[root(&self.values, id)].loc {
+            Some(Loc::Const(c)) => Some(&self.consts[c]),
+            _ => None,
+        }
+    }
+}
+
+/// Plans `model` for the given input shapes.
+pub(crate) fn compile(
+    model: &ModelProto,
+    input_shapes: &[(String, Vec<usize>)],
+    kind: KernelKind,
+) -> Result<Plan, PlanError> {
+    let graph = model.graph.as_ref().ok_or_else(|| PlanError::Graph("ONNX model has no graph".into()))?;
+    let mut b =
+        Builder { values: Vec::new(), names: HashMap::new(), consts: Vec::new(), steps: Vec::new(), kind, macs: 0 };
+    for t in &graph.initializer {
+        let shape: Vec<usize> = t.dims.iter().map(|&d| d as usize).collect();
+        let id = b.add(&t.name, shape, t.data_type == 7);
+        match t.data_type {
+            1 => {
+                let v = tensor_f32(t).map_err(PlanError::Graph)?;
+                if v.len() != b.values[id].len() {
+                    return Err(PlanError::Graph(format!(
+                        "initializer `{}` has {} values for shape {:?}",
+                        t.name,
+                        v.len(),
+                        t.dims
+                    )));
+                }
+                b.values[id].loc = Some(Loc::Const(b.consts.len()));
+                b.consts.push(v);
+            }
+            7 => b.values[id].ints = Some(tensor_i64(t).map_err(PlanError::Graph)?),
+            other => {
+                return Err(PlanError::Graph(format!(
+                    "initializer `{}` has data type {other}; only f32 and i64 are planned",
+                    t.name
+                )));
+            }
+        }
+    }
+    let mut inputs = Vec::new();
+    for (name, shape) in input_shapes {
+        let id = b.add(name, shape.clone(), false);
+        inputs.push(id);
+    }
+    let mut fusion = count_readers(graph);
+    for node in &graph.node {
+        plan_node(&mut b, &mut fusion, node)?;
+    }
+    let outputs: Vec<(String, usize)> = graph
+        .output
+        .iter()
+        .map(|o| {
+            b.names
+                .get(&o.name)
+                .map(|&id| (o.name.clone(), id))
+                .ok_or_else(|| PlanError::Graph(format!("graph output `{}` is never produced", o.name)))
+        })
+        .collect::<Result<_, _>>()?;
+    allocate(b, &inputs, &outputs)
+}
+
+fn root(values: &[Value], mut id: usize) -> usize {
+    while let Some(r) = values[id].alias_of {
+        id = r;
+    }
+    id
+}
+
+/// Lifetimes and offsets: a value lives from the step that writes it to the last step that reads
+/// it (or any alias of it); graph inputs and outputs live for the whole run. First fit over a
+/// sorted free list, 16-float aligned.
+fn allocate(mut b: Builder, inputs: &[usize], outputs: &[(String, usize)]) -> Result<Plan, PlanError> {
+    let n = b.values.len();
+    let forever = usize::MAX;
+    let mut last_use = vec![0usize; n];
+    for (s, d) in b.steps.iter().enumerate() {
+        for &v in d.ins.iter().chain(&d.temps) {
+            let r = root(&b.values, v);
+            last_use[r] = last_use[r].max(s);
+        }
+    }
+    for &v in inputs {
+        last_use[v] = forever;
+    }
+    for (_, v) in outputs {
+        last_use[root(&b.values, *v)] = forever;
+    }
+    let align = |x: usize| x.div_ceil(16) * 16;
+    let mut free: Vec<(usize, usize)> = Vec::new();
+    let mut top = 0usize;
+    let mut index_top = 0usize;
+    let place = |len: usize, free: &mut Vec<(usize, usize)>, top: &mut usize| -> usize {
+        let len = align(len.max(1));
+        if let Some(i) = free.iter().position(|&(_, l)| l >= len) {
+            let (off, l) = free[i];
+            if l == len {
+                free.remove(i);
+            } else {
+                free[i] = (off + len, l - len);
+            }
+            off
+        } else {
+            let off = *top;
+            *top += len;
+            off
+        }
+    };
+    let release = |off: usize, len: usize, free: &mut Vec<(usize, usize)>| {
+        let len = align(len.max(1));
+        let at = free.partition_point(|&(o, _)| o < off);
+        free.insert(at, (off, len));
+        // Merge with neighbours.
+        if at + 1 < free.len() && free[at].0 + free[at].1 == free[at + 1].0 {
+            free[at].1 += free[at + 1].1;
+            free.remove(at + 1);
+        }
+        if at > 0 && free[at - 1].0 + free[at - 1].1 == free[at].0 {
+            free[at - 1].1 += free[at].1;
+            free.remove(at);
+        }
+    };
+    for &v in inputs {
+        let off = place(b.values[v].len(), &mut free, &mut top);
+        b.values[v].loc = Some(Loc::Arena(off));
+    }
+    for s in 0..b.steps.len() {
+        let temps = b.steps[s].temps.clone();
+        let outs = b.steps[s].outs.clone();
+        for &v in outs.iter().chain(&temps) {
+            if b.values[v].alias_of.is_some() || b.values[v].loc.is_some() {
+                continue;
+            }
+            let len = b.values[v].len();
+            if b.values[v].int {
+                b.values[v].loc = Some(Loc::Index(index_top));
+                index_top += len;
+            } else {
+                let off = place(len, &mut free, &mut top);
+                b.values[v].loc = Some(Loc::Arena(off));
+            }
+        }
+        // Free what dies here (never before this step's outputs are placed: no step writes
+        // over its own inputs).
+        let ins = b.steps[s].ins.clone();
+        let mut dying: Vec<usize> =
+            ins.iter().chain(&temps).map(|&v| root(&b.values, v)).filter(|&r| last_use[r] == s).collect();
+        dying.sort_unstable();
+        dying.dedup();
+        for r in dying {
+            if let Some(Loc::Arena(off)) = b.values[r].loc {
+                release(off, b.values[r].len(), &mut free);
+            }
+        }
+    }
+    // Values never read (outputs of a node nobody uses) were placed and released like others.
+    let loc_of = |values: &[Value], v: usize| -> Loc {
+        let r = root(values, v);
+        values[r].loc.unwrap_or(Loc::Arena(0))
+    };
+    let values = b.values.clone();
+    let resolve = |v: usize| loc_of(&values, v);
+    let steps: Vec<(String, Step)> = b.steps.into_iter().map(|d| (d.name, (d.build)(&resolve))).collect();
+    let io = |v: usize| (loc_of(&values, v), values[v].len());
+    Ok(Plan {
+        steps,
+        inputs: inputs
+            .iter()
+            .map(|&v| {
+                let name = b.names.iter().find(|&(_, &id)| id == v).map(|(n, _)| n.clone()).unwrap_or_default();
+                let (l, len) = io(v);
+                (name, l, len)
+            })
+            .collect(),
+        outputs: outputs
+            .iter()
+            .map(|(name, v)| {
+                let (l, len) = io(*v);
+                (name.clone(), l, len)
+            })
+            .collect(),
+        arena_len: top,
+        index_len: index_top.max(1),
+        consts: b.consts,
+        macs: b.macs,
+    })
+}
+
+/// What a later node may fold into a convolution or product that was just planned.
+#[derive(Debug, Default)]
+struct Fuse {
+    relu: bool,
+    /// A constant per output column (matmul) or row (conv).
+    bias: Option<usize>,
+    /// A value added element-wise (conv only).
+    residual: Option<usize>,
+}
+
+type FuseCell = std::rc::Rc<std::cell::RefCell<Fuse>>;
+
+/// Per-builder bookkeeping for fusion: which step produced a value, how many readers each name has.
+#[derive(Default)]
+pub(crate) struct Fusion {
+    produced_at: HashMap<usize, usize>,
+    readers: HashMap<String, usize>,
+    /// Output value of a fusable conv/matmul -> (step, flags, is_conv, relu already fused).
+    open: HashMap<usize, (usize, FuseCell, bool)>,
+}
+
+pub(crate) fn count_readers(graph: &pb::GraphProto) -> Fusion {
+    let mut f = Fusion::default();
+    for n in &graph.node {
+        for i in &n.input {
+            *f.readers.entry(i.clone()).or_default() += 1;
+        }
+    }
+    for o in &graph.output {
+        // A graph output is read by the caller: never fuse it away.
+        *f.readers.entry(o.name.clone()).or_default() += 2;
+    }
+    f
+}
+
+impl Builder {
+    fn alias(&mut self, of: usize, name: &str, shape: Vec<usize>) -> usize {
+        let int = self.values[of].int;
+        let ints = self.values[of].ints.clone();
+        let id = self.add(name, shape, int);
+        self.values[id].alias_of = Some(of);
+        self.values[id].ints = ints;
+        id
+    }
+
+    fn push(
+        &mut self,
+        fusion: &mut Fusion,
+        name: &str,
+        ins: Vec<usize>,
+        outs: Vec<usize>,
+        temps: Vec<usize>,
+        build: Build,
+    ) -> usize {
+        let s = self.steps.len();
+        for &o in &outs {
+            fusion.produced_at.insert(o, s);
+        }
+        self.steps.push(Draft { name: name.to_string(), build, ins, outs, temps });
+        s
+    }
+}
+
+fn plan_node(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto) -> Result<(), PlanError> {
+    let op = node.op_type.as_str();
+    let err = |reason: String| PlanError::Node { node: node.name.clone(), op: node.op_type.clone(), reason };
+    let ins: Vec<usize> = node
+        .input
+        .iter()
+        .filter(|n| !n.is_empty())
+        .map(|n| b.names.get(n).copied().ok_or_else(|| err(format!("input `{n}` is not produced before this node"))))
+        .collect::<Result<_, _>>()?;
+    let need = |count: usize| {
+        if ins.len() < count { Err(err(format!("needs {count} inputs, has {}", ins.len()))) } else { Ok(()) }
+    };
+    let out0 = node.output.first().cloned().ok_or_else(|| err("has no output".into()))?;
+    let shape = |b: &Builder, i: usize| b.values[ins[i]].shape.clone();
+    let ints = |b: &Builder, i: usize| -> Result<Vec<i64>, PlanError> {
+        b.values[ins[i]].ints.clone().ok_or_else(|| err(format!("input {i} must be a constant i64 tensor")))
+    };
+    let f32_in = |b: &Builder, i: usize| {
+        if b.values[ins[i]].int { Err(err(format!("input {i} is i64, expected f32"))) } else { Ok(()) }
+    };
+    let name = node.name.clone();
+    match op {
+        "Identity" => {
+            need(1)?;
+            b.alias(ins[0], &out0, shape(b, 0));
+        }
+        "Reshape" => {
+            need(2)?;
+            let src = shape(b, 0);
+            let target = ints(b, 1)?;
+            let total: usize = src.iter().product();
+            let mut out: Vec<usize> = Vec::with_capacity(target.len());
+            let mut infer = None;
+            for (i, &d) in target.iter().enumerate() {
+                match d {
+                    0 => out.push(*src.get(i).ok_or_else(|| err("0 in shape beyond the input's rank".into()))?),
+                    -1 => {
+                        infer = Some(i);
+                        out.push(1);
+                    }
+                    d if d > 0 => out.push(d as usize),
+                    d => return Err(err(format!("invalid extent {d} in shape"))),
+                }
+            }
+            if let Some(i) = infer {
+                let known: usize = out.iter().product();
+                if known == 0 || !total.is_multiple_of(known) {
+                    return Err(err(format!("cannot infer -1 reshaping {src:?} to {target:?}")));
+                }
+                out[i] = total / known;
+            }
+            if out.iter().product::<usize>() != total {
+                return Err(err(format!("cannot reshape {src:?} ({total} values) to {out:?}")));
+            }
+            b.alias(ins[0], &out0, out);
+        }
+        "Add" | "Sub" | "Mul" | "Div" | "Max" => {
+            need(2)?;
+            f32_in(b, 0)?;
+            f32_in(b, 1)?;
+            let (sa, sb) = (shape(b, 0), shape(b, 1));
+            let out =
+                broadcast_shape(&sa, &sb).ok_or_else(|| err(format!("shapes {sa:?} and {sb:?} do not broadcast")))?;
+            if op == "Add" && try_fuse_add(b, fusion, &ins, &out, &out0)? {
+                return Ok(());
+            }
+            let mut sh = [1usize; MAX_RANK];
+            if out.len() > MAX_RANK {
+                return Err(err(format!("rank {} is above {MAX_RANK}", out.len())));
+            }
+            sh[..out.len()].copy_from_slice(&out);
+            let (mut a, mut bs, mut o) = (broadcast_strides(&sa, &out), broadcast_strides(&sb, &out), contiguous(&out));
+            let rank = coalesce(&mut sh, out.len().max(1), &mut [&mut a, &mut bs, &mut o]);
+            let bop = match op {
+                "Add" => BinaryOp::Add,
+                "Sub" => BinaryOp::Sub,
+                "Mul" => BinaryOp::Mul,
+                "Div" => BinaryOp::Div,
+                _ => BinaryOp::Max,
+            };
+            let k = Binary { op: bop, shape: sh, rank, a, b: bs, out: o };
+            let id = b.add(&out0, out, false);
+            let (x, y) = (ins[0], ins[1]);
+            b.push(
+                fusion,
+                &name,
+                vec![x, y],
+                vec![id],
+                vec![],
+                Box::new(move |l| Step::Binary { k, a: l(x), b: l(y), out: l(id) }),
+            );
+        }
+        "Relu" | "Neg" | "Sqrt" | "Sin" | "Cos" | "Sigmoid" => {
+            need(1)?;
+            f32_in(b, 0)?;
+            if op == "Relu"
+                && let Some((_, cell, _)) = single_reader_open(b, fusion, node, ins[0])
+            {
+                cell.borrow_mut().relu = true;
+                let sh = shape(b, 0);
+                b.alias(ins[0], &out0, sh);
+                // A later Add must not fold into a product whose ReLU ran before it.
+                fusion.open.remove(&ins[0]);
+                return Ok(());
+            }
+            let uop = match op {
+                "Relu" => UnaryOp::Relu,
+                "Neg" => UnaryOp::Neg,
+                "Sqrt" => UnaryOp::Sqrt,
+                "Sin" => UnaryOp::Sin,
+                "Cos" => UnaryOp::Cos,
+                _ => UnaryOp::Sigmoid,
+            };
+            let sh = shape(b, 0);
+            let len = sh.iter().product();
+            let id = b.add(&out0, sh, false);
+            let x = ins[0];
+            b.push(
+                fusion,
+                &name,
+                vec![x],
+                vec![id],
+                vec![],
+                Box::new(move |l| Step::Unary { op: uop, x: l(x), out: l(id), len }),
+            );
+        }
+        "Softmax" | "LayerNormalization" => {
+            need(if op == "Softmax" { 1 } else { 2 })?;
+            f32_in(b, 0)?;
+            let sh = shape(b, 0);
+            let rank = sh.len();
+            if axis(attr_i(node, "axis", -1), rank) != Some(rank.saturating_sub(1)) {
+                return Err(err("only the last axis is planned".into()));
+            }
+            let cols = *sh.last().ok_or_else(|| err("rank 0 input".into()))?;
+            let rows = sh.iter().product::<usize>() / cols.max(1);
+            let id = b.add(&out0, sh, false);
+            let x = ins[0];
+            if op == "Softmax" {
+                b.push(
+                    fusion,
+                    &name,
+                    vec![x],
+                    vec![id],
+                    vec![],
+                    Box::new(move |l| Step::Softmax { x: l(x), out: l(id), rows, cols }),
+                );
+            } else {
+                let eps = attr(node, "epsilon").map(|a| a.f).unwrap_or(1e-5);
+                let scale = ins[1];
+                let bias = match ins.get(2) {
+                    Some(&v) => v,
+                    None => {
+                        let c = b.consts.len();
+                        b.consts.push(vec![0.0; cols]);
+                        let v = b.temp(cols);
+                        b.values[v].loc = Some(Loc::Const(c));
+                        v
+                    }
+                };
+                for v in [scale, bias] {
+                    if b.values[v].len() != cols {
+                        return Err(err(format!("scale and bias must have {cols} values")));
+                    }
+                }
+                b.push(
+                    fusion,
+                    &name,
+                    vec![x, scale, bias],
+                    vec![id],
+                    vec![],
+                    Box::new(move |l| Step::LayerNorm {
+                        x: l(x),
+                        out: l(id),
+                        rows,
+                        cols,
+                        scale: l(scale),
+                        bias: l(bias),
+                        eps,
+                    }),
+                );
+            }
+        }
+        "Transpose" => {
+            need(1)?;
+            let sh = shape(b, 0);
+            let perm: Vec<usize> = match attr_ints(node, "perm") {
+                Some(p) => p
+                    .iter()
+                    .map(|&a| axis(a, sh.len()).ok_or_else(|| err(format!("bad perm {p:?}"))))
+                    .collect::<Result<_, _>>()?,
+                None => (0..sh.len()).rev().collect(),
+            };
+            if perm.len() != sh.len() || sh.len() > MAX_RANK {
+                return Err(err(format!("perm {perm:?} does not fit shape {sh:?}")));
+            }
+            let out: Vec<usize> = perm.iter().map(|&p| sh[p]).collect();
+            let own = contiguous(&sh);
+            let mut src = [0isize; MAX_RANK];
+            for (i, &p) in perm.iter().enumerate() {
+                src[i] = own[p];
+            }
+            copy_step(b, fusion, &name, ins[0], 0, &out, src, &out0)?;
+        }
+        "Slice" => {
+            need(3)?;
+            let sh = shape(b, 0);
+            let (starts, ends) = (ints(b, 1)?, ints(b, 2)?);
+            let axes = if ins.len() > 3 { ints(b, 3)? } else { (0..starts.len() as i64).collect() };
+            if ins.len() > 4 && ints(b, 4)?.iter().any(|&s| s != 1) {
+                return Err(err("only unit steps are planned".into()));
+            }
+            let own = contiguous(&sh);
+            let mut out = sh.clone();
+            let mut offset = 0isize;
+            for ((&s, &e), &a) in starts.iter().zip(&ends).zip(&axes) {
+                let a = axis(a, sh.len()).ok_or_else(|| err(format!("axis {a} out of range")))?;
+                let d = sh[a] as i64;
+                let clamp = |v: i64| if v < 0 { (v + d).max(0) } else { v.min(d) };
+                let (s, e) = (clamp(s), clamp(e));
+                out[a] = (e - s).max(0) as usize;
+                offset += s as isize * own[a];
+            }
+            copy_step(b, fusion, &name, ins[0], offset, &out, own, &out0)?;
+        }
+        "Expand" => {
+            need(2)?;
+            let sh = shape(b, 0);
+            let target: Vec<usize> = ints(b, 1)?.iter().map(|&d| d.max(0) as usize).collect();
+            let out =
+                broadcast_shape(&sh, &target).ok_or_else(|| err(format!("{sh:?} does not expand to {target:?}")))?;
+            let src = broadcast_strides(&sh, &out);
+            copy_step(b, fusion, &name, ins[0], 0, &out, src, &out0)?;
+        }
+        "Concat" => {
+            need(1)?;
+            let first = shape(b, 0);
+            let a = axis(attr_i(node, "axis", 0), first.len()).ok_or_else(|| err("axis out of range".into()))?;
+            let mut out = first.clone();
+            out[a] = 0;
+            for i in 0..ins.len() {
+                let s = shape(b, i);
+                if s.len() != first.len() || s.iter().enumerate().any(|(d, &x)| d != a && x != first[d]) {
+                    return Err(err(format!("input {i} has shape {s:?}, input 0 {first:?}")));
+                }
+                out[a] += s[a];
+            }
+            let dst_strides = contiguous(&out);
+            let mut parts = Vec::new();
+            let mut at = 0usize;
+            for (i, &v) in ins.iter().enumerate() {
+                let s = shape(b, i);
+                let mut sh = [1usize; MAX_RANK];
+                sh[..s.len()].copy_from_slice(&s);
+                let (mut src, mut dst) = (contiguous(&s), dst_strides);
+                let rank = coalesce(&mut sh, s.len().max(1), &mut [&mut src, &mut dst]);
+                parts.push((Copy { shape: sh, rank, src, dst }, v, at as isize * dst_strides[a]));
+                at += s[a];
+            }
+            let id = b.add(&out0, out, false);
+            let srcs = ins.clone();
+            b.push(
+                fusion,
+                &name,
+                srcs,
+                vec![id],
+                vec![],
+                Box::new(move |l| Step::Concat {
+                    parts: parts.into_iter().map(|(c, v, o)| (c, l(v), o)).collect(),
+                    dst: l(id),
+                }),
+            );
+        }
+        "ReduceSum" => {
+            need(1)?;
+            let sh = shape(b, 0);
+            let axes = if ins.len() > 1 { ints(b, 1)? } else { attr_ints(node, "axes").unwrap_or_default() };
+            if axes.len() != 1 {
+                return Err(err(format!("only one reduction axis is planned, got {axes:?}")));
+            }
+            let a = axis(axes[0], sh.len()).ok_or_else(|| err("axis out of range".into()))?;
+            let (outer, inner) = (sh[..a].iter().product(), sh[a + 1..].iter().product());
+            let mut out = sh.clone();
+            if attr_i(node, "keepdims", 1) == 1 {
+                out[a] = 1;
+            } else {
+                out.remove(a);
+            }
+            let len = sh[a];
+            let id = b.add(&out0, out, false);
+            let x = ins[0];
+            b.push(
+                fusion,
+                &name,
+                vec![x],
+                vec![id],
+                vec![],
+                Box::new(move |l| Step::ReduceSum { x: l(x), out: l(id), outer, axis: len, inner }),
+            );
+        }
+        "TopK" => {
+            need(2)?;
+            let sh = shape(b, 0);
+            let k = *ints(b, 1)?.first().ok_or_else(|| err("k is empty".into()))? as usize;
+            let rank = sh.len();
+            if axis(attr_i(node, "axis", -1), rank) != Some(rank.saturating_sub(1)) {
+                return Err(err("only the last axis is planned".into()));
+            }
+            let len = *sh.last().ok_or_else(|| err("rank 0 input".into()))?;
+            if k == 0 || k > len {
+                return Err(err(format!("k = {k} for an axis of {len}")));
+            }
+            let rows = sh.iter().product::<usize>() / len;
+            let mut out = sh.clone();
+            out[rank - 1] = k;
+            let largest = attr_i(node, "largest", 1) == 1;
+            let vname = out0.clone();
+            let iname = node.output.get(1).cloned().ok_or_else(|| err("needs two outputs".into()))?;
+            let v = b.add(&vname, out.clone(), false);
+            let i = b.add(&iname, out, true);
+            let x = ins[0];
+            b.push(
+                fusion,
+                &name,
+                vec![x],
+                vec![v, i],
+                vec![],
+                Box::new(move |l| Step::TopK { x: l(x), values: l(v), indices: l(i), rows, len, k, largest }),
+            );
+        }
+        "Gather" => {
+            need(2)?;
+            let sh = shape(b, 0);
+            let a = axis(attr_i(node, "axis", 0), sh.len()).ok_or_else(|| err("axis out of range".into()))?;
+            if !b.values[ins[1]].int {
+                return Err(err("indices must be i64".into()));
+            }
+            let ish = shape(b, 1);
+            let mut out: Vec<usize> = sh[..a].to_vec();
+            out.extend_from_slice(&ish);
+            out.extend_from_slice(&sh[a + 1..]);
+            let (outer, inner, len, count) =
+                (sh[..a].iter().product(), sh[a + 1..].iter().product(), sh[a], ish.iter().product());
+            let id = b.add(&out0, out, false);
+            let (d, i) = (ins[0], ins[1]);
+            if b.values[root(&b.values, i)].ints.is_some() {
+                return Err(err("constant indices are not planned".into()));
+            }
+            b.push(
+                fusion,
+                &name,
+                vec![d, i],
+                vec![id],
+                vec![],
+                Box::new(move |l| Step::Gather {
+                    data: l(d),
+                    indices: l(i),
+                    out: l(id),
+                    outer,
+                    axis: len,
+                    count,
+                    inner,
+                }),
+            );
+        }
+        "AveragePool" => {
+            need(1)?;
+            let sh = shape(b, 0);
+            if sh.len() != 4 {
+                return Err(err(format!("expects NCHW, got {sh:?}")));
+            }
+            let k = attr_ints(node, "kernel_shape").ok_or_else(|| err("kernel_shape missing".into()))?;
+            let s = attr_ints(node, "strides").unwrap_or(vec![1, 1]);
+            if attr_ints(node, "pads").is_some_and(|p| p.iter().any(|&x| x != 0)) || attr_i(node, "ceil_mode", 0) != 0 {
+                return Err(err("padding and ceil_mode are not planned".into()));
+            }
+            if k.len() != 2 || s.len() != 2 {
+                return Err(err("2-D pooling only".into()));
+            }
+            let (k, st) = ([k[0] as usize, k[1] as usize], [s[0] as usize, s[1] as usize]);
+            if k[0] > sh[2] || k[1] > sh[3] || st.contains(&0) {
+                return Err(err(format!("kernel {k:?} stride {st:?} for input {sh:?}")));
+            }
+            let (ho, wo) = ((sh[2] - k[0]) / st[0] + 1, (sh[3] - k[1]) / st[1] + 1);
+            let (planes, h, w) = (sh[0] * sh[1], sh[2], sh[3]);
+            let id = b.add(&out0, vec![sh[0], sh[1], ho, wo], false);
+            let x = ins[0];
+            b.push(
+                fusion,
+                &name,
+                vec![x],
+                vec![id],
+                vec![],
+                Box::new(move |l| Step::AveragePool { x: l(x), out: l(id), planes, h, w, k, s: st, ho, wo }),
+            );
+        }
+        "Conv" => plan_conv(b, fusion, node, &ins, &out0).map_err(err)?,
+        "MatMul" => plan_matmul(b, fusion, node, &ins, &out0).map_err(err)?,
+        _ => return Err(PlanError::Unsupported { node: node.name.clone(), op: node.op_type.clone() }),
+    }
+    Ok(())
+}
+
+/// The open fusable product whose output `v` is, when `node` is its only reader.
+fn single_reader_open(b: &Builder, fusion: &Fusion, node: &NodeProto, v: usize) -> Option<(usize, FuseCell, bool)> {
+    let _ = b;
+    let input = node.input.iter().find(|n| b.names.get(*n) == Some(&v))?;
+    if fusion.readers.get(input).copied() != Some(1) {
+        return None;
+    }
+    fusion.open.get(&v).map(|(s, c, conv)| (*s, c.clone(), *conv))
+}
+
+/// Folds `Add(product, bias)` or `Add(conv, residual)` into the product's epilogue.
+fn try_fuse_add(
+    b: &mut Builder,
+    fusion: &mut Fusion,
+    ins: &[usize],
+    out: &[usize],
+    out0: &str,
+) -> Result<bool, PlanError> {
+    for (p, other) in [(ins[0], ins[1]), (ins[1], ins[0])] {
+        let Some((step, cell, conv)) = fusion.open.get(&p).map(|(s, c, k)| (*s, c.clone(), *k)) else { continue };
+        let name = b.names.iter().find(|(_, id)| **id == p).map(|(n, _)| n.clone());
+        if name.and_then(|n| fusion.readers.get(&n).copied()) != Some(1) {
+            continue;
+        }
+        if b.values[p].shape != out || cell.borrow().relu {
+            continue;
+        }
+        let oshape = &b.values[other].shape;
+        let fused = if conv {
+            // Residual: same shape, already computed when the convolution runs.
+            let ready = fusion.produced_at.get(&root(&b.values, other)).is_none_or(|&s| s < step);
+            if oshape == out && ready && cell.borrow().residual.is_none() {
+                cell.borrow_mut().residual = Some(other);
+                b.steps[step].ins.push(other);
+                true
+            } else {
+                false
+            }
+        } else {
+            // Bias: a constant over the last axis.
+            let n = *out.last().unwrap_or(&0);
+            let is_bias = b.const_f32(other).is_some_and(|c| c.len() == n) && oshape.last() == Some(&n);
+            if is_bias && cell.borrow().bias.is_none() {
+                cell.borrow_mut().bias = Some(other);
+                b.steps[step].ins.push(other);
+                true
+            } else {
+                false
+            }
+        };
+        if fused {
+            let id = b.alias(p, out0, out.to_vec());
+            fusion.open.remove(&p);
+            fusion.open.insert(id, (step, cell, conv));
+            fusion.readers.insert(out0.to_string(), fusion.readers.get(out0).copied().unwrap_or(0));
+            return Ok(true);
+        }
+    }
+    Ok(false)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn copy_step(
+    b: &mut Builder,
+    fusion: &mut Fusion,
+    name: &str,
+    src: usize,
+    offset: isize,
+    out: &[usize],
+    src_strides: [isize; MAX_RANK],
+    out0: &str,
+) -> Result<(), PlanError> {
+    if out.len() > MAX_RANK {
+        return Err(PlanError::Node {
+            node: name.into(),
+            op: "copy".into(),
+            reason: format!("rank {} above {MAX_RANK}", out.len()),
+        });
+    }
+    let mut sh = [1usize; MAX_RANK];
+    sh[..out.len()].copy_from_slice(out);
+    let (mut s, mut d) = (src_strides, contiguous(out));
+    let rank = coalesce(&mut sh, out.len().max(1), &mut [&mut s, &mut d]);
+    let k = Copy { shape: sh, rank, src: s, dst: d };
+    let int = b.values[src].int;
+    let id = b.add(out0, out.to_vec(), int);
+    if int {
+        return Err(PlanError::Node {
+            node: name.into(),
+            op: "copy".into(),
+            reason: "i64 copies are not planned".into(),
+        });
+    }
+    b.push(
+        fusion,
+        name,
+        vec![src],
+        vec![id],
+        vec![],
+        Box::new(move |l| Step::Copy { k, src: l(src), src_offset: offset, dst: l(id) }),
+    );
+    Ok(())
+}
+
+fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usize], out0: &str) -> Result<(), String> {
+    if ins.len() < 2 {
+        return Err("needs input and weights".into());
+    }
+    let xs = b.values[ins[0]].shape.clone();
+    let ws = b.values[ins[1]].shape.clone();
+    if xs.len() != 4 || ws.len() != 4 {
+        return Err(format!("2-D convolution only, input {xs:?} weights {ws:?}"));
+    }
+    if attr_i(node, "group", 1) != 1 {
+        return Err("grouped convolution is not planned".into());
+    }
+    if attr_ints(node, "dilations").is_some_and(|d| d.iter().any(|&x| x != 1)) {
+        return Err("dilated convolution is not planned".into());
+    }
+    if attr(node, "auto_pad").is_some_and(|a| !a.s.is_empty() && a.s != b"NOTSET") {
+        return Err("auto_pad is not planned: export explicit pads".into());
+    }
+    let weights = b.const_f32(ins[1]).ok_or("weights must be a constant")?.to_vec();
+    let (cout, cin, kh, kw) = (ws[0], ws[1], ws[2], ws[3]);
+    if xs[1] != cin {
+        return Err(format!("input has {} channels, weights expect {cin}", xs[1]));
+    }
+    let st = attr_ints(node, "strides").unwrap_or(vec![1, 1]);
+    let pads = attr_ints(node, "pads").unwrap_or(vec![0, 0, 0, 0]);
+    if st.len() != 2 || pads.len() != 4 || st.iter().any(|&s| s < 1) || pads.iter().any(|&p| p < 0) {
+        return Err(format!("strides {st:?} pads {pads:?}"));
+    }
+    let (h, w) = (xs[2], xs[3]);
+    let (ph, pw) = (h + pads[0] as usize + pads[2] as usize, w + pads[1] as usize + pads[3] as usize);
+    if ph < kh || pw < kw {
+        return Err(format!("kernel {kh}x{kw} larger than the padded input {ph}x{pw}"));
+    }
+    let (ho, wo) = ((ph - kh) / st[0] as usize + 1, (pw - kw) / st[1] as usize + 1);
+    let shape = ConvShape {
+        cin,
+        h,
+        w,
+        k: [kh, kw],
+        stride: [st[0] as usize, st[1] as usize],
+        pad: [pads[0] as usize, pads[1] as usize],
+        ho,
+        wo,
+    };
+    let bias = match ins.get(2) {
+        Some(&v) if b.const_f32(v).is_some_and(|c| c.len() == cout) => Some(v),
+        Some(_) => return Err("bias must be a constant of one value per output channel".into()),
+        None => None,
+    };
+    let packed = Packed::lhs(b.kind, &weights, cout, cin * kh * kw);
+    let direct = kh == 1 && kw == 1 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 0);
+    let batch = xs[0];
+    b.macs += (batch * cout * cin * kh * kw * ho * wo) as u64;
+    let id = b.add(out0, vec![batch, cout, ho, wo], false);
+    let col = (!direct).then(|| b.temp(cin * kh * kw * ho * wo));
+    let cell = FuseCell::default();
+    let flags = cell.clone();
+    let x = ins[0];
+    let mut step_ins = vec![x];
+    step_ins.extend(bias);
+    let step = b.push(
+        fusion,
+        &node.name,
+        step_ins,
+        vec![id],
+        col.into_iter().collect(),
+        Box::new(move |l| {
+            let f = flags.borrow();
+            Step::Conv {
+                shape,
+                batch,
+                cout,
+                weights: packed,
+                bias: bias.map(l),
+                relu: f.relu,
+                x: l(x),
+                out: l(id),
+                col: col.map(l),
+            }
+            .with_residual(f.residual.map(l))
+        }),
+    );
+    fusion.open.insert(id, (step, cell, true));
+    Ok(())
+}
+
+fn plan_matmul(
+    b: &mut Builder,
+    fusion: &mut Fusion,
+    node: &NodeProto,
+    ins: &[usize],
+    out0: &str,
+) -> Result<(), String> {
+    if ins.len() < 2 {
+        return Err("needs two inputs".into());
+    }
+    let (sa, sb) = (b.values[ins[0]].shape.clone(), b.values[ins[1]].shape.clone());
+    if sa.len() < 2 || sb.len() < 2 {
+        return Err(format!("rank-1 operands are not planned ({sa:?} x {sb:?})"));
+    }
+    let (m, k) = (sa[sa.len() - 2], sa[sa.len() - 1]);
+    let (k2, n) = (sb[sb.len() - 2], sb[sb.len() - 1]);
+    if k != k2 {
+        return Err(format!("inner dimensions differ: {sa:?} x {sb:?}"));
+    }
+    let (ba, bb) = (&sa[..sa.len() - 2], &sb[..sb.len() - 2]);
+    let batch = broadcast_shape(ba, bb).ok_or(format!("batch dimensions do not broadcast: {sa:?} x {sb:?}"))?;
+    if batch.len() > 4 {
+        return Err("more than 4 batch dimensions".into());
+    }
+    let mut out = batch.clone();
+    out.extend([m, n]);
+    let batches: usize = batch.iter().product();
+    b.macs += (batches * m * n * k) as u64;
+    let b_const_2d = bb.iter().all(|&d| d == 1) && b.const_f32(ins[1]).is_some();
+    let (x, y) = (ins[0], ins[1]);
+    let id = b.add(out0, out.clone(), false);
+    let cell = FuseCell::default();
+    let flags = cell.clone();
+    let kind = b.kind;
+    let step = if b_const_2d && ba.iter().product::<usize>() == batches {
+        // Weights on the right: fold the batch into the rows, pack once.
+        let packed = Packed::rhs(kind, b.const_f32(y).ok_or("weights vanished")?, k, n);
+        let rows = batches * m;
+        b.push(
+            fusion,
+            &node.name,
+            vec![x],
+            vec![id],
+            vec![],
+            Box::new(move |l| {
+                let f = flags.borrow();
+                Step::MatMul {
+                    m: rows,
+                    n,
+                    k,
+                    a: MatOperand::Strided { loc: l(x), outer: k as isize, depth: 1 },
+                    b: MatOperand::Packed(packed),
+                    c: l(id),
+                    batch: [1; 4],
+                    strides: [[0; 4]; 3],
+                    col_bias: f.bias.map(l),
+                    relu: f.relu,
+                }
+            }),
+        )
+    } else {
+        let pad = |s: &[usize]| {
+            let mut p = vec![1usize; batch.len() - s.len()];
+            p.extend_from_slice(s);
+            p
+        };
+        let (pa, pb) = (pad(ba), pad(bb));
+        let (ca, cb, cc) = (contiguous(&pa), contiguous(&pb), contiguous(&batch));
+        let mut dims = [1usize; 4];
+        let mut strides = [[0isize; 4]; 3];
+        let lead = 4 - batch.len();
+        for i in 0..batch.len() {
+            dims[lead + i] = batch[i];
+            strides[0][lead + i] = if pa[i] == 1 && batch[i] != 1 { 0 } else { ca[i] * (m * k) as isize };
+            strides[1][lead + i] = if pb[i] == 1 && batch[i] != 1 { 0 } else { cb[i] * (k * n) as isize };
+            strides[2][lead + i] = cc[i] * (m * n) as isize;
+        }
+        b.push(
+            fusion,
+            &node.name,
+            vec![x, y],
+            vec![id],
+            vec![],
+            Box::new(move |l| {
+                let f = flags.borrow();
+                Step::MatMul {
+                    m,
+                    n,
+                    k,
+                    a: MatOperand::Strided { loc: l(x), outer: k as isize, depth: 1 },
+                    b: MatOperand::Strided { loc: l(y), outer: 1, depth: n as isize },
+                    c: l(id),
+                    batch: dims,
+                    strides,
+                    col_bias: f.bias.map(l),
+                    relu: f.relu,
+                }
+            }),
+        )
+    };
+    fusion.open.insert(id, (step, cell, false));
+    Ok(())
+}
+
+impl Step {
+    fn with_residual(self, residual: Option<Loc>) -> Self {
+        match (self, residual) {
+            (Step::Conv { shape, batch, cout, weights, bias, relu, x, out, col }, Some(r)) => {
+                Step::ConvResidual { shape, batch, cout, weights, bias, relu, x, out, col, residual: r }
+            }
+            (s, _) => s,
+        }
+    }
+}
+
+/// Used by `Operand` construction at run time.
+pub(crate) fn operand<'a>(op: &'a MatOperand, base: impl Fn(Loc) -> *const f32, offset: isize) -> Operand<'a> {
+    match op {
+        MatOperand::Packed(p) => Operand::Packed(p),
+        MatOperand::Strided { loc, outer, depth } => {
+            // SAFETY: offsets were computed from the planned shapes of this operand.
+            Operand::Strided { ptr: unsafe { base(*loc).offset(offset) }, outer: *outer, depth: *depth }
+        }
+    }
+}

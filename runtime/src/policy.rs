@@ -1,0 +1,656 @@
+//! The control step: `Policy::load` an artifact once, then `Policy::step` an observation into an
+//! action chunk, with every buffer allocated at load.
+//!
+//! One step is: preprocessing (RGB to planar floats, depth to world points with the geometry
+//! core, lifting to the token grid; the code training used), the encoder graph once, the Euler
+//! loop over the denoiser graph from seeded noise, post-processing (un-normalised positions,
+//! 6D rotation to quaternion xyzw, openness through the sigmoid).
+//!
+//! What it must never do: allocate on the successful path of `step` (the native engine), panic,
+//! or return a chunk containing a non-finite number. A bad observation is a [`StepError`] naming
+//! the camera or field.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use half::f16;
+use nalgebra::{Matrix3, Matrix4};
+
+use crate::artifact::tract::TractGraph;
+use crate::artifact::{Artifact, ArtifactError, GraphSpec, Manifest};
+use crate::config::policy::TOKEN_STRIDE;
+use crate::geometry::{
+    DepthImage, DepthRange, InvalidDepth, PinholeCamera, lift_point_map, rot6d_to_quat_xyzw, unproject,
+};
+use crate::native::{NativeGraph, PlanError, Threads};
+
+/// Which executor runs the graphs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Engine {
+    /// The static plan (default): no allocation per step.
+    #[default]
+    Native,
+    /// tract, the reference executor (allocates on every run).
+    Tract,
+    /// tract-cuda on an NVIDIA GPU (cargo feature `cuda`; not built by default).
+    Cuda,
+}
+
+impl std::str::FromStr for Engine {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "native" => Ok(Self::Native),
+            "tract" => Ok(Self::Tract),
+            "cuda" => Ok(Self::Cuda),
+            other => Err(format!("unknown engine `{other}` (native, tract, cuda)")),
+        }
+    }
+}
+
+/// How to load a policy.
+#[derive(Debug, Clone)]
+pub struct RuntimeOptions {
+    pub engine: Engine,
+    /// Threads for the native plan, the caller included.
+    pub threads: usize,
+    /// Seed of the denoising noise.
+    pub seed: u64,
+    /// With the native engine: run a graph the plan cannot compile on tract instead of failing.
+    pub fallback_to_tract: bool,
+    /// Depth accepted as valid; must match what the policy was trained with.
+    pub depth_range: DepthRange,
+    /// Where invalid depth pixels go; must match training too.
+    pub invalid_depth: InvalidDepth,
+}
+
+impl Default for RuntimeOptions {
+    fn default() -> Self {
+        Self {
+            engine: Engine::Native,
+            threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            seed: 0,
+            fallback_to_tract: false,
+            depth_range: DepthRange { near: 0.0, far: 2.0 },
+            invalid_depth: InvalidDepth::FarPlane,
+        }
+    }
+}
+
+/// Depth as a camera delivers it.
+#[derive(Debug, Clone, Copy)]
+pub enum Depth<'a> {
+    F32Metres(&'a [f32]),
+    F16Metres(&'a [f16]),
+    U16Millimetres(&'a [u16]),
+}
+
+/// One calibrated RGB-D frame, borrowed.
+#[derive(Debug, Clone, Copy)]
+pub struct CameraFrame<'a> {
+    /// Must match the artifact's camera at this position.
+    pub name: &'a str,
+    pub width: usize,
+    pub height: usize,
+    /// rgb8, row-major, interleaved: `height * width * 3` bytes.
+    pub rgb: &'a [u8],
+    pub depth: Depth<'a>,
+    /// Pinhole `K`, row-major.
+    pub intrinsics: [[f32; 3]; 3],
+    /// Camera pose in the world (policy) frame, row-major.
+    pub camera_to_world: [[f32; 4]; 4],
+}
+
+/// What the policy sees at one step, borrowed from the caller.
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    /// One frame per artifact camera, in the artifact's order.
+    pub cameras: &'a [CameraFrame<'a>],
+    /// Proprioception: `nhist * nhand` poses, oldest first, each `xyz (m), quaternion xyzw,
+    /// openness`.
+    pub proprioception: &'a [f32],
+    /// Instruction features `(text_tokens, 512)`.
+    pub instruction: &'a [f32],
+}
+
+/// The predicted end-effector trajectory: `(horizon, hands)` poses of `xyz, quaternion xyzw,
+/// openness`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionChunk {
+    horizon: usize,
+    hands: usize,
+    poses: Vec<f32>,
+}
+
+impl ActionChunk {
+    /// A chunk sized for `policy`.
+    pub fn for_policy(policy: &Policy) -> Self {
+        let m = &policy.manifest;
+        Self { horizon: m.horizon, hands: m.nhand, poses: vec![0.0; m.horizon * m.nhand * 8] }
+    }
+
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    pub fn hands(&self) -> usize {
+        self.hands
+    }
+
+    /// Pose `t` of hand `hand`: xyz, quaternion xyzw, openness.
+    pub fn pose(&self, t: usize, hand: usize) -> &[f32] {
+        let i = (t * self.hands + hand) * 8;
+        &self.poses[i..i + 8]
+    }
+
+    /// All poses, `(horizon, hands, 8)` row-major.
+    pub fn as_slice(&self) -> &[f32] {
+        &self.poses
+    }
+}
+
+/// Where one step's time went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepReport {
+    pub preprocess: Duration,
+    pub encoder: Duration,
+    pub denoise: Duration,
+    pub postprocess: Duration,
+    pub total: Duration,
+    /// Depth pixels replaced as invalid, all cameras.
+    pub invalid_depth_pixels: usize,
+}
+
+/// Why a step produced no chunk. The policy state is unchanged and the next step may succeed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum StepError {
+    #[error("observation has {got} cameras, the policy was trained with {expected}")]
+    CameraCount { expected: usize, got: usize },
+    #[error("camera {index} is `{got}`, the policy expects `{expected}` there (cameras are in the artifact's order)")]
+    CameraOrder { index: usize, expected: String, got: String },
+    #[error("camera `{camera}`: {got_w}x{got_h} image, the policy expects {want_w}x{want_h}")]
+    Resolution { camera: String, want_w: usize, want_h: usize, got_w: usize, got_h: usize },
+    #[error("camera `{camera}`: {field} has {got} values, {expected} expected")]
+    BufferSize { camera: String, field: &'static str, expected: usize, got: usize },
+    #[error("camera `{camera}`: calibration rejected: {reason}")]
+    Calibration { camera: String, reason: String },
+    #[error("camera `{camera}`: no valid depth pixel (every pixel outside {near}..{far} m or not finite)")]
+    NoValidDepth { camera: String, near: f32, far: f32 },
+    #[error("proprioception has {got} values, the policy needs {expected} ({nhist} history steps x {nhand} hands x 8)")]
+    Proprioception { expected: usize, got: usize, nhist: usize, nhand: usize },
+    #[error("{field} contains a non-finite value at index {index}")]
+    NonFinite { field: &'static str, index: usize },
+    #[error("instruction has {got} values, the policy needs {expected} (tokens x 512)")]
+    Instruction { expected: usize, got: usize },
+    #[error("the {graph} graph failed: {reason}")]
+    Engine { graph: &'static str, reason: String },
+    #[error("the policy produced a non-finite {what}")]
+    NonFiniteOutput { what: &'static str },
+}
+
+/// Why a policy could not be loaded.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum LoadError {
+    #[error(transparent)]
+    Artifact(#[from] ArtifactError),
+    #[error("{graph}: {source}")]
+    Plan {
+        graph: &'static str,
+        #[source]
+        source: PlanError,
+    },
+    #[error("the `cuda` engine needs flowactor-runtime built with the `cuda` cargo feature and an NVIDIA GPU")]
+    CudaUnavailable,
+    #[error("starting the thread pool: {0}")]
+    Threads(#[from] std::io::Error),
+    #[error("artifact: {0}")]
+    Layout(String),
+}
+
+/// One graph on one engine, addressed by input/output position.
+#[derive(Debug)]
+enum Graph {
+    Native(Box<NativeGraph>),
+    Tract { graph: Box<TractGraph>, inputs: Vec<Vec<f32>>, outputs: Vec<Vec<f32>>, names: Vec<String> },
+}
+
+impl Graph {
+    fn load(
+        graph: &'static str,
+        artifact: &Artifact,
+        spec: &GraphSpec,
+        bytes: &[u8],
+        threads: Option<&Arc<Threads>>,
+        fallback: bool,
+    ) -> Result<Self, LoadError> {
+        let path = artifact.dir.join(&spec.file);
+        // tract parses, checks and optimises every graph first, whichever engine runs it.
+        let tract = TractGraph::new(&path, bytes, spec)?;
+        if let Some(threads) = threads {
+            let proto: tract_onnx::pb::ModelProto = prost::Message::decode(bytes)
+                .map_err(|e| LoadError::Layout(format!("{}: not an ONNX model: {e}", path.display())))?;
+            let shapes: Vec<(String, Vec<usize>)> =
+                spec.inputs.iter().map(|t| (t.name.clone(), t.shape.clone())).collect();
+            match NativeGraph::new(&proto, &shapes, threads.clone()) {
+                Ok(g) => return Ok(Self::Native(Box::new(g))),
+                Err(e) if !fallback => return Err(LoadError::Plan { graph, source: e }),
+                Err(_) => {}
+            }
+        }
+        Ok(Self::Tract {
+            graph: Box::new(tract),
+            inputs: spec.inputs.iter().map(|t| vec![0.0; t.len()]).collect(),
+            outputs: spec.outputs.iter().map(|t| vec![0.0; t.len()]).collect(),
+            names: spec.inputs.iter().map(|t| t.name.clone()).collect(),
+        })
+    }
+
+    fn input(&mut self, i: usize) -> &mut [f32] {
+        match self {
+            Self::Native(g) => g.input_mut(i),
+            Self::Tract { inputs, .. } => &mut inputs[i],
+        }
+    }
+
+    fn output(&self, i: usize) -> &[f32] {
+        match self {
+            Self::Native(g) => g.output(i),
+            Self::Tract { outputs, .. } => &outputs[i],
+        }
+    }
+
+    fn run(&mut self, graph: &'static str) -> Result<(), StepError> {
+        match self {
+            Self::Native(g) => g.run().map_err(|e| StepError::Engine { graph, reason: e.to_string() }),
+            Self::Tract { graph: g, inputs, outputs, names } => {
+                let named: Vec<(&str, &[f32])> =
+                    names.iter().map(|n| n.as_str()).zip(inputs.iter().map(|v| v.as_slice())).collect();
+                let out = g.run(&named).map_err(|reason| StepError::Engine { graph, reason })?;
+                for (dst, (_, v)) in outputs.iter_mut().zip(out) {
+                    *dst = v;
+                }
+                Ok(())
+            }
+        }
+    }
+
+    fn is_native(&self) -> bool {
+        matches!(self, Self::Native(_))
+    }
+}
+
+/// A small, fast, seedable generator (SplitMix64) for the denoising noise: same seed, same
+/// stream, on every machine.
+#[derive(Debug, Clone)]
+struct Noise(u64);
+
+impl Noise {
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    fn uniform(&mut self) -> f64 {
+        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+
+    /// Standard normal values (Box-Muller).
+    fn fill_normal(&mut self, out: &mut [f32]) {
+        for pair in out.chunks_mut(2) {
+            let (u, v) = (self.uniform(), self.uniform());
+            let r = (-2.0 * u.ln()).sqrt();
+            let a = std::f64::consts::TAU * v;
+            pair[0] = (r * a.cos()) as f32;
+            if pair.len() > 1 {
+                pair[1] = (r * a.sin()) as f32;
+            }
+        }
+    }
+}
+
+/// A loaded policy.
+#[derive(Debug)]
+pub struct Policy {
+    manifest: Manifest,
+    options: RuntimeOptions,
+    encoder: Graph,
+    denoiser: Graph,
+    threads: Option<Arc<Threads>>,
+    /// Encoder output index for each denoiser input past `x_t` and `t`.
+    cache: Vec<(usize, usize)>,
+    x_t: usize,
+    t: usize,
+    velocity: usize,
+    open_logit: usize,
+    enc_inputs: [usize; 4],
+    noise: Noise,
+    x: Vec<f32>,
+    points: Vec<f32>,
+}
+
+impl Policy {
+    /// Opens and verifies the artifact in `dir` and prepares it for `options.engine`.
+    pub fn load(dir: impl AsRef<Path>, options: RuntimeOptions) -> Result<Self, LoadError> {
+        let artifact = Artifact::open(dir.as_ref())?;
+        let threads = match options.engine {
+            Engine::Native => Some(Threads::new(options.threads)?),
+            Engine::Tract => None,
+            Engine::Cuda => return Err(LoadError::CudaUnavailable),
+        };
+        let g = &artifact.manifest.graphs;
+        let fb = options.fallback_to_tract;
+        let encoder = Graph::load("encoder", &artifact, &g.encoder, &artifact.encoder, threads.as_ref(), fb)?;
+        let denoiser = Graph::load("denoiser", &artifact, &g.denoiser, &artifact.denoiser, threads.as_ref(), fb)?;
+        let m = artifact.manifest.clone();
+        let find = |list: &[crate::artifact::TensorSpec], name: &str| {
+            list.iter().position(|t| t.name == name).ok_or_else(|| LoadError::Layout(format!("graph has no `{name}`")))
+        };
+        let (ei, eo, di, dout) = (&g.encoder.inputs, &g.encoder.outputs, &g.denoiser.inputs, &g.denoiser.outputs);
+        let enc_inputs = [find(ei, "rgb")?, find(ei, "scene_xyz")?, find(ei, "text")?, find(ei, "proprio")?];
+        let mut cache = Vec::new();
+        for (i, t) in di.iter().enumerate() {
+            if t.name != "x_t" && t.name != "t" {
+                let o = find(eo, &t.name)?;
+                if eo[o].shape != t.shape {
+                    return Err(LoadError::Layout(format!(
+                        "`{}` differs in shape between encoder and denoiser",
+                        t.name
+                    )));
+                }
+                cache.push((i, o));
+            }
+        }
+        let [h, w] = m.image_size;
+        Ok(Self {
+            x_t: find(di, "x_t")?,
+            t: find(di, "t")?,
+            velocity: find(dout, "velocity")?,
+            open_logit: find(dout, "open_logit")?,
+            enc_inputs,
+            cache,
+            noise: Noise(options.seed),
+            x: vec![0.0; m.horizon * m.nhand * 9],
+            points: vec![0.0; 3 * h * w],
+            manifest: m,
+            options,
+            encoder,
+            denoiser,
+            threads,
+        })
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// Restarts the noise stream: the same seed and observation give a bit-identical chunk.
+    pub fn reseed(&mut self, seed: u64) {
+        self.noise = Noise(seed);
+        self.options.seed = seed;
+    }
+
+    /// Which engine runs each graph (`native` or `tract`, after any fallback).
+    pub fn engines(&self) -> [&'static str; 2] {
+        let e = |g: &Graph| if g.is_native() { "native" } else { "tract" };
+        [e(&self.encoder), e(&self.denoiser)]
+    }
+
+    /// Threads of the native plan (0 on tract).
+    pub fn threads(&self) -> usize {
+        self.threads.as_ref().map(|t| t.count()).unwrap_or(0)
+    }
+
+    /// Multiply-adds of one step (encoder once, denoiser per denoising step), native engine only.
+    pub fn macs_per_step(&self) -> Option<u64> {
+        match (&self.encoder, &self.denoiser) {
+            (Graph::Native(e), Graph::Native(d)) => Some(e.macs() + d.macs() * self.manifest.denoising_steps as u64),
+            _ => None,
+        }
+    }
+
+    /// Arena bytes and planned steps of (encoder, denoiser), native engine only.
+    pub fn plan_sizes(&self) -> Option<[(usize, usize); 2]> {
+        match (&self.encoder, &self.denoiser) {
+            (Graph::Native(e), Graph::Native(d)) => Some([(e.arena_bytes(), e.steps()), (d.arena_bytes(), d.steps())]),
+            _ => None,
+        }
+    }
+
+    /// Runs one control step into `chunk`.
+    pub fn step(&mut self, obs: &Observation<'_>, chunk: &mut ActionChunk) -> Result<StepReport, StepError> {
+        let start = Instant::now();
+        let invalid = self.preprocess(obs)?;
+        let t_pre = Instant::now();
+        self.encoder.run("encoder")?;
+        for &(di, eo) in &self.cache {
+            let src = self.encoder.output(eo);
+            let dst = self.denoiser.input(di);
+            dst.copy_from_slice(src);
+        }
+        let t_enc = Instant::now();
+        let m = &self.manifest;
+        let steps = m.denoising_steps;
+        self.noise.fill_normal(&mut self.x);
+        for k in 0..steps {
+            let t_now = (steps - k) as f32 / steps as f32;
+            let t_next = (steps - k - 1) as f32 / steps as f32;
+            self.denoiser.input(self.x_t).copy_from_slice(&self.x);
+            self.denoiser.input(self.t)[0] = t_now;
+            self.denoiser.run("denoiser")?;
+            let dt = t_now - t_next;
+            let v = self.denoiser.output(self.velocity);
+            self.x.iter_mut().zip(v).for_each(|(a, b)| *a -= dt * b);
+        }
+        let t_den = Instant::now();
+        if chunk.poses.len() != m.horizon * m.nhand * 8 {
+            return Err(StepError::BufferSize {
+                camera: String::new(),
+                field: "action chunk (make it with ActionChunk::for_policy)",
+                expected: m.horizon * m.nhand * 8,
+                got: chunk.poses.len(),
+            });
+        }
+        let logits = self.denoiser.output(self.open_logit);
+        let ws = &m.workspace;
+        for (i, (pose, out)) in self.x.chunks_exact(9).zip(chunk.poses.chunks_exact_mut(8)).enumerate() {
+            if pose.iter().any(|v| !v.is_finite()) || !logits[i].is_finite() {
+                return Err(StepError::NonFiniteOutput { what: "trajectory" });
+            }
+            for (a, o) in out[..3].iter_mut().enumerate() {
+                *o = (pose[a] + 1.0) * 0.5 * (ws.max[a] - ws.min[a]) + ws.min[a];
+            }
+            let r6 = [pose[3], pose[4], pose[5], pose[6], pose[7], pose[8]];
+            let q =
+                rot6d_to_quat_xyzw(r6).map_err(|_| StepError::NonFiniteOutput { what: "rotation (degenerate 6D)" })?;
+            out[3..7].copy_from_slice(&q);
+            out[7] = 1.0 / (1.0 + (-logits[i]).exp());
+        }
+        let end = Instant::now();
+        Ok(StepReport {
+            preprocess: t_pre - start,
+            encoder: t_enc - t_pre,
+            denoise: t_den - t_enc,
+            postprocess: end - t_den,
+            total: end - start,
+            invalid_depth_pixels: invalid,
+        })
+    }
+
+    fn preprocess(&mut self, obs: &Observation<'_>) -> Result<usize, StepError> {
+        let text_len = self.encoder_len(2);
+        let m = &self.manifest;
+        let [h, w] = m.image_size;
+        let px = h * w;
+        if obs.cameras.len() != m.cameras.len() {
+            return Err(StepError::CameraCount { expected: m.cameras.len(), got: obs.cameras.len() });
+        }
+        let want = m.nhist * m.nhand * 8;
+        if obs.proprioception.len() != want {
+            return Err(StepError::Proprioception {
+                expected: want,
+                got: obs.proprioception.len(),
+                nhist: m.nhist,
+                nhand: m.nhand,
+            });
+        }
+        if let Some(i) = obs.proprioception.iter().position(|v| !v.is_finite()) {
+            return Err(StepError::NonFinite { field: "proprioception", index: i });
+        }
+        if obs.instruction.len() != text_len {
+            return Err(StepError::Instruction { expected: text_len, got: obs.instruction.len() });
+        }
+        if let Some(i) = obs.instruction.iter().position(|v| !v.is_finite()) {
+            return Err(StepError::NonFinite { field: "instruction", index: i });
+        }
+        // Check every camera before writing anything, so a bad frame leaves the inputs as they were.
+        let mut cams = [None; 8];
+        for (c, frame) in obs.cameras.iter().enumerate() {
+            let name = m.cameras[c].as_str();
+            let named = || name.to_string();
+            if frame.name != name {
+                return Err(StepError::CameraOrder { index: c, expected: named(), got: frame.name.to_string() });
+            }
+            if frame.width != w || frame.height != h {
+                return Err(StepError::Resolution {
+                    camera: named(),
+                    want_w: w,
+                    want_h: h,
+                    got_w: frame.width,
+                    got_h: frame.height,
+                });
+            }
+            if frame.rgb.len() != 3 * px {
+                return Err(StepError::BufferSize {
+                    camera: named(),
+                    field: "rgb",
+                    expected: 3 * px,
+                    got: frame.rgb.len(),
+                });
+            }
+            let dlen = match frame.depth {
+                Depth::F32Metres(d) => d.len(),
+                Depth::F16Metres(d) => d.len(),
+                Depth::U16Millimetres(d) => d.len(),
+            };
+            if dlen != px {
+                return Err(StepError::BufferSize { camera: named(), field: "depth", expected: px, got: dlen });
+            }
+            let k = Matrix3::from_fn(|r, col| frame.intrinsics[r][col]);
+            let e = Matrix4::from_fn(|r, col| frame.camera_to_world[r][col]);
+            let cam = PinholeCamera::new(w, h, &k, &e)
+                .map_err(|err| StepError::Calibration { camera: named(), reason: err.to_string() })?;
+            if c < cams.len() {
+                cams[c] = Some(cam);
+            }
+        }
+        let range = self.options.depth_range;
+        let mut invalid = 0usize;
+        for (c, frame) in obs.cameras.iter().enumerate() {
+            let Some(cam) = cams.get(c).copied().flatten() else {
+                return Err(StepError::CameraCount { expected: cams.len(), got: obs.cameras.len() });
+            };
+            let depth = match frame.depth {
+                Depth::F32Metres(d) => DepthImage::F32Metres(d),
+                Depth::F16Metres(d) => DepthImage::F16Metres(d),
+                Depth::U16Millimetres(d) => DepthImage::U16Millimetres(d),
+            };
+            let stats = unproject(&cam, depth, range, self.options.invalid_depth, &mut self.points)
+                .map_err(|err| StepError::Calibration { camera: m.cameras[c].clone(), reason: err.to_string() })?;
+            if stats.valid == 0 {
+                return Err(StepError::NoValidDepth { camera: m.cameras[c].clone(), near: range.near, far: range.far });
+            }
+            invalid += stats.invalid;
+            let tokens = (h / TOKEN_STRIDE) * (w / TOKEN_STRIDE);
+            let xyz = &mut self.encoder.input(self.enc_inputs[1])[c * tokens * 3..(c + 1) * tokens * 3];
+            lift_point_map(&self.points, h, w, TOKEN_STRIDE, xyz)
+                .map_err(|err| StepError::Calibration { camera: m.cameras[c].clone(), reason: err.to_string() })?;
+            let rgb = &mut self.encoder.input(self.enc_inputs[0])[c * 3 * px..(c + 1) * 3 * px];
+            let (r, rest) = rgb.split_at_mut(px);
+            let (g, b) = rest.split_at_mut(px);
+            for (i, p) in frame.rgb.chunks_exact(3).enumerate() {
+                r[i] = f32::from(p[0]) / 255.0;
+                g[i] = f32::from(p[1]) / 255.0;
+                b[i] = f32::from(p[2]) / 255.0;
+            }
+        }
+        self.encoder.input(self.enc_inputs[2]).copy_from_slice(obs.instruction);
+        self.encoder.input(self.enc_inputs[3]).copy_from_slice(obs.proprioception);
+        Ok(invalid)
+    }
+
+    fn encoder_len(&mut self, which: usize) -> usize {
+        self.encoder.input(self.enc_inputs[which]).len()
+    }
+
+    /// Runs the encoder and a fixed-noise Euler loop on raw graph inputs (already preprocessed),
+    /// as [`crate::artifact::tract::TractPolicy::rollout`] does, for parity checks. Allocates.
+    #[doc(hidden)]
+    pub fn rollout_raw(
+        &mut self,
+        rgb: &[f32],
+        scene_xyz: &[f32],
+        text: &[f32],
+        proprio: &[f32],
+        noise: &[f32],
+    ) -> Result<crate::artifact::tract::Rollout, StepError> {
+        for (i, v) in [rgb, scene_xyz, text, proprio].into_iter().enumerate() {
+            let dst = self.encoder.input(self.enc_inputs[i]);
+            if dst.len() != v.len() {
+                return Err(StepError::BufferSize {
+                    camera: String::new(),
+                    field: "graph input",
+                    expected: dst.len(),
+                    got: v.len(),
+                });
+            }
+            dst.copy_from_slice(v);
+        }
+        self.encoder.run("encoder")?;
+        for &(di, eo) in &self.cache {
+            let src = self.encoder.output(eo).to_vec();
+            self.denoiser.input(di).copy_from_slice(&src);
+        }
+        let m = self.manifest.clone();
+        let cache = m
+            .graphs
+            .encoder
+            .outputs
+            .iter()
+            .enumerate()
+            .map(|(i, t)| (t.name.clone(), self.encoder.output(i).to_vec()))
+            .collect();
+        let steps = m.denoising_steps;
+        let mut x = noise.to_vec();
+        let mut first = None;
+        for k in 0..steps {
+            let t_now = (steps - k) as f32 / steps as f32;
+            let t_next = (steps - k - 1) as f32 / steps as f32;
+            self.denoiser.input(self.x_t).copy_from_slice(&x);
+            self.denoiser.input(self.t)[0] = t_now;
+            self.denoiser.run("denoiser")?;
+            let v = self.denoiser.output(self.velocity).to_vec();
+            first.get_or_insert_with(|| (v.clone(), self.denoiser.output(self.open_logit).to_vec()));
+            x.iter_mut().zip(&v).for_each(|(a, b)| *a -= (t_now - t_next) * b);
+        }
+        let logits = self.denoiser.output(self.open_logit).to_vec();
+        let mut trajectory = Vec::new();
+        for (pose, logit) in x.chunks(9).zip(&logits) {
+            for (a, p) in pose[..3].iter().enumerate() {
+                trajectory.push((p + 1.0) * 0.5 * (m.workspace.max[a] - m.workspace.min[a]) + m.workspace.min[a]);
+            }
+            let r6 = [pose[3], pose[4], pose[5], pose[6], pose[7], pose[8]];
+            trajectory.extend_from_slice(
+                &rot6d_to_quat_xyzw(r6).map_err(|_| StepError::NonFiniteOutput { what: "rotation" })?,
+            );
+            trajectory.push(1.0 / (1.0 + (-logit).exp()));
+        }
+        let (first_velocity, first_open_logit) = first.unwrap_or_default();
+        Ok(crate::artifact::tract::Rollout { cache, first_velocity, first_open_logit, trajectory })
+    }
+}
