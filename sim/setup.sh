@@ -44,7 +44,10 @@ fi
 # 2. The virtual environment.
 if [ ! -x "$venv/bin/python" ]; then
   echo "sim/setup.sh: creating $venv"
-  "$python" -m venv "$venv"
+  if ! "$python" -m venv "$venv"; then
+    echo "sim/setup.sh: error: '$python -m venv' failed; on Debian install python3-venv, or set PYTHON" >&2
+    exit 1
+  fi
 fi
 "$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
   gym-aloha==0.1.5 eclipse-zenoh==1.10.2 numpy rosbags==0.11.9 pytest
@@ -52,7 +55,7 @@ fi
 # 3. A smoke check: the scene loads and renders one small frame, so a broken OSMesa shows here and
 #    not in the middle of a test.
 MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa "$venv/bin/python" - <<'PY'
-import importlib.resources, mujoco, zenoh
+import importlib.metadata, importlib.resources, mujoco
 xml = importlib.resources.files("gym_aloha") / "assets" / "bimanual_viperx_transfer_cube.xml"
 m = mujoco.MjModel.from_xml_path(str(xml))
 d = mujoco.MjData(m)
@@ -61,6 +64,8 @@ r = mujoco.Renderer(m, 32, 32)
 r.update_scene(d, camera="top")
 img = r.render()
 assert img.shape == (32, 32, 3), img.shape
-print(f"sim/setup.sh: ok (mujoco {mujoco.__version__}, zenoh {zenoh.__version__ if hasattr(zenoh, '__version__') else '?'})")
+import zenoh  # noqa: F401  (importable is the check)
+print(f"sim/setup.sh: ok (mujoco {mujoco.__version__}, eclipse-zenoh {importlib.metadata.version('eclipse-zenoh')}, "
+      f"gym-aloha {importlib.metadata.version('gym-aloha')})")
 PY
 echo "sim/setup.sh: the sim's python is $venv/bin/python"
