@@ -21,7 +21,9 @@
 //!
 //! Crash safety: [`EpisodeWriter::push`] writes each array's chunk for the frame (the file store
 //! syncs every file it writes) and then that array's `.zarray` with the new length, so a frame is
-//! either fully visible in an array or not at all. `meta/episode_ends` grows by one chunk (never
+//! either fully visible in an array or not at all. Metadata documents (`.zarray`, `meta/.zattrs`)
+//! are replaced by writing `<key>.tmp` and renaming it over the old one, never rewritten in place:
+//! a process killed mid-write leaves the old or the new document, never a truncated one. `meta/episode_ends` grows by one chunk (never
 //! rewritten) when an episode ends. A process that dies mid-episode leaves every finished episode
 //! readable; the frames of the unfinished one are reported by [`EpisodeStore::unfinished_frames`]
 //! and ignored by training.

@@ -11,6 +11,7 @@ use std::sync::Arc;
 use zarrs::array::{Array, ArrayMetadata, ElementOwned};
 use zarrs::filesystem::FilesystemStore;
 use zarrs::group::{Group, GroupMetadata};
+use zarrs::storage::{AtomicRenameStorageTraits, StoreKey, WritableStorageTraits};
 
 use super::EpisodeError;
 
@@ -98,6 +99,31 @@ pub fn create_array(
         Array::new_with_metadata(storage.clone(), node, ArrayMetadata::V2(md)).map_err(|e| zarr_err(root, e))?;
     array.store_metadata().map_err(|e| zarr_err(root, e))?;
     Ok(array)
+}
+
+/// Replaces the JSON document at `key` (relative to the store root, e.g. `data/rgb/.zarray`) by
+/// writing a temporary key and renaming it over the old one. The filesystem store truncates and
+/// rewrites in place, so a process killed mid-write would leave an empty `.zarray` that no reader
+/// can open; a rename is atomic, so a reader sees the old document or the new one.
+pub fn replace_json(storage: &Storage, root: &Path, key: &str, value: &serde_json::Value) -> Result<(), EpisodeError> {
+    let json = serde_json::to_vec_pretty(value).map_err(|e| zarr_err(root, e))?;
+    let tmp = StoreKey::new(format!("{key}.tmp")).map_err(|e| zarr_err(root, e))?;
+    let dst = StoreKey::new(key).map_err(|e| zarr_err(root, e))?;
+    storage.set(&tmp, json.into()).map_err(|e| zarr_err(root, e))?;
+    storage.rename(&tmp, &dst).map_err(|e| zarr_err(root, e))
+}
+
+/// Stores `array`'s `.zarray` (v2) atomically with [`replace_json`]: what an append calls after
+/// growing the shape. Attributes are not touched (they were written at creation and never change).
+pub fn store_array_shape(storage: &Storage, root: &Path, array: &Array<FilesystemStore>) -> Result<(), EpisodeError> {
+    let ArrayMetadata::V2(md) = array.metadata() else {
+        return Err(zarr_err(root, format!("array `{}` is not zarr v2", array.path())));
+    };
+    let mut md = md.clone();
+    md.attributes = serde_json::Map::new();
+    let value = serde_json::to_value(&md).map_err(|e| zarr_err(root, e))?;
+    let node = array.path().as_str().trim_start_matches('/');
+    replace_json(storage, root, &format!("{node}/.zarray"), &value)
 }
 
 /// Opens the array at `node`, checking its rank and trailing shape (`None` = any size).

@@ -50,6 +50,7 @@ pub struct EpisodeWriter {
     arrays: Vec<Array<FilesystemStore>>,
     episode_ends: Array<FilesystemStore>,
     meta: Group<FilesystemStore>,
+    storage: Storage,
     instructions: Vec<String>,
     frames: u64,
     /// Frame where the open episode started, if one is open.
@@ -93,7 +94,7 @@ impl EpisodeWriter {
             )?);
         }
         let episode_ends = store::create_array(&storage, &root, "/meta/episode_ends", &[0], &[1], DType::I64, false)?;
-        Ok(Self { root, layout, arrays, episode_ends, meta, instructions: Vec::new(), frames: 0, open: None })
+        Ok(Self { root, layout, arrays, episode_ends, meta, storage, instructions: Vec::new(), frames: 0, open: None })
     }
 
     /// The layout every frame must follow.
@@ -154,7 +155,7 @@ impl EpisodeWriter {
                 _ => array.store_chunk(&index, frame.ee_pose),
             };
             stored.map_err(|e| zarr_err(&root, e))?;
-            array.store_metadata().map_err(|e| zarr_err(&root, e))?;
+            store::store_array_shape(&self.storage, &root, array)?;
         }
         self.frames += 1;
         Ok(())
@@ -170,11 +171,12 @@ impl EpisodeWriter {
         }
         // Instruction first, then the end: an episode is counted only once everything about it is on disk.
         *self.meta.attributes_mut() = instructions_attr(&self.instructions);
-        self.meta.store_metadata().map_err(|e| zarr_err(&self.root, e))?;
+        let attrs = serde_json::Value::Object(instructions_attr(&self.instructions));
+        store::replace_json(&self.storage, &self.root, "meta/.zattrs", &attrs)?;
         let e = self.episode_ends.shape()[0];
         self.episode_ends.set_shape(vec![e + 1]).map_err(|err| zarr_err(&self.root, err))?;
         self.episode_ends.store_chunk(&[e], &[self.frames as i64]).map_err(|err| zarr_err(&self.root, err))?;
-        self.episode_ends.store_metadata().map_err(|err| zarr_err(&self.root, err))?;
+        store::store_array_shape(&self.storage, &self.root, &self.episode_ends)?;
         self.open = None;
         Ok(self.frames - start)
     }
