@@ -3,7 +3,7 @@
 //!
 //! - [`InstructionBank::load`]: a safetensors file whose tensor names are the instructions and
 //!   whose values are their (Lt, 512) features, precomputed wherever CLIP can run.
-//! - [`fallback_features`]: for users without CLIP, a deterministic stand-in per instruction:
+//! - [`fallback_features`] (defined in the runtime, which computes it on the robot too): for users without CLIP, a deterministic stand-in per instruction:
 //!   `FALLBACK_TOKENS` tokens of unit-variance noise from a generator seeded by a hash of the
 //!   normalised instruction (lower case, whitespace collapsed), each token normalised to zero mean
 //!   and unit variance like CLIP's final LayerNorm output. It carries no meaning, only identity:
@@ -13,8 +13,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-/// Tokens of a fallback instruction.
-pub const FALLBACK_TOKENS: usize = 8;
+pub use flowactor_runtime::language::{FALLBACK_TOKENS, fallback_features, normalize};
 
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -65,38 +64,6 @@ impl InstructionBank {
     pub fn dim(&self) -> usize {
         self.dim
     }
-}
-
-fn normalize(instruction: &str) -> String {
-    instruction.split_whitespace().collect::<Vec<_>>().join(" ").to_lowercase()
-}
-
-/// The deterministic fallback features (FALLBACK_TOKENS, dim) of `instruction`.
-pub fn fallback_features(instruction: &str, dim: usize) -> Vec<f32> {
-    // FNV-1a of the normalised text seeds a SplitMix64 stream; Box-Muller makes it Gaussian.
-    let mut state = normalize(instruction)
-        .bytes()
-        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
-    let mut next = move || {
-        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    };
-    let mut out = Vec::with_capacity(FALLBACK_TOKENS * dim);
-    for _ in 0..FALLBACK_TOKENS {
-        let token: Vec<f64> = (0..dim)
-            .map(|_| {
-                let (u1, u2) = (next().max(f64::MIN_POSITIVE), next());
-                (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
-            })
-            .collect();
-        let mean = token.iter().sum::<f64>() / dim as f64;
-        let var = token.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / dim as f64;
-        out.extend(token.iter().map(|x| ((x - mean) / (var + 1e-5).sqrt()) as f32));
-    }
-    out
 }
 
 #[cfg(test)]

@@ -11,6 +11,7 @@
 //! - [`artifact`]: the model artifact (manifest and ONNX graphs), verified; tract runs it as the
 //!   reference executor;
 //! - [`config`]: the typed robot, policy and training configurations read from `configs/`;
+//! - [`language`]: the fallback instruction features (training and the robot compute the same);
 //! - `episode` (cargo feature `episodes`): the recorded-episode store the bridge writes and training reads.
 //!
 //! It must never depend on a training framework (Burn) or a transport (Zenoh, iceoryx2): the
@@ -26,6 +27,7 @@ pub mod config;
 #[cfg(feature = "episodes")]
 pub mod episode;
 pub mod geometry;
+pub mod language;
 pub(crate) mod native;
 pub mod policy;
 
