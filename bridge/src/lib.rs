@@ -22,17 +22,24 @@
 //! - [`control`]: the policy thread, chunk scheduling and blending, the control tick with its
 //!   watchdogs; [`handoff`]: the lock-free mailbox and newest-sample slots between threads;
 //!   [`clock`]: the injectable time base;
-//! - [`run`]: the robot loop `flowactor run` calls: Zenoh topics, policy thread, control ticks.
+//! - [`run`]: the robot loop `flowactor run` calls: Zenoh topics, policy thread, control ticks;
+//! - [`record`]: episodes from the robot's topics into the zarr episode store, on a writer
+//!   thread; [`replay`]: a recorded episode published as the drivers would (Zenoh or iceoryx2);
+//! - [`bench`]: the transport latency benchmark behind `flowactor bench-transport`.
 //!
-//! Not built yet: rmw_zenoh liveliness tokens, temporal ensembling, recording and replay, the
-//! runtime's real policy behind [`control::Policy`].
+//! Not built yet: rmw_zenoh liveliness tokens, temporal ensembling. The policy behind
+//! [`control::Policy`] is plugged in by the `flowactor` command (today the runtime's tract
+//! reference executor, through an adapter in the root crate).
 
+pub mod bench;
 pub mod clock;
 pub mod codecs;
 pub mod control;
 pub mod handoff;
 pub mod kinematics;
 pub mod observation;
+pub mod record;
+pub mod replay;
 pub mod run;
 pub mod safety;
 pub mod transport;

@@ -11,6 +11,10 @@
 //! also records each camera's newest arrival time in an atomic for the control thread's
 //! staleness watchdog. The policy thread polls them every `poll` (2 ms) between steps.
 //!
+//! Stopping (the `stop` flag, e.g. Ctrl-C, or the duration): the controller is told to shut
+//! down and one last tick runs, so the last commands go to the measured position and the last
+//! status line says `state=hold reasons=shutdown...`; then the policy thread is joined.
+//!
 //! What it must never do: publish anything but the controller's commands, stop without the
 //! policy thread joined, or let a publish error stop the loop (it is counted; the watchdogs on the
 //! driver side and ours cover a dead link).
@@ -213,7 +217,13 @@ pub fn run(
     let mut report = RunReport::default();
     let start = Instant::now();
     let mut next = start;
-    while !stop.load(Ordering::Acquire) && settings.duration.is_none_or(|d| start.elapsed() < d) {
+    let mut last_round = false;
+    loop {
+        if !last_round && (stop.load(Ordering::Acquire) || settings.duration.is_some_and(|d| start.elapsed() >= d)) {
+            // One more tick, holding: the drivers' last goal is where the arms are.
+            ctl.shut_down();
+            last_round = true;
+        }
         let now = clock.now();
         while let Some(chunk) = mailbox.take() {
             let _ = ctl.offer_chunk(chunk, now);
@@ -258,6 +268,9 @@ pub fn run(
         }
         report.ticks += 1;
         report.held_ticks += u64::from(status.holding);
+        if last_round {
+            break;
+        }
         next += period;
         let now_i = Instant::now();
         if next > now_i {
@@ -273,6 +286,6 @@ pub fn run(
     report.chunks_refused = s.chunks_refused;
     report.policy_steps = worker.stats().steps.load(Ordering::Relaxed);
     report.policy_errors = worker.stats().errors.load(Ordering::Relaxed);
-    // The last status said hold or run; on the way out the arms keep their last (safe) goal.
+    // The last tick held: the arms keep their measured position as the goal.
     Ok(report)
 }

@@ -40,10 +40,12 @@ pub enum HoldReason {
     ChunkRanOut = 1 << 8,
     PolicyNonFinite = 1 << 9,
     IkFailed = 1 << 10,
+    /// The loop is stopping (Ctrl-C or the end of the run): the last ticks hold the arms.
+    Shutdown = 1 << 11,
 }
 
 impl HoldReason {
-    pub const ALL: [HoldReason; 11] = [
+    pub const ALL: [HoldReason; 12] = [
         HoldReason::OperatorDisabled,
         HoldReason::JointStateMissing,
         HoldReason::JointStateStale,
@@ -55,6 +57,7 @@ impl HoldReason {
         HoldReason::ChunkRanOut,
         HoldReason::PolicyNonFinite,
         HoldReason::IkFailed,
+        HoldReason::Shutdown,
     ];
 
     /// The name on the status topic.
@@ -71,6 +74,7 @@ impl HoldReason {
             HoldReason::ChunkRanOut => "chunk_ran_out",
             HoldReason::PolicyNonFinite => "policy_non_finite",
             HoldReason::IkFailed => "ik_failed",
+            HoldReason::Shutdown => "shutdown",
         }
     }
 }
@@ -188,6 +192,8 @@ pub struct Controller {
     hold_since: Option<Nanos>,
     last_tick: Option<Nanos>,
     status: Status,
+    /// Set by [`Controller::shut_down`]: every later tick holds.
+    shutting_down: bool,
 }
 
 impl Controller {
@@ -208,6 +214,7 @@ impl Controller {
             hold_since: Some(0),
             last_tick: None,
             status: Status { holding: true, ..Status::default() },
+            shutting_down: false,
         })
     }
 
@@ -219,6 +226,12 @@ impl Controller {
     /// The last status.
     pub fn status(&self) -> &Status {
         &self.status
+    }
+
+    /// Holds the arms from the next tick on, for good ([`HoldReason::Shutdown`]): how the loop
+    /// stops, so the last commands the drivers get go to the measured position.
+    pub fn shut_down(&mut self) {
+        self.shutting_down = true;
     }
 
     /// Offers a new chunk at `now`. A non-finite chunk raises [`HoldReason::PolicyNonFinite`]
@@ -306,6 +319,9 @@ impl Controller {
         }
         if self.policy_fault {
             r.insert(HoldReason::PolicyNonFinite);
+        }
+        if self.shutting_down {
+            r.insert(HoldReason::Shutdown);
         }
         match (&self.schedule, self.chunk_accepted_at) {
             (Some(s), Some(at)) => {

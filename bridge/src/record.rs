@@ -1,0 +1,494 @@
+//! Recording episodes from the robot's topics into the episode store (docs/DATASET.md).
+//!
+//! What it is for: what `flowactor record` (and `flowactor run --record`) calls. It subscribes to
+//! every configured camera (colour, depth and camera info over Zenoh, or frames over iceoryx2
+//! with `transport.shared_memory_frames`) and every arm's joint states, samples the newest of
+//! each at a fixed rate on the calling thread (the *sampler*), and hands each timestep to a
+//! writer thread that converts it to the store's layout and appends it with
+//! [`EpisodeWriter::push`]: one whole chunk per array per frame.
+//!
+//! Per frame: RGB as (ncam, 3, H, W) from rgb8; depth in metres as f16 from `16UC1` millimetres
+//! or `32FC1` metres; intrinsics from the newest `CameraInfo` whose size matches the robot file
+//! (the robot file's `intrinsics` until one arrives); extrinsics from the robot file, composed
+//! with forward kinematics for a wrist camera; joints as the six arm joints and the gripper motor
+//! angle (radians); end-effector poses from forward kinematics with the openness from the left
+//! finger. A tick is written only when every input is present and none is stale by the robot
+//! file's thresholds; such ticks are counted as `waiting`.
+//!
+//! Durability: [`RecordProgress::flushed`] counts frames whose every chunk and `.zarray` is on
+//! disk; a process killed after that keeps them (the unfinished episode's frames stay in the
+//! arrays and are reported by `EpisodeStore::unfinished_frames`). A clean stop (the stop flag, a
+//! frame or time limit) drains the queue and closes the episode.
+//!
+//! What it must never do: block a Zenoh callback or the sampler on disk (the queue between
+//! sampler and writer is bounded; a full queue drops the timestep and counts it), publish
+//! anything, or write a frame whose images do not match the robot file.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, TrySendError};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use flowactor_runtime::config::robot::{DepthEncoding, RobotConfig};
+use flowactor_runtime::episode::{EpisodeError, EpisodeLayout, EpisodeWriter, Frame as EpisodeFrame};
+use flowactor_runtime::geometry::matrix_to_quat_xyzw;
+use half::f16;
+use nalgebra::{Matrix3, Matrix4};
+
+use crate::clock::{Clock, MonotonicClock, Nanos, ms_to_nanos};
+use crate::codecs::{CameraInfo, Image, JointState, TypeHashMode};
+use crate::kinematics::{ArmKinematics, JOINT_COUNT, KinematicsError};
+use crate::observation::{ArmSample, Frame, arm_sample_from_joint_state};
+use crate::transport::frames::{FrameError, FrameSubscriber};
+use crate::transport::robot_io::{ImageError, frame_from_images};
+use crate::transport::zenoh_io::{Keys, LatestSubscriber, ZenohError};
+
+/// Joint values stored per arm: the six arm joints and the gripper motor angle.
+pub const JOINTS_PER_ARM: usize = JOINT_COUNT + 1;
+
+/// What to record and for how long.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordSettings {
+    /// The store to create (must not hold one already).
+    pub out: PathBuf,
+    pub instruction: String,
+    /// Timesteps per second (the layout's `fps`).
+    pub rate_hz: f64,
+    /// Stop after this many frames were handed to the writer.
+    pub max_frames: Option<u64>,
+    /// Stop after this long.
+    pub max_duration: Option<Duration>,
+    /// Type-hash mode for keys (subscriptions accept any hash; kept for symmetry with `run`).
+    pub hash: TypeHashMode,
+    /// Timesteps the writer may lag behind before the sampler drops them.
+    pub queue: usize,
+}
+
+/// Counters, reported to the progress callback after every tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RecordProgress {
+    /// Timesteps handed to the writer.
+    pub sampled: u64,
+    /// Frames on disk (chunks and lengths written and synced).
+    pub flushed: u64,
+    /// Timesteps dropped because the writer's queue was full.
+    pub dropped: u64,
+    /// Ticks skipped because an input was missing or stale.
+    pub waiting: u64,
+}
+
+/// What a recording did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordReport {
+    pub out: PathBuf,
+    pub progress: RecordProgress,
+    /// Whether the episode was closed (false when no frame was recorded).
+    pub episode_closed: bool,
+    pub elapsed: Duration,
+}
+
+/// A recording that could not start or could not continue.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum RecordError {
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
+    #[error(transparent)]
+    Frames(#[from] FrameError),
+    #[error("recording to {}: {source}", .out.display())]
+    Episode {
+        out: PathBuf,
+        #[source]
+        source: EpisodeError,
+    },
+    #[error(transparent)]
+    Kinematics(#[from] KinematicsError),
+    #[error("robot file: {field}: {reason}")]
+    Robot { field: String, reason: String },
+    #[error("record settings: `{field}`: {reason}")]
+    Settings { field: &'static str, reason: String },
+    #[error("the writer thread could not be started: {0}")]
+    Spawn(#[from] std::io::Error),
+    #[error("the writer thread stopped: {0}")]
+    Writer(String),
+}
+
+/// One timestep as the sampler took it; the writer converts it.
+struct Timestep {
+    frames: Vec<Frame>,
+    intrinsics: Vec<f32>,
+    extrinsics: Vec<f32>,
+    joints: Vec<f32>,
+    ee_pose: Vec<f32>,
+}
+
+/// The store layout for `robot` recorded at `fps`.
+pub fn layout(robot: &RobotConfig, fps: f64) -> Result<EpisodeLayout, RecordError> {
+    let first = robot.cameras.first().ok_or_else(|| RecordError::Robot {
+        field: "cameras".into(),
+        reason: "at least one camera is needed to record".into(),
+    })?;
+    for c in &robot.cameras {
+        if (c.width, c.height) != (first.width, first.height) {
+            return Err(RecordError::Robot {
+                field: format!("cameras.{}", c.name),
+                reason: format!(
+                    "{}x{} differs from `{}`'s {}x{}: the store holds one image size",
+                    c.width, c.height, first.name, first.width, first.height
+                ),
+            });
+        }
+    }
+    // The store holds one accepted depth range: the widest of the cameras'.
+    let near = robot.cameras.iter().map(|c| c.depth.near).fold(f64::INFINITY, f64::min);
+    let far = robot.cameras.iter().map(|c| c.depth.far).fold(0.0, f64::max);
+    Ok(EpisodeLayout {
+        cameras: robot.cameras.iter().map(|c| c.name.clone()).collect(),
+        image_size: [first.height as usize, first.width as usize],
+        nhand: robot.arms.len(),
+        joints_per_arm: JOINTS_PER_ARM,
+        fps,
+        depth_range: [near as f32, far as f32],
+    })
+}
+
+/// A received image and when it arrived.
+type Arrived = Option<(Image, Nanos)>;
+
+/// One camera's Zenoh subscriptions and newest images.
+struct ZenohCamera {
+    color: LatestSubscriber<Image>,
+    depth: LatestSubscriber<Image>,
+    /// Sequence numbers of the colour and depth slots last read.
+    seen: (u64, u64),
+    color_newest: Arrived,
+    depth_newest: Arrived,
+}
+
+/// Where each camera's frames come from.
+enum CameraSource {
+    Zenoh(Box<ZenohCamera>),
+    Iceoryx2(Box<FrameSubscriber>),
+}
+
+/// The sampler's view of one camera.
+struct CameraInput {
+    source: CameraSource,
+    info: LatestSubscriber<CameraInfo>,
+    info_seen: u64,
+    k: [f32; 9],
+    newest: Option<Frame>,
+    /// Arm index for a wrist camera.
+    mount_arm: Option<usize>,
+    camera_to_mount: Matrix4<f64>,
+}
+
+/// Records one episode until `stop` is set or a limit is reached. The calling thread samples;
+/// `progress` is called after every tick.
+pub fn record(
+    robot: &RobotConfig,
+    session: &zenoh::Session,
+    settings: &RecordSettings,
+    stop: &AtomicBool,
+    progress: &mut dyn FnMut(&RecordProgress),
+) -> Result<RecordReport, RecordError> {
+    if !(settings.rate_hz.is_finite() && settings.rate_hz > 0.0) {
+        return Err(RecordError::Settings {
+            field: "rate",
+            reason: format!("must be positive, got {}", settings.rate_hz),
+        });
+    }
+    if settings.queue == 0 {
+        return Err(RecordError::Settings { field: "queue", reason: "must be at least 1".into() });
+    }
+    let layout = layout(robot, settings.rate_hz)?;
+    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
+    let keys = Keys::new(&robot.transport, settings.hash);
+    let kinematics = robot.arms.iter().map(|a| ArmKinematics::new(a, &robot.safety)).collect::<Result<Vec<_>, _>>()?;
+    let mut arms = robot
+        .arms
+        .iter()
+        .map(|a| {
+            Ok((LatestSubscriber::<JointState>::declare(session, &keys, &a.topics.joint_states, clock.clone())?, 0u64))
+        })
+        .collect::<Result<Vec<_>, ZenohError>>()?;
+    let mut cameras = Vec::with_capacity(robot.cameras.len());
+    for c in &robot.cameras {
+        let source = if robot.transport.shared_memory_frames {
+            CameraSource::Iceoryx2(Box::new(FrameSubscriber::create(&c.name, "recorder")?))
+        } else {
+            CameraSource::Zenoh(Box::new(ZenohCamera {
+                color: LatestSubscriber::declare(session, &keys, &c.topics.color, clock.clone())?,
+                depth: LatestSubscriber::declare(session, &keys, &c.topics.depth, clock.clone())?,
+                seen: (0, 0),
+                color_newest: None,
+                depth_newest: None,
+            }))
+        };
+        let mount_arm = if c.mount == "world" {
+            None
+        } else {
+            Some(robot.arms.iter().position(|a| a.name == c.mount).ok_or_else(|| RecordError::Robot {
+                field: format!("cameras.{}.mount", c.name),
+                reason: format!("`{}` is neither `world` nor an arm", c.mount),
+            })?)
+        };
+        let k = c.k();
+        cameras.push(CameraInput {
+            source,
+            info: LatestSubscriber::declare(session, &keys, &c.topics.info, clock.clone())?,
+            info_seen: 0,
+            k: std::array::from_fn(|i| k[(i / 3, i % 3)]),
+            newest: None,
+            mount_arm,
+            camera_to_mount: c.camera_to_mount.matrix(),
+        });
+    }
+
+    let mut writer = EpisodeWriter::create(&settings.out, layout)
+        .map_err(|source| RecordError::Episode { out: settings.out.clone(), source })?;
+    writer
+        .begin_episode(&settings.instruction)
+        .map_err(|source| RecordError::Episode { out: settings.out.clone(), source })?;
+    let flushed = Arc::new(AtomicU64::new(0));
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Timestep>(settings.queue);
+    let writer_thread = spawn_writer(writer, rx, flushed.clone(), settings.out.clone())?;
+
+    let stale_camera = ms_to_nanos(robot.safety.stale_camera_ms);
+    let stale_joints = ms_to_nanos(robot.safety.stale_joint_state_ms);
+    let period = Duration::from_secs_f64(1.0 / settings.rate_hz);
+    let mut p = RecordProgress::default();
+    let mut samples: Vec<Option<ArmSample>> = vec![None; robot.arms.len()];
+    let start = Instant::now();
+    let mut next = start;
+    let mut writer_gone = false;
+    loop {
+        if stop.load(Ordering::Acquire)
+            || settings.max_duration.is_some_and(|d| start.elapsed() >= d)
+            || settings.max_frames.is_some_and(|n| p.sampled >= n)
+        {
+            break;
+        }
+        let now = clock.now();
+        for (i, (sub, seen)) in arms.iter_mut().enumerate() {
+            if let Some((s, sample)) = sub
+                .latest()
+                .read_if_newer(*seen, |r| arm_sample_from_joint_state(&r.message, &robot.arms[i], r.received))
+            {
+                *seen = s;
+                // A malformed joint state is skipped: the previous one ages and trips staleness.
+                if let Ok(sample) = sample {
+                    samples[i] = Some(sample);
+                }
+            }
+        }
+        for (i, cam) in cameras.iter_mut().enumerate() {
+            update_camera(i, cam, robot, now)?;
+        }
+        let arms_ready = samples.iter().all(|s| s.is_some_and(|s| now.saturating_sub(s.received) <= stale_joints));
+        let cams_ready =
+            cameras.iter().all(|c| c.newest.as_ref().is_some_and(|f| now.saturating_sub(f.received) <= stale_camera));
+        if arms_ready && cams_ready {
+            let step = timestep(&cameras, &samples, &kinematics)?;
+            match tx.try_send(step) {
+                Ok(()) => p.sampled += 1,
+                Err(TrySendError::Full(_)) => p.dropped += 1,
+                Err(TrySendError::Disconnected(_)) => {
+                    writer_gone = true;
+                    break;
+                }
+            }
+        } else {
+            p.waiting += 1;
+        }
+        p.flushed = flushed.load(Ordering::Acquire);
+        progress(&p);
+        next += period;
+        let now_i = Instant::now();
+        if next > now_i {
+            std::thread::sleep(next - now_i);
+        } else {
+            next = now_i;
+        }
+    }
+    drop(tx);
+    let outcome = writer_thread.join().map_err(|_| RecordError::Writer("it panicked".into()))?;
+    p.flushed = flushed.load(Ordering::Acquire);
+    progress(&p);
+    let closed = outcome?;
+    if writer_gone {
+        return Err(RecordError::Writer("it closed its queue without an error".into()));
+    }
+    Ok(RecordReport { out: settings.out.clone(), progress: p, episode_closed: closed, elapsed: start.elapsed() })
+}
+
+/// Takes camera `i`'s newest colour/depth pair (or iceoryx2 frame) and camera info.
+fn update_camera(i: usize, cam: &mut CameraInput, robot: &RobotConfig, now: Nanos) -> Result<(), RecordError> {
+    let cfg = &robot.cameras[i];
+    let index = u16::try_from(i).unwrap_or(u16::MAX);
+    match &mut cam.source {
+        CameraSource::Zenoh(z) => {
+            let mut fresh = false;
+            if let Some((s, c)) = z.color.latest().read_if_newer(z.seen.0, |r| (r.message.clone(), r.received)) {
+                z.seen.0 = s;
+                z.color_newest = Some(c);
+                fresh = true;
+            }
+            if let Some((s, d)) = z.depth.latest().read_if_newer(z.seen.1, |r| (r.message.clone(), r.received)) {
+                z.seen.1 = s;
+                z.depth_newest = Some(d);
+                fresh = true;
+            }
+            if fresh && let (Some((c, rc)), Some((d, rd))) = (&z.color_newest, &z.depth_newest) {
+                match frame_from_images(index, cfg, c, d, (*rc).min(*rd)) {
+                    Ok(f) => cam.newest = Some(f),
+                    // A mismatching image is the driver's misconfiguration: stop and say so.
+                    Err(ImageError { camera, what, reason }) => {
+                        return Err(RecordError::Robot {
+                            field: format!("cameras.{camera}"),
+                            reason: format!("{what} image does not match the robot file: {reason}"),
+                        });
+                    }
+                }
+            }
+        }
+        CameraSource::Iceoryx2(sub) => {
+            if let Some(mut f) = sub.take_newest(|f| f.to_frame(now, None))? {
+                if (f.width, f.height) != (cfg.width, cfg.height) || f.depth_encoding != cfg.depth.encoding {
+                    return Err(RecordError::Robot {
+                        field: format!("cameras.{}", cfg.name),
+                        reason: format!(
+                            "iceoryx2 frame {}x{} {:?} does not match the robot file's {}x{} {:?}",
+                            f.width, f.height, f.depth_encoding, cfg.width, cfg.height, cfg.depth.encoding
+                        ),
+                    });
+                }
+                f.camera = index;
+                cam.newest = Some(f);
+            }
+        }
+    }
+    if let Some((s, k)) = cam.info.latest().read_if_newer(cam.info_seen, |r| {
+        (r.message.width == cfg.width && r.message.height == cfg.height && r.message.k.iter().all(|x| x.is_finite()))
+            .then_some(r.message.k)
+    }) {
+        cam.info_seen = s;
+        if let Some(k) = k {
+            cam.k = k.map(|x| x as f32);
+        }
+    }
+    Ok(())
+}
+
+/// One arm's tool pose as stored: xyz, quaternion xyzw, openness.
+fn ee_row(pose: &Matrix4<f64>, openness: f64, out: &mut Vec<f32>) -> Result<(), RecordError> {
+    let r: Matrix3<f32> = pose.fixed_view::<3, 3>(0, 0).into_owned().cast::<f32>();
+    let q = matrix_to_quat_xyzw(&r).map_err(|e| RecordError::Robot {
+        field: "arms".into(),
+        reason: format!("forward kinematics gave a non-rotation: {e}"),
+    })?;
+    out.extend([pose[(0, 3)] as f32, pose[(1, 3)] as f32, pose[(2, 3)] as f32]);
+    out.extend(q);
+    out.push(openness as f32);
+    Ok(())
+}
+
+fn timestep(
+    cameras: &[CameraInput],
+    samples: &[Option<ArmSample>],
+    kinematics: &[ArmKinematics],
+) -> Result<Timestep, RecordError> {
+    let mut poses = Vec::with_capacity(samples.len());
+    let mut joints = Vec::with_capacity(samples.len() * JOINTS_PER_ARM);
+    let mut ee_pose = Vec::with_capacity(samples.len() * 8);
+    for (s, k) in samples.iter().zip(kinematics) {
+        // The caller checked every arm is present.
+        let Some(s) = s else { continue };
+        let pose = k.forward(&s.joints);
+        joints.extend(s.joints.iter().map(|&x| x as f32));
+        joints.push(s.gripper_joint as f32);
+        ee_row(&pose, s.gripper_openness, &mut ee_pose)?;
+        poses.push(pose);
+    }
+    let mut frames = Vec::with_capacity(cameras.len());
+    let mut intrinsics = Vec::with_capacity(cameras.len() * 9);
+    let mut extrinsics = Vec::with_capacity(cameras.len() * 16);
+    for c in cameras {
+        let Some(f) = &c.newest else { continue };
+        frames.push(f.clone());
+        intrinsics.extend(c.k);
+        let e = match c.mount_arm.and_then(|a| poses.get(a)) {
+            Some(tool) => tool * c.camera_to_mount,
+            None => c.camera_to_mount,
+        };
+        // Row-major, as the store's (4, 4) arrays.
+        extrinsics.extend((0..16).map(|i| e[(i / 4, i % 4)] as f32));
+    }
+    Ok(Timestep { frames, intrinsics, extrinsics, joints, ee_pose })
+}
+
+/// Converts and appends timesteps until the sampler hangs up; then closes the episode. Returns
+/// whether an episode was closed.
+fn spawn_writer(
+    mut writer: EpisodeWriter,
+    rx: Receiver<Timestep>,
+    flushed: Arc<AtomicU64>,
+    out: PathBuf,
+) -> Result<JoinHandle<Result<bool, RecordError>>, RecordError> {
+    let err = move |source| RecordError::Episode { out: out.clone(), source };
+    Ok(std::thread::Builder::new().name("flowactor-recorder".into()).spawn(move || {
+        let l = writer.layout().clone();
+        let pixels = l.image_size[0] * l.image_size[1];
+        let mut rgb = vec![0u8; l.cameras.len() * 3 * pixels];
+        let mut depth = vec![f16::ZERO; l.cameras.len() * pixels];
+        for step in rx {
+            for (c, f) in step.frames.iter().enumerate() {
+                hwc_to_chw(&f.rgb, &mut rgb[c * 3 * pixels..(c + 1) * 3 * pixels]);
+                depth_to_f16(&f.depth, f.depth_encoding, &mut depth[c * pixels..(c + 1) * pixels]);
+            }
+            let frame = EpisodeFrame {
+                rgb: &rgb,
+                depth: &depth,
+                intrinsics: &step.intrinsics,
+                extrinsics: &step.extrinsics,
+                joints: &step.joints,
+                ee_pose: &step.ee_pose,
+            };
+            writer.push(&frame).map_err(&err)?;
+            flushed.store(writer.frames(), Ordering::Release);
+        }
+        if writer.frames() == 0 {
+            return Ok(false);
+        }
+        writer.end_episode().map_err(&err)?;
+        Ok(true)
+    })?)
+}
+
+/// rgb8 rows (H, W, 3) to planes (3, H, W); `out` has the plane size.
+pub fn hwc_to_chw(hwc: &[u8], out: &mut [u8]) {
+    let pixels = out.len() / 3;
+    for (p, px) in hwc.chunks_exact(3).take(pixels).enumerate() {
+        out[p] = px[0];
+        out[pixels + p] = px[1];
+        out[2 * pixels + p] = px[2];
+    }
+}
+
+/// Little-endian depth bytes in `encoding` to metres as f16.
+pub fn depth_to_f16(bytes: &[u8], encoding: DepthEncoding, out: &mut [f16]) {
+    match encoding {
+        DepthEncoding::U16Millimetres => {
+            for (o, b) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+                *o = f16::from_f32(f32::from(u16::from_le_bytes([b[0], b[1]])) * 1e-3);
+            }
+        }
+        DepthEncoding::F32Metres => {
+            for (o, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+                *o = f16::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+            }
+        }
+    }
+}
