@@ -6,10 +6,14 @@
 //!   official 3DFA reference case when `shared/` is present. Later issues replace it with the
 //!   full loop (recorded frames or the simulator, the runtime, the bridge).
 //! - `flowactor check FILE...`: validate configuration files.
+//! - `flowactor record`, `replay`, `run`, `bench-transport` ([`robot`]): the robot workflow over
+//!   the bridge; [`policy`] plugs a model artifact into the bridge's `Policy` trait.
 //!
 //! Everything here reports; nothing here computes what the crates compute.
 
 pub mod demo;
+pub mod policy;
+pub mod robot;
 
 use std::path::Path;
 

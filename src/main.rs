@@ -3,7 +3,8 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
+use flowactor::robot::{self, Endpoints};
 
 #[derive(Debug, Parser)]
 #[command(name = "flowactor", version, about = "3D FlowMatch Actor on a Mobile ALOHA")]
@@ -25,6 +26,112 @@ enum Command {
         #[arg(required = true)]
         files: Vec<PathBuf>,
     },
+    /// Record an episode from the robot's cameras and joint states into a zarr episode store.
+    Record {
+        #[command(flatten)]
+        robot: RobotArgs,
+        /// The store to create (docs/DATASET.md).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        instruction: String,
+        /// Stop after this many frames.
+        #[arg(long)]
+        frames: Option<u64>,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Frames per second (default: the robot's control rate).
+        #[arg(long)]
+        rate: Option<f64>,
+        /// Frames the writer may lag behind before frames are dropped (and counted).
+        #[arg(long, default_value_t = 32)]
+        queue: usize,
+        /// Print `flushed N` on stdout whenever frame N is on disk.
+        #[arg(long)]
+        print_flushed: bool,
+    },
+    /// Publish a recorded episode on the drivers' topics (Zenoh, or iceoryx2 frames).
+    Replay {
+        #[command(flatten)]
+        robot: RobotArgs,
+        /// The episode store.
+        #[arg(long)]
+        store: PathBuf,
+        /// Episode index (default: the last finished one).
+        #[arg(long)]
+        episode: Option<usize>,
+        /// Publish frames back to back instead of at the recorded rate.
+        #[arg(long)]
+        as_fast_as_possible: bool,
+        /// Play the episode this many times.
+        #[arg(long, default_value_t = 1)]
+        repeat: u32,
+        /// Wait at most this many seconds for subscribers before the first frame.
+        #[arg(long, default_value_t = 3.0)]
+        wait_for_subscribers: f64,
+    },
+    /// Run a policy artifact on the robot: inputs, policy thread, safety, commands at the servo rate.
+    Run {
+        #[command(flatten)]
+        robot: RobotArgs,
+        /// Model artifact directory (flowactor-export export).
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        instruction: String,
+        /// Time between the policy's trajectory steps (training's trajectory_interval / fps).
+        #[arg(long, default_value_t = 100.0)]
+        chunk_step_ms: f64,
+        /// How long a new chunk takes to blend in.
+        #[arg(long, default_value_t = 100.0)]
+        blend_ms: f64,
+        /// Largest spread of capture stamps in one observation.
+        #[arg(long, default_value_t = 60.0)]
+        alignment_ms: f64,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Seed of the denoising noise.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Also record the run's inputs into this new store.
+        #[arg(long)]
+        record: Option<PathBuf>,
+    },
+    /// One-way latency of 256x256 RGB-D frames over iceoryx2 and Zenoh, next to the raw library floor.
+    BenchTransport {
+        #[arg(long, default_value_t = 300)]
+        frames: u64,
+        #[arg(long, default_value_t = 100.0)]
+        rate: f64,
+        /// Internal: the publishing child (mode, argument, frames, rate).
+        #[arg(long, num_args = 4, hide = true)]
+        child: Option<Vec<String>>,
+    },
+}
+
+#[derive(Debug, Args)]
+struct RobotArgs {
+    /// The robot file (configs/...).
+    #[arg(long)]
+    robot: PathBuf,
+    /// Zenoh endpoints to connect to, replacing the robot file's (repeatable).
+    #[arg(long)]
+    connect: Vec<String>,
+    /// Zenoh endpoints to listen on, replacing the robot file's (repeatable).
+    #[arg(long)]
+    listen: Vec<String>,
+    /// ROS 2 distribution of the drivers: `humble` or `jazzy` (type hashes in keys).
+    #[arg(long, default_value = "humble")]
+    ros: String,
+}
+
+impl RobotArgs {
+    fn endpoints(&self) -> Endpoints {
+        let given = |v: &Vec<String>| (!v.is_empty()).then(|| v.clone());
+        Endpoints { connect: given(&self.connect), listen: given(&self.listen) }
+    }
 }
 
 fn main() -> ExitCode {
@@ -36,6 +143,52 @@ fn main() -> ExitCode {
             println!("ok  {}: {summary}", f.display());
             Ok(())
         }),
+        Command::Record { robot: r, out, instruction, frames, seconds, rate, queue, print_flushed } => {
+            robot::record(&robot::RecordArgs {
+                endpoints: r.endpoints(),
+                robot: r.robot,
+                out,
+                instruction,
+                frames,
+                seconds,
+                rate,
+                ros: r.ros,
+                queue,
+                print_flushed,
+            })
+        }
+        Command::Replay { robot: r, store, episode, as_fast_as_possible, repeat, wait_for_subscribers } => {
+            robot::replay(&robot::ReplayArgs {
+                endpoints: r.endpoints(),
+                robot: r.robot,
+                store,
+                episode,
+                as_fast_as_possible,
+                repeat,
+                ros: r.ros,
+                wait_for_subscribers,
+            })
+        }
+        Command::Run { robot: r, model, instruction, chunk_step_ms, blend_ms, alignment_ms, seconds, seed, record } => {
+            robot::run(&robot::RunArgs {
+                endpoints: r.endpoints(),
+                robot: r.robot,
+                model,
+                instruction,
+                ros: r.ros,
+                chunk_step_ms,
+                blend_ms,
+                alignment_ms,
+                seconds,
+                seed,
+                record,
+            })
+        }
+        Command::BenchTransport { child: Some(c), .. } => {
+            let (frames, rate) = (c[2].parse().unwrap_or(0), c[3].parse().unwrap_or(1.0));
+            robot::bench_child(&c[0], &c[1], frames, rate)
+        }
+        Command::BenchTransport { frames, rate, child: None } => robot::bench_transport(frames, rate),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

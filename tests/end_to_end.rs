@@ -1,0 +1,204 @@
+#![allow(clippy::unwrap_used)]
+//! The robot workflow end to end, over Zenoh on 127.0.0.1, with the built binaries:
+//! `flowactor replay` of a short recorded episode (the drivers' stand-in) -> `flowactor run` (the
+//! bridge: observation assembly, a real compact model artifact built here with the export crate
+//! and run by the runtime's tract executor, the control loop, safety) -> the commands it
+//! publishes, received here: every one counted and checked against the joint limits (with the
+//! safety margin) and the joint velocity limit. Ctrl-C (SIGINT) then stops the run cleanly: the
+//! last status says `hold` with `shutdown`, and the process exits with success.
+
+mod support;
+
+use std::io::Read;
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use burn::tensor::Device;
+use flowactor_bridge::codecs::{BoolMsg, JointGroupCommand, JointSingleCommand, RosMessage, StringMsg, TypeHashMode};
+use flowactor_bridge::kinematics::ArmKinematics;
+use flowactor_bridge::safety::MAX_DT;
+use flowactor_bridge::transport::robot_io::{ENABLE_TOPIC, STATUS_TOPIC};
+use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher};
+use flowactor_export::model::FlowMatchActor;
+use flowactor_export::onnx::export;
+use flowactor_runtime::config::{PolicyConfig, load};
+use support::{free_port, root, session, sim_robot, temp, write_episode};
+use zenoh::Wait;
+
+/// (arm, joint-group command) in arrival order.
+type Commands = Arc<Mutex<Vec<(usize, Vec<f32>)>>>;
+
+#[test]
+fn replayed_episode_drives_a_real_artifact_and_every_command_is_within_limits() {
+    let started = Instant::now();
+    let dir = temp("end-to-end");
+    let robot = sim_robot();
+    let store = dir.join("episode.zarr");
+    write_episode(&store, &robot, 50, 50.0);
+
+    // A compact 3DFA with random weights, traced to an artifact: a real model, quickly.
+    let artifact = dir.join("compact");
+    let device = Device::flex();
+    device.seed(7);
+    let cfg: PolicyConfig = load(root().join("configs/policy/compact.toml")).unwrap();
+    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    export(&model, &cfg, 8, &artifact).unwrap();
+    eprintln!("artifact built in {:.1} s", started.elapsed().as_secs_f64());
+
+    // The bridge listens; the replay and this test (operator and command observer) connect.
+    let port = free_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let config = root().join("configs/aloha-sim.toml");
+    let mut run = Command::new(env!("CARGO_BIN_EXE_flowactor"))
+        .args(["run", "--robot"])
+        .arg(&config)
+        .args(["--listen", &ep, "--model"])
+        .arg(&artifact)
+        .args(["--instruction", "transfer the cube", "--seconds", "50"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let observer = session(None, Some(port));
+    let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
+    let commands: Commands = Arc::default();
+    let grippers = Arc::new(Mutex::new(Vec::<f32>::new()));
+    let statuses = Arc::new(Mutex::new(Vec::<String>::new()));
+    let mut subs = Vec::new();
+    for (i, arm) in robot.arms.iter().enumerate() {
+        let c = commands.clone();
+        subs.push(
+            observer
+                .declare_subscriber(keys.subscribe::<JointGroupCommand>(&arm.topics.joint_group).unwrap())
+                .callback(move |s| {
+                    let m = JointGroupCommand::decode(&s.payload().to_bytes()).unwrap();
+                    c.lock().unwrap().push((i, m.cmd));
+                })
+                .wait()
+                .unwrap(),
+        );
+        let g = grippers.clone();
+        subs.push(
+            observer
+                .declare_subscriber(keys.subscribe::<JointSingleCommand>(&arm.topics.joint_single).unwrap())
+                .callback(move |s| {
+                    g.lock().unwrap().push(JointSingleCommand::decode(&s.payload().to_bytes()).unwrap().cmd)
+                })
+                .wait()
+                .unwrap(),
+        );
+    }
+    let st = statuses.clone();
+    subs.push(
+        observer
+            .declare_subscriber(keys.subscribe::<StringMsg>(STATUS_TOPIC).unwrap())
+            .callback(move |s| st.lock().unwrap().push(StringMsg::decode(&s.payload().to_bytes()).unwrap().data))
+            .wait()
+            .unwrap(),
+    );
+    let operator_done = Arc::new(AtomicBool::new(false));
+    let operator = {
+        let (done, observer, keys) = (operator_done.clone(), observer.clone(), keys);
+        std::thread::spawn(move || {
+            let mut enable =
+                RosPublisher::<BoolMsg>::declare(&observer, &keys, ENABLE_TOPIC, 1, Delivery::Block).unwrap();
+            while !done.load(Ordering::Acquire) {
+                enable.publish(&BoolMsg { data: true }, 0).unwrap();
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        })
+    };
+
+    // The drivers' stand-in: 50 frames at 50 Hz, played 4 times (4 s).
+    let replay = Command::new(env!("CARGO_BIN_EXE_flowactor"))
+        .args(["replay", "--robot"])
+        .arg(&config)
+        .args(["--connect", &ep, "--store"])
+        .arg(&store)
+        .args(["--repeat", "4", "--wait-for-subscribers", "30"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .output()
+        .unwrap();
+    let replay_out = String::from_utf8_lossy(&replay.stdout);
+    assert!(replay.status.success(), "replay failed: {replay_out}");
+    assert!(replay_out.contains("200 frames"), "{replay_out}");
+    assert!(!replay_out.contains("not every topic"), "the bridge was subscribed before the first frame: {replay_out}");
+
+    // Ctrl-C: the loop holds, publishes its last status and exits.
+    let pid = run.id().to_string();
+    assert!(Command::new("kill").args(["-INT", &pid]).status().unwrap().success());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(s) = run.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "flowactor run did not stop within 20 s of SIGINT");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut run_out = String::new();
+    run.stdout.take().unwrap().read_to_string(&mut run_out).unwrap();
+    assert!(status.success(), "flowactor run exited with {status:?}: {run_out}");
+    std::thread::sleep(Duration::from_millis(200));
+    operator_done.store(true, Ordering::Release);
+    operator.join().unwrap();
+    drop(subs);
+
+    let field = |line: &str, key: &str| -> u64 {
+        line.split_whitespace()
+            .find_map(|kv| kv.strip_prefix(&format!("{key}=")).and_then(|v| v.parse().ok()))
+            .unwrap_or_else(|| panic!("no {key} in `{line}`"))
+    };
+    let report = run_out.lines().find(|l| l.starts_with("ticks=")).unwrap_or_else(|| panic!("no report: {run_out}"));
+    eprintln!("flowactor run: {report}");
+    assert!(field(report, "policy_steps") >= 1, "the artifact ran: {report}");
+    assert_eq!(field(report, "publish_errors"), 0, "{report}");
+
+    let commands = commands.lock().unwrap();
+    let statuses = statuses.lock().unwrap();
+    let mut last: [Option<&Vec<f32>>; 2] = [None, None];
+    let mut checked = [0usize; 2];
+    for (arm, cmd) in commands.iter() {
+        let k = ArmKinematics::new(&robot.arms[*arm], &robot.safety).unwrap();
+        assert_eq!(cmd.len(), 6);
+        for j in 0..6 {
+            let (lo, hi) = (k.lower_limits()[j] as f32, k.upper_limits()[j] as f32);
+            assert!(
+                cmd[j].is_finite() && cmd[j] >= lo - 1e-6 && cmd[j] <= hi + 1e-6,
+                "arm {arm} joint {j} = {}",
+                cmd[j]
+            );
+            if let Some(prev) = last[*arm] {
+                let v = robot.safety.velocity_scale * robot.arms[*arm].joints[j].max_velocity;
+                let step = f64::from((cmd[j] - prev[j]).abs());
+                assert!(step <= v * MAX_DT + 1e-5, "arm {arm} joint {j} moved {step} rad in one command");
+            }
+        }
+        last[*arm] = Some(cmd);
+        checked[*arm] += 1;
+    }
+    let g = &robot.arms[0].gripper;
+    let (gmin, gmax) = (g.joint_close.min(g.joint_open) as f32, g.joint_close.max(g.joint_open) as f32);
+    assert!(
+        grippers.lock().unwrap().iter().all(|&x| x >= gmin - 1e-6 && x <= gmax + 1e-6),
+        "gripper commands in range"
+    );
+    let accepted = statuses.iter().map(|s| field(s, "chunks_accepted")).max().unwrap_or(0);
+    let ran = statuses.iter().filter(|s| s.contains("state=run")).count();
+    eprintln!(
+        "{} commands checked (arm 0: {}, arm 1: {}), {} status lines ({ran} running), {accepted} chunks accepted, {:.1} s in all",
+        commands.len(),
+        checked[0],
+        checked[1],
+        statuses.len(),
+        started.elapsed().as_secs_f64()
+    );
+    assert!(checked[0] >= 50 && checked[1] >= 50, "commands at the servo rate while the episode played: {checked:?}");
+    assert!(accepted >= 1, "the control loop accepted the artifact's chunks");
+    let final_status = statuses.last().unwrap();
+    assert!(final_status.contains("state=hold") && final_status.contains("shutdown"), "{final_status}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,0 +1,322 @@
+#![allow(clippy::unwrap_used)]
+//! Recording and replay over Zenoh on 127.0.0.1.
+//!
+//! - `kill_9_during_recording_keeps_every_flushed_frame`: the built `flowactor record` binary
+//!   records from a driver stand-in in this process, is killed with SIGKILL once it reported a
+//!   few flushed frames, and Python zarr 2 (`zarr==2.18.7`, as `.ci/run` installs) opens the
+//!   store, finds at least the reported frames and the exact bytes the driver sent.
+//! - `replay_publishes_every_frame_with_the_recorded_bytes`: a store written here is replayed
+//!   as fast as possible; a subscriber receives every frame, byte for byte.
+
+mod support;
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use flowactor_bridge::codecs::{CameraInfo, Header, Image, JointState, RosMessage, Time, TypeHashMode};
+use flowactor_bridge::kinematics::START_ARM_POSE;
+use flowactor_bridge::record::JOINTS_PER_ARM;
+use flowactor_bridge::replay::{ReplaySettings, replay};
+use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher};
+use flowactor_runtime::config::RobotConfig;
+use flowactor_runtime::episode::EpisodeStore;
+use support::{free_port, root, session, sim_robot, temp, write_episode};
+use zenoh::Wait;
+
+fn stamp() -> Time {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap();
+    Time { sec: t.as_secs() as i32, nanosec: t.subsec_nanos() }
+}
+
+/// The colour bytes (rgb8, row-major) of image `seq`: the sequence number in the first four
+/// bytes, then a pattern of it. `PYTHON_CHECK` rebuilds it from those four bytes.
+fn rgb_pattern(seq: u32, n: usize) -> Vec<u8> {
+    let mut v: Vec<u8> = (0..n).map(|i| ((seq as usize * 7 + i * 13) % 251) as u8).collect();
+    v[..4].copy_from_slice(&seq.to_le_bytes());
+    v
+}
+
+/// Depth in metres of pixel `i` of image `seq` (32FC1).
+fn depth_pattern(seq: u32, i: usize) -> f32 {
+    0.5f32 + ((seq as usize + i) % 1000) as f32 * 0.001f32
+}
+
+const PYTHON_CHECK: &str = r#"
+import sys
+import numpy as np
+import zarr
+root = zarr.open(sys.argv[1], mode="r")
+n = int(sys.argv[2])
+names = ["rgb", "depth", "intrinsics", "extrinsics", "joints", "ee_pose"]
+lens = [root["data"][k].shape[0] for k in names]
+assert min(lens) >= n, f"arrays hold {lens} frames, the recorder reported {n} flushed"
+assert root.attrs["flowactor_episodes"] == 1
+assert root["data/joints"].shape[1:] == (2, 7), root["data/joints"].shape
+for t in (0, n - 1):
+    hwc = root["data/rgb"][t][0].transpose(1, 2, 0).reshape(-1)
+    seq = int.from_bytes(bytes(hwc[:4]), "little")
+    i = np.arange(hwc.size)
+    expected = ((seq * 7 + i * 13) % 251).astype(np.uint8)
+    expected[:4] = np.frombuffer(seq.to_bytes(4, "little"), np.uint8)
+    assert (hwc == expected).all(), f"frame {t}: colour differs from image {seq}"
+    d = root["data/depth"][t][0].reshape(-1)
+    m = np.float32(0.5) + ((seq + np.arange(d.size)) % 1000).astype(np.float32) * np.float32(0.001)
+    assert (d == m.astype(np.float16)).all(), f"frame {t}: depth differs from image {seq}"
+    assert np.isfinite(root["data/joints"][t]).all() and np.isfinite(root["data/ee_pose"][t]).all()
+print(f"python zarr: {min(lens)} frames, frames 0 and {n - 1} equal to what the driver sent")
+"#;
+
+/// Publishes joint states at 100 Hz and images at 25 Hz until `done`, like the sim drivers.
+fn driver(robot: RobotConfig, session: zenoh::Session, done: Arc<AtomicBool>) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
+        let names: Vec<String> = robot.arms[0]
+            .joints
+            .iter()
+            .map(|j| j.name.clone())
+            .chain(["gripper", "left_finger", "right_finger"].map(String::from))
+            .collect();
+        let mut joints: Vec<_> = robot
+            .arms
+            .iter()
+            .enumerate()
+            .map(|(i, a)| {
+                RosPublisher::<JointState>::declare(
+                    &session,
+                    &keys,
+                    &a.topics.joint_states,
+                    1 + i as u32,
+                    Delivery::Block,
+                )
+                .unwrap()
+            })
+            .collect();
+        let cam = &robot.cameras[0];
+        let mut color =
+            RosPublisher::<Image>::declare(&session, &keys, &cam.topics.color, 10, Delivery::Block).unwrap();
+        let mut depth =
+            RosPublisher::<Image>::declare(&session, &keys, &cam.topics.depth, 11, Delivery::Block).unwrap();
+        let mut info =
+            RosPublisher::<CameraInfo>::declare(&session, &keys, &cam.topics.info, 12, Delivery::Block).unwrap();
+        let (w, h) = (cam.width, cam.height);
+        let n = (w * h) as usize;
+        let i = &cam.intrinsics;
+        let info_msg = CameraInfo {
+            width: w,
+            height: h,
+            k: [i.fx, 0.0, i.cx, 0.0, i.fy, i.cy, 0.0, 0.0, 1.0],
+            ..CameraInfo::default()
+        };
+        let mut tick = 0u32;
+        while !done.load(Ordering::Acquire) {
+            let header = Header { stamp: stamp(), frame_id: String::new() };
+            for (a, p) in joints.iter_mut().enumerate() {
+                let mut position: Vec<f64> = START_ARM_POSE.to_vec();
+                position[0] = 0.001 * f64::from(tick % 100) * if a == 0 { 1.0 } else { -1.0 };
+                position.extend([0.3, 0.04, -0.04]);
+                let m = JointState { header: header.clone(), name: names.clone(), position, ..JointState::default() };
+                p.publish(&m, 0).unwrap();
+            }
+            if tick.is_multiple_of(4) {
+                let seq = tick / 4;
+                let c = Image {
+                    header: header.clone(),
+                    width: w,
+                    height: h,
+                    encoding: "rgb8".into(),
+                    step: w * 3,
+                    data: rgb_pattern(seq, n * 3),
+                    ..Image::default()
+                };
+                let d = Image {
+                    header: header.clone(),
+                    width: w,
+                    height: h,
+                    encoding: "32FC1".into(),
+                    step: w * 4,
+                    data: (0..n).flat_map(|i| depth_pattern(seq, i).to_le_bytes()).collect(),
+                    ..Image::default()
+                };
+                color.publish(&c, 0).unwrap();
+                depth.publish(&d, 0).unwrap();
+                info.publish(&CameraInfo { header, ..info_msg.clone() }, 0).unwrap();
+            }
+            tick += 1;
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    })
+}
+
+#[test]
+fn kill_9_during_recording_keeps_every_flushed_frame() {
+    let dir = temp("record-kill");
+    let store = dir.join("episodes.zarr");
+    let port = free_port();
+    let driver_session = session(Some(port), None);
+    let done = Arc::new(AtomicBool::new(false));
+    let robot = sim_robot();
+    let feeder = driver(robot, driver_session, done.clone());
+
+    let mut child = Command::new(env!("CARGO_BIN_EXE_flowactor"))
+        .args(["record", "--robot"])
+        .arg(root().join("configs/aloha-sim.toml"))
+        .args(["--connect", &format!("tcp/127.0.0.1:{port}"), "--out"])
+        .arg(&store)
+        .args(["--instruction", "pick up the cube", "--rate", "20", "--print-flushed"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let stdout = BufReader::new(child.stdout.take().unwrap());
+    let flushed = Arc::new(Mutex::new(0u64));
+    let reader = {
+        let flushed = flushed.clone();
+        std::thread::spawn(move || {
+            for line in stdout.lines() {
+                let Ok(line) = line else { break };
+                if let Some(n) = line.strip_prefix("flushed ").and_then(|n| n.trim().parse::<u64>().ok()) {
+                    *flushed.lock().unwrap() = n;
+                }
+            }
+        })
+    };
+    let deadline = Instant::now() + Duration::from_secs(40);
+    while *flushed.lock().unwrap() < 8 {
+        assert!(Instant::now() < deadline, "the recorder reported only {} flushed frames", *flushed.lock().unwrap());
+        assert!(child.try_wait().unwrap().is_none(), "the recorder exited early");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // The last count it reported before dying is the promise to check.
+    let promised = {
+        let f = flushed.lock().unwrap();
+        child.kill().unwrap(); // SIGKILL
+        *f
+    };
+    let status = child.wait().unwrap();
+    assert!(!status.success(), "killed: {status:?}");
+    reader.join().unwrap();
+    done.store(true, Ordering::Release);
+    feeder.join().unwrap();
+
+    let store_rs = EpisodeStore::open(&store).unwrap();
+    assert!(store_rs.episodes().is_empty(), "the killed episode was never closed");
+    assert!(
+        store_rs.unfinished_frames() as u64 >= promised,
+        "{} frames on disk, {promised} reported flushed",
+        store_rs.unfinished_frames()
+    );
+    let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
+    let out = Command::new(&python)
+        .arg("-c")
+        .arg(PYTHON_CHECK)
+        .arg(&store)
+        .arg(promised.to_string())
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run `{python}` ({e}): this test needs python3 with zarr==2.18.7"));
+    let (so, se) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "python zarr check failed:\n{so}\n{se}");
+    eprintln!("{so}(killed after {promised} flushed frames)");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn replay_publishes_every_frame_with_the_recorded_bytes() {
+    let dir = temp("replay-bytes");
+    let path = dir.join("episode.zarr");
+    let robot = sim_robot();
+    let frames = 12;
+    write_episode(&path, &robot, frames, 50.0);
+
+    let port = free_port();
+    let listener = session(Some(port), None);
+    let publisher = session(None, Some(port));
+    let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
+    let colors: Arc<Mutex<Vec<Image>>> = Arc::default();
+    let depths: Arc<Mutex<Vec<Image>>> = Arc::default();
+    let joints: Arc<Mutex<Vec<Vec<JointState>>>> = Arc::new(Mutex::new(vec![Vec::new(), Vec::new()]));
+    let infos: Arc<Mutex<Vec<CameraInfo>>> = Arc::default();
+    let cam = &robot.cameras[0];
+    let mut subs = Vec::new();
+    for (topic, sink) in [(&cam.topics.color, colors.clone()), (&cam.topics.depth, depths.clone())] {
+        let key = keys.subscribe::<Image>(topic).unwrap();
+        subs.push(
+            listener
+                .declare_subscriber(key)
+                .callback(move |s| sink.lock().unwrap().push(Image::decode(&s.payload().to_bytes()).unwrap()))
+                .wait()
+                .unwrap(),
+        );
+    }
+    for (a, arm) in robot.arms.iter().enumerate() {
+        let sink = joints.clone();
+        let key = keys.subscribe::<JointState>(&arm.topics.joint_states).unwrap();
+        subs.push(
+            listener
+                .declare_subscriber(key)
+                .callback(move |s| sink.lock().unwrap()[a].push(JointState::decode(&s.payload().to_bytes()).unwrap()))
+                .wait()
+                .unwrap(),
+        );
+    }
+    let sink = infos.clone();
+    subs.push(
+        listener
+            .declare_subscriber(keys.subscribe::<CameraInfo>(&cam.topics.info).unwrap())
+            .callback(move |s| sink.lock().unwrap().push(CameraInfo::decode(&s.payload().to_bytes()).unwrap()))
+            .wait()
+            .unwrap(),
+    );
+    let settings = ReplaySettings {
+        store: path.clone(),
+        episode: None,
+        as_fast_as_possible: true,
+        repeat: 1,
+        hash: TypeHashMode::Humble,
+        wait_for_subscribers: Duration::from_secs(10),
+    };
+    let report = replay(&robot, &publisher, &settings, &AtomicBool::new(false), &mut |_| {}).unwrap();
+    assert!(report.subscribers_matched);
+    assert_eq!(report.frames, frames as u64);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while (colors.lock().unwrap().len() < frames || joints.lock().unwrap()[1].len() < frames)
+        && Instant::now() < deadline
+    {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+
+    let store = EpisodeStore::open(&path).unwrap();
+    let (colors, depths, joints, infos) =
+        (colors.lock().unwrap(), depths.lock().unwrap(), joints.lock().unwrap(), infos.lock().unwrap());
+    assert_eq!(colors.len(), frames, "colour images received");
+    assert_eq!(depths.len(), frames, "depth images received");
+    assert_eq!(infos.len(), frames, "camera infos received");
+    let (h, w) = (cam.height as usize, cam.width as usize);
+    let pixels = h * w;
+    for t in 0..frames {
+        let rgb = store.rgb(t).unwrap();
+        let hwc: Vec<u8> = (0..pixels).flat_map(|p| [rgb[p], rgb[pixels + p], rgb[2 * pixels + p]]).collect();
+        assert_eq!(colors[t].encoding, "rgb8");
+        assert!(colors[t].data == hwc, "frame {t}: colour bytes differ");
+        // The sim camera is configured `32FC1`: the recorded f16 metres, widened.
+        let depth: Vec<u8> = store.depth(t).unwrap().iter().flat_map(|d| d.to_f32().to_le_bytes()).collect();
+        assert_eq!(depths[t].encoding, "32FC1");
+        assert!(depths[t].data == depth, "frame {t}: depth bytes differ");
+        assert_eq!(colors[t].header.stamp, depths[t].header.stamp, "frame {t}: one stamp per frame");
+        let k = store.intrinsics(t);
+        assert!(infos[t].k.iter().zip(k).all(|(a, b)| *a == f64::from(*b)), "frame {t}: intrinsics");
+        for (a, arm) in joints.iter().enumerate() {
+            let q = &store.joints(t)[a * JOINTS_PER_ARM..(a + 1) * JOINTS_PER_ARM];
+            let got: Vec<f32> = arm[t].position[..JOINTS_PER_ARM].iter().map(|&x| x as f32).collect();
+            assert_eq!(got, q, "frame {t} arm {a}: joint positions");
+            let openness = f64::from(store.ee_pose(t)[a * 8 + 7]);
+            let finger =
+                flowactor_bridge::observation::openness(&robot.arms[a].gripper, arm[t].position[JOINTS_PER_ARM]);
+            assert!((finger - openness).abs() < 1e-6, "frame {t} arm {a}: openness {finger} vs {openness}");
+        }
+    }
+    drop(subs);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,0 +1,76 @@
+//! Shared by the root package's integration tests: the sim robot, temporary folders, loopback
+//! sessions and a synthetic recorded episode.
+#![allow(dead_code, clippy::unwrap_used)] // each test file uses a part
+
+use std::path::{Path, PathBuf};
+
+use flowactor_bridge::kinematics::START_ARM_POSE;
+use flowactor_bridge::transport::zenoh_io::open_session;
+use flowactor_runtime::config::RobotConfig;
+use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
+use flowactor_runtime::episode::{EpisodeWriter, Frame};
+use half::f16;
+
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn sim_robot() -> RobotConfig {
+    flowactor_runtime::config::load(root().join("configs/aloha-sim.toml")).unwrap()
+}
+
+pub fn temp(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("{name}-{}", std::process::id()));
+    std::fs::remove_dir_all(&d).ok();
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+pub fn session(listen: Option<u16>, connect: Option<u16>) -> zenoh::Session {
+    let ep = |p: Option<u16>| p.map(|p| vec![format!("tcp/127.0.0.1:{p}")]).unwrap_or_default();
+    open_session(&ZenohConfig {
+        mode: ZenohMode::Peer,
+        connect: ep(connect),
+        listen: ep(listen),
+        multicast_scouting: false,
+    })
+    .unwrap()
+}
+
+/// A short episode for the sim robot: colour and depth patterns of `t`, joints moving.
+pub fn write_episode(path: &Path, robot: &RobotConfig, frames: usize, fps: f64) {
+    let layout = flowactor_bridge::record::layout(robot, fps).unwrap();
+    let (h, w) = (layout.image_size[0], layout.image_size[1]);
+    let mut writer = EpisodeWriter::create(path, layout).unwrap();
+    writer.begin_episode("replay me").unwrap();
+    let cam = &robot.cameras[0];
+    let k = cam.k();
+    let intrinsics: Vec<f32> = (0..9).map(|i| k[(i / 3, i % 3)]).collect();
+    let e = cam.camera_to_mount.matrix();
+    let extrinsics: Vec<f32> = (0..16).map(|i| e[(i / 4, i % 4)] as f32).collect();
+    for t in 0..frames {
+        let rgb: Vec<u8> = (0..3 * h * w).map(|i| ((t * 31 + i * 7) % 256) as u8).collect();
+        let depth: Vec<f16> = (0..h * w).map(|i| f16::from_f32(0.6 + ((t + i) % 300) as f32 * 0.001)).collect();
+        let mut joints = Vec::new();
+        let mut ee = Vec::new();
+        for a in 0..2 {
+            joints.extend(START_ARM_POSE.iter().map(|&q| q as f32 + 0.001 * t as f32));
+            joints.push(0.2 + a as f32 * 0.1);
+            ee.extend([0.0, 0.5, 0.3, 0.0, 0.0, 0.0, 1.0, 0.25 + 0.01 * t as f32]);
+        }
+        let frame = Frame {
+            rgb: &rgb,
+            depth: &depth,
+            intrinsics: &intrinsics,
+            extrinsics: &extrinsics,
+            joints: &joints,
+            ee_pose: &ee,
+        };
+        writer.push(&frame).unwrap();
+    }
+    writer.end_episode().unwrap();
+}
