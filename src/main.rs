@@ -95,6 +95,12 @@ enum Command {
         /// Seed of the denoising noise.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Executor: `native` (the runtime's allocation-free static plan) or `tract` (reference).
+        #[arg(long, default_value = "native")]
+        engine: String,
+        /// Threads of the native plan (0: all cores).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
         /// Also record the run's inputs into this new store.
         #[arg(long)]
         record: Option<PathBuf>,
@@ -169,21 +175,33 @@ fn main() -> ExitCode {
                 wait_for_subscribers,
             })
         }
-        Command::Run { robot: r, model, instruction, chunk_step_ms, blend_ms, alignment_ms, seconds, seed, record } => {
-            robot::run(&robot::RunArgs {
-                endpoints: r.endpoints(),
-                robot: r.robot,
-                model,
-                instruction,
-                ros: r.ros,
-                chunk_step_ms,
-                blend_ms,
-                alignment_ms,
-                seconds,
-                seed,
-                record,
-            })
-        }
+        Command::Run {
+            robot: r,
+            model,
+            instruction,
+            chunk_step_ms,
+            blend_ms,
+            alignment_ms,
+            seconds,
+            seed,
+            engine,
+            threads,
+            record,
+        } => robot::run(&robot::RunArgs {
+            endpoints: r.endpoints(),
+            robot: r.robot,
+            model,
+            instruction,
+            ros: r.ros,
+            chunk_step_ms,
+            blend_ms,
+            alignment_ms,
+            seconds,
+            seed,
+            engine,
+            threads,
+            record,
+        }),
         Command::BenchTransport { child: Some(c), .. } => {
             let (frames, rate) = (c[2].parse().unwrap_or(0), c[3].parse().unwrap_or(1.0));
             robot::bench_child(&c[0], &c[1], frames, rate)

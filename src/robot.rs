@@ -24,7 +24,7 @@ use flowactor_bridge::transport::zenoh_io::open_session;
 use flowactor_runtime::config::{RobotConfig, load};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use crate::policy::ArtifactPolicy;
+use crate::policy::{AdapterOptions, ArtifactPolicy};
 
 /// Zenoh endpoints that replace the robot file's when given.
 #[derive(Debug, Clone, Default)]
@@ -193,6 +193,10 @@ pub struct RunArgs {
     pub alignment_ms: f64,
     pub seconds: Option<f64>,
     pub seed: u64,
+    /// `native` (the runtime's static plan) or `tract` (the reference executor).
+    pub engine: String,
+    /// Native plan threads (0: all cores).
+    pub threads: usize,
     /// Also record the run's inputs into this store.
     pub record: Option<PathBuf>,
 }
@@ -200,7 +204,10 @@ pub struct RunArgs {
 pub fn run(a: &RunArgs) -> Result<()> {
     let robot = load_robot(&a.robot, &a.endpoints)?;
     let hash = hash_mode(&a.ros)?;
-    let policy = ArtifactPolicy::open(&a.model, &robot, &a.instruction, ms_to_nanos(a.chunk_step_ms), a.seed)?;
+    let engine = a.engine.parse().map_err(|e: String| anyhow::anyhow!("--engine: {e}"))?;
+    let options = AdapterOptions { engine, threads: a.threads, seed: a.seed, chunk_step: ms_to_nanos(a.chunk_step_ms) };
+    let policy = ArtifactPolicy::open(&a.model, &robot, &a.instruction, options)?;
+    let [encoder, denoiser] = policy.engines();
     let settings = RunSettings {
         hash,
         blend: ms_to_nanos(a.blend_ms),
@@ -232,7 +239,11 @@ pub fn run(a: &RunArgs) -> Result<()> {
         })
         .transpose()
         .context("cannot start the recorder thread")?;
-    eprintln!("running `{}` on `{}` (Ctrl-C holds the arms and stops)", a.model.display(), robot.name);
+    eprintln!(
+        "running `{}` on `{}` (encoder on {encoder}, denoiser on {denoiser}; Ctrl-C holds the arms and stops)",
+        a.model.display(),
+        robot.name
+    );
     let result = flowactor_bridge::run::run(&robot, &session, Box::new(policy), &settings, &stop);
     recording_stop.store(true, Ordering::Release);
     let recorded = recorder.map(|t| t.join());

@@ -2,7 +2,8 @@
 //! The robot workflow end to end, over Zenoh on 127.0.0.1, with the built binaries:
 //! `flowactor replay` of a short recorded episode (the drivers' stand-in) -> `flowactor run` (the
 //! bridge: observation assembly, a real compact model artifact built here with the export crate
-//! and run by the runtime's tract executor, the control loop, safety) -> the commands it
+//! and run by the runtime's `Policy`, on the native plan and on tract, the control loop,
+//! safety) -> the commands it
 //! publishes, received here: every one counted and checked against the joint limits (with the
 //! safety margin) and the joint velocity limit. Ctrl-C (SIGINT) then stops the run cleanly: the
 //! last status says `hold` with `shutdown`, and the process exits with success.
@@ -31,9 +32,18 @@ use zenoh::Wait;
 type Commands = Arc<Mutex<Vec<(usize, Vec<f32>)>>>;
 
 #[test]
-fn replayed_episode_drives_a_real_artifact_and_every_command_is_within_limits() {
+fn replayed_episode_drives_a_real_artifact_on_the_native_plan_within_limits() {
+    scenario("native");
+}
+
+#[test]
+fn replayed_episode_drives_a_real_artifact_on_tract_within_limits() {
+    scenario("tract");
+}
+
+fn scenario(engine: &str) {
     let started = Instant::now();
-    let dir = temp("end-to-end");
+    let dir = temp(&format!("end-to-end-{engine}"));
     let robot = sim_robot();
     let store = dir.join("episode.zarr");
     write_episode(&store, &robot, 50, 50.0);
@@ -56,7 +66,7 @@ fn replayed_episode_drives_a_real_artifact_and_every_command_is_within_limits() 
         .arg(&config)
         .args(["--listen", &ep, "--model"])
         .arg(&artifact)
-        .args(["--instruction", "transfer the cube", "--seconds", "50"])
+        .args(["--instruction", "transfer the cube", "--seconds", "50", "--threads", "1", "--engine", engine])
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .spawn()
@@ -153,7 +163,7 @@ fn replayed_episode_drives_a_real_artifact_and_every_command_is_within_limits() 
             .unwrap_or_else(|| panic!("no {key} in `{line}`"))
     };
     let report = run_out.lines().find(|l| l.starts_with("ticks=")).unwrap_or_else(|| panic!("no report: {run_out}"));
-    eprintln!("flowactor run: {report}");
+    eprintln!("flowactor run ({engine}): {report}");
     assert!(field(report, "policy_steps") >= 1, "the artifact ran: {report}");
     assert_eq!(field(report, "publish_errors"), 0, "{report}");
 
