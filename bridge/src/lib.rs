@@ -15,7 +15,8 @@
 //! - [`codecs`]: CDR for the ROS 2 messages the ALOHA drivers speak, rmw_zenoh key expressions and
 //!   the rmw_zenoh sample attachment;
 //! - [`transport`]: Zenoh sessions from the robot file, typed publishers and newest-only
-//!   subscribers for every configured topic, our status and enable topics; iceoryx2 RGB-D frames
+//!   subscribers for every configured topic, our status and enable topics, rmw_zenoh graph
+//!   (liveliness) tokens so ROS tools see the bridge; iceoryx2 RGB-D frames
 //!   for same-host cameras (and the `flowactor-frames` publisher);
 //! - [`observation`]: newest frame per camera, joint states, FK poses, proprioception history,
 //!   alignment and staleness;
@@ -27,7 +28,7 @@
 //!   thread; [`replay`]: a recorded episode published as the drivers would (Zenoh or iceoryx2);
 //! - [`bench`]: the transport latency benchmark behind `flowactor bench-transport`.
 //!
-//! Not built yet: rmw_zenoh liveliness tokens, temporal ensembling. The policy behind
+//! Not built yet: temporal ensembling. The policy behind
 //! [`control::Policy`] is plugged in by the `flowactor` command (today the runtime's tract
 //! reference executor, through an adapter in the root crate).
 

@@ -117,3 +117,56 @@ fn images_become_frames_only_when_they_match_the_camera() {
     let short = Image { data: vec![0; 10], ..color.clone() };
     assert!(frame_from_images(0, cam, &short, &depth, 0).unwrap_err().to_string().contains("colour"));
 }
+
+/// The rmw_zenoh graph: another session lists the bridge's node token and one token per topic
+/// with `liveliness().get("@ros2_lv/**")`, and sees them go when the bridge's topics are dropped.
+#[test]
+fn graph_tokens_are_visible_to_another_session_and_retracted_on_drop() {
+    use zenoh::Wait;
+    let robot = support::sim_robot();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let bridge = open_session(&ZenohConfig {
+        mode: ZenohMode::Peer,
+        connect: vec![],
+        listen: vec![ep.clone()],
+        multicast_scouting: false,
+    })
+    .unwrap();
+    let tool = open_session(&ZenohConfig {
+        mode: ZenohMode::Peer,
+        connect: vec![ep],
+        listen: vec![],
+        multicast_scouting: false,
+    })
+    .unwrap();
+    let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
+    let io = RobotIo::declare(&bridge, &robot, &keys, Arc::new(MonotonicClock::new())).unwrap();
+    let declared: Vec<String> = io.graph_keys().to_vec();
+    // Node + 3 per camera + 3 per arm + enable + status.
+    assert_eq!(declared.len(), 1 + 3 * robot.cameras.len() + 3 * robot.arms.len() + 2);
+    let zid = bridge.zid().to_string();
+    assert_eq!(declared[0], format!("@ros2_lv/0/{zid}/0/0/NN/%/%/flowactor_bridge"));
+    assert!(declared.iter().any(|k| k.contains("/MS/%/%/flowactor_bridge/%follower_left%joint_states/")));
+    assert!(declared.iter().any(|k| k.contains("/MP/%/%/flowactor_bridge/%follower_right%commands%joint_group/")));
+    assert!(
+        declared.iter().any(|k| k.contains("/MP/%/%/flowactor_bridge/%flowactor%status/std_msgs::msg::dds_::String_/"))
+    );
+
+    let listed = || -> Vec<String> {
+        let replies = tool.liveliness().get("@ros2_lv/**").wait().unwrap();
+        let mut out = Vec::new();
+        while let Ok(r) = replies.recv() {
+            if let Ok(s) = r.result() {
+                out.push(s.key_expr().as_str().to_owned());
+            }
+        }
+        out.sort();
+        out
+    };
+    let mut want = declared.clone();
+    want.sort();
+    wait_for("the graph tokens", || listed() == want);
+    drop(io);
+    wait_for("the tokens to be retracted", || listed().is_empty());
+}

@@ -8,5 +8,6 @@
 //! not ask for.
 
 pub mod frames;
+pub mod graph;
 pub mod robot_io;
 pub mod zenoh_io;

@@ -13,8 +13,9 @@
 
 use std::sync::Arc;
 
-use flowactor_runtime::config::robot::{CameraConfig, DepthEncoding, RobotConfig};
+use flowactor_runtime::config::robot::{CameraConfig, DepthEncoding, KeyStyle, RobotConfig};
 
+use super::graph::{Endpoint, EndpointKind, GraphTokens};
 use super::zenoh_io::{Delivery, Keys, LatestSubscriber, RosPublisher, ZenohError};
 use crate::clock::{Clock, Nanos};
 use crate::codecs::{BoolMsg, CameraInfo, Image, JointGroupCommand, JointSingleCommand, JointState, StringMsg};
@@ -52,6 +53,8 @@ pub struct RobotIo {
     pub enable: LatestSubscriber<BoolMsg>,
     status: RosPublisher<StringMsg>,
     status_msg: StringMsg,
+    /// rmw_zenoh graph tokens (rmw_zenoh key style only).
+    graph: Option<GraphTokens>,
 }
 
 impl RobotIo {
@@ -97,13 +100,24 @@ impl RobotIo {
                 })
             })
             .collect::<Result<Vec<_>, ZenohError>>()?;
+        let graph = if keys.style == KeyStyle::RmwZenoh {
+            Some(GraphTokens::declare(session, keys, &graph_endpoints(robot, keys)?)?)
+        } else {
+            None
+        };
         Ok(Self {
             cameras,
             arms,
             enable: LatestSubscriber::declare(session, keys, ENABLE_TOPIC, clock)?,
             status: RosPublisher::declare(session, keys, STATUS_TOPIC, next(), Delivery::Drop)?,
             status_msg: StringMsg::default(),
+            graph,
         })
+    }
+
+    /// The rmw_zenoh graph token keys declared for this node (empty in `ros2dds` key style).
+    pub fn graph_keys(&self) -> &[String] {
+        self.graph.as_ref().map_or(&[], GraphTokens::keys)
     }
 
     /// Publishes one arm's command: six joints (`joint_group`, name `arm`) then the gripper
@@ -128,6 +142,25 @@ impl RobotIo {
     pub fn operator_enabled(&self) -> bool {
         self.enable.latest().try_read(0, |r| r.message.data).is_some_and(|(_, on)| on)
     }
+}
+
+/// Every topic of [`RobotIo`] as a graph endpoint, in declaration order.
+fn graph_endpoints(robot: &RobotConfig, keys: &Keys) -> Result<Vec<Endpoint>, ZenohError> {
+    let (sub, publ, h) = (EndpointKind::Subscription, EndpointKind::Publisher, keys.hash);
+    let mut e = Vec::new();
+    for c in &robot.cameras {
+        e.push(Endpoint::of::<Image>(sub, &c.topics.color, h)?);
+        e.push(Endpoint::of::<Image>(sub, &c.topics.depth, h)?);
+        e.push(Endpoint::of::<CameraInfo>(sub, &c.topics.info, h)?);
+    }
+    for a in &robot.arms {
+        e.push(Endpoint::of::<JointState>(sub, &a.topics.joint_states, h)?);
+        e.push(Endpoint::of::<JointGroupCommand>(publ, &a.topics.joint_group, h)?);
+        e.push(Endpoint::of::<JointSingleCommand>(publ, &a.topics.joint_single, h)?);
+    }
+    e.push(Endpoint::of::<BoolMsg>(sub, ENABLE_TOPIC, h)?);
+    e.push(Endpoint::of::<StringMsg>(publ, STATUS_TOPIC, h)?);
+    Ok(e)
 }
 
 /// An image that does not match its camera's configuration.
