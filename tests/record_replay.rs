@@ -320,3 +320,85 @@ fn replay_publishes_every_frame_with_the_recorded_bytes() {
     drop(subs);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Replay with camera frames over iceoryx2 (joint states and camera info over Zenoh) feeding the
+/// recorder, which reads the frames from iceoryx2 too: every recorded frame is one of the source
+/// frames, byte for byte (colour, depth through f16 -> 32FC1 -> f16, intrinsics, extrinsics),
+/// with one of the source joint vectors and its openness.
+#[test]
+fn replay_over_iceoryx2_records_back_to_the_source_frames() {
+    use flowactor_bridge::record::{RecordSettings, record};
+    let mut robot = sim_robot();
+    robot.transport.shared_memory_frames = true;
+    // iceoryx2 services are host-wide: a camera name of this process's own.
+    robot.cameras[0].name = format!("top{}", std::process::id());
+    let dir = temp("replay-record-iceoryx2");
+    let (source, recorded) = (dir.join("source.zarr"), dir.join("recorded.zarr"));
+    let source_frames = 30;
+    write_episode(&source, &robot, source_frames, 50.0);
+
+    let port = free_port();
+    let (rec_session, rep_session) = (session(Some(port), None), session(None, Some(port)));
+    let recorder = {
+        let (robot, out) = (robot.clone(), recorded.clone());
+        std::thread::spawn(move || {
+            let settings = RecordSettings {
+                out,
+                instruction: "again".into(),
+                rate_hz: 25.0,
+                max_frames: Some(20),
+                max_duration: Some(Duration::from_secs(30)),
+                hash: TypeHashMode::Humble,
+                queue: 64,
+            };
+            record(&robot, &rec_session, &settings, &AtomicBool::new(false), &mut |_| {})
+        })
+    };
+    let stop_replay = Arc::new(AtomicBool::new(false));
+    let player = {
+        let (robot, store, stop) = (robot.clone(), source.clone(), stop_replay.clone());
+        std::thread::spawn(move || {
+            let settings = ReplaySettings {
+                store,
+                episode: None,
+                as_fast_as_possible: false,
+                repeat: 20,
+                hash: TypeHashMode::Humble,
+                wait_for_subscribers: Duration::from_secs(10),
+            };
+            replay(&robot, &rep_session, &settings, &stop, &mut |_| {})
+        })
+    };
+    let report = recorder.join().unwrap().unwrap();
+    stop_replay.store(true, Ordering::Release);
+    let replayed = player.join().unwrap().unwrap();
+    eprintln!("{report:?}\nreplayed {} frames", replayed.frames);
+    assert_eq!(report.progress.flushed, 20);
+    assert!(report.episode_closed);
+
+    let (src, rec) = (EpisodeStore::open(&source).unwrap(), EpisodeStore::open(&recorded).unwrap());
+    assert_eq!(rec.episodes(), &[0..20]);
+    assert_eq!(rec.instruction(0), "again");
+    assert_eq!(rec.layout().cameras, src.layout().cameras);
+    let mut seen = std::collections::BTreeSet::new();
+    for t in 0..20 {
+        let rgb = rec.rgb(t).unwrap();
+        // Source colour byte 0 is 31 s mod 256 (write_episode); 223 is 31's inverse mod 256.
+        let s = usize::from(rgb[0]) * 223 % 256;
+        assert!(s < source_frames, "frame {t}: colour is no source frame");
+        seen.insert(s);
+        assert!(rgb == src.rgb(s).unwrap(), "frame {t}: colour differs from source frame {s}");
+        assert!(rec.depth(t).unwrap() == src.depth(s).unwrap(), "frame {t}: depth differs from source frame {s}");
+        assert_eq!(rec.intrinsics(t), src.intrinsics(s), "frame {t}: intrinsics");
+        assert_eq!(rec.extrinsics(t), src.extrinsics(s), "frame {t}: extrinsics");
+        let j = rec.joints(t);
+        let matching = (0..source_frames).find(|&k| src.joints(k) == j);
+        let k = matching.unwrap_or_else(|| panic!("frame {t}: joints {j:?} are no source frame's"));
+        for a in 0..2 {
+            let (got, want) = (rec.ee_pose(t)[a * 8 + 7], src.ee_pose(k)[a * 8 + 7]);
+            assert!((got - want).abs() < 1e-5, "frame {t} arm {a}: openness {got} vs {want}");
+        }
+    }
+    assert!(seen.len() >= 5, "the recording followed the replay: source frames {seen:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
