@@ -377,7 +377,8 @@ fn replay_over_iceoryx2_records_back_to_the_source_frames() {
     assert!(report.episode_closed);
 
     let (src, rec) = (EpisodeStore::open(&source).unwrap(), EpisodeStore::open(&recorded).unwrap());
-    assert_eq!(rec.episodes(), &[0..20]);
+    assert_eq!(rec.episodes().len(), 1);
+    assert_eq!(rec.episodes()[0], 0..20);
     assert_eq!(rec.instruction(0), "again");
     assert_eq!(rec.layout().cameras, src.layout().cameras);
     let mut seen = std::collections::BTreeSet::new();
