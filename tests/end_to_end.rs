@@ -61,12 +61,16 @@ fn scenario(engine: &str) {
     let port = free_port();
     let ep = format!("tcp/127.0.0.1:{port}");
     let config = root().join("configs/aloha-sim.toml");
+    // The run also records its inputs (flushed and closed on Ctrl-C).
+    let recording = dir.join("run.zarr");
     let mut run = Command::new(env!("CARGO_BIN_EXE_flowactor"))
         .args(["run", "--robot"])
         .arg(&config)
         .args(["--listen", &ep, "--model"])
         .arg(&artifact)
         .args(["--instruction", "transfer the cube", "--seconds", "50", "--threads", "1", "--engine", engine])
+        .arg("--record")
+        .arg(&recording)
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .spawn()
@@ -210,5 +214,13 @@ fn scenario(engine: &str) {
     assert!(accepted >= 1, "the control loop accepted the artifact's chunks");
     let final_status = statuses.last().unwrap();
     assert!(final_status.contains("state=hold") && final_status.contains("shutdown"), "{final_status}");
+    let recorded = flowactor_runtime::episode::EpisodeStore::open(&recording).unwrap();
+    let frames = recorded.episodes().first().map_or(0, |r| r.len());
+    eprintln!("the run recorded {frames} frames");
+    assert!(
+        recorded.episodes().len() == 1 && frames >= 50,
+        "the run's recording was closed on Ctrl-C: {frames} frames"
+    );
+    assert!(run_out.contains(&format!("recorded {frames} frames")), "{run_out}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -321,6 +321,51 @@ fn replay_publishes_every_frame_with_the_recorded_bytes() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Ctrl-C (SIGINT) during `flowactor record`: the queue is drained and the episode closed, so
+/// the store has one finished episode with at least the frames reported flushed.
+#[test]
+fn ctrl_c_during_recording_closes_the_episode() {
+    let dir = temp("record-sigint");
+    let store = dir.join("episodes.zarr");
+    let port = free_port();
+    let driver_session = session(Some(port), None);
+    let done = Arc::new(AtomicBool::new(false));
+    let feeder = driver(sim_robot(), driver_session, done.clone());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_flowactor"))
+        .args(["record", "--robot"])
+        .arg(root().join("configs/aloha-sim.toml"))
+        .args(["--connect", &format!("tcp/127.0.0.1:{port}"), "--out"])
+        .arg(&store)
+        .args(["--instruction", "stack the blocks", "--rate", "20", "--print-flushed"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let mut flushed = 0u64;
+    while flushed < 5 {
+        let line = lines.next().expect("the recorder ended before 5 frames").unwrap();
+        if let Some(n) = line.strip_prefix("flushed ").and_then(|n| n.trim().parse().ok()) {
+            flushed = n;
+        }
+    }
+    let pid = child.id().to_string();
+    assert!(Command::new("kill").args(["-INT", &pid]).status().unwrap().success());
+    let rest: Vec<String> = lines.map_while(Result::ok).collect();
+    let status = child.wait().unwrap();
+    done.store(true, Ordering::Release);
+    feeder.join().unwrap();
+    assert!(status.success(), "record exited with {status:?}: {rest:?}");
+    let store_rs = EpisodeStore::open(&store).unwrap();
+    assert_eq!(store_rs.episodes().len(), 1, "{rest:?}");
+    let frames = store_rs.episodes()[0].len() as u64;
+    assert!(frames >= flushed, "{frames} frames in the closed episode, {flushed} reported flushed");
+    assert_eq!(store_rs.instruction(0), "stack the blocks");
+    assert_eq!(store_rs.unfinished_frames(), 0);
+    assert!(rest.iter().any(|l| l.contains(&format!("{frames} frames")) && l.contains("episode closed")), "{rest:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// Replay with camera frames over iceoryx2 (joint states and camera info over Zenoh) feeding the
 /// recorder, which reads the frames from iceoryx2 too: every recorded frame is one of the source
 /// frames, byte for byte (colour, depth through f16 -> 32FC1 -> f16, intrinsics, extrinsics),
