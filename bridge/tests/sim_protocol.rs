@@ -10,11 +10,9 @@
 
 mod support;
 
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use flowactor_bridge::clock::{Clock, MonotonicClock};
 use flowactor_bridge::codecs::TypeHashMode;
@@ -23,67 +21,15 @@ use flowactor_bridge::kinematics::{Joints, START_ARM_POSE};
 use flowactor_bridge::observation::arm_sample_from_joint_state;
 use flowactor_bridge::safety::{ArmState, Interventions};
 use flowactor_bridge::transport::robot_io::{RobotIo, frame_from_images};
-use flowactor_bridge::transport::zenoh_io::{Keys, open_session};
-use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
-
-/// The simulator child process, killed when the test ends (passing or not).
-struct Sim(Child);
-
-impl Drop for Sim {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn start_sim(endpoint: &str) -> Sim {
-    let sim_dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../sim");
-    let venv = std::env::var_os("FLOWACTOR_SIM_VENV").map_or_else(|| sim_dir.join(".venv"), PathBuf::from);
-    let python = venv.join("bin/python");
-    assert!(
-        python.exists(),
-        "the simulator's Python environment is missing ({} does not exist): run sim/setup.sh \
-         (or set FLOWACTOR_SIM_VENV to the venv it made)",
-        python.display()
-    );
-    let child = Command::new(&python)
-        .args(["-m", "flowactor_sim", "--task", "transfer_cube", "--lockstep", "--camera-every", "10", "--listen"])
-        .arg(endpoint)
-        .current_dir(&sim_dir)
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap_or_else(|e| panic!("cannot start the simulator with {}: {e}", python.display()));
-    Sim(child)
-}
-
-fn wait_for(what: &str, secs: u64, mut ok: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !ok() {
-        assert!(start.elapsed() < Duration::from_secs(secs), "timed out after {secs} s waiting for {what}");
-        std::thread::sleep(Duration::from_millis(5));
-    }
-}
+use flowactor_bridge::transport::zenoh_io::Keys;
+use support::sim::wait_for;
 
 #[test]
 fn the_bridge_reads_and_drives_the_simulator() {
     let robot = support::sim_robot();
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut sim = start_sim(&endpoint);
-    let cfg = ZenohConfig { mode: ZenohMode::Peer, connect: vec![endpoint], listen: vec![], multicast_scouting: false };
-    // The sim may take a few seconds to import MuJoCo and listen: retry the connection.
-    let start = Instant::now();
-    let session = loop {
-        match open_session(&cfg) {
-            Ok(s) => break s,
-            Err(e) => {
-                assert!(start.elapsed() < Duration::from_secs(60), "cannot connect to the simulator: {e}");
-                assert!(sim.0.try_wait().unwrap().is_none(), "the simulator exited early");
-                std::thread::sleep(Duration::from_millis(200));
-            }
-        }
-    };
+    let endpoint = support::sim::free_endpoint();
+    let mut sim = support::sim::start(&endpoint, &["--task", "transfer_cube", "--lockstep", "--camera-every", "10"]);
+    let session = support::sim::connect(&mut sim, &endpoint);
     let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
     let mut io = RobotIo::declare(&session, &robot, &keys, clock.clone()).unwrap();

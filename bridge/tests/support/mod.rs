@@ -13,3 +13,4 @@ pub fn sim_robot() -> RobotConfig {
 }
 
 pub mod control;
+pub mod sim;
