@@ -2,8 +2,8 @@
 //!
 //! Tests and benchmarks install [`CountingAllocator`] as their `#[global_allocator]` and wrap the
 //! code under test in [`count`]. Only allocations made by the calling thread while [`count`] runs
-//! are counted, so a test harness's other threads cannot disturb the figure; [`count_all_threads`]
-//! counts every thread (for code that runs on a thread pool). It forwards every
+//! are counted, so a test harness's other threads cannot disturb the figure; the native plan's
+//! thread pool carries the flag to its workers for each job, so their work counts too. It forwards every
 //! call to the system allocator unchanged; it must never be installed in the robot's binaries.
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -11,8 +11,6 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-/// Set by [`count_all_threads`]: every thread's allocations count.
-static EVERY_THREAD: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 thread_local! {
     static COUNTING: Cell<bool> = const { Cell::new(false) };
@@ -26,7 +24,7 @@ pub struct CountingAllocator;
 // const-initialised thread-local (which never allocates) and bumps an atomic.
 unsafe impl GlobalAlloc for CountingAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if EVERY_THREAD.load(Ordering::Relaxed) || COUNTING.with(Cell::get) {
+        if COUNTING.with(Cell::get) {
             ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: same contract as our caller's.
@@ -39,7 +37,7 @@ unsafe impl GlobalAlloc for CountingAllocator {
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if EVERY_THREAD.load(Ordering::Relaxed) || COUNTING.with(Cell::get) {
+        if COUNTING.with(Cell::get) {
             ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: same contract as our caller's.
@@ -57,13 +55,13 @@ pub fn count<R>(f: impl FnOnce() -> R) -> (R, usize) {
     (r, ALLOCATIONS.load(Ordering::Relaxed) - before)
 }
 
-/// As [`count`], but counting the allocations of every thread of the process while `f` runs:
-/// worker threads (the native plan's pool) included. Use it only where no other thread of the
-/// process is active (a test binary with one test, a benchmark).
-pub fn count_all_threads<R>(f: impl FnOnce() -> R) -> (R, usize) {
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
-    EVERY_THREAD.store(true, Ordering::SeqCst);
-    let r = f();
-    EVERY_THREAD.store(false, Ordering::SeqCst);
-    (r, ALLOCATIONS.load(Ordering::SeqCst) - before)
+/// Whether this thread is inside [`count`]: the native plan's pool hands it to its workers with
+/// each job, so the figure covers the work a counted call spreads over the pool.
+pub(crate) fn counting() -> bool {
+    COUNTING.with(Cell::get)
+}
+
+/// Sets this thread's counting flag (pool workers, for the duration of one job).
+pub(crate) fn set_counting(on: bool) {
+    COUNTING.with(|c| c.set(on));
 }

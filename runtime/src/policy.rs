@@ -422,6 +422,29 @@ impl Policy {
         }
     }
 
+    /// Switches per-kernel timing of the native plan on or off (off by default; it adds two clock
+    /// reads per kernel).
+    pub fn set_profiling(&mut self, on: bool) {
+        for g in [&mut self.encoder, &mut self.denoiser] {
+            if let Graph::Native(n) = g {
+                n.set_profiling(on);
+            }
+        }
+    }
+
+    /// Where the native plan's time went since profiling was switched on: `(graph, node, kernel,
+    /// nanoseconds)`, slowest first.
+    pub fn profile(&self) -> Vec<(&'static str, String, &'static str, u64)> {
+        let mut rows = Vec::new();
+        for (which, g) in [("encoder", &self.encoder), ("denoiser", &self.denoiser)] {
+            if let Graph::Native(n) = g {
+                rows.extend(n.profile().into_iter().map(|(node, kind, ns)| (which, node, kind, ns)));
+            }
+        }
+        rows.sort_by_key(|r| std::cmp::Reverse(r.3));
+        rows
+    }
+
     /// Runs one control step into `chunk`.
     pub fn step(&mut self, obs: &Observation<'_>, chunk: &mut ActionChunk) -> Result<StepReport, StepError> {
         let start = Instant::now();

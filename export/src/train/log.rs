@@ -112,7 +112,8 @@ impl Log {
     }
 }
 
-fn font() -> bool {
+/// Registers DejaVu Sans for plot labels once per process; false if the system has none.
+pub fn font() -> bool {
     static FONT: OnceLock<bool> = OnceLock::new();
     *FONT.get_or_init(|| {
         let candidates = [

@@ -289,13 +289,15 @@ unsafe impl Sync for Scratch {}
 impl Scratch {
     pub(crate) fn new(threads: usize) -> Self {
         let slots = (0..threads.max(1))
-            .map(|_| std::cell::UnsafeCell::new((Aligned::zeroed(MC * KC), Aligned::zeroed(KC * NC))))
+            .map(|_| std::cell::UnsafeCell::new((Aligned::zeroed(4 * MC * KC), Aligned::zeroed(KC * NC))))
             .collect();
         Self { slots }
     }
 }
 
-/// `C (m x n, row stride ldc) = A (m x k) B (k x n)`, then `ep`.
+/// `C (m x n, row stride ldc) = A (m x k) B (k x n)`, then `ep`. With `on_thread = Some(t)` it
+/// runs entirely on the calling thread, which must be pool thread `t` (a task of an outer
+/// `Pool::run`); otherwise it spreads its blocks over the pool.
 ///
 /// # Safety
 /// Every strided operand must be readable over `m x k` (resp. `k x n`) with its strides, `c`
@@ -314,15 +316,18 @@ pub(crate) unsafe fn gemm(
     ep: &Epilogue,
     pool: &Pool,
     scratch: &Scratch,
+    on_thread: Option<usize>,
 ) {
     if m == 0 || n == 0 {
         return;
     }
     let (mr, nr) = (kind.mr(), kind.nr());
-    let mut mc = MC;
+    // One row block when A is not too tall: B (the larger operand of a convolution) is then packed
+    // once per column block instead of once per row block.
+    let mut mc = if m <= 4 * MC { m.div_ceil(mr) * mr } else { MC };
     let mut nc = NC;
     let threads = pool.threads();
-    let parallel = m * n * k >= PARALLEL_MIN && threads > 1;
+    let parallel = on_thread.is_none() && m * n * k >= PARALLEL_MIN && threads > 1;
     if parallel {
         // Enough blocks for every thread (twice over, for balance), never below one panel.
         while m.div_ceil(mc) * n.div_ceil(nc) < 2 * threads && nc > nr {
@@ -339,7 +344,7 @@ pub(crate) unsafe fn gemm(
         let (i0, j0) = ((t / nb) * mc, (t % nb) * nc);
         let (ml, nl) = (mc.min(m - i0), nc.min(n - j0));
         // SAFETY: slot `th` belongs to this task's thread (see `Scratch`).
-        let slot = unsafe { &mut *scratch.slots[th].get() };
+        let slot = unsafe { &mut *scratch.slots[on_thread.unwrap_or(th)].get() };
         let kbs = k.div_ceil(KC).max(1);
         let mut acc = [0.0f32; MAX_TILE];
         for kb in 0..kbs {
@@ -413,28 +418,37 @@ unsafe fn store(
     last: bool,
     ep: &Epilogue,
 ) {
+    let plain = !last || (ep.row_bias.is_none() && ep.col_bias.is_none() && ep.residual.is_none() && !ep.relu);
     for r in 0..rows {
         // SAFETY: inside C and the epilogue operands (caller).
         unsafe {
-            let dst = c.add((i + r) * ldc + j);
+            let dst = std::slice::from_raw_parts_mut(c.add((i + r) * ldc + j), cols);
             let src = &acc[r * nr..r * nr + cols];
-            for (x, &v) in src.iter().enumerate() {
-                let mut y = if accumulate { *dst.add(x) + v } else { v };
-                if last {
+            match (accumulate, plain) {
+                (false, true) => dst.copy_from_slice(src),
+                (true, true) => dst.iter_mut().zip(src).for_each(|(d, s)| *d += s),
+                _ => {
+                    if accumulate {
+                        dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+                    } else {
+                        dst.copy_from_slice(src);
+                    }
                     if let Some(b) = ep.row_bias {
-                        y += *b.add(i + r);
+                        let b = *b.add(i + r);
+                        dst.iter_mut().for_each(|d| *d += b);
                     }
                     if let Some(b) = ep.col_bias {
-                        y += *b.add(j + x);
+                        let b = std::slice::from_raw_parts(b.add(j), cols);
+                        dst.iter_mut().zip(b).for_each(|(d, b)| *d += b);
                     }
                     if let Some((res, ld)) = ep.residual {
-                        y += *res.add((i + r) * ld + j + x);
+                        let res = std::slice::from_raw_parts(res.add((i + r) * ld + j), cols);
+                        dst.iter_mut().zip(res).for_each(|(d, x)| *d += x);
                     }
                     if ep.relu {
-                        y = y.max(0.0);
+                        dst.iter_mut().for_each(|d| *d = d.max(0.0));
                     }
                 }
-                *dst.add(x) = y;
             }
         }
     }
@@ -494,7 +508,7 @@ mod tests {
                     let mut c = vec![f32::NAN; m * n];
                     let ep = Epilogue { col_bias: Some(bias.as_ptr()), relu: true, ..Default::default() };
                     // SAFETY: operands sized m x k and k x n, c is m x n.
-                    unsafe { gemm(kind, m, n, k, fa, fb, c.as_mut_ptr(), n, &ep, &pool, &scratch) };
+                    unsafe { gemm(kind, m, n, k, fa, fb, c.as_mut_ptr(), n, &ep, &pool, &scratch, None) };
                     let err = c.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
                     assert!(err < 1e-4, "{kind:?} {m}x{n}x{k}: max error {err}");
                 }

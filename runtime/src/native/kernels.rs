@@ -228,10 +228,34 @@ pub(crate) unsafe fn unary(op: UnaryOp, x: *const f32, out: *mut f32, n: usize) 
                 UnaryOp::Sqrt => v.sqrt(),
                 UnaryOp::Sin => v.sin(),
                 UnaryOp::Cos => v.cos(),
-                UnaryOp::Sigmoid => 1.0 / (1.0 + (-v).exp()),
+                UnaryOp::Sigmoid => 1.0 / (1.0 + exp(-v)),
             };
         }
     }
+}
+
+/// `e^x` to about 2 ulp, branch-free so loops over it vectorise (libm's `expf` does not): 2^(x
+/// log2 e) split into an integer power, put into the exponent bits, and a fraction through a
+/// degree-6 polynomial. Inputs below -87 give 0 (or the smallest normal), large ones the largest
+/// finite value; softmax and sigmoid never need more.
+#[inline(always)]
+pub(crate) fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.3, 88.7);
+    let t = x * std::f32::consts::LOG2_E;
+    // Round to nearest by adding 1.5 * 2^23: the integer lands in the low mantissa bits, so both
+    // n as a float and as an integer come without a conversion instruction (which would stop
+    // the loop from vectorising; `f32::round` is even a libm call on baseline x86-64).
+    let m = t + 12_582_912.0;
+    let n = m - 12_582_912.0;
+    let i = m.to_bits().wrapping_sub(0x4B40_0000) as i32;
+    // x - n ln 2 in two parts (Cody-Waite) for accuracy.
+    let r = (x - n * 0.693_145_75) - n * 1.428_606_8e-6;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (0.166_666_67 + r * (0.041_666_46 + r * (0.008_333_53 + r * (0.001_393_23 + r * 0.000_198_5))))));
+    // 2^(n-1) * 2p: stays finite up to n = 128 (x near 88.7).
+    f32::from_bits((i.wrapping_add(126) as u32) << 23) * (2.0 * p)
 }
 
 /// Softmax over contiguous rows of `cols`.
@@ -239,17 +263,69 @@ pub(crate) unsafe fn unary(op: UnaryOp, x: *const f32, out: *mut f32, n: usize) 
 /// # Safety
 /// `x` and `out` hold `rows * cols` elements.
 pub(crate) unsafe fn softmax(x: *const f32, out: *mut f32, rows: usize, cols: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature is present; the rest is the caller's contract.
+            return unsafe { softmax_avx512(x, out, rows, cols) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: as above.
+            return unsafe { softmax_avx2(x, out, rows, cols) };
+        }
+    }
+    // SAFETY: caller.
+    unsafe { softmax_rows(x, out, rows, cols) }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn softmax_avx512(x: *const f32, out: *mut f32, rows: usize, cols: usize) {
+    // SAFETY: forwarded.
+    unsafe { softmax_rows(x, out, rows, cols) }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn softmax_avx2(x: *const f32, out: *mut f32, rows: usize, cols: usize) {
+    // SAFETY: forwarded.
+    unsafe { softmax_rows(x, out, rows, cols) }
+}
+
+/// Written in 16 independent lanes (max, exp, sum) so it vectorises for whatever target features
+/// the caller was compiled with.
+#[inline(always)]
+unsafe fn softmax_rows(x: *const f32, out: *mut f32, rows: usize, cols: usize) {
+    const L: usize = 16;
     for r in 0..rows {
         // SAFETY: caller.
         let (x, o) = unsafe {
             (std::slice::from_raw_parts(x.add(r * cols), cols), std::slice::from_raw_parts_mut(out.add(r * cols), cols))
         };
-        let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0f32;
-        for (o, &v) in o.iter_mut().zip(x) {
-            *o = (v - max).exp();
-            sum += *o;
+        let mut lanes = [f32::NEG_INFINITY; L];
+        let chunks = x.chunks_exact(L);
+        let tail = chunks.remainder();
+        for c in chunks {
+            for k in 0..L {
+                lanes[k] = if c[k] > lanes[k] { c[k] } else { lanes[k] };
+            }
         }
+        let mut max = tail.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        max = lanes.iter().copied().fold(max, f32::max);
+        let mut sums = [0.0f32; L];
+        let mut oc = o.chunks_exact_mut(L);
+        for (c, d) in x.chunks_exact(L).zip(&mut oc) {
+            for k in 0..L {
+                d[k] = exp(c[k] - max);
+                sums[k] += d[k];
+            }
+        }
+        let mut sum = 0.0f32;
+        for (d, &v) in oc.into_remainder().iter_mut().zip(tail) {
+            *d = exp(v - max);
+            sum += *d;
+        }
+        sum += sums.iter().sum::<f32>();
         let inv = 1.0 / sum;
         o.iter_mut().for_each(|v| *v *= inv);
     }
@@ -399,13 +475,14 @@ pub(crate) struct ConvShape {
     pub(crate) wo: usize,
 }
 
-/// Unfolds one image `(cin, h, w)` into columns `(cin * kh * kw, ho * wo)`, zeros for padding.
+/// Unfolds input channels `channels` of one image `(cin, h, w)` into their rows of the columns
+/// `(cin * kh * kw, ho * wo)`, zeros for padding.
 ///
 /// # Safety
 /// `x` holds `cin * h * w`, `col` `cin * kh * kw * ho * wo` elements.
-pub(crate) unsafe fn im2col(x: *const f32, col: *mut f32, c: &ConvShape) {
+pub(crate) unsafe fn im2col(x: *const f32, col: *mut f32, c: &ConvShape, channels: std::ops::Range<usize>) {
     let n = c.ho * c.wo;
-    for ci in 0..c.cin {
+    for ci in channels {
         for ky in 0..c.k[0] {
             for kx in 0..c.k[1] {
                 let row = (ci * c.k[0] + ky) * c.k[1] + kx;
@@ -433,6 +510,19 @@ pub(crate) unsafe fn im2col(x: *const f32, col: *mut f32, c: &ConvShape) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fast_exp_matches_libm() {
+        let mut worst = 0.0f64;
+        for i in -8600..8870 {
+            let x = i as f32 / 100.0;
+            let (a, b) = (exp(x) as f64, (x as f64).exp());
+            worst = worst.max(((a - b) / b).abs());
+        }
+        assert!(worst < 1e-6, "relative error {worst:.2e}");
+        assert_eq!(exp(-1000.0), 0.0);
+        assert!(exp(100.0).is_finite());
+    }
 
     #[test]
     fn top_k_orders_values_and_breaks_ties_by_index() {

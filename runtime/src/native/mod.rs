@@ -59,6 +59,8 @@ pub(crate) struct NativeGraph {
     arena: Aligned,
     index: Vec<i64>,
     threads: Arc<Threads>,
+    /// Accumulated nanoseconds per step, when profiling (allocated when switched on, never in `run`).
+    profile: Option<Vec<u64>>,
 }
 
 impl NativeGraph {
@@ -71,7 +73,7 @@ impl NativeGraph {
         let plan = plan::compile(model, inputs, threads.kind())?;
         let arena = Aligned::zeroed(plan.arena_len);
         let index = vec![0i64; plan.index_len];
-        Ok(Self { plan, arena, index, threads })
+        Ok(Self { plan, arena, index, threads, profile: None })
     }
 
     /// Bytes of the arena (activations and temporaries).
@@ -110,6 +112,17 @@ impl NativeGraph {
         }
     }
 
+    /// Switches per-step timing on (or off, clearing it).
+    pub(crate) fn set_profiling(&mut self, on: bool) {
+        self.profile = on.then(|| vec![0; self.plan.steps.len()]);
+    }
+
+    /// Time per planned step so far: (node name, step kind, nanoseconds).
+    pub(crate) fn profile(&self) -> Vec<(String, &'static str, u64)> {
+        let Some(p) = &self.profile else { return Vec::new() };
+        self.plan.steps.iter().zip(p).map(|((name, step), &ns)| (name.clone(), step.kind(), ns)).collect()
+    }
+
     /// Runs every step. Allocates nothing.
     pub(crate) fn run(&mut self) -> Result<(), RunError> {
         let arena = self.arena.as_mut_ptr();
@@ -132,39 +145,55 @@ impl NativeGraph {
                 _ => std::ptr::null_mut(),
             }
         };
-        for (name, step) in &self.plan.steps {
+        let mut clock = self.profile.as_ref().map(|_| std::time::Instant::now());
+        for (i, (name, step)) in self.plan.steps.iter().enumerate() {
             // SAFETY (whole match): every location, extent and stride below was computed by the
             // planner from the graph's checked shapes, and no step's output overlaps its inputs.
             unsafe {
                 match step {
                     Step::MatMul { m, n, k, a, b, c, batch, strides, col_bias, relu } => {
                         let ep = Epilogue { col_bias: col_bias.map(r), relu: *relu, ..Default::default() };
-                        for i0 in 0..batch[0] {
-                            for i1 in 0..batch[1] {
-                                for i2 in 0..batch[2] {
-                                    for i3 in 0..batch[3] {
-                                        let at = |s: &[isize; 4]| {
-                                            i0 as isize * s[0]
-                                                + i1 as isize * s[1]
-                                                + i2 as isize * s[2]
-                                                + i3 as isize * s[3]
-                                        };
-                                        gemm(
-                                            th.kind,
-                                            *m,
-                                            *n,
-                                            *k,
-                                            operand(a, r, at(&strides[0])),
-                                            operand(b, r, at(&strides[1])),
-                                            w(*c).offset(at(&strides[2])),
-                                            *n,
-                                            &ep,
-                                            &th.pool,
-                                            &th.scratch,
-                                        );
-                                    }
-                                }
-                            }
+                        let count = batch.iter().product::<usize>();
+                        let bases = Bases([
+                            matches!(a, plan::MatOperand::Strided { .. })
+                                .then(|| r(a.loc()))
+                                .unwrap_or(std::ptr::null()),
+                            matches!(b, plan::MatOperand::Strided { .. })
+                                .then(|| r(b.loc()))
+                                .unwrap_or(std::ptr::null()),
+                            r(*c),
+                        ]);
+                        let one = |bi: usize, on: Option<usize>| {
+                            let idx = [
+                                bi / (batch[1] * batch[2] * batch[3]),
+                                bi / (batch[2] * batch[3]) % batch[1],
+                                bi / batch[3] % batch[2],
+                                bi % batch[3],
+                            ];
+                            let at = |s: &[isize; 4]| (0..4).map(|d| idx[d] as isize * s[d]).sum::<isize>();
+                            let base = bases.get();
+                            // Batch offsets from the planned strides of each operand (the outer SAFETY).
+                            gemm(
+                                th.kind,
+                                *m,
+                                *n,
+                                *k,
+                                operand(a, base[0], at(&strides[0])),
+                                operand(b, base[1], at(&strides[1])),
+                                (base[2] as *mut f32).offset(at(&strides[2])),
+                                *n,
+                                &ep,
+                                &th.pool,
+                                &th.scratch,
+                                on,
+                            )
+                        };
+                        if count >= th.pool.threads() && th.pool.threads() > 1 {
+                            // Attention heads: one product per task, each on one thread.
+                            let one = &one;
+                            th.pool.run(count, &move |bi, t| one(bi, Some(t)));
+                        } else {
+                            (0..count).for_each(|bi| one(bi, None));
                         }
                     }
                     Step::Conv { shape, batch, cout, weights, bias, relu, x, out, col } => {
@@ -228,10 +257,30 @@ impl NativeGraph {
                     }
                 }
             }
+            if let (Some(t), Some(p)) = (clock.as_mut(), self.profile.as_mut()) {
+                let now = std::time::Instant::now();
+                p[i] += (now - *t).as_nanos() as u64;
+                *t = now;
+            }
         }
         Ok(())
     }
 }
+
+/// Resolved base pointers of one product's operands, shared by the tasks of a batched product.
+#[derive(Clone, Copy)]
+struct Bases([*const f32; 3]);
+
+impl Bases {
+    /// Through a method, so closures capture the `Sync` wrapper and not the raw array.
+    fn get(&self) -> [*const f32; 3] {
+        self.0
+    }
+}
+
+// SAFETY: the tasks sharing one `Bases` only read the first two pointers and write disjoint parts
+// of the third (batch slices of C) or of the second (row ranges of im2col columns).
+unsafe impl Sync for Bases {}
 
 /// One convolution: im2col (unless 1x1) then the packed-weights product, per image.
 ///
@@ -261,7 +310,16 @@ unsafe fn conv(
             let xi = x.add(i * shape.cin * hw);
             let src = match col {
                 Some(c) => {
-                    kernels::im2col(xi, c, shape);
+                    // Spread over the pool by input channel: each task writes its own rows.
+                    let parts = th.pool.threads().min(shape.cin);
+                    let bases = Bases([xi, c as *const f32, std::ptr::null()]);
+                    let per = shape.cin.div_ceil(parts);
+                    th.pool.run(parts, &|p, _| {
+                        let [x, col, _] = bases.get();
+                        let chans = p * per..((p + 1) * per).min(shape.cin);
+                        // Planned buffers; tasks write disjoint row ranges of `col` (the outer SAFETY).
+                        kernels::im2col(x, col as *mut f32, shape, chans);
+                    });
                     c as *const f32
                 }
                 None => xi,
@@ -284,6 +342,7 @@ unsafe fn conv(
                 &ep,
                 &th.pool,
                 &th.scratch,
+                None,
             );
         }
     }

@@ -1242,6 +1242,24 @@ fn plan_matmul(
 }
 
 impl Step {
+    /// A short name of the kernel, for profiles.
+    pub(crate) fn kind(&self) -> &'static str {
+        match self {
+            Step::MatMul { .. } => "matmul",
+            Step::Conv { .. } | Step::ConvResidual { .. } => "conv",
+            Step::Binary { .. } => "binary",
+            Step::Unary { .. } => "unary",
+            Step::Softmax { .. } => "softmax",
+            Step::LayerNorm { .. } => "layer_norm",
+            Step::Copy { .. } => "copy",
+            Step::Concat { .. } => "concat",
+            Step::ReduceSum { .. } => "reduce_sum",
+            Step::TopK { .. } => "top_k",
+            Step::Gather { .. } => "gather",
+            Step::AveragePool { .. } => "average_pool",
+        }
+    }
+
     fn with_residual(self, residual: Option<Loc>) -> Self {
         match (self, residual) {
             (Step::Conv { shape, batch, cout, weights, bias, relu, x, out, col }, Some(r)) => {
@@ -1252,13 +1270,23 @@ impl Step {
     }
 }
 
-/// Used by `Operand` construction at run time.
-pub(crate) fn operand<'a>(op: &'a MatOperand, base: impl Fn(Loc) -> *const f32, offset: isize) -> Operand<'a> {
+impl MatOperand {
+    /// Where a strided operand lives (a packed one has no location: `Arena(0)`).
+    pub(crate) fn loc(&self) -> Loc {
+        match self {
+            MatOperand::Strided { loc, .. } => *loc,
+            MatOperand::Packed(_) => Loc::Arena(0),
+        }
+    }
+}
+
+/// The operand of one product in a batch: `base` is the resolved location of a strided operand.
+pub(crate) fn operand(op: &MatOperand, base: *const f32, offset: isize) -> Operand<'_> {
     match op {
         MatOperand::Packed(p) => Operand::Packed(p),
-        MatOperand::Strided { loc, outer, depth } => {
+        MatOperand::Strided { outer, depth, .. } => {
             // SAFETY: offsets were computed from the planned shapes of this operand.
-            Operand::Strided { ptr: unsafe { base(*loc).offset(offset) }, outer: *outer, depth: *depth }
+            Operand::Strided { ptr: unsafe { base.offset(offset) }, outer: *outer, depth: *depth }
         }
     }
 }

@@ -23,6 +23,8 @@ struct Job {
     /// Lifetime-erased `&Task`; valid while `Pool::run` has not returned.
     f: *const Task,
     tasks: usize,
+    /// The caller was inside `alloc_counter::count`: workers count their allocations too.
+    counting: bool,
 }
 
 struct Shared {
@@ -68,7 +70,7 @@ impl Pool {
             next: AtomicUsize::new(0),
             done: AtomicUsize::new(0),
             stop: AtomicBool::new(false),
-            job: UnsafeCell::new(Job { f: noop as *const Task, tasks: 0 }),
+            job: UnsafeCell::new(Job { f: noop as *const Task, tasks: 0, counting: false }),
         });
         let mut handles = Vec::new();
         for id in 1..threads.max(1) {
@@ -107,7 +109,7 @@ impl Pool {
         // finds no task left to claim, so it never calls it once `f` is gone.
         let erased: *const Task = unsafe { std::mem::transmute::<*const (dyn Fn(usize, usize) + Sync + '_), _>(f) };
         // SAFETY: epoch is odd and busy is zero: no worker reads `job` now.
-        unsafe { *s.job.get() = Job { f: erased, tasks } };
+        unsafe { *s.job.get() = Job { f: erased, tasks, counting: crate::alloc_counter::counting() } };
         s.next.store(0, Ordering::SeqCst);
         s.done.store(0, Ordering::SeqCst);
         s.epoch.fetch_add(1, Ordering::SeqCst);
@@ -122,8 +124,14 @@ impl Pool {
             f(task, 0);
             s.done.fetch_add(1, Ordering::AcqRel);
         }
+        let mut spins = 0u32;
         while s.done.load(Ordering::Acquire) < tasks {
-            std::hint::spin_loop();
+            spins += 1;
+            if spins < 1 << 10 {
+                std::hint::spin_loop();
+            } else {
+                thread::yield_now();
+            }
         }
     }
 }
@@ -143,8 +151,12 @@ fn worker(s: &Shared, id: usize) {
                 break;
             }
             s.busy.fetch_sub(1, Ordering::SeqCst);
-            if started.elapsed() < SPIN {
+            let waited = started.elapsed();
+            if waited < SPIN / 10 {
                 std::hint::spin_loop();
+            } else if waited < SPIN {
+                // Give the core away if something else wants it (the caller, the bridge).
+                thread::yield_now();
             } else {
                 thread::park_timeout(Duration::from_millis(50));
             }
@@ -152,6 +164,7 @@ fn worker(s: &Shared, id: usize) {
         // SAFETY: registered in `busy` and saw an even epoch: the caller does not write `job` until
         // we leave `busy`.
         let job = unsafe { *s.job.get() };
+        crate::alloc_counter::set_counting(job.counting);
         loop {
             let task = s.next.fetch_add(1, Ordering::AcqRel);
             if task >= job.tasks {
@@ -161,6 +174,7 @@ fn worker(s: &Shared, id: usize) {
             unsafe { (*job.f)(task, id) };
             s.done.fetch_add(1, Ordering::AcqRel);
         }
+        crate::alloc_counter::set_counting(false);
         s.busy.fetch_sub(1, Ordering::SeqCst);
     }
 }

@@ -1,0 +1,352 @@
+//! `flowactor-bench-runtime`: the control step on the native plan, next to tract and onnxruntime
+//! on the same graphs, the same thread count and in the same run.
+//!
+//! For each artifact (random weights, exported here: PerAct2-size with 1 and 3 cameras, compact):
+//! p50/p99 step latency, per-stage medians, GFLOP/s against the plan's multiply-adds, heap
+//! allocations per step (the pool's workers counted), then tract and onnxruntime (the PyPI wheel via
+//! `export/bench/ort_step.py`) and the ratios. A latency histogram goes to `--plot`.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use clap::Parser;
+use flowactor_export::model::FlowMatchActor;
+use flowactor_export::onnx::export;
+use flowactor_runtime::alloc_counter::{CountingAllocator, count};
+use flowactor_runtime::artifact::Manifest;
+use flowactor_runtime::config::{PolicyConfig, load};
+use flowactor_runtime::{ActionChunk, CameraFrame, Depth, Engine, Observation, Policy, RuntimeOptions};
+use plotters::prelude::*;
+
+#[global_allocator]
+static ALLOC: CountingAllocator = CountingAllocator;
+
+#[derive(Debug, Parser)]
+#[command(name = "flowactor-bench-runtime", about = "Control-step latency: native plan vs tract vs onnxruntime")]
+struct Cli {
+    /// Timed steps on the native plan per artifact (after warm-up).
+    #[arg(long, default_value_t = 100)]
+    steps: usize,
+    /// Timed steps on tract and onnxruntime (they are slower; fewer keep the run short).
+    #[arg(long, default_value_t = 20)]
+    baseline_steps: usize,
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Which artifacts: peract2-1cam, peract2-3cam, compact (comma separated).
+    #[arg(long, default_value = "peract2-1cam,peract2-3cam,compact", value_delimiter = ',')]
+    only: Vec<String>,
+    /// Skip onnxruntime (no Python).
+    #[arg(long)]
+    no_ort: bool,
+    /// Where artifacts are exported (kept for reuse).
+    #[arg(long, default_value = "target/bench-artifacts")]
+    work: PathBuf,
+    /// Print where the native plan's time goes (per kernel kind and slowest nodes).
+    #[arg(long)]
+    profile: bool,
+    /// Latency histogram of the native plan.
+    #[arg(long, default_value = "docs/bench/runtime-latency.png")]
+    plot: PathBuf,
+}
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn artifact(work: &Path, name: &str) -> Result<PathBuf> {
+    let dir = work.join(name);
+    if dir.join("manifest.toml").exists() {
+        return Ok(dir);
+    }
+    let (file, cams) = match name {
+        "peract2-1cam" => ("peract2", 1),
+        "peract2-3cam" => ("peract2", 3),
+        "compact" => ("compact", 1),
+        other => bail!("unknown artifact `{other}` (peract2-1cam, peract2-3cam, compact)"),
+    };
+    let mut cfg: PolicyConfig = load(root().join(format!("configs/policy/{file}.toml")))?;
+    if cfg.cameras.len() < cams {
+        bail!("{file} has {} cameras, {cams} asked", cfg.cameras.len());
+    }
+    cfg.cameras.truncate(cams);
+    eprintln!("exporting {name} (random weights) to {}", dir.display());
+    let device = Device::flex();
+    device.seed(1);
+    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    export(&model, &cfg, flowactor_export::language::FALLBACK_TOKENS, &dir)?;
+    Ok(dir)
+}
+
+struct Scene {
+    rgb: Vec<u8>,
+    depth: Vec<f32>,
+    proprio: Vec<f32>,
+    text: Vec<f32>,
+}
+
+fn scene(m: &Manifest) -> Scene {
+    let [h, w] = m.image_size;
+    Scene {
+        rgb: (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect(),
+        depth: (0..h * w).map(|i| 0.7 + 0.1 * ((i % w) as f32 / w as f32)).collect(),
+        proprio: (0..m.nhist * m.nhand)
+            .flat_map(|i| [0.1 * (i % 2) as f32, 0.5, 0.2, 0.0, 0.0, 0.0, 1.0, 1.0])
+            .collect(),
+        text: (0..m.text_tokens * 512).map(|i| ((i % 13) as f32 - 6.0) / 10.0).collect(),
+    }
+}
+
+fn frames<'a>(m: &'a Manifest, s: &'a Scene) -> Vec<CameraFrame<'a>> {
+    let [h, w] = m.image_size;
+    m.cameras
+        .iter()
+        .map(|name| CameraFrame {
+            name,
+            width: w,
+            height: h,
+            rgb: &s.rgb,
+            depth: Depth::F32Metres(&s.depth),
+            intrinsics: [[158.0, 0.0, 127.5], [0.0, 158.0, 127.5], [0.0, 0.0, 1.0]],
+            camera_to_world: [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.6], [0.0, 0.0, -1.0, 0.8], [0.0, 0.0, 0.0, 1.0]],
+        })
+        .collect()
+}
+
+fn quantile(v: &[f64], q: f64) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    if s.is_empty() {
+        return f64::NAN;
+    }
+    s[((s.len() - 1) as f64 * q).round() as usize]
+}
+
+struct Timed {
+    total: Vec<f64>,
+    encoder: Vec<f64>,
+    denoise: Vec<f64>,
+    pre: Vec<f64>,
+    allocations: usize,
+}
+
+fn time_policy(policy: &mut Policy, obs: &Observation<'_>, steps: usize) -> Result<Timed> {
+    let mut chunk = ActionChunk::for_policy(policy);
+    for _ in 0..3 {
+        policy.step(obs, &mut chunk)?;
+    }
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    let mut t = Timed {
+        total: Vec::with_capacity(steps),
+        encoder: Vec::with_capacity(steps),
+        denoise: Vec::with_capacity(steps),
+        pre: Vec::with_capacity(steps),
+        allocations: 0,
+    };
+    let (res, allocations) = count(|| -> Result<()> {
+        for _ in 0..steps {
+            let r = policy.step(obs, &mut chunk)?;
+            // Capacity was reserved: pushing allocates nothing.
+            t.total.push(ms(r.total));
+            t.encoder.push(ms(r.encoder));
+            t.denoise.push(ms(r.denoise));
+            t.pre.push(ms(r.preprocess));
+        }
+        Ok(())
+    });
+    res?;
+    t.allocations = allocations;
+    Ok(t)
+}
+
+struct Ort {
+    version: String,
+    total: Vec<f64>,
+    encoder: Vec<f64>,
+    denoise: Vec<f64>,
+}
+
+fn ort(dir: &Path, threads: usize, steps: usize) -> Result<Ort> {
+    let script = root().join("export/bench/ort_step.py");
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(dir)
+        .args(["--threads", &threads.to_string(), "--steps", &steps.to_string(), "--warmup", "3"])
+        .output()
+        .with_context(|| format!("running {}", script.display()))?;
+    if !out.status.success() {
+        bail!("onnxruntime bench failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("onnxruntime bench output")?;
+    let list = |k: &str| v[k].as_array().map(|a| a.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default();
+    Ok(Ort {
+        version: v["version"].as_str().unwrap_or("?").to_string(),
+        total: list("total"),
+        encoder: list("encoder"),
+        denoise: list("denoise"),
+    })
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    println!(
+        "machine: {cpu}, {} logical CPUs; kernel {:?}; threads {}",
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+        flowactor_runtime::KernelKind::detect(),
+        cli.threads
+    );
+    let mut histograms: Vec<(String, Vec<f64>)> = Vec::new();
+    for name in &cli.only {
+        let dir = artifact(&cli.work, name)?;
+        let opts = RuntimeOptions { threads: cli.threads, ..Default::default() };
+        let mut native = Policy::load(&dir, opts.clone())?;
+        let m = native.manifest().clone();
+        let s = scene(&m);
+        let f = frames(&m, &s);
+        let obs = Observation { cameras: &f, proprioception: &s.proprio, instruction: &s.text };
+        let t = time_policy(&mut native, &obs, cli.steps)?;
+        let macs = native.macs_per_step().unwrap_or(0);
+        let p50 = quantile(&t.total, 0.5);
+        let sizes = native.plan_sizes().unwrap_or_default();
+        println!(
+            "\n== {name}: {} cameras, {:.2} GFLOP per step, arenas {:.1} + {:.1} MB, {} + {} planned steps",
+            m.cameras.len(),
+            2.0 * macs as f64 / 1e9,
+            sizes[0].0 as f64 / 1e6,
+            sizes[1].0 as f64 / 1e6,
+            sizes[0].1,
+            sizes[1].1
+        );
+        println!(
+            "native   p50 {:8.2} ms  p99 {:8.2} ms  (preprocess {:.2}, encoder {:.2}, {} denoising steps {:.2})  {:.1} GFLOP/s  {:.3} allocations/step over {} steps",
+            p50,
+            quantile(&t.total, 0.99),
+            quantile(&t.pre, 0.5),
+            quantile(&t.encoder, 0.5),
+            m.denoising_steps,
+            quantile(&t.denoise, 0.5),
+            2.0 * macs as f64 / (p50 * 1e-3) / 1e9,
+            t.allocations as f64 / cli.steps as f64,
+            cli.steps
+        );
+        histograms.push((name.clone(), t.total.clone()));
+        if cli.profile {
+            native.set_profiling(true);
+            let mut chunk = ActionChunk::for_policy(&native);
+            for _ in 0..5 {
+                native.step(&obs, &mut chunk)?;
+            }
+            let rows = native.profile();
+            let total: u64 = rows.iter().map(|r| r.3).sum();
+            let mut by_kind: Vec<(String, u64)> = Vec::new();
+            for r in &rows {
+                let key = format!("{} {}", r.0, r.2);
+                match by_kind.iter_mut().find(|(k, _)| *k == key) {
+                    Some(e) => e.1 += r.3,
+                    None => by_kind.push((key, r.3)),
+                }
+            }
+            by_kind.sort_by_key(|k| std::cmp::Reverse(k.1));
+            println!("profile (5 steps): by kernel");
+            for (k, ns) in by_kind.iter().take(12) {
+                println!(
+                    "  {k:<24} {:7.2} ms/step  {:5.1}%",
+                    *ns as f64 / 5e6,
+                    100.0 * *ns as f64 / total.max(1) as f64
+                );
+            }
+            println!("profile: slowest nodes");
+            for r in rows.iter().take(10) {
+                println!("  {:<8} {:<60} {:<10} {:7.3} ms/step", r.0, r.1, r.2, r.3 as f64 / 5e6);
+            }
+            native.set_profiling(false);
+        }
+        drop(native);
+        let mut tract = Policy::load(&dir, RuntimeOptions { engine: Engine::Tract, ..opts })?;
+        let tt = time_policy(&mut tract, &obs, cli.baseline_steps)?;
+        let tp50 = quantile(&tt.total, 0.5);
+        println!(
+            "tract    p50 {:8.2} ms  p99 {:8.2} ms  (encoder {:.2}, denoise {:.2})  {:.1} allocations/step  -> native is {:.2}x faster",
+            tp50,
+            quantile(&tt.total, 0.99),
+            quantile(&tt.encoder, 0.5),
+            quantile(&tt.denoise, 0.5),
+            tt.allocations as f64 / cli.baseline_steps as f64,
+            tp50 / p50
+        );
+        drop(tract);
+        if !cli.no_ort {
+            match ort(&dir, cli.threads, cli.baseline_steps) {
+                Ok(o) => {
+                    let op50 = quantile(&o.total, 0.5);
+                    println!(
+                        "onnxrt   p50 {:8.2} ms  p99 {:8.2} ms  (encoder {:.2}, denoise {:.2})  onnxruntime {}  -> native is {:.2}x faster",
+                        op50,
+                        quantile(&o.total, 0.99),
+                        quantile(&o.encoder, 0.5),
+                        quantile(&o.denoise, 0.5),
+                        o.version,
+                        op50 / p50
+                    );
+                }
+                Err(e) => println!("onnxrt   not measured: {e:#}"),
+            }
+        }
+    }
+    plot(&cli.plot, &histograms)?;
+    println!("\nlatency histogram: {}", cli.plot.display());
+    Ok(())
+}
+
+fn plot(path: &Path, series: &[(String, Vec<f64>)]) -> Result<()> {
+    if !flowactor_export::train::log::font() {
+        println!("no DejaVu Sans font found: histogram not drawn");
+        return Ok(());
+    }
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d)?;
+    }
+    let root = BitMapBackend::new(path, (900, 300 * series.len().max(1) as u32)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let areas = root.split_evenly((series.len().max(1), 1));
+    for ((name, v), area) in series.iter().zip(areas) {
+        let (lo, hi) = (quantile(v, 0.0), quantile(v, 1.0));
+        let bins = 40usize;
+        let width = ((hi - lo) / bins as f64).max(1e-3);
+        let mut counts = vec![0u32; bins];
+        for x in v {
+            counts[(((x - lo) / width) as usize).min(bins - 1)] += 1;
+        }
+        let top = counts.iter().copied().max().unwrap_or(1);
+        let mut chart = ChartBuilder::on(&area)
+            .caption(
+                format!(
+                    "{name}: native step latency (p50 {:.1} ms, p99 {:.1} ms)",
+                    quantile(v, 0.5),
+                    quantile(v, 0.99)
+                ),
+                ("sans-serif", 18),
+            )
+            .margin(10)
+            .x_label_area_size(30)
+            .y_label_area_size(40)
+            .build_cartesian_2d(lo..lo + width * bins as f64, 0u32..top + 1)?;
+        chart.configure_mesh().x_desc("ms").y_desc("steps").draw()?;
+        chart.draw_series(counts.iter().enumerate().map(|(i, &c)| {
+            let x0 = lo + i as f64 * width;
+            Rectangle::new([(x0, 0), (x0 + width, c)], BLUE.mix(0.6).filled())
+        }))?;
+    }
+    root.present()?;
+    Ok(())
+}

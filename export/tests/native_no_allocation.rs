@@ -1,0 +1,76 @@
+//! Zero heap allocations in `Policy::step` after load, on the native plan, counted over every
+//! thread that works for the step (the caller and the plan's pool, which carries the counting
+//! flag to its workers) by the counting global allocator.
+
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
+mod onnx_support;
+
+use burn::tensor::Device;
+use flowactor_export::model::FlowMatchActor;
+use flowactor_export::onnx::export;
+use flowactor_runtime::alloc_counter::{CountingAllocator, count};
+use flowactor_runtime::{ActionChunk, CameraFrame, Depth, Observation, Policy, RuntimeOptions};
+use onnx_support::config;
+
+#[global_allocator]
+static ALLOC: CountingAllocator = CountingAllocator;
+
+fn steps_without_allocation(name: &str, cameras: usize, steps: usize) {
+    let dir = std::env::temp_dir().join(format!("flowactor-noalloc-{name}-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let mut cfg = config(name);
+    cfg.cameras.truncate(cameras);
+    let device = Device::flex();
+    device.seed(2);
+    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    export(&model, &cfg, 8, &dir).unwrap();
+    let mut policy = Policy::load(&dir, RuntimeOptions { threads: 2, ..Default::default() }).unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+    let m = policy.manifest().clone();
+    let [h, w] = m.image_size;
+    let rgb: Vec<u8> = (0..h * w * 3).map(|i| (i * 13 % 256) as u8).collect();
+    // Some invalid pixels (0 and NaN), as real depth has: the replacement path must not allocate either.
+    let depth: Vec<f32> = (0..h * w)
+        .map(|i| {
+            if i % 97 == 0 {
+                0.0
+            } else if i % 89 == 0 {
+                f32::NAN
+            } else {
+                0.8
+            }
+        })
+        .collect();
+    let frames: Vec<CameraFrame<'_>> = m
+        .cameras
+        .iter()
+        .map(|name| CameraFrame {
+            name,
+            width: w,
+            height: h,
+            rgb: &rgb,
+            depth: Depth::F32Metres(&depth),
+            intrinsics: [[158.0, 0.0, 127.5], [0.0, 158.0, 127.5], [0.0, 0.0, 1.0]],
+            camera_to_world: [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.6], [0.0, 0.0, -1.0, 0.8], [0.0, 0.0, 0.0, 1.0]],
+        })
+        .collect();
+    let proprio: Vec<f32> =
+        (0..m.nhist * m.nhand).flat_map(|i| [0.1 * (i % 2) as f32, 0.5, 0.2, 0.0, 0.0, 0.0, 1.0, 1.0]).collect();
+    let text = vec![0.05f32; m.text_tokens * 512];
+    let obs = Observation { cameras: &frames, proprioception: &proprio, instruction: &text };
+    let mut chunk = ActionChunk::for_policy(&policy);
+    // The first step may touch lazily created thread-locals; everything after it must be flat.
+    policy.step(&obs, &mut chunk).unwrap();
+    let (ok, allocations) = count(|| (0..steps).all(|_| policy.step(&obs, &mut chunk).is_ok()));
+    println!("{name} ({cameras} camera): {allocations} allocations in {steps} steps on {} threads", policy.threads());
+    assert!(ok, "a step failed");
+    assert_eq!(allocations, 0, "{name}: {allocations} allocations in {steps} steps");
+    assert!(chunk.as_slice().iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn control_steps_allocate_nothing_on_the_native_plan() {
+    steps_without_allocation("compact", 1, 1000);
+    steps_without_allocation("peract2", 1, 100);
+}
