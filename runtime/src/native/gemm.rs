@@ -492,7 +492,16 @@ mod tests {
             kinds.push(KernelKind::Avx2);
         }
         for kind in kinds {
-            for &(m, n, k) in &[(1, 1, 1), (5, 7, 3), (13, 33, 257), (100, 600, 300), (64, 1024, 27), (2, 120, 9)] {
+            for &(m, n, k) in &[
+                (1, 1, 1),
+                (5, 7, 3),
+                (13, 33, 257),
+                (100, 600, 300),
+                (64, 1024, 27),
+                (2, 120, 9),
+                (272, 15, 272),
+                (16, 3072, 15),
+            ] {
                 let a = values(m * k, 1);
                 let b = values(k * n, 2);
                 let bias = values(n, 3);
@@ -500,9 +509,16 @@ mod tests {
                     reference(&a, &b, m, n, k).iter().enumerate().map(|(i, x)| (x + bias[i % n]).max(0.0)).collect();
                 let pa = Packed::lhs(kind, &a, m, k);
                 let pb = Packed::rhs(kind, &b, k, n);
+                // B transposed in memory (n x k), read through strides.
+                let bt: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect();
                 let forms = [
                     (Operand::Packed(&pa), Operand::Strided { ptr: b.as_ptr(), outer: 1, depth: n as isize }),
                     (Operand::Strided { ptr: a.as_ptr(), outer: k as isize, depth: 1 }, Operand::Packed(&pb)),
+                    (
+                        Operand::Strided { ptr: a.as_ptr(), outer: k as isize, depth: 1 },
+                        Operand::Strided { ptr: b.as_ptr(), outer: 1, depth: n as isize },
+                    ),
+                    (Operand::Packed(&pa), Operand::Strided { ptr: bt.as_ptr(), outer: k as isize, depth: 1 }),
                 ];
                 for (fa, fb) in forms {
                     let mut c = vec![f32::NAN; m * n];
