@@ -495,14 +495,14 @@ type FuseCell = std::rc::Rc<std::cell::RefCell<Fuse>>;
 
 /// Per-builder bookkeeping for fusion: which step produced a value, how many readers each name has.
 #[derive(Default)]
-pub(crate) struct Fusion {
+struct Fusion {
     produced_at: HashMap<usize, usize>,
     readers: HashMap<String, usize>,
     /// Output value of a fusable conv/matmul -> (step, flags, is_conv, relu already fused).
     open: HashMap<usize, (usize, FuseCell, bool)>,
 }
 
-pub(crate) fn count_readers(graph: &pb::GraphProto) -> Fusion {
+fn count_readers(graph: &pb::GraphProto) -> Fusion {
     let mut f = Fusion::default();
     for n in &graph.node {
         for i in &n.input {
@@ -949,7 +949,6 @@ fn plan_node(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto) -> Result<(
 
 /// The open fusable product whose output `v` is, when `node` is its only reader.
 fn single_reader_open(b: &Builder, fusion: &Fusion, node: &NodeProto, v: usize) -> Option<(usize, FuseCell, bool)> {
-    let _ = b;
     let input = node.input.iter().find(|n| b.names.get(*n) == Some(&v))?;
     if fusion.readers.get(input).copied() != Some(1) {
         return None;
@@ -1001,7 +1000,6 @@ fn try_fuse_add(
             let id = b.alias(p, out0, out.to_vec());
             fusion.open.remove(&p);
             fusion.open.insert(id, (step, cell, conv));
-            fusion.readers.insert(out0.to_string(), fusion.readers.get(out0).copied().unwrap_or(0));
             return Ok(true);
         }
     }
@@ -1288,5 +1286,75 @@ pub(crate) fn operand(op: &MatOperand, base: *const f32, offset: isize) -> Opera
             // SAFETY: offsets were computed from the planned shapes of this operand.
             Operand::Strided { ptr: unsafe { base.offset(offset) }, outer: *outer, depth: *depth }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tract_onnx::pb::{GraphProto, NodeProto, ValueInfoProto};
+
+    fn model(op: &str, attrs: Vec<pb::AttributeProto>) -> ModelProto {
+        let node = NodeProto {
+            name: "block/odd_node".into(),
+            op_type: op.into(),
+            input: vec!["x".into()],
+            output: vec!["y".into()],
+            attribute: attrs,
+            ..Default::default()
+        };
+        let graph = GraphProto {
+            node: vec![node],
+            output: vec![ValueInfoProto { name: "y".into(), ..Default::default() }],
+            ..Default::default()
+        };
+        ModelProto { graph: Some(graph), ..Default::default() }
+    }
+
+    #[test]
+    fn an_operator_without_kernel_is_a_load_error_naming_node_and_op() {
+        let err = compile(&model("Erf", vec![]), &[("x".into(), vec![1, 4])], KernelKind::Portable).unwrap_err();
+        assert_eq!(err, PlanError::Unsupported { node: "block/odd_node".into(), op: "Erf".into() });
+        let msg = err.to_string();
+        assert!(msg.contains("block/odd_node") && msg.contains("Erf"), "{msg}");
+    }
+
+    #[test]
+    fn an_attribute_without_kernel_is_a_load_error_naming_it() {
+        let axis = pb::AttributeProto { name: "axis".into(), i: 0, ..Default::default() };
+        let err =
+            compile(&model("Softmax", vec![axis]), &[("x".into(), vec![2, 4])], KernelKind::Portable).unwrap_err();
+        assert!(
+            matches!(&err, PlanError::Node { node, reason, .. } if node == "block/odd_node" && reason.contains("last axis")),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn values_that_die_share_arena_space() {
+        // x -> relu -> neg -> relu -> y: four values of 1000, but only two are ever alive at once
+        // besides the graph input and output.
+        let n = |name: &str, op: &str, i: &str, o: &str| NodeProto {
+            name: name.into(),
+            op_type: op.into(),
+            input: vec![i.into()],
+            output: vec![o.into()],
+            ..Default::default()
+        };
+        let graph = GraphProto {
+            node: vec![
+                n("a", "Neg", "x", "t1"),
+                n("b", "Sin", "t1", "t2"),
+                n("c", "Cos", "t2", "t3"),
+                n("d", "Neg", "t3", "y"),
+            ],
+            output: vec![ValueInfoProto { name: "y".into(), ..Default::default() }],
+            ..Default::default()
+        };
+        let m = ModelProto { graph: Some(graph), ..Default::default() };
+        let plan = compile(&m, &[("x".into(), vec![1000])], KernelKind::Portable).unwrap();
+        assert_eq!(plan.steps.len(), 4);
+        // input + output + two temporaries alternating, 16-float aligned
+        assert!(plan.arena_len <= 4 * 1008, "arena {} floats", plan.arena_len);
     }
 }
