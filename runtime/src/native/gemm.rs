@@ -232,6 +232,11 @@ impl Packed {
         Self { data, rows, k, r }
     }
 
+    #[cfg(test)]
+    pub(crate) fn data_for_test(&self) -> &[f32] {
+        self.data.as_slice()
+    }
+
     /// The panels of block `kb` starting at row `row` (a multiple of `r`).
     fn block(&self, kb: usize, row: usize) -> *const f32 {
         let pad = self.rows.div_ceil(self.r) * self.r;
@@ -245,6 +250,13 @@ impl Packed {
 #[derive(Debug, Clone, Copy)]
 pub(crate) enum Operand<'a> {
     Packed(&'a Packed),
+    /// B already in `Packed`'s panel layout (`rows` columns, depth `k`, this kernel's NR) in a
+    /// buffer of the arena: what `kernels::im2col_panels` writes.
+    Panels {
+        ptr: *const f32,
+        rows: usize,
+        k: usize,
+    },
     /// Element (row, kk) of A at `ptr + row * outer + kk * depth`; of B (kk, col) at
     /// `ptr + col * outer + kk * depth`.
     Strided {
@@ -352,6 +364,8 @@ pub(crate) unsafe fn gemm(
             let kc = KC.min(k - k0);
             let ap = match a {
                 Operand::Packed(p) => p.block(kb, i0),
+                // Only B comes as arena panels (the planner never passes A so).
+                Operand::Panels { ptr, .. } => ptr,
                 Operand::Strided { ptr, outer, depth } => {
                     let dst = slot.0.as_mut_ptr();
                     // SAFETY: rows i0..i0 + ml of A are readable (caller); the slot holds MC * KC.
@@ -361,6 +375,12 @@ pub(crate) unsafe fn gemm(
             };
             let bp = match b {
                 Operand::Packed(p) => p.block(kb, j0),
+                Operand::Panels { ptr, rows, k: depth } => {
+                    let pad = rows.div_ceil(nr) * nr;
+                    let kcl = KC.min(depth - k0);
+                    // SAFETY: block kb, panel j0 / nr of the caller's panel buffer.
+                    unsafe { ptr.add(k0 * pad + j0 * kcl) }
+                }
                 Operand::Strided { ptr, outer, depth } => {
                     let dst = slot.1.as_mut_ptr();
                     // SAFETY: columns j0..j0 + nl of B are readable (caller); the slot holds KC * NC.

@@ -480,6 +480,7 @@ pub(crate) struct ConvShape {
 ///
 /// # Safety
 /// `x` holds `cin * h * w`, `col` `cin * kh * kw * ho * wo` elements.
+#[cfg(test)]
 pub(crate) unsafe fn im2col(x: *const f32, col: *mut f32, c: &ConvShape, channels: std::ops::Range<usize>) {
     let n = c.ho * c.wo;
     for ci in channels {
@@ -507,6 +508,55 @@ pub(crate) unsafe fn im2col(x: *const f32, col: *mut f32, c: &ConvShape, channel
     }
 }
 
+/// As [`im2col`], but written straight into the GEMM's packed panel layout for B (blocks of
+/// `KC` rows, panels of `nr` columns, zero-padded to a whole panel), so the product reads it
+/// without packing it again. `col` holds `cin * kh * kw * ceil(ho * wo / nr) * nr` values.
+///
+/// # Safety
+/// As [`im2col`], with `col` of the size above.
+pub(crate) unsafe fn im2col_panels(
+    x: *const f32,
+    col: *mut f32,
+    c: &ConvShape,
+    channels: std::ops::Range<usize>,
+    nr: usize,
+) {
+    let n = c.ho * c.wo;
+    let pad = n.div_ceil(nr) * nr;
+    let depth = c.cin * c.k[0] * c.k[1];
+    let kc_max = super::gemm::KC;
+    for ci in channels {
+        for ky in 0..c.k[0] {
+            for kx in 0..c.k[1] {
+                let kk = (ci * c.k[0] + ky) * c.k[1] + kx;
+                let k0 = kk / kc_max * kc_max;
+                let kcl = kc_max.min(depth - k0);
+                // SAFETY: row kk of block k0 lies inside `col` (caller).
+                let block = unsafe { col.add(k0 * pad + (kk - k0) * nr) };
+                let put = |idx: usize, v: f32| {
+                    // SAFETY: panel idx / nr, lane idx % nr of this row.
+                    unsafe { *block.add((idx / nr) * kcl * nr + idx % nr) = v };
+                };
+                for oy in 0..c.ho {
+                    let y = (oy * c.stride[0] + ky) as isize - c.pad[0] as isize;
+                    if y < 0 || y >= c.h as isize {
+                        (0..c.wo).for_each(|ox| put(oy * c.wo + ox, 0.0));
+                        continue;
+                    }
+                    // SAFETY: row y of plane ci exists.
+                    let src = unsafe { std::slice::from_raw_parts(x.add((ci * c.h + y as usize) * c.w), c.w) };
+                    for ox in 0..c.wo {
+                        let xx = (ox * c.stride[1] + kx) as isize - c.pad[1] as isize;
+                        put(oy * c.wo + ox, if xx < 0 || xx >= c.w as isize { 0.0 } else { src[xx as usize] });
+                    }
+                }
+                // The padding lanes of the last panel: the arena reuses this buffer.
+                (n..pad).for_each(|idx| put(idx, 0.0));
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -522,6 +572,29 @@ mod tests {
         assert!(worst < 1e-6, "relative error {worst:.2e}");
         assert_eq!(exp(-1000.0), 0.0);
         assert!(exp(100.0).is_finite());
+    }
+
+    #[test]
+    fn panel_im2col_equals_im2col_then_packing() {
+        use crate::native::gemm::{KernelKind, Packed};
+        for kind in [KernelKind::Portable, KernelKind::detect()] {
+            // 300 rows of depth (more than one KC block) and a partial last panel.
+            let c = ConvShape { cin: 34, h: 9, w: 7, k: [3, 3], stride: [2, 1], pad: [1, 1], ho: 5, wo: 7 };
+            let x: Vec<f32> = (0..c.cin * c.h * c.w).map(|i| i as f32 * 0.5 - 3.0).collect();
+            let (rows, n) = (c.cin * 9, c.ho * c.wo);
+            let mut plain = vec![0.0f32; rows * n];
+            // SAFETY: sizes as documented.
+            unsafe { im2col(x.as_ptr(), plain.as_mut_ptr(), &c, 0..c.cin) };
+            let packed = Packed::rhs(kind, &plain, rows, n);
+            let nr = kind.nr();
+            let mut panels = vec![f32::NAN; rows * n.div_ceil(nr) * nr];
+            // SAFETY: sizes as documented; two channel ranges as the pool would split them.
+            unsafe {
+                im2col_panels(x.as_ptr(), panels.as_mut_ptr(), &c, 0..20, nr);
+                im2col_panels(x.as_ptr(), panels.as_mut_ptr(), &c, 20..c.cin, nr);
+            }
+            assert_eq!(packed.data_for_test(), &panels[..], "{kind:?}");
+        }
     }
 
     #[test]

@@ -318,7 +318,7 @@ unsafe fn conv(
                         let [x, col, _] = bases.get();
                         let chans = p * per..((p + 1) * per).min(shape.cin);
                         // Planned buffers; tasks write disjoint row ranges of `col` (the outer SAFETY).
-                        kernels::im2col(x, col as *mut f32, shape, chans);
+                        kernels::im2col_panels(x, col as *mut f32, shape, chans, th.kind.nr());
                     });
                     c as *const f32
                 }
@@ -336,7 +336,10 @@ unsafe fn conv(
                 howo,
                 k,
                 gemm::Operand::Packed(weights),
-                gemm::Operand::Strided { ptr: src, outer: 1, depth: howo as isize },
+                match col {
+                    Some(_) => gemm::Operand::Panels { ptr: src, rows: howo, k },
+                    None => gemm::Operand::Strided { ptr: src, outer: 1, depth: howo as isize },
+                },
                 out.add(i * cout * howo),
                 howo,
                 &ep,

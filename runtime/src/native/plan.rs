@@ -1103,7 +1103,8 @@ fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usiz
     let batch = xs[0];
     b.macs += (batch * cout * cin * kh * kw * ho * wo) as u64;
     let id = b.add(out0, vec![batch, cout, ho, wo], false);
-    let col = (!direct).then(|| b.temp(cin * kh * kw * ho * wo));
+    // im2col columns in the GEMM's panel layout: whole panels of the kernel's NR.
+    let col = (!direct).then(|| b.temp(cin * kh * kw * (ho * wo).div_ceil(b.kind.nr()) * b.kind.nr()));
     let cell = FuseCell::default();
     let flags = cell.clone();
     let x = ins[0];
