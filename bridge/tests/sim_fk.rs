@@ -34,19 +34,6 @@ const SAMPLES: usize = 200;
 /// `gripper_link` to `ee_gripper_link` along x: URDF ee_arm 0.042825 + ee_bar 0.025875 + ee_gripper 0.0385.
 const GRIPPER_LINK_TO_TOOL: f64 = 0.1072;
 
-fn sim_python() -> PathBuf {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
-    let venv = std::env::var_os("FLOWACTOR_SIM_VENV").map_or_else(|| root.join("sim/.venv"), PathBuf::from);
-    let python = venv.join("bin/python");
-    assert!(
-        python.exists(),
-        "the simulator's Python environment is missing ({} does not exist): run sim/setup.sh \
-         (or set FLOWACTOR_SIM_VENV to the venv it made)",
-        python.display()
-    );
-    python
-}
-
 /// splitmix64: a fixed, dependency-free sequence, so a failure names reproducible joint vectors.
 struct Rng(u64);
 
@@ -85,7 +72,7 @@ fn pose(v: &[f64]) -> Matrix4<f64> {
 /// Runs fk_poses.py on `inputs` (arm name, joints); returns the base poses and one pose per input.
 fn mujoco_poses(inputs: &[(String, Joints)]) -> (Vec<(String, Matrix4<f64>)>, Vec<SimPose>) {
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../sim/fk_poses.py");
-    let mut child = Command::new(sim_python())
+    let mut child = Command::new(support::sim::python())
         .arg(&script)
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())

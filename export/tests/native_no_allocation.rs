@@ -10,8 +10,8 @@ use burn::tensor::Device;
 use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::export;
 use flowactor_runtime::alloc_counter::{CountingAllocator, count};
-use flowactor_runtime::{ActionChunk, CameraFrame, Depth, Observation, Policy, RuntimeOptions};
-use onnx_support::config;
+use flowactor_runtime::{ActionChunk, Observation, Policy, RuntimeOptions};
+use onnx_support::{Scene, config};
 
 #[global_allocator]
 static ALLOC: CountingAllocator = CountingAllocator;
@@ -28,37 +28,17 @@ fn steps_without_allocation(name: &str, cameras: usize, steps: usize) {
     let mut policy = Policy::load(&dir, RuntimeOptions { threads: 2, ..Default::default() }).unwrap();
     std::fs::remove_dir_all(&dir).ok();
     let m = policy.manifest().clone();
-    let [h, w] = m.image_size;
-    let rgb: Vec<u8> = (0..h * w * 3).map(|i| (i * 13 % 256) as u8).collect();
+    let mut scene = Scene::new(&m);
     // Some invalid pixels (0 and NaN), as real depth has: the replacement path must not allocate either.
-    let depth: Vec<f32> = (0..h * w)
-        .map(|i| {
-            if i % 97 == 0 {
-                0.0
-            } else if i % 89 == 0 {
-                f32::NAN
-            } else {
-                0.8
-            }
-        })
-        .collect();
-    let frames: Vec<CameraFrame<'_>> = m
-        .cameras
-        .iter()
-        .map(|name| CameraFrame {
-            name,
-            width: w,
-            height: h,
-            rgb: &rgb,
-            depth: Depth::F32Metres(&depth),
-            intrinsics: [[158.0, 0.0, 127.5], [0.0, 158.0, 127.5], [0.0, 0.0, 1.0]],
-            camera_to_world: [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.6], [0.0, 0.0, -1.0, 0.8], [0.0, 0.0, 0.0, 1.0]],
-        })
-        .collect();
-    let proprio: Vec<f32> =
-        (0..m.nhist * m.nhand).flat_map(|i| [0.1 * (i % 2) as f32, 0.5, 0.2, 0.0, 0.0, 0.0, 1.0, 1.0]).collect();
-    let text = vec![0.05f32; m.text_tokens * 512];
-    let obs = Observation { cameras: &frames, proprioception: &proprio, instruction: &text };
+    for (i, d) in scene.depth.iter_mut().enumerate() {
+        if i % 97 == 0 {
+            *d = 0.0;
+        } else if i % 89 == 0 {
+            *d = f32::NAN;
+        }
+    }
+    let frames = scene.frames(&m);
+    let obs = Observation { cameras: &frames, proprioception: &scene.proprio, instruction: &scene.text };
     let mut chunk = ActionChunk::for_policy(&policy);
     // The first step may touch lazily created thread-locals; everything after it must be flat.
     policy.step(&obs, &mut chunk).unwrap();

@@ -15,7 +15,7 @@ use flowactor_export::onnx::export;
 use flowactor_runtime::artifact::Artifact;
 use flowactor_runtime::artifact::tract::TractPolicy;
 use flowactor_runtime::{ActionChunk, CameraFrame, Depth, Engine, Observation, Policy, RuntimeOptions, StepError};
-use onnx_support::{ReferenceCase, config};
+use onnx_support::{ReferenceCase, Scene, config};
 
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("flowactor-native-{name}-{}", std::process::id()));
@@ -137,41 +137,6 @@ fn reference_case_survives_import_export_and_the_native_plan() {
     assert!(e_traj < 1e-4, "output.trajectory {e_traj:.3e}");
 }
 
-/// A plausible observation for the compact artifact: a flat table 0.8 m below a downward camera.
-struct Scene {
-    rgb: Vec<u8>,
-    depth: Vec<f32>,
-    proprio: Vec<f32>,
-    text: Vec<f32>,
-}
-
-impl Scene {
-    fn new(m: &flowactor_runtime::artifact::Manifest) -> Self {
-        let [h, w] = m.image_size;
-        let rgb = (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect();
-        let depth = (0..h * w).map(|i| 0.75 + 0.05 * ((i % w) as f32 / w as f32)).collect();
-        let mut proprio = Vec::new();
-        for i in 0..m.nhist * m.nhand {
-            proprio.extend_from_slice(&[0.1 * (i % 2) as f32 - 0.05, 0.5, 0.2, 0.0, 0.0, 0.0, 1.0, 1.0]);
-        }
-        let text = (0..m.text_tokens * 512).map(|i| ((i % 13) as f32 - 6.0) / 10.0).collect();
-        Self { rgb, depth, proprio, text }
-    }
-
-    fn frame<'a>(&'a self, m: &'a flowactor_runtime::artifact::Manifest) -> CameraFrame<'a> {
-        let [h, w] = m.image_size;
-        CameraFrame {
-            name: &m.cameras[0],
-            width: w,
-            height: h,
-            rgb: &self.rgb,
-            depth: Depth::F32Metres(&self.depth),
-            intrinsics: [[158.0, 0.0, 127.5], [0.0, 158.0, 127.5], [0.0, 0.0, 1.0]],
-            camera_to_world: [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.6], [0.0, 0.0, -1.0, 0.8], [0.0, 0.0, 0.0, 1.0]],
-        }
-    }
-}
-
 #[test]
 fn same_seed_gives_bit_identical_chunks_and_engines_agree() {
     let dir = temp("repeat");
@@ -179,7 +144,7 @@ fn same_seed_gives_bit_identical_chunks_and_engines_agree() {
     let mut policy = native(&dir, 2);
     let m = policy.manifest().clone();
     let scene = Scene::new(&m);
-    let frames = [scene.frame(&m)];
+    let frames = scene.frames(&m);
     let obs = Observation { cameras: &frames, proprioception: &scene.proprio, instruction: &scene.text };
     let mut first = ActionChunk::for_policy(&policy);
     policy.reseed(11);
@@ -218,7 +183,7 @@ fn bad_observations_are_named_errors_and_the_next_step_still_works() {
     let mut policy = native(&dir, 1);
     let m = policy.manifest().clone();
     let scene = Scene::new(&m);
-    let good = scene.frame(&m);
+    let good = scene.frames(&m)[0];
     let mut chunk = ActionChunk::for_policy(&policy);
     let step = |policy: &mut Policy, frames: &[CameraFrame<'_>], proprio: &[f32], chunk: &mut ActionChunk| {
         let obs = Observation { cameras: frames, proprioception: proprio, instruction: &scene.text };

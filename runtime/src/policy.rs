@@ -20,9 +20,7 @@ use nalgebra::{Matrix3, Matrix4};
 use crate::artifact::tract::TractGraph;
 use crate::artifact::{Artifact, ArtifactError, GraphSpec, Manifest};
 use crate::config::policy::TOKEN_STRIDE;
-use crate::geometry::{
-    DepthImage, DepthRange, InvalidDepth, PinholeCamera, lift_point_map, rot6d_to_quat_xyzw, unproject,
-};
+use crate::geometry::{DepthImage, DepthRange, InvalidDepth, PinholeCamera, lift_point_map, unproject};
 use crate::native::{NativeGraph, PlanError, Threads};
 
 /// Which executor runs the graphs.
@@ -448,29 +446,7 @@ impl Policy {
     /// Runs one control step into `chunk`.
     pub fn step(&mut self, obs: &Observation<'_>, chunk: &mut ActionChunk) -> Result<StepReport, StepError> {
         let start = Instant::now();
-        let invalid = self.preprocess(obs)?;
-        let t_pre = Instant::now();
-        self.encoder.run("encoder")?;
-        for &(di, eo) in &self.cache {
-            let src = self.encoder.output(eo);
-            let dst = self.denoiser.input(di);
-            dst.copy_from_slice(src);
-        }
-        let t_enc = Instant::now();
         let m = &self.manifest;
-        let steps = m.denoising_steps;
-        self.noise.fill_normal(&mut self.x);
-        for k in 0..steps {
-            let t_now = (steps - k) as f32 / steps as f32;
-            let t_next = (steps - k - 1) as f32 / steps as f32;
-            self.denoiser.input(self.x_t).copy_from_slice(&self.x);
-            self.denoiser.input(self.t)[0] = t_now;
-            self.denoiser.run("denoiser")?;
-            let dt = t_now - t_next;
-            let v = self.denoiser.output(self.velocity);
-            self.x.iter_mut().zip(v).for_each(|(a, b)| *a -= dt * b);
-        }
-        let t_den = Instant::now();
         if chunk.poses.len() != m.horizon * m.nhand * 8 {
             return Err(StepError::BufferSize {
                 camera: String::new(),
@@ -479,21 +455,14 @@ impl Policy {
                 got: chunk.poses.len(),
             });
         }
-        let logits = self.denoiser.output(self.open_logit);
-        let ws = &m.workspace;
-        for (i, (pose, out)) in self.x.chunks_exact(9).zip(chunk.poses.chunks_exact_mut(8)).enumerate() {
-            if pose.iter().any(|v| !v.is_finite()) || !logits[i].is_finite() {
-                return Err(StepError::NonFiniteOutput { what: "trajectory" });
-            }
-            for (a, o) in out[..3].iter_mut().enumerate() {
-                *o = (pose[a] + 1.0) * 0.5 * (ws.max[a] - ws.min[a]) + ws.min[a];
-            }
-            let r6 = [pose[3], pose[4], pose[5], pose[6], pose[7], pose[8]];
-            let q =
-                rot6d_to_quat_xyzw(r6).map_err(|_| StepError::NonFiniteOutput { what: "rotation (degenerate 6D)" })?;
-            out[3..7].copy_from_slice(&q);
-            out[7] = 1.0 / (1.0 + (-logits[i]).exp());
-        }
+        let invalid = self.preprocess(obs)?;
+        let t_pre = Instant::now();
+        self.encode()?;
+        let t_enc = Instant::now();
+        self.noise.fill_normal(&mut self.x);
+        self.denoise(|_, _| {})?;
+        let t_den = Instant::now();
+        self.write_poses(&mut chunk.poses)?;
         let end = Instant::now();
         Ok(StepReport {
             preprocess: t_pre - start,
@@ -503,6 +472,52 @@ impl Policy {
             total: end - start,
             invalid_depth_pixels: invalid,
         })
+    }
+
+    /// The encoder graph, then its cache into the denoiser's inputs (once per control step: the
+    /// cache does not change across denoising steps).
+    fn encode(&mut self) -> Result<(), StepError> {
+        self.encoder.run("encoder")?;
+        for &(di, eo) in &self.cache {
+            self.denoiser.input(di).copy_from_slice(self.encoder.output(eo));
+        }
+        Ok(())
+    }
+
+    /// The Euler loop from the state in `self.x`; `first` sees the first step's velocity and
+    /// openness logit.
+    fn denoise(&mut self, mut first: impl FnMut(&[f32], &[f32])) -> Result<(), StepError> {
+        let steps = self.manifest.denoising_steps;
+        for k in 0..steps {
+            let t_now = (steps - k) as f32 / steps as f32;
+            let t_next = (steps - k - 1) as f32 / steps as f32;
+            self.denoiser.input(self.x_t).copy_from_slice(&self.x);
+            self.denoiser.input(self.t)[0] = t_now;
+            self.denoiser.run("denoiser")?;
+            let v = self.denoiser.output(self.velocity);
+            if k == 0 {
+                first(v, self.denoiser.output(self.open_logit));
+            }
+            let dt = t_now - t_next;
+            self.x.iter_mut().zip(v).for_each(|(a, b)| *a -= dt * b);
+        }
+        Ok(())
+    }
+
+    /// Post-processing of the final state into `(horizon, hands, 8)` poses; a non-finite value
+    /// is an error, never a pose.
+    fn write_poses(&self, out: &mut [f32]) -> Result<(), StepError> {
+        let logits = self.denoiser.output(self.open_logit);
+        let ws = &self.manifest.workspace;
+        for ((state, dst), &logit) in self.x.chunks_exact(9).zip(out.chunks_exact_mut(8)).zip(logits) {
+            if state.iter().any(|v| !v.is_finite()) || !logit.is_finite() {
+                return Err(StepError::NonFiniteOutput { what: "trajectory" });
+            }
+            let pose =
+                ws.pose(state, logit).map_err(|_| StepError::NonFiniteOutput { what: "rotation (degenerate 6D)" })?;
+            dst.copy_from_slice(&pose);
+        }
+        Ok(())
     }
 
     fn preprocess(&mut self, obs: &Observation<'_>) -> Result<usize, StepError> {
@@ -634,13 +649,9 @@ impl Policy {
             }
             dst.copy_from_slice(v);
         }
-        self.encoder.run("encoder")?;
-        for &(di, eo) in &self.cache {
-            let src = self.encoder.output(eo).to_vec();
-            self.denoiser.input(di).copy_from_slice(&src);
-        }
-        let m = self.manifest.clone();
-        let cache = m
+        self.encode()?;
+        let cache = self
+            .manifest
             .graphs
             .encoder
             .outputs
@@ -648,32 +659,22 @@ impl Policy {
             .enumerate()
             .map(|(i, t)| (t.name.clone(), self.encoder.output(i).to_vec()))
             .collect();
-        let steps = m.denoising_steps;
-        let mut x = noise.to_vec();
-        let mut first = None;
-        for k in 0..steps {
-            let t_now = (steps - k) as f32 / steps as f32;
-            let t_next = (steps - k - 1) as f32 / steps as f32;
-            self.denoiser.input(self.x_t).copy_from_slice(&x);
-            self.denoiser.input(self.t)[0] = t_now;
-            self.denoiser.run("denoiser")?;
-            let v = self.denoiser.output(self.velocity).to_vec();
-            first.get_or_insert_with(|| (v.clone(), self.denoiser.output(self.open_logit).to_vec()));
-            x.iter_mut().zip(&v).for_each(|(a, b)| *a -= (t_now - t_next) * b);
+        if noise.len() != self.x.len() {
+            return Err(StepError::BufferSize {
+                camera: String::new(),
+                field: "noise",
+                expected: self.x.len(),
+                got: noise.len(),
+            });
         }
-        let logits = self.denoiser.output(self.open_logit).to_vec();
-        let mut trajectory = Vec::new();
-        for (pose, logit) in x.chunks(9).zip(&logits) {
-            for (a, p) in pose[..3].iter().enumerate() {
-                trajectory.push((p + 1.0) * 0.5 * (m.workspace.max[a] - m.workspace.min[a]) + m.workspace.min[a]);
-            }
-            let r6 = [pose[3], pose[4], pose[5], pose[6], pose[7], pose[8]];
-            trajectory.extend_from_slice(
-                &rot6d_to_quat_xyzw(r6).map_err(|_| StepError::NonFiniteOutput { what: "rotation" })?,
-            );
-            trajectory.push(1.0 / (1.0 + (-logit).exp()));
-        }
-        let (first_velocity, first_open_logit) = first.unwrap_or_default();
+        self.x.copy_from_slice(noise);
+        let (mut first_velocity, mut first_open_logit) = (Vec::new(), Vec::new());
+        self.denoise(|v, l| {
+            first_velocity = v.to_vec();
+            first_open_logit = l.to_vec();
+        })?;
+        let mut trajectory = vec![0.0; self.x.len() / 9 * 8];
+        self.write_poses(&mut trajectory)?;
         Ok(crate::artifact::tract::Rollout { cache, first_velocity, first_open_logit, trajectory })
     }
 }

@@ -19,8 +19,8 @@ impl Drop for Sim {
     }
 }
 
-/// Starts `python -m flowactor_sim --listen <endpoint> <args>` with the sim venv's python.
-pub fn start(endpoint: &str, args: &[&str]) -> Sim {
+/// The sim venv's python (sim/setup.sh makes it); a missing venv fails the test and says so.
+pub fn python() -> PathBuf {
     let sim_dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../sim");
     let venv = std::env::var_os("FLOWACTOR_SIM_VENV").map_or_else(|| sim_dir.join(".venv"), PathBuf::from);
     let python = venv.join("bin/python");
@@ -30,6 +30,13 @@ pub fn start(endpoint: &str, args: &[&str]) -> Sim {
          (or set FLOWACTOR_SIM_VENV to the venv it made)",
         python.display()
     );
+    python
+}
+
+/// Starts `python -m flowactor_sim --listen <endpoint> <args>` with the sim venv's python.
+pub fn start(endpoint: &str, args: &[&str]) -> Sim {
+    let python = python();
+    let sim_dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../sim");
     let child = Command::new(&python)
         .args(["-m", "flowactor_sim", "--listen", endpoint])
         .args(args)

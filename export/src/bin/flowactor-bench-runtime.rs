@@ -15,6 +15,7 @@ use burn::tensor::Device;
 use clap::Parser;
 use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::export;
+use flowactor_export::train::bench::quantile;
 use flowactor_runtime::alloc_counter::{CountingAllocator, count};
 use flowactor_runtime::artifact::Manifest;
 use flowactor_runtime::config::{PolicyConfig, load};
@@ -113,15 +114,6 @@ fn frames<'a>(m: &'a Manifest, s: &'a Scene) -> Vec<CameraFrame<'a>> {
             camera_to_world: [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.6], [0.0, 0.0, -1.0, 0.8], [0.0, 0.0, 0.0, 1.0]],
         })
         .collect()
-}
-
-fn quantile(v: &[f64], q: f64) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    if s.is_empty() {
-        return f64::NAN;
-    }
-    s[((s.len() - 1) as f64 * q).round() as usize]
 }
 
 struct Timed {

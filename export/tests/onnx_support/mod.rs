@@ -64,3 +64,51 @@ impl ReferenceCase {
         }
     }
 }
+
+/// A plausible observation for any artifact: a flat table 0.75-0.8 m below a downward camera,
+/// the same frame for every camera.
+pub struct Scene {
+    pub rgb: Vec<u8>,
+    pub depth: Vec<f32>,
+    pub proprio: Vec<f32>,
+    pub text: Vec<f32>,
+}
+
+impl Scene {
+    pub fn new(m: &flowactor_runtime::artifact::Manifest) -> Self {
+        let [h, w] = m.image_size;
+        Self {
+            rgb: (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect(),
+            depth: (0..h * w).map(|i| 0.75 + 0.05 * ((i % w) as f32 / w as f32)).collect(),
+            proprio: (0..m.nhist * m.nhand)
+                .flat_map(|i| [0.1 * (i % 2) as f32 - 0.05, 0.5, 0.2, 0.0, 0.0, 0.0, 1.0, 1.0])
+                .collect(),
+            text: (0..m.text_tokens * 512).map(|i| ((i % 13) as f32 - 6.0) / 10.0).collect(),
+        }
+    }
+
+    /// One frame per artifact camera.
+    pub fn frames<'a>(
+        &'a self,
+        m: &'a flowactor_runtime::artifact::Manifest,
+    ) -> Vec<flowactor_runtime::CameraFrame<'a>> {
+        let [h, w] = m.image_size;
+        m.cameras
+            .iter()
+            .map(|name| flowactor_runtime::CameraFrame {
+                name,
+                width: w,
+                height: h,
+                rgb: &self.rgb,
+                depth: flowactor_runtime::Depth::F32Metres(&self.depth),
+                intrinsics: [[158.0, 0.0, 127.5], [0.0, 158.0, 127.5], [0.0, 0.0, 1.0]],
+                camera_to_world: [
+                    [1.0, 0.0, 0.0, 0.0],
+                    [0.0, -1.0, 0.0, 0.6],
+                    [0.0, 0.0, -1.0, 0.8],
+                    [0.0, 0.0, 0.0, 1.0],
+                ],
+            })
+            .collect()
+    }
+}

@@ -80,6 +80,22 @@ pub struct WorkspaceBounds {
     pub max: [f32; 3],
 }
 
+impl WorkspaceBounds {
+    /// One denoised pose state (xyz normalised to [-1, 1], 6D rotation) and its openness logit as
+    /// the chunk carries it: xyz in metres, quaternion xyzw, openness in [0, 1]. Every executor's
+    /// post-processing goes through here.
+    pub fn pose(&self, state: &[f32], open_logit: f32) -> Result<[f32; 8], crate::geometry::GeometryError> {
+        let mut out = [0.0f32; 8];
+        for a in 0..3 {
+            out[a] = (state[a] + 1.0) * 0.5 * (self.max[a] - self.min[a]) + self.min[a];
+        }
+        let r6 = [state[3], state[4], state[5], state[6], state[7], state[8]];
+        out[3..7].copy_from_slice(&crate::geometry::rot6d_to_quat_xyzw(r6)?);
+        out[7] = 1.0 / (1.0 + (-open_logit).exp());
+        Ok(out)
+    }
+}
+
 /// `manifest.toml`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

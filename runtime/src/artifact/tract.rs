@@ -9,7 +9,6 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_hir::prelude::tract_ndarray;
 
 use super::{ArtifactError, DType, GraphSpec, Manifest, TensorSpec};
-use crate::geometry::rot6d_to_quat_xyzw;
 
 /// Checks that the graph's own inputs and outputs are exactly the ones `spec` declares.
 pub(crate) fn check_declared(path: &Path, bytes: &[u8], spec: &GraphSpec) -> Result<(), ArtifactError> {
@@ -195,15 +194,8 @@ impl TractPolicy {
         }
         let (first_velocity, first_open_logit) = first.ok_or("no denoising step")?;
         let mut trajectory = Vec::with_capacity(x.len() / 9 * 8);
-        let ws = &m.workspace;
-        for (pose, logit) in x.chunks(9).zip(&logits) {
-            for (a, n) in pose[..3].iter().enumerate() {
-                trajectory.push((n + 1.0) * 0.5 * (ws.max[a] - ws.min[a]) + ws.min[a]);
-            }
-            let mut r6 = [0.0f32; 6];
-            r6.copy_from_slice(&pose[3..9]);
-            trajectory.extend_from_slice(&rot6d_to_quat_xyzw(r6).map_err(|e| e.to_string())?);
-            trajectory.push(1.0 / (1.0 + (-logit).exp()));
+        for (state, logit) in x.chunks(9).zip(&logits) {
+            trajectory.extend_from_slice(&m.workspace.pose(state, *logit).map_err(|e| e.to_string())?);
         }
         Ok(Rollout { cache, first_velocity, first_open_logit, trajectory })
     }

@@ -262,20 +262,18 @@ pub(crate) fn exp(x: f32) -> f32 {
 ///
 /// # Safety
 /// `x` and `out` hold `rows * cols` elements.
-pub(crate) unsafe fn softmax(x: *const f32, out: *mut f32, rows: usize, cols: usize) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the feature is present; the rest is the caller's contract.
-            return unsafe { softmax_avx512(x, out, rows, cols) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: as above.
-            return unsafe { softmax_avx2(x, out, rows, cols) };
+pub(crate) unsafe fn softmax(kind: super::KernelKind, x: *const f32, out: *mut f32, rows: usize, cols: usize) {
+    // The instruction set was detected once at load (`KernelKind::detect`).
+    // SAFETY: the kind's target features are present; the rest is the caller's contract.
+    unsafe {
+        match kind {
+            #[cfg(target_arch = "x86_64")]
+            super::KernelKind::Avx512 => softmax_avx512(x, out, rows, cols),
+            #[cfg(target_arch = "x86_64")]
+            super::KernelKind::Avx2 => softmax_avx2(x, out, rows, cols),
+            _ => softmax_rows(x, out, rows, cols),
         }
     }
-    // SAFETY: caller.
-    unsafe { softmax_rows(x, out, rows, cols) }
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -196,28 +196,13 @@ impl NativeGraph {
                             (0..count).for_each(|bi| one(bi, None));
                         }
                     }
-                    Step::Conv { shape, batch, cout, weights, bias, relu, x, out, col } => {
-                        conv(th, shape, *batch, *cout, weights, *bias, None, *relu, r(*x), w(*out), col.map(w), &r);
-                    }
-                    Step::ConvResidual { shape, batch, cout, weights, bias, relu, x, out, col, residual } => {
-                        conv(
-                            th,
-                            shape,
-                            *batch,
-                            *cout,
-                            weights,
-                            *bias,
-                            Some(r(*residual)),
-                            *relu,
-                            r(*x),
-                            w(*out),
-                            col.map(w),
-                            &r,
-                        );
+                    Step::Conv { shape, batch, cout, weights, bias, relu, x, out, col, residual } => {
+                        let residual = residual.map(r);
+                        conv(th, shape, *batch, *cout, weights, *bias, residual, *relu, r(*x), w(*out), col.map(w), &r);
                     }
                     Step::Binary { k, a, b, out } => k.run(r(*a), r(*b), w(*out)),
                     Step::Unary { op, x, out, len } => kernels::unary(*op, r(*x), w(*out), *len),
-                    Step::Softmax { x, out, rows, cols } => kernels::softmax(r(*x), w(*out), *rows, *cols),
+                    Step::Softmax { x, out, rows, cols } => kernels::softmax(th.kind, r(*x), w(*out), *rows, *cols),
                     Step::LayerNorm { x, out, rows, cols, scale, bias, eps } => {
                         kernels::layer_norm(r(*x), w(*out), *rows, *cols, r(*scale), r(*bias), *eps)
                     }

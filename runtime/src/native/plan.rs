@@ -87,19 +87,8 @@ pub(crate) enum Step {
         out: Loc,
         /// im2col buffer; none for 1x1 stride-1 unpadded convolutions.
         col: Option<Loc>,
-    },
-    /// A convolution whose output gets a same-shape value added before the ReLU (ResNet blocks).
-    ConvResidual {
-        shape: ConvShape,
-        batch: usize,
-        cout: usize,
-        weights: Packed,
-        bias: Option<Loc>,
-        relu: bool,
-        x: Loc,
-        out: Loc,
-        col: Option<Loc>,
-        residual: Loc,
+        /// A same-shape value added before the ReLU (the ResNet block's shortcut).
+        residual: Option<Loc>,
     },
     Binary {
         k: Binary,
@@ -1128,8 +1117,8 @@ fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usiz
                 x: l(x),
                 out: l(id),
                 col: col.map(l),
+                residual: f.residual.map(l),
             }
-            .with_residual(f.residual.map(l))
         }),
     );
     fusion.open.insert(id, (step, cell, true));
@@ -1245,7 +1234,7 @@ impl Step {
     pub(crate) fn kind(&self) -> &'static str {
         match self {
             Step::MatMul { .. } => "matmul",
-            Step::Conv { .. } | Step::ConvResidual { .. } => "conv",
+            Step::Conv { .. } => "conv",
             Step::Binary { .. } => "binary",
             Step::Unary { .. } => "unary",
             Step::Softmax { .. } => "softmax",
@@ -1256,15 +1245,6 @@ impl Step {
             Step::TopK { .. } => "top_k",
             Step::Gather { .. } => "gather",
             Step::AveragePool { .. } => "average_pool",
-        }
-    }
-
-    fn with_residual(self, residual: Option<Loc>) -> Self {
-        match (self, residual) {
-            (Step::Conv { shape, batch, cout, weights, bias, relu, x, out, col }, Some(r)) => {
-                Step::ConvResidual { shape, batch, cout, weights, bias, relu, x, out, col, residual: r }
-            }
-            (s, _) => s,
         }
     }
 }
