@@ -8,6 +8,9 @@
 //! 3. If the official reference case is present (`shared/` beside the checkout, or
 //!    `$FLOWACTOR_SHARED`), check unprojection and lifting against it.
 //!
+//! 4. and 5. ([`crate::demo_loop`]): the committed policy on recorded frames through the bridge,
+//!    and in closed loop in the simulated ALOHA when its Python environment exists.
+//!
 //! It prints what happened and fails if any check does.
 
 use std::path::{Path, PathBuf};
@@ -35,12 +38,14 @@ pub struct Report {
     pub lift_median_us: f64,
     /// Relative L2 errors against the reference case (unprojection, lifting), when present.
     pub reference: Option<(f64, f64)>,
+    /// The committed policy on recorded frames and, with the simulator, in closed loop.
+    pub closed_loop: Option<crate::demo_loop::LoopReport>,
 }
 
 /// Runs the demo from the repository root `root`, printing as it goes.
 pub fn run(root: &Path) -> Result<Report> {
     let mut report = Report::default();
-    println!("flowactor demo: configurations, geometry core, reference parity\n");
+    println!("flowactor demo: configurations, geometry core, reference parity, the policy in the loop\n");
 
     println!("1. configurations");
     let mut files = Vec::new();
@@ -148,6 +153,7 @@ pub fn run(root: &Path) -> Result<Report> {
         }
         None => println!("   reference case not found (set FLOWACTOR_SHARED to the shared/ folder): skipped"),
     }
+    report.closed_loop = Some(crate::demo_loop::run(root)?);
     println!("\nall checks passed");
     Ok(report)
 }

@@ -12,8 +12,10 @@
 //! Everything here reports; nothing here computes what the crates compute.
 
 pub mod demo;
+pub mod demo_loop;
 pub mod policy;
 pub mod robot;
+pub mod sim;
 
 use std::path::Path;
 

@@ -105,6 +105,55 @@ enum Command {
         #[arg(long)]
         record: Option<PathBuf>,
     },
+    /// Scripted demonstrations in the simulated ALOHA (lockstep), recorded into an episode store.
+    Demos {
+        #[command(flatten)]
+        sim: SimArgs,
+        /// The store to create.
+        #[arg(long)]
+        out: PathBuf,
+        /// Successful episodes per task.
+        #[arg(long, default_value_t = 50)]
+        episodes: u32,
+        #[arg(long, default_value_t = 0)]
+        first_seed: u64,
+        /// Camera (and recorded) width and height (default: the robot file's).
+        #[arg(long, value_parser = parse_size)]
+        camera_size: Option<[u32; 2]>,
+        /// Also write the episodes the expert failed.
+        #[arg(long)]
+        keep_failures: bool,
+    },
+    /// Closed-loop evaluation of a model artifact in the simulated ALOHA (lockstep).
+    Eval {
+        #[command(flatten)]
+        sim: SimArgs,
+        /// Model artifact directory (its image size sets the cameras').
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long, default_value_t = 50)]
+        episodes: u32,
+        /// First seed: pick seeds the demonstrations did not use.
+        #[arg(long, default_value_t = 1000)]
+        first_seed: u64,
+        /// Executor: `native` or `tract`.
+        #[arg(long, default_value = "native")]
+        engine: String,
+        /// Threads of the native plan (0: all cores).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        /// Seed of the denoising noise.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Time between the policy's trajectory steps (training's trajectory_interval / fps).
+        #[arg(long, default_value_t = 100.0)]
+        chunk_step_ms: f64,
+        #[arg(long, default_value_t = 100.0)]
+        blend_ms: f64,
+        /// Write an image strip of each task's first episode into this folder.
+        #[arg(long)]
+        strip: Option<PathBuf>,
+    },
     /// One-way latency of 256x256 RGB-D frames over iceoryx2 and Zenoh, next to the raw library floor.
     BenchTransport {
         #[arg(long, default_value_t = 300)]
@@ -115,6 +164,32 @@ enum Command {
         #[arg(long, num_args = 4, hide = true)]
         child: Option<Vec<String>>,
     },
+}
+
+#[derive(Debug, Args)]
+struct SimArgs {
+    /// The simulated robot's file.
+    #[arg(long, default_value = "configs/aloha-sim.toml")]
+    robot: PathBuf,
+    /// Tasks, comma-separated: transfer_cube, insertion.
+    #[arg(long, value_delimiter = ',', default_value = "transfer_cube,insertion")]
+    tasks: Vec<String>,
+    /// Control ticks between camera frames (5: 10 Hz, the policy's rate).
+    #[arg(long, default_value_t = 5)]
+    camera_every: u32,
+    /// Repository root (where sim/ lives).
+    #[arg(long, default_value = ".")]
+    root: PathBuf,
+}
+
+/// `128` or `128x96` (width x height).
+fn parse_size(s: &str) -> Result<[u32; 2], String> {
+    let (w, h) = s.split_once('x').unwrap_or((s, s));
+    let p = |v: &str| v.parse::<u32>().ok().filter(|&n| (8..=4096).contains(&n));
+    match (p(w), p(h)) {
+        (Some(w), Some(h)) => Ok([w, h]),
+        _ => Err(format!("`{s}`: expected WIDTHxHEIGHT or one side, each 8..4096")),
+    }
 }
 
 #[derive(Debug, Args)]
@@ -202,6 +277,44 @@ fn main() -> ExitCode {
             threads,
             record,
         }),
+        Command::Demos { sim, out, episodes, first_seed, camera_size, keep_failures } => (|| {
+            let robot = flowactor::robot::load_robot(&sim.robot, &Endpoints::default())?;
+            flowactor::sim::demos::record_demos(&flowactor::sim::demos::DemoSettings {
+                root: sim.root,
+                robot: flowactor::sim::with_camera_size(&robot, camera_size),
+                tasks: sim.tasks,
+                episodes,
+                max_attempts: episodes.saturating_mul(2),
+                first_seed,
+                camera_every: sim.camera_every,
+                out,
+                keep_failures,
+            })
+            .map(|_| ())
+        })(),
+        Command::Eval { sim, model, episodes, first_seed, engine, threads, seed, chunk_step_ms, blend_ms, strip } => {
+            (|| {
+                let robot = flowactor::robot::load_robot(&sim.robot, &Endpoints::default())?;
+                let size = flowactor::sim::eval::artifact_image_size(&model)?;
+                let engine = engine.parse().map_err(|e: String| anyhow::anyhow!("--engine: {e}"))?;
+                flowactor::sim::eval::evaluate(&flowactor::sim::eval::EvalSettings {
+                    root: sim.root,
+                    robot: flowactor::sim::with_camera_size(&robot, Some(size)),
+                    model,
+                    tasks: sim.tasks,
+                    episodes,
+                    first_seed,
+                    camera_every: sim.camera_every,
+                    engine,
+                    threads,
+                    seed,
+                    chunk_step: flowactor_bridge::clock::ms_to_nanos(chunk_step_ms),
+                    blend: flowactor_bridge::clock::ms_to_nanos(blend_ms),
+                    strip_dir: strip,
+                })
+                .map(|_| ())
+            })()
+        }
         Command::BenchTransport { child: Some(c), .. } => {
             let (frames, rate) = (c[2].parse().unwrap_or(0), c[3].parse().unwrap_or(1.0));
             robot::bench_child(&c[0], &c[1], frames, rate)

@@ -20,19 +20,35 @@ fn demo_runs_every_check_and_reports_parity() {
     assert!(stdout.contains("scene-token positions"), "{stdout}");
     // CI lays shared/ beside the checkout, so the reference case must be found and pass.
     assert!(stdout.contains("unprojection rel. L2 error"), "reference parity did not run:\n{stdout}");
+    // The committed policy drove the bridge on recorded frames, and (CI has the simulator's
+    // venv) ran one closed-loop episode per task.
+    assert!(stdout.contains("policy `assets/sim/compact-128` on the native plan"), "{stdout}");
+    assert!(stdout.contains("transfer_cube: ") && stdout.contains("insertion: "), "{stdout}");
     assert!(stdout.contains("all checks passed"), "{stdout}");
 }
 
 #[test]
 fn demo_library_report_is_consistent() {
     let report = flowactor::demo::run(Path::new(env!("CARGO_MANIFEST_DIR"))).unwrap();
-    assert_eq!(report.configs_checked, 5);
+    assert_eq!(report.configs_checked, 6);
     assert_eq!(report.tokens, 1024);
     assert!(report.cube_tokens >= 1);
     assert!(report.synthetic_invalid_pixels >= 256, "the dead column alone is 256 invalid pixels");
     assert!(report.synthetic_max_error_m < 1e-4);
     let (pcd, xyz) = report.reference.expect("reference case present");
     assert!(pcd < 1e-5 && xyz < 1e-5);
+    let l = report.closed_loop.expect("the loop ran");
+    // 401 frames at 50 Hz: the replay published all of them, the policy ran at up to 10 Hz.
+    assert_eq!(l.frames_replayed, 401);
+    assert!(l.run.policy_steps >= 20 && l.run.policy_errors == 0, "{:?}", l.run);
+    assert!(l.run.commands >= 2 * 300, "{:?}", l.run);
+    assert_eq!(l.step_ms.len() as u64, l.run.policy_steps);
+    let sim = l.closed_loop.expect("CI has the simulator");
+    assert_eq!(sim.len(), 2);
+    for t in &sim {
+        assert_eq!((t.episodes, t.policy_errors, t.chunks_refused), (1, 0, 0), "{}", t.summary());
+        assert!(t.step_ms.len() >= 10, "{}", t.summary());
+    }
 }
 
 #[test]

@@ -443,6 +443,7 @@ fn spawn_writer(
         let pixels = l.image_size[0] * l.image_size[1];
         let mut rgb = vec![0u8; l.cameras.len() * 3 * pixels];
         let mut depth = vec![f16::ZERO; l.cameras.len() * pixels];
+        let unknown_command = vec![f32::NAN; l.nhand];
         for step in rx {
             for (c, f) in step.frames.iter().enumerate() {
                 hwc_to_chw(&f.rgb, &mut rgb[c * 3 * pixels..(c + 1) * 3 * pixels]);
@@ -455,6 +456,8 @@ fn spawn_writer(
                 extrinsics: &step.extrinsics,
                 joints: &step.joints,
                 ee_pose: &step.ee_pose,
+                // The follower's topics do not say what was commanded.
+                gripper_command: &unknown_command,
             };
             writer.push(&frame).map_err(&err)?;
             flushed.store(writer.frames(), Ordering::Release);

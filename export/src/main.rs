@@ -63,10 +63,9 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         warmup: usize,
     },
-    /// Print a policy's parameter count and FLOPs per observation.
     /// Trace a Burn record to a model artifact: encoder.onnx, denoiser.onnx, manifest.toml.
     Export {
-        /// Burn record (from `import` or `train`).
+        /// Burn record (from `import`), or a training checkpoint folder (`runs/.../step-N`).
         #[arg(long)]
         checkpoint: PathBuf,
         /// The policy file the record was made with.
@@ -88,6 +87,7 @@ enum Command {
         #[arg(long)]
         compare: Option<PathBuf>,
     },
+    /// Print a policy's parameter count and FLOPs per observation.
     Info {
         #[arg(long)]
         config: PathBuf,
@@ -128,7 +128,9 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Export { checkpoint, config, out, text_tokens } => {
             let cfg: PolicyConfig = load(&config)?;
-            let model = FlowMatchActor::load(&cfg, &checkpoint, &device)?;
+            // A training checkpoint folder holds its weights as model.bpk.
+            let record = if checkpoint.is_dir() { checkpoint.join("model.bpk") } else { checkpoint.clone() };
+            let model = FlowMatchActor::load(&cfg, &record, &device)?;
             let m = flowactor_export::onnx::export(&model, &cfg, text_tokens, &out)?;
             println!(
                 "exported policy `{}` to {}: {} cameras, {} instruction tokens, encoder {} inputs / {} outputs, denoiser {} inputs",

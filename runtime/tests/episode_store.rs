@@ -27,6 +27,7 @@ struct Owned {
     extrinsics: Vec<f32>,
     joints: Vec<f32>,
     ee_pose: Vec<f32>,
+    gripper_command: Vec<f32>,
 }
 
 fn frame(t: usize) -> Owned {
@@ -37,6 +38,7 @@ fn frame(t: usize) -> Owned {
         extrinsics: (0..32).map(|i| i as f32 * 0.5 - t as f32).collect(),
         joints: (0..14).map(|i| i as f32 * 0.01 * t as f32).collect(),
         ee_pose: (0..16).map(|i| i as f32 + 100.0 * t as f32).collect(),
+        gripper_command: vec![t as f32 * 0.1, 1.0 - t as f32 * 0.1],
     }
 }
 
@@ -49,6 +51,7 @@ fn push(w: &mut EpisodeWriter, t: usize) {
         extrinsics: &f.extrinsics,
         joints: &f.joints,
         ee_pose: &f.ee_pose,
+        gripper_command: &f.gripper_command,
     })
     .unwrap();
 }
@@ -93,8 +96,15 @@ fn episodes_read_back_exactly_and_a_cut_off_episode_is_not_counted() {
         assert_eq!(s.extrinsics(t), f.extrinsics.as_slice());
         assert_eq!(s.joints(t), f.joints.as_slice());
         assert_eq!(s.ee_pose(t), f.ee_pose.as_slice());
+        assert_eq!(s.gripper_command(t), f.gripper_command.as_slice());
     }
     assert!(s.rgb(8).is_err(), "frames of the unfinished episode are not served");
+    // A store from before `gripper_command` existed: the command reads as unknown.
+    std::fs::remove_dir_all(path.join("data/gripper_command")).unwrap();
+    let old = EpisodeStore::open(&path).unwrap();
+    assert_eq!(old.episodes(), &[0..5, 5..8]);
+    assert!(old.gripper_command(3).len() == 2 && old.gripper_command(3).iter().all(|x| x.is_nan()));
+    assert_eq!(old.ee_pose(3), frame(3).ee_pose.as_slice());
     // What Diffusion Policy's replay buffer reads: time-major arrays and the episode ends.
     let zarray = std::fs::read_to_string(path.join("data/rgb/.zarray")).unwrap();
     assert!(zarray.contains("\"zarr_format\":2") || zarray.contains("\"zarr_format\": 2"), "{zarray}");
@@ -121,6 +131,7 @@ fn misuse_and_bad_stores_are_errors_naming_the_problem() {
             extrinsics: &f.extrinsics,
             joints: &f.joints,
             ee_pose: &f.ee_pose,
+            gripper_command: &f.gripper_command,
         })
         .unwrap_err();
     assert!(matches!(e, EpisodeError::FrameSize { field: "rgb", .. }), "{e}");

@@ -69,6 +69,7 @@ pub fn write_episode(path: &Path, robot: &RobotConfig, frames: usize, fps: f64) 
             extrinsics: &extrinsics,
             joints: &joints,
             ee_pose: &ee,
+            gripper_command: &[f32::NAN; 2],
         };
         writer.push(&frame).unwrap();
     }

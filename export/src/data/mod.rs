@@ -183,6 +183,19 @@ impl Dataset {
                 for (e, frames) in store.episodes().iter().enumerate() {
                     let first = items.len();
                     let poses = |t: usize| store.ee_pose(t).to_vec();
+                    // Targets carry the commanded openness where the store knows it: the measured
+                    // one reads an object's width while it is held (docs/DATASET.md).
+                    let targets_at = |t: usize| {
+                        let mut p = poses(t);
+                        for (hand, &c) in store.gripper_command(t).iter().enumerate() {
+                            if c.is_finite()
+                                && let Some(o) = p.get_mut(hand * 8 + 7)
+                            {
+                                *o = c;
+                            }
+                        }
+                        p
+                    };
                     match d.targets {
                         Targets::Trajectory => {
                             let k = d.trajectory_interval;
@@ -191,7 +204,7 @@ impl Dataset {
                                     .flat_map(|j| poses(f.saturating_sub((p.nhist - 1 - j) * k).max(frames.start)))
                                     .collect();
                                 let targets =
-                                    (1..=p.horizon).flat_map(|j| poses((f + j * k).min(frames.end - 1))).collect();
+                                    (1..=p.horizon).flat_map(|j| targets_at((f + j * k).min(frames.end - 1))).collect();
                                 items.push(Item { frame: f, episode: e, proprio, targets });
                             }
                         }
@@ -205,7 +218,7 @@ impl Dataset {
                                 let proprio = (0..p.nhist)
                                     .flat_map(|h| poses(obs[(j + h + 1).saturating_sub(p.nhist)]))
                                     .collect();
-                                items.push(Item { frame: f, episode: e, proprio, targets: poses(next) });
+                                items.push(Item { frame: f, episode: e, proprio, targets: targets_at(next) });
                             }
                         }
                     }

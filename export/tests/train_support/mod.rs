@@ -155,6 +155,7 @@ pub fn write_episodes(path: &Path, episodes: usize) {
                 extrinsics: &extrinsics,
                 joints: &joints,
                 ee_pose: &ee,
+                gripper_command: &[f32::NAN; 2],
             })
             .unwrap();
         }

@@ -145,6 +145,17 @@ impl CameraConfig {
         Matrix3::new(i.fx as f32, 0.0, i.cx as f32, 0.0, i.fy as f32, i.cy as f32, 0.0, 0.0, 1.0)
     }
 
+    /// The same camera streaming at `width` x `height` (a driver's lower resolution through the
+    /// same lens): focal lengths scale with the image, and the principal point keeps its place
+    /// under 3DFA's convention that the centre of the top-left pixel is (0, 0).
+    pub fn resized(&self, width: u32, height: u32) -> CameraConfig {
+        let (sx, sy) = (f64::from(width) / f64::from(self.width), f64::from(height) / f64::from(self.height));
+        let i = &self.intrinsics;
+        let intrinsics =
+            Intrinsics { fx: i.fx * sx, fy: i.fy * sy, cx: (i.cx + 0.5) * sx - 0.5, cy: (i.cy + 0.5) * sy - 0.5 };
+        CameraConfig { width, height, intrinsics, ..self.clone() }
+    }
+
     /// The unprojection camera for a given camera-to-world pose (the configured one for a fixed
     /// camera; FK composed with the mount for a wrist camera).
     pub fn pinhole(&self, camera_to_world: &Matrix4<f64>) -> Result<PinholeCamera, GeometryError> {

@@ -11,9 +11,17 @@
 //! <store>/data/extrinsics         (T, ncam, 4, 4)     float32, camera-to-world
 //! <store>/data/joints             (T, nhand, J)       float32, joint positions (rad) + gripper
 //! <store>/data/ee_pose            (T, nhand, 8)       float32, xyz (m), quaternion xyzw, openness [0, 1]
+//! <store>/data/gripper_command    (T, nhand)          float32, commanded openness [0, 1]; NaN: unknown
 //! <store>/meta/episode_ends       (E,)                int64, exclusive end frame of each episode
 //! <store>/meta/.zattrs            {"instructions": [one string per episode]}
 //! ```
+//!
+//! The openness in `ee_pose` is measured (from the finger position): while a gripper holds an
+//! object it reads the object's width, not "closed". A policy trained to reproduce it would
+//! command the fingers to the object's surface and let go, so training targets take the
+//! commanded openness from `gripper_command` where it is known (the simulator's demonstrations;
+//! a teleoperation recorder would store the leader's gripper) and the measured one elsewhere.
+//! Stores written before the array existed read as all NaN.
 //!
 //! Time is the first axis of every `data/` array; episode `e` spans frames
 //! `episode_ends[e-1] .. episode_ends[e]`, as in Diffusion Policy's replay buffer. Calibration

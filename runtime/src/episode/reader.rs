@@ -24,6 +24,7 @@ pub struct EpisodeStore {
     extrinsics: Vec<f32>,
     joints: Vec<f32>,
     ee_pose: Vec<f32>,
+    gripper_command: Vec<f32>,
     episodes: Vec<Range<usize>>,
     instructions: Vec<String>,
     unfinished: usize,
@@ -51,6 +52,10 @@ impl EpisodeStore {
 
         let mut arrays = Vec::new();
         for (name, per_frame, _) in frame_shapes(&layout) {
+            // Stores written before `gripper_command` existed lack it: read as unknown (NaN).
+            if name == "gripper_command" && !root.join("data/gripper_command/.zarray").exists() {
+                continue;
+            }
             let trailing: Vec<Option<u64>> = per_frame.iter().map(|&s| Some(s)).collect();
             arrays.push(store::open_array(&storage, &root, &format!("/data/{name}"), &trailing)?);
         }
@@ -94,6 +99,10 @@ impl EpisodeStore {
         let extrinsics = store::read_rows(&next()?, &root, 0..finished)?;
         let joints = store::read_rows(&next()?, &root, 0..finished)?;
         let ee_pose = store::read_rows(&next()?, &root, 0..finished)?;
+        let gripper_command = match arrays.next() {
+            Some(a) => store::read_rows(&a, &root, 0..finished)?,
+            None => vec![f32::NAN; start * layout.nhand],
+        };
         Ok(Self {
             unfinished: frames - start,
             root,
@@ -104,6 +113,7 @@ impl EpisodeStore {
             extrinsics,
             joints,
             ee_pose,
+            gripper_command,
             episodes,
             instructions,
         })
@@ -179,5 +189,10 @@ impl EpisodeStore {
     /// End-effector poses of frame `t`, (nhand, 8).
     pub fn ee_pose(&self, t: usize) -> &[f32] {
         Self::row(&self.ee_pose, t, self.layout.nhand * 8)
+    }
+
+    /// Commanded gripper openness of frame `t`, (nhand,); NaN where unknown.
+    pub fn gripper_command(&self, t: usize) -> &[f32] {
+        Self::row(&self.gripper_command, t, self.layout.nhand)
     }
 }

@@ -24,12 +24,17 @@ pub struct Frame<'a> {
     pub extrinsics: &'a [f32],
     /// (nhand, J).
     pub joints: &'a [f32],
-    /// (nhand, 8): xyz, quaternion xyzw, openness.
+    /// (nhand, 8): xyz, quaternion xyzw, openness (measured: while an object is held it reads
+    /// the object's width).
     pub ee_pose: &'a [f32],
+    /// (nhand,): the gripper openness commanded at this frame, what a policy must reproduce to
+    /// hold an object; NaN where the recorder does not know the command (training then falls back
+    /// to the measured openness).
+    pub gripper_command: &'a [f32],
 }
 
 /// The `data/` arrays in write order, with their per-frame shape.
-pub(crate) fn frame_shapes(l: &EpisodeLayout) -> [(&'static str, Vec<u64>, DType); 6] {
+pub(crate) fn frame_shapes(l: &EpisodeLayout) -> [(&'static str, Vec<u64>, DType); 7] {
     let (c, h, w) = (l.cameras.len() as u64, l.image_size[0] as u64, l.image_size[1] as u64);
     let n = l.nhand as u64;
     [
@@ -39,6 +44,8 @@ pub(crate) fn frame_shapes(l: &EpisodeLayout) -> [(&'static str, Vec<u64>, DType
         ("extrinsics", vec![c, 4, 4], DType::F32),
         ("joints", vec![n, l.joints_per_arm as u64], DType::F32),
         ("ee_pose", vec![n, 8], DType::F32),
+        // Added after format 1's first stores: readers treat a missing array as all NaN.
+        ("gripper_command", vec![n], DType::F32),
     ]
 }
 
@@ -131,6 +138,7 @@ impl EpisodeWriter {
             ("extrinsics", c * 16, frame.extrinsics.len()),
             ("joints", l.nhand * l.joints_per_arm, frame.joints.len()),
             ("ee_pose", l.nhand * 8, frame.ee_pose.len()),
+            ("gripper_command", l.nhand, frame.gripper_command.len()),
         ];
         for (field, expected, got) in sizes {
             if expected != got {
@@ -152,7 +160,8 @@ impl EpisodeWriter {
                 2 => array.store_chunk(&index, frame.intrinsics),
                 3 => array.store_chunk(&index, frame.extrinsics),
                 4 => array.store_chunk(&index, frame.joints),
-                _ => array.store_chunk(&index, frame.ee_pose),
+                5 => array.store_chunk(&index, frame.ee_pose),
+                _ => array.store_chunk(&index, frame.gripper_command),
             };
             stored.map_err(|e| zarr_err(&root, e))?;
             store::store_array_shape(&self.storage, &root, array)?;

@@ -1,0 +1,224 @@
+//! `flowactor eval`: closed-loop evaluation of a model artifact in the simulated ALOHA.
+//!
+//! Per episode: a seeded reset (seeds the training never saw: pick them past the demos'), then
+//! up to 400 control ticks of what `flowactor run` does on the robot, in lockstep: the bridge's
+//! [`ObservationAssembler`] builds the observation (newest frame, joint states, proprioception
+//! history at the policy's period), the artifact runs on the runtime (`native` plan by default)
+//! on every camera tick, and the [`Controller`] turns the chunk into joint commands through IK and
+//! the safety layer at 50 Hz. The episode ends at the task's success (gym-aloha's highest
+//! reward) or after 400 ticks. Reported per task: the success rate with a 95% Wilson interval,
+//! the policy step's latency (median, p99), safety interventions, holds and refused chunks.
+//!
+//! What it must never do: skip the safety layer or count an episode the simulator did not report
+//! as a success.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow, bail};
+use flowactor_bridge::clock::{Nanos, ms_to_nanos};
+use flowactor_bridge::control::{ControlInputs, ControlSettings, Controller, Policy};
+use flowactor_bridge::observation::{MAX_CAMERAS, ObservationAssembler, ObservationSettings};
+use flowactor_runtime::config::RobotConfig;
+use flowactor_runtime::policy::Engine;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use super::strip::Strip;
+use super::{EPISODE_TICKS, SimLink, instruction, wilson_interval};
+use crate::policy::{AdapterOptions, ArtifactPolicy};
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct EvalSettings {
+    pub root: PathBuf,
+    /// The robot file, cameras already at the artifact's image size.
+    pub robot: RobotConfig,
+    pub model: PathBuf,
+    pub tasks: Vec<String>,
+    pub episodes: u32,
+    pub first_seed: u64,
+    pub camera_every: u32,
+    pub engine: Engine,
+    pub threads: usize,
+    pub seed: u64,
+    /// Time between the policy's trajectory steps (training's `trajectory_interval / fps`).
+    pub chunk_step: Nanos,
+    pub blend: Nanos,
+    /// Where to write each task's image strip of its first episode (`<dir>/<task>.png`).
+    pub strip_dir: Option<PathBuf>,
+}
+
+/// One task's result.
+#[derive(Debug, Clone, Default)]
+pub struct TaskEval {
+    pub task: String,
+    pub episodes: u32,
+    pub successes: u32,
+    /// 95% Wilson interval of the success rate.
+    pub interval: (f64, f64),
+    pub successful_seeds: Vec<u64>,
+    /// Policy step times (observation to chunk), every step of every episode.
+    pub step_ms: Vec<f64>,
+    /// Ticks on which the safety layer changed an arm's target.
+    pub intervention_ticks: u64,
+    /// Ticks the controller held the arms (no chunk yet, a stale input, a refused plan...).
+    pub held_ticks: u64,
+    pub ticks: u64,
+    pub chunks_refused: u64,
+    pub policy_errors: u64,
+    pub elapsed: Duration,
+    pub strip: Option<PathBuf>,
+}
+
+impl TaskEval {
+    fn quantile(&self, q: f64) -> f64 {
+        let mut v = self.step_ms.clone();
+        v.sort_by(f64::total_cmp);
+        if v.is_empty() {
+            return f64::NAN;
+        }
+        v[((v.len() - 1) as f64 * q).round() as usize]
+    }
+
+    /// One line for people.
+    pub fn summary(&self) -> String {
+        let rate = if self.episodes == 0 { 0.0 } else { f64::from(self.successes) / f64::from(self.episodes) };
+        format!(
+            "{}: {}/{} successes ({:.0}%, 95% CI {:.0}-{:.0}%); policy step median {:.1} ms, p99 {:.1} ms over {} steps; \
+             safety interventions on {} of {} ticks, held {} ticks, {} chunks refused, {} policy errors; {:.0} s",
+            self.task,
+            self.successes,
+            self.episodes,
+            100.0 * rate,
+            100.0 * self.interval.0,
+            100.0 * self.interval.1,
+            self.quantile(0.5),
+            self.quantile(0.99),
+            self.step_ms.len(),
+            self.intervention_ticks,
+            self.ticks,
+            self.held_ticks,
+            self.chunks_refused,
+            self.policy_errors,
+            self.elapsed.as_secs_f64()
+        )
+    }
+}
+
+/// Evaluates every task; prints one line per episode and one per task.
+pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
+    if s.camera_every == 0 || s.episodes == 0 {
+        bail!("--camera-every and --episodes must be at least 1");
+    }
+    let mut out = Vec::new();
+    for task in &s.tasks {
+        let text = instruction(task)?;
+        let options = AdapterOptions { engine: s.engine, threads: s.threads, seed: s.seed, chunk_step: s.chunk_step };
+        let mut policy = ArtifactPolicy::open(&s.model, &s.robot, text, options)?;
+        let started = Instant::now();
+        let mut link = SimLink::start(&s.root, &s.robot, task, s.camera_every)?;
+        let mut r = TaskEval { task: task.clone(), episodes: s.episodes, ..TaskEval::default() };
+        let bar = ProgressBar::with_draw_target(Some(u64::from(s.episodes)), ProgressDrawTarget::stderr());
+        if let Ok(style) =
+            ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} episodes {msg} [{elapsed}<{eta}]")
+        {
+            bar.set_style(style);
+        }
+        bar.set_prefix(task.clone());
+        for i in 0..s.episodes {
+            let seed = s.first_seed + u64::from(i);
+            let mut strip = (i == 0 && s.strip_dir.is_some()).then(Strip::default);
+            let success = episode(&mut link, &mut policy, s, seed, &mut r, strip.as_mut())
+                .with_context(|| format!("{task}, seed {seed}"))?;
+            if success {
+                r.successes += 1;
+                r.successful_seeds.push(seed);
+            }
+            if let (Some(strip), Some(dir)) = (strip, &s.strip_dir) {
+                std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+                let path = dir.join(format!("{task}.png"));
+                strip.write(&path, if success { "success" } else { "failure" })?;
+                r.strip = Some(path);
+            }
+            bar.inc(1);
+            bar.set_message(format!("{}/{} successes", r.successes, i + 1));
+        }
+        bar.finish_and_clear();
+        r.interval = wilson_interval(u64::from(r.successes), u64::from(r.episodes));
+        r.elapsed = started.elapsed();
+        println!("{}", r.summary());
+        if let Some(p) = &r.strip {
+            println!("{task}: image strip of seed {} in {}", s.first_seed, p.display());
+        }
+        out.push(r);
+    }
+    Ok(out)
+}
+
+fn episode(
+    link: &mut SimLink,
+    policy: &mut ArtifactPolicy,
+    s: &EvalSettings,
+    seed: u64,
+    r: &mut TaskEval,
+    mut strip: Option<&mut Strip>,
+) -> Result<bool> {
+    let robot = link.robot().clone();
+    // Staleness is in sim time here; the alignment of a camera tick's inputs is exact.
+    let obs_settings = ObservationSettings::from_robot(&robot, ms_to_nanos(1.0), policy.nhist());
+    let mut asm = ObservationAssembler::new(&robot, obs_settings)?;
+    let mut ctl = Controller::new(&robot, ControlSettings::from_robot(&robot, s.blend))?;
+    link.reset(seed)?;
+    let n_cams = robot.cameras.len().min(MAX_CAMERAS);
+    let mut cams: [Option<Nanos>; MAX_CAMERAS] = [None; MAX_CAMERAS];
+    for t in 0..EPISODE_TICKS {
+        let now = link.now();
+        let arms = link.arms()?;
+        for (i, a) in arms.iter().enumerate() {
+            asm.push_arm(i, *a)?;
+        }
+        if t % s.camera_every == 0 {
+            for f in link.frames()? {
+                if let Some(c) = cams.get_mut(usize::from(f.camera)) {
+                    *c = Some(now);
+                }
+                if let Some(strip) = strip.as_deref_mut() {
+                    strip.offer(t, &f);
+                }
+                asm.push_frame(f)?;
+            }
+            let obs = asm.assemble(now).map_err(|e| anyhow!("observation at tick {t}: {e}"))?;
+            let began = Instant::now();
+            match policy.step(&obs) {
+                Ok(chunk) => {
+                    r.step_ms.push(began.elapsed().as_secs_f64() * 1e3);
+                    if ctl.offer_chunk(Box::new(chunk), now).is_err() {
+                        r.chunks_refused += 1;
+                    }
+                }
+                // The controller holds on its last plan and times it out, as on the robot.
+                Err(_) => r.policy_errors += 1,
+            }
+        }
+        let arm_opts: Vec<_> = arms.iter().copied().map(Some).collect();
+        let inputs = ControlInputs { arms: &arm_opts, cameras_received: &cams[..n_cams], operator_enabled: true };
+        let (commands, status) = ctl.tick(now, &inputs);
+        r.ticks += 1;
+        r.held_ticks += u64::from(status.holding);
+        r.intervention_ticks += u64::from(status.interventions.iter().any(|i| !i.is_empty()));
+        let line = link.advance(&commands, t + 1, (t + 1) % s.camera_every == 0)?;
+        if line.success() {
+            return Ok(true);
+        }
+    }
+    Ok(false)
+}
+
+/// The artifact's image size, for resizing the robot file's cameras to it.
+pub fn artifact_image_size(model: &Path) -> Result<[u32; 2]> {
+    let m = flowactor_runtime::artifact::Artifact::open(model)
+        .with_context(|| format!("opening the artifact {}", model.display()))?
+        .manifest;
+    let [h, w] = m.image_size;
+    Ok([u32::try_from(w)?, u32::try_from(h)?])
+}

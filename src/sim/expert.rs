@@ -1,0 +1,326 @@
+//! Scripted experts for the simulated ALOHA's tasks: end-effector waypoints planned from the
+//! object poses of the episode line, turned into joint commands by the bridge's IK (warm-started
+//! from the previous solution) and limited by the bridge's [`SafetyLayer`] like any policy's.
+//!
+//! What it is for: demonstrations (`flowactor demos`) and the check that IK, safety and the
+//! simulator's driver work together (`bridge`-level test `sim_experts`). The plans are
+//! `sim/flowactor_sim/expert.py`'s, with the tool yaw following the arm (see [`radial`]).
+//!
+//! What it must never do: publish a command the safety layer did not return.
+
+use std::f64::consts::PI;
+
+use anyhow::{Result, bail};
+use flowactor_bridge::control::ArmCommand;
+use flowactor_bridge::kinematics::{ArmKinematics, Joints, START_ARM_POSE};
+use flowactor_bridge::safety::{ArmState, SafetyLayer, Target};
+use flowactor_runtime::config::RobotConfig;
+use nalgebra::{Matrix4, Quaternion, Rotation3, UnitQuaternion, Vector3};
+
+use super::EpisodeLine;
+
+/// Seconds per control tick.
+const DT: f64 = 0.02;
+
+#[derive(Clone, Copy)]
+struct Waypoint {
+    t: u32,
+    pos: Vector3<f64>,
+    rot: UnitQuaternion<f64>,
+    open: f64,
+}
+
+fn wp(t: u32, pos: Vector3<f64>, rot: UnitQuaternion<f64>, open: f64) -> Waypoint {
+    Waypoint { t, pos, rot, open }
+}
+
+fn interpolate(w: &[Waypoint], t: u32) -> (Vector3<f64>, UnitQuaternion<f64>, f64) {
+    if t <= w[0].t {
+        return (w[0].pos, w[0].rot, w[0].open);
+    }
+    for pair in w.windows(2) {
+        let (a, b) = (pair[0], pair[1]);
+        if t <= b.t {
+            let s = f64::from(t - a.t) / f64::from(b.t - a.t);
+            return (a.pos + (b.pos - a.pos) * s, a.rot.slerp(&b.rot, s), a.open + s * (b.open - a.open));
+        }
+    }
+    let l = w[w.len() - 1];
+    (l.pos, l.rot, l.open)
+}
+
+fn rot(axis: Vector3<f64>, angle: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle)
+}
+
+/// Arm bases in the world (configs/aloha-sim.toml).
+const LEFT_BASE: [f64; 2] = [-0.469, 0.5];
+const RIGHT_BASE: [f64; 2] = [0.469, 0.5];
+
+/// The tool pointing away from the arm's base toward `pos` (seen from above), then tipped down by
+/// `pitch` and rolled by `roll` about its pointing axis.
+///
+/// Unlike expert.py, which points the right gripper exactly along -x, the yaw follows the arm:
+/// an off-axis yaw costs a vx300s a forearm_roll/wrist_rotate pair that grows as 1/sin(wrist
+/// angle), and near ALOHA's start pose (wrist_angle -0.3) the bridge's IK, which converges to
+/// 1e-4 rad, answered targets 5 mm apart with those two joints 1.8 rad apart, which the safety
+/// layer then slowed to its velocity limit.
+fn radial(base: [f64; 2], pos: &Vector3<f64>, pitch: f64, roll: f64) -> UnitQuaternion<f64> {
+    let yaw = (pos.y - base[1]).atan2(pos.x - base[0]);
+    rot(Vector3::z(), yaw) * rot(Vector3::y(), pitch) * rot(Vector3::x(), roll)
+}
+
+fn pose_of(line: &EpisodeLine, name: &str) -> Result<([f64; 3], UnitQuaternion<f64>)> {
+    let v = line.pose(name)?;
+    Ok(([v[0], v[1], v[2]], UnitQuaternion::from_quaternion(Quaternion::new(v[3], v[4], v[5], v[6]))))
+}
+
+/// An expert: waypoints per arm, and what it does with the object poses of each tick.
+trait Expert {
+    fn observe(&mut self, _t: u32, _line: &EpisodeLine) -> Result<()> {
+        Ok(())
+    }
+    fn plan(&self, t: u32) -> [(Vector3<f64>, UnitQuaternion<f64>, f64); 2];
+}
+
+/// expert.py's TransferCubeExpert: the right arm picks, the left takes over (planned once the box
+/// is in the right gripper).
+struct TransferCube {
+    left: Vec<Waypoint>,
+    right: Vec<Waypoint>,
+    start_left: Waypoint,
+}
+
+impl TransferCube {
+    const HANDOVER_PLAN: u32 = 215;
+
+    fn new(line: &EpisodeLine, start: [Waypoint; 2]) -> Result<Self> {
+        let (b, _) = pose_of(line, "red_box")?;
+        let box_ = Vector3::new(b[0], b[1], 0.02);
+        let meet = Vector3::new(0.0, 0.5, 0.25);
+        let pitch = 60f64.to_radians();
+        let r = |t, p: Vector3<f64>, open| wp(t, p, radial(RIGHT_BASE, &p, pitch, 0.0), open);
+        let grasp = box_ + Vector3::new(0.0, 0.0, 0.022);
+        let right = vec![
+            start[1],
+            r(60, grasp + Vector3::new(0.0, 0.0, 0.10), 1.0),
+            r(100, grasp + Vector3::new(0.0, 0.0, 0.03), 1.0),
+            r(125, grasp, 1.0),
+            r(150, grasp, 0.0),
+            r(210, meet, 0.0),
+            r(300, meet, 0.0),
+            r(320, meet, 1.0),
+            r(360, meet + Vector3::new(0.1, 0.0, 0.05), 1.0),
+            r(400, meet + Vector3::new(0.1, 0.0, 0.05), 1.0),
+        ];
+        let mut e = Self { left: Vec::new(), right, start_left: start[0] };
+        e.plan_left(meet + Vector3::new(0.0, 0.0, -0.028));
+        Ok(e)
+    }
+
+    fn plan_left(&mut self, box_: Vector3<f64>) {
+        // Pointing +x (the box is on the left base's axis, y = 0.5), fingers opening vertically.
+        let lr = rot(Vector3::x(), PI / 2.0);
+        let g = box_ + Vector3::new(-0.015, 0.0, 0.0);
+        let back = Vector3::new(-0.12, 0.0, 0.0);
+        let away = Vector3::new(-0.1, 0.0, 0.0);
+        self.left = vec![
+            self.start_left,
+            wp(100, g + back, lr, 1.0),
+            wp(Self::HANDOVER_PLAN, g + back, lr, 1.0),
+            wp(260, g, lr, 1.0),
+            wp(290, g, lr, 0.0),
+            wp(360, g + away, lr, 0.0),
+            wp(400, g + away, lr, 0.0),
+        ];
+    }
+}
+
+impl Expert for TransferCube {
+    fn observe(&mut self, t: u32, line: &EpisodeLine) -> Result<()> {
+        if t == Self::HANDOVER_PLAN {
+            let (b, _) = pose_of(line, "red_box")?;
+            self.plan_left(Vector3::from(b));
+        }
+        Ok(())
+    }
+
+    fn plan(&self, t: u32) -> [(Vector3<f64>, UnitQuaternion<f64>, f64); 2] {
+        [interpolate(&self.left, t), interpolate(&self.right, t)]
+    }
+}
+
+/// expert.py's InsertionExpert: both objects lifted to face each other, the peg servoed onto the
+/// socket's axis (sideways errors integrated, depth along the axis commanded).
+struct Insertion {
+    left: Vec<Waypoint>,
+    right: Vec<Waypoint>,
+    grip: Option<(Vector3<f64>, f64)>,
+    lateral: Vector3<f64>,
+    servo_target: Option<Vector3<f64>>,
+}
+
+impl Insertion {
+    const SERVO_FROM: u32 = 245;
+    const BLEND: u32 = 30;
+    const PUSH: u32 = 100;
+    const GAIN: f64 = 0.05;
+    const FINAL_DEPTH: f64 = 0.09;
+
+    fn new(line: &EpisodeLine, start: [Waypoint; 2]) -> Result<Self> {
+        let (p, _) = pose_of(line, "red_peg")?;
+        let (s, _) = pose_of(line, "blue_socket")?;
+        let (peg, socket) = (Vector3::new(p[0], p[1], 0.01), Vector3::new(s[0], s[1], 0.022));
+        let meet = Vector3::new(0.0, 0.5, 0.15);
+        let pitch = 60f64.to_radians();
+        let l = |t, p: Vector3<f64>, open| wp(t, p, radial(LEFT_BASE, &p, pitch, 0.0), open);
+        let r = |t, p: Vector3<f64>, open| wp(t, p, radial(RIGHT_BASE, &p, pitch, 0.0), open);
+        let sg = socket + Vector3::new(0.0, 0.0, 0.022);
+        let pg = peg + Vector3::new(0.0, 0.0, 0.03);
+        let up = |h| Vector3::new(0.0, 0.0, h);
+        let left = vec![
+            start[0],
+            l(90, sg + up(0.12), 1.0),
+            l(130, sg + up(0.03), 1.0),
+            l(150, sg, 1.0),
+            l(175, sg, 0.0),
+            l(240, meet + Vector3::new(-0.1, 0.0, 0.0), 0.0),
+            l(400, meet + Vector3::new(-0.1, 0.0, 0.0), 0.0),
+        ];
+        let right = vec![
+            start[1],
+            r(90, pg + up(0.12), 1.0),
+            r(130, pg + up(0.03), 1.0),
+            r(150, pg, 1.0),
+            r(175, pg, 0.0),
+            r(240, meet + Vector3::new(0.12, 0.0, 0.02), 0.0),
+            r(400, meet + Vector3::new(0.12, 0.0, 0.02), 0.0),
+        ];
+        Ok(Self { left, right, grip: None, lateral: Vector3::zeros(), servo_target: None })
+    }
+}
+
+impl Expert for Insertion {
+    fn observe(&mut self, t: u32, line: &EpisodeLine) -> Result<()> {
+        if t < Self::SERVO_FROM {
+            return Ok(());
+        }
+        let (p, _) = pose_of(line, "red_peg")?;
+        let (s, q) = pose_of(line, "blue_socket")?;
+        let (peg, socket) = (Vector3::from(p), Vector3::from(s));
+        let axis = q * Vector3::x();
+        let (grip, depth0) =
+            *self.grip.get_or_insert_with(|| (interpolate(&self.right, t).0 - peg, (peg - socket).dot(&axis)));
+        let s = (f64::from(t - Self::SERVO_FROM) / f64::from(Self::PUSH)).min(1.0);
+        let want = socket + axis * (depth0 + s * (Self::FINAL_DEPTH - depth0));
+        if t >= Self::SERVO_FROM + Self::BLEND {
+            let err = want - peg;
+            self.lateral += (err - axis * err.dot(&axis)) * Self::GAIN;
+            let n = self.lateral.norm();
+            if n > 0.03 {
+                self.lateral *= 0.03 / n;
+            }
+        }
+        self.servo_target = Some(want + grip + self.lateral);
+        Ok(())
+    }
+
+    fn plan(&self, t: u32) -> [(Vector3<f64>, UnitQuaternion<f64>, f64); 2] {
+        let (mut pos, r, g) = interpolate(&self.right, t);
+        if let Some(target) = self.servo_target {
+            let b = (f64::from(t.saturating_sub(Self::SERVO_FROM)) / f64::from(Self::BLEND)).min(1.0);
+            pos += (target - pos) * b;
+        }
+        [interpolate(&self.left, t), (pos, r, g)]
+    }
+}
+
+fn homogeneous(pos: &Vector3<f64>, rot: &UnitQuaternion<f64>) -> Matrix4<f64> {
+    let mut m = Matrix4::identity();
+    m.fixed_view_mut::<3, 3>(0, 0).copy_from(rot.to_rotation_matrix().matrix());
+    m.fixed_view_mut::<3, 1>(0, 3).copy_from(pos);
+    m
+}
+
+/// What an expert did in one episode, beyond success.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ExpertStats {
+    /// Ticks (per arm) whose target IK could not reach: that arm kept its previous target.
+    pub ik_failures: u32,
+    /// Ticks (per arm) on which the safety layer changed the target.
+    pub interventions: u32,
+    /// The union of the interventions' bits (`safety::Intervention`).
+    pub kinds: u16,
+}
+
+/// A scripted expert of one episode, from its plan to safe joint commands.
+pub struct ScriptedExpert {
+    plan: Box<dyn Expert>,
+    layers: [SafetyLayer; 2],
+    iks: [ArmKinematics; 2],
+    previous: [Option<ArmState>; 2],
+    ik_seed: [Joints; 2],
+    stats: ExpertStats,
+}
+
+impl std::fmt::Debug for ScriptedExpert {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ScriptedExpert").field("stats", &self.stats).finish_non_exhaustive()
+    }
+}
+
+impl ScriptedExpert {
+    /// The expert of `task` for the episode whose reset line is `reset` (two arms, left first).
+    pub fn new(robot: &RobotConfig, task: &str, reset: &EpisodeLine) -> Result<Self> {
+        if robot.arms.len() != 2 {
+            bail!("the scripted experts drive two arms; robot `{}` has {}", robot.name, robot.arms.len());
+        }
+        let layers =
+            [SafetyLayer::new(&robot.arms[0], &robot.safety)?, SafetyLayer::new(&robot.arms[1], &robot.safety)?];
+        let iks =
+            [ArmKinematics::new(&robot.arms[0], &robot.safety)?, ArmKinematics::new(&robot.arms[1], &robot.safety)?];
+        let start_q = Joints::from(START_ARM_POSE);
+        let start: [Waypoint; 2] = std::array::from_fn(|i| {
+            let f = layers[i].kinematics().forward(&start_q);
+            let r = Rotation3::from_matrix_unchecked(f.fixed_view::<3, 3>(0, 0).into_owned());
+            wp(0, f.fixed_view::<3, 1>(0, 3).into_owned(), UnitQuaternion::from_rotation_matrix(&r), 0.0)
+        });
+        let plan: Box<dyn Expert> = match task {
+            "transfer_cube" => Box::new(TransferCube::new(reset, start)?),
+            "insertion" => Box::new(Insertion::new(reset, start)?),
+            other => bail!("no scripted expert for task `{other}`"),
+        };
+        Ok(Self { plan, layers, iks, previous: [None, None], ik_seed: [start_q; 2], stats: ExpertStats::default() })
+    }
+
+    /// The commands of tick `t` (1-based) given the previous tick's line.
+    pub fn commands(&mut self, t: u32, line: &EpisodeLine) -> Result<Vec<ArmCommand>> {
+        self.plan.observe(t, line)?;
+        let mut out = Vec::with_capacity(2);
+        for (arm, (pos, rot, open)) in self.plan.plan(t).into_iter().enumerate() {
+            match self.iks[arm].inverse(&homogeneous(&pos, &rot), &self.ik_seed[arm]) {
+                Ok(sol) => self.ik_seed[arm] = sol.joints,
+                // Keep the last solution: the arm holds its target.
+                Err(_) => self.stats.ik_failures += 1,
+            }
+            let layer = &self.layers[arm];
+            // As in the expert's original check: the previous command stands for the measured
+            // state (position control tracks it within a tick here).
+            let measured = self.previous[arm]
+                .unwrap_or(ArmState { joints: Joints::from(START_ARM_POSE), gripper: layer.gripper_joint(0.0) });
+            let target = Target { joints: self.ik_seed[arm], gripper_openness: open };
+            let safe = layer.limit(self.previous[arm].as_ref(), &measured, &target, DT)?;
+            if !safe.interventions.is_empty() {
+                self.stats.interventions += 1;
+                self.stats.kinds |= safe.interventions.bits();
+            }
+            self.previous[arm] = Some(safe.command);
+            out.push(ArmCommand { arm, command: safe.command, interventions: safe.interventions });
+        }
+        Ok(out)
+    }
+
+    pub fn stats(&self) -> ExpertStats {
+        self.stats
+    }
+}

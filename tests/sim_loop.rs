@@ -1,0 +1,144 @@
+//! The simulated ALOHA's loop through the `flowactor` library and command (issue 8): scripted
+//! experts through the bridge's IK and safety layer, demonstrations recorded into an episode
+//! store, and closed-loop evaluation of the committed artifact. Needs the simulator's Python
+//! environment (`sim/setup.sh`, which `.ci/run` calls); without it these tests fail and say so.
+//!
+//! Expert episodes per task: `FLOWACTOR_SIM_EPISODES` (default 1, seed 2000, to keep CI short),
+//! seeds from `FLOWACTOR_SIM_FIRST_SEED`; each task's test fails below 95% successes. The 50-seed
+//! figures are in docs/BENCHMARKS.md.
+
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
+
+mod support;
+
+use std::process::Command;
+use std::time::Instant;
+
+use flowactor::sim::expert::ScriptedExpert;
+use flowactor::sim::{EPISODE_TICKS, SimLink, with_camera_size};
+use flowactor_runtime::episode::EpisodeStore;
+use support::{root, sim_robot, temp};
+
+fn env_u64(name: &str, default: u64) -> u64 {
+    std::env::var(name).map_or(default, |v| v.parse().unwrap_or_else(|e| panic!("{name}={v}: {e}")))
+}
+
+fn experts(task: &str) {
+    let episodes = env_u64("FLOWACTOR_SIM_EPISODES", 1);
+    let first = env_u64("FLOWACTOR_SIM_FIRST_SEED", 2000);
+    // No frames are needed: a camera tick far past the episode's end keeps rendering out of it.
+    let mut link = SimLink::start(&root(), &sim_robot(), task, 1_000_000).unwrap();
+    let started = Instant::now();
+    let mut successes = 0;
+    for seed in first..first + episodes {
+        let mut line = link.reset(seed).unwrap();
+        let mut expert = ScriptedExpert::new(link.robot(), task, &line).unwrap();
+        let mut success = false;
+        for t in 1..=EPISODE_TICKS {
+            let commands = expert.commands(t, &line).unwrap();
+            assert_eq!(commands.len(), 2, "an expert commands both arms every tick");
+            line = link.advance(&commands, t, false).unwrap();
+            success |= line.success();
+        }
+        let s = expert.stats();
+        println!(
+            "{task} seed {seed}: {} (highest reward {}, IK failures {}, ticks with safety interventions {}, kinds {:#06x})",
+            if success { "success" } else { "failure" },
+            line.highest_reward().unwrap(),
+            s.ik_failures,
+            s.interventions,
+            s.kinds
+        );
+        successes += u64::from(success);
+    }
+    println!(
+        "{task}: {successes}/{episodes} successes through the bridge's IK and safety layer, seeds {first}..{}, {:.0} s",
+        first + episodes - 1,
+        started.elapsed().as_secs_f64()
+    );
+    assert!(successes * 100 >= episodes * 95, "{task}: {successes}/{episodes} successes, below 95%");
+}
+
+#[test]
+fn transfer_cube_expert_through_the_bridge() {
+    experts("transfer_cube");
+}
+
+#[test]
+fn insertion_expert_through_the_bridge() {
+    experts("insertion");
+}
+
+#[test]
+fn recorded_demonstrations_open_as_a_training_store() {
+    let dir = temp("sim-demos");
+    let out = dir.join("demos.zarr");
+    let run = Command::new(env!("CARGO_BIN_EXE_flowactor"))
+        .current_dir(root())
+        .args(["demos", "--tasks", "transfer_cube", "--episodes", "1", "--first-seed", "2001", "--camera-size", "64"])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&run.stderr));
+    assert!(stdout.contains("transfer_cube: 1 of 1 expert episodes succeeded"), "{stdout}");
+    let store = EpisodeStore::open(&out).unwrap();
+    let l = store.layout();
+    assert_eq!((l.image_size, l.fps, l.cameras.len(), l.nhand), ([64, 64], 10.0, 1, 2));
+    // The reset's frame and one per camera tick (every 5 of 400 ticks).
+    assert_eq!(store.episodes().len(), 1);
+    assert_eq!(store.episodes()[0], 0..81);
+    assert_eq!(store.instruction(0), flowactor::sim::instruction("transfer_cube").unwrap());
+    // The calibration is the resized camera's: f scales with the image, the centre stays put.
+    let robot = with_camera_size(&sim_robot(), Some([64, 64]));
+    let k = robot.cameras[0].k();
+    assert!((store.intrinsics(0)[0] - k[(0, 0)]).abs() < 1e-4 && (store.intrinsics(0)[2] - 31.5).abs() < 1e-4);
+    // The scene is seen: the red cube is in the first frame.
+    let rgb = store.rgb(0).unwrap();
+    let px = 64 * 64;
+    let red = (0..px).filter(|&i| rgb[i] > 150 && rgb[px + i] < 80 && rgb[2 * px + i] < 80).count();
+    assert!(red >= 1, "no red pixel of the cube in the first frame");
+    // The right gripper opened and then closed on the cube (measured openness, from its finger).
+    let open: Vec<f32> = (0..81).map(|t| store.ee_pose(t)[8 + 7]).collect();
+    let widest = (0..81).max_by(|&a, &b| open[a].total_cmp(&open[b])).unwrap();
+    assert!(open[widest] > 0.7, "the right gripper never opened: {open:?}");
+    assert!(open[widest..].iter().any(|&o| o < 0.3), "the right gripper never closed again: {open:?}");
+}
+
+#[test]
+fn committed_artifact_runs_closed_loop_episodes_with_a_strip() {
+    let dir = temp("sim-eval");
+    let run = Command::new(env!("CARGO_BIN_EXE_flowactor"))
+        .current_dir(root())
+        .args([
+            "eval",
+            "--model",
+            "assets/sim/compact-128",
+            "--episodes",
+            "1",
+            "--first-seed",
+            "1000",
+            "--threads",
+            "1",
+        ])
+        .arg("--strip")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&run.stderr));
+    for task in ["transfer_cube", "insertion"] {
+        let line = stdout.lines().find(|l| l.starts_with(&format!("{task}: ")) && l.contains("successes")).unwrap();
+        assert!(
+            line.contains("/1 successes") && line.contains(" 0 policy errors") && line.contains(" 0 chunks refused"),
+            "{line}"
+        );
+        // Eight 128x128 frames with 4-pixel gaps.
+        let png = std::fs::read(dir.join(format!("{task}.png"))).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let (w, h) =
+            (u32::from_be_bytes(png[16..20].try_into().unwrap()), u32::from_be_bytes(png[20..24].try_into().unwrap()));
+        assert_eq!((w, h), (8 * 128 + 7 * 4, 128), "{task}.png");
+    }
+}
