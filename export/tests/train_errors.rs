@@ -42,3 +42,23 @@ fn an_empty_validation_split_is_refused() {
     assert!(matches!(e, TrainError::Data(DataError::EmptySplit { split: "validation", .. })), "{e}");
     assert!(e.to_string().contains("validation_fraction"), "{e}");
 }
+
+#[test]
+fn targets_take_the_commanded_openness_and_proprioception_the_measured_one() {
+    let config = tiny_setup("train_targets_command", 2, &tiny_train_file(2, 1, 1, 1e-3));
+    let setup = flowactor_runtime::config::train::TrainingSetup::load(&config).unwrap();
+    let data = flowactor_export::data::Dataset::open(&setup, &config).unwrap();
+    let (mut held_targets, mut held_proprio) = (0, 0);
+    for i in data.train.iter().chain(&data.val).copied() {
+        // Openness is the 8th value of every (hand, pose) row.
+        let targets = data.targets(i);
+        assert!(targets.chunks_exact(8).all(|p| p[7] == 0.0 || p[7] == 1.0), "target openness {targets:?}");
+        held_targets += targets.chunks_exact(8).filter(|p| p[7] == 0.0).count();
+        let sample = data.load(i).unwrap();
+        held_proprio += sample.proprio.chunks_exact(8).filter(|p| p[7] == HELD_OPENNESS).count();
+    }
+    assert!(
+        held_targets > 0 && held_proprio > 0,
+        "{held_targets} held targets, {held_proprio} held proprioception rows"
+    );
+}

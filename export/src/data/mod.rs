@@ -355,7 +355,14 @@ pub(crate) fn keyposes(store: &EpisodeStore, frames: std::ops::Range<usize>) -> 
     let n = frames.len();
     let mut all: Vec<usize> = Vec::new();
     for arm in 0..l.nhand {
-        let open = |i: usize| store.ee_pose(frames.start + i)[arm * 8 + 7] > 0.5;
+        // The command where the store knows it: a held object keeps the measured openness up.
+        let open = |i: usize| {
+            let t = frames.start + i;
+            match store.gripper_command(t).get(arm) {
+                Some(c) if c.is_finite() => *c > 0.5,
+                _ => store.ee_pose(t)[arm * 8 + 7] > 0.5,
+            }
+        };
         let speed_small = |i: usize| {
             if i == 0 {
                 return false;

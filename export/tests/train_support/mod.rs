@@ -108,6 +108,9 @@ pub fn ee_pose(e: usize, arm: usize, f: usize) -> [f32; 8] {
     [p[0], p[1], p[2], 0.0, 0.0, 0.0, 1.0, open]
 }
 
+/// The measured openness of a gripper holding the cube (its command is 0).
+pub const HELD_OPENNESS: f32 = 0.6;
+
 /// Writes `episodes` episodes of a table seen from above with one cube per episode.
 pub fn write_episodes(path: &Path, episodes: usize) {
     let layout = EpisodeLayout {
@@ -146,7 +149,15 @@ pub fn write_episodes(path: &Path, episodes: usize) {
                     }
                 }
             }
-            let ee: Vec<f32> = (0..2).flat_map(|arm| ee_pose(e, arm, t)).collect();
+            let mut ee: Vec<f32> = (0..2).flat_map(|arm| ee_pose(e, arm, t)).collect();
+            // The commanded openness is the plan's; the measured one reads the cube's width while
+            // a gripper holds it, as on the robot (training targets must use the command).
+            let command = [ee[7], ee[15]];
+            for arm in 0..2 {
+                if ee[arm * 8 + 7] == 0.0 {
+                    ee[arm * 8 + 7] = HELD_OPENNESS;
+                }
+            }
             let joints: Vec<f32> = (0..14).map(|j| (j as f32 * 0.1) + t as f32 * 0.05).collect();
             w.push(&Frame {
                 rgb: &rgb,
@@ -155,7 +166,7 @@ pub fn write_episodes(path: &Path, episodes: usize) {
                 extrinsics: &extrinsics,
                 joints: &joints,
                 ee_pose: &ee,
-                gripper_command: &[f32::NAN; 2],
+                gripper_command: &command,
             })
             .unwrap();
         }
