@@ -4,8 +4,9 @@
 //! environment (`sim/setup.sh`, which `.ci/run` calls); without it these tests fail and say so.
 //!
 //! Expert episodes per task: `FLOWACTOR_SIM_EPISODES` (default 1, seed 2000, to keep CI short),
-//! seeds from `FLOWACTOR_SIM_FIRST_SEED`; each task's test fails below 95% successes. The 50-seed
-//! figures are in docs/BENCHMARKS.md.
+//! seeds from `FLOWACTOR_SIM_FIRST_SEED`; each task's test fails below 95% successes. Over 50
+//! seeds (0..49, and 1000..1049) both tasks succeeded 50/50, about 45 s per task; sim/README.md
+//! has the figures and what it took.
 
 #![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
 

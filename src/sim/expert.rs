@@ -3,8 +3,9 @@
 //! from the previous solution) and limited by the bridge's [`SafetyLayer`] like any policy's.
 //!
 //! What it is for: demonstrations (`flowactor demos`) and the check that IK, safety and the
-//! simulator's driver work together (`bridge`-level test `sim_experts`). The plans are
-//! `sim/flowactor_sim/expert.py`'s, with the tool yaw following the arm (see [`radial`]).
+//! simulator's driver work together (`tests/sim_loop.rs`). The plans are
+//! `sim/flowactor_sim/expert.py`'s, with the tool yaw following the arm (see [`radial`]), also
+//! between waypoints (see [`interpolate`]).
 //!
 //! What it must never do: publish a command the safety layer did not return.
 
@@ -27,13 +28,37 @@ struct Waypoint {
     t: u32,
     pos: Vector3<f64>,
     rot: UnitQuaternion<f64>,
+    /// Set when `rot` is [`radial`]: between two such waypoints of one arm the yaw is recomputed
+    /// from the interpolated position instead of slerped (see [`interpolate`]).
+    aim: Option<Aim>,
     open: f64,
 }
 
-fn wp(t: u32, pos: Vector3<f64>, rot: UnitQuaternion<f64>, open: f64) -> Waypoint {
-    Waypoint { t, pos, rot, open }
+/// The parameters of a [`radial`] orientation.
+#[derive(Clone, Copy, PartialEq)]
+struct Aim {
+    base: [f64; 2],
+    pitch: f64,
+    roll: f64,
 }
 
+fn wp(t: u32, pos: Vector3<f64>, rot: UnitQuaternion<f64>, open: f64) -> Waypoint {
+    Waypoint { t, pos, rot, aim: None, open }
+}
+
+/// A waypoint whose tool points away from `base` toward `pos` (see [`radial`]).
+fn aimed(t: u32, base: [f64; 2], pos: Vector3<f64>, pitch: f64, roll: f64, open: f64) -> Waypoint {
+    Waypoint { t, pos, rot: radial(base, &pos, pitch, roll), aim: Some(Aim { base, pitch, roll }), open }
+}
+
+/// The plan at tick `t`: positions and openness linear between waypoints, orientation slerped,
+/// except between two radial waypoints of the same base, where pitch and roll are linear and the
+/// yaw is the radial yaw of the interpolated position. A slerped yaw differs from that by up to a
+/// few degrees mid-segment, and the moves out of ALOHA's start pose take the wrist through
+/// wrist_angle 0, where a vx300s can only make such a yaw offset by swinging forearm_roll and
+/// wrist_rotate by up to pi: the IK then answered with the flipped wrist (forearm_roll near -pi,
+/// wrist_rotate near +pi), which the safety layer's joint velocity limit turned into a lag of up
+/// to 14 cm behind the plan at the grasp. With the radial yaw, both joints stay near 0.
 fn interpolate(w: &[Waypoint], t: u32) -> (Vector3<f64>, UnitQuaternion<f64>, f64) {
     if t <= w[0].t {
         return (w[0].pos, w[0].rot, w[0].open);
@@ -42,7 +67,14 @@ fn interpolate(w: &[Waypoint], t: u32) -> (Vector3<f64>, UnitQuaternion<f64>, f6
         let (a, b) = (pair[0], pair[1]);
         if t <= b.t {
             let s = f64::from(t - a.t) / f64::from(b.t - a.t);
-            return (a.pos + (b.pos - a.pos) * s, a.rot.slerp(&b.rot, s), a.open + s * (b.open - a.open));
+            let pos = a.pos + (b.pos - a.pos) * s;
+            let rot = match (a.aim, b.aim) {
+                (Some(x), Some(y)) if x.base == y.base => {
+                    radial(x.base, &pos, x.pitch + s * (y.pitch - x.pitch), x.roll + s * (y.roll - x.roll))
+                }
+                _ => a.rot.slerp(&b.rot, s),
+            };
+            return (pos, rot, a.open + s * (b.open - a.open));
         }
     }
     let l = w[w.len() - 1];
@@ -56,6 +88,7 @@ fn rot(axis: Vector3<f64>, angle: f64) -> UnitQuaternion<f64> {
 /// Arm bases in the world (configs/aloha-sim.toml).
 const LEFT_BASE: [f64; 2] = [-0.469, 0.5];
 const RIGHT_BASE: [f64; 2] = [0.469, 0.5];
+const ARM_BASES: [[f64; 2]; 2] = [LEFT_BASE, RIGHT_BASE];
 
 /// The tool pointing away from the arm's base toward `pos` (seen from above), then tipped down by
 /// `pitch` and rolled by `roll` about its pointing axis.
@@ -68,6 +101,18 @@ const RIGHT_BASE: [f64; 2] = [0.469, 0.5];
 fn radial(base: [f64; 2], pos: &Vector3<f64>, pitch: f64, roll: f64) -> UnitQuaternion<f64> {
     let yaw = (pos.y - base[1]).atan2(pos.x - base[0]);
     rot(Vector3::z(), yaw) * rot(Vector3::y(), pitch) * rot(Vector3::x(), roll)
+}
+
+/// The pitch and roll of `q` if it is [`radial`] from `base` at `pos` (within 1 mrad), so that
+/// the start pose blends into radial waypoints without a slerp; `None` (slerp) otherwise.
+fn radial_aim(base: [f64; 2], pos: &Vector3<f64>, q: &UnitQuaternion<f64>) -> Option<Aim> {
+    let x = q * Vector3::x();
+    let pitch = (-x.z).atan2(x.xy().norm());
+    let yaw = (pos.y - base[1]).atan2(pos.x - base[0]);
+    let rest = (rot(Vector3::z(), yaw) * rot(Vector3::y(), pitch)).inverse() * q;
+    let roll = rest.scaled_axis().x;
+    let aim = Aim { base, pitch, roll };
+    (radial(base, pos, pitch, roll).angle_to(q) < 1e-3).then_some(aim)
 }
 
 fn pose_of(line: &EpisodeLine, name: &str) -> Result<([f64; 3], UnitQuaternion<f64>)> {
@@ -99,7 +144,7 @@ impl TransferCube {
         let box_ = Vector3::new(b[0], b[1], 0.02);
         let meet = Vector3::new(0.0, 0.5, 0.25);
         let pitch = 60f64.to_radians();
-        let r = |t, p: Vector3<f64>, open| wp(t, p, radial(RIGHT_BASE, &p, pitch, 0.0), open);
+        let r = |t, p: Vector3<f64>, open| aimed(t, RIGHT_BASE, p, pitch, 0.0, open);
         let grasp = box_ + Vector3::new(0.0, 0.0, 0.022);
         let right = vec![
             start[1],
@@ -173,8 +218,8 @@ impl Insertion {
         let (peg, socket) = (Vector3::new(p[0], p[1], 0.01), Vector3::new(s[0], s[1], 0.022));
         let meet = Vector3::new(0.0, 0.5, 0.15);
         let pitch = 60f64.to_radians();
-        let l = |t, p: Vector3<f64>, open| wp(t, p, radial(LEFT_BASE, &p, pitch, 0.0), open);
-        let r = |t, p: Vector3<f64>, open| wp(t, p, radial(RIGHT_BASE, &p, pitch, 0.0), open);
+        let l = |t, p: Vector3<f64>, open| aimed(t, LEFT_BASE, p, pitch, 0.0, open);
+        let r = |t, p: Vector3<f64>, open| aimed(t, RIGHT_BASE, p, pitch, 0.0, open);
         let sg = socket + Vector3::new(0.0, 0.0, 0.022);
         let pg = peg + Vector3::new(0.0, 0.0, 0.03);
         let up = |h| Vector3::new(0.0, 0.0, h);
@@ -235,6 +280,15 @@ impl Expert for Insertion {
     }
 }
 
+/// Where an arm's tool is at ALOHA's start pose, at tick 0, closed.
+fn start_waypoint(kinematics: &ArmKinematics, base: [f64; 2]) -> Waypoint {
+    let f = kinematics.forward(&Joints::from(START_ARM_POSE));
+    let r = Rotation3::from_matrix_unchecked(f.fixed_view::<3, 3>(0, 0).into_owned());
+    let mut w = wp(0, f.fixed_view::<3, 1>(0, 3).into_owned(), UnitQuaternion::from_rotation_matrix(&r), 0.0);
+    w.aim = radial_aim(base, &w.pos, &w.rot);
+    w
+}
+
 fn homogeneous(pos: &Vector3<f64>, rot: &UnitQuaternion<f64>) -> Matrix4<f64> {
     let mut m = Matrix4::identity();
     m.fixed_view_mut::<3, 3>(0, 0).copy_from(rot.to_rotation_matrix().matrix());
@@ -280,11 +334,7 @@ impl ScriptedExpert {
         let iks =
             [ArmKinematics::new(&robot.arms[0], &robot.safety)?, ArmKinematics::new(&robot.arms[1], &robot.safety)?];
         let start_q = Joints::from(START_ARM_POSE);
-        let start: [Waypoint; 2] = std::array::from_fn(|i| {
-            let f = layers[i].kinematics().forward(&start_q);
-            let r = Rotation3::from_matrix_unchecked(f.fixed_view::<3, 3>(0, 0).into_owned());
-            wp(0, f.fixed_view::<3, 1>(0, 3).into_owned(), UnitQuaternion::from_rotation_matrix(&r), 0.0)
-        });
+        let start: [Waypoint; 2] = std::array::from_fn(|i| start_waypoint(layers[i].kinematics(), ARM_BASES[i]));
         let plan: Box<dyn Expert> = match task {
             "transfer_cube" => Box::new(TransferCube::new(reset, start)?),
             "insertion" => Box::new(Insertion::new(reset, start)?),
@@ -322,5 +372,39 @@ impl ScriptedExpert {
 
     pub fn stats(&self) -> ExpertStats {
         self.stats
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    /// The move out of the start pose down to a grasp keeps the wrist on its branch: forearm_roll
+    /// and wrist_rotate near 0 on every tick, and no step the safety layer would slow.
+    #[test]
+    fn moves_out_of_the_start_pose_keep_the_wrist_unflipped() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let robot: RobotConfig = flowactor_runtime::config::load(root.join("configs/aloha-sim.toml")).unwrap();
+        let pitch = 60f64.to_radians();
+        // Seed 1's socket and peg (the left and right arm), 12 cm above their grasps.
+        let goals = [Vector3::new(-0.170, 0.429, 0.164), Vector3::new(0.142, 0.544, 0.160)];
+        for (arm, goal) in goals.iter().enumerate() {
+            let kinematics = ArmKinematics::new(&robot.arms[arm], &robot.safety).unwrap();
+            let layer = SafetyLayer::new(&robot.arms[arm], &robot.safety).unwrap();
+            let start = start_waypoint(&kinematics, ARM_BASES[arm]);
+            assert!(start.aim.is_some(), "arm {arm}: the start pose is not radial");
+            let plan = [start, aimed(90, ARM_BASES[arm], *goal, pitch, 0.0, 1.0)];
+            let mut q = Joints::from(START_ARM_POSE);
+            for t in 1..=90 {
+                let (pos, rot, _) = interpolate(&plan, t);
+                let next = kinematics.inverse(&homogeneous(&pos, &rot), &q).unwrap().joints;
+                let limits = layer.joint_speed_limits() * DT;
+                assert!((next - q).abs().iter().zip(limits.iter()).all(|(d, l)| d <= l), "arm {arm} tick {t}");
+                assert!(next[3].abs() < 0.1 && next[5].abs() < 0.1, "arm {arm} tick {t}: {next:?}");
+                q = next;
+            }
+        }
     }
 }
