@@ -407,7 +407,7 @@ mod tests {
         let (lo, hi) = wilson_interval(45, 50);
         assert!((lo - 0.7864).abs() < 1e-3 && (hi - 0.9565).abs() < 1e-3, "{lo} {hi}");
         let (lo, hi) = wilson_interval(0, 50);
-        assert!(lo == 0.0 && (hi - 0.0713).abs() < 1e-3, "{lo} {hi}");
+        assert!(lo.abs() < 1e-12 && (hi - 0.0713).abs() < 1e-3, "{lo} {hi}");
     }
 
     #[test]
