@@ -102,8 +102,13 @@ pub fn run(root: &Path) -> Result<LoopReport> {
     let driver_session = open_session(&driver_robot.transport.zenoh)?;
 
     let text = crate::sim::instruction("transfer_cube")?;
-    let options =
-        AdapterOptions { engine: Engine::Native, threads: 0, seed: 0, chunk_step: ms_to_nanos(1000.0 / 10.0) };
+    let options = AdapterOptions {
+        engine: Engine::Native,
+        threads: 0,
+        seed: 0,
+        chunk_step: ms_to_nanos(100.0),
+        pin_workers: false,
+    };
     let inner = ArtifactPolicy::open(&artifact, &bridge_robot, text, options)?;
     let history_len = inner.nhist();
     let times = Arc::new(Mutex::new(Vec::with_capacity(4096)));
@@ -194,6 +199,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
         camera_every: 5,
         engine: Engine::Native,
         threads: 0,
+        pin_workers: false,
         seed: 0,
         chunk_step: ms_to_nanos(100.0),
         blend: ms_to_nanos(100.0),

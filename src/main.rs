@@ -101,6 +101,9 @@ enum Command {
         /// Threads of the native plan (0: all cores).
         #[arg(long, default_value_t = 0)]
         threads: usize,
+        /// Pin the native plan's worker threads, one allowed core each after the first (Linux).
+        #[arg(long)]
+        pin_workers: bool,
         /// Also record the run's inputs into this new store.
         #[arg(long)]
         record: Option<PathBuf>,
@@ -142,6 +145,9 @@ enum Command {
         /// Threads of the native plan (0: all cores).
         #[arg(long, default_value_t = 0)]
         threads: usize,
+        /// Pin the native plan's worker threads, one allowed core each after the first (Linux).
+        #[arg(long)]
+        pin_workers: bool,
         /// Seed of the denoising noise.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -261,6 +267,7 @@ fn main() -> ExitCode {
             seed,
             engine,
             threads,
+            pin_workers,
             record,
         } => robot::run(&robot::RunArgs {
             endpoints: r.endpoints(),
@@ -275,6 +282,7 @@ fn main() -> ExitCode {
             seed,
             engine,
             threads,
+            pin_workers,
             record,
         }),
         Command::Demos { sim, out, episodes, first_seed, camera_size, keep_failures } => (|| {
@@ -292,29 +300,40 @@ fn main() -> ExitCode {
             })
             .map(|_| ())
         })(),
-        Command::Eval { sim, model, episodes, first_seed, engine, threads, seed, chunk_step_ms, blend_ms, strip } => {
-            (|| {
-                let robot = flowactor::robot::load_robot(&sim.robot, &Endpoints::default())?;
-                let size = flowactor::sim::eval::artifact_image_size(&model)?;
-                let engine = engine.parse().map_err(|e: String| anyhow::anyhow!("--engine: {e}"))?;
-                flowactor::sim::eval::evaluate(&flowactor::sim::eval::EvalSettings {
-                    root: sim.root,
-                    robot: flowactor::sim::with_camera_size(&robot, Some(size)),
-                    model,
-                    tasks: sim.tasks,
-                    episodes,
-                    first_seed,
-                    camera_every: sim.camera_every,
-                    engine,
-                    threads,
-                    seed,
-                    chunk_step: flowactor_bridge::clock::ms_to_nanos(chunk_step_ms),
-                    blend: flowactor_bridge::clock::ms_to_nanos(blend_ms),
-                    strip_dir: strip,
-                })
-                .map(|_| ())
-            })()
-        }
+        Command::Eval {
+            sim,
+            model,
+            episodes,
+            first_seed,
+            engine,
+            threads,
+            pin_workers,
+            seed,
+            chunk_step_ms,
+            blend_ms,
+            strip,
+        } => (|| {
+            let robot = flowactor::robot::load_robot(&sim.robot, &Endpoints::default())?;
+            let size = flowactor::sim::eval::artifact_image_size(&model)?;
+            let engine = engine.parse().map_err(|e: String| anyhow::anyhow!("--engine: {e}"))?;
+            flowactor::sim::eval::evaluate(&flowactor::sim::eval::EvalSettings {
+                root: sim.root,
+                robot: flowactor::sim::with_camera_size(&robot, Some(size)),
+                model,
+                tasks: sim.tasks,
+                episodes,
+                first_seed,
+                camera_every: sim.camera_every,
+                engine,
+                threads,
+                pin_workers,
+                seed,
+                chunk_step: flowactor_bridge::clock::ms_to_nanos(chunk_step_ms),
+                blend: flowactor_bridge::clock::ms_to_nanos(blend_ms),
+                strip_dir: strip,
+            })
+            .map(|_| ())
+        })(),
         Command::BenchTransport { child: Some(c), .. } => {
             let (frames, rate) = (c[2].parse().unwrap_or(0), c[3].parse().unwrap_or(1.0));
             robot::bench_child(&c[0], &c[1], frames, rate)

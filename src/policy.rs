@@ -62,6 +62,8 @@ pub struct AdapterOptions {
     pub seed: u64,
     /// Time between the policy's trajectory steps (training's `trajectory_interval / fps`).
     pub chunk_step: Nanos,
+    /// Pin the native plan's workers to their own cores (`RuntimeOptions::pin_workers`).
+    pub pin_workers: bool,
 }
 
 /// A model artifact behind the bridge's [`Policy`] trait.
@@ -147,6 +149,7 @@ impl ArtifactPolicy {
             fallback_to_tract: false,
             depth_range,
             invalid_depth: InvalidDepth::FarPlane,
+            pin_workers: o.pin_workers,
         };
         let policy = RuntimePolicy::load(dir, options)
             .map_err(|source| AdapterError::Load { artifact: dir.to_path_buf(), source })?;

@@ -197,6 +197,8 @@ pub struct RunArgs {
     pub engine: String,
     /// Native plan threads (0: all cores).
     pub threads: usize,
+    /// Pin the native plan's workers to their own cores.
+    pub pin_workers: bool,
     /// Also record the run's inputs into this store.
     pub record: Option<PathBuf>,
 }
@@ -205,7 +207,13 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let robot = load_robot(&a.robot, &a.endpoints)?;
     let hash = hash_mode(&a.ros)?;
     let engine = a.engine.parse().map_err(|e: String| anyhow::anyhow!("--engine: {e}"))?;
-    let options = AdapterOptions { engine, threads: a.threads, seed: a.seed, chunk_step: ms_to_nanos(a.chunk_step_ms) };
+    let options = AdapterOptions {
+        engine,
+        threads: a.threads,
+        seed: a.seed,
+        chunk_step: ms_to_nanos(a.chunk_step_ms),
+        pin_workers: a.pin_workers,
+    };
     let policy = ArtifactPolicy::open(&a.model, &robot, &a.instruction, options)?;
     let [encoder, denoiser] = policy.engines();
     let settings = RunSettings {

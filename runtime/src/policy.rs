@@ -61,6 +61,11 @@ pub struct RuntimeOptions {
     pub depth_range: DepthRange,
     /// Where invalid depth pixels go; must match training too.
     pub invalid_depth: InvalidDepth,
+    /// Pin the native plan's worker threads, one core each, to the process's allowed cores after
+    /// the first (worker `i` to the `i`-th allowed core; the calling thread, which runs its share
+    /// of every step, is the application's to pin, e.g. to the first). Linux only; elsewhere
+    /// loading fails with a message saying so.
+    pub pin_workers: bool,
 }
 
 impl Default for RuntimeOptions {
@@ -72,6 +77,7 @@ impl Default for RuntimeOptions {
             fallback_to_tract: false,
             depth_range: DepthRange { near: 0.0, far: 2.0 },
             invalid_depth: InvalidDepth::FarPlane,
+            pin_workers: false,
         }
     }
 }
@@ -337,7 +343,7 @@ impl Policy {
     pub fn load(dir: impl AsRef<Path>, options: RuntimeOptions) -> Result<Self, LoadError> {
         let artifact = Artifact::open(dir.as_ref())?;
         let threads = match options.engine {
-            Engine::Native => Some(Threads::new(options.threads)?),
+            Engine::Native => Some(Threads::new(options.threads, options.pin_workers)?),
             Engine::Tract => None,
             Engine::Cuda => return Err(LoadError::CudaUnavailable),
         };

@@ -40,6 +40,7 @@ pub struct EvalSettings {
     pub camera_every: u32,
     pub engine: Engine,
     pub threads: usize,
+    pub pin_workers: bool,
     pub seed: u64,
     /// Time between the policy's trajectory steps (training's `trajectory_interval / fps`).
     pub chunk_step: Nanos,
@@ -113,7 +114,13 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
     let mut out = Vec::new();
     for task in &s.tasks {
         let text = instruction(task)?;
-        let options = AdapterOptions { engine: s.engine, threads: s.threads, seed: s.seed, chunk_step: s.chunk_step };
+        let options = AdapterOptions {
+            engine: s.engine,
+            threads: s.threads,
+            seed: s.seed,
+            chunk_step: s.chunk_step,
+            pin_workers: s.pin_workers,
+        };
         let mut policy = ArtifactPolicy::open(&s.model, &s.robot, text, options)?;
         let started = Instant::now();
         let mut link = SimLink::start(&s.root, &s.robot, task, s.camera_every)?;

@@ -504,7 +504,7 @@ mod tests {
 
     #[test]
     fn every_kernel_and_operand_form_matches_the_reference() {
-        let pool = Pool::new(2).unwrap();
+        let pool = Pool::new(2, false).unwrap();
         let scratch = Scratch::new(2);
         let mut kinds = vec![KernelKind::Portable, KernelKind::detect()];
         #[cfg(target_arch = "x86_64")]

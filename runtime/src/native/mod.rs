@@ -28,8 +28,8 @@ pub(crate) struct Threads {
 }
 
 impl Threads {
-    pub(crate) fn new(threads: usize) -> std::io::Result<Arc<Self>> {
-        let pool = Pool::new(threads)?;
+    pub(crate) fn new(threads: usize, pin_workers: bool) -> std::io::Result<Arc<Self>> {
+        let pool = Pool::new(threads, pin_workers)?;
         let scratch = Scratch::new(pool.threads());
         Ok(Arc::new(Self { pool, scratch, kind: KernelKind::detect() }))
     }

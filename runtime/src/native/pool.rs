@@ -61,8 +61,19 @@ impl std::fmt::Debug for Pool {
 }
 
 impl Pool {
-    /// A pool of `threads` in total (the caller counts as one; 0 is taken as 1).
-    pub(crate) fn new(threads: usize) -> std::io::Result<Self> {
+    /// A pool of `threads` in total (the caller counts as one; 0 is taken as 1). With
+    /// `pin_workers`, worker `id` is pinned to the `id`-th core the process may run on (an error
+    /// if there are not that many, or off Linux).
+    pub(crate) fn new(threads: usize, pin_workers: bool) -> std::io::Result<Self> {
+        let cores = if pin_workers { affinity::allowed_cores()? } else { Vec::new() };
+        if pin_workers && cores.len() < threads.max(1) {
+            return Err(std::io::Error::other(format!(
+                "pinning {} worker threads needs {} allowed cores after the caller's first, the process has {}",
+                threads.max(1) - 1,
+                threads.max(1),
+                cores.len()
+            )));
+        }
         let noop: &'static Task = &noop;
         let shared = Arc::new(Shared {
             epoch: AtomicUsize::new(0),
@@ -73,13 +84,25 @@ impl Pool {
             job: UnsafeCell::new(Job { f: noop as *const Task, tasks: 0, counting: false }),
         });
         let mut handles = Vec::new();
+        let (pinned, ready) = std::sync::mpsc::channel();
         for id in 1..threads.max(1) {
             let shared = shared.clone();
-            handles
-                .push(thread::Builder::new().name(format!("flowactor-plan-{id}")).spawn(move || worker(&shared, id))?);
+            let core = cores.get(id).copied();
+            let pinned = pinned.clone();
+            handles.push(thread::Builder::new().name(format!("flowactor-plan-{id}")).spawn(move || {
+                // Pinned before the first task: a step never runs on a worker that may still move.
+                let _ = pinned.send(core.map_or(Ok(()), affinity::pin_current_thread));
+                // The loader waits for every worker's sender to go.
+                drop(pinned);
+                worker(&shared, id)
+            })?);
         }
+        drop(pinned);
+        let failed = ready.iter().find_map(Result::err);
         let threads = handles.iter().map(|h| h.thread().clone()).collect();
-        Ok(Self { shared, threads, handles })
+        let pool = Self { shared, threads, handles };
+        // Dropping the pool stops and joins the workers already started.
+        failed.map_or(Ok(pool), Err)
     }
 
     /// Threads that run tasks, the caller included.
@@ -194,11 +217,36 @@ impl Drop for Pool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn pinned_workers_run_on_their_own_core() {
+        let cores = affinity::allowed_cores().unwrap();
+        if cores.len() < 2 {
+            // One allowed core: pinning a worker must be refused, not silently skipped.
+            assert!(Pool::new(2, true).is_err());
+            return;
+        }
+        let pool = Pool::new(2, true).unwrap();
+        let seen = std::sync::Mutex::new(Vec::new());
+        // Enough tasks that the worker takes some.
+        pool.run(64, &|_, thread| {
+            if thread == 1 {
+                seen.lock().unwrap().push(affinity::current_cores().unwrap());
+            }
+            std::thread::sleep(std::time::Duration::from_micros(200));
+        });
+        let seen = seen.into_inner().unwrap();
+        assert!(!seen.is_empty(), "the worker ran no task");
+        assert!(seen.iter().all(|c| c == &vec![cores[1]]), "worker affinity {seen:?}, expected [{}]", cores[1]);
+        let too_many = Pool::new(cores.len() + 1, true).unwrap_err();
+        assert!(too_many.to_string().contains("allowed cores"), "{too_many}");
+    }
     use std::sync::atomic::AtomicU64;
 
     #[test]
     fn every_task_runs_once_on_a_distinct_thread_slot() {
-        let pool = Pool::new(3).unwrap();
+        let pool = Pool::new(3, false).unwrap();
         for round in 0..200 {
             let tasks = 1 + round % 17;
             let hits: Vec<AtomicU64> = (0..tasks).map(|_| AtomicU64::new(0)).collect();
@@ -210,5 +258,53 @@ mod tests {
             });
             assert!(hits.iter().all(|h| h.load(Ordering::SeqCst) == 1), "round {round}");
         }
+    }
+}
+
+/// CPU affinity of the pool's workers (Linux: `sched_getaffinity` / `sched_setaffinity`).
+mod affinity {
+    #[cfg(target_os = "linux")]
+    pub(super) fn allowed_cores() -> std::io::Result<Vec<usize>> {
+        // SAFETY: cpu_set_t is plain data (a bit array) for which all-zero is the empty set, and
+        // sched_getaffinity writes at most size_of::<cpu_set_t>() bytes into it.
+        let set = unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            set
+        };
+        // SAFETY: CPU_ISSET only reads the set, for indices below CPU_SETSIZE.
+        Ok((0..libc::CPU_SETSIZE as usize).filter(|&c| unsafe { libc::CPU_ISSET(c, &set) }).collect())
+    }
+
+    #[cfg(target_os = "linux")]
+    pub(super) fn pin_current_thread(core: usize) -> std::io::Result<()> {
+        // SAFETY: as above; CPU_SET writes one bit of the set, `core` < CPU_SETSIZE because it
+        // came from allowed_cores; pid 0 is the calling thread.
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(core, &mut set);
+            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+        }
+        Ok(())
+    }
+
+    #[cfg(target_os = "linux")]
+    #[cfg(test)]
+    pub(super) fn current_cores() -> std::io::Result<Vec<usize>> {
+        allowed_cores()
+    }
+
+    #[cfg(not(target_os = "linux"))]
+    pub(super) fn allowed_cores() -> std::io::Result<Vec<usize>> {
+        Err(std::io::Error::other("pinning the plan's threads is supported on Linux only"))
+    }
+
+    #[cfg(not(target_os = "linux"))]
+    pub(super) fn pin_current_thread(_core: usize) -> std::io::Result<()> {
+        Err(std::io::Error::other("pinning the plan's threads is supported on Linux only"))
     }
 }
