@@ -1,13 +1,15 @@
 //! The `flowactor` command: a thin layer over the crates.
 //!
-//! - `flowactor demo`: the main job on an embedded default (no robot, no router). Today it
-//!   validates every configuration, renders a synthetic scene from the simulated ALOHA's camera
-//!   and runs it through the geometry core the policy uses, and checks that core against the
-//!   official 3DFA reference case when `shared/` is present. Later issues replace it with the
-//!   full loop (recorded frames or the simulator, the runtime, the bridge).
+//! - `flowactor demo`: the main job on an embedded default (no robot, no router): validates
+//!   every configuration, checks the geometry core (and against the official 3DFA reference case
+//!   when `shared/` is present), then runs the committed policy on a committed recorded episode
+//!   through the bridge and, when the simulator's environment exists, in closed loop
+//!   ([`demo`], [`demo_loop`]).
 //! - `flowactor check FILE...`: validate configuration files.
 //! - `flowactor record`, `replay`, `run`, `bench-transport` ([`robot`]): the robot workflow over
 //!   the bridge; [`policy`] plugs a model artifact into the bridge's `Policy` trait.
+//! - `flowactor demos`, `eval` ([`sim`]): scripted demonstrations and closed-loop evaluation in
+//!   the simulated ALOHA.
 //!
 //! Everything here reports; nothing here computes what the crates compute.
 

@@ -19,6 +19,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use flowactor_bridge::clock::{Nanos, ms_to_nanos};
 use flowactor_bridge::control::{ControlInputs, ControlSettings, Controller, Policy};
 use flowactor_bridge::observation::{MAX_CAMERAS, ObservationAssembler, ObservationSettings};
+use flowactor_bridge::safety::Intervention;
 use flowactor_runtime::config::RobotConfig;
 use flowactor_runtime::policy::Engine;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -62,6 +63,8 @@ pub struct TaskEval {
     pub step_ms: Vec<f64>,
     /// Ticks on which the safety layer changed an arm's target.
     pub intervention_ticks: u64,
+    /// Per intervention kind (in `Intervention::ALL` order): ticks on which some arm had it.
+    pub intervention_kinds: [u64; Intervention::ALL.len()],
     /// Ticks the controller held the arms (no chunk yet, a stale input, a refused plan...).
     pub held_ticks: u64,
     pub ticks: u64,
@@ -79,6 +82,15 @@ impl TaskEval {
             return f64::NAN;
         }
         v[((v.len() - 1) as f64 * q).round() as usize]
+    }
+
+    /// The interventions that happened, most frequent first: `reason (ticks)`.
+    pub fn intervention_breakdown(&self) -> String {
+        let mut kinds: Vec<(u64, Intervention)> =
+            self.intervention_kinds.iter().copied().zip(Intervention::ALL).filter(|(n, _)| *n > 0).collect();
+        kinds.sort_by(|a, b| b.0.cmp(&a.0));
+        let parts: Vec<String> = kinds.iter().map(|(n, k)| format!("{} ({n})", k.reason())).collect();
+        if parts.is_empty() { "none".into() } else { parts.join("; ") }
     }
 
     /// One line for people.
@@ -135,8 +147,14 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
         for i in 0..s.episodes {
             let seed = s.first_seed + u64::from(i);
             let mut strip = (i == 0 && s.strip_dir.is_some()).then(Strip::default);
-            let success = episode(&mut link, &mut policy, s, seed, &mut r, strip.as_mut())
+            let (success, ticks, reward) = episode(&mut link, &mut policy, s, seed, &mut r, strip.as_mut())
                 .with_context(|| format!("{task}, seed {seed}"))?;
+            bar.suspend(|| {
+                println!(
+                    "{task} seed {seed}: {} after {ticks} ticks (highest reward {reward})",
+                    if success { "success" } else { "failure" }
+                )
+            });
             if success {
                 r.successes += 1;
                 r.successful_seeds.push(seed);
@@ -154,6 +172,7 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
         r.interval = wilson_interval(u64::from(r.successes), u64::from(r.episodes));
         r.elapsed = started.elapsed();
         println!("{}", r.summary());
+        println!("{task}: interventions by kind (ticks): {}", r.intervention_breakdown());
         if let Some(p) = &r.strip {
             println!("{task}: image strip of seed {} in {}", s.first_seed, p.display());
         }
@@ -169,7 +188,7 @@ fn episode(
     seed: u64,
     r: &mut TaskEval,
     mut strip: Option<&mut Strip>,
-) -> Result<bool> {
+) -> Result<(bool, u32, u32)> {
     let robot = link.robot().clone();
     // Staleness is in sim time here; the alignment of a camera tick's inputs is exact.
     let obs_settings = ObservationSettings::from_robot(&robot, ms_to_nanos(1.0), policy.nhist());
@@ -178,6 +197,7 @@ fn episode(
     link.reset(seed)?;
     let n_cams = robot.cameras.len().min(MAX_CAMERAS);
     let mut cams: [Option<Nanos>; MAX_CAMERAS] = [None; MAX_CAMERAS];
+    let mut reward = 0;
     for t in 0..EPISODE_TICKS {
         let now = link.now();
         let arms = link.arms()?;
@@ -213,12 +233,16 @@ fn episode(
         r.ticks += 1;
         r.held_ticks += u64::from(status.holding);
         r.intervention_ticks += u64::from(status.interventions.iter().any(|i| !i.is_empty()));
+        for (count, kind) in r.intervention_kinds.iter_mut().zip(Intervention::ALL) {
+            *count += u64::from(status.interventions.iter().any(|i| i.contains(kind)));
+        }
         let line = link.advance(&commands, t + 1, (t + 1) % s.camera_every == 0)?;
+        reward = line.highest_reward()?;
         if line.success() {
-            return Ok(true);
+            return Ok((true, t + 1, reward));
         }
     }
-    Ok(false)
+    Ok((false, EPISODE_TICKS, reward))
 }
 
 /// The artifact's image size, for resizing the robot file's cameras to it.
