@@ -88,7 +88,7 @@ impl TaskEval {
     pub fn intervention_breakdown(&self) -> String {
         let mut kinds: Vec<(u64, Intervention)> =
             self.intervention_kinds.iter().copied().zip(Intervention::ALL).filter(|(n, _)| *n > 0).collect();
-        kinds.sort_by(|a, b| b.0.cmp(&a.0));
+        kinds.sort_by_key(|k| std::cmp::Reverse(k.0));
         let parts: Vec<String> = kinds.iter().map(|(n, k)| format!("{} ({n})", k.reason())).collect();
         if parts.is_empty() { "none".into() } else { parts.join("; ") }
     }
