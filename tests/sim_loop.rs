@@ -100,11 +100,18 @@ fn recorded_demonstrations_open_as_a_training_store() {
     let px = 64 * 64;
     let red = (0..px).filter(|&i| rgb[i] > 150 && rgb[px + i] < 80 && rgb[2 * px + i] < 80).count();
     assert!(red >= 1, "no red pixel of the cube in the first frame");
-    // The right gripper opened and then closed on the cube (measured openness, from its finger).
-    let open: Vec<f32> = (0..81).map(|t| store.ee_pose(t)[8 + 7]).collect();
-    let widest = (0..81).max_by(|&a, &b| open[a].total_cmp(&open[b])).unwrap();
-    assert!(open[widest] > 0.7, "the right gripper never opened: {open:?}");
-    assert!(open[widest..].iter().any(|&o| o < 0.3), "the right gripper never closed again: {open:?}");
+    // The right gripper was commanded open, then closed on the cube; while it holds the cube its
+    // measured openness (from the finger) stays at the cube's width, which is why the store keeps
+    // the command too.
+    let command: Vec<f32> = (0..81).map(|t| store.gripper_command(t)[1]).collect();
+    let measured: Vec<f32> = (0..81).map(|t| store.ee_pose(t)[8 + 7]).collect();
+    assert!(command[0].is_nan(), "nothing is commanded before the first tick: {command:?}");
+    let opened = command.iter().position(|&c| c > 0.9).expect("the right gripper was never commanded open");
+    let closed = (opened..81).find(|&t| command[t] < 0.05).expect("the right gripper was never commanded closed");
+    assert!(
+        (closed..81).any(|t| command[t] < 0.05 && measured[t] > 0.5),
+        "closed on the cube, the measured openness should read its width: command {command:?}, measured {measured:?}"
+    );
 }
 
 #[test]
