@@ -44,7 +44,7 @@ fn shipped_configurations_load() {
     assert_eq!(peract2.rotary_split(), [40, 40, 40]);
     let _: PolicyConfig = load(configs().join("policy/compact.toml")).unwrap();
     let setup = TrainingSetup::load(configs().join("train/compact-sim.toml")).unwrap();
-    assert_eq!(setup.policy.name, "compact");
+    assert_eq!((setup.policy.name.as_str(), setup.policy.image_size), ("compact-128", [128, 128]));
 }
 
 #[test]
@@ -185,7 +185,7 @@ fn duplicate_camera_is_named() {
 
 #[test]
 fn impossible_training_values_are_named() {
-    let msg = broken::<TrainConfig>("train/compact-sim.toml", "learning_rate = 1e-4", "learning_rate = 0.0");
+    let msg = broken::<TrainConfig>("train/compact-sim.toml", "learning_rate = 3e-4", "learning_rate = 0.0");
     assert!(msg.contains("optimizer.learning_rate"), "{msg}");
     let msg = broken::<TrainConfig>("train/compact-sim.toml", "batch_size = 16", "batch_size = 0");
     assert!(msg.contains("batch_size"), "{msg}");
@@ -198,7 +198,7 @@ fn keypose_targets_with_a_trajectory_policy_are_rejected() {
     let dir = std::env::temp_dir().join(format!("flowactor-config-test-{}", std::process::id()));
     std::fs::create_dir_all(dir.join("train")).unwrap();
     std::fs::create_dir_all(dir.join("policy")).unwrap();
-    std::fs::write(dir.join("policy/compact.toml"), text("policy/compact.toml")).unwrap();
+    std::fs::write(dir.join("policy/compact-128.toml"), text("policy/compact-128.toml")).unwrap();
     let train = text("train/compact-sim.toml").replace("targets = \"trajectory\"", "targets = \"keypose\"");
     std::fs::write(dir.join("train/t.toml"), train).unwrap();
     let err = TrainingSetup::load(dir.join("train/t.toml")).unwrap_err();
