@@ -34,7 +34,7 @@ use flowactor_runtime::policy::Engine;
 
 use crate::policy::{AdapterOptions, ArtifactPolicy};
 use crate::sim::eval::{EvalSettings, TaskEval, artifact_image_size, evaluate};
-use crate::sim::{sim_python, with_camera_size};
+use crate::sim::{quantile, sim_python, with_camera_size};
 
 /// The committed artifact and episode, relative to the repository root.
 pub const ARTIFACT: &str = "assets/sim/compact-128";
@@ -69,12 +69,6 @@ impl Policy for Timed {
         }
         out
     }
-}
-
-fn quantile(v: &[f64], q: f64) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    s.get(((s.len().max(1) - 1) as f64 * q).round() as usize).copied().unwrap_or(f64::NAN)
 }
 
 /// Runs both parts from the repository `root`, printing as it goes.

@@ -80,30 +80,14 @@ enum Command {
         model: PathBuf,
         #[arg(long)]
         instruction: String,
-        /// Time between the policy's trajectory steps (training's trajectory_interval / fps).
-        #[arg(long, default_value_t = 100.0)]
-        chunk_step_ms: f64,
-        /// How long a new chunk takes to blend in.
-        #[arg(long, default_value_t = 100.0)]
-        blend_ms: f64,
+        #[command(flatten)]
+        policy: PolicyArgs,
         /// Largest spread of capture stamps in one observation.
         #[arg(long, default_value_t = 60.0)]
         alignment_ms: f64,
         /// Stop after this many seconds (default: until Ctrl-C).
         #[arg(long)]
         seconds: Option<f64>,
-        /// Seed of the denoising noise.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Executor: `native` (the runtime's allocation-free static plan) or `tract` (reference).
-        #[arg(long, default_value = "native")]
-        engine: String,
-        /// Threads of the native plan (0: all cores).
-        #[arg(long, default_value_t = 0)]
-        threads: usize,
-        /// Pin the native plan's worker threads, one allowed core each after the first (Linux).
-        #[arg(long)]
-        pin_workers: bool,
         /// Also record the run's inputs into this new store.
         #[arg(long)]
         record: Option<PathBuf>,
@@ -139,23 +123,8 @@ enum Command {
         /// First seed: pick seeds the demonstrations did not use.
         #[arg(long, default_value_t = 1000)]
         first_seed: u64,
-        /// Executor: `native` or `tract`.
-        #[arg(long, default_value = "native")]
-        engine: String,
-        /// Threads of the native plan (0: all cores).
-        #[arg(long, default_value_t = 0)]
-        threads: usize,
-        /// Pin the native plan's worker threads, one allowed core each after the first (Linux).
-        #[arg(long)]
-        pin_workers: bool,
-        /// Seed of the denoising noise.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Time between the policy's trajectory steps (training's trajectory_interval / fps).
-        #[arg(long, default_value_t = 100.0)]
-        chunk_step_ms: f64,
-        #[arg(long, default_value_t = 100.0)]
-        blend_ms: f64,
+        #[command(flatten)]
+        policy: PolicyArgs,
         /// Write an image strip of each task's first episode into this folder.
         #[arg(long)]
         strip: Option<PathBuf>,
@@ -170,6 +139,29 @@ enum Command {
         #[arg(long, num_args = 4, hide = true)]
         child: Option<Vec<String>>,
     },
+}
+
+/// How a command runs a model artifact (`run`, `eval`).
+#[derive(Debug, Args)]
+struct PolicyArgs {
+    /// Time between the policy's trajectory steps (training's trajectory_interval / fps).
+    #[arg(long, default_value_t = 100.0)]
+    chunk_step_ms: f64,
+    /// How long a new chunk takes to blend in.
+    #[arg(long, default_value_t = 100.0)]
+    blend_ms: f64,
+    /// Seed of the denoising noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Executor: `native` (the runtime's allocation-free static plan) or `tract` (reference).
+    #[arg(long, default_value = "native")]
+    engine: String,
+    /// Threads of the native plan (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Pin the native plan's worker threads, one allowed core each after the first (Linux).
+    #[arg(long)]
+    pin_workers: bool,
 }
 
 #[derive(Debug, Args)]
@@ -256,35 +248,24 @@ fn main() -> ExitCode {
                 wait_for_subscribers,
             })
         }
-        Command::Run {
-            robot: r,
-            model,
-            instruction,
-            chunk_step_ms,
-            blend_ms,
-            alignment_ms,
-            seconds,
-            seed,
-            engine,
-            threads,
-            pin_workers,
-            record,
-        } => robot::run(&robot::RunArgs {
-            endpoints: r.endpoints(),
-            robot: r.robot,
-            model,
-            instruction,
-            ros: r.ros,
-            chunk_step_ms,
-            blend_ms,
-            alignment_ms,
-            seconds,
-            seed,
-            engine,
-            threads,
-            pin_workers,
-            record,
-        }),
+        Command::Run { robot: r, model, instruction, policy: p, alignment_ms, seconds, record } => {
+            robot::run(&robot::RunArgs {
+                endpoints: r.endpoints(),
+                robot: r.robot,
+                model,
+                instruction,
+                ros: r.ros,
+                chunk_step_ms: p.chunk_step_ms,
+                blend_ms: p.blend_ms,
+                alignment_ms,
+                seconds,
+                seed: p.seed,
+                engine: p.engine,
+                threads: p.threads,
+                pin_workers: p.pin_workers,
+                record,
+            })
+        }
         Command::Demos { sim, out, episodes, first_seed, camera_size, keep_failures } => (|| {
             let robot = flowactor::robot::load_robot(&sim.robot, &Endpoints::default())?;
             flowactor::sim::demos::record_demos(&flowactor::sim::demos::DemoSettings {
@@ -300,22 +281,10 @@ fn main() -> ExitCode {
             })
             .map(|_| ())
         })(),
-        Command::Eval {
-            sim,
-            model,
-            episodes,
-            first_seed,
-            engine,
-            threads,
-            pin_workers,
-            seed,
-            chunk_step_ms,
-            blend_ms,
-            strip,
-        } => (|| {
+        Command::Eval { sim, model, episodes, first_seed, policy: p, strip } => (|| {
             let robot = flowactor::robot::load_robot(&sim.robot, &Endpoints::default())?;
             let size = flowactor::sim::eval::artifact_image_size(&model)?;
-            let engine = engine.parse().map_err(|e: String| anyhow::anyhow!("--engine: {e}"))?;
+            let engine = p.engine.parse().map_err(|e: String| anyhow::anyhow!("--engine: {e}"))?;
             flowactor::sim::eval::evaluate(&flowactor::sim::eval::EvalSettings {
                 root: sim.root,
                 robot: flowactor::sim::with_camera_size(&robot, Some(size)),
@@ -325,11 +294,11 @@ fn main() -> ExitCode {
                 first_seed,
                 camera_every: sim.camera_every,
                 engine,
-                threads,
-                pin_workers,
-                seed,
-                chunk_step: flowactor_bridge::clock::ms_to_nanos(chunk_step_ms),
-                blend: flowactor_bridge::clock::ms_to_nanos(blend_ms),
+                threads: p.threads,
+                pin_workers: p.pin_workers,
+                seed: p.seed,
+                chunk_step: flowactor_bridge::clock::ms_to_nanos(p.chunk_step_ms),
+                blend: flowactor_bridge::clock::ms_to_nanos(p.blend_ms),
                 strip_dir: strip,
             })
             .map(|_| ())

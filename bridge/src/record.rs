@@ -383,7 +383,7 @@ fn update_camera(i: usize, cam: &mut CameraInput, robot: &RobotConfig, now: Nano
 }
 
 /// One arm's tool pose as stored: xyz, quaternion xyzw, openness.
-fn ee_row(pose: &Matrix4<f64>, openness: f64, out: &mut Vec<f32>) -> Result<(), RecordError> {
+pub fn ee_row(pose: &Matrix4<f64>, openness: f64, out: &mut Vec<f32>) -> Result<(), RecordError> {
     let r: Matrix3<f32> = pose.fixed_view::<3, 3>(0, 0).into_owned().cast::<f32>();
     let q = matrix_to_quat_xyzw(&r).map_err(|e| RecordError::Robot {
         field: "arms".into(),

@@ -17,15 +17,14 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use flowactor_bridge::control::gripper_openness;
 use flowactor_bridge::kinematics::ArmKinematics;
 use flowactor_bridge::observation::{ArmSample, Frame};
 use flowactor_bridge::record::{self, JOINTS_PER_ARM, depth_to_f16, hwc_to_chw};
 use flowactor_runtime::config::RobotConfig;
 use flowactor_runtime::episode::{EpisodeWriter, Frame as EpisodeFrame};
-use flowactor_runtime::geometry::matrix_to_quat_xyzw;
 use half::f16;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use nalgebra::Matrix3;
 
 use super::expert::{ExpertStats, ScriptedExpert};
 use super::{EPISODE_TICKS, SimLink, instruction};
@@ -193,12 +192,7 @@ fn row(frames: &[Frame], arms: &[ArmSample], kin: &[ArmKinematics], gripper_comm
     for (s, k) in arms.iter().zip(kin) {
         joints.extend(s.joints.iter().map(|&x| x as f32));
         joints.push(s.gripper_joint as f32);
-        let pose = k.forward(&s.joints);
-        let r: Matrix3<f32> = pose.fixed_view::<3, 3>(0, 0).into_owned().cast::<f32>();
-        let q = matrix_to_quat_xyzw(&r)?;
-        ee_pose.extend([pose[(0, 3)] as f32, pose[(1, 3)] as f32, pose[(2, 3)] as f32]);
-        ee_pose.extend(q);
-        ee_pose.push(s.gripper_openness as f32);
+        record::ee_row(&k.forward(&s.joints), s.gripper_openness, &mut ee_pose)?;
     }
     Ok(Row { rgb, depth, joints, ee_pose, gripper_command })
 }
@@ -226,10 +220,7 @@ fn episode(
             // The openness this tick's (safe) gripper command asks for: what the policy must learn.
             let command = commands
                 .iter()
-                .map(|c| {
-                    let g = &link.robot().arms[c.arm].gripper;
-                    ((c.command.gripper - g.joint_close) / (g.joint_open - g.joint_close)) as f32
-                })
+                .map(|c| gripper_openness(&link.robot().arms[c.arm].gripper, c.command.gripper) as f32)
                 .collect();
             rows.push(row(&link.frames()?, &link.arms()?, kin, command)?);
         }

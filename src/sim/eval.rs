@@ -25,7 +25,7 @@ use flowactor_runtime::policy::Engine;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::strip::Strip;
-use super::{EPISODE_TICKS, SimLink, instruction, wilson_interval};
+use super::{EPISODE_TICKS, SimLink, instruction, quantile, wilson_interval};
 use crate::policy::{AdapterOptions, ArtifactPolicy};
 
 /// What to evaluate.
@@ -75,15 +75,6 @@ pub struct TaskEval {
 }
 
 impl TaskEval {
-    fn quantile(&self, q: f64) -> f64 {
-        let mut v = self.step_ms.clone();
-        v.sort_by(f64::total_cmp);
-        if v.is_empty() {
-            return f64::NAN;
-        }
-        v[((v.len() - 1) as f64 * q).round() as usize]
-    }
-
     /// The interventions that happened, most frequent first: `reason (ticks)`.
     pub fn intervention_breakdown(&self) -> String {
         let mut kinds: Vec<(u64, Intervention)> =
@@ -105,8 +96,8 @@ impl TaskEval {
             100.0 * rate,
             100.0 * self.interval.0,
             100.0 * self.interval.1,
-            self.quantile(0.5),
-            self.quantile(0.99),
+            quantile(&self.step_ms, 0.5),
+            quantile(&self.step_ms, 0.99),
             self.step_ms.len(),
             self.intervention_ticks,
             self.ticks,

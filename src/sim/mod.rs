@@ -384,6 +384,13 @@ impl SimLink {
     }
 }
 
+/// The `q` quantile of `v` (nearest rank; NaN when empty).
+pub(crate) fn quantile(v: &[f64], q: f64) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s.get(((s.len().max(1) - 1) as f64 * q).round() as usize).copied().unwrap_or(f64::NAN)
+}
+
 /// Wilson score interval (95%) of `k` successes in `n` trials, as fractions.
 pub fn wilson_interval(k: u64, n: u64) -> (f64, f64) {
     if n == 0 {

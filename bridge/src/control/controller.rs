@@ -427,7 +427,7 @@ impl Controller {
 }
 
 /// The openness a gripper motor angle corresponds to (inverse of the safety layer's mapping).
-fn gripper_openness(g: &GripperConfig, joint: f64) -> f64 {
+pub fn gripper_openness(g: &GripperConfig, joint: f64) -> f64 {
     (joint - g.joint_close) / (g.joint_open - g.joint_close)
 }
 

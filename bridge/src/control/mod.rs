@@ -15,6 +15,7 @@ pub mod worker;
 
 pub use chunk::{ActionChunk, ChunkError, HandAction, MAX_HORIZON, Pose, Schedule};
 pub use controller::{
-    ArmCommand, ControlInputs, ControlSettings, Controller, HoldReason, HoldReasons, Status, status_text,
+    ArmCommand, ControlInputs, ControlSettings, Controller, HoldReason, HoldReasons, Status, gripper_openness,
+    status_text,
 };
 pub use worker::{Feed, FeedFactory, LocalFeed, Policy, PolicyError, PolicyWorker, WorkerSettings, WorkerStats};
