@@ -529,27 +529,87 @@ pub(crate) unsafe fn im2col_panels(
                 let kk = (ci * c.k[0] + ky) * c.k[1] + kx;
                 let k0 = kk / kc_max * kc_max;
                 let kcl = kc_max.min(depth - k0);
-                // SAFETY: row kk of block k0 lies inside `col` (caller).
-                let block = unsafe { col.add(k0 * pad + (kk - k0) * nr) };
-                let put = |idx: usize, v: f32| {
-                    // SAFETY: panel idx / nr, lane idx % nr of this row.
-                    unsafe { *block.add((idx / nr) * kcl * nr + idx % nr) = v };
-                };
+                // SAFETY: row kk of block k0 lies inside `col` (caller), and the cursor writes
+                // exactly `pad` lanes of it.
+                let mut out =
+                    PanelRow { at: unsafe { col.add(k0 * pad + (kk - k0) * nr) }, lane: 0, nr, jump: kcl * nr };
+                // Output columns whose input column is inside the image.
+                let lo = c.pad[1].saturating_sub(kx).div_ceil(c.stride[1]).min(c.wo);
+                let hi = (c.w + c.pad[1]).saturating_sub(kx).div_ceil(c.stride[1]).clamp(lo, c.wo);
                 for oy in 0..c.ho {
                     let y = (oy * c.stride[0] + ky) as isize - c.pad[0] as isize;
                     if y < 0 || y >= c.h as isize {
-                        (0..c.wo).for_each(|ox| put(oy * c.wo + ox, 0.0));
+                        out.zeros(c.wo);
                         continue;
                     }
                     // SAFETY: row y of plane ci exists.
                     let src = unsafe { std::slice::from_raw_parts(x.add((ci * c.h + y as usize) * c.w), c.w) };
-                    for ox in 0..c.wo {
-                        let xx = (ox * c.stride[1] + kx) as isize - c.pad[1] as isize;
-                        put(oy * c.wo + ox, if xx < 0 || xx >= c.w as isize { 0.0 } else { src[xx as usize] });
+                    out.zeros(lo);
+                    let first = lo * c.stride[1] + kx - c.pad[1];
+                    if c.stride[1] == 1 {
+                        out.copy(&src[first..first + (hi - lo)]);
+                    } else {
+                        (lo..hi).for_each(|ox| out.put(src[ox * c.stride[1] + kx - c.pad[1]]));
                     }
+                    out.zeros(c.wo - hi);
                 }
                 // The padding lanes of the last panel: the arena reuses this buffer.
-                (n..pad).for_each(|idx| put(idx, 0.0));
+                out.zeros(pad - n);
+            }
+        }
+    }
+}
+
+/// A write cursor along one row of the packed panels: `nr` lanes per panel, panels `jump` apart.
+struct PanelRow {
+    at: *mut f32,
+    lane: usize,
+    nr: usize,
+    jump: usize,
+}
+
+impl PanelRow {
+    #[inline(always)]
+    fn put(&mut self, v: f32) {
+        // SAFETY: the cursor stays inside the row it was created for (see `im2col_panels`).
+        unsafe {
+            *self.at.add(self.lane) = v;
+            self.lane += 1;
+            if self.lane == self.nr {
+                self.lane = 0;
+                self.at = self.at.add(self.jump);
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn copy(&mut self, mut src: &[f32]) {
+        while !src.is_empty() {
+            let take = (self.nr - self.lane).min(src.len());
+            // SAFETY: as in `put`; `take` lanes fit in the current panel.
+            unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), self.at.add(self.lane), take) };
+            src = &src[take..];
+            self.lane += take;
+            if self.lane == self.nr {
+                self.lane = 0;
+                // SAFETY: as in `put`.
+                self.at = unsafe { self.at.add(self.jump) };
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn zeros(&mut self, mut count: usize) {
+        while count > 0 {
+            let take = (self.nr - self.lane).min(count);
+            // SAFETY: as in `copy`.
+            unsafe { std::ptr::write_bytes(self.at.add(self.lane), 0, take) };
+            count -= take;
+            self.lane += take;
+            if self.lane == self.nr {
+                self.lane = 0;
+                // SAFETY: as in `put`.
+                self.at = unsafe { self.at.add(self.jump) };
             }
         }
     }
@@ -575,23 +635,31 @@ mod tests {
     #[test]
     fn panel_im2col_equals_im2col_then_packing() {
         use crate::native::gemm::{KernelKind, Packed};
-        for kind in [KernelKind::Portable, KernelKind::detect()] {
-            // 300 rows of depth (more than one KC block) and a partial last panel.
-            let c = ConvShape { cin: 34, h: 9, w: 7, k: [3, 3], stride: [2, 1], pad: [1, 1], ho: 5, wo: 7 };
+        // 300 rows of depth (more than one KC block) and a partial last panel; stride 1 and 2,
+        // padding wider than the kernel's reach, and a 7x7 stem.
+        let shapes = [
+            ConvShape { cin: 34, h: 9, w: 7, k: [3, 3], stride: [2, 1], pad: [1, 1], ho: 5, wo: 7 },
+            ConvShape { cin: 5, h: 11, w: 13, k: [3, 3], stride: [1, 1], pad: [1, 1], ho: 11, wo: 13 },
+            ConvShape { cin: 3, h: 12, w: 10, k: [3, 3], stride: [2, 2], pad: [1, 1], ho: 6, wo: 5 },
+            ConvShape { cin: 2, h: 16, w: 15, k: [7, 7], stride: [2, 2], pad: [3, 3], ho: 8, wo: 8 },
+            ConvShape { cin: 4, h: 5, w: 5, k: [3, 3], stride: [1, 1], pad: [3, 2], ho: 9, wo: 7 },
+        ];
+        for (c, kind) in shapes.iter().flat_map(|c| [(c, KernelKind::Portable), (c, KernelKind::detect())]) {
             let x: Vec<f32> = (0..c.cin * c.h * c.w).map(|i| i as f32 * 0.5 - 3.0).collect();
-            let (rows, n) = (c.cin * 9, c.ho * c.wo);
+            let (rows, n) = (c.cin * c.k[0] * c.k[1], c.ho * c.wo);
             let mut plain = vec![0.0f32; rows * n];
             // SAFETY: sizes as documented.
-            unsafe { im2col(x.as_ptr(), plain.as_mut_ptr(), &c, 0..c.cin) };
+            unsafe { im2col(x.as_ptr(), plain.as_mut_ptr(), c, 0..c.cin) };
             let packed = Packed::rhs(kind, &plain, rows, n);
             let nr = kind.nr();
             let mut panels = vec![f32::NAN; rows * n.div_ceil(nr) * nr];
+            let split = c.cin / 2;
             // SAFETY: sizes as documented; two channel ranges as the pool would split them.
             unsafe {
-                im2col_panels(x.as_ptr(), panels.as_mut_ptr(), &c, 0..20, nr);
-                im2col_panels(x.as_ptr(), panels.as_mut_ptr(), &c, 20..c.cin, nr);
+                im2col_panels(x.as_ptr(), panels.as_mut_ptr(), c, 0..split, nr);
+                im2col_panels(x.as_ptr(), panels.as_mut_ptr(), c, split..c.cin, nr);
             }
-            assert_eq!(packed.data_for_test(), &panels[..], "{kind:?}");
+            assert_eq!(packed.data_for_test(), &panels[..], "{kind:?} {c:?}");
         }
     }
 

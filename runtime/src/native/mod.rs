@@ -5,6 +5,7 @@
 //! What it must never do: allocate, lock or panic in [`NativeGraph::run`]; every shape, offset
 //! and operator was checked when the plan was built.
 
+pub(crate) mod attention;
 pub(crate) mod gemm;
 pub(crate) mod kernels;
 pub(crate) mod plan;
@@ -70,7 +71,7 @@ impl NativeGraph {
         inputs: &[(String, Vec<usize>)],
         threads: Arc<Threads>,
     ) -> Result<Self, PlanError> {
-        let plan = plan::compile(model, inputs, threads.kind())?;
+        let plan = plan::compile(model, inputs, threads.kind(), threads.count())?;
         let arena = Aligned::zeroed(plan.arena_len);
         let index = vec![0i64; plan.index_len];
         Ok(Self { plan, arena, index, threads, profile: None })
@@ -237,6 +238,18 @@ impl NativeGraph {
                             }
                         }
                     }
+                    Step::Attention { shape, q, k, v, out, scratch } => {
+                        let bases = Bases([r(*q), r(*k), r(*v)]);
+                        let (out, scratch) = (SendPtr(w(*out)), SendPtr(w(*scratch)));
+                        let per = shape.scratch_per_thread();
+                        let kind = th.kind;
+                        th.pool.run(shape.heads, &move |h, t| {
+                            let [q, k, v] = bases.get();
+                            // Heads write disjoint columns of `out`; thread t owns scratch block t
+                            // (the outer SAFETY).
+                            attention::run_head(kind, shape, h, q, k, v, out.get(), scratch.get().add(t * per));
+                        });
+                    }
                     Step::AveragePool { x, out, planes, h, w: width, k, s, ho, wo } => {
                         kernels::average_pool(r(*x), w(*out), *planes, *h, *width, *k, *s, *ho, *wo)
                     }
@@ -262,6 +275,21 @@ impl Bases {
         self.0
     }
 }
+
+/// The output and scratch pointers of a fused attention, shared by its head tasks.
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+
+impl SendPtr {
+    /// Through a method, so closures capture the `Sync` wrapper and not the raw pointer.
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+// SAFETY: head tasks write disjoint (head) columns of the output and their own thread's block of
+// the scratch.
+unsafe impl Sync for SendPtr {}
 
 // SAFETY: the tasks sharing one `Bases` only read the first two pointers and write disjoint parts
 // of the third (batch slices of C) or of the second (row ranges of im2col columns).

@@ -10,6 +10,7 @@ use std::collections::HashMap;
 
 use tract_onnx::pb::{self, ModelProto, NodeProto, TensorProto};
 
+use super::attention;
 use super::gemm::{KernelKind, Operand, Packed};
 use super::kernels::{Binary, BinaryOp, ConvShape, Copy, MAX_RANK, UnaryOp, coalesce, contiguous};
 
@@ -152,6 +153,16 @@ pub(crate) enum Step {
         count: usize,
         inner: usize,
     },
+    /// Scaled-dot-product attention over all heads, fused (see [`attention`]).
+    Attention {
+        shape: attention::Shape,
+        q: Loc,
+        k: Loc,
+        v: Loc,
+        out: Loc,
+        /// One block of [`attention::Shape::scratch_per_thread`] floats per pool thread.
+        scratch: Loc,
+    },
     AveragePool {
         x: Loc,
         out: Loc,
@@ -262,6 +273,8 @@ struct Builder {
     consts: Vec<Vec<f32>>,
     steps: Vec<Draft>,
     kind: KernelKind,
+    /// Pool threads the plan runs on (per-thread scratch is sized by it).
+    threads: usize,
     macs: u64,
 }
 
@@ -287,15 +300,23 @@ impl Builder {
     }
 }
 
-/// Plans `model` for the given input shapes.
+/// Plans `model` for the given input shapes, to run on `threads` pool threads.
 pub(crate) fn compile(
     model: &ModelProto,
     input_shapes: &[(String, Vec<usize>)],
     kind: KernelKind,
+    threads: usize,
 ) -> Result<Plan, PlanError> {
     let graph = model.graph.as_ref().ok_or_else(|| PlanError::Graph("ONNX model has no graph".into()))?;
-    let mut b =
-        Builder { values: Vec::new(), names: HashMap::new(), consts: Vec::new(), steps: Vec::new(), kind, macs: 0 };
+    let mut b = Builder {
+        values: Vec::new(),
+        names: HashMap::new(),
+        consts: Vec::new(),
+        steps: Vec::new(),
+        kind,
+        threads: threads.max(1),
+        macs: 0,
+    };
     for t in &graph.initializer {
         let shape: Vec<usize> = t.dims.iter().map(|&d| d as usize).collect();
         let id = b.add(&t.name, shape, t.data_type == 7);
@@ -328,7 +349,35 @@ pub(crate) fn compile(
         inputs.push(id);
     }
     let mut fusion = count_readers(graph);
-    for node in &graph.node {
+    // Attention chains run as one fused step where their last node stands; their other nodes are
+    // held back, and planned one by one there if the chain's shapes do not fit the fused kernel.
+    let chains = attention::find(graph);
+    let mut held: HashMap<usize, usize> = HashMap::new();
+    let mut at_last: HashMap<usize, usize> = HashMap::new();
+    for (c, p) in chains.iter().enumerate() {
+        let last = p.last();
+        for &n in &p.nodes {
+            if n != last {
+                held.insert(n, c);
+            }
+        }
+        at_last.insert(last, c);
+    }
+    for (i, node) in graph.node.iter().enumerate() {
+        if held.contains_key(&i) {
+            continue;
+        }
+        if let Some(&c) = at_last.get(&i) {
+            let p = &chains[c];
+            if !plan_attention(&mut b, &mut fusion, p, node)? {
+                let mut nodes = p.nodes.clone();
+                nodes.sort_unstable();
+                for n in nodes {
+                    plan_node(&mut b, &mut fusion, &graph.node[n])?;
+                }
+            }
+            continue;
+        }
         plan_node(&mut b, &mut fusion, node)?;
     }
     let outputs: Vec<(String, usize)> = graph
@@ -937,6 +986,71 @@ fn plan_node(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto) -> Result<(
 }
 
 /// The open fusable product whose output `v` is, when `node` is its only reader.
+/// Plans a found attention chain as one [`Step::Attention`]; `false` (nothing planned) when its
+/// shapes are not the ones the fused kernel takes.
+fn plan_attention(
+    b: &mut Builder,
+    fusion: &mut Fusion,
+    p: &attention::Pattern,
+    last: &NodeProto,
+) -> Result<bool, PlanError> {
+    let id_of = |b: &Builder, n: &str| b.names.get(n).copied();
+    let (Some(q), Some(scale_id), Some(split)) = (id_of(b, &p.q), id_of(b, &p.scale), id_of(b, &p.head_shape)) else {
+        return Ok(false);
+    };
+    let Some(&[1, lq, heads, hd]) = b.values[split].ints.as_deref() else { return Ok(false) };
+    let (lq, heads, hd) = (lq as usize, heads as usize, hd as usize);
+    let c = heads * hd;
+    let Some(&[scale]) = b.const_f32(scale_id) else { return Ok(false) };
+    if b.values[q].shape != [1, lq, c] || hd == 0 || hd > attention::MAX_HEAD_DIM || b.values[q].int {
+        return Ok(false);
+    }
+    let tokens = attention::View::tokens(heads, hd);
+    let source = |b: &Builder, s: &attention::Source, keys: bool| -> Option<(usize, usize, attention::View)> {
+        match s {
+            attention::Source::Tokens(n) => {
+                let id = id_of(b, n)?;
+                match b.values[id].shape.as_slice() {
+                    &[1, l, cc] if cc == c => Some((id, l, tokens)),
+                    _ => None,
+                }
+            }
+            attention::Source::Heads(n) => {
+                let id = id_of(b, n)?;
+                let sh = b.values[id].shape.as_slice();
+                match (keys, sh) {
+                    (true, &[1, hh, d, l]) if hh == heads && d == hd => {
+                        Some((id, l, attention::View { head: (hd * l) as isize, token: 1, dim: l as isize }))
+                    }
+                    (false, &[1, hh, l, d]) if hh == heads && d == hd => {
+                        Some((id, l, attention::View { head: (l * hd) as isize, token: hd as isize, dim: 1 }))
+                    }
+                    _ => None,
+                }
+            }
+        }
+    };
+    let (Some((k, lk, kv)), Some((v, lv, vv))) = (source(b, &p.k, true), source(b, &p.v, false)) else {
+        return Ok(false);
+    };
+    if lk != lv || lk == 0 || b.values[k].int || b.values[v].int {
+        return Ok(false);
+    }
+    let shape = attention::Shape { heads, lq, lk, hd, scale, q: tokens, k: kv, v: vv, out: tokens };
+    b.macs += shape.macs();
+    let out = b.add(&p.out, vec![1, lq, c], false);
+    let scratch = b.temp(shape.scratch_per_thread() * b.threads);
+    b.push(
+        fusion,
+        &last.name,
+        vec![q, k, v],
+        vec![out],
+        vec![scratch],
+        Box::new(move |l| Step::Attention { shape, q: l(q), k: l(k), v: l(v), out: l(out), scratch: l(scratch) }),
+    );
+    Ok(true)
+}
+
 fn single_reader_open(b: &Builder, fusion: &Fusion, node: &NodeProto, v: usize) -> Option<(usize, FuseCell, bool)> {
     let input = node.input.iter().find(|n| b.names.get(*n) == Some(&v))?;
     if fusion.readers.get(input).copied() != Some(1) {
@@ -1245,6 +1359,7 @@ impl Step {
             Step::TopK { .. } => "top_k",
             Step::Gather { .. } => "gather",
             Step::AveragePool { .. } => "average_pool",
+            Step::Attention { .. } => "attention",
         }
     }
 }
@@ -1294,7 +1409,7 @@ mod tests {
 
     #[test]
     fn an_operator_without_kernel_is_a_load_error_naming_node_and_op() {
-        let err = compile(&model("Erf", vec![]), &[("x".into(), vec![1, 4])], KernelKind::Portable).unwrap_err();
+        let err = compile(&model("Erf", vec![]), &[("x".into(), vec![1, 4])], KernelKind::Portable, 1).unwrap_err();
         assert_eq!(err, PlanError::Unsupported { node: "block/odd_node".into(), op: "Erf".into() });
         let msg = err.to_string();
         assert!(msg.contains("block/odd_node") && msg.contains("Erf"), "{msg}");
@@ -1304,7 +1419,7 @@ mod tests {
     fn an_attribute_without_kernel_is_a_load_error_naming_it() {
         let axis = pb::AttributeProto { name: "axis".into(), i: 0, ..Default::default() };
         let err =
-            compile(&model("Softmax", vec![axis]), &[("x".into(), vec![2, 4])], KernelKind::Portable).unwrap_err();
+            compile(&model("Softmax", vec![axis]), &[("x".into(), vec![2, 4])], KernelKind::Portable, 1).unwrap_err();
         assert!(
             matches!(&err, PlanError::Node { node, reason, .. } if node == "block/odd_node" && reason.contains("last axis")),
             "{err}"
@@ -1333,7 +1448,7 @@ mod tests {
             ..Default::default()
         };
         let m = ModelProto { graph: Some(graph), ..Default::default() };
-        let plan = compile(&m, &[("x".into(), vec![1000])], KernelKind::Portable).unwrap();
+        let plan = compile(&m, &[("x".into(), vec![1000])], KernelKind::Portable, 1).unwrap();
         assert_eq!(plan.steps.len(), 4);
         // input + output + two temporaries alternating, 16-float aligned
         assert!(plan.arena_len <= 4 * 1008, "arena {} floats", plan.arena_len);

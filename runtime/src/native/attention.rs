@@ -1,0 +1,716 @@
+//! Fused scaled-dot-product attention for the plan: the exporter's chain
+//! `Reshape -> Transpose -> Mul(scale) -> MatMul(q, k) -> Softmax -> MatMul(w, v) -> Transpose ->
+//! Reshape` found in the graph ([`find`]) and run as one step per head ([`run_head`]).
+//!
+//! Why: 3DFA's heads are 15 wide (120 / 8). As separate products, `q k^T` has a depth of 15 and
+//! `w v` 15 columns, so half of every AVX-512 tile is padding, both operands are repacked per head,
+//! the (L x L) scores go through memory twice, and the head split and merge are copies. Fused, one
+//! head's keys and values are packed once into the thread's scratch, a block of query rows keeps its
+//! scores in L1, and the output is written straight into the (L, C) layout the next projection reads.
+//!
+//! It must never allocate or read outside the views the planner checked; a chain that does not fit
+//! (other shapes, a reader outside the chain) is planned node by node as before.
+
+use std::collections::HashMap;
+
+use tract_onnx::pb::{GraphProto, NodeProto};
+
+use super::KernelKind;
+use super::kernels::exp;
+
+/// Widest head the fused step takes (the scratch and the query block are sized by it).
+pub(crate) const MAX_HEAD_DIM: usize = 64;
+/// Keys are packed in blocks of this many (the widest score tile).
+const KEY_BLOCK: usize = 32;
+/// Value dimensions are packed in blocks of this many (one AVX-512 register).
+const DIM_BLOCK: usize = 16;
+/// Query rows per block (the tallest tile).
+const MAX_ROWS: usize = 8;
+
+/// Where element (head, token, dim) of an operand lies, relative to its base.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct View {
+    pub(crate) head: isize,
+    pub(crate) token: isize,
+    pub(crate) dim: isize,
+}
+
+impl View {
+    /// Heads side by side in the columns of (tokens, heads x hd): what a projection writes.
+    pub(crate) fn tokens(heads: usize, hd: usize) -> Self {
+        Self { head: hd as isize, token: (heads * hd) as isize, dim: 1 }
+    }
+
+    #[inline(always)]
+    fn at(&self, h: usize, t: usize, d: usize) -> isize {
+        h as isize * self.head + t as isize * self.token + d as isize * self.dim
+    }
+}
+
+/// One fused attention: `out[h] = softmax(scale q[h] k[h]^T) v[h]` for every head.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Shape {
+    pub(crate) heads: usize,
+    pub(crate) lq: usize,
+    pub(crate) lk: usize,
+    pub(crate) hd: usize,
+    pub(crate) scale: f32,
+    pub(crate) q: View,
+    pub(crate) k: View,
+    pub(crate) v: View,
+    pub(crate) out: View,
+}
+
+impl Shape {
+    fn keys_padded(&self) -> usize {
+        self.lk.div_ceil(KEY_BLOCK) * KEY_BLOCK
+    }
+
+    fn dims_padded(&self) -> usize {
+        self.hd.div_ceil(DIM_BLOCK) * DIM_BLOCK
+    }
+
+    /// Scratch floats one thread needs: packed keys (hd x keys), packed values (lk x dims) and
+    /// one block of scores, each 16-float aligned.
+    pub(crate) fn scratch_per_thread(&self) -> usize {
+        let a = |x: usize| x.div_ceil(16) * 16;
+        a(self.hd * self.keys_padded()) + a(self.lk * self.dims_padded()) + a(MAX_ROWS * self.keys_padded())
+    }
+
+    /// Multiply-adds of one run (both products, all heads).
+    pub(crate) fn macs(&self) -> u64 {
+        (2 * self.heads * self.lq * self.lk * self.hd) as u64
+    }
+}
+
+/// Where the keys or values of a found chain come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) enum Source {
+    /// A (1, L, C) value, split into heads by the chain's own Reshape and Transpose.
+    Tokens(String),
+    /// A value already split into heads: keys (1, H, hd, L), values (1, H, L, hd).
+    Heads(String),
+}
+
+/// One attention chain of the graph.
+#[derive(Debug, Clone)]
+pub(crate) struct Pattern {
+    /// Indices of the graph nodes the fused step replaces; the last one is where it runs.
+    pub(crate) nodes: Vec<usize>,
+    /// The (1, Lq, C) queries, before their Reshape.
+    pub(crate) q: String,
+    /// The one-value constant the queries are multiplied by.
+    pub(crate) scale: String,
+    pub(crate) k: Source,
+    pub(crate) v: Source,
+    /// The chain's output (1, Lq, C).
+    pub(crate) out: String,
+    /// The query Reshape's target, naming the head count and width.
+    pub(crate) head_shape: String,
+}
+
+impl Pattern {
+    pub(crate) fn last(&self) -> usize {
+        self.nodes.iter().copied().max().unwrap_or(0)
+    }
+}
+
+fn perm(node: &NodeProto) -> Option<Vec<i64>> {
+    node.attribute.iter().find(|a| a.name == "perm").map(|a| a.ints.clone())
+}
+
+/// Every attention chain of `graph` whose intermediate values have no reader outside the chain.
+pub(crate) fn find(graph: &GraphProto) -> Vec<Pattern> {
+    let mut producer: HashMap<&str, usize> = HashMap::new();
+    let mut readers: HashMap<&str, Vec<usize>> = HashMap::new();
+    for (i, n) in graph.node.iter().enumerate() {
+        for o in &n.output {
+            producer.insert(o.as_str(), i);
+        }
+        for x in &n.input {
+            readers.entry(x.as_str()).or_default().push(i);
+        }
+    }
+    let outputs: Vec<&str> = graph.output.iter().map(|o| o.name.as_str()).collect();
+    // The node producing `v`, if `v` is read only by one node and is not a graph output.
+    let private = |v: &str| -> Option<usize> {
+        if outputs.contains(&v) || readers.get(v).map(Vec::len) != Some(1) {
+            return None;
+        }
+        producer.get(v).copied()
+    };
+    let only_reader = |v: &str| -> Option<usize> {
+        if outputs.contains(&v) {
+            return None;
+        }
+        match readers.get(v).map(Vec::as_slice) {
+            Some([r]) => Some(*r),
+            _ => None,
+        }
+    };
+    let node = |i: usize| &graph.node[i];
+    let is = |i: usize, op: &str| node(i).op_type == op;
+    let mut found = Vec::new();
+    for (si, sm) in graph.node.iter().enumerate() {
+        if sm.op_type != "Softmax" || sm.input.len() != 1 || sm.output.len() != 1 {
+            continue;
+        }
+        let chain = || -> Option<Pattern> {
+            let qk = private(&sm.input[0]).filter(|&i| is(i, "MatMul"))?;
+            let pv = only_reader(&sm.output[0]).filter(|&i| is(i, "MatMul") && node(i).input[0] == sm.output[0])?;
+            let merge = only_reader(&node(pv).output[0]).filter(|&i| is(i, "Transpose"))?;
+            (perm(node(merge))? == [0, 2, 1, 3]).then_some(())?;
+            let out = only_reader(&node(merge).output[0]).filter(|&i| is(i, "Reshape"))?;
+            let [qs, kh] = [&node(qk).input[0], &node(qk).input[1]];
+            let mul = private(qs).filter(|&i| is(i, "Mul"))?;
+            // The scale is whichever input of the Mul is an initializer.
+            let init = |n: &str| graph.initializer.iter().any(|t| t.name == n);
+            let (qt, scale) = match node(mul).input.as_slice() {
+                [a, b] if init(b) => (a, b),
+                [a, b] if init(a) => (b, a),
+                _ => return None,
+            };
+            let split = private(qt).filter(|&i| is(i, "Transpose"))?;
+            (perm(node(split))? == [0, 2, 1, 3]).then_some(())?;
+            let reshape = private(&node(split).input[0]).filter(|&i| is(i, "Reshape"))?;
+            let mut nodes = vec![reshape, split, mul, qk, si, pv, merge, out];
+            let source = |v: &str, p: [i64; 4], nodes: &mut Vec<usize>| -> Source {
+                let heads = private(v).filter(|&i| is(i, "Transpose") && perm(node(i)).as_deref() == Some(&p));
+                if let Some(t) = heads
+                    && let Some(r) = private(&node(t).input[0]).filter(|&i| is(i, "Reshape"))
+                {
+                    nodes.extend([t, r]);
+                    return Source::Tokens(node(r).input[0].clone());
+                }
+                Source::Heads(v.to_string())
+            };
+            let k = source(kh, [0, 2, 3, 1], &mut nodes);
+            let v = source(&node(pv).input[1], [0, 2, 1, 3], &mut nodes);
+            Some(Pattern {
+                nodes,
+                q: node(reshape).input[0].clone(),
+                scale: scale.clone(),
+                k,
+                v,
+                out: node(out).output[0].clone(),
+                head_shape: node(reshape).input.get(1)?.clone(),
+            })
+        };
+        if let Some(p) = chain() {
+            found.push(p);
+        }
+    }
+    found
+}
+
+/// Runs head `h` of `sh`.
+///
+/// # Safety
+/// `q`, `k`, `v` readable and `out` writable over every (head, token, dim) of their views,
+/// `scratch` writable over [`Shape::scratch_per_thread`] floats and used by no other thread, and
+/// `kind`'s target features present.
+pub(crate) unsafe fn run_head(
+    kind: KernelKind,
+    sh: &Shape,
+    h: usize,
+    q: *const f32,
+    k: *const f32,
+    v: *const f32,
+    out: *mut f32,
+    scratch: *mut f32,
+) {
+    // SAFETY: forwarded; the kind was detected on this CPU.
+    unsafe {
+        match kind {
+            #[cfg(target_arch = "x86_64")]
+            KernelKind::Avx512 => head_avx512(sh, h, q, k, v, out, scratch),
+            #[cfg(target_arch = "x86_64")]
+            KernelKind::Avx2 => head_avx2(sh, h, q, k, v, out, scratch),
+            _ => head_body::<Portable, 1>(sh, h, q, k, v, out, scratch),
+        }
+    }
+}
+
+/// The two tiles of one instruction set: `R` query rows against a block of keys, and `R` rows of
+/// weights against 16 value dimensions.
+trait Tiles {
+    /// Keys per score tile (divides [`KEY_BLOCK`]).
+    const J: usize;
+
+    /// `sc[r * lkp + j0 + l] = sum_d qa[d * MAX_ROWS + r] kt[d * lkp + j0 + l]` for r < R, l < J.
+    unsafe fn scores<const R: usize>(qa: *const f32, kt: *const f32, lkp: usize, j0: usize, hd: usize, sc: *mut f32);
+
+    /// `acc[r * 16 + l] = sum_{j < lk} sc[r * lkp + j] vp[j * dvp + d0 + l]` for r < R, l < 16.
+    unsafe fn values<const R: usize>(
+        sc: *const f32,
+        lkp: usize,
+        vp: *const f32,
+        dvp: usize,
+        d0: usize,
+        lk: usize,
+        acc: *mut f32,
+    );
+}
+
+/// Plain Rust, one row at a time (what the compiler vectorises for the baseline target).
+struct Portable;
+
+impl Tiles for Portable {
+    const J: usize = 16;
+
+    #[inline(always)]
+    unsafe fn scores<const R: usize>(qa: *const f32, kt: *const f32, lkp: usize, j0: usize, hd: usize, sc: *mut f32) {
+        // SAFETY: the caller's ranges (see the trait).
+        unsafe {
+            for r in 0..R {
+                let mut acc = [0.0f32; 16];
+                for d in 0..hd {
+                    let x = *qa.add(d * MAX_ROWS + r);
+                    let kr = &*(kt.add(d * lkp + j0) as *const [f32; 16]);
+                    for l in 0..16 {
+                        acc[l] += x * kr[l];
+                    }
+                }
+                std::ptr::copy_nonoverlapping(acc.as_ptr(), sc.add(r * lkp + j0), 16);
+            }
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn values<const R: usize>(
+        sc: *const f32,
+        lkp: usize,
+        vp: *const f32,
+        dvp: usize,
+        d0: usize,
+        lk: usize,
+        acc: *mut f32,
+    ) {
+        // SAFETY: the caller's ranges (see the trait).
+        unsafe {
+            for r in 0..R {
+                let mut a = [0.0f32; 16];
+                for j in 0..lk {
+                    let p = *sc.add(r * lkp + j);
+                    let vr = &*(vp.add(j * dvp + d0) as *const [f32; 16]);
+                    for l in 0..16 {
+                        a[l] += p * vr[l];
+                    }
+                }
+                std::ptr::copy_nonoverlapping(a.as_ptr(), acc.add(r * 16), 16);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{MAX_ROWS, Tiles};
+    use std::arch::x86_64::*;
+
+    /// 8 rows x 32 keys in 16 zmm accumulators; 8 rows x 16 dims in 8.
+    pub(super) struct Avx512;
+
+    #[target_feature(enable = "avx512f,fma")]
+    #[inline]
+    unsafe fn scores_512<const R: usize>(
+        qa: *const f32,
+        kt: *const f32,
+        lkp: usize,
+        j0: usize,
+        hd: usize,
+        sc: *mut f32,
+    ) {
+        // SAFETY: the caller's ranges (see `Tiles`).
+        unsafe {
+            let mut a0 = [_mm512_setzero_ps(); R];
+            let mut a1 = [_mm512_setzero_ps(); R];
+            for d in 0..hd {
+                let k0 = _mm512_loadu_ps(kt.add(d * lkp + j0));
+                let k1 = _mm512_loadu_ps(kt.add(d * lkp + j0 + 16));
+                for r in 0..R {
+                    let x = _mm512_set1_ps(*qa.add(d * MAX_ROWS + r));
+                    a0[r] = _mm512_fmadd_ps(x, k0, a0[r]);
+                    a1[r] = _mm512_fmadd_ps(x, k1, a1[r]);
+                }
+            }
+            for r in 0..R {
+                _mm512_storeu_ps(sc.add(r * lkp + j0), a0[r]);
+                _mm512_storeu_ps(sc.add(r * lkp + j0 + 16), a1[r]);
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f,fma")]
+    #[inline]
+    unsafe fn values_512<const R: usize>(
+        sc: *const f32,
+        lkp: usize,
+        vp: *const f32,
+        dvp: usize,
+        d0: usize,
+        lk: usize,
+        acc: *mut f32,
+    ) {
+        // SAFETY: the caller's ranges (see `Tiles`).
+        unsafe {
+            let mut a = [_mm512_setzero_ps(); R];
+            for j in 0..lk {
+                let v = _mm512_loadu_ps(vp.add(j * dvp + d0));
+                for r in 0..R {
+                    a[r] = _mm512_fmadd_ps(_mm512_set1_ps(*sc.add(r * lkp + j)), v, a[r]);
+                }
+            }
+            for r in 0..R {
+                _mm512_storeu_ps(acc.add(r * 16), a[r]);
+            }
+        }
+    }
+
+    impl Tiles for Avx512 {
+        const J: usize = 32;
+
+        #[inline(always)]
+        unsafe fn scores<const R: usize>(
+            qa: *const f32,
+            kt: *const f32,
+            lkp: usize,
+            j0: usize,
+            hd: usize,
+            sc: *mut f32,
+        ) {
+            // SAFETY: forwarded; only reached from `head_avx512`, after detection.
+            unsafe { scores_512::<R>(qa, kt, lkp, j0, hd, sc) }
+        }
+
+        #[inline(always)]
+        unsafe fn values<const R: usize>(
+            sc: *const f32,
+            lkp: usize,
+            vp: *const f32,
+            dvp: usize,
+            d0: usize,
+            lk: usize,
+            acc: *mut f32,
+        ) {
+            // SAFETY: forwarded; only reached from `head_avx512`, after detection.
+            unsafe { values_512::<R>(sc, lkp, vp, dvp, d0, lk, acc) }
+        }
+    }
+
+    /// 4 rows x 16 keys in 8 ymm accumulators; 4 rows x 16 dims in 8.
+    pub(super) struct Avx2;
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn scores_256<const R: usize>(
+        qa: *const f32,
+        kt: *const f32,
+        lkp: usize,
+        j0: usize,
+        hd: usize,
+        sc: *mut f32,
+    ) {
+        // SAFETY: the caller's ranges (see `Tiles`).
+        unsafe {
+            let mut a0 = [_mm256_setzero_ps(); R];
+            let mut a1 = [_mm256_setzero_ps(); R];
+            for d in 0..hd {
+                let k0 = _mm256_loadu_ps(kt.add(d * lkp + j0));
+                let k1 = _mm256_loadu_ps(kt.add(d * lkp + j0 + 8));
+                for r in 0..R {
+                    let x = _mm256_set1_ps(*qa.add(d * MAX_ROWS + r));
+                    a0[r] = _mm256_fmadd_ps(x, k0, a0[r]);
+                    a1[r] = _mm256_fmadd_ps(x, k1, a1[r]);
+                }
+            }
+            for r in 0..R {
+                _mm256_storeu_ps(sc.add(r * lkp + j0), a0[r]);
+                _mm256_storeu_ps(sc.add(r * lkp + j0 + 8), a1[r]);
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn values_256<const R: usize>(
+        sc: *const f32,
+        lkp: usize,
+        vp: *const f32,
+        dvp: usize,
+        d0: usize,
+        lk: usize,
+        acc: *mut f32,
+    ) {
+        // SAFETY: the caller's ranges (see `Tiles`).
+        unsafe {
+            let mut a0 = [_mm256_setzero_ps(); R];
+            let mut a1 = [_mm256_setzero_ps(); R];
+            for j in 0..lk {
+                let v0 = _mm256_loadu_ps(vp.add(j * dvp + d0));
+                let v1 = _mm256_loadu_ps(vp.add(j * dvp + d0 + 8));
+                for r in 0..R {
+                    let p = _mm256_set1_ps(*sc.add(r * lkp + j));
+                    a0[r] = _mm256_fmadd_ps(p, v0, a0[r]);
+                    a1[r] = _mm256_fmadd_ps(p, v1, a1[r]);
+                }
+            }
+            for r in 0..R {
+                _mm256_storeu_ps(acc.add(r * 16), a0[r]);
+                _mm256_storeu_ps(acc.add(r * 16 + 8), a1[r]);
+            }
+        }
+    }
+
+    impl Tiles for Avx2 {
+        const J: usize = 16;
+
+        #[inline(always)]
+        unsafe fn scores<const R: usize>(
+            qa: *const f32,
+            kt: *const f32,
+            lkp: usize,
+            j0: usize,
+            hd: usize,
+            sc: *mut f32,
+        ) {
+            // SAFETY: forwarded; only reached from `head_avx2`, after detection.
+            unsafe { scores_256::<R>(qa, kt, lkp, j0, hd, sc) }
+        }
+
+        #[inline(always)]
+        unsafe fn values<const R: usize>(
+            sc: *const f32,
+            lkp: usize,
+            vp: *const f32,
+            dvp: usize,
+            d0: usize,
+            lk: usize,
+            acc: *mut f32,
+        ) {
+            // SAFETY: forwarded; only reached from `head_avx2`, after detection.
+            unsafe { values_256::<R>(sc, lkp, vp, dvp, d0, lk, acc) }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn head_avx512(sh: &Shape, h: usize, q: *const f32, k: *const f32, v: *const f32, out: *mut f32, s: *mut f32) {
+    // SAFETY: forwarded.
+    unsafe { head_body::<x86::Avx512, 8>(sh, h, q, k, v, out, s) }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn head_avx2(sh: &Shape, h: usize, q: *const f32, k: *const f32, v: *const f32, out: *mut f32, s: *mut f32) {
+    // SAFETY: forwarded.
+    unsafe { head_body::<x86::Avx2, 4>(sh, h, q, k, v, out, s) }
+}
+
+/// One head: pack its keys (hd x keys) and values (lk x dims) into scratch, then per block of
+/// `R` query rows: the scores, softmax in place, and the weighted sum of values 16 dimensions at
+/// a time, written to `out` already divided by the softmax's sum.
+#[inline(always)]
+unsafe fn head_body<T: Tiles, const R: usize>(
+    sh: &Shape,
+    h: usize,
+    q: *const f32,
+    k: *const f32,
+    v: *const f32,
+    out: *mut f32,
+    scratch: *mut f32,
+) {
+    let (lk, hd) = (sh.lk, sh.hd);
+    let (lkp, dvp) = (sh.keys_padded(), sh.dims_padded());
+    let a = |x: usize| x.div_ceil(16) * 16;
+    // SAFETY (whole body): the three scratch parts lie inside `scratch_per_thread`; every read of
+    // q, k, v and write of out is at a (head, token, dim) inside the views (the caller's contract);
+    // T::J divides KEY_BLOCK and R <= MAX_ROWS, so the tiles stay inside the padded rows.
+    unsafe {
+        let kt = scratch;
+        let vp = scratch.add(a(hd * lkp));
+        let sc = vp.add(a(lk * dvp));
+        for d in 0..hd {
+            let row = kt.add(d * lkp);
+            for j in 0..lk {
+                *row.add(j) = *k.offset(sh.k.at(h, j, d));
+            }
+            std::ptr::write_bytes(row.add(lk), 0, lkp - lk);
+        }
+        for j in 0..lk {
+            let row = vp.add(j * dvp);
+            for d in 0..hd {
+                *row.add(d) = *v.offset(sh.v.at(h, j, d));
+            }
+            std::ptr::write_bytes(row.add(hd), 0, dvp - hd);
+        }
+        // Queries of one block, transposed (dim-major) so each tile broadcasts from one line.
+        let mut qa = [0.0f32; MAX_HEAD_DIM * MAX_ROWS];
+        let mut acc = [0.0f32; MAX_ROWS * DIM_BLOCK];
+        let mut inv = [0.0f32; MAX_ROWS];
+        for i0 in (0..sh.lq).step_by(R) {
+            let rows = R.min(sh.lq - i0);
+            for d in 0..hd {
+                for r in 0..R {
+                    qa[d * MAX_ROWS + r] = if r < rows { *q.offset(sh.q.at(h, i0 + r, d)) * sh.scale } else { 0.0 };
+                }
+            }
+            for j0 in (0..lkp).step_by(T::J) {
+                T::scores::<R>(qa.as_ptr(), kt, lkp, j0, hd, sc);
+            }
+            // Softmax over the lk real keys of each real row, left unnormalised.
+            for (r, inv) in inv.iter_mut().enumerate().take(rows) {
+                let row = std::slice::from_raw_parts_mut(sc.add(r * lkp), lk);
+                *inv = 1.0 / softmax_unnormalised(row);
+            }
+            for d0 in (0..dvp).step_by(DIM_BLOCK) {
+                T::values::<R>(sc, lkp, vp, dvp, d0, lk, acc.as_mut_ptr());
+                for r in 0..rows {
+                    for l in 0..DIM_BLOCK.min(hd - d0) {
+                        *out.offset(sh.out.at(h, i0 + r, d0 + l)) = acc[r * DIM_BLOCK + l] * inv[r];
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `row <- exp(row - max)`, returning the sum; 16 lanes so it vectorises.
+#[inline(always)]
+fn softmax_unnormalised(row: &mut [f32]) -> f32 {
+    const L: usize = 16;
+    let mut lanes = [f32::NEG_INFINITY; L];
+    let mut chunks = row.chunks_exact(L);
+    for c in &mut chunks {
+        for k in 0..L {
+            lanes[k] = if c[k] > lanes[k] { c[k] } else { lanes[k] };
+        }
+    }
+    let max =
+        chunks.remainder().iter().copied().fold(lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max), f32::max);
+    let mut sums = [0.0f32; L];
+    let mut chunks = row.chunks_exact_mut(L);
+    for c in &mut chunks {
+        for k in 0..L {
+            c[k] = exp(c[k] - max);
+            sums[k] += c[k];
+        }
+    }
+    let mut sum = 0.0f32;
+    for x in chunks.into_remainder() {
+        *x = exp(*x - max);
+        sum += *x;
+    }
+    sum + sums.iter().sum::<f32>()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
+        (0..len)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn reference(sh: &Shape, q: &[f32], k: &[f32], v: &[f32]) -> Vec<Vec<Vec<f64>>> {
+        (0..sh.heads)
+            .map(|h| {
+                (0..sh.lq)
+                    .map(|i| {
+                        let s: Vec<f64> = (0..sh.lk)
+                            .map(|j| {
+                                (0..sh.hd)
+                                    .map(|d| {
+                                        f64::from(q[sh.q.at(h, i, d) as usize])
+                                            * f64::from(k[sh.k.at(h, j, d) as usize])
+                                    })
+                                    .sum::<f64>()
+                                    * f64::from(sh.scale)
+                            })
+                            .collect();
+                        let m = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                        let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+                        let z: f64 = e.iter().sum();
+                        (0..sh.hd)
+                            .map(|d| {
+                                (0..sh.lk).map(|j| e[j] * f64::from(v[sh.v.at(h, j, d) as usize])).sum::<f64>() / z
+                            })
+                            .collect()
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn every_kernel_and_layout_matches_the_reference() {
+        let mut kinds = vec![KernelKind::Portable, KernelKind::detect()];
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            kinds.push(KernelKind::Avx2);
+        }
+        // Odd sizes: partial row blocks, partial key blocks, a head wider than one dim block.
+        for &(heads, lq, lk, hd) in &[(8, 13, 37, 15), (3, 1, 70, 20), (2, 17, 5, 7), (1, 9, 33, 64)] {
+            let c = heads * hd;
+            let tokens = View::tokens(heads, hd);
+            // Keys and values either as projections (L, C) or already split (H, hd, L) / (H, L, hd).
+            for split in [false, true] {
+                let k_view = if split { View { head: (hd * lk) as isize, token: 1, dim: lk as isize } } else { tokens };
+                let v_view = if split { View { head: (lk * hd) as isize, token: hd as isize, dim: 1 } } else { tokens };
+                let sh = Shape {
+                    heads,
+                    lq,
+                    lk,
+                    hd,
+                    scale: 1.0 / (hd as f32).sqrt(),
+                    q: tokens,
+                    k: k_view,
+                    v: v_view,
+                    out: tokens,
+                };
+                let (q, k, v) = (values(lq * c, 1), values(lk * c, 2), values(lk * c, 3));
+                let want = reference(&sh, &q, &k, &v);
+                for &kind in &kinds {
+                    let mut out = vec![f32::NAN; lq * c];
+                    let mut scratch = vec![f32::NAN; sh.scratch_per_thread()];
+                    for h in 0..heads {
+                        // SAFETY: buffers sized for the views above; the kind was detected.
+                        unsafe {
+                            run_head(
+                                kind,
+                                &sh,
+                                h,
+                                q.as_ptr(),
+                                k.as_ptr(),
+                                v.as_ptr(),
+                                out.as_mut_ptr(),
+                                scratch.as_mut_ptr(),
+                            )
+                        };
+                    }
+                    for h in 0..heads {
+                        for i in 0..lq {
+                            for d in 0..hd {
+                                let got = f64::from(out[sh.out.at(h, i, d) as usize]);
+                                let w = want[h][i][d];
+                                assert!(
+                                    (got - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                                    "{kind:?} {heads}x{lq}x{lk}x{hd} split {split}: head {h} row {i} dim {d}: {got} vs {w}"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
