@@ -182,7 +182,11 @@ unsafe fn pack(
             unsafe {
                 let d = dst.add((p * kc + kk) * r);
                 let s = src.offset((k0 + kk) as isize * depth + (p * r) as isize * outer);
-                if outer == 1 {
+                if outer == 1 && rows == 32 {
+                    // The AVX-512 panel: a fixed-size copy the compiler keeps inline (a
+                    // `memmove` call per 32 floats cost more than the copy).
+                    (d as *mut [f32; 32]).write_unaligned((s as *const [f32; 32]).read_unaligned());
+                } else if outer == 1 {
                     std::ptr::copy_nonoverlapping(s, d, rows);
                 } else {
                     for i in 0..rows {
@@ -336,7 +340,11 @@ pub(crate) unsafe fn gemm(
     let (mr, nr) = (kind.mr(), kind.nr());
     // One row block when A is not too tall: B (the larger operand of a convolution) is then packed
     // once per column block instead of once per row block.
-    let mut mc = if m <= 4 * MC { m.div_ceil(mr) * mr } else { MC };
+    // Packed A (weights) costs nothing to revisit: take all its rows in one block, so B (a
+    // convolution's image, packed per task) is packed once per column block, not once per row
+    // block. Otherwise one row block when A is not too tall.
+    let a_packed = matches!(a, Operand::Packed(_));
+    let mut mc = if m <= 4 * MC || a_packed { m.div_ceil(mr) * mr } else { MC };
     let mut nc = NC;
     let threads = pool.threads();
     let parallel = on_thread.is_none() && m * n * k >= PARALLEL_MIN && threads > 1;
@@ -389,19 +397,31 @@ pub(crate) unsafe fn gemm(
                 }
             };
             let last = kb + 1 == kbs;
-            for jr in (0..nl).step_by(nr) {
+            let mut tile = |ir: usize, jr: usize| {
+                // SAFETY: panel offsets stay inside the packed blocks of ml x kc and kc x nl.
+                let (pa, pb) = unsafe { (ap.add(ir * kc), bp.add(jr * kc)) };
+                if kc > 0 {
+                    kind.tile(kc, pa, pb, &mut acc);
+                } else {
+                    acc.fill(0.0);
+                }
+                let rows = mr.min(ml - ir);
+                let cols = nr.min(nl - jr);
+                // SAFETY: the tile lies inside C (caller).
+                unsafe { store(&acc, nr, c.get(), ldc, i0 + ir, j0 + jr, rows, cols, kb > 0, last, ep) };
+            };
+            if ml > 4 * MC {
+                // A tall block does not stay in L2: sweep B's block (which does) under each A panel.
                 for ir in (0..ml).step_by(mr) {
-                    // SAFETY: panel offsets stay inside the packed blocks of ml x kc and kc x nl.
-                    let (pa, pb) = unsafe { (ap.add(ir * kc), bp.add(jr * kc)) };
-                    if kc > 0 {
-                        kind.tile(kc, pa, pb, &mut acc);
-                    } else {
-                        acc.fill(0.0);
+                    for jr in (0..nl).step_by(nr) {
+                        tile(ir, jr);
                     }
-                    let rows = mr.min(ml - ir);
-                    let cols = nr.min(nl - jr);
-                    // SAFETY: the tile lies inside C (caller).
-                    unsafe { store(&acc, nr, c.get(), ldc, i0 + ir, j0 + jr, rows, cols, kb > 0, last, ep) };
+                }
+            } else {
+                for jr in (0..nl).step_by(nr) {
+                    for ir in (0..ml).step_by(mr) {
+                        tile(ir, jr);
+                    }
                 }
             }
         }

@@ -522,17 +522,12 @@ pub(crate) unsafe fn im2col_panels(
     let n = c.ho * c.wo;
     let pad = n.div_ceil(nr) * nr;
     let depth = c.cin * c.k[0] * c.k[1];
-    let kc_max = super::gemm::KC;
     for ci in channels {
         for ky in 0..c.k[0] {
             for kx in 0..c.k[1] {
                 let kk = (ci * c.k[0] + ky) * c.k[1] + kx;
-                let k0 = kk / kc_max * kc_max;
-                let kcl = kc_max.min(depth - k0);
-                // SAFETY: row kk of block k0 lies inside `col` (caller), and the cursor writes
-                // exactly `pad` lanes of it.
-                let mut out =
-                    PanelRow { at: unsafe { col.add(k0 * pad + (kk - k0) * nr) }, lane: 0, nr, jump: kcl * nr };
+                // SAFETY: row kk of the panels lies inside `col` (caller).
+                let mut out = unsafe { PanelRow::new(col, kk, depth, n, nr) };
                 // Output columns whose input column is inside the image.
                 let lo = c.pad[1].saturating_sub(kx).div_ceil(c.stride[1]).min(c.wo);
                 let hi = (c.w + c.pad[1]).saturating_sub(kx).div_ceil(c.stride[1]).clamp(lo, c.wo);
@@ -560,8 +555,9 @@ pub(crate) unsafe fn im2col_panels(
     }
 }
 
-/// A write cursor along one row of the packed panels: `nr` lanes per panel, panels `jump` apart.
-struct PanelRow {
+/// A write cursor along one depth row of a right operand in the product's panel layout (blocks of
+/// `KC` rows, panels of `nr` columns): `nr` lanes per panel, panels `jump` apart.
+pub(crate) struct PanelRow {
     at: *mut f32,
     lane: usize,
     nr: usize,
@@ -569,8 +565,22 @@ struct PanelRow {
 }
 
 impl PanelRow {
+    /// The cursor at column 0 of depth row `kk` of panels over `depth` rows and `cols` columns.
+    ///
+    /// # Safety
+    /// `panels` holds `depth * ceil(cols / nr) * nr` values; the cursor then writes at most
+    /// `ceil(cols / nr) * nr` lanes.
+    pub(crate) unsafe fn new(panels: *mut f32, kk: usize, depth: usize, cols: usize, nr: usize) -> Self {
+        let kc_max = super::gemm::KC;
+        let k0 = kk / kc_max * kc_max;
+        let kcl = kc_max.min(depth - k0);
+        let pad = cols.div_ceil(nr) * nr;
+        // SAFETY: row kk of block k0 lies inside the panels (caller).
+        Self { at: unsafe { panels.add(k0 * pad + (kk - k0) * nr) }, lane: 0, nr, jump: kcl * nr }
+    }
+
     #[inline(always)]
-    fn put(&mut self, v: f32) {
+    pub(crate) fn put(&mut self, v: f32) {
         // SAFETY: the cursor stays inside the row it was created for (see `im2col_panels`).
         unsafe {
             *self.at.add(self.lane) = v;
@@ -583,7 +593,7 @@ impl PanelRow {
     }
 
     #[inline(always)]
-    fn copy(&mut self, mut src: &[f32]) {
+    pub(crate) fn copy(&mut self, mut src: &[f32]) {
         while !src.is_empty() {
             let take = (self.nr - self.lane).min(src.len());
             // SAFETY: as in `put`; `take` lanes fit in the current panel.
@@ -599,7 +609,7 @@ impl PanelRow {
     }
 
     #[inline(always)]
-    fn zeros(&mut self, mut count: usize) {
+    pub(crate) fn zeros(&mut self, mut count: usize) {
         while count > 0 {
             let take = (self.nr - self.lane).min(count);
             // SAFETY: as in `copy`.

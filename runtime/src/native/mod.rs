@@ -10,6 +10,7 @@ pub(crate) mod gemm;
 pub(crate) mod kernels;
 pub(crate) mod plan;
 pub(crate) mod pool;
+pub(crate) mod winograd;
 
 use std::sync::Arc;
 
@@ -201,6 +202,20 @@ impl NativeGraph {
                         let residual = residual.map(r);
                         conv(th, shape, *batch, *cout, weights, *bias, residual, *relu, r(*x), w(*out), col.map(w), &r);
                     }
+                    Step::Winograd { conv, batch, bias, relu, x, out, transformed, products, residual } => {
+                        winograd(
+                            th,
+                            conv,
+                            *batch,
+                            bias.map(r),
+                            residual.map(r),
+                            *relu,
+                            r(*x),
+                            w(*out),
+                            w(*transformed),
+                            w(*products),
+                        );
+                    }
                     Step::Binary { k, a, b, out } => k.run(r(*a), r(*b), w(*out)),
                     Step::Unary { op, x, out, len } => kernels::unary(*op, r(*x), w(*out), *len),
                     Step::Softmax { x, out, rows, cols } => kernels::softmax(th.kind, r(*x), w(*out), *rows, *cols),
@@ -294,6 +309,80 @@ unsafe impl Sync for SendPtr {}
 // SAFETY: the tasks sharing one `Bases` only read the first two pointers and write disjoint parts
 // of the third (batch slices of C) or of the second (row ranges of im2col columns).
 unsafe impl Sync for Bases {}
+
+/// One Winograd convolution per image: input transform (tasks by input channel), the 16
+/// products (one task each, on its thread), output transform (tasks by output channel).
+///
+/// # Safety
+/// Pointers as planned for this step.
+#[allow(clippy::too_many_arguments)]
+unsafe fn winograd(
+    th: &Threads,
+    conv: &winograd::Winograd,
+    batch: usize,
+    bias: Option<*const f32>,
+    residual: Option<*const f32>,
+    relu: bool,
+    x: *const f32,
+    out: *mut f32,
+    transformed: *mut f32,
+    products: *mut f32,
+) {
+    let nr = th.kind.nr();
+    let (plane_in, plane_out) = (conv.cin * conv.h * conv.w, conv.cout * conv.h * conv.w);
+    let tiles = conv.tiles();
+    let stride = conv.transformed_stride(nr);
+    let parts = th.pool.threads();
+    for i in 0..batch {
+        // SAFETY: image i of the planned batch; tasks write disjoint rows, products or planes
+        // (the comments at each pool run).
+        unsafe {
+            let xi = x.add(i * plane_in);
+            let bases = Bases([xi, transformed as *const f32, products as *const f32]);
+            let per = conv.cin.div_ceil(parts);
+            // Disjoint input channels per task.
+            th.pool.run(parts, &|p, _| {
+                let [x, v, _] = bases.get();
+                conv.transform_input(x, v as *mut f32, p * per..((p + 1) * per).min(conv.cin), nr);
+            });
+            // One product per task, on the task's own thread and packing slot.
+            th.pool.run(winograd::POSITIONS, &|p, t| {
+                let [_, v, m] = bases.get();
+                gemm(
+                    th.kind,
+                    conv.cout,
+                    tiles,
+                    conv.cin,
+                    gemm::Operand::Packed(&conv.weights[p]),
+                    gemm::Operand::Panels { ptr: v.add(p * stride), rows: tiles, k: conv.cin },
+                    (m as *mut f32).add(p * conv.cout * tiles),
+                    tiles,
+                    &Epilogue::default(),
+                    &th.pool,
+                    &th.scratch,
+                    Some(t),
+                );
+            });
+            let outs =
+                Bases([out as *const f32, residual.map_or(std::ptr::null(), |r| r.add(i * plane_out)), products]);
+            let bias = Bases([bias.unwrap_or(std::ptr::null()), std::ptr::null(), std::ptr::null()]);
+            let per = conv.cout.div_ceil(parts);
+            // Disjoint output planes per task.
+            th.pool.run(parts, &|p, _| {
+                let [o, res, m] = outs.get();
+                let [bias, _, _] = bias.get();
+                conv.transform_output(
+                    m,
+                    (o as *mut f32).add(i * plane_out),
+                    p * per..((p + 1) * per).min(conv.cout),
+                    (!bias.is_null()).then_some(bias),
+                    (!res.is_null()).then_some(res),
+                    relu,
+                );
+            });
+        }
+    }
+}
 
 /// One convolution: im2col (unless 1x1) then the packed-weights product, per image.
 ///

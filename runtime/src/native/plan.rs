@@ -13,6 +13,7 @@ use tract_onnx::pb::{self, ModelProto, NodeProto, TensorProto};
 use super::attention;
 use super::gemm::{KernelKind, Operand, Packed};
 use super::kernels::{Binary, BinaryOp, ConvShape, Copy, MAX_RANK, UnaryOp, coalesce, contiguous};
+use super::winograd::Winograd;
 
 /// Why a graph could not be planned.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -152,6 +153,19 @@ pub(crate) enum Step {
         axis: usize,
         count: usize,
         inner: usize,
+    },
+    /// A 3x3 stride-1 convolution with padding 1 by Winograd F(2x2, 3x3) (see [`Winograd`]).
+    Winograd {
+        conv: Winograd,
+        batch: usize,
+        bias: Option<Loc>,
+        relu: bool,
+        x: Loc,
+        out: Loc,
+        /// The transformed input and the 16 products.
+        transformed: Loc,
+        products: Loc,
+        residual: Option<Loc>,
     },
     /// Scaled-dot-product attention over all heads, fused (see [`attention`]).
     Attention {
@@ -1152,6 +1166,11 @@ fn copy_step(
     Ok(())
 }
 
+/// Below this many input channels a 3x3 convolution stays on im2col: the 16 Winograd products
+/// are then too shallow (depth = channels) to pay for writing and reading them (measured on the
+/// CLIP stem: 32 -> 64 channels at 128x128 took 10.3 ms by Winograd, 5.4 ms by im2col).
+const WINOGRAD_MIN_CHANNELS: usize = 64;
+
 fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usize], out0: &str) -> Result<(), String> {
     if ins.len() < 2 {
         return Err("needs input and weights".into());
@@ -1201,9 +1220,44 @@ fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usiz
         Some(_) => return Err("bias must be a constant of one value per output channel".into()),
         None => None,
     };
+    let batch = xs[0];
+    if kh == 3 && kw == 3 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 1) && cin >= WINOGRAD_MIN_CHANNELS {
+        b.macs += (batch * cout * cin * 9 * ho * wo) as u64;
+        let conv = Winograd::new(b.kind, &weights, cout, cin, h, w);
+        let id = b.add(out0, vec![batch, cout, ho, wo], false);
+        let transformed = b.temp(conv.transformed_len(b.kind.nr()));
+        let products = b.temp(conv.products_len());
+        let cell = FuseCell::default();
+        let flags = cell.clone();
+        let x = ins[0];
+        let mut step_ins = vec![x];
+        step_ins.extend(bias);
+        let step = b.push(
+            fusion,
+            &node.name,
+            step_ins,
+            vec![id],
+            vec![transformed, products],
+            Box::new(move |l| {
+                let f = flags.borrow();
+                Step::Winograd {
+                    conv,
+                    batch,
+                    bias: bias.map(l),
+                    relu: f.relu,
+                    x: l(x),
+                    out: l(id),
+                    transformed: l(transformed),
+                    products: l(products),
+                    residual: f.residual.map(l),
+                }
+            }),
+        );
+        fusion.open.insert(id, (step, cell, true));
+        return Ok(());
+    }
     let packed = Packed::lhs(b.kind, &weights, cout, cin * kh * kw);
     let direct = kh == 1 && kw == 1 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 0);
-    let batch = xs[0];
     b.macs += (batch * cout * cin * kh * kw * ho * wo) as u64;
     let id = b.add(out0, vec![batch, cout, ho, wo], false);
     // im2col columns in the GEMM's panel layout: whole panels of the kernel's NR.
@@ -1349,6 +1403,7 @@ impl Step {
         match self {
             Step::MatMul { .. } => "matmul",
             Step::Conv { .. } => "conv",
+            Step::Winograd { .. } => "conv_winograd",
             Step::Binary { .. } => "binary",
             Step::Unary { .. } => "unary",
             Step::Softmax { .. } => "softmax",

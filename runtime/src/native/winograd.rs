@@ -1,0 +1,323 @@
+//! 3x3 stride-1 convolutions by Winograd's F(2x2, 3x3): each 2x2 block of outputs from a 4x4
+//! input tile with 16 products per (output, input) channel pair instead of 36, i.e. 2.25x fewer
+//! multiply-adds than im2col. The image is transformed into 16 matrices (one per tile position,
+//! channels x tiles, written in the product's panel layout), multiplied by the 16 transformed
+//! weight matrices packed at load, and transformed back with bias, shortcut and ReLU.
+//!
+//! Why F(2x2) and not F(4x4): the larger tile saves more (4x) but its transforms lose about two
+//! more digits in f32, and the plan promises 1e-4 against tract through a 50-layer trunk.
+//!
+//! It must never allocate or read outside the buffers the planner sized
+//! ([`Winograd::transformed_len`], [`Winograd::products_len`]).
+
+use super::gemm::{KernelKind, Packed};
+use super::kernels::PanelRow;
+
+/// Tile positions: a 4x4 input tile.
+pub(crate) const POSITIONS: usize = 16;
+/// The widest panel of any kernel (AVX-512's 32 columns).
+const MAX_LANES: usize = 32;
+
+/// One planned Winograd convolution (padding 1 on every side, so the output is `h x w`).
+#[derive(Debug)]
+pub(crate) struct Winograd {
+    pub(crate) cin: usize,
+    pub(crate) cout: usize,
+    pub(crate) h: usize,
+    pub(crate) w: usize,
+    /// `G g G^T` for each tile position, (cout x cin), packed as the left operand.
+    pub(crate) weights: Vec<Packed>,
+}
+
+impl Winograd {
+    /// Transforms `weights` (cout, cin, 3, 3) for inputs of `h x w`; f64 inside, so the
+    /// transformed weights carry no more than f32 rounding.
+    pub(crate) fn new(kind: KernelKind, weights: &[f32], cout: usize, cin: usize, h: usize, w: usize) -> Self {
+        let mut u = vec![vec![0.0f32; cout * cin]; POSITIONS];
+        for o in 0..cout {
+            for i in 0..cin {
+                let g = &weights[(o * cin + i) * 9..(o * cin + i) * 9 + 9];
+                let g = |r: usize, c: usize| f64::from(g[r * 3 + c]);
+                // G g: 4 x 3.
+                let mut gg = [[0.0f64; 3]; 4];
+                for c in 0..3 {
+                    gg[0][c] = g(0, c);
+                    gg[1][c] = 0.5 * (g(0, c) + g(1, c) + g(2, c));
+                    gg[2][c] = 0.5 * (g(0, c) - g(1, c) + g(2, c));
+                    gg[3][c] = g(2, c);
+                }
+                for (r, row) in gg.iter().enumerate() {
+                    let t = [row[0], 0.5 * (row[0] + row[1] + row[2]), 0.5 * (row[0] - row[1] + row[2]), row[2]];
+                    for (c, v) in t.iter().enumerate() {
+                        u[r * 4 + c][o * cin + i] = *v as f32;
+                    }
+                }
+            }
+        }
+        let weights = u.iter().map(|m| Packed::lhs(kind, m, cout, cin)).collect();
+        Self { cin, cout, h, w, weights }
+    }
+
+    pub(crate) fn tiles(&self) -> usize {
+        self.h.div_ceil(2) * self.w.div_ceil(2)
+    }
+
+    /// Floats of one position's transformed input, in panels of `nr` tiles.
+    pub(crate) fn transformed_stride(&self, nr: usize) -> usize {
+        self.cin * self.tiles().div_ceil(nr) * nr
+    }
+
+    /// Floats of the transformed input (16 panel matrices of channels x tiles).
+    pub(crate) fn transformed_len(&self, nr: usize) -> usize {
+        POSITIONS * self.transformed_stride(nr)
+    }
+
+    /// Floats of the 16 products (cout x tiles each).
+    pub(crate) fn products_len(&self) -> usize {
+        POSITIONS * self.cout * self.tiles()
+    }
+
+    /// `B^T d B` of every tile of input channels `channels` of one image `x (cin, h, w)`, into
+    /// `v`: position p's matrix at `p * transformed_stride`, in the product's panel layout.
+    ///
+    /// # Safety
+    /// `x` holds `cin * h * w` values, `v` [`Self::transformed_len`]; tasks on disjoint channel
+    /// ranges write disjoint rows.
+    pub(crate) unsafe fn transform_input(
+        &self,
+        x: *const f32,
+        v: *mut f32,
+        channels: std::ops::Range<usize>,
+        nr: usize,
+    ) {
+        let (h, w) = (self.h, self.w);
+        let tw = w.div_ceil(2);
+        let tiles = h.div_ceil(2) * tw;
+        let stride = self.transformed_stride(nr);
+        let panels = tiles.div_ceil(nr);
+        let lanes = nr.min(MAX_LANES);
+        for ci in channels {
+            // SAFETY: plane ci of the image (caller).
+            let plane = unsafe { std::slice::from_raw_parts(x.add(ci * h * w), h * w) };
+            // SAFETY: row ci of each position's panels lies inside `v` (caller); each cursor
+            // writes `panels * nr` lanes.
+            let mut rows: [PanelRow; POSITIONS] =
+                std::array::from_fn(|p| unsafe { PanelRow::new(v.add(p * stride), ci, self.cin, tiles, nr) });
+            let (mut ty, mut tx) = (0usize, 0usize);
+            // One panel of tiles at a time: gather the 4x4 inputs lane by lane, transform all lanes
+            // at once (the compiler vectorises over them), then write each position's lanes.
+            for pi in 0..panels {
+                let mut d = [[[0.0f32; MAX_LANES]; 4]; 4];
+                for l in 0..lanes {
+                    if pi * lanes + l >= tiles {
+                        break;
+                    }
+                    let (y0, x0) = (2 * ty as isize - 1, 2 * tx as isize - 1);
+                    for (r, dr) in d.iter_mut().enumerate() {
+                        let y = y0 + r as isize;
+                        if y < 0 || y >= h as isize {
+                            continue;
+                        }
+                        let line = &plane[y as usize * w..(y as usize + 1) * w];
+                        if x0 >= 0 && x0 + 4 <= w as isize {
+                            let s = &line[x0 as usize..x0 as usize + 4];
+                            for c in 0..4 {
+                                dr[c][l] = s[c];
+                            }
+                        } else {
+                            for (c, e) in dr.iter_mut().enumerate() {
+                                let xx = x0 + c as isize;
+                                e[l] = if xx < 0 || xx >= w as isize { 0.0 } else { line[xx as usize] };
+                            }
+                        }
+                    }
+                    tx += 1;
+                    if tx == tw {
+                        tx = 0;
+                        ty += 1;
+                    }
+                }
+                // B^T d, then (.) B, per lane.
+                let mut o = [[0.0f32; MAX_LANES]; POSITIONS];
+                for c in 0..4 {
+                    for l in 0..MAX_LANES {
+                        let (a, b, e, f) = (d[0][c][l], d[1][c][l], d[2][c][l], d[3][c][l]);
+                        d[0][c][l] = a - e;
+                        d[1][c][l] = b + e;
+                        d[2][c][l] = e - b;
+                        d[3][c][l] = b - f;
+                    }
+                }
+                for (r, t) in d.iter().enumerate() {
+                    for l in 0..MAX_LANES {
+                        o[r * 4][l] = t[0][l] - t[2][l];
+                        o[r * 4 + 1][l] = t[1][l] + t[2][l];
+                        o[r * 4 + 2][l] = t[2][l] - t[1][l];
+                        o[r * 4 + 3][l] = t[1][l] - t[3][l];
+                    }
+                }
+                for (row, o) in rows.iter_mut().zip(&o) {
+                    row.copy(&o[..lanes]);
+                }
+            }
+        }
+    }
+
+    /// `A^T m A` of output channels `channels` from the products `m`, plus the bias and the
+    /// shortcut, then ReLU, into `out (cout, h, w)`.
+    ///
+    /// # Safety
+    /// `m` holds [`Self::products_len`] values, `out` and `residual` `cout * h * w`, `bias`
+    /// `cout`; tasks on disjoint channel ranges write disjoint planes.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) unsafe fn transform_output(
+        &self,
+        m: *const f32,
+        out: *mut f32,
+        channels: std::ops::Range<usize>,
+        bias: Option<*const f32>,
+        residual: Option<*const f32>,
+        relu: bool,
+    ) {
+        let (h, w) = (self.h, self.w);
+        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        let tiles = th * tw;
+        let per = self.cout * tiles;
+        for co in channels {
+            // SAFETY (block): plane co of out / residual, row co of each product (caller).
+            unsafe {
+                let b = bias.map_or(0.0, |b| *b.add(co));
+                let o = out.add(co * h * w);
+                let res = residual.map(|r| r.add(co * h * w));
+                let src = m.add(co * tiles);
+                for ty in 0..th {
+                    for tx in 0..tw {
+                        let t = ty * tw + tx;
+                        let g = |p: usize| *src.add(p * per + t);
+                        // A^T m, then (.) A.
+                        let s0: [f32; 4] = std::array::from_fn(|c| g(c) + g(4 + c) + g(8 + c));
+                        let s1: [f32; 4] = std::array::from_fn(|c| g(4 + c) - g(8 + c) - g(12 + c));
+                        let y = [
+                            [s0[0] + s0[1] + s0[2], s0[1] - s0[2] - s0[3]],
+                            [s1[0] + s1[1] + s1[2], s1[1] - s1[2] - s1[3]],
+                        ];
+                        for (dy, row) in y.iter().enumerate() {
+                            let yy = 2 * ty + dy;
+                            if yy >= h {
+                                continue;
+                            }
+                            for (dx, &val) in row.iter().enumerate() {
+                                let xx = 2 * tx + dx;
+                                if xx >= w {
+                                    continue;
+                                }
+                                let i = yy * w + xx;
+                                let mut val = val + b;
+                                if let Some(r) = res {
+                                    val += *r.add(i);
+                                }
+                                *o.add(i) = if relu { val.max(0.0) } else { val };
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::native::gemm::{Epilogue, Operand, Scratch, gemm};
+    use crate::native::pool::Pool;
+
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(7);
+        (0..len)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_a_direct_convolution_with_bias_shortcut_and_relu() {
+        let pool = Pool::new(1, false).unwrap();
+        let scratch = Scratch::new(1);
+        // Odd and even sizes (partial tiles), depth over one KC block, channels not a panel multiple.
+        for &(cin, cout, h, w) in &[(8, 5, 7, 9), (300, 13, 4, 4), (16, 40, 11, 6), (9, 3, 1, 1)] {
+            for kind in [KernelKind::Portable, KernelKind::detect()] {
+                let (x, wt, bias, res) =
+                    (values(cin * h * w, 1), values(cout * cin * 9, 2), values(cout, 3), values(cout * h * w, 4));
+                let conv = Winograd::new(kind, &wt, cout, cin, h, w);
+                let nr = kind.nr();
+                let mut v = vec![f32::NAN; conv.transformed_len(nr)];
+                let mut m = vec![f32::NAN; conv.products_len()];
+                let mut out = vec![f32::NAN; cout * h * w];
+                let tiles = conv.tiles();
+                // SAFETY: buffers sized by the methods above.
+                unsafe {
+                    conv.transform_input(x.as_ptr(), v.as_mut_ptr(), 0..cin / 2, nr);
+                    conv.transform_input(x.as_ptr(), v.as_mut_ptr(), cin / 2..cin, nr);
+                    for p in 0..POSITIONS {
+                        gemm(
+                            kind,
+                            cout,
+                            tiles,
+                            cin,
+                            Operand::Packed(&conv.weights[p]),
+                            Operand::Panels {
+                                ptr: v.as_ptr().add(p * conv.transformed_stride(nr)),
+                                rows: tiles,
+                                k: cin,
+                            },
+                            m.as_mut_ptr().add(p * cout * tiles),
+                            tiles,
+                            &Epilogue::default(),
+                            &pool,
+                            &scratch,
+                            None,
+                        );
+                    }
+                    conv.transform_output(
+                        m.as_ptr(),
+                        out.as_mut_ptr(),
+                        0..cout,
+                        Some(bias.as_ptr()),
+                        Some(res.as_ptr()),
+                        true,
+                    );
+                }
+                for o in 0..cout {
+                    for y in 0..h {
+                        for xx in 0..w {
+                            let mut want = f64::from(bias[o]) + f64::from(res[(o * h + y) * w + xx]);
+                            for i in 0..cin {
+                                for ky in 0..3 {
+                                    for kx in 0..3 {
+                                        let (sy, sx) = (y as isize + ky as isize - 1, xx as isize + kx as isize - 1);
+                                        if sy < 0 || sx < 0 || sy >= h as isize || sx >= w as isize {
+                                            continue;
+                                        }
+                                        want += f64::from(wt[((o * cin + i) * 3 + ky) * 3 + kx])
+                                            * f64::from(x[(i * h + sy as usize) * w + sx as usize]);
+                                    }
+                                }
+                            }
+                            let want = want.max(0.0);
+                            let got = f64::from(out[(o * h + y) * w + xx]);
+                            assert!(
+                                (got - want).abs() <= 2e-5 * (1.0 + want.abs()) * (cin as f64).sqrt(),
+                                "{kind:?} cin {cin} cout {cout} {h}x{w}: ({o}, {y}, {xx}) {got} vs {want}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
