@@ -349,11 +349,21 @@ pub(crate) unsafe fn gemm(
     let threads = pool.threads();
     let parallel = on_thread.is_none() && m * n * k >= PARALLEL_MIN && threads > 1;
     if parallel {
-        // Enough blocks for every thread (twice over, for balance), never below one panel.
-        while m.div_ceil(mc) * n.div_ceil(nc) < 2 * threads && nc > nr {
+        // Enough blocks for every thread (twice over, for balance), never below one panel. Split
+        // the side that is cheap to revisit first: each task packs its own part of a strided
+        // operand once per block of the other side, so with B packed (a linear layer's weights)
+        // split the rows of A, otherwise the columns of B.
+        let split_rows_first = matches!(b, Operand::Packed(_)) && !a_packed;
+        let few = |mc: usize, nc: usize| m.div_ceil(mc) * n.div_ceil(nc) < 2 * threads;
+        if split_rows_first {
+            while few(mc, nc) && mc > mr {
+                mc = (mc / 2).div_ceil(mr) * mr;
+            }
+        }
+        while few(mc, nc) && nc > nr {
             nc = (nc / 2).div_ceil(nr) * nr;
         }
-        while m.div_ceil(mc) * n.div_ceil(nc) < 2 * threads && mc > mr {
+        while few(mc, nc) && mc > mr {
             mc = (mc / 2).div_ceil(mr) * mr;
         }
     }
@@ -459,6 +469,16 @@ unsafe fn store(
     ep: &Epilogue,
 ) {
     let plain = !last || (ep.row_bias.is_none() && ep.col_bias.is_none() && ep.residual.is_none() && !ep.relu);
+    if cols == 32 && nr == 32 {
+        // SAFETY: forwarded.
+        unsafe { store_rows::<32>(acc, c, ldc, i, j, rows, accumulate, plain, ep) };
+        return;
+    }
+    if cols == 16 && nr == 16 {
+        // SAFETY: forwarded.
+        unsafe { store_rows::<16>(acc, c, ldc, i, j, rows, accumulate, plain, ep) };
+        return;
+    }
     for r in 0..rows {
         // SAFETY: inside C and the epilogue operands (caller).
         unsafe {
@@ -490,6 +510,64 @@ unsafe fn store(
                     }
                 }
             }
+        }
+    }
+}
+
+/// [`store`] for whole tile rows of `N` columns: fixed-size rows, so the copies, sums and the
+/// epilogue stay inline vector code (a `memcpy` call per tile row cost more than the row).
+///
+/// # Safety
+/// As [`store`], with `cols == N`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn store_rows<const N: usize>(
+    acc: &[f32; MAX_TILE],
+    c: *mut f32,
+    ldc: usize,
+    i: usize,
+    j: usize,
+    rows: usize,
+    accumulate: bool,
+    plain: bool,
+    ep: &Epilogue,
+) {
+    for r in 0..rows {
+        // SAFETY: inside C and the epilogue operands (caller); `acc` holds rows of N.
+        unsafe {
+            let dst = &mut *(c.add((i + r) * ldc + j) as *mut [f32; N]);
+            let src = &*(acc.as_ptr().add(r * N) as *const [f32; N]);
+            let mut row = if accumulate {
+                let mut x = *dst;
+                for l in 0..N {
+                    x[l] += src[l];
+                }
+                x
+            } else {
+                *src
+            };
+            if !plain {
+                if let Some(b) = ep.row_bias {
+                    let b = *b.add(i + r);
+                    row.iter_mut().for_each(|d| *d += b);
+                }
+                if let Some(b) = ep.col_bias {
+                    let b = &*(b.add(j) as *const [f32; N]);
+                    for l in 0..N {
+                        row[l] += b[l];
+                    }
+                }
+                if let Some((res, ld)) = ep.residual {
+                    let x = &*(res.add((i + r) * ld + j) as *const [f32; N]);
+                    for l in 0..N {
+                        row[l] += x[l];
+                    }
+                }
+                if ep.relu {
+                    row.iter_mut().for_each(|d| *d = d.max(0.0));
+                }
+            }
+            *dst = row;
         }
     }
 }
@@ -541,6 +619,8 @@ mod tests {
                 (2, 120, 9),
                 (272, 15, 272),
                 (16, 3072, 15),
+                // Taller than four row blocks: packed A is swept in one block, B under it.
+                (500, 96, 300),
             ] {
                 let a = values(m * k, 1);
                 let b = values(k * n, 2);
