@@ -93,7 +93,29 @@ pub(crate) struct Copy {
     pub(crate) dst: [isize; MAX_RANK],
 }
 
+/// Part `p` of `parts` of a strided loop nest split along its outermost dimension: the part's
+/// extent there and its first index (empty parts have extent 0).
+pub(crate) fn outer_part(extent: usize, p: usize, parts: usize) -> (usize, usize) {
+    let per = extent.div_ceil(parts.max(1));
+    let lo = (p * per).min(extent);
+    (((p + 1) * per).min(extent) - lo, lo)
+}
+
 impl Copy {
+    /// Elements copied.
+    pub(crate) fn len(&self) -> usize {
+        self.shape[..self.rank].iter().product()
+    }
+
+    /// Part `p` of `parts` (split along the outermost dimension) with the element offsets of its
+    /// source and destination; `None` when the part is empty.
+    pub(crate) fn part(&self, p: usize, parts: usize) -> Option<(Self, [isize; 2])> {
+        let (n, lo) = outer_part(self.shape[0], p, parts);
+        let mut k = *self;
+        k.shape[0] = n;
+        (n > 0).then_some((k, [lo as isize * self.src[0], lo as isize * self.dst[0]]))
+    }
+
     /// # Safety
     /// `src` and `dst` must cover every offset the strides reach.
     pub(crate) unsafe fn run(&self, src: *const f32, dst: *mut f32) {
@@ -185,6 +207,21 @@ unsafe fn binary_row<const OP: u8>(a: *const f32, sa: isize, b: *const f32, sb: 
 }
 
 impl Binary {
+    /// Elements written.
+    pub(crate) fn len(&self) -> usize {
+        self.shape[..self.rank].iter().product()
+    }
+
+    /// Part `p` of `parts` (split along the outermost dimension) with the element offsets of
+    /// `a`, `b` and `out`; `None` when the part is empty.
+    pub(crate) fn part(&self, p: usize, parts: usize) -> Option<(Self, [isize; 3])> {
+        let (n, lo) = outer_part(self.shape[0], p, parts);
+        let mut k = *self;
+        k.shape[0] = n;
+        let lo = lo as isize;
+        (n > 0).then_some((k, [lo * self.a[0], lo * self.b[0], lo * self.out[0]]))
+    }
+
     /// # Safety
     /// Operands must cover every offset their strides reach; `out` may alias `a` or `b` only
     /// where the element read and written are the same.

@@ -216,23 +216,85 @@ impl NativeGraph {
                             w(*products),
                         );
                     }
-                    Step::Binary { k, a, b, out } => k.run(r(*a), r(*b), w(*out)),
-                    Step::Unary { op, x, out, len } => kernels::unary(*op, r(*x), w(*out), *len),
-                    Step::Softmax { x, out, rows, cols } => kernels::softmax(th.kind, r(*x), w(*out), *rows, *cols),
-                    Step::LayerNorm { x, out, rows, cols, scale, bias, eps } => {
-                        kernels::layer_norm(r(*x), w(*out), *rows, *cols, r(*scale), r(*bias), *eps)
+                    Step::Binary { k, a, b, out } => {
+                        let bases = Bases([r(*a), r(*b), r(*out)]);
+                        spread(th, k.len(), &|p, parts| {
+                            let [a, b, o] = bases.get();
+                            if let Some((k, off)) = k.part(p, parts) {
+                                // Parts write disjoint outer slices (the outer SAFETY).
+                                k.run(a.offset(off[0]), b.offset(off[1]), (o as *mut f32).offset(off[2]));
+                            }
+                        });
                     }
-                    Step::Copy { k, src, src_offset, dst } => k.run(r(*src).offset(*src_offset), w(*dst)),
-                    Step::Concat { parts, dst } => {
-                        for (k, src, off) in parts {
-                            k.run(r(*src), w(*dst).offset(*off));
+                    Step::Unary { op, x, out, len } => {
+                        let bases = Bases([r(*x), r(*out), std::ptr::null()]);
+                        spread(th, *len, &|p, parts| {
+                            let [x, o, _] = bases.get();
+                            let (n, lo) = kernels::outer_part(*len, p, parts);
+                            // Disjoint element ranges (the outer SAFETY).
+                            kernels::unary(*op, x.add(lo), (o as *mut f32).add(lo), n);
+                        });
+                    }
+                    Step::Softmax { x, out, rows, cols } => {
+                        let bases = Bases([r(*x), r(*out), std::ptr::null()]);
+                        spread(th, rows * cols, &|p, parts| {
+                            let [x, o, _] = bases.get();
+                            let (n, lo) = kernels::outer_part(*rows, p, parts);
+                            // Disjoint rows (the outer SAFETY).
+                            kernels::softmax(th.kind, x.add(lo * cols), (o as *mut f32).add(lo * cols), n, *cols);
+                        });
+                    }
+                    Step::LayerNorm { x, out, rows, cols, scale, bias, eps } => {
+                        let bases = Bases([r(*x), r(*out), std::ptr::null()]);
+                        let (scale, bias) = (Bases([r(*scale), r(*bias), std::ptr::null()]), *eps);
+                        spread(th, rows * cols, &|p, parts| {
+                            let ([x, o, _], [s, b, _]) = (bases.get(), scale.get());
+                            let (n, lo) = kernels::outer_part(*rows, p, parts);
+                            // Disjoint rows (the outer SAFETY).
+                            kernels::layer_norm(x.add(lo * cols), (o as *mut f32).add(lo * cols), n, *cols, s, b, bias);
+                        });
+                    }
+                    Step::Copy { k, src, src_offset, dst } => {
+                        let bases = Bases([r(*src).offset(*src_offset), r(*dst), std::ptr::null()]);
+                        spread(th, k.len(), &|p, parts| {
+                            let [s, d, _] = bases.get();
+                            if let Some((k, off)) = k.part(p, parts) {
+                                // Disjoint outer slices of the destination (the outer SAFETY).
+                                k.run(s.offset(off[0]), (d as *mut f32).offset(off[1]));
+                            }
+                        });
+                    }
+                    Step::Concat { parts: pieces, dst } => {
+                        for (k, src, off) in pieces {
+                            let bases = Bases([r(*src), r(*dst).offset(*off), std::ptr::null()]);
+                            spread(th, k.len(), &|p, parts| {
+                                let [s, d, _] = bases.get();
+                                if let Some((k, off)) = k.part(p, parts) {
+                                    // Disjoint outer slices of this piece (the outer SAFETY).
+                                    k.run(s.offset(off[0]), (d as *mut f32).offset(off[1]));
+                                }
+                            });
                         }
                     }
                     Step::ReduceSum { x, out, outer, axis, inner } => {
                         kernels::reduce_sum(r(*x), w(*out), *outer, *axis, *inner)
                     }
                     Step::TopK { x, values, indices, rows, len, k, largest } => {
-                        kernels::top_k(r(*x), w(*values), ix(*indices), *rows, *len, *k, *largest)
+                        let bases = Bases([r(*x), r(*values), ix(*indices) as *const f32]);
+                        spread(th, rows * len, &|p, parts| {
+                            let [x, v, i] = bases.get();
+                            let (n, lo) = kernels::outer_part(*rows, p, parts);
+                            // Disjoint rows (the outer SAFETY).
+                            kernels::top_k(
+                                x.add(lo * len),
+                                (v as *mut f32).add(lo * k),
+                                (i as *mut i64).add(lo * k),
+                                n,
+                                *len,
+                                *k,
+                                *largest,
+                            );
+                        });
                     }
                     Step::Gather { data, indices, out, outer, axis, count, inner } => {
                         let idx = std::slice::from_raw_parts(ix(*indices), *count);
@@ -266,7 +328,23 @@ impl NativeGraph {
                         });
                     }
                     Step::AveragePool { x, out, planes, h, w: width, k, s, ho, wo } => {
-                        kernels::average_pool(r(*x), w(*out), *planes, *h, *width, *k, *s, *ho, *wo)
+                        let bases = Bases([r(*x), r(*out), std::ptr::null()]);
+                        spread(th, planes * h * width, &|p, parts| {
+                            let [x, o, _] = bases.get();
+                            let (n, lo) = kernels::outer_part(*planes, p, parts);
+                            // Disjoint planes (the outer SAFETY).
+                            kernels::average_pool(
+                                x.add(lo * h * width),
+                                (o as *mut f32).add(lo * ho * wo),
+                                n,
+                                *h,
+                                *width,
+                                *k,
+                                *s,
+                                *ho,
+                                *wo,
+                            );
+                        });
                     }
                 }
             }
@@ -277,6 +355,20 @@ impl NativeGraph {
             }
         }
         Ok(())
+    }
+}
+
+/// Below this many elements a memory-bound step runs on the calling thread: waking the pool
+/// costs more than it saves.
+const SPREAD_MIN: usize = 1 << 14;
+
+/// Runs `f(part, parts)` for every part, on the pool when `elements` is large enough.
+fn spread(th: &Threads, elements: usize, f: &(dyn Fn(usize, usize) + Sync)) {
+    let parts = th.pool.threads();
+    if parts > 1 && elements >= SPREAD_MIN {
+        th.pool.run(parts, &|p, _| f(p, parts));
+    } else {
+        f(0, 1);
     }
 }
 
