@@ -10,6 +10,7 @@
 //! It must never allocate in [`gemm`] and never read outside the operands it was given: every
 //! pointer passed in is checked by the plan against the arena at load.
 
+use super::kernels::{ConvShape, im2col_block};
 use super::pool::Pool;
 
 /// Depth of one packed block: a `KC x NR` panel of B and an `MR x KC` panel of A stay in L1.
@@ -261,6 +262,12 @@ pub(crate) enum Operand<'a> {
         rows: usize,
         k: usize,
     },
+    /// B as the im2col columns of image `x` for convolution `shape`, never materialised: each
+    /// task unfolds its own block straight into its packing buffer (implicit GEMM).
+    Im2col {
+        x: *const f32,
+        shape: &'a ConvShape,
+    },
     /// Element (row, kk) of A at `ptr + row * outer + kk * depth`; of B (kk, col) at
     /// `ptr + col * outer + kk * depth`.
     Strided {
@@ -382,8 +389,8 @@ pub(crate) unsafe fn gemm(
             let kc = KC.min(k - k0);
             let ap = match a {
                 Operand::Packed(p) => p.block(kb, i0),
-                // Only B comes as arena panels (the planner never passes A so).
-                Operand::Panels { ptr, .. } => ptr,
+                // Only B comes as arena panels or image columns (the planner never passes A so).
+                Operand::Panels { ptr, .. } | Operand::Im2col { x: ptr, .. } => ptr,
                 Operand::Strided { ptr, outer, depth } => {
                     let dst = slot.0.as_mut_ptr();
                     // SAFETY: rows i0..i0 + ml of A are readable (caller); the slot holds MC * KC.
@@ -398,6 +405,13 @@ pub(crate) unsafe fn gemm(
                     let kcl = KC.min(depth - k0);
                     // SAFETY: block kb, panel j0 / nr of the caller's panel buffer.
                     unsafe { ptr.add(k0 * pad + j0 * kcl) }
+                }
+                Operand::Im2col { x, shape } => {
+                    let dst = slot.1.as_mut_ptr();
+                    // SAFETY: the image holds the convolution's input (caller); the slot holds
+                    // KC * NC and the block is kc x nl with nl <= NC.
+                    unsafe { im2col_block(x, shape, dst, k0, kc, j0, nl, nr) };
+                    dst as *const f32
                 }
                 Operand::Strided { ptr, outer, depth } => {
                     let dst = slot.1.as_mut_ptr();

@@ -543,52 +543,61 @@ pub(crate) unsafe fn im2col(x: *const f32, col: *mut f32, c: &ConvShape, channel
     }
 }
 
-/// As [`im2col`], but written straight into the GEMM's packed panel layout for B (blocks of
-/// `KC` rows, panels of `nr` columns, zero-padded to a whole panel), so the product reads it
-/// without packing it again. `col` holds `cin * kh * kw * ceil(ho * wo / nr) * nr` values.
+/// Depth rows `k0..k0 + kc` and columns `j0..j0 + nl` of the im2col matrix of `x` for `c`,
+/// written as one packed block of B (panels of `nr` columns, `dst[(panel * kc + kk) * nr +
+/// lane]`, the last panel zero-padded): what [`super::gemm::gemm`] packs for a task, without the
+/// whole matrix ever existing.
 ///
 /// # Safety
-/// As [`im2col`], with `col` of the size above.
-pub(crate) unsafe fn im2col_panels(
+/// `x` holds the convolution's input image, `dst` `ceil(nl / nr) * nr * kc` values.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn im2col_block(
     x: *const f32,
-    col: *mut f32,
     c: &ConvShape,
-    channels: std::ops::Range<usize>,
+    dst: *mut f32,
+    k0: usize,
+    kc: usize,
+    j0: usize,
+    nl: usize,
     nr: usize,
 ) {
-    let n = c.ho * c.wo;
-    let pad = n.div_ceil(nr) * nr;
-    let depth = c.cin * c.k[0] * c.k[1];
-    for ci in channels {
-        for ky in 0..c.k[0] {
-            for kx in 0..c.k[1] {
-                let kk = (ci * c.k[0] + ky) * c.k[1] + kx;
-                // SAFETY: row kk of the panels lies inside `col` (caller).
-                let mut out = unsafe { PanelRow::new(col, kk, depth, n, nr) };
-                // Output columns whose input column is inside the image.
-                let lo = c.pad[1].saturating_sub(kx).div_ceil(c.stride[1]).min(c.wo);
-                let hi = (c.w + c.pad[1]).saturating_sub(kx).div_ceil(c.stride[1]).clamp(lo, c.wo);
-                for oy in 0..c.ho {
-                    let y = (oy * c.stride[0] + ky) as isize - c.pad[0] as isize;
-                    if y < 0 || y >= c.h as isize {
-                        out.zeros(c.wo);
-                        continue;
-                    }
-                    // SAFETY: row y of plane ci exists.
-                    let src = unsafe { std::slice::from_raw_parts(x.add((ci * c.h + y as usize) * c.w), c.w) };
-                    out.zeros(lo);
-                    let first = lo * c.stride[1] + kx - c.pad[1];
+    let (kh, kw) = (c.k[0], c.k[1]);
+    let padded = nl.div_ceil(nr) * nr;
+    for kk in 0..kc {
+        let row = k0 + kk;
+        let (ci, ky, kx) = (row / (kh * kw), row / kw % kh, row % kw);
+        // SAFETY: row kk of the block's panels lies inside `dst` (caller).
+        let mut out = PanelRow { at: unsafe { dst.add(kk * nr) }, lane: 0, nr, jump: kc * nr };
+        // Output columns whose input column is inside the image .
+        let lo = c.pad[1].saturating_sub(kx).div_ceil(c.stride[1]).min(c.wo);
+        let hi = (c.w + c.pad[1]).saturating_sub(kx).div_ceil(c.stride[1]).clamp(lo, c.wo);
+        let (mut oy, mut ox) = (j0 / c.wo, j0 % c.wo);
+        let mut left = nl;
+        while left > 0 {
+            let end = c.wo.min(ox + left);
+            let y = (oy * c.stride[0] + ky) as isize - c.pad[0] as isize;
+            if y < 0 || y >= c.h as isize {
+                out.zeros(end - ox);
+            } else {
+                // SAFETY: row y of plane ci exists.
+                let src = unsafe { std::slice::from_raw_parts(x.add((ci * c.h + y as usize) * c.w), c.w) };
+                let (a, b) = (lo.clamp(ox, end), hi.clamp(ox, end));
+                out.zeros(a - ox);
+                if b > a {
+                    let first = a * c.stride[1] + kx - c.pad[1];
                     if c.stride[1] == 1 {
-                        out.copy(&src[first..first + (hi - lo)]);
+                        out.copy(&src[first..first + (b - a)]);
                     } else {
-                        (lo..hi).for_each(|ox| out.put(src[ox * c.stride[1] + kx - c.pad[1]]));
+                        (a..b).for_each(|o| out.put(src[o * c.stride[1] + kx - c.pad[1]]));
                     }
-                    out.zeros(c.wo - hi);
                 }
-                // The padding lanes of the last panel: the arena reuses this buffer.
-                out.zeros(pad - n);
+                out.zeros(end - b);
             }
+            left -= end - ox;
+            ox = 0;
+            oy += 1;
         }
+        out.zeros(padded - nl);
     }
 }
 
@@ -680,8 +689,8 @@ mod tests {
     }
 
     #[test]
-    fn panel_im2col_equals_im2col_then_packing() {
-        use crate::native::gemm::{KernelKind, Packed};
+    fn im2col_blocks_equal_blocks_of_the_packed_im2col_matrix() {
+        use crate::native::gemm::{KC, KernelKind, Packed};
         // 300 rows of depth (more than one KC block) and a partial last panel; stride 1 and 2,
         // padding wider than the kernel's reach, and a 7x7 stem.
         let shapes = [
@@ -699,14 +708,19 @@ mod tests {
             unsafe { im2col(x.as_ptr(), plain.as_mut_ptr(), c, 0..c.cin) };
             let packed = Packed::rhs(kind, &plain, rows, n);
             let nr = kind.nr();
-            let mut panels = vec![f32::NAN; rows * n.div_ceil(nr) * nr];
-            let split = c.cin / 2;
-            // SAFETY: sizes as documented; two channel ranges as the pool would split them.
-            unsafe {
-                im2col_panels(x.as_ptr(), panels.as_mut_ptr(), c, 0..split, nr);
-                im2col_panels(x.as_ptr(), panels.as_mut_ptr(), c, split..c.cin, nr);
+            let pad = n.div_ceil(nr) * nr;
+            for k0 in (0..rows).step_by(KC) {
+                let kc = KC.min(rows - k0);
+                // Blocks starting at every panel, running to the end of the columns.
+                for j0 in (0..n).step_by(nr) {
+                    let nl = n - j0;
+                    let mut block = vec![f32::NAN; nl.div_ceil(nr) * nr * kc];
+                    // SAFETY: sizes as documented.
+                    unsafe { im2col_block(x.as_ptr(), c, block.as_mut_ptr(), k0, kc, j0, nl, nr) };
+                    let want = &packed.data_for_test()[k0 * pad + j0 * kc..k0 * pad + pad * kc];
+                    assert_eq!(&block[..], want, "{kind:?} {c:?} rows {k0}+{kc} columns {j0}+{nl}");
+                }
             }
-            assert_eq!(packed.data_for_test(), &panels[..], "{kind:?} {c:?}");
         }
     }
 

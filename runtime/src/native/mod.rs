@@ -198,9 +198,9 @@ impl NativeGraph {
                             (0..count).for_each(|bi| one(bi, None));
                         }
                     }
-                    Step::Conv { shape, batch, cout, weights, bias, relu, x, out, col, residual } => {
+                    Step::Conv { shape, batch, cout, weights, bias, relu, x, out, direct, residual } => {
                         let residual = residual.map(r);
-                        conv(th, shape, *batch, *cout, weights, *bias, residual, *relu, r(*x), w(*out), col.map(w), &r);
+                        conv(th, shape, *batch, *cout, weights, *bias, residual, *relu, r(*x), w(*out), *direct, &r);
                     }
                     Step::Winograd { conv, batch, bias, relu, x, out, transformed, products, residual } => {
                         winograd(
@@ -447,7 +447,7 @@ unsafe fn winograd(
                     conv.cin,
                     gemm::Operand::Packed(&conv.weights[p]),
                     gemm::Operand::Panels { ptr: v.add(p * stride), rows: tiles, k: conv.cin },
-                    (m as *mut f32).add(p * conv.cout * tiles),
+                    (m as *mut f32).add(p * conv.products_stride()),
                     tiles,
                     &Epilogue::default(),
                     &th.pool,
@@ -476,7 +476,8 @@ unsafe fn winograd(
     }
 }
 
-/// One convolution: im2col (unless 1x1) then the packed-weights product, per image.
+/// One convolution per image: the packed-weights product over the image itself (1x1) or over
+/// its im2col columns, unfolded block by block inside the product.
 ///
 /// # Safety
 /// Pointers as planned for this step.
@@ -492,7 +493,7 @@ unsafe fn conv(
     relu: bool,
     x: *const f32,
     out: *mut f32,
-    col: Option<*mut f32>,
+    direct: bool,
     r: &dyn Fn(Loc) -> *const f32,
 ) {
     let hw = shape.h * shape.w;
@@ -502,22 +503,6 @@ unsafe fn conv(
         // SAFETY: image i of the planned batch.
         unsafe {
             let xi = x.add(i * shape.cin * hw);
-            let src = match col {
-                Some(c) => {
-                    // Spread over the pool by input channel: each task writes its own rows.
-                    let parts = th.pool.threads().min(shape.cin);
-                    let bases = Bases([xi, c as *const f32, std::ptr::null()]);
-                    let per = shape.cin.div_ceil(parts);
-                    th.pool.run(parts, &|p, _| {
-                        let [x, col, _] = bases.get();
-                        let chans = p * per..((p + 1) * per).min(shape.cin);
-                        // Planned buffers; tasks write disjoint row ranges of `col` (the outer SAFETY).
-                        kernels::im2col_panels(x, col as *mut f32, shape, chans, th.kind.nr());
-                    });
-                    c as *const f32
-                }
-                None => xi,
-            };
             let ep = Epilogue {
                 row_bias: bias.map(r),
                 residual: residual.map(|p| (p.add(i * cout * howo), howo)),
@@ -530,9 +515,10 @@ unsafe fn conv(
                 howo,
                 k,
                 gemm::Operand::Packed(weights),
-                match col {
-                    Some(_) => gemm::Operand::Panels { ptr: src, rows: howo, k },
-                    None => gemm::Operand::Strided { ptr: src, outer: 1, depth: howo as isize },
+                if direct {
+                    gemm::Operand::Strided { ptr: xi, outer: 1, depth: howo as isize }
+                } else {
+                    gemm::Operand::Im2col { x: xi, shape }
                 },
                 out.add(i * cout * howo),
                 howo,

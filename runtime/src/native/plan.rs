@@ -87,8 +87,8 @@ pub(crate) enum Step {
         relu: bool,
         x: Loc,
         out: Loc,
-        /// im2col buffer; none for 1x1 stride-1 unpadded convolutions.
-        col: Option<Loc>,
+        /// A 1x1 stride-1 unpadded convolution: the image is the product's right operand as is.
+        direct: bool,
         /// A same-shape value added before the ReLU (the ResNet block's shortcut).
         residual: Option<Loc>,
     },
@@ -1260,8 +1260,6 @@ fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usiz
     let direct = kh == 1 && kw == 1 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 0);
     b.macs += (batch * cout * cin * kh * kw * ho * wo) as u64;
     let id = b.add(out0, vec![batch, cout, ho, wo], false);
-    // im2col columns in the GEMM's panel layout: whole panels of the kernel's NR.
-    let col = (!direct).then(|| b.temp(cin * kh * kw * (ho * wo).div_ceil(b.kind.nr()) * b.kind.nr()));
     let cell = FuseCell::default();
     let flags = cell.clone();
     let x = ins[0];
@@ -1272,7 +1270,7 @@ fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usiz
         &node.name,
         step_ins,
         vec![id],
-        col.into_iter().collect(),
+        vec![],
         Box::new(move |l| {
             let f = flags.borrow();
             Step::Conv {
@@ -1284,7 +1282,7 @@ fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usiz
                 relu: f.relu,
                 x: l(x),
                 out: l(id),
-                col: col.map(l),
+                direct,
                 residual: f.residual.map(l),
             }
         }),

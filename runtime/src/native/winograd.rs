@@ -17,6 +17,8 @@ use super::kernels::PanelRow;
 pub(crate) const POSITIONS: usize = 16;
 /// The widest panel of any kernel (AVX-512's 32 columns).
 const MAX_LANES: usize = 32;
+/// One cache line, in floats.
+const SKEW: usize = 16;
 
 /// One planned Winograd convolution (padding 1 on every side, so the output is `h x w`).
 #[derive(Debug)]
@@ -62,9 +64,17 @@ impl Winograd {
         self.h.div_ceil(2) * self.w.div_ceil(2)
     }
 
-    /// Floats of one position's transformed input, in panels of `nr` tiles.
+    /// Floats from one position's transformed input to the next (panels of `nr` tiles). The
+    /// 16 positions are read and written side by side; one cache line of skew keeps them out of
+    /// the same cache sets when a matrix's size is a power of two (128 x 1024 here, which cost
+    /// layer2.0's convolution 2x).
     pub(crate) fn transformed_stride(&self, nr: usize) -> usize {
-        self.cin * self.tiles().div_ceil(nr) * nr
+        self.cin * self.tiles().div_ceil(nr) * nr + SKEW
+    }
+
+    /// Floats from one position's product to the next (cout x tiles, skewed likewise).
+    pub(crate) fn products_stride(&self) -> usize {
+        self.cout * self.tiles() + SKEW
     }
 
     /// Floats of the transformed input (16 panel matrices of channels x tiles).
@@ -74,7 +84,7 @@ impl Winograd {
 
     /// Floats of the 16 products (cout x tiles each).
     pub(crate) fn products_len(&self) -> usize {
-        POSITIONS * self.cout * self.tiles()
+        POSITIONS * self.products_stride()
     }
 
     /// `B^T d B` of every tile of input channels `channels` of one image `x (cin, h, w)`, into
@@ -182,7 +192,7 @@ impl Winograd {
         let (h, w) = (self.h, self.w);
         let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
         let tiles = th * tw;
-        let per = self.cout * tiles;
+        let per = self.products_stride();
         for co in channels {
             // SAFETY (block): plane co of out / residual, row co of each product (caller).
             unsafe {
@@ -275,7 +285,7 @@ mod tests {
                                 rows: tiles,
                                 k: cin,
                             },
-                            m.as_mut_ptr().add(p * cout * tiles),
+                            m.as_mut_ptr().add(p * conv.products_stride()),
                             tiles,
                             &Epilogue::default(),
                             &pool,
