@@ -237,6 +237,12 @@ trait Tiles {
     /// Keys per score tile (divides [`KEY_BLOCK`]).
     const J: usize;
 
+    /// `row <- exp(row - max(row))`, returning the sum.
+    #[inline(always)]
+    unsafe fn softmax(row: &mut [f32]) -> f32 {
+        softmax_unnormalised(row)
+    }
+
     /// `sc[r * lkp + j0 + l] = sum_d qa[d * MAX_ROWS + r] kt[d * lkp + j0 + l]` for r < R, l < J.
     unsafe fn scores<const R: usize>(qa: *const f32, kt: *const f32, lkp: usize, j0: usize, hd: usize, sc: *mut f32);
 
@@ -367,8 +373,62 @@ mod x86 {
         }
     }
 
+    /// `exp` of 16 lanes (all <= 0 here): 2^(x log2 e) as 2^n 2^f with f in [-1/2, 1/2], 2^f by
+    /// a degree-6 polynomial (error below 2e-7) and 2^n applied by `vscalefps`, which also
+    /// flushes very negative x to 0: ten instructions where the portable `exp` takes eighteen.
+    #[target_feature(enable = "avx512f,fma")]
+    #[inline]
+    fn exp_512(x: __m512) -> __m512 {
+        let t = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+        let f = _mm512_fmsub_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E), n);
+        // 2^f = e^(f ln 2): Taylor coefficients ln2^k / k!.
+        let c = [1.0f32, 0.693_147_2, 0.240_226_5, 0.055_504_11, 0.009_618_129, 0.001_333_355_8, 0.000_154_035_3];
+        let mut p = _mm512_set1_ps(c[6]);
+        for &ck in c[..6].iter().rev() {
+            p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(ck));
+        }
+        _mm512_scalef_ps(p, n)
+    }
+
+    #[target_feature(enable = "avx512f,fma")]
+    #[inline]
+    unsafe fn softmax_512(row: &mut [f32]) -> f32 {
+        let n = row.len();
+        let full = n / 16 * 16;
+        let tail: __mmask16 = ((1u32 << (n - full)) - 1) as __mmask16;
+        let p = row.as_mut_ptr();
+        // SAFETY: full vectors below `full`, the masked tail inside the row.
+        unsafe {
+            let mut m = _mm512_set1_ps(f32::NEG_INFINITY);
+            for i in (0..full).step_by(16) {
+                m = _mm512_max_ps(m, _mm512_loadu_ps(p.add(i)));
+            }
+            m = _mm512_mask_max_ps(m, tail, m, _mm512_maskz_loadu_ps(tail, p.add(full)));
+            let m = _mm512_set1_ps(_mm512_reduce_max_ps(m));
+            let mut sum = _mm512_setzero_ps();
+            for i in (0..full).step_by(16) {
+                let e = exp_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i)), m));
+                _mm512_storeu_ps(p.add(i), e);
+                sum = _mm512_add_ps(sum, e);
+            }
+            if tail != 0 {
+                let e = exp_512(_mm512_sub_ps(_mm512_maskz_loadu_ps(tail, p.add(full)), m));
+                _mm512_mask_storeu_ps(p.add(full), tail, e);
+                sum = _mm512_mask_add_ps(sum, tail, sum, e);
+            }
+            _mm512_reduce_add_ps(sum)
+        }
+    }
+
     impl Tiles for Avx512 {
         const J: usize = 32;
+
+        #[inline(always)]
+        unsafe fn softmax(row: &mut [f32]) -> f32 {
+            // SAFETY: only reached from `head_avx512`, after detection.
+            unsafe { softmax_512(row) }
+        }
 
         #[inline(always)]
         unsafe fn scores<const R: usize>(
@@ -562,7 +622,7 @@ unsafe fn head_body<T: Tiles, const R: usize>(
             // Softmax over the lk real keys of each real row, left unnormalised.
             for (r, inv) in inv.iter_mut().enumerate().take(rows) {
                 let row = std::slice::from_raw_parts_mut(sc.add(r * lkp), lk);
-                *inv = 1.0 / softmax_unnormalised(row);
+                *inv = 1.0 / T::softmax(row);
             }
             for d0 in (0..dvp).step_by(DIM_BLOCK) {
                 T::values::<R>(sc, lkp, vp, dvp, d0, lk, acc.as_mut_ptr());
