@@ -33,5 +33,6 @@ pub mod policy;
 
 pub use native::{KernelKind, PlanError, RunError};
 pub use policy::{
-    ActionChunk, CameraFrame, Depth, Engine, LoadError, Observation, Policy, RuntimeOptions, StepError, StepReport,
+    ActionChunk, CameraFrame, Depth, Engine, LoadError, NodeTime, Observation, Policy, RuntimeOptions, StepError,
+    StepReport,
 };

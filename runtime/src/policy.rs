@@ -154,6 +154,21 @@ impl ActionChunk {
     }
 }
 
+/// One planned node's share of the native plan's time (see [`Policy::profile`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NodeTime {
+    /// `encoder` or `denoiser`.
+    pub graph: &'static str,
+    /// The ONNX node the step was planned from (the last node of a fused chain).
+    pub node: String,
+    /// The kernel that ran it (`conv`, `conv_winograd`, `attention`, `matmul`, ...).
+    pub kernel: &'static str,
+    /// Time spent in it since profiling was switched on.
+    pub nanos: u64,
+    /// Multiply-adds of the model it computed in that time (0 for memory-bound kernels).
+    pub macs: u64,
+}
+
 /// Where one step's time went.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StepReport {
@@ -436,16 +451,22 @@ impl Policy {
         }
     }
 
-    /// Where the native plan's time went since profiling was switched on: `(graph, node, kernel,
-    /// nanoseconds)`, slowest first.
-    pub fn profile(&self) -> Vec<(&'static str, String, &'static str, u64)> {
+    /// Where the native plan's time went since profiling was switched on, one row per planned
+    /// node, slowest first.
+    pub fn profile(&self) -> Vec<NodeTime> {
         let mut rows = Vec::new();
-        for (which, g) in [("encoder", &self.encoder), ("denoiser", &self.denoiser)] {
+        for (graph, g) in [("encoder", &self.encoder), ("denoiser", &self.denoiser)] {
             if let Graph::Native(n) = g {
-                rows.extend(n.profile().into_iter().map(|(node, kind, ns)| (which, node, kind, ns)));
+                rows.extend(n.profile().into_iter().map(|(node, kernel, nanos, macs)| NodeTime {
+                    graph,
+                    node,
+                    kernel,
+                    nanos,
+                    macs,
+                }));
             }
         }
-        rows.sort_by_key(|r| std::cmp::Reverse(r.3));
+        rows.sort_by_key(|r| std::cmp::Reverse(r.nanos));
         rows
     }
 

@@ -48,6 +48,9 @@ struct Cli {
     /// Print where the native plan's time goes (per kernel kind and slowest nodes).
     #[arg(long)]
     profile: bool,
+    /// Slowest nodes listed by `--profile`.
+    #[arg(long, default_value_t = 10)]
+    top: usize,
     /// Latency histogram of the native plan.
     #[arg(long, default_value = "docs/bench/runtime-latency.png")]
     plot: PathBuf,
@@ -239,27 +242,41 @@ fn main() -> Result<()> {
                 native.step(&obs, &mut chunk)?;
             }
             let rows = native.profile();
-            let total: u64 = rows.iter().map(|r| r.3).sum();
-            let mut by_kind: Vec<(String, u64)> = Vec::new();
+            let total: u64 = rows.iter().map(|r| r.nanos).sum();
+            let mut by_kind: Vec<(String, u64, u64)> = Vec::new();
             for r in &rows {
-                let key = format!("{} {}", r.0, r.2);
-                match by_kind.iter_mut().find(|(k, _)| *k == key) {
-                    Some(e) => e.1 += r.3,
-                    None => by_kind.push((key, r.3)),
+                let key = format!("{} {}", r.graph, r.kernel);
+                match by_kind.iter_mut().find(|(k, _, _)| *k == key) {
+                    Some(e) => {
+                        e.1 += r.nanos;
+                        e.2 += r.macs;
+                    }
+                    None => by_kind.push((key, r.nanos, r.macs)),
                 }
             }
             by_kind.sort_by_key(|k| std::cmp::Reverse(k.1));
+            let gflops = |macs: u64, ns: u64| {
+                if macs == 0 { String::new() } else { format!("{:6.1} GFLOP/s", 2.0 * macs as f64 / ns.max(1) as f64) }
+            };
             println!("profile (5 steps): by kernel");
-            for (k, ns) in by_kind.iter().take(12) {
+            for (k, ns, macs) in by_kind.iter().take(14) {
                 println!(
-                    "  {k:<24} {:7.2} ms/step  {:5.1}%",
+                    "  {k:<26} {:7.2} ms/step  {:5.1}%  {}",
                     *ns as f64 / 5e6,
-                    100.0 * *ns as f64 / total.max(1) as f64
+                    100.0 * *ns as f64 / total.max(1) as f64,
+                    gflops(*macs, *ns)
                 );
             }
             println!("profile: slowest nodes");
-            for r in rows.iter().take(10) {
-                println!("  {:<8} {:<60} {:<10} {:7.3} ms/step", r.0, r.1, r.2, r.3 as f64 / 5e6);
+            for r in rows.iter().take(cli.top) {
+                println!(
+                    "  {:<8} {:<60} {:<13} {:7.3} ms/step  {}",
+                    r.graph,
+                    r.node,
+                    r.kernel,
+                    r.nanos as f64 / 5e6,
+                    gflops(r.macs, r.nanos)
+                );
             }
             native.set_profiling(false);
         }

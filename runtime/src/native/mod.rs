@@ -61,8 +61,9 @@ pub(crate) struct NativeGraph {
     arena: Aligned,
     index: Vec<i64>,
     threads: Arc<Threads>,
-    /// Accumulated nanoseconds per step, when profiling (allocated when switched on, never in `run`).
-    profile: Option<Vec<u64>>,
+    /// Accumulated nanoseconds per step and the number of runs, when profiling (allocated when
+    /// switched on, never in `run`).
+    profile: Option<(Vec<u64>, u64)>,
 }
 
 impl NativeGraph {
@@ -116,13 +117,18 @@ impl NativeGraph {
 
     /// Switches per-step timing on (or off, clearing it).
     pub(crate) fn set_profiling(&mut self, on: bool) {
-        self.profile = on.then(|| vec![0; self.plan.steps.len()]);
+        self.profile = on.then(|| (vec![0; self.plan.steps.len()], 0));
     }
 
-    /// Time per planned step so far: (node name, step kind, nanoseconds).
-    pub(crate) fn profile(&self) -> Vec<(String, &'static str, u64)> {
-        let Some(p) = &self.profile else { return Vec::new() };
-        self.plan.steps.iter().zip(p).map(|((name, step), &ns)| (name.clone(), step.kind(), ns)).collect()
+    /// Time per planned step so far: (node name, step kind, nanoseconds, multiply-adds done).
+    pub(crate) fn profile(&self) -> Vec<(String, &'static str, u64, u64)> {
+        let Some((p, runs)) = &self.profile else { return Vec::new() };
+        self.plan
+            .steps
+            .iter()
+            .zip(p)
+            .map(|((name, step), &ns)| (name.clone(), step.kind(), ns, step.macs() * runs))
+            .collect()
     }
 
     /// Runs every step. Allocates nothing.
@@ -348,11 +354,14 @@ impl NativeGraph {
                     }
                 }
             }
-            if let (Some(t), Some(p)) = (clock.as_mut(), self.profile.as_mut()) {
+            if let (Some(t), Some((p, _))) = (clock.as_mut(), self.profile.as_mut()) {
                 let now = std::time::Instant::now();
                 p[i] += (now - *t).as_nanos() as u64;
                 *t = now;
             }
+        }
+        if let Some((_, runs)) = self.profile.as_mut() {
+            *runs += 1;
         }
         Ok(())
     }
@@ -402,11 +411,13 @@ unsafe impl Sync for SendPtr {}
 // of the third (batch slices of C) or of the second (row ranges of im2col columns).
 unsafe impl Sync for Bases {}
 
-/// One Winograd convolution per image: input transform (tasks by input channel), the 16
-/// products (one task each, on its thread), output transform (tasks by output channel).
+/// One Winograd convolution per image. Blocked (a large image): each block of tiles goes
+/// through the input transform, its 16 products and the output transform on one thread, in that
+/// thread's part of the buffers. Otherwise three passes on the whole pool: the input transform
+/// by input channel, the 16 products one per task, the output transform by output channel.
 ///
 /// # Safety
-/// Pointers as planned for this step.
+/// Pointers as planned for this step (the buffers hold one block per pool thread when blocked).
 #[allow(clippy::too_many_arguments)]
 unsafe fn winograd(
     th: &Threads,
@@ -422,51 +433,86 @@ unsafe fn winograd(
 ) {
     let nr = th.kind.nr();
     let (plane_in, plane_out) = (conv.cin * conv.h * conv.w, conv.cout * conv.h * conv.w);
-    let tiles = conv.tiles();
-    let stride = conv.transformed_stride(nr);
+    let (stride, pstride) = (conv.transformed_stride(nr), conv.products_stride());
     let parts = th.pool.threads();
+    // Position p's product of one block (tiles `n` wide), on thread `t`.
+    let product = |v: *const f32, m: *mut f32, n: usize, p: usize, t: usize| {
+        // SAFETY: position p's matrices inside the block's buffers (the caller's SAFETY).
+        unsafe {
+            gemm(
+                th.kind,
+                conv.cout,
+                n,
+                conv.cin,
+                gemm::Operand::Packed(&conv.weights[p]),
+                gemm::Operand::Panels { ptr: v.add(p * stride), rows: n, k: conv.cin },
+                m.add(p * pstride),
+                n,
+                &Epilogue::default(),
+                &th.pool,
+                &th.scratch,
+                Some(t),
+            )
+        }
+    };
     for i in 0..batch {
-        // SAFETY: image i of the planned batch; tasks write disjoint rows, products or planes
-        // (the comments at each pool run).
+        // SAFETY: image i of the planned batch; tasks write disjoint rows, products, planes or
+        // per-thread buffers (the comments at each pool run).
         unsafe {
             let xi = x.add(i * plane_in);
             let bases = Bases([xi, transformed as *const f32, products as *const f32]);
+            let outs = Bases([
+                out.add(i * plane_out) as *const f32,
+                residual.map_or(std::ptr::null(), |r| r.add(i * plane_out)),
+                bias.unwrap_or(std::ptr::null()),
+            ]);
+            if conv.blocked() {
+                // Block b on thread t, in thread t's buffers.
+                th.pool.run(conv.blocks(), &|b, t| {
+                    let [x, v, m] = bases.get();
+                    let [o, res, bias] = outs.get();
+                    let (v, m) = (
+                        (v as *mut f32).add(t * conv.transformed_len(nr)),
+                        (m as *mut f32).add(t * conv.products_len()),
+                    );
+                    let tiles = conv.block_tiles(b);
+                    conv.transform_input(x, v, 0..conv.cin, tiles.clone(), nr);
+                    (0..winograd::POSITIONS).for_each(|p| product(v, m, tiles.len(), p, t));
+                    conv.transform_output(
+                        m,
+                        o as *mut f32,
+                        0..conv.cout,
+                        tiles,
+                        (!bias.is_null()).then_some(bias),
+                        (!res.is_null()).then_some(res),
+                        relu,
+                    );
+                });
+                continue;
+            }
+            let tiles = conv.block_tiles(0);
             let per = conv.cin.div_ceil(parts);
             // Disjoint input channels per task.
             th.pool.run(parts, &|p, _| {
                 let [x, v, _] = bases.get();
-                conv.transform_input(x, v as *mut f32, p * per..((p + 1) * per).min(conv.cin), nr);
+                conv.transform_input(x, v as *mut f32, p * per..((p + 1) * per).min(conv.cin), tiles.clone(), nr);
             });
-            // One product per task, on the task's own thread and packing slot.
+            // One product per task, on the task's own thread and packing slot; the products write
+            // disjoint position matrices.
             th.pool.run(winograd::POSITIONS, &|p, t| {
                 let [_, v, m] = bases.get();
-                gemm(
-                    th.kind,
-                    conv.cout,
-                    tiles,
-                    conv.cin,
-                    gemm::Operand::Packed(&conv.weights[p]),
-                    gemm::Operand::Panels { ptr: v.add(p * stride), rows: tiles, k: conv.cin },
-                    (m as *mut f32).add(p * conv.products_stride()),
-                    tiles,
-                    &Epilogue::default(),
-                    &th.pool,
-                    &th.scratch,
-                    Some(t),
-                );
+                product(v, m as *mut f32, tiles.len(), p, t);
             });
-            let outs =
-                Bases([out as *const f32, residual.map_or(std::ptr::null(), |r| r.add(i * plane_out)), products]);
-            let bias = Bases([bias.unwrap_or(std::ptr::null()), std::ptr::null(), std::ptr::null()]);
             let per = conv.cout.div_ceil(parts);
             // Disjoint output planes per task.
             th.pool.run(parts, &|p, _| {
-                let [o, res, m] = outs.get();
-                let [bias, _, _] = bias.get();
+                let [o, res, bias] = outs.get();
+                let [_, _, m] = bases.get();
                 conv.transform_output(
                     m,
-                    (o as *mut f32).add(i * plane_out),
+                    o as *mut f32,
                     p * per..((p + 1) * per).min(conv.cout),
+                    tiles.clone(),
                     (!bias.is_null()).then_some(bias),
                     (!res.is_null()).then_some(res),
                     relu,

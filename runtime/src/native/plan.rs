@@ -1223,10 +1223,13 @@ fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usiz
     let batch = xs[0];
     if kh == 3 && kw == 3 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 1) && cin >= WINOGRAD_MIN_CHANNELS {
         b.macs += (batch * cout * cin * 9 * ho * wo) as u64;
-        let conv = Winograd::new(b.kind, &weights, cout, cin, h, w);
+        let mut conv = Winograd::new(b.kind, &weights, cout, cin, h, w);
+        conv.plan_blocks(b.threads, b.kind.nr());
+        // Blocked, every pool thread works in its own block of the buffers.
+        let copies = if conv.blocked() { b.threads } else { 1 };
         let id = b.add(out0, vec![batch, cout, ho, wo], false);
-        let transformed = b.temp(conv.transformed_len(b.kind.nr()));
-        let products = b.temp(conv.products_len());
+        let transformed = b.temp(copies * conv.transformed_len(b.kind.nr()));
+        let products = b.temp(copies * conv.products_len());
         let cell = FuseCell::default();
         let flags = cell.clone();
         let x = ins[0];
@@ -1396,6 +1399,20 @@ fn plan_matmul(
 }
 
 impl Step {
+    /// Multiply-adds of one run of this step in the model's count (a Winograd convolution counts
+    /// the convolution's, not the fewer it does), for GFLOP/s in profiles.
+    pub(crate) fn macs(&self) -> u64 {
+        match self {
+            Step::MatMul { m, n, k, batch, .. } => (m * n * k * batch.iter().product::<usize>()) as u64,
+            Step::Conv { shape, batch, cout, .. } => {
+                (batch * cout * shape.cin * shape.k[0] * shape.k[1] * shape.ho * shape.wo) as u64
+            }
+            Step::Winograd { conv, batch, .. } => (batch * conv.cout * conv.cin * 9 * conv.h * conv.w) as u64,
+            Step::Attention { shape, .. } => shape.macs(),
+            _ => 0,
+        }
+    }
+
     /// A short name of the kernel, for profiles.
     pub(crate) fn kind(&self) -> &'static str {
         match self {

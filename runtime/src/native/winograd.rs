@@ -29,6 +29,10 @@ pub(crate) struct Winograd {
     pub(crate) w: usize,
     /// `G g G^T` for each tile position, (cout x cin), packed as the left operand.
     pub(crate) weights: Vec<Packed>,
+    /// Tiles per block: every tile at once (three passes over the image, each on the whole
+    /// pool), or blocks small enough that one block's transformed input and products stay in L2,
+    /// each block done start to end by one thread (see [`Self::plan_blocks`]).
+    pub(crate) block: usize,
 }
 
 impl Winograd {
@@ -57,38 +61,68 @@ impl Winograd {
             }
         }
         let weights = u.iter().map(|m| Packed::lhs(kind, m, cout, cin)).collect();
-        Self { cin, cout, h, w, weights }
+        let mut conv = Self { cin, cout, h, w, weights, block: 0 };
+        conv.block = conv.tiles();
+        conv
+    }
+
+    /// Chooses blocks of tiles for `threads`: when the image has enough tiles for at least two
+    /// blocks per thread, blocks of about 1 MB of transformed input (whole panels of `nr`);
+    /// otherwise one block of all tiles (a small image: the products then split across the pool
+    /// by position instead).
+    pub(crate) fn plan_blocks(&mut self, threads: usize, nr: usize) {
+        let tiles = self.tiles();
+        let budget = (1 << 18) / (POSITIONS * self.cin.max(self.cout));
+        let block = (budget / nr).max(1) * nr;
+        self.block = if threads > 1 && tiles >= 2 * threads * block { block } else { tiles };
     }
 
     pub(crate) fn tiles(&self) -> usize {
         self.h.div_ceil(2) * self.w.div_ceil(2)
     }
 
-    /// Floats from one position's transformed input to the next (panels of `nr` tiles). The
-    /// 16 positions are read and written side by side; one cache line of skew keeps them out of
-    /// the same cache sets when a matrix's size is a power of two (128 x 1024 here, which cost
-    /// layer2.0's convolution 2x).
+    /// Blocks of [`Self::block`] tiles.
+    pub(crate) fn blocks(&self) -> usize {
+        self.tiles().div_ceil(self.block)
+    }
+
+    /// Whether each block runs on one thread (more than one block).
+    pub(crate) fn blocked(&self) -> bool {
+        self.blocks() > 1
+    }
+
+    /// Floats from one position's transformed input to the next (panels of `nr` tiles of one
+    /// block). The 16 positions are read and written side by side; one cache line of skew keeps
+    /// them out of the same cache sets when a matrix's size is a power of two (128 x 1024 here,
+    /// which cost layer2.0's convolution 2x).
     pub(crate) fn transformed_stride(&self, nr: usize) -> usize {
-        self.cin * self.tiles().div_ceil(nr) * nr + SKEW
+        self.cin * self.block.div_ceil(nr) * nr + SKEW
     }
 
-    /// Floats from one position's product to the next (cout x tiles, skewed likewise).
+    /// Floats from one position's product to the next (cout x block tiles, skewed likewise).
     pub(crate) fn products_stride(&self) -> usize {
-        self.cout * self.tiles() + SKEW
+        self.cout * self.block + SKEW
     }
 
-    /// Floats of the transformed input (16 panel matrices of channels x tiles).
+    /// Floats of one block's transformed input (16 panel matrices of channels x tiles).
     pub(crate) fn transformed_len(&self, nr: usize) -> usize {
         POSITIONS * self.transformed_stride(nr)
     }
 
-    /// Floats of the 16 products (cout x tiles each).
+    /// Floats of one block's 16 products (cout x tiles each).
     pub(crate) fn products_len(&self) -> usize {
         POSITIONS * self.products_stride()
     }
 
-    /// `B^T d B` of every tile of input channels `channels` of one image `x (cin, h, w)`, into
-    /// `v`: position p's matrix at `p * transformed_stride`, in the product's panel layout.
+    /// The tiles of block `b`.
+    pub(crate) fn block_tiles(&self, b: usize) -> std::ops::Range<usize> {
+        let t0 = b * self.block;
+        t0..(t0 + self.block).min(self.tiles())
+    }
+
+    /// `B^T d B` of tiles `tiles` (within one block) of input channels `channels` of one image
+    /// `x (cin, h, w)`, into `v`: position p's matrix at `p * transformed_stride`, in the
+    /// product's panel layout with the block's tiles as columns.
     ///
     /// # Safety
     /// `x` holds `cin * h * w` values, `v` [`Self::transformed_len`]; tasks on disjoint channel
@@ -98,11 +132,13 @@ impl Winograd {
         x: *const f32,
         v: *mut f32,
         channels: std::ops::Range<usize>,
+        tiles: std::ops::Range<usize>,
         nr: usize,
     ) {
         let (h, w) = (self.h, self.w);
         let tw = w.div_ceil(2);
-        let tiles = h.div_ceil(2) * tw;
+        let first = tiles.start;
+        let tiles = tiles.len();
         let stride = self.transformed_stride(nr);
         let panels = tiles.div_ceil(nr);
         let lanes = nr.min(MAX_LANES);
@@ -113,7 +149,7 @@ impl Winograd {
             // writes `panels * nr` lanes.
             let mut rows: [PanelRow; POSITIONS] =
                 std::array::from_fn(|p| unsafe { PanelRow::new(v.add(p * stride), ci, self.cin, tiles, nr) });
-            let (mut ty, mut tx) = (0usize, 0usize);
+            let (mut ty, mut tx) = (first / tw, first % tw);
             // One panel of tiles at a time: gather the 4x4 inputs lane by lane, transform all lanes
             // at once (the compiler vectorises over them), then write each position's lanes.
             for pi in 0..panels {
@@ -173,8 +209,8 @@ impl Winograd {
         }
     }
 
-    /// `A^T m A` of output channels `channels` from the products `m`, plus the bias and the
-    /// shortcut, then ReLU, into `out (cout, h, w)`.
+    /// `A^T m A` of tiles `tiles` (within one block) of output channels `channels` from the
+    /// block's products `m`, plus the bias and the shortcut, then ReLU, into `out (cout, h, w)`.
     ///
     /// # Safety
     /// `m` holds [`Self::products_len`] values, `out` and `residual` `cout * h * w`, `bias`
@@ -185,13 +221,13 @@ impl Winograd {
         m: *const f32,
         out: *mut f32,
         channels: std::ops::Range<usize>,
+        tiles: std::ops::Range<usize>,
         bias: Option<*const f32>,
         residual: Option<*const f32>,
         relu: bool,
     ) {
         let (h, w) = (self.h, self.w);
-        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
-        let tiles = th * tw;
+        let tw = w.div_ceil(2);
         let per = self.products_stride();
         for co in channels {
             // SAFETY (block): plane co of out / residual, row co of each product (caller).
@@ -199,11 +235,11 @@ impl Winograd {
                 let b = bias.map_or(0.0, |b| *b.add(co));
                 let o = out.add(co * h * w);
                 let res = residual.map(|r| r.add(co * h * w));
-                let src = m.add(co * tiles);
-                for ty in 0..th {
-                    for tx in 0..tw {
-                        let t = ty * tw + tx;
-                        let g = |p: usize| *src.add(p * per + t);
+                let src = m.add(co * tiles.len());
+                for (i, t) in tiles.clone().enumerate() {
+                    let (ty, tx) = (t / tw, t % tw);
+                    {
+                        let g = |p: usize| *src.add(p * per + i);
                         // A^T m, then (.) A.
                         let s0: [f32; 4] = std::array::from_fn(|c| g(c) + g(4 + c) + g(8 + c));
                         let s1: [f32; 4] = std::array::from_fn(|c| g(4 + c) - g(8 + c) - g(12 + c));
@@ -259,48 +295,58 @@ mod tests {
         let pool = Pool::new(1, false).unwrap();
         let scratch = Scratch::new(1);
         // Odd and even sizes (partial tiles), depth over one KC block, channels not a panel multiple.
-        for &(cin, cout, h, w) in &[(8, 5, 7, 9), (300, 13, 4, 4), (16, 40, 11, 6), (9, 3, 1, 1)] {
-            for kind in [KernelKind::Portable, KernelKind::detect()] {
+        // Odd and even sizes (partial tiles), depth over one KC block, channels not a panel
+        // multiple; each as one block and in blocks of one panel of tiles (the last partial).
+        for &(cin, cout, h, w) in &[(8, 5, 7, 9), (300, 13, 4, 4), (16, 40, 11, 6), (9, 3, 1, 1), (4, 6, 23, 30)] {
+            for (kind, blocked) in
+                [KernelKind::Portable, KernelKind::detect()].into_iter().flat_map(|k| [(k, false), (k, true)])
+            {
                 let (x, wt, bias, res) =
                     (values(cin * h * w, 1), values(cout * cin * 9, 2), values(cout, 3), values(cout * h * w, 4));
-                let conv = Winograd::new(kind, &wt, cout, cin, h, w);
+                let mut conv = Winograd::new(kind, &wt, cout, cin, h, w);
                 let nr = kind.nr();
+                if blocked {
+                    conv.block = nr;
+                }
                 let mut v = vec![f32::NAN; conv.transformed_len(nr)];
                 let mut m = vec![f32::NAN; conv.products_len()];
                 let mut out = vec![f32::NAN; cout * h * w];
-                let tiles = conv.tiles();
-                // SAFETY: buffers sized by the methods above.
-                unsafe {
-                    conv.transform_input(x.as_ptr(), v.as_mut_ptr(), 0..cin / 2, nr);
-                    conv.transform_input(x.as_ptr(), v.as_mut_ptr(), cin / 2..cin, nr);
-                    for p in 0..POSITIONS {
-                        gemm(
-                            kind,
-                            cout,
+                for b in 0..conv.blocks() {
+                    let tiles = conv.block_tiles(b);
+                    // SAFETY: buffers sized by the methods above.
+                    unsafe {
+                        conv.transform_input(x.as_ptr(), v.as_mut_ptr(), 0..cin / 2, tiles.clone(), nr);
+                        conv.transform_input(x.as_ptr(), v.as_mut_ptr(), cin / 2..cin, tiles.clone(), nr);
+                        for p in 0..POSITIONS {
+                            gemm(
+                                kind,
+                                cout,
+                                tiles.len(),
+                                cin,
+                                Operand::Packed(&conv.weights[p]),
+                                Operand::Panels {
+                                    ptr: v.as_ptr().add(p * conv.transformed_stride(nr)),
+                                    rows: tiles.len(),
+                                    k: cin,
+                                },
+                                m.as_mut_ptr().add(p * conv.products_stride()),
+                                tiles.len(),
+                                &Epilogue::default(),
+                                &pool,
+                                &scratch,
+                                None,
+                            );
+                        }
+                        conv.transform_output(
+                            m.as_ptr(),
+                            out.as_mut_ptr(),
+                            0..cout,
                             tiles,
-                            cin,
-                            Operand::Packed(&conv.weights[p]),
-                            Operand::Panels {
-                                ptr: v.as_ptr().add(p * conv.transformed_stride(nr)),
-                                rows: tiles,
-                                k: cin,
-                            },
-                            m.as_mut_ptr().add(p * conv.products_stride()),
-                            tiles,
-                            &Epilogue::default(),
-                            &pool,
-                            &scratch,
-                            None,
+                            Some(bias.as_ptr()),
+                            Some(res.as_ptr()),
+                            true,
                         );
                     }
-                    conv.transform_output(
-                        m.as_ptr(),
-                        out.as_mut_ptr(),
-                        0..cout,
-                        Some(bias.as_ptr()),
-                        Some(res.as_ptr()),
-                        true,
-                    );
                 }
                 for o in 0..cout {
                     for y in 0..h {
@@ -322,7 +368,7 @@ mod tests {
                             let got = f64::from(out[(o * h + y) * w + xx]);
                             assert!(
                                 (got - want).abs() <= 2e-5 * (1.0 + want.abs()) * (cin as f64).sqrt(),
-                                "{kind:?} cin {cin} cout {cout} {h}x{w}: ({o}, {y}, {xx}) {got} vs {want}"
+                                "{kind:?} blocked {blocked} cin {cin} cout {cout} {h}x{w}: ({o}, {y}, {xx}) {got} vs {want}"
                             );
                         }
                     }
