@@ -109,12 +109,6 @@ pub(crate) struct Pattern {
     pub(crate) head_shape: String,
 }
 
-impl Pattern {
-    pub(crate) fn last(&self) -> usize {
-        self.nodes.iter().copied().max().unwrap_or(0)
-    }
-}
-
 fn perm(node: &NodeProto) -> Option<Vec<i64>> {
     node.attribute.iter().find(|a| a.name == "perm").map(|a| a.ints.clone())
 }

@@ -51,7 +51,7 @@ pub(crate) fn coalesce(shape: &mut [usize; MAX_RANK], rank: usize, strides: &mut
 
 /// Calls `f(offsets)` for every index of the outer `rank - 1` dimensions, with the element
 /// offset of that index in each of the `N` operands.
-#[inline]
+#[inline(always)]
 fn for_outer<const N: usize>(
     shape: &[usize; MAX_RANK],
     rank: usize,
@@ -118,6 +118,7 @@ impl Copy {
 
     /// # Safety
     /// `src` and `dst` must cover every offset the strides reach.
+    #[inline(always)]
     pub(crate) unsafe fn run(&self, src: *const f32, dst: *mut f32) {
         let r = self.rank;
         let (n, ss, ds) = (self.shape[r - 1], self.src[r - 1], self.dst[r - 1]);
@@ -225,6 +226,7 @@ impl Binary {
     /// # Safety
     /// Operands must cover every offset their strides reach; `out` may alias `a` or `b` only
     /// where the element read and written are the same.
+    #[inline(always)]
     pub(crate) unsafe fn run(&self, a: *const f32, b: *const f32, out: *mut f32) {
         let r = self.rank;
         let (n, sa, sb) = (self.shape[r - 1], self.a[r - 1], self.b[r - 1]);
@@ -428,18 +430,50 @@ pub(crate) unsafe fn top_k(
     k: usize,
     largest: bool,
 ) {
+    if k == 0 {
+        return;
+    }
     for r in 0..rows {
         // SAFETY: caller.
-        let (x, vals, idx) = unsafe {
-            (
+        unsafe {
+            top_k_row(
                 std::slice::from_raw_parts(x.add(r * len), len),
-                std::slice::from_raw_parts_mut(values.add(r * k), k),
-                std::slice::from_raw_parts_mut(indices.add(r * k), k),
+                values.add(r * k),
+                indices.add(r * k),
+                k,
+                largest,
             )
         };
+    }
+}
+
+/// [`top_k`] of one row, into `values` and `indices` (k each).
+///
+/// # Safety
+/// `values` and `indices` hold `k >= 1` elements.
+#[inline(always)]
+pub(crate) unsafe fn top_k_row(x: &[f32], values: *mut f32, indices: *mut i64, k: usize, largest: bool) {
+    let len = x.len();
+    {
+        // SAFETY: caller.
+        let (vals, idx) =
+            unsafe { (std::slice::from_raw_parts_mut(values, k), std::slice::from_raw_parts_mut(indices, k)) };
         let better = |a: f32, b: f32| if largest { a > b } else { a < b };
         let mut count = 0usize;
-        for (i, &v) in x.iter().enumerate() {
+        const L: usize = 16;
+        let mut i = 0usize;
+        while i < len {
+            if count == k && i % L == 0 && i + L <= len {
+                // Once k are kept most values lose: test 16 against the k-th at once
+                // (branch-free, so it vectorises) and skip them all when none wins.
+                let worst = vals[k - 1];
+                if !x[i..i + L].iter().fold(false, |hit, &y| hit | better(y, worst)) {
+                    i += L;
+                    continue;
+                }
+            }
+            let v = x[i];
+            i += 1;
             if count == k && !better(v, vals[k - 1]) {
                 continue;
             }
@@ -456,7 +490,7 @@ pub(crate) unsafe fn top_k(
                 j -= 1;
             }
             vals[at] = v;
-            idx[at] = i as i64;
+            idx[at] = (i - 1) as i64;
             count = (count + 1).min(k);
         }
     }
@@ -736,6 +770,29 @@ mod tests {
         unsafe { top_k(x.as_ptr(), v.as_mut_ptr(), i.as_mut_ptr(), 1, 6, 3, false) };
         assert_eq!(v, [-1.0, 1.0, 3.0]);
         assert_eq!(i, [4, 0, 2]);
+    }
+
+    #[test]
+    fn top_k_of_long_rows_matches_a_stable_sort() {
+        // Long rows with many ties (values on a coarse grid), both directions, k below and at
+        // the 16-wide skip.
+        let (rows, len) = (3, 1003);
+        let x: Vec<f32> = (0..rows * len).map(|i| ((i * 7919 + 13) % 97) as f32 * 0.25).collect();
+        for (k, largest) in [(8, false), (8, true), (16, false), (1, true), (40, false)] {
+            let (mut v, mut ix) = (vec![0.0f32; rows * k], vec![0i64; rows * k]);
+            // SAFETY: sizes match.
+            unsafe { top_k(x.as_ptr(), v.as_mut_ptr(), ix.as_mut_ptr(), rows, len, k, largest) };
+            for r in 0..rows {
+                let mut order: Vec<usize> = (0..len).collect();
+                let row = &x[r * len..(r + 1) * len];
+                order.sort_by(|&a, &b| {
+                    let o = row[a].partial_cmp(&row[b]).unwrap();
+                    if largest { o.reverse() } else { o }
+                });
+                let want: Vec<i64> = order[..k].iter().map(|&i| i as i64).collect();
+                assert_eq!(&ix[r * k..(r + 1) * k], &want[..], "k {k} largest {largest} row {r}");
+            }
+        }
     }
 
     #[test]

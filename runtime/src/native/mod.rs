@@ -8,6 +8,7 @@
 pub(crate) mod attention;
 pub(crate) mod gemm;
 pub(crate) mod kernels;
+pub(crate) mod nearest;
 pub(crate) mod plan;
 pub(crate) mod pool;
 pub(crate) mod winograd;
@@ -320,6 +321,47 @@ impl NativeGraph {
                                 );
                             }
                         }
+                    }
+                    Step::Nearest { shape, feats, norms, out, panels, rows, index } => {
+                        let nr = th.kind.nr();
+                        let bases = Bases([r(*feats), r(*panels), r(*norms)]);
+                        let outs = Bases([r(*rows), r(*out), ix(*index) as *const f32]);
+                        // Disjoint channels (depth rows of the panels) per part.
+                        spread(th, shape.n * shape.c, &|p, parts| {
+                            let [f, panels, _] = bases.get();
+                            let (n, lo) = kernels::outer_part(shape.c, p, parts);
+                            shape.pack(f, panels as *mut f32, lo..lo + n, nr);
+                        });
+                        // Block b of rows on thread t, in thread t's rows and indices.
+                        th.pool.run(shape.blocks(), &|blk, t| {
+                            let [f, panels, norms] = bases.get();
+                            let [g, out, index] = outs.get();
+                            let g = (g as *mut f32).add(t * shape.rows_len());
+                            let i0 = blk * nearest::ROWS;
+                            let rows = i0..(i0 + nearest::ROWS).min(shape.n);
+                            gemm(
+                                th.kind,
+                                rows.len(),
+                                shape.n,
+                                shape.c,
+                                gemm::Operand::Strided { ptr: f.add(i0 * shape.c), outer: shape.c as isize, depth: 1 },
+                                gemm::Operand::Panels { ptr: panels, rows: shape.n, k: shape.c },
+                                g,
+                                shape.n,
+                                &Epilogue::default(),
+                                &th.pool,
+                                &th.scratch,
+                                Some(t),
+                            );
+                            shape.select(
+                                th.kind,
+                                g,
+                                norms,
+                                rows,
+                                out as *mut f32,
+                                (index as *mut i64).add(t * shape.k),
+                            );
+                        });
                     }
                     Step::Attention { shape, q, k, v, out, scratch } => {
                         let bases = Bases([r(*q), r(*k), r(*v)]);

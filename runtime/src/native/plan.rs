@@ -13,6 +13,7 @@ use tract_onnx::pb::{self, ModelProto, NodeProto, TensorProto};
 use super::attention;
 use super::gemm::{KernelKind, Operand, Packed};
 use super::kernels::{Binary, BinaryOp, ConvShape, Copy, MAX_RANK, UnaryOp, coalesce, contiguous};
+use super::nearest;
 use super::winograd::Winograd;
 
 /// Why a graph could not be planned.
@@ -166,6 +167,18 @@ pub(crate) enum Step {
         transformed: Loc,
         products: Loc,
         residual: Option<Loc>,
+    },
+    /// Density-biased sampling's k nearest distances per token, fused (see [`nearest`]).
+    Nearest {
+        shape: nearest::Shape,
+        feats: Loc,
+        norms: Loc,
+        out: Loc,
+        /// The tokens transposed into the product's panels, each thread's block of rows, and
+        /// each thread's k indices (discarded).
+        panels: Loc,
+        rows: Loc,
+        index: Loc,
     },
     /// Scaled-dot-product attention over all heads, fused (see [`attention`]).
     Attention {
@@ -363,14 +376,21 @@ pub(crate) fn compile(
         inputs.push(id);
     }
     let mut fusion = count_readers(graph);
-    // Attention chains run as one fused step where their last node stands; their other nodes are
-    // held back, and planned one by one there if the chain's shapes do not fit the fused kernel.
-    let chains = attention::find(graph);
+    // Fused chains (attention, neighbour distances) run as one step where their last node stands;
+    // their other nodes are held back, and planned one by one there if the chain's shapes do not
+    // fit the fused kernel.
+    let mut chains: Vec<(Vec<usize>, Chain)> = Vec::new();
+    chains.extend(attention::find(graph).into_iter().map(|p| (p.nodes.clone(), Chain::Attention(p))));
+    chains.extend(nearest::find(graph).into_iter().map(|p| (p.nodes.clone(), Chain::Nearest(p))));
     let mut held: HashMap<usize, usize> = HashMap::new();
     let mut at_last: HashMap<usize, usize> = HashMap::new();
-    for (c, p) in chains.iter().enumerate() {
-        let last = p.last();
-        for &n in &p.nodes {
+    for (c, (nodes, _)) in chains.iter().enumerate() {
+        let last = nodes.iter().copied().max().unwrap_or(0);
+        // A node claimed by two chains stays unfused in both.
+        if nodes.iter().any(|n| held.contains_key(n) || at_last.contains_key(n)) {
+            continue;
+        }
+        for &n in nodes {
             if n != last {
                 held.insert(n, c);
             }
@@ -382,9 +402,13 @@ pub(crate) fn compile(
             continue;
         }
         if let Some(&c) = at_last.get(&i) {
-            let p = &chains[c];
-            if !plan_attention(&mut b, &mut fusion, p, node)? {
-                let mut nodes = p.nodes.clone();
+            let (nodes, chain) = &chains[c];
+            let fused = match chain {
+                Chain::Attention(p) => plan_attention(&mut b, &mut fusion, p, node)?,
+                Chain::Nearest(p) => plan_nearest(&mut b, &mut fusion, p, node)?,
+            };
+            if !fused {
+                let mut nodes = nodes.clone();
                 nodes.sort_unstable();
                 for n in nodes {
                     plan_node(&mut b, &mut fusion, &graph.node[n])?;
@@ -1000,6 +1024,61 @@ fn plan_node(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto) -> Result<(
 }
 
 /// The open fusable product whose output `v` is, when `node` is its only reader.
+/// A chain of nodes the plan runs as one fused step.
+enum Chain {
+    Attention(attention::Pattern),
+    Nearest(nearest::Pattern),
+}
+
+/// Plans a found neighbour-distance chain as one [`Step::Nearest`]; `false` (nothing planned)
+/// when its shapes are not the ones the fused kernel takes.
+fn plan_nearest(
+    b: &mut Builder,
+    fusion: &mut Fusion,
+    p: &nearest::Pattern,
+    last: &NodeProto,
+) -> Result<bool, PlanError> {
+    let id_of = |b: &Builder, n: &str| b.names.get(n).copied();
+    let (Some(f), Some(norms), Some(two), Some(floor), Some(k)) =
+        (id_of(b, &p.feats), id_of(b, &p.norms), id_of(b, &p.two), id_of(b, &p.floor), id_of(b, &p.k))
+    else {
+        return Ok(false);
+    };
+    let (Some(&[two]), Some(&[floor])) = (b.const_f32(two), b.const_f32(floor)) else { return Ok(false) };
+    let Some(&[k]) = b.values[k].ints.as_deref() else { return Ok(false) };
+    let (n, c) = match b.values[f].shape.as_slice() {
+        &[1, n, c] => (n, c),
+        _ => return Ok(false),
+    };
+    if b.values[norms].shape != [1, n, 1] || k < 1 || k as usize > n || b.values[f].int || b.values[norms].int {
+        return Ok(false);
+    }
+    let shape = nearest::Shape { n, c, k: k as usize, two, floor };
+    b.macs += (n * n * c) as u64;
+    let out = b.add(&p.out, vec![1, n, k as usize], false);
+    let panels = b.temp(shape.panels_len(b.kind.nr()));
+    let rows = b.temp(b.threads * shape.rows_len());
+    let index = b.values.len();
+    b.values.push(Value { shape: vec![b.threads * k as usize], int: true, loc: None, alias_of: None, ints: None });
+    b.push(
+        fusion,
+        &last.name,
+        vec![f, norms],
+        vec![out],
+        vec![panels, rows, index],
+        Box::new(move |l| Step::Nearest {
+            shape,
+            feats: l(f),
+            norms: l(norms),
+            out: l(out),
+            panels: l(panels),
+            rows: l(rows),
+            index: l(index),
+        }),
+    );
+    Ok(true)
+}
+
 /// Plans a found attention chain as one [`Step::Attention`]; `false` (nothing planned) when its
 /// shapes are not the ones the fused kernel takes.
 fn plan_attention(
@@ -1409,6 +1488,7 @@ impl Step {
             }
             Step::Winograd { conv, batch, .. } => (batch * conv.cout * conv.cin * 9 * conv.h * conv.w) as u64,
             Step::Attention { shape, .. } => shape.macs(),
+            Step::Nearest { shape, .. } => (shape.n * shape.n * shape.c) as u64,
             _ => 0,
         }
     }
@@ -1430,6 +1510,7 @@ impl Step {
             Step::Gather { .. } => "gather",
             Step::AveragePool { .. } => "average_pool",
             Step::Attention { .. } => "attention",
+            Step::Nearest { .. } => "nearest",
         }
     }
 }

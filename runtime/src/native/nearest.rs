@@ -1,0 +1,213 @@
+//! Density-biased sampling's neighbour distances, fused: the exporter's chain (the pairwise
+//! distances of the N scene tokens written as torch.cdist computes them, `sqrt(max(|a|^2 + |b|^2
+//! - 2 a.b, floor))`, then the k smallest per token through `TopK(-d)`) run a block of rows at a
+//! time, so the N x N matrix never exists.
+//!
+//! Why: unfused, the chain is six passes over an N x N matrix (9.4 M values, 38 MB for three
+//! cameras) plus a top-k scan; fused, one block of rows stays in L2 from the product to the top-k.
+//! Each element goes through the same f32 operations in the same order as the unfused steps, so
+//! the result is the same to the bit.
+//!
+//! It must never allocate; a chain of any other shape is planned node by node.
+
+use std::collections::HashMap;
+
+use tract_onnx::pb::GraphProto;
+
+use super::KernelKind;
+use super::kernels::PanelRow;
+
+/// Rows of the distance matrix per task.
+pub(crate) const ROWS: usize = 16;
+
+/// One found chain.
+#[derive(Debug, Clone)]
+pub(crate) struct Pattern {
+    /// Graph nodes replaced; the TopK (the last) is where the fused step runs.
+    pub(crate) nodes: Vec<usize>,
+    /// The tokens (1, N, C).
+    pub(crate) feats: String,
+    /// Their squared norms (1, N, 1), computed before the chain.
+    pub(crate) norms: String,
+    /// The constant the product is multiplied by (2) and the floor under the squared distance.
+    pub(crate) two: String,
+    pub(crate) floor: String,
+    /// TopK's k (an i64 initializer) and its values output (1, N, k).
+    pub(crate) k: String,
+    pub(crate) out: String,
+}
+
+/// Every neighbour-distance chain of `graph` whose intermediates have no other reader.
+pub(crate) fn find(graph: &GraphProto) -> Vec<Pattern> {
+    let mut producer: HashMap<&str, usize> = HashMap::new();
+    let mut readers: HashMap<&str, usize> = HashMap::new();
+    for (i, n) in graph.node.iter().enumerate() {
+        for o in &n.output {
+            producer.insert(o.as_str(), i);
+        }
+        for x in &n.input {
+            *readers.entry(x.as_str()).or_default() += 1;
+        }
+    }
+    let outputs: Vec<&str> = graph.output.iter().map(|o| o.name.as_str()).collect();
+    let read = |v: &str| readers.get(v).copied().unwrap_or(0) + if outputs.contains(&v) { 2 } else { 0 };
+    let private = |v: &str, op: &str| -> Option<usize> {
+        let p = producer.get(v).copied()?;
+        (read(v) == 1 && graph.node[p].op_type == op).then_some(p)
+    };
+    let init = |n: &str| graph.initializer.iter().any(|t| t.name == n);
+    let perm = |i: usize| graph.node[i].attribute.iter().find(|a| a.name == "perm").map(|a| a.ints.clone());
+    let attr = |i: usize, name: &str, default: i64| {
+        graph.node[i].attribute.iter().find(|a| a.name == name).map_or(default, |a| a.i)
+    };
+    let mut found = Vec::new();
+    for (ti, top) in graph.node.iter().enumerate() {
+        if top.op_type != "TopK" || top.input.len() != 2 || top.output.len() != 2 {
+            continue;
+        }
+        let chain = || -> Option<Pattern> {
+            // Values only: nobody may read the indices, and the k largest of -d.
+            (read(&top.output[1]) == 0 && attr(ti, "largest", 1) == 1 && attr(ti, "axis", -1) == 2).then_some(())?;
+            (init(&top.input[1])).then_some(())?;
+            let neg = private(&top.input[0], "Neg")?;
+            let sqrt = private(&graph.node[neg].input[0], "Sqrt")?;
+            let max = private(&graph.node[sqrt].input[0], "Max")?;
+            let [d2, floor] = [&graph.node[max].input[0], graph.node[max].input.get(1)?];
+            init(floor).then_some(())?;
+            let sub = private(d2, "Sub")?;
+            let [sum, gram2] = [&graph.node[sub].input[0], graph.node[sub].input.get(1)?];
+            let add = private(sum, "Add")?;
+            let mul = private(gram2, "Mul")?;
+            let [gram, two] = [&graph.node[mul].input[0], graph.node[mul].input.get(1)?];
+            init(two).then_some(())?;
+            let mm = private(gram, "MatMul")?;
+            let [feats, ft] = [&graph.node[mm].input[0], graph.node[mm].input.get(1)?];
+            let t_feats = private(ft, "Transpose")?;
+            (graph.node[t_feats].input[0] == *feats && perm(t_feats)? == [0, 2, 1]).then_some(())?;
+            let [norms, nt] = [&graph.node[add].input[0], graph.node[add].input.get(1)?];
+            let t_norms = private(nt, "Transpose")?;
+            (graph.node[t_norms].input[0] == *norms && perm(t_norms)? == [0, 2, 1]).then_some(())?;
+            Some(Pattern {
+                nodes: vec![t_feats, mm, mul, t_norms, add, sub, max, sqrt, neg, ti],
+                feats: feats.clone(),
+                norms: norms.clone(),
+                two: two.clone(),
+                floor: floor.clone(),
+                k: top.input[1].clone(),
+                out: top.output[0].clone(),
+            })
+        };
+        if let Some(p) = chain() {
+            found.push(p);
+        }
+    }
+    found
+}
+
+/// One planned chain: `n` tokens of `c` channels, the `k` nearest kept.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Shape {
+    pub(crate) n: usize,
+    pub(crate) c: usize,
+    pub(crate) k: usize,
+    pub(crate) two: f32,
+    pub(crate) floor: f32,
+}
+
+impl Shape {
+    /// Floats of the transposed tokens in the product's panel layout (`nr` columns per panel).
+    pub(crate) fn panels_len(&self, nr: usize) -> usize {
+        self.c * self.n.div_ceil(nr) * nr
+    }
+
+    /// Floats of one thread's block of distance rows.
+    pub(crate) fn rows_len(&self) -> usize {
+        ROWS * self.n
+    }
+
+    pub(crate) fn blocks(&self) -> usize {
+        self.n.div_ceil(ROWS)
+    }
+
+    /// Writes channels `channels` of the tokens `f (n, c)` as depth rows of the product's right
+    /// operand (c x n) in panels.
+    ///
+    /// # Safety
+    /// `f` holds `n * c` values, `panels` [`Self::panels_len`].
+    pub(crate) unsafe fn pack(&self, f: *const f32, panels: *mut f32, channels: std::ops::Range<usize>, nr: usize) {
+        for ch in channels {
+            // SAFETY: row ch of the panels (caller); the cursor writes n padded to a panel.
+            let mut row = unsafe { PanelRow::new(panels, ch, self.c, self.n, nr) };
+            for j in 0..self.n {
+                // SAFETY: token j, channel ch (caller).
+                row.put(unsafe { *f.add(j * self.c + ch) });
+            }
+            row.zeros(self.n.div_ceil(nr) * nr - self.n);
+        }
+    }
+
+    /// Turns the products `g` of rows `rows` (one per row, `n` wide, in place) into `-distance`
+    /// exactly as the unfused steps do, and keeps each row's k largest in `out (n, k)`.
+    ///
+    /// # Safety
+    /// `g` holds `rows.len() * n`, `norms` `n`, `out` `n * k` values, `index` `k`; `kind`'s
+    /// target features are present.
+    pub(crate) unsafe fn select(
+        &self,
+        kind: KernelKind,
+        g: *mut f32,
+        norms: *const f32,
+        rows: std::ops::Range<usize>,
+        out: *mut f32,
+        index: *mut i64,
+    ) {
+        // SAFETY: forwarded; the kind was detected on this CPU.
+        unsafe {
+            match kind {
+                #[cfg(target_arch = "x86_64")]
+                KernelKind::Avx512 => select_avx512(self, g, norms, rows, out, index),
+                _ => select_rows(self, g, norms, rows, out, index),
+            }
+        }
+    }
+}
+
+/// [`select_rows`] compiled for AVX-512: the distance pass and top-k's 16-wide skip test then
+/// run 16 lanes at a time instead of SSE's 4.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn select_avx512(
+    sh: &Shape,
+    g: *mut f32,
+    norms: *const f32,
+    rows: std::ops::Range<usize>,
+    out: *mut f32,
+    index: *mut i64,
+) {
+    // SAFETY: forwarded.
+    unsafe { select_rows(sh, g, norms, rows, out, index) }
+}
+
+#[inline(always)]
+unsafe fn select_rows(
+    sh: &Shape,
+    g: *mut f32,
+    norms: *const f32,
+    rows: std::ops::Range<usize>,
+    out: *mut f32,
+    index: *mut i64,
+) {
+    // SAFETY: the caller's sizes.
+    let norms = unsafe { std::slice::from_raw_parts(norms, sh.n) };
+    for (r, i) in rows.enumerate() {
+        // SAFETY: row r of the block (caller).
+        let row = unsafe { std::slice::from_raw_parts_mut(g.add(r * sh.n), sh.n) };
+        let ni = norms[i];
+        for (d, &nj) in row.iter_mut().zip(norms) {
+            // Add(norms, norms^T), Sub(., Mul(gram, two)), Max(., floor), Sqrt, Neg.
+            *d = -((ni + nj) - *d * sh.two).max(sh.floor).sqrt();
+        }
+        // SAFETY: row i of the output, k indices (caller).
+        unsafe { super::kernels::top_k_row(row, out.add(i * sh.k), index, sh.k, true) };
+    }
+}
