@@ -11,6 +11,10 @@
 //! It must never allocate or read outside the views the planner checked; a chain that does not fit
 //! (other shapes, a reader outside the chain) is planned node by node as before.
 
+// The tiles index accumulators, rows and lanes by the same counters; iterator forms would hide the
+// register tile's shape.
+#![allow(clippy::needless_range_loop)]
+
 use std::collections::HashMap;
 
 use tract_onnx::pb::{GraphProto, NodeProto};
@@ -203,6 +207,7 @@ pub(crate) fn find(graph: &GraphProto) -> Vec<Pattern> {
 /// `q`, `k`, `v` readable and `out` writable over every (head, token, dim) of their views,
 /// `scratch` writable over [`Shape::scratch_per_thread`] floats and used by no other thread, and
 /// `kind`'s target features present.
+#[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn run_head(
     kind: KernelKind,
     sh: &Shape,
@@ -377,7 +382,15 @@ mod x86 {
         let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
         let f = _mm512_fmsub_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E), n);
         // 2^f = e^(f ln 2): Taylor coefficients ln2^k / k!.
-        let c = [1.0f32, 0.693_147_2, 0.240_226_5, 0.055_504_11, 0.009_618_129, 0.001_333_355_8, 0.000_154_035_3];
+        let c = [
+            1.0f32,
+            std::f32::consts::LN_2,
+            0.240_226_5,
+            0.055_504_11,
+            0.009_618_129,
+            0.001_333_355_8,
+            0.000_154_035_3,
+        ];
         let mut p = _mm512_set1_ps(c[6]);
         for &ck in c[..6].iter().rev() {
             p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(ck));

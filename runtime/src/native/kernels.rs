@@ -463,7 +463,7 @@ pub(crate) unsafe fn top_k_row(x: &[f32], values: *mut f32, indices: *mut i64, k
         const L: usize = 16;
         let mut i = 0usize;
         while i < len {
-            if count == k && i % L == 0 && i + L <= len {
+            if count == k && i.is_multiple_of(L) && i + L <= len {
                 // Once k are kept most values lose: test 16 against the k-th at once
                 // (branch-free, so it vectorises) and skip them all when none wins.
                 let worst = vals[k - 1];

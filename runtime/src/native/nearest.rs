@@ -1,7 +1,7 @@
 //! Density-biased sampling's neighbour distances, fused: the exporter's chain (the pairwise
-//! distances of the N scene tokens written as torch.cdist computes them, `sqrt(max(|a|^2 + |b|^2
-//! - 2 a.b, floor))`, then the k smallest per token through `TopK(-d)`) run a block of rows at a
-//! time, so the N x N matrix never exists.
+//! distances of the N scene tokens written as torch.cdist computes them,
+//! `sqrt(max(|a|^2 + |b|^2 - 2 a.b, floor))`, then the k smallest per token through `TopK(-d)`)
+//! run a block of rows at a time, so the N x N matrix never exists.
 //!
 //! Why: unfused, the chain is six passes over an N x N matrix (9.4 M values, 38 MB for three
 //! cameras) plus a top-k scan; fused, one block of rows stays in L2 from the product to the top-k.

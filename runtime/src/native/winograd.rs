@@ -10,6 +10,10 @@
 //! It must never allocate or read outside the buffers the planner sized
 //! ([`Winograd::transformed_len`], [`Winograd::products_len`]).
 
+// The transforms index tile rows, columns and lanes by the same counters; iterator forms would hide
+// the 4x4 structure of B^T d B.
+#![allow(clippy::needless_range_loop)]
+
 use super::gemm::{KernelKind, Packed};
 use super::kernels::PanelRow;
 
