@@ -62,6 +62,10 @@ enum Command {
         steps: usize,
         #[arg(long, default_value_t = 3)]
         warmup: usize,
+        /// Also time the steps with Burn running the frozen CLIP trunk (training runs it on the
+        /// native plan), in the same run, and print the ratio.
+        #[arg(long)]
+        compare_trunk: bool,
     },
     /// Trace a Burn record to a model artifact: encoder.onnx, denoiser.onnx, manifest.toml.
     Export {
@@ -188,11 +192,17 @@ fn run(cli: Cli) -> Result<()> {
                 println!("checkpoint {}; log and loss curve in {}", c.display(), report.output_dir.display());
             }
         }
-        Command::BenchTrain { config, batch, cameras, steps, warmup } => {
+        Command::BenchTrain { config, batch, cameras, steps, warmup, compare_trunk } => {
             let mut cfg: PolicyConfig = load(&config)?;
             cfg.cameras.truncate(cameras.max(1));
-            let r = train::bench::bench(&cfg, batch, warmup, steps, &device)?;
-            println!("{}", r.summary(&format!("{} ({} camera)", cfg.name, cfg.cameras.len())));
+            let what = format!("{} ({} camera)", cfg.name, cfg.cameras.len());
+            let r = train::bench::bench(&cfg, batch, warmup, steps, &device, true)?;
+            println!("{}", r.summary(&what));
+            if compare_trunk {
+                let burn = train::bench::bench(&cfg, batch, warmup, steps, &device, false)?;
+                println!("{}", burn.summary(&format!("{what}, frozen trunk in Burn")));
+                println!("native trunk: {:.2}x the samples/s of Burn's", r.samples_per_s() / burn.samples_per_s());
+            }
         }
         Command::Info { config, text_len } => {
             let cfg: PolicyConfig = load(&config)?;

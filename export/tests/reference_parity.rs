@@ -111,6 +111,7 @@ fn imported_checkpoint_reproduces_the_official_outputs() {
         scene_xyz: Tensor::from_data(TensorData::new(xyz, [1, 1024, 3]), &device),
         text: case.tensor("input.text_features", &device),
         proprio: case.tensor("input.proprio", &device),
+        trunk: None,
     };
 
     let enc = model.encode(&obs).unwrap();

@@ -45,7 +45,7 @@ fn tiny_policy_learns_the_generated_episodes() {
     let (min, max) = model.workspace().unwrap();
     assert_eq!((min, max), ds.workspace(setup.train.workspace_buffer), "workspace bounds travel with the model");
     let batcher = Batcher::new(&setup.policy, Workspace::new(min, max).unwrap(), None, None);
-    let v = validate(&model, &ds, &batcher, &setup, &ds.train, &device).unwrap();
+    let v = validate(&model, &ds, &batcher, &setup, &ds.train, &device, None).unwrap();
     println!(
         "training observations: mean position error {:.1} mm, {:.0}% within 1 cm; took {:?}",
         1000.0 * v.mean_pos_error,
@@ -54,7 +54,7 @@ fn tiny_policy_learns_the_generated_episodes() {
     );
     device.seed(11);
     let untrained = FlowMatchActor::random(&setup.policy, (min, max), &device);
-    let before = validate(&untrained, &ds, &batcher, &setup, &ds.train, &device).unwrap();
+    let before = validate(&untrained, &ds, &batcher, &setup, &ds.train, &device, None).unwrap();
     println!("untrained: mean position error {:.1} mm", 1000.0 * before.mean_pos_error);
     assert!(
         v.mean_pos_error < MAX_ERROR_RATIO * before.mean_pos_error,

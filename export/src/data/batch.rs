@@ -171,6 +171,7 @@ impl Batch {
             scene_xyz: Tensor::from_data(t(&self.xyz, vec![b, cfg.scene_tokens(), 3]), device),
             text: Tensor::from_data(t(&self.text, vec![b, self.text_len, cfg.text_dim]), device),
             proprio: Tensor::from_data(t(&self.proprio, vec![b, cfg.nhist, cfg.nhand, 8]), device),
+            trunk: None,
         }
     }
 

@@ -42,6 +42,10 @@ pub struct Observation {
     pub text: Tensor<3>,
     /// (B, nhist, nhand, 8): xyz, quaternion xyzw, openness (only xyz is used).
     pub proprio: Tensor<4>,
+    /// The frozen CLIP trunk's res3, res4, res5 of the B x ncam images, computed outside the
+    /// model (training runs the trunk on the native plan, see `train::trunk`); `None` runs it
+    /// here. Ignored by the compact backbone.
+    pub trunk: Option<[Tensor<4>; 3]>,
 }
 
 /// What the denoiser reuses at every step.
@@ -130,13 +134,14 @@ impl Encoder {
     }
 
     /// Stride-8 features of every camera as scene tokens (B, ncam * h * w, C).
-    fn scene_tokens(&self, rgb: Tensor<5>) -> Tensor<3> {
+    fn scene_tokens(&self, rgb: Tensor<5>, trunk_out: Option<[Tensor<4>; 3]>) -> Tensor<3> {
         let [b, ncam, _, h, w] = rgb.dims();
         let x = rgb.reshape([b * ncam, 3, h, w]);
         let x = (x - self.normalize_mean.val()) / self.normalize_std.val();
-        let feats = match (&self.backbone, &self.feature_pyramid, &self.compact_backbone) {
-            (Some(trunk), Some(fpn), _) => fpn.forward(trunk.forward(x)),
-            (_, _, Some(compact)) => compact.forward(x),
+        let feats = match (&self.backbone, &self.feature_pyramid, &self.compact_backbone, trunk_out) {
+            (Some(_), Some(fpn), _, Some(res)) => fpn.forward(res),
+            (Some(trunk), Some(fpn), _, None) => fpn.forward(trunk.forward(x)),
+            (_, _, Some(compact), _) => compact.forward(x),
             _ => unreachable!("Encoder::new builds exactly one backbone"),
         };
         let [_, c, fh, fw] = feats.dims();
@@ -146,7 +151,7 @@ impl Encoder {
     }
 
     pub(crate) fn forward(&self, obs: &Observation) -> EncoderOutput {
-        let scene = self.scene_tokens(obs.rgb.clone());
+        let scene = self.scene_tokens(obs.rgb.clone(), obs.trunk.clone());
         let [b, n, _] = scene.dims();
         let instr_feats = self.instruction_encoder.forward(obs.text.clone());
         let scene_feats = self.vl_attention.forward(

@@ -70,6 +70,7 @@ impl Inputs {
             scene_xyz: Tensor::from_data(t(&self.scene_xyz, vec![1, m.policy.scene_tokens(), 3]), device),
             text: Tensor::from_data(t(&self.text, vec![1, m.text_tokens, m.policy.text_dim]), device),
             proprio: Tensor::from_data(t(&self.proprio, vec![1, m.nhist, m.nhand, 8]), device),
+            trunk: None,
         }
     }
 }

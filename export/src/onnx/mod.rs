@@ -27,6 +27,7 @@ use flowactor_runtime::artifact::{
 };
 use flowactor_runtime::config::PolicyConfig;
 use prost::Message;
+use tract_onnx::pb;
 
 use crate::model::position::sinusoid_frequencies;
 use crate::model::{FlowMatchActor, ModelError, read};
@@ -49,6 +50,28 @@ pub enum ExportError {
     Manifest(String),
     #[error("internal error while tracing {0}")]
     Internal(&'static str),
+}
+
+/// The frozen CLIP trunk alone (training runs it on the native plan, see `train::trunk`): one
+/// image `images` (1, 3, H, W) in [0, 1] -> `res3` (1, 512, H/8, W/8), `res4` (1, 1024, H/16,
+/// W/16), `res5` (1, 2048, H/32, W/32), CLIP's normalisation included. `None` for the compact
+/// backbone, which is trained.
+pub(crate) fn trunk_model(model: &FlowMatchActor, h: usize, w: usize) -> Result<Option<pb::ModelProto>, ExportError> {
+    let enc = &model.encoder;
+    let Some(trunk) = &enc.backbone else { return Ok(None) };
+    let mut g = Graph::new("flowactor_clip_trunk");
+    let x = g.input("images", &[1, 3, h, w]);
+    let res = g.scoped("encoder", |g| -> Result<_, ExportError> {
+        let mean = g.weight("normalize.mean", values(&enc.normalize_mean)?, &[1, 3, 1, 1]);
+        let std = g.weight("normalize.std", values(&enc.normalize_std)?, &[1, 3, 1, 1]);
+        let x = g.sub(&x, &mean);
+        let x = g.div(&x, &std);
+        emit::clip_rn50(g, trunk, &x)
+    })?;
+    for ((name, value), (c, s)) in ["res3", "res4", "res5"].iter().zip(&res).zip([(512, 8), (1024, 16), (2048, 32)]) {
+        g.output(name, value, &[1, c, h / s, w / s]);
+    }
+    Ok(Some(g.into_model()))
 }
 
 fn spec(name: &str, shape: &[usize]) -> TensorSpec {

@@ -37,6 +37,11 @@ pub fn quantile(v: &[f64], q: f64) -> f64 {
 }
 
 impl BenchResult {
+    /// Samples per second at the median step.
+    pub fn samples_per_s(&self) -> f64 {
+        self.batch as f64 / quantile(&self.steps, 0.5)
+    }
+
     pub fn summary(&self, name: &str) -> String {
         let ms = |v: &[f64], q| 1000.0 * quantile(v, q);
         format!(
@@ -53,6 +58,11 @@ impl BenchResult {
     }
 }
 
+/// Threads for the native trunk: every core (Burn's backend is idle while it runs).
+pub(crate) fn threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 /// Times `steps` training steps (after `warmup` untimed ones) of `cfg` at batch `batch`.
 pub fn bench(
     cfg: &PolicyConfig,
@@ -60,6 +70,7 @@ pub fn bench(
     warmup: usize,
     steps: usize,
     device: &Device,
+    native_trunk: bool,
 ) -> Result<BenchResult, TrainError> {
     device.seed(0);
     let mut model = FlowMatchActor::random(cfg, ([-1.0; 3], [1.0; 3]), device).train();
@@ -70,6 +81,7 @@ pub fn bench(
         scene_xyz: Tensor::random([batch, cfg.scene_tokens(), 3], Distribution::Uniform(-1.0, 1.0), &ad),
         text: Tensor::random([batch, FALLBACK_TOKENS, cfg.text_dim], Distribution::Normal(0.0, 1.0), &ad),
         proprio: Tensor::random([batch, cfg.nhist, cfg.nhand, 8], Distribution::Uniform(-1.0, 1.0), &ad),
+        trunk: None,
     };
     let dims = [batch, cfg.horizon, cfg.nhand, ACTION_DIM];
     let x0 = Tensor::random(dims, Distribution::Uniform(-1.0, 1.0), &ad);
@@ -86,9 +98,16 @@ pub fn bench(
     let mut optim = AdamW::new(&optim_cfg);
     let mut rng = Rng::new(0);
     let mut r = BenchResult { batch, steps: vec![], forward: vec![], backward: vec![], optimizer: vec![] };
+    // What training does (`super::trunk`), or Burn's own trunk inside the forward pass.
+    let mut trunk = if native_trunk { super::trunk::NativeTrunk::new(&model, h, w, threads())? } else { None };
+    let rgb = obs.rgb.clone().into_data().try_to_vec::<f32>().map_err(|e| TrainError::Internal(format!("{e:?}")))?;
+    let mut obs = obs;
     for i in 0..warmup + steps {
         let t0 = Instant::now();
         let (eps, t) = draw_noise(&mut rng, dims, 1.5, &ad);
+        if let Some(trunk) = trunk.as_mut() {
+            obs.trunk = Some(trunk.features(&rgb, &ad)?);
+        }
         let enc = model.encode(&obs)?;
         let l = flow_loss(&model, &enc, x0.clone(), open.clone(), eps, t, &weights);
         // Reading the loss forces the forward pass to finish (the device may be asynchronous).

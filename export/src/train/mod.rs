@@ -16,6 +16,7 @@ pub mod log;
 pub mod loss;
 pub mod optim;
 pub mod rng;
+pub mod trunk;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -237,6 +238,10 @@ pub fn train(config_path: &Path, opts: &TrainOptions) -> Result<TrainReport, Tra
         ),
         None => val_batcher,
     };
+    // The frozen CLIP trunk runs on the native plan (see `trunk`); built once, its weights never
+    // change. None for the compact backbone.
+    let [h, w] = cfg.image_size;
+    let mut native_trunk = trunk::NativeTrunk::new(&model, h, w, bench::threads())?;
     let mut model = model.train();
     let mut log = Log::open(&output, state.step)?;
     let stop = opts.stop_at.unwrap_or(tc.steps).min(tc.steps);
@@ -264,7 +269,10 @@ pub fn train(config_path: &Path, opts: &TrainOptions) -> Result<TrainReport, Tra
         let indices = state.next_batch(&dataset.train, b);
         let samples = indices.iter().map(|&i| dataset.load(i)).collect::<Result<Vec<_>, _>>()?;
         let batch = batcher.make(&dataset, &samples, Some(&mut state.rng))?;
-        let obs = batch.observation(cfg, &train_device);
+        let mut obs = batch.observation(cfg, &train_device);
+        if let Some(trunk) = native_trunk.as_mut() {
+            obs.trunk = Some(trunk.features(&batch.rgb, &train_device)?);
+        }
         let (x0, open) = batch.targets(cfg, &train_device);
         let (eps, t) = loss::draw_noise(&mut state.rng, x0.dims(), tc.logit_normal_std, &train_device);
         let enc = model.encode(&obs)?;
@@ -295,7 +303,8 @@ pub fn train(config_path: &Path, opts: &TrainOptions) -> Result<TrainReport, Tra
         };
         let last = state.step == stop;
         if !dataset.val.is_empty() && (state.step.is_multiple_of(tc.validate_every) || state.step == tc.steps) {
-            let v = validate(&model.valid(), &dataset, &val_batcher, &setup, &dataset.val, &device)?;
+            let v =
+                validate(&model.valid(), &dataset, &val_batcher, &setup, &dataset.val, &device, native_trunk.as_mut())?;
             record.val_loss = Some(v.loss);
             record.val_pos_acc_1cm = Some(v.pos_acc_1cm);
             report.validations.push((state.step, v));
@@ -330,6 +339,7 @@ pub fn validate(
     setup: &TrainingSetup,
     indices: &[usize],
     device: &Device,
+    mut native_trunk: Option<&mut trunk::NativeTrunk>,
 ) -> Result<Validation, TrainError> {
     let cfg = &setup.policy;
     let tc = &setup.train;
@@ -340,7 +350,10 @@ pub fn validate(
     for chunk in chosen.chunks(tc.batch_size) {
         let samples = chunk.iter().map(|&i| dataset.load(i)).collect::<Result<Vec<_>, _>>()?;
         let batch: Batch = batcher.make(dataset, &samples, None)?;
-        let obs = batch.observation(cfg, device);
+        let mut obs = batch.observation(cfg, device);
+        if let Some(trunk) = native_trunk.as_mut() {
+            obs.trunk = Some(trunk.features(&batch.rgb, device)?);
+        }
         let (x0, open) = batch.targets(cfg, device);
         let dims = x0.dims();
         let (eps, t) = loss::draw_noise(&mut rng, dims, tc.logit_normal_std, device);

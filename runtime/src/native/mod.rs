@@ -22,6 +22,42 @@ use gemm::{Aligned, Epilogue, Scratch, gemm};
 use plan::{Loc, Plan, Step, operand};
 use pool::Pool;
 
+/// One ONNX graph compiled into the native plan on its own, outside a policy artifact: what
+/// training uses to run the frozen CLIP trunk (a pure function of the image) at the plan's speed
+/// instead of the training framework's.
+#[derive(Debug)]
+pub struct StaticGraph {
+    graph: NativeGraph,
+}
+
+impl StaticGraph {
+    /// Plans `model` for `inputs` (name and shape, in the graph's input order) on a pool of
+    /// `threads` (the caller counts as one).
+    pub fn new(
+        model: &tract_onnx::pb::ModelProto,
+        inputs: &[(String, Vec<usize>)],
+        threads: usize,
+    ) -> Result<Self, PlanError> {
+        let threads = Threads::new(threads, false).map_err(|e| PlanError::Graph(format!("thread pool: {e}")))?;
+        Ok(Self { graph: NativeGraph::new(model, inputs, threads)? })
+    }
+
+    /// Input `i`, to fill before [`Self::run`].
+    pub fn input_mut(&mut self, i: usize) -> &mut [f32] {
+        self.graph.input_mut(i)
+    }
+
+    /// Runs the graph; allocates nothing.
+    pub fn run(&mut self) -> Result<(), RunError> {
+        self.graph.run()
+    }
+
+    /// Output `i` of the last run.
+    pub fn output(&self, i: usize) -> &[f32] {
+        self.graph.output(i)
+    }
+}
+
 /// The pool and packing buffers that every graph of one policy shares.
 #[derive(Debug)]
 pub(crate) struct Threads {
