@@ -31,6 +31,7 @@ fn observation(cfg: &PolicyConfig, device: &Device) -> Observation {
         text: Tensor::random([1, 7, cfg.text_dim], Distribution::Normal(0.0, 1.0), device),
         proprio: Tensor::random([1, cfg.nhist, cfg.nhand, 8], Distribution::Uniform(-0.3, 0.3), device),
         trunk: None,
+        dropout: None,
     }
 }
 

@@ -112,6 +112,7 @@ fn imported_checkpoint_reproduces_the_official_outputs() {
         text: case.tensor("input.text_features", &device),
         proprio: case.tensor("input.proprio", &device),
         trunk: None,
+        dropout: None,
     };
 
     let enc = model.encode(&obs).unwrap();

@@ -32,8 +32,12 @@ fn weights(model: &FlowMatchActor) -> Vec<(usize, Vec<f32>)> {
 /// Weights (rank, values), optimiser file, state file, logged losses.
 type Outcome = (Vec<(usize, Vec<f32>)>, Vec<u8>, Vec<u8>, Vec<f32>);
 
-fn run(name: &str, split: bool) -> Outcome {
+fn run(name: &str, split: bool, dropout: &str) -> Outcome {
     let config = tiny_setup(name, 3, &tiny_train_file(N, N / 2, N, 1e-3));
+    let policy = config.parent().unwrap().join("tiny-policy.toml");
+    let text = std::fs::read_to_string(&policy).unwrap();
+    assert!(text.contains("dropout = 0.0"));
+    std::fs::write(&policy, text.replace("dropout = 0.0", &format!("dropout = {dropout}"))).unwrap();
     let opts = |stop_at, resume| TrainOptions { device: Device::flex(), progress: false, resume, stop_at };
     let report = if split {
         let first = train(&config, &opts(Some(N / 2), false)).unwrap();
@@ -59,8 +63,11 @@ fn run(name: &str, split: bool) -> Outcome {
 
 #[test]
 fn resumed_run_is_bit_identical_to_a_straight_run() {
-    let (w_straight, opt_straight, state_straight, loss_straight) = run("train_resume_straight", false);
-    let (w_split, opt_split, state_split, loss_split) = run("train_resume_split", true);
+    // With dropout on: its masks must come back the same after a resume too.
+    let (w_straight, opt_straight, state_straight, loss_straight) = run("train_resume_straight", false, "0.1");
+    let (w_split, opt_split, state_split, loss_split) = run("train_resume_split", true, "0.1");
+    let (_, _, _, loss_no_dropout) = run("train_resume_no_dropout", false, "0.0");
+    assert_ne!(loss_straight, loss_no_dropout, "dropout changed nothing: it is not applied");
     assert_eq!(loss_straight.len(), N);
     assert_eq!(loss_straight, loss_split, "per-step losses (log.csv) differ");
     assert_eq!(w_straight.len(), w_split.len());

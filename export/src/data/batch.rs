@@ -172,6 +172,7 @@ impl Batch {
             text: Tensor::from_data(t(&self.text, vec![b, self.text_len, cfg.text_dim]), device),
             proprio: Tensor::from_data(t(&self.proprio, vec![b, cfg.nhist, cfg.nhand, 8]), device),
             trunk: None,
+            dropout: None,
         }
     }
 

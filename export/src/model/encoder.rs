@@ -10,6 +10,8 @@
 //! Token positions come in already lifted (B, N, 3): the runtime geometry core computes them,
 //! the same code at training and at deployment.
 
+use std::sync::Arc;
+
 use burn::module::{Module, Param};
 use burn::nn::Linear;
 use burn::tensor::{Int, Tensor};
@@ -18,7 +20,7 @@ use super::clip_rn50::{ModifiedResNet, RES_CHANNELS};
 use super::compact::CompactBackbone;
 use super::dbs;
 use super::fpn::FeaturePyramid;
-use super::layers::{AttentionModule, AttentionModuleConfig, Context, Inputs};
+use super::layers::{AttentionModule, AttentionModuleConfig, Context, Dropout, Inputs};
 use super::position::Rotary3d;
 use super::vars::{Init, Vars};
 use crate::import::ImportError;
@@ -46,6 +48,8 @@ pub struct Observation {
     /// model (training runs the trunk on the native plan, see `train::trunk`); `None` runs it
     /// here. Ignored by the compact backbone.
     pub trunk: Option<[Tensor<4>; 3]>,
+    /// Training-time dropout for this batch (encoder and denoiser); `None` at inference.
+    pub dropout: Option<Arc<Dropout>>,
 }
 
 /// What the denoiser reuses at every step.
@@ -65,6 +69,8 @@ pub struct EncoderOutput {
     pub sampled_xyz: Tensor<3>,
     /// (B, M) indices of the sample into the scene tokens.
     pub sampled_indices: Tensor<2, Int>,
+    /// The observation's dropout, for the denoiser.
+    pub dropout: Option<Arc<Dropout>>,
 }
 
 #[derive(Module, Debug)]
@@ -156,7 +162,11 @@ impl Encoder {
         let instr_feats = self.instruction_encoder.forward(obs.text.clone());
         let scene_feats = self.vl_attention.forward(
             scene,
-            &Inputs { context: Some(Context { tokens: &instr_feats, rope: None }), ..Default::default() },
+            &Inputs {
+                context: Some(Context { tokens: &instr_feats, rope: None }),
+                dropout: obs.dropout.as_deref(),
+                ..Default::default()
+            },
         );
         let scene_rope = Rotary3d::new(obs.scene_xyz.clone(), self.dim);
 
@@ -170,6 +180,7 @@ impl Encoder {
             &Inputs {
                 rope: Some(&proprio_rope),
                 context: Some(Context { tokens: &scene_feats, rope: Some(&scene_rope) }),
+                dropout: obs.dropout.as_deref(),
                 ..Default::default()
             },
         );
@@ -184,6 +195,7 @@ impl Encoder {
             scene_xyz: obs.scene_xyz.clone(),
             instr_feats,
             proprio_feats,
+            dropout: obs.dropout.clone(),
         }
     }
 }

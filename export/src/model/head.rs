@@ -139,6 +139,7 @@ impl PredictionHead {
             &Inputs {
                 query_embed: Some(&e),
                 context: Some(Context { tokens: &enc.instr_feats, rope: None }),
+                dropout: enc.dropout.as_deref(),
                 ..Default::default()
             },
         ) + e;
@@ -155,6 +156,7 @@ impl PredictionHead {
                 rope: Some(&traj_rope),
                 context: Some(Context { tokens: &enc.scene_feats, rope: Some(&scene_rope) }),
                 cond: Some(&cond),
+                dropout: enc.dropout.as_deref(),
                 ..Default::default()
             },
         );
@@ -162,7 +164,8 @@ impl PredictionHead {
         let sampled_rope = Rotary3d::new(enc.sampled_xyz.clone(), c);
         let rope = Rotary3d::cat(&traj_rope, &sampled_rope);
         let seq = Tensor::cat(vec![traj, enc.sampled_feats.clone()], 1);
-        let inputs = Inputs { rope: Some(&rope), cond: Some(&cond), ..Default::default() };
+        let inputs =
+            Inputs { rope: Some(&rope), cond: Some(&cond), dropout: enc.dropout.as_deref(), ..Default::default() };
         let seq = self.self_attn.forward(seq, &inputs);
 
         let rot = self.rotation_self_attn.forward(seq.clone(), &inputs).narrow(1, 0, l);

@@ -9,16 +9,71 @@
 //!   modulated residual;
 //! - [`AttentionModule`]: `num_layers` pairs of the two (`attn_layers.i`, `ffw_layers.i`).
 //!
-//! Dropout (0.1 in training) is not applied here: this is the inference model; training adds it.
+//! Dropout (the policy's `dropout`, 0.1 officially) is applied where the official layers apply
+//! it, only when the call carries a [`Dropout`] (training): on the attention weights, twice on
+//! the attention output (inside the MHA and after it), and twice in the feed-forward layer (after
+//! the ReLU and after the second linear). Inference and export pass none.
 
 use burn::module::Module;
 use burn::nn::{LayerNorm, Linear};
-use burn::tensor::Tensor;
+use std::sync::Mutex;
+
 use burn::tensor::activation::{relu, silu, softmax};
+use burn::tensor::{Tensor, TensorData};
 
 use super::position::Rotary3d;
 use super::vars::{Init, Vars};
 use crate::import::ImportError;
+use crate::train::rng::Rng;
+
+/// Training-time dropout. Masks come from a host generator seeded from the run's own (see
+/// `train::rng`), never from the device's, so a resumed run draws the same masks.
+#[derive(Debug)]
+pub struct Dropout {
+    p: f64,
+    rng: Mutex<Rng>,
+}
+
+impl Dropout {
+    /// Drops each value with probability `p` (in [0, 1)) and scales the rest by 1 / (1 - p).
+    pub fn new(p: f64, seed: u64) -> Self {
+        Self { p, rng: Mutex::new(Rng::new(seed)) }
+    }
+
+    pub(crate) fn apply<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        if self.p <= 0.0 {
+            return x;
+        }
+        let dims = x.dims();
+        let n: usize = dims.iter().product();
+        let keep = 1.0 - self.p;
+        // Two 32-bit draws per u64; keep when below keep * 2^32.
+        let threshold = (keep * 4_294_967_296.0) as u64;
+        let scale = (1.0 / keep) as f32;
+        let mut mask = Vec::with_capacity(n);
+        {
+            let mut rng = self.rng.lock().unwrap_or_else(|e| e.into_inner());
+            while mask.len() < n {
+                let r = rng.next_u64();
+                for half in [r >> 32, r & 0xFFFF_FFFF] {
+                    if mask.len() < n {
+                        mask.push(if half < threshold { scale } else { 0.0 });
+                    }
+                }
+            }
+        }
+        let mask = Tensor::from_data(TensorData::new(mask, dims), &x.device());
+        x * mask
+    }
+}
+
+/// `x` through `dropout` when training, unchanged otherwise.
+fn drop<const D: usize>(dropout: Option<&Dropout>, x: Tensor<D>) -> Tensor<D> {
+    match dropout {
+        Some(d) => d.apply(x),
+        None => x,
+    }
+}
 
 /// AdaLN: `[scale, shift] = Linear(SiLU(a))`, `x (1 + scale) + shift`, zero-initialised.
 #[derive(Module, Debug)]
@@ -78,6 +133,7 @@ impl Attention {
         kv_in: Tensor<3>,
         rope_q: Option<&Rotary3d>,
         rope_k: Option<&Rotary3d>,
+        dropout: Option<&Dropout>,
     ) -> Tensor<3> {
         let [b, lq, c] = q_in.dims();
         let [_, lk, _] = kv_in.dims();
@@ -95,9 +151,10 @@ impl Attention {
         let q = q.reshape([b, lq, h, hd]).swap_dims(1, 2) * (1.0 / (hd as f64).sqrt());
         let k = k.reshape([b, lk, h, hd]).swap_dims(1, 2);
         let v = v.reshape([b, lk, h, hd]).swap_dims(1, 2);
-        let weights = softmax(q.matmul(k.swap_dims(2, 3)), 3);
+        let weights = drop(dropout, softmax(q.matmul(k.swap_dims(2, 3)), 3));
         let out = weights.matmul(v).swap_dims(1, 2).reshape([b, lq, c]);
-        self.out_proj.forward(out)
+        // Inside the MHA, then the layer's own: two dropouts, as the official layer has them.
+        drop(dropout, drop(dropout, self.out_proj.forward(out)))
     }
 }
 
@@ -119,6 +176,8 @@ pub(crate) struct Inputs<'a> {
     pub context: Option<Context<'a>>,
     /// AdaLN signal (B, C), for modules built with AdaLN.
     pub cond: Option<&'a Tensor<2>>,
+    /// Training-time dropout; `None` at inference.
+    pub dropout: Option<&'a Dropout>,
 }
 
 #[derive(Module, Debug)]
@@ -139,13 +198,13 @@ impl AttentionLayer {
             q = ada.forward(q, a);
         }
         let out = match inputs.context {
-            Some(ctx) => self.attention.forward(q, ctx.tokens.clone(), inputs.rope, ctx.rope),
+            Some(ctx) => self.attention.forward(q, ctx.tokens.clone(), inputs.rope, ctx.rope, inputs.dropout),
             None => {
                 let kv = match (&self.adaln, cond) {
                     (Some(ada), Some(a)) => ada.forward(x.clone(), a),
                     _ => x.clone(),
                 };
-                self.attention.forward(q, kv, inputs.rope, inputs.rope)
+                self.attention.forward(q, kv, inputs.rope, inputs.rope, inputs.dropout)
             }
         };
         self.norm_q.forward(x + out)
@@ -161,12 +220,12 @@ pub struct FeedForwardLayer {
 }
 
 impl FeedForwardLayer {
-    fn forward(&self, x: Tensor<3>, cond: Option<&Tensor<2>>) -> Tensor<3> {
+    fn forward(&self, x: Tensor<3>, cond: Option<&Tensor<2>>, dropout: Option<&Dropout>) -> Tensor<3> {
         let y = match (&self.adaln, cond) {
             (Some(ada), Some(a)) => ada.forward(x, a),
             _ => x,
         };
-        let h = self.linear2.forward(relu(self.linear1.forward(y.clone())));
+        let h = drop(dropout, self.linear2.forward(drop(dropout, relu(self.linear1.forward(y.clone())))));
         self.norm.forward(y + h)
     }
 }
@@ -213,8 +272,29 @@ impl AttentionModule {
     pub(crate) fn forward(&self, mut x: Tensor<3>, inputs: &Inputs<'_>) -> Tensor<3> {
         for (attn, ffw) in self.attn_layers.iter().zip(&self.ffw_layers) {
             x = attn.forward(x, inputs);
-            x = ffw.forward(x, inputs.cond);
+            x = ffw.forward(x, inputs.cond, inputs.dropout);
         }
         x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Device;
+
+    use super::*;
+
+    #[test]
+    fn dropout_drops_the_stated_fraction_scales_the_rest_and_repeats_with_its_seed() {
+        let device = Device::default();
+        let x: Tensor<2> = Tensor::ones([200, 500], &device);
+        let read = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap();
+        let a = read(Dropout::new(0.1, 7).apply(x.clone()));
+        let zeros = a.iter().filter(|v| **v == 0.0).count() as f64 / a.len() as f64;
+        assert!((zeros - 0.1).abs() < 0.005, "dropped {zeros}");
+        assert!(a.iter().all(|v| *v == 0.0 || (*v - 1.0 / 0.9).abs() < 1e-6));
+        assert_eq!(a, read(Dropout::new(0.1, 7).apply(x.clone())), "same seed, same mask");
+        assert_ne!(a, read(Dropout::new(0.1, 8).apply(x.clone())), "another seed, another mask");
+        assert_eq!(read(Dropout::new(0.0, 7).apply(x.clone())), read(x));
     }
 }

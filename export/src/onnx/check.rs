@@ -71,6 +71,7 @@ impl Inputs {
             text: Tensor::from_data(t(&self.text, vec![1, m.text_tokens, m.policy.text_dim]), device),
             proprio: Tensor::from_data(t(&self.proprio, vec![1, m.nhist, m.nhand, 8]), device),
             trunk: None,
+            dropout: None,
         }
     }
 }

@@ -14,6 +14,7 @@ use super::loss::{draw_noise, flow_loss};
 use super::optim::AdamW;
 use super::rng::Rng;
 use crate::language::FALLBACK_TOKENS;
+use crate::model::layers::Dropout;
 use crate::model::{ACTION_DIM, FlowMatchActor, Observation};
 
 /// Step times of one benchmark, seconds.
@@ -82,6 +83,7 @@ pub fn bench(
         text: Tensor::random([batch, FALLBACK_TOKENS, cfg.text_dim], Distribution::Normal(0.0, 1.0), &ad),
         proprio: Tensor::random([batch, cfg.nhist, cfg.nhand, 8], Distribution::Uniform(-1.0, 1.0), &ad),
         trunk: None,
+        dropout: None,
     };
     let dims = [batch, cfg.horizon, cfg.nhand, ACTION_DIM];
     let x0 = Tensor::random(dims, Distribution::Uniform(-1.0, 1.0), &ad);
@@ -107,6 +109,10 @@ pub fn bench(
         let (eps, t) = draw_noise(&mut rng, dims, 1.5, &ad);
         if let Some(trunk) = trunk.as_mut() {
             obs.trunk = Some(trunk.features(&rgb, &ad)?);
+        }
+        // Dropout as training applies it (masks drawn on the host).
+        if cfg.dropout > 0.0 {
+            obs.dropout = Some(std::sync::Arc::new(Dropout::new(cfg.dropout, rng.next_u64())));
         }
         let enc = model.encode(&obs)?;
         let l = flow_loss(&model, &enc, x0.clone(), open.clone(), eps, t, &weights);

@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::{Batch, Batcher, DataError, Dataset};
 use crate::language::InstructionBank;
+use crate::model::layers::Dropout;
 use crate::model::{FlowMatchActor, ModelError};
 use log::{Log, Record};
 use optim::AdamW;
@@ -275,6 +276,10 @@ pub fn train(config_path: &Path, opts: &TrainOptions) -> Result<TrainReport, Tra
         }
         let (x0, open) = batch.targets(cfg, &train_device);
         let (eps, t) = loss::draw_noise(&mut state.rng, x0.dims(), tc.logit_normal_std, &train_device);
+        // One draw of the run's generator seeds this step's dropout masks.
+        if cfg.dropout > 0.0 {
+            obs.dropout = Some(std::sync::Arc::new(Dropout::new(cfg.dropout, state.rng.next_u64())));
+        }
         let enc = model.encode(&obs)?;
         let l = loss::flow_loss(&model, &enc, x0, open, eps, t, &tc.loss);
         let grads = l.total.backward();
