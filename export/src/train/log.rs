@@ -12,7 +12,7 @@ use std::sync::OnceLock;
 use super::TrainError;
 
 pub(crate) const HEADER: &str =
-    "step,loss,loss_pos,loss_rot,loss_open,lr,grad_norm,samples_per_s,val_loss,val_pos_acc_1cm";
+    "step,loss,loss_pos,loss_rot,loss_open,lr,grad_norm,samples_per_s,val_loss,val_pos_acc_1cm,data_ms";
 
 /// One CSV row.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -27,13 +27,16 @@ pub struct Record {
     pub samples_per_s: f64,
     pub val_loss: Option<f32>,
     pub val_pos_acc_1cm: Option<f32>,
+    /// Time the step spent reading samples and forming the batch (the rest is the model): when
+    /// it nears the step time, training is bound by reading.
+    pub data_ms: f64,
 }
 
 impl Record {
     fn line(&self) -> String {
         let opt = |v: Option<f32>| v.map_or(String::new(), |x| x.to_string());
         format!(
-            "{},{},{},{},{},{},{},{:.2},{},{}",
+            "{},{},{},{},{},{},{},{:.2},{},{},{:.1}",
             self.step,
             self.loss,
             self.loss_pos,
@@ -43,13 +46,15 @@ impl Record {
             self.grad_norm,
             self.samples_per_s,
             opt(self.val_loss),
-            opt(self.val_pos_acc_1cm)
+            opt(self.val_pos_acc_1cm),
+            self.data_ms
         )
     }
 
     fn parse(line: &str) -> Option<Self> {
         let f: Vec<&str> = line.split(',').collect();
-        if f.len() != 10 {
+        // Logs written before `data_ms` existed have ten columns.
+        if f.len() != 10 && f.len() != 11 {
             return None;
         }
         let opt = |s: &str| if s.is_empty() { None } else { s.parse().ok() };
@@ -64,6 +69,7 @@ impl Record {
             samples_per_s: f[7].parse().ok()?,
             val_loss: opt(f[8]),
             val_pos_acc_1cm: opt(f[9]),
+            data_ms: f.get(10).and_then(|v| v.parse().ok()).unwrap_or(0.0),
         })
     }
 }

@@ -270,6 +270,7 @@ pub fn train(config_path: &Path, opts: &TrainOptions) -> Result<TrainReport, Tra
         let indices = state.next_batch(&dataset.train, b);
         let samples = indices.iter().map(|&i| dataset.load(i)).collect::<Result<Vec<_>, _>>()?;
         let batch = batcher.make(&dataset, &samples, Some(&mut state.rng))?;
+        let data_ms = started.elapsed().as_secs_f64() * 1e3;
         let mut obs = batch.observation(cfg, &train_device);
         if let Some(trunk) = native_trunk.as_mut() {
             obs.trunk = Some(trunk.features(&batch.rgb, &train_device)?);
@@ -304,6 +305,7 @@ pub fn train(config_path: &Path, opts: &TrainOptions) -> Result<TrainReport, Tra
             lr,
             grad_norm: info.grad_norm,
             samples_per_s: rate,
+            data_ms,
             ..Default::default()
         };
         let last = state.step == stop;
@@ -323,7 +325,7 @@ pub fn train(config_path: &Path, opts: &TrainOptions) -> Result<TrainReport, Tra
         }
         log.push(record)?;
         bar.set_position(state.step as u64);
-        bar.set_message(format!("loss {:.4} | {rate:.1} samples/s", parts[0]));
+        bar.set_message(format!("loss {:.4} | {rate:.1} samples/s | data {data_ms:.0} ms/step", parts[0]));
         if state.step.is_multiple_of(tc.checkpoint_every) || last {
             report.checkpoint = Some(save_checkpoint(&output, &model, &optim, &state)?);
             log.plot(&output.join("loss.png"))?;
