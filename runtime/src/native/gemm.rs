@@ -453,16 +453,19 @@ pub(crate) unsafe fn gemm(
     if parallel { pool.run(tasks, &task) } else { (0..tasks).for_each(|t| task(t, 0)) }
 }
 
+/// A destination shared by the tasks of one job (a product's C, a fused attention's output and
+/// scratch).
 #[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
+pub(crate) struct SendPtr(pub(crate) *mut f32);
 
 impl SendPtr {
     /// Through a method, so closures capture the `Sync` wrapper and not its raw field.
-    fn get(self) -> *mut f32 {
+    pub(crate) fn get(self) -> *mut f32 {
         self.0
     }
 }
-// SAFETY: tasks write disjoint tiles of C.
+// SAFETY: every job that shares one has its tasks write disjoint parts of what it points to
+// (tiles of C; heads of an attention output and each thread's own scratch block).
 unsafe impl Sync for SendPtr {}
 // SAFETY: as above.
 unsafe impl Send for SendPtr {}
@@ -589,6 +592,7 @@ unsafe fn store_rows<const N: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::native::test_values::values;
 
     fn reference(a: &[f32], b: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
         let mut c = vec![0.0f64; m * n];
@@ -600,18 +604,6 @@ mod tests {
             }
         }
         c.into_iter().map(|x| x as f32).collect()
-    }
-
-    fn values(len: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2654435761).max(1);
-        (0..len)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                (s % 2001) as f32 / 1000.0 - 1.0
-            })
-            .collect()
     }
 
     #[test]

@@ -11,6 +11,8 @@ pub(crate) mod kernels;
 pub(crate) mod nearest;
 pub(crate) mod plan;
 pub(crate) mod pool;
+#[cfg(test)]
+pub(crate) mod test_values;
 pub(crate) mod winograd;
 
 use std::sync::Arc;
@@ -18,7 +20,7 @@ use std::sync::Arc;
 pub use gemm::KernelKind;
 pub use plan::PlanError;
 
-use gemm::{Aligned, Epilogue, Scratch, gemm};
+use gemm::{Aligned, Epilogue, Scratch, SendPtr, gemm};
 use plan::{Loc, Plan, Step, operand};
 use pool::Pool;
 
@@ -469,21 +471,6 @@ impl Bases {
         self.0
     }
 }
-
-/// The output and scratch pointers of a fused attention, shared by its head tasks.
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-
-impl SendPtr {
-    /// Through a method, so closures capture the `Sync` wrapper and not the raw pointer.
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
-// SAFETY: head tasks write disjoint (head) columns of the output and their own thread's block of
-// the scratch.
-unsafe impl Sync for SendPtr {}
 
 // SAFETY: the tasks sharing one `Bases` only read the first two pointers and write disjoint parts
 // of the third (batch slices of C) or of the second (row ranges of im2col columns).

@@ -1309,68 +1309,59 @@ fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usiz
         let id = b.add(out0, vec![batch, cout, ho, wo], false);
         let transformed = b.temp(copies * conv.transformed_len(b.kind.nr()));
         let products = b.temp(copies * conv.products_len());
-        let cell = FuseCell::default();
-        let flags = cell.clone();
         let x = ins[0];
-        let mut step_ins = vec![x];
-        step_ins.extend(bias);
-        let step = b.push(
-            fusion,
-            &node.name,
-            step_ins,
-            vec![id],
-            vec![transformed, products],
-            Box::new(move |l| {
-                let f = flags.borrow();
-                Step::Winograd {
-                    conv,
-                    batch,
-                    bias: bias.map(l),
-                    relu: f.relu,
-                    x: l(x),
-                    out: l(id),
-                    transformed: l(transformed),
-                    products: l(products),
-                    residual: f.residual.map(l),
-                }
-            }),
-        );
-        fusion.open.insert(id, (step, cell, true));
+        push_conv(b, fusion, &node.name, x, bias, id, vec![transformed, products], move |f, l| Step::Winograd {
+            conv,
+            batch,
+            bias: bias.map(l),
+            relu: f.relu,
+            x: l(x),
+            out: l(id),
+            transformed: l(transformed),
+            products: l(products),
+            residual: f.residual.map(l),
+        });
         return Ok(());
     }
     let packed = Packed::lhs(b.kind, &weights, cout, cin * kh * kw);
     let direct = kh == 1 && kw == 1 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 0);
     b.macs += (batch * cout * cin * kh * kw * ho * wo) as u64;
     let id = b.add(out0, vec![batch, cout, ho, wo], false);
+    let x = ins[0];
+    push_conv(b, fusion, &node.name, x, bias, id, vec![], move |f, l| Step::Conv {
+        shape,
+        batch,
+        cout,
+        weights: packed,
+        bias: bias.map(l),
+        relu: f.relu,
+        x: l(x),
+        out: l(id),
+        direct,
+        residual: f.residual.map(l),
+    });
+    Ok(())
+}
+
+/// Pushes a convolution step (input `x`, optional `bias`, output `out`) that a later ReLU or
+/// shortcut Add may fold into: `make` builds it with what was folded.
+#[allow(clippy::too_many_arguments)]
+fn push_conv(
+    b: &mut Builder,
+    fusion: &mut Fusion,
+    name: &str,
+    x: usize,
+    bias: Option<usize>,
+    out: usize,
+    temps: Vec<usize>,
+    make: impl FnOnce(&Fuse, &dyn Fn(usize) -> Loc) -> Step + 'static,
+) {
     let cell = FuseCell::default();
     let flags = cell.clone();
-    let x = ins[0];
     let mut step_ins = vec![x];
     step_ins.extend(bias);
-    let step = b.push(
-        fusion,
-        &node.name,
-        step_ins,
-        vec![id],
-        vec![],
-        Box::new(move |l| {
-            let f = flags.borrow();
-            Step::Conv {
-                shape,
-                batch,
-                cout,
-                weights: packed,
-                bias: bias.map(l),
-                relu: f.relu,
-                x: l(x),
-                out: l(id),
-                direct,
-                residual: f.residual.map(l),
-            }
-        }),
-    );
-    fusion.open.insert(id, (step, cell, true));
-    Ok(())
+    let step = b.push(fusion, name, step_ins, vec![out], temps, Box::new(move |l| make(&flags.borrow(), l)));
+    fusion.open.insert(out, (step, cell, true));
 }
 
 fn plan_matmul(

@@ -281,18 +281,7 @@ mod tests {
     use super::*;
     use crate::native::gemm::{Epilogue, Operand, Scratch, gemm};
     use crate::native::pool::Pool;
-
-    fn values(len: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(7);
-        (0..len)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                (s % 2001) as f32 / 1000.0 - 1.0
-            })
-            .collect()
-    }
+    use crate::native::test_values::values;
 
     #[test]
     fn matches_a_direct_convolution_with_bias_shortcut_and_relu() {
