@@ -233,7 +233,14 @@ pub enum LoadError {
 #[derive(Debug)]
 enum Graph {
     Native(Box<NativeGraph>),
-    Tract { graph: Box<TractGraph>, inputs: Vec<Vec<f32>>, outputs: Vec<Vec<f32>>, names: Vec<String> },
+    Tract {
+        graph: Box<TractGraph>,
+        inputs: Vec<Vec<f32>>,
+        outputs: Vec<Vec<f32>>,
+        names: Vec<String>,
+        /// Moved onto the GPU by tract-cuda (the cuda engine).
+        gpu: bool,
+    },
 }
 
 impl Graph {
@@ -244,10 +251,12 @@ impl Graph {
         bytes: &[u8],
         threads: Option<&Arc<Threads>>,
         fallback: bool,
+        cuda: bool,
     ) -> Result<Self, LoadError> {
         let path = artifact.dir.join(&spec.file);
-        // tract parses, checks and optimises every graph first, whichever engine runs it.
-        let tract = TractGraph::new(&path, bytes, spec)?;
+        // tract parses, checks and optimises every graph first, whichever engine runs it (on the
+        // GPU for the cuda engine).
+        let tract = TractGraph::new_on(&path, bytes, spec, cuda)?;
         if let Some(threads) = threads {
             let proto: tract_onnx::pb::ModelProto = prost::Message::decode(bytes)
                 .map_err(|e| LoadError::Layout(format!("{}: not an ONNX model: {e}", path.display())))?;
@@ -264,6 +273,7 @@ impl Graph {
             inputs: spec.inputs.iter().map(|t| vec![0.0; t.len()]).collect(),
             outputs: spec.outputs.iter().map(|t| vec![0.0; t.len()]).collect(),
             names: spec.inputs.iter().map(|t| t.name.clone()).collect(),
+            gpu: cuda,
         })
     }
 
@@ -284,7 +294,7 @@ impl Graph {
     fn run(&mut self, graph: &'static str) -> Result<(), StepError> {
         match self {
             Self::Native(g) => g.run().map_err(|e| StepError::Engine { graph, reason: e.to_string() }),
-            Self::Tract { graph: g, inputs, outputs, names } => {
+            Self::Tract { graph: g, inputs, outputs, names, .. } => {
                 let named: Vec<(&str, &[f32])> =
                     names.iter().map(|n| n.as_str()).zip(inputs.iter().map(|v| v.as_slice())).collect();
                 let out = g.run(&named).map_err(|reason| StepError::Engine { graph, reason })?;
@@ -294,10 +304,6 @@ impl Graph {
                 Ok(())
             }
         }
-    }
-
-    fn is_native(&self) -> bool {
-        matches!(self, Self::Native(_))
     }
 }
 
@@ -360,12 +366,13 @@ impl Policy {
         let threads = match options.engine {
             Engine::Native => Some(Threads::new(options.threads, options.pin_workers)?),
             Engine::Tract => None,
+            Engine::Cuda if cfg!(feature = "cuda") => None,
             Engine::Cuda => return Err(LoadError::CudaUnavailable),
         };
         let g = &artifact.manifest.graphs;
-        let fb = options.fallback_to_tract;
-        let encoder = Graph::load("encoder", &artifact, &g.encoder, &artifact.encoder, threads.as_ref(), fb)?;
-        let denoiser = Graph::load("denoiser", &artifact, &g.denoiser, &artifact.denoiser, threads.as_ref(), fb)?;
+        let (fb, gpu) = (options.fallback_to_tract, options.engine == Engine::Cuda);
+        let encoder = Graph::load("encoder", &artifact, &g.encoder, &artifact.encoder, threads.as_ref(), fb, gpu)?;
+        let denoiser = Graph::load("denoiser", &artifact, &g.denoiser, &artifact.denoiser, threads.as_ref(), fb, gpu)?;
         let m = artifact.manifest.clone();
         let find = |list: &[crate::artifact::TensorSpec], name: &str| {
             list.iter().position(|t| t.name == name).ok_or_else(|| LoadError::Layout(format!("graph has no `{name}`")))
@@ -414,9 +421,13 @@ impl Policy {
         self.options.seed = seed;
     }
 
-    /// Which engine runs each graph (`native` or `tract`, after any fallback).
+    /// Which engine runs each graph (`native`, `tract` or `cuda`, after any fallback).
     pub fn engines(&self) -> [&'static str; 2] {
-        let e = |g: &Graph| if g.is_native() { "native" } else { "tract" };
+        let e = |g: &Graph| match g {
+            Graph::Native(_) => "native",
+            Graph::Tract { gpu: true, .. } => "cuda",
+            Graph::Tract { .. } => "tract",
+        };
         [e(&self.encoder), e(&self.denoiser)]
     }
 

@@ -64,6 +64,24 @@ pub(crate) fn check_declared(path: &Path, bytes: &[u8], spec: &GraphSpec) -> Res
     Ok(())
 }
 
+/// `typed` moved onto the NVIDIA GPU by tract-cuda: device copies at the graph's edges are part of
+/// the transform, so inputs and outputs stay host tensors.
+#[cfg(feature = "cuda")]
+fn on_gpu(mut typed: TypedModel) -> Result<TypedModel, String> {
+    use tract_onnx::tract_core::transform::ModelTransform;
+    // Probe the driver first: without one, cudarc panics where this returns an error.
+    tract_cuda::utils::ensure_cuda_runtime_dependencies("the cuda engine needs an NVIDIA driver and GPU")
+        .map_err(|e| format!("tract-cuda: {e:#}"))?;
+    tract_cuda::CudaTransform.transform(&mut typed).map_err(|e| format!("tract-cuda: {e:#}"))?;
+    typed.into_optimized().map_err(|e| format!("tract-cuda: {e:#}"))
+}
+
+/// Without the `cuda` feature there is no GPU engine to move `typed` to.
+#[cfg(not(feature = "cuda"))]
+fn on_gpu(_typed: TypedModel) -> Result<TypedModel, String> {
+    Err("the cuda engine needs flowactor-runtime built with the `cuda` cargo feature".into())
+}
+
 /// One graph, optimised by tract for its declared shapes.
 #[derive(Debug)]
 pub struct TractGraph {
@@ -78,6 +96,12 @@ pub type Tensors = Vec<(String, Vec<f32>)>;
 impl TractGraph {
     /// Parses `bytes` with tract, fixes the input shapes from `spec` and optimises.
     pub fn new(path: &Path, bytes: &[u8], spec: &GraphSpec) -> Result<Self, ArtifactError> {
+        Self::new_on(path, bytes, spec, false)
+    }
+
+    /// As [`Self::new`], on an NVIDIA GPU through tract-cuda when `cuda` (which needs the `cuda`
+    /// cargo feature: without it, asking for the GPU is an error naming the feature).
+    pub fn new_on(path: &Path, bytes: &[u8], spec: &GraphSpec, cuda: bool) -> Result<Self, ArtifactError> {
         let err = |e: TractError| ArtifactError::Graph { path: path.to_path_buf(), reason: format!("tract: {e:#}") };
         let mut model = tract_onnx::onnx().model_for_read(&mut &bytes[..]).map_err(err)?;
         for (i, t) in spec.inputs.iter().enumerate() {
@@ -87,7 +111,13 @@ impl TractGraph {
             };
             model = model.with_input_fact(i, fact).map_err(err)?;
         }
-        let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
+        let typed = model.into_optimized().map_err(err)?;
+        let typed = if cuda {
+            on_gpu(typed).map_err(|reason| ArtifactError::Graph { path: path.to_path_buf(), reason })?
+        } else {
+            typed
+        };
+        let plan = typed.into_runnable().map_err(err)?;
         Ok(Self { plan, inputs: spec.inputs.clone(), outputs: spec.outputs.clone() })
     }
 
