@@ -233,14 +233,7 @@ pub enum LoadError {
 #[derive(Debug)]
 enum Graph {
     Native(Box<NativeGraph>),
-    Tract {
-        graph: Box<TractGraph>,
-        inputs: Vec<Vec<f32>>,
-        outputs: Vec<Vec<f32>>,
-        names: Vec<String>,
-        /// Moved onto the GPU by tract-cuda (the cuda engine).
-        gpu: bool,
-    },
+    Tract { graph: Box<TractGraph>, inputs: Vec<Vec<f32>>, outputs: Vec<Vec<f32>>, names: Vec<String> },
 }
 
 impl Graph {
@@ -273,7 +266,6 @@ impl Graph {
             inputs: spec.inputs.iter().map(|t| vec![0.0; t.len()]).collect(),
             outputs: spec.outputs.iter().map(|t| vec![0.0; t.len()]).collect(),
             names: spec.inputs.iter().map(|t| t.name.clone()).collect(),
-            gpu: cuda,
         })
     }
 
@@ -294,7 +286,7 @@ impl Graph {
     fn run(&mut self, graph: &'static str) -> Result<(), StepError> {
         match self {
             Self::Native(g) => g.run().map_err(|e| StepError::Engine { graph, reason: e.to_string() }),
-            Self::Tract { graph: g, inputs, outputs, names, .. } => {
+            Self::Tract { graph: g, inputs, outputs, names } => {
                 let named: Vec<(&str, &[f32])> =
                     names.iter().map(|n| n.as_str()).zip(inputs.iter().map(|v| v.as_slice())).collect();
                 let out = g.run(&named).map_err(|reason| StepError::Engine { graph, reason })?;
@@ -423,11 +415,9 @@ impl Policy {
 
     /// Which engine runs each graph (`native`, `tract` or `cuda`, after any fallback).
     pub fn engines(&self) -> [&'static str; 2] {
-        let e = |g: &Graph| match g {
-            Graph::Native(_) => "native",
-            Graph::Tract { gpu: true, .. } => "cuda",
-            Graph::Tract { .. } => "tract",
-        };
+        // The cuda engine has no fallback: every graph it loads runs on the GPU.
+        let on_tract = if self.options.engine == Engine::Cuda { "cuda" } else { "tract" };
+        let e = |g: &Graph| if matches!(g, Graph::Native(_)) { "native" } else { on_tract };
         [e(&self.encoder), e(&self.denoiser)]
     }
 

@@ -142,12 +142,14 @@ impl Encoder {
     /// Stride-8 features of every camera as scene tokens (B, ncam * h * w, C).
     fn scene_tokens(&self, rgb: Tensor<5>, trunk_out: Option<[Tensor<4>; 3]>) -> Tensor<3> {
         let [b, ncam, _, h, w] = rgb.dims();
-        let x = rgb.reshape([b * ncam, 3, h, w]);
-        let x = (x - self.normalize_mean.val()) / self.normalize_std.val();
+        // Normalised images, only for a backbone that runs here (not when the trunk's features
+        // came from outside).
+        let images =
+            || (rgb.clone().reshape([b * ncam, 3, h, w]) - self.normalize_mean.val()) / self.normalize_std.val();
         let feats = match (&self.backbone, &self.feature_pyramid, &self.compact_backbone, trunk_out) {
             (Some(_), Some(fpn), _, Some(res)) => fpn.forward(res),
-            (Some(trunk), Some(fpn), _, None) => fpn.forward(trunk.forward(x)),
-            (_, _, Some(compact), _) => compact.forward(x),
+            (Some(trunk), Some(fpn), _, None) => fpn.forward(trunk.forward(images())),
+            (_, _, Some(compact), _) => compact.forward(images()),
             _ => unreachable!("Encoder::new builds exactly one backbone"),
         };
         let [_, c, fh, fw] = feats.dims();

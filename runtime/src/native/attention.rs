@@ -15,9 +15,9 @@
 // register tile's shape.
 #![allow(clippy::needless_range_loop)]
 
-use std::collections::HashMap;
+use tract_onnx::pb::GraphProto;
 
-use tract_onnx::pb::{GraphProto, NodeProto};
+use super::chains::GraphIndex;
 
 use super::KernelKind;
 use super::kernels::exp;
@@ -113,69 +113,38 @@ pub(crate) struct Pattern {
     pub(crate) head_shape: String,
 }
 
-fn perm(node: &NodeProto) -> Option<Vec<i64>> {
-    node.attribute.iter().find(|a| a.name == "perm").map(|a| a.ints.clone())
-}
-
 /// Every attention chain of `graph` whose intermediate values have no reader outside the chain.
 pub(crate) fn find(graph: &GraphProto) -> Vec<Pattern> {
-    let mut producer: HashMap<&str, usize> = HashMap::new();
-    let mut readers: HashMap<&str, Vec<usize>> = HashMap::new();
-    for (i, n) in graph.node.iter().enumerate() {
-        for o in &n.output {
-            producer.insert(o.as_str(), i);
-        }
-        for x in &n.input {
-            readers.entry(x.as_str()).or_default().push(i);
-        }
-    }
-    let outputs: Vec<&str> = graph.output.iter().map(|o| o.name.as_str()).collect();
-    // The node producing `v`, if `v` is read only by one node and is not a graph output.
-    let private = |v: &str| -> Option<usize> {
-        if outputs.contains(&v) || readers.get(v).map(Vec::len) != Some(1) {
-            return None;
-        }
-        producer.get(v).copied()
-    };
-    let only_reader = |v: &str| -> Option<usize> {
-        if outputs.contains(&v) {
-            return None;
-        }
-        match readers.get(v).map(Vec::as_slice) {
-            Some([r]) => Some(*r),
-            _ => None,
-        }
-    };
-    let node = |i: usize| &graph.node[i];
-    let is = |i: usize, op: &str| node(i).op_type == op;
+    let ix = GraphIndex::new(graph);
+    let node = |i: usize| ix.node(i);
     let mut found = Vec::new();
     for (si, sm) in graph.node.iter().enumerate() {
         if sm.op_type != "Softmax" || sm.input.len() != 1 || sm.output.len() != 1 {
             continue;
         }
         let chain = || -> Option<Pattern> {
-            let qk = private(&sm.input[0]).filter(|&i| is(i, "MatMul"))?;
-            let pv = only_reader(&sm.output[0]).filter(|&i| is(i, "MatMul") && node(i).input[0] == sm.output[0])?;
-            let merge = only_reader(&node(pv).output[0]).filter(|&i| is(i, "Transpose"))?;
-            (perm(node(merge))? == [0, 2, 1, 3]).then_some(())?;
-            let out = only_reader(&node(merge).output[0]).filter(|&i| is(i, "Reshape"))?;
+            let qk = ix.private(&sm.input[0], "MatMul")?;
+            let pv = ix.only_reader(&sm.output[0], "MatMul").filter(|&i| node(i).input[0] == sm.output[0])?;
+            let merge = ix.only_reader(&node(pv).output[0], "Transpose")?;
+            (ix.perm(merge)? == [0, 2, 1, 3]).then_some(())?;
+            let out = ix.only_reader(&node(merge).output[0], "Reshape")?;
             let [qs, kh] = [&node(qk).input[0], &node(qk).input[1]];
-            let mul = private(qs).filter(|&i| is(i, "Mul"))?;
+            let mul = ix.private(qs, "Mul")?;
             // The scale is whichever input of the Mul is an initializer.
-            let init = |n: &str| graph.initializer.iter().any(|t| t.name == n);
+            let init = |n: &str| ix.is_initializer(n);
             let (qt, scale) = match node(mul).input.as_slice() {
                 [a, b] if init(b) => (a, b),
                 [a, b] if init(a) => (b, a),
                 _ => return None,
             };
-            let split = private(qt).filter(|&i| is(i, "Transpose"))?;
-            (perm(node(split))? == [0, 2, 1, 3]).then_some(())?;
-            let reshape = private(&node(split).input[0]).filter(|&i| is(i, "Reshape"))?;
+            let split = ix.private(qt, "Transpose")?;
+            (ix.perm(split)? == [0, 2, 1, 3]).then_some(())?;
+            let reshape = ix.private(&node(split).input[0], "Reshape")?;
             let mut nodes = vec![reshape, split, mul, qk, si, pv, merge, out];
             let source = |v: &str, p: [i64; 4], nodes: &mut Vec<usize>| -> Source {
-                let heads = private(v).filter(|&i| is(i, "Transpose") && perm(node(i)).as_deref() == Some(&p));
+                let heads = ix.private(v, "Transpose").filter(|&i| ix.perm(i).as_deref() == Some(&p));
                 if let Some(t) = heads
-                    && let Some(r) = private(&node(t).input[0]).filter(|&i| is(i, "Reshape"))
+                    && let Some(r) = ix.private(&node(t).input[0], "Reshape")
                 {
                     nodes.extend([t, r]);
                     return Source::Tokens(node(r).input[0].clone());

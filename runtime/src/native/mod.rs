@@ -6,6 +6,7 @@
 //! and operator was checked when the plan was built.
 
 pub(crate) mod attention;
+pub(crate) mod chains;
 pub(crate) mod gemm;
 pub(crate) mod kernels;
 pub(crate) mod nearest;
@@ -124,7 +125,7 @@ impl NativeGraph {
     }
 
     pub(crate) fn macs(&self) -> u64 {
-        self.plan.macs
+        self.plan.macs()
     }
 
     pub(crate) fn steps(&self) -> usize {

@@ -10,9 +10,9 @@
 //!
 //! It must never allocate; a chain of any other shape is planned node by node.
 
-use std::collections::HashMap;
-
 use tract_onnx::pb::GraphProto;
+
+use super::chains::GraphIndex;
 
 use super::KernelKind;
 use super::kernels::PanelRow;
@@ -39,27 +39,8 @@ pub(crate) struct Pattern {
 
 /// Every neighbour-distance chain of `graph` whose intermediates have no other reader.
 pub(crate) fn find(graph: &GraphProto) -> Vec<Pattern> {
-    let mut producer: HashMap<&str, usize> = HashMap::new();
-    let mut readers: HashMap<&str, usize> = HashMap::new();
-    for (i, n) in graph.node.iter().enumerate() {
-        for o in &n.output {
-            producer.insert(o.as_str(), i);
-        }
-        for x in &n.input {
-            *readers.entry(x.as_str()).or_default() += 1;
-        }
-    }
-    let outputs: Vec<&str> = graph.output.iter().map(|o| o.name.as_str()).collect();
-    let read = |v: &str| readers.get(v).copied().unwrap_or(0) + if outputs.contains(&v) { 2 } else { 0 };
-    let private = |v: &str, op: &str| -> Option<usize> {
-        let p = producer.get(v).copied()?;
-        (read(v) == 1 && graph.node[p].op_type == op).then_some(p)
-    };
-    let init = |n: &str| graph.initializer.iter().any(|t| t.name == n);
-    let perm = |i: usize| graph.node[i].attribute.iter().find(|a| a.name == "perm").map(|a| a.ints.clone());
-    let attr = |i: usize, name: &str, default: i64| {
-        graph.node[i].attribute.iter().find(|a| a.name == name).map_or(default, |a| a.i)
-    };
+    let ix = GraphIndex::new(graph);
+    let (init, perm) = (|n: &str| ix.is_initializer(n), |i: usize| ix.perm(i));
     let mut found = Vec::new();
     for (ti, top) in graph.node.iter().enumerate() {
         if top.op_type != "TopK" || top.input.len() != 2 || top.output.len() != 2 {
@@ -67,25 +48,26 @@ pub(crate) fn find(graph: &GraphProto) -> Vec<Pattern> {
         }
         let chain = || -> Option<Pattern> {
             // Values only: nobody may read the indices, and the k largest of -d.
-            (read(&top.output[1]) == 0 && attr(ti, "largest", 1) == 1 && attr(ti, "axis", -1) == 2).then_some(())?;
+            (ix.reads(&top.output[1]) == 0 && ix.attr_i(ti, "largest", 1) == 1 && ix.attr_i(ti, "axis", -1) == 2)
+                .then_some(())?;
             (init(&top.input[1])).then_some(())?;
-            let neg = private(&top.input[0], "Neg")?;
-            let sqrt = private(&graph.node[neg].input[0], "Sqrt")?;
-            let max = private(&graph.node[sqrt].input[0], "Max")?;
+            let neg = ix.private(&top.input[0], "Neg")?;
+            let sqrt = ix.private(&graph.node[neg].input[0], "Sqrt")?;
+            let max = ix.private(&graph.node[sqrt].input[0], "Max")?;
             let [d2, floor] = [&graph.node[max].input[0], graph.node[max].input.get(1)?];
             init(floor).then_some(())?;
-            let sub = private(d2, "Sub")?;
+            let sub = ix.private(d2, "Sub")?;
             let [sum, gram2] = [&graph.node[sub].input[0], graph.node[sub].input.get(1)?];
-            let add = private(sum, "Add")?;
-            let mul = private(gram2, "Mul")?;
+            let add = ix.private(sum, "Add")?;
+            let mul = ix.private(gram2, "Mul")?;
             let [gram, two] = [&graph.node[mul].input[0], graph.node[mul].input.get(1)?];
             init(two).then_some(())?;
-            let mm = private(gram, "MatMul")?;
+            let mm = ix.private(gram, "MatMul")?;
             let [feats, ft] = [&graph.node[mm].input[0], graph.node[mm].input.get(1)?];
-            let t_feats = private(ft, "Transpose")?;
+            let t_feats = ix.private(ft, "Transpose")?;
             (graph.node[t_feats].input[0] == *feats && perm(t_feats)? == [0, 2, 1]).then_some(())?;
             let [norms, nt] = [&graph.node[add].input[0], graph.node[add].input.get(1)?];
-            let t_norms = private(nt, "Transpose")?;
+            let t_norms = ix.private(nt, "Transpose")?;
             (graph.node[t_norms].input[0] == *norms && perm(t_norms)? == [0, 2, 1]).then_some(())?;
             Some(Pattern {
                 nodes: vec![t_feats, mm, mul, t_norms, add, sub, max, sqrt, neg, ti],

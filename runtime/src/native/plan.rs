@@ -212,8 +212,13 @@ pub(crate) struct Plan {
     pub(crate) arena_len: usize,
     pub(crate) index_len: usize,
     pub(crate) consts: Vec<Vec<f32>>,
-    /// Multiply-adds of the matrix products and convolutions, for GFLOP/s.
-    pub(crate) macs: u64,
+}
+
+impl Plan {
+    /// Multiply-adds of one run in the model's count, for GFLOP/s.
+    pub(crate) fn macs(&self) -> u64 {
+        self.steps.iter().map(|(_, s)| s.macs()).sum()
+    }
 }
 
 fn attr<'a>(node: &'a NodeProto, name: &str) -> Option<&'a pb::AttributeProto> {
@@ -302,7 +307,6 @@ struct Builder {
     kind: KernelKind,
     /// Pool threads the plan runs on (per-thread scratch is sized by it).
     threads: usize,
-    macs: u64,
 }
 
 impl Builder {
@@ -314,8 +318,17 @@ impl Builder {
     }
 
     fn temp(&mut self, len: usize) -> usize {
+        self.temp_of(len, false)
+    }
+
+    /// A temporary in the i64 arena (indices).
+    fn temp_index(&mut self, len: usize) -> usize {
+        self.temp_of(len, true)
+    }
+
+    fn temp_of(&mut self, len: usize, int: bool) -> usize {
         let id = self.values.len();
-        self.values.push(Value { shape: vec![len], int: false, loc: None, alias_of: None, ints: None });
+        self.values.push(Value { shape: vec![len], int, loc: None, alias_of: None, ints: None });
         id
     }
 
@@ -342,7 +355,6 @@ pub(crate) fn compile(
         steps: Vec::new(),
         kind,
         threads: threads.max(1),
-        macs: 0,
     };
     for t in &graph.initializer {
         let shape: Vec<usize> = t.dims.iter().map(|&d| d as usize).collect();
@@ -553,7 +565,6 @@ fn allocate(mut b: Builder, inputs: &[usize], outputs: &[(String, usize)]) -> Re
         arena_len: top,
         index_len: index_top.max(1),
         consts: b.consts,
-        macs: b.macs,
     })
 }
 
@@ -1054,12 +1065,10 @@ fn plan_nearest(
         return Ok(false);
     }
     let shape = nearest::Shape { n, c, k: k as usize, two, floor };
-    b.macs += (n * n * c) as u64;
     let out = b.add(&p.out, vec![1, n, k as usize], false);
     let panels = b.temp(shape.panels_len(b.kind.nr()));
     let rows = b.temp(b.threads * shape.rows_len());
-    let index = b.values.len();
-    b.values.push(Value { shape: vec![b.threads * k as usize], int: true, loc: None, alias_of: None, ints: None });
+    let index = b.temp_index(b.threads * k as usize);
     b.push(
         fusion,
         &last.name,
@@ -1130,7 +1139,6 @@ fn plan_attention(
         return Ok(false);
     }
     let shape = attention::Shape { heads, lq, lk, hd, scale, q: tokens, k: kv, v: vv, out: tokens };
-    b.macs += shape.macs();
     let out = b.add(&p.out, vec![1, lq, c], false);
     let scratch = b.temp(shape.scratch_per_thread() * b.threads);
     b.push(
@@ -1301,7 +1309,6 @@ fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usiz
     };
     let batch = xs[0];
     if kh == 3 && kw == 3 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 1) && cin >= WINOGRAD_MIN_CHANNELS {
-        b.macs += (batch * cout * cin * 9 * ho * wo) as u64;
         let mut conv = Winograd::new(b.kind, &weights, cout, cin, h, w);
         conv.plan_blocks(b.threads, b.kind.nr());
         // Blocked, every pool thread works in its own block of the buffers.
@@ -1325,7 +1332,6 @@ fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usiz
     }
     let packed = Packed::lhs(b.kind, &weights, cout, cin * kh * kw);
     let direct = kh == 1 && kw == 1 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 0);
-    b.macs += (batch * cout * cin * kh * kw * ho * wo) as u64;
     let id = b.add(out0, vec![batch, cout, ho, wo], false);
     let x = ins[0];
     push_conv(b, fusion, &node.name, x, bias, id, vec![], move |f, l| Step::Conv {
@@ -1391,7 +1397,6 @@ fn plan_matmul(
     let mut out = batch.clone();
     out.extend([m, n]);
     let batches: usize = batch.iter().product();
-    b.macs += (batches * m * n * k) as u64;
     let b_const_2d = bb.iter().all(|&d| d == 1) && b.const_f32(ins[1]).is_some();
     let (x, y) = (ins[0], ins[1]);
     let id = b.add(out0, out.clone(), false);
