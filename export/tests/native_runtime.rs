@@ -109,6 +109,16 @@ fn native_plan_matches_tract_and_burn_on_every_stage() {
             assert!(c.shared_samples * 100 >= c.samples * 97, "sample overlap {} / {}", c.shared_samples, c.samples);
         }
     }
+    // The parity above holds whether or not the exporter's chains were found: check they were,
+    // so a change to the exporter that breaks a pattern shows here and not only in a benchmark.
+    let mut policy = native(&dir, 2);
+    policy.set_profiling(true);
+    let inputs = Inputs::random(&m, 1);
+    policy.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
+    let kernels: std::collections::HashSet<&str> = policy.profile().iter().map(|n| n.kernel).collect();
+    for fused in ["attention", "rotary", "nearest"] {
+        assert!(kernels.contains(fused), "no `{fused}` step in the compact plan: {kernels:?}");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -1,5 +1,5 @@
 //! Who produces and who reads each value of an ONNX graph: what the fused-chain finders
-//! (`attention::find`, `nearest::find`) walk to check that a chain's intermediates are its own.
+//! (`attention::find`, `nearest::find`, `rotary::find`) walk to check that a chain's intermediates are its own.
 //!
 //! It reads the graph only; it never decides what is fused.
 
@@ -37,6 +37,12 @@ impl<'a> GraphIndex<'a> {
     /// Nodes that read `v`; a graph output also counts as read (by the caller).
     pub(crate) fn reads(&self, v: &str) -> usize {
         self.readers.get(v).map_or(0, Vec::len) + usize::from(self.outputs.contains(&v))
+    }
+
+    /// The `op` node producing `v`, however many read it.
+    pub(crate) fn producer(&self, v: &str, op: &str) -> Option<usize> {
+        let p = self.producer.get(v).copied()?;
+        (self.node(p).op_type == op).then_some(p)
     }
 
     /// The `op` node producing `v`, when that node's output `v` has no reader but one.

@@ -73,20 +73,44 @@ impl KernelKind {
         }
     }
 
-    /// `out[MR x NR] = a_panel(kc x MR)^T b_panel(kc x NR)`.
+    /// The panel height for a product whose left operand has `m` rows and is packed per call: a
+    /// shorter tile when `m` is below the kernel's (adaLN's modulation and the prediction heads
+    /// multiply one or two rows, which in a 12-row tile wasted 11 of 12 multiply-adds).
+    pub(crate) fn rows_for(self, m: usize) -> usize {
+        match (self, m) {
+            (Self::Avx512 | Self::Avx2, 1) => 1,
+            (Self::Avx512 | Self::Avx2, 2) => 2,
+            (Self::Avx512, 3 | 4) => 4,
+            _ => self.mr(),
+        }
+    }
+
+    /// `out[mr x NR] = a_panel(kc x mr)^T b_panel(kc x NR)`, `mr` this kernel's MR or one of
+    /// [`Self::rows_for`]'s.
     #[inline]
-    fn tile(self, kc: usize, a: *const f32, b: *const f32, out: &mut [f32; MAX_TILE]) {
+    fn tile(self, mr: usize, kc: usize, a: *const f32, b: *const f32, out: &mut [f32; MAX_TILE]) {
         // SAFETY: the callers pass panels of `kc * mr` and `kc * nr` packed values (see `pack`),
         // and `out` holds MAX_TILE >= mr * nr values; the target features were detected at load.
         unsafe {
-            match self {
+            let out = out.as_mut_ptr();
+            match (self, mr) {
                 #[cfg(target_arch = "x86_64")]
-                Self::Avx512 => tile_avx512(kc, a, b, out.as_mut_ptr()),
+                (Self::Avx512, 1) => tile_avx512::<1>(kc, a, b, out),
                 #[cfg(target_arch = "x86_64")]
-                Self::Avx2 => tile_avx2(kc, a, b, out.as_mut_ptr()),
+                (Self::Avx512, 2) => tile_avx512::<2>(kc, a, b, out),
+                #[cfg(target_arch = "x86_64")]
+                (Self::Avx512, 4) => tile_avx512::<4>(kc, a, b, out),
+                #[cfg(target_arch = "x86_64")]
+                (Self::Avx512, _) => tile_avx512::<12>(kc, a, b, out),
+                #[cfg(target_arch = "x86_64")]
+                (Self::Avx2, 1) => tile_avx2::<1>(kc, a, b, out),
+                #[cfg(target_arch = "x86_64")]
+                (Self::Avx2, 2) => tile_avx2::<2>(kc, a, b, out),
+                #[cfg(target_arch = "x86_64")]
+                (Self::Avx2, _) => tile_avx2::<6>(kc, a, b, out),
                 #[cfg(target_arch = "aarch64")]
-                Self::Neon => body::<8, 8, true>(kc, a, b, out.as_mut_ptr()),
-                _ => body::<4, 8, false>(kc, a, b, out.as_mut_ptr()),
+                (Self::Neon, _) => body::<8, 8, true>(kc, a, b, out),
+                _ => body::<4, 8, false>(kc, a, b, out),
             }
         }
     }
@@ -121,16 +145,16 @@ unsafe fn body<const MR: usize, const NR: usize, const FMA: bool>(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
-unsafe fn tile_avx512(kc: usize, a: *const f32, b: *const f32, out: *mut f32) {
+unsafe fn tile_avx512<const MR: usize>(kc: usize, a: *const f32, b: *const f32, out: *mut f32) {
     // SAFETY: forwarded from `tile`.
-    unsafe { body::<12, 32, true>(kc, a, b, out) }
+    unsafe { body::<MR, 32, true>(kc, a, b, out) }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn tile_avx2(kc: usize, a: *const f32, b: *const f32, out: *mut f32) {
+unsafe fn tile_avx2<const MR: usize>(kc: usize, a: *const f32, b: *const f32, out: *mut f32) {
     // SAFETY: forwarded from `tile`.
-    unsafe { body::<6, 16, true>(kc, a, b, out) }
+    unsafe { body::<MR, 16, true>(kc, a, b, out) }
 }
 
 /// A 64-byte aligned f32 buffer (aligned loads of packed panels), allocated once.
@@ -344,13 +368,13 @@ pub(crate) unsafe fn gemm(
     if m == 0 || n == 0 {
         return;
     }
-    let (mr, nr) = (kind.mr(), kind.nr());
+    let a_packed = matches!(a, Operand::Packed(_));
+    let (mr, nr) = (if a_packed { kind.mr() } else { kind.rows_for(m) }, kind.nr());
     // One row block when A is not too tall: B (the larger operand of a convolution) is then packed
     // once per column block instead of once per row block.
     // Packed A (weights) costs nothing to revisit: take all its rows in one block, so B (a
     // convolution's image, packed per task) is packed once per column block, not once per row
     // block. Otherwise one row block when A is not too tall.
-    let a_packed = matches!(a, Operand::Packed(_));
     let mut mc = if m <= 4 * MC || a_packed { m.div_ceil(mr) * mr } else { MC };
     let mut nc = NC;
     let threads = pool.threads();
@@ -360,7 +384,9 @@ pub(crate) unsafe fn gemm(
         // the side that is cheap to revisit first: each task packs its own part of a strided
         // operand once per block of the other side, so with B packed (a linear layer's weights)
         // split the rows of A, otherwise the columns of B.
-        let split_rows_first = matches!(b, Operand::Packed(_)) && !a_packed;
+        // With packed A and a narrow B (a convolution on a small image), A is the larger
+        // operand to stream: split its rows, each task then reads only its share of the weights.
+        let split_rows_first = (matches!(b, Operand::Packed(_)) && !a_packed) || (a_packed && m > n);
         let few = |mc: usize, nc: usize| m.div_ceil(mc) * n.div_ceil(nc) < 2 * threads;
         if split_rows_first {
             while few(mc, nc) && mc > mr {
@@ -425,7 +451,7 @@ pub(crate) unsafe fn gemm(
                 // SAFETY: panel offsets stay inside the packed blocks of ml x kc and kc x nl.
                 let (pa, pb) = unsafe { (ap.add(ir * kc), bp.add(jr * kc)) };
                 if kc > 0 {
-                    kind.tile(kc, pa, pb, &mut acc);
+                    kind.tile(mr, kc, pa, pb, &mut acc);
                 } else {
                     acc.fill(0.0);
                 }
@@ -623,6 +649,10 @@ mod tests {
                 (100, 600, 300),
                 (64, 1024, 27),
                 (2, 120, 9),
+                // Short tiles for one to four rows of a strided A.
+                (1, 240, 120),
+                (3, 70, 130),
+                (4, 64, 300),
                 (272, 15, 272),
                 (16, 3072, 15),
                 // Taller than four row blocks: packed A is swept in one block, B under it.

@@ -388,13 +388,32 @@ pub(crate) unsafe fn layer_norm(
         let (x, o) = unsafe {
             (std::slice::from_raw_parts(x.add(r * cols), cols), std::slice::from_raw_parts_mut(out.add(r * cols), cols))
         };
-        let mean = x.iter().sum::<f32>() / cols as f32;
-        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / cols as f32;
+        let mean = lane_sum(x, |v| v) / cols as f32;
+        let var = lane_sum(x, |v| (v - mean) * (v - mean)) / cols as f32;
         let inv = 1.0 / (var + eps).sqrt();
         for i in 0..cols {
             o[i] = (x[i] - mean) * inv * scale[i] + bias[i];
         }
     }
+}
+
+/// `f(x)` summed in 16 interleaved partial sums, then those in order: vector code (one running
+/// sum is a chain of dependent additions, 4 cycles each), and the same order on every run.
+#[inline(always)]
+fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    const LANES: usize = 16;
+    let mut acc = [0.0f32; LANES];
+    let chunks = x.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for l in 0..LANES {
+            acc[l] += f(c[l]);
+        }
+    }
+    for (a, &v) in acc.iter_mut().zip(rest) {
+        *a += f(v);
+    }
+    acc.iter().sum()
 }
 
 /// Sum over the middle axis of `(outer, axis, inner)`.
@@ -513,6 +532,28 @@ pub(crate) unsafe fn average_pool(
     wo: usize,
 ) {
     let inv = 1.0 / (k[0] * k[1]) as f32;
+    if k == [2, 2] && s == [2, 2] {
+        // ResNet-D's downsampling: two input rows per output row, summed pair by pair in the
+        // general loop's order (so the same bits), in a form the compiler vectorises.
+        for p in 0..planes {
+            for oy in 0..ho {
+                // SAFETY: rows 2 oy and 2 oy + 1 and 2 wo <= w columns are inside the plane (the
+                // output size), the output row inside `out` (caller).
+                let (r0, r1, o) = unsafe {
+                    let r0 = x.add(p * h * w + 2 * oy * w);
+                    (
+                        std::slice::from_raw_parts(r0, 2 * wo),
+                        std::slice::from_raw_parts(r0.add(w), 2 * wo),
+                        std::slice::from_raw_parts_mut(out.add((p * ho + oy) * wo), wo),
+                    )
+                };
+                for ((o, a), b) in o.iter_mut().zip(r0.chunks_exact(2)).zip(r1.chunks_exact(2)) {
+                    *o = (0.0 + a[0] + a[1] + b[0] + b[1]) * inv;
+                }
+            }
+        }
+        return;
+    }
     for p in 0..planes {
         for oy in 0..ho {
             for ox in 0..wo {
@@ -793,6 +834,35 @@ mod tests {
                 assert_eq!(&ix[r * k..(r + 1) * k], &want[..], "k {k} largest {largest} row {r}");
             }
         }
+    }
+
+    #[test]
+    fn average_pool_2x2_equals_the_general_loop_to_the_bit() {
+        // Odd sizes: the last row and column of the input are not covered.
+        let (planes, h, w) = (3, 9, 11);
+        let (ho, wo) = (4, 5);
+        let x = crate::native::test_values::values(planes * h * w, 5);
+        let mut want = vec![0.0f32; planes * ho * wo];
+        for p in 0..planes {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let mut sum = 0.0f32;
+                    for ky in 0..2 {
+                        for kx in 0..2 {
+                            sum += x[p * h * w + (2 * oy + ky) * w + 2 * ox + kx];
+                        }
+                    }
+                    want[(p * ho + oy) * wo + ox] = sum * 0.25;
+                }
+            }
+        }
+        let mut got = vec![f32::NAN; planes * ho * wo];
+        // SAFETY: sizes as documented.
+        unsafe { average_pool(x.as_ptr(), got.as_mut_ptr(), planes, h, w, [2, 2], [2, 2], ho, wo) };
+        assert_eq!(
+            got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            want.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
     }
 
     #[test]

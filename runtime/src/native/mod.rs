@@ -12,6 +12,7 @@ pub(crate) mod kernels;
 pub(crate) mod nearest;
 pub(crate) mod plan;
 pub(crate) mod pool;
+pub(crate) mod rotary;
 #[cfg(test)]
 pub(crate) mod test_values;
 pub(crate) mod winograd;
@@ -412,6 +413,16 @@ impl NativeGraph {
                             // Heads write disjoint columns of `out`; thread t owns scratch block t
                             // (the outer SAFETY).
                             attention::run_head(kind, shape, h, q, k, v, out.get(), scratch.get().add(t * per));
+                        });
+                    }
+                    Step::Rotary { x, cos, sin, out, pairs } => {
+                        let bases = Bases([r(*x), r(*cos), r(*sin)]);
+                        let out = SendPtr(w(*out));
+                        spread(th, 2 * pairs, &|p, parts| {
+                            let [x, c, s] = bases.get();
+                            let (n, lo) = kernels::outer_part(*pairs, p, parts);
+                            // Disjoint pairs (the outer SAFETY).
+                            rotary::run(x, c, s, out.get(), lo..lo + n);
                         });
                     }
                     Step::AveragePool { x, out, planes, h, w: width, k, s, ho, wo } => {

@@ -14,6 +14,7 @@ use super::attention;
 use super::gemm::{KernelKind, Operand, Packed};
 use super::kernels::{Binary, BinaryOp, ConvShape, Copy, MAX_RANK, UnaryOp, coalesce, contiguous};
 use super::nearest;
+use super::rotary;
 use super::winograd::Winograd;
 
 /// Why a graph could not be planned.
@@ -189,6 +190,14 @@ pub(crate) enum Step {
         out: Loc,
         /// One block of [`attention::Shape::scratch_per_thread`] floats per pool thread.
         scratch: Loc,
+    },
+    /// The rotary position encoding `x cos + rot(x) sin`, fused (see [`rotary`]).
+    Rotary {
+        x: Loc,
+        cos: Loc,
+        sin: Loc,
+        out: Loc,
+        pairs: usize,
     },
     AveragePool {
         x: Loc,
@@ -394,6 +403,7 @@ pub(crate) fn compile(
     let mut chains: Vec<(Vec<usize>, Chain)> = Vec::new();
     chains.extend(attention::find(graph).into_iter().map(|p| (p.nodes.clone(), Chain::Attention(p))));
     chains.extend(nearest::find(graph).into_iter().map(|p| (p.nodes.clone(), Chain::Nearest(p))));
+    chains.extend(rotary::find(graph).into_iter().map(|p| (p.nodes.clone(), Chain::Rotary(p))));
     let mut held: HashMap<usize, usize> = HashMap::new();
     let mut at_last: HashMap<usize, usize> = HashMap::new();
     for (c, (nodes, _)) in chains.iter().enumerate() {
@@ -418,6 +428,7 @@ pub(crate) fn compile(
             let fused = match chain {
                 Chain::Attention(p) => plan_attention(&mut b, &mut fusion, p, node)?,
                 Chain::Nearest(p) => plan_nearest(&mut b, &mut fusion, p, node)?,
+                Chain::Rotary(p) => plan_rotary(&mut b, &mut fusion, p, node)?,
             };
             if !fused {
                 let mut nodes = nodes.clone();
@@ -1039,6 +1050,46 @@ fn plan_node(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto) -> Result<(
 enum Chain {
     Attention(attention::Pattern),
     Nearest(nearest::Pattern),
+    Rotary(rotary::Pattern),
+}
+
+/// Plans a found rotary chain as one [`Step::Rotary`]; `false` (nothing planned) when its shapes,
+/// reshapes or slices are not the pairs the fused kernel takes.
+fn plan_rotary(b: &mut Builder, fusion: &mut Fusion, p: &rotary::Pattern, last: &NodeProto) -> Result<bool, PlanError> {
+    let id_of = |n: &str| b.names.get(n).copied();
+    let (Some(x), Some(cos), Some(sin)) = (id_of(&p.x), id_of(&p.cos), id_of(&p.sin)) else { return Ok(false) };
+    let ints = |n: &str| id_of(n).and_then(|id| b.values[id].ints.clone());
+    let sh = b.values[x].shape.clone();
+    let Some(&c) = sh.last() else { return Ok(false) };
+    let rank = sh.len() as i64;
+    let mut pairs_shape: Vec<i64> = sh[..sh.len() - 1].iter().map(|&d| d as i64).collect();
+    pairs_shape.extend([c as i64 / 2, 2]);
+    let slice_ok = |s: &[String; 3], start: i64| {
+        let [st, en, ax] = [ints(&s[0]), ints(&s[1]), ints(&s[2])];
+        st.as_deref() == Some(&[start])
+            && en.as_deref() == Some(&[start + 1])
+            && matches!(ax.as_deref(), Some(&[a]) if a == rank || a == -1)
+    };
+    let fits = c % 2 == 0
+        && [x, cos, sin].iter().all(|&v| b.values[v].shape == sh && !b.values[v].int)
+        && ints(&p.pairs_shape).as_deref() == Some(pairs_shape.as_slice())
+        && ints(&p.back_shape).is_some_and(|s| s.iter().map(|&d| d as usize).eq(sh.iter().copied()))
+        && slice_ok(&p.even, 0)
+        && slice_ok(&p.odd, 1);
+    if !fits {
+        return Ok(false);
+    }
+    let pairs = sh.iter().product::<usize>() / 2;
+    let out = b.add(&p.out, sh, false);
+    b.push(
+        fusion,
+        &last.name,
+        vec![x, cos, sin],
+        vec![out],
+        vec![],
+        Box::new(move |l| Step::Rotary { x: l(x), cos: l(cos), sin: l(sin), out: l(out), pairs }),
+    );
+    Ok(true)
 }
 
 /// Plans a found neighbour-distance chain as one [`Step::Nearest`]; `false` (nothing planned)
@@ -1507,6 +1558,7 @@ impl Step {
             Step::AveragePool { .. } => "average_pool",
             Step::Attention { .. } => "attention",
             Step::Nearest { .. } => "nearest",
+            Step::Rotary { .. } => "rotary",
         }
     }
 }

@@ -71,12 +71,14 @@ impl Winograd {
     }
 
     /// Chooses blocks of tiles for `threads`: when the image has enough tiles for at least two
-    /// blocks per thread, blocks of about 1 MB of transformed input (whole panels of `nr`);
+    /// blocks per thread, blocks of about 512 KB of transformed input (whole panels of `nr`), so
+    /// that input, products and the weights of a position stay in a 2 MB L2 together (1 MB
+    /// blocks left layer1 and layer2.0 of the CLIP trunk 25% slower);
     /// otherwise one block of all tiles (a small image: the products then split across the pool
     /// by position instead).
     pub(crate) fn plan_blocks(&mut self, threads: usize, nr: usize) {
         let tiles = self.tiles();
-        let budget = (1 << 18) / (POSITIONS * self.cin.max(self.cout));
+        let budget = (1 << 17) / (POSITIONS * self.cin.max(self.cout));
         let block = (budget / nr).max(1) * nr;
         self.block = if threads > 1 && tiles >= 2 * threads * block { block } else { tiles };
     }
