@@ -19,6 +19,12 @@ pub(crate) const KC: usize = 256;
 pub(crate) const MC: usize = 96;
 /// Columns of B per task block (a multiple of every NR).
 pub(crate) const NC: usize = 512;
+/// From this row length of C on, a block is swept one A panel at a time (a band of C rows)
+/// rather than one B panel at a time (a column of tiles): down a column, each tile writes 12 rows
+/// 16 KB or more apart, which the prefetchers do not follow. Measured on the CLIP trunk's 64x64
+/// and 128x128 images: their 1x1 and stem convolutions 10-50% faster swept; at 32x32 (rows of
+/// 1024) slower.
+const SWEEP_MIN_ROW: usize = 4096;
 /// Below this many multiply-adds a product runs on the calling thread only.
 const PARALLEL_MIN: usize = 1 << 18;
 
@@ -460,8 +466,9 @@ pub(crate) unsafe fn gemm(
                 // SAFETY: the tile lies inside C (caller).
                 unsafe { store(&acc, nr, c.get(), ldc, i0 + ir, j0 + jr, rows, cols, kb > 0, last, ep) };
             };
-            if ml > 4 * MC {
-                // A tall block does not stay in L2: sweep B's block (which does) under each A panel.
+            if ml > 4 * MC || ldc >= SWEEP_MIN_ROW {
+                // A tall block does not stay in L2, and long rows of C are written best along
+                // them: sweep B's block (which stays in L2) under each A panel.
                 for ir in (0..ml).step_by(mr) {
                     for jr in (0..nl).step_by(nr) {
                         tile(ir, jr);

@@ -18,7 +18,7 @@ use super::KernelKind;
 use super::kernels::PanelRow;
 
 /// Rows of the distance matrix per task.
-pub(crate) const ROWS: usize = 16;
+pub(crate) const ROWS: usize = 24;
 
 /// One found chain.
 #[derive(Debug, Clone)]

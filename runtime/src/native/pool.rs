@@ -27,15 +27,34 @@ struct Job {
     counting: bool,
 }
 
-struct Shared {
+/// One value per cache line pair (the adjacent-line prefetcher fetches two): the counters that
+/// tasks hammer (`next`, `done`) and the ones idle workers watch (`epoch`) do not share a line.
+#[repr(align(128))]
+struct Padded<T>(T);
+
+impl<T> std::ops::Deref for Padded<T> {
+    type Target = T;
+    fn deref(&self) -> &T {
+        &self.0
+    }
+}
+
+/// What a waking worker reads, on one line: the epoch and the job it publishes.
+struct Published {
     /// Even: a job is published (or none yet); odd: the caller is replacing it.
     epoch: AtomicUsize,
-    /// Workers between "I saw this epoch" and "I am done reading the job".
-    busy: AtomicUsize,
-    next: AtomicUsize,
-    done: AtomicUsize,
     stop: AtomicBool,
     job: UnsafeCell<Job>,
+}
+
+struct Shared {
+    published: Padded<Published>,
+    /// Workers between "I saw this epoch" and "I am done reading the job".
+    busy: Padded<AtomicUsize>,
+    /// Workers parked (or about to park): only then does `run` pay for waking them.
+    parked: Padded<AtomicUsize>,
+    next: Padded<AtomicUsize>,
+    done: Padded<AtomicUsize>,
 }
 
 // SAFETY: `job` is written only while `epoch` is odd and `busy` is zero (no worker reads it), and
@@ -76,12 +95,15 @@ impl Pool {
         }
         let noop: &'static Task = &noop;
         let shared = Arc::new(Shared {
-            epoch: AtomicUsize::new(0),
-            busy: AtomicUsize::new(0),
-            next: AtomicUsize::new(0),
-            done: AtomicUsize::new(0),
-            stop: AtomicBool::new(false),
-            job: UnsafeCell::new(Job { f: noop as *const Task, tasks: 0, counting: false }),
+            published: Padded(Published {
+                epoch: AtomicUsize::new(0),
+                stop: AtomicBool::new(false),
+                job: UnsafeCell::new(Job { f: noop as *const Task, tasks: 0, counting: false }),
+            }),
+            busy: Padded(AtomicUsize::new(0)),
+            parked: Padded(AtomicUsize::new(0)),
+            next: Padded(AtomicUsize::new(0)),
+            done: Padded(AtomicUsize::new(0)),
         });
         let mut handles = Vec::new();
         let (pinned, ready) = std::sync::mpsc::channel();
@@ -123,7 +145,7 @@ impl Pool {
         }
         let s = &*self.shared;
         // Sequence lock: make the epoch odd, wait for readers of the previous job to leave.
-        s.epoch.fetch_add(1, Ordering::SeqCst);
+        s.published.epoch.fetch_add(1, Ordering::SeqCst);
         while s.busy.load(Ordering::SeqCst) != 0 {
             std::hint::spin_loop();
         }
@@ -132,12 +154,16 @@ impl Pool {
         // finds no task left to claim, so it never calls it once `f` is gone.
         let erased: *const Task = unsafe { std::mem::transmute::<*const (dyn Fn(usize, usize) + Sync + '_), _>(f) };
         // SAFETY: epoch is odd and busy is zero: no worker reads `job` now.
-        unsafe { *s.job.get() = Job { f: erased, tasks, counting: crate::alloc_counter::counting() } };
+        unsafe { *s.published.job.get() = Job { f: erased, tasks, counting: crate::alloc_counter::counting() } };
         s.next.store(0, Ordering::SeqCst);
         s.done.store(0, Ordering::SeqCst);
-        s.epoch.fetch_add(1, Ordering::SeqCst);
-        for t in &self.threads {
-            t.unpark();
+        s.published.epoch.fetch_add(1, Ordering::SeqCst);
+        // A worker counts itself parked before its last look at the epoch (SeqCst both sides):
+        // either it sees this job or we see it parked and wake it.
+        if s.parked.load(Ordering::SeqCst) != 0 {
+            for t in &self.threads {
+                t.unpark();
+            }
         }
         loop {
             let task = s.next.fetch_add(1, Ordering::AcqRel);
@@ -163,17 +189,27 @@ fn worker(s: &Shared, id: usize) {
     let mut seen = 0usize;
     loop {
         let started = Instant::now();
+        let mut polls = 0u32;
         loop {
-            if s.stop.load(Ordering::Acquire) {
+            if s.published.stop.load(Ordering::Acquire) {
                 return;
             }
-            s.busy.fetch_add(1, Ordering::SeqCst);
-            let epoch = s.epoch.load(Ordering::SeqCst);
+            // Watch the epoch read-only (a write per poll would take the line from the caller),
+            // and register only when a new job is there; then check it is still the same one.
+            let epoch = s.published.epoch.load(Ordering::SeqCst);
             if epoch.is_multiple_of(2) && epoch != seen {
-                seen = epoch;
-                break;
+                s.busy.fetch_add(1, Ordering::SeqCst);
+                if s.published.epoch.load(Ordering::SeqCst) == epoch {
+                    seen = epoch;
+                    break;
+                }
+                s.busy.fetch_sub(1, Ordering::SeqCst);
             }
-            s.busy.fetch_sub(1, Ordering::SeqCst);
+            polls += 1;
+            if polls % 64 != 0 {
+                std::hint::spin_loop();
+                continue;
+            }
             let waited = started.elapsed();
             if waited < SPIN / 10 {
                 std::hint::spin_loop();
@@ -181,12 +217,17 @@ fn worker(s: &Shared, id: usize) {
                 // Give the core away if something else wants it (the caller, the bridge).
                 thread::yield_now();
             } else {
-                thread::park_timeout(Duration::from_millis(50));
+                s.parked.fetch_add(1, Ordering::SeqCst);
+                let e = s.published.epoch.load(Ordering::SeqCst);
+                if (!e.is_multiple_of(2) || e == seen) && !s.published.stop.load(Ordering::SeqCst) {
+                    thread::park_timeout(Duration::from_millis(50));
+                }
+                s.parked.fetch_sub(1, Ordering::SeqCst);
             }
         }
         // SAFETY: registered in `busy` and saw an even epoch: the caller does not write `job` until
         // we leave `busy`.
-        let job = unsafe { *s.job.get() };
+        let job = unsafe { *s.published.job.get() };
         crate::alloc_counter::set_counting(job.counting);
         loop {
             let task = s.next.fetch_add(1, Ordering::AcqRel);
@@ -204,7 +245,7 @@ fn worker(s: &Shared, id: usize) {
 
 impl Drop for Pool {
     fn drop(&mut self) {
-        self.shared.stop.store(true, Ordering::Release);
+        self.shared.published.stop.store(true, Ordering::Release);
         for t in &self.threads {
             t.unpark();
         }
