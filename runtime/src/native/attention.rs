@@ -24,6 +24,9 @@ use super::kernels::exp;
 
 /// Widest head the fused step takes (the scratch and the query block are sized by it).
 pub(crate) const MAX_HEAD_DIM: usize = 64;
+/// Below this many multiply-adds the heads run on the calling thread: the trajectory's attention
+/// to eight instruction tokens is a few microseconds of work, less than waking the pool.
+pub(crate) const PARALLEL_MIN: u64 = 1 << 16;
 /// Keys are packed in blocks of this many (the widest score tile).
 const KEY_BLOCK: usize = 32;
 /// Value dimensions are packed in blocks of this many (one AVX-512 register).
@@ -74,11 +77,11 @@ impl Shape {
         self.hd.div_ceil(DIM_BLOCK) * DIM_BLOCK
     }
 
-    /// Scratch floats one thread needs: packed keys (hd x keys), packed values (lk x dims) and
-    /// one block of scores, each 16-float aligned.
+    /// Scratch floats one thread needs: packed keys (hd rows of the padded keys and one cache
+    /// line), packed values (lk x dims) and one block of scores, each 16-float aligned.
     pub(crate) fn scratch_per_thread(&self) -> usize {
         let a = |x: usize| x.div_ceil(16) * 16;
-        a(self.hd * self.keys_padded()) + a(self.lk * self.dims_padded()) + a(MAX_ROWS * self.keys_padded())
+        a(self.hd * (self.keys_padded() + 16)) + a(self.lk * self.dims_padded()) + a(MAX_ROWS * self.keys_padded())
     }
 
     /// Multiply-adds of one run (both products, all heads).
@@ -211,10 +214,28 @@ trait Tiles {
         softmax_unnormalised(row)
     }
 
-    /// `sc[r * lkp + j0 + l] = sum_d qa[d * MAX_ROWS + r] kt[d * lkp + j0 + l]` for r < R, l < J.
-    unsafe fn scores<const R: usize>(qa: *const f32, kt: *const f32, lkp: usize, j0: usize, hd: usize, sc: *mut f32);
+    /// Whether the tiles read keys and values where they lie (masked loads keep them inside
+    /// `valid` keys and `dims` dimensions); without it they are only given packed, zero-padded
+    /// copies and ignore `valid` and `dims`.
+    const DIRECT: bool = false;
 
-    /// `acc[r * 16 + l] = sum_{j < lk} sc[r * lkp + j] vp[j * dvp + d0 + l]` for r < R, l < 16.
+    /// `sc[r * lkp + j0 + l] = sum_d qa[d * MAX_ROWS + r] kt[d * ks + j0 + l]` for r < R, l < J
+    /// (0 for `l >= valid`).
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn scores<const R: usize>(
+        qa: *const f32,
+        kt: *const f32,
+        ks: usize,
+        lkp: usize,
+        j0: usize,
+        valid: usize,
+        hd: usize,
+        sc: *mut f32,
+    );
+
+    /// `acc[r * 16 + l] = sum_{j < lk} sc[r * lkp + j] vp[j * dvp + d0 + l]` for r < R, l < 16
+    /// (lanes from `dims` on are not read).
+    #[allow(clippy::too_many_arguments)]
     unsafe fn values<const R: usize>(
         sc: *const f32,
         lkp: usize,
@@ -222,6 +243,7 @@ trait Tiles {
         dvp: usize,
         d0: usize,
         lk: usize,
+        dims: usize,
         acc: *mut f32,
     );
 }
@@ -233,14 +255,24 @@ impl Tiles for Portable {
     const J: usize = 16;
 
     #[inline(always)]
-    unsafe fn scores<const R: usize>(qa: *const f32, kt: *const f32, lkp: usize, j0: usize, hd: usize, sc: *mut f32) {
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn scores<const R: usize>(
+        qa: *const f32,
+        kt: *const f32,
+        ks: usize,
+        lkp: usize,
+        j0: usize,
+        _valid: usize,
+        hd: usize,
+        sc: *mut f32,
+    ) {
         // SAFETY: the caller's ranges (see the trait).
         unsafe {
             for r in 0..R {
                 let mut acc = [0.0f32; 16];
                 for d in 0..hd {
                     let x = *qa.add(d * MAX_ROWS + r);
-                    let kr = &*(kt.add(d * lkp + j0) as *const [f32; 16]);
+                    let kr = &*(kt.add(d * ks + j0) as *const [f32; 16]);
                     for l in 0..16 {
                         acc[l] += x * kr[l];
                     }
@@ -251,6 +283,7 @@ impl Tiles for Portable {
     }
 
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn values<const R: usize>(
         sc: *const f32,
         lkp: usize,
@@ -258,6 +291,7 @@ impl Tiles for Portable {
         dvp: usize,
         d0: usize,
         lk: usize,
+        _dims: usize,
         acc: *mut f32,
     ) {
         // SAFETY: the caller's ranges (see the trait).
@@ -287,21 +321,26 @@ mod x86 {
 
     #[target_feature(enable = "avx512f,fma")]
     #[inline]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn scores_512<const R: usize>(
         qa: *const f32,
         kt: *const f32,
+        ks: usize,
         lkp: usize,
         j0: usize,
+        valid: usize,
         hd: usize,
         sc: *mut f32,
     ) {
-        // SAFETY: the caller's ranges (see `Tiles`).
+        let lanes = |n: usize| if n >= 16 { u16::MAX } else { ((1u32 << n) - 1) as u16 };
+        let (m0, m1) = (lanes(valid), lanes(valid.saturating_sub(16)));
+        // SAFETY: the caller's ranges (see `Tiles`); masked-off lanes are not read.
         unsafe {
             let mut a0 = [_mm512_setzero_ps(); R];
             let mut a1 = [_mm512_setzero_ps(); R];
             for d in 0..hd {
-                let k0 = _mm512_loadu_ps(kt.add(d * lkp + j0));
-                let k1 = _mm512_loadu_ps(kt.add(d * lkp + j0 + 16));
+                let k0 = _mm512_maskz_loadu_ps(m0, kt.add(d * ks + j0));
+                let k1 = _mm512_maskz_loadu_ps(m1, kt.add(d * ks + j0 + 16));
                 for r in 0..R {
                     let x = _mm512_set1_ps(*qa.add(d * MAX_ROWS + r));
                     a0[r] = _mm512_fmadd_ps(x, k0, a0[r]);
@@ -317,6 +356,7 @@ mod x86 {
 
     #[target_feature(enable = "avx512f,fma")]
     #[inline]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn values_512<const R: usize>(
         sc: *const f32,
         lkp: usize,
@@ -324,13 +364,15 @@ mod x86 {
         dvp: usize,
         d0: usize,
         lk: usize,
+        dims: usize,
         acc: *mut f32,
     ) {
-        // SAFETY: the caller's ranges (see `Tiles`).
+        let m = if dims >= 16 { u16::MAX } else { ((1u32 << dims) - 1) as u16 };
+        // SAFETY: the caller's ranges (see `Tiles`); masked-off lanes are not read.
         unsafe {
             let mut a = [_mm512_setzero_ps(); R];
             for j in 0..lk {
-                let v = _mm512_loadu_ps(vp.add(j * dvp + d0));
+                let v = _mm512_maskz_loadu_ps(m, vp.add(j * dvp + d0));
                 for r in 0..R {
                     a[r] = _mm512_fmadd_ps(_mm512_set1_ps(*sc.add(r * lkp + j)), v, a[r]);
                 }
@@ -399,6 +441,7 @@ mod x86 {
 
     impl Tiles for Avx512 {
         const J: usize = 32;
+        const DIRECT: bool = true;
 
         #[inline(always)]
         unsafe fn softmax(row: &mut [f32]) -> f32 {
@@ -407,19 +450,23 @@ mod x86 {
         }
 
         #[inline(always)]
+        #[allow(clippy::too_many_arguments)]
         unsafe fn scores<const R: usize>(
             qa: *const f32,
             kt: *const f32,
+            ks: usize,
             lkp: usize,
             j0: usize,
+            valid: usize,
             hd: usize,
             sc: *mut f32,
         ) {
             // SAFETY: forwarded; only reached from `head_avx512`, after detection.
-            unsafe { scores_512::<R>(qa, kt, lkp, j0, hd, sc) }
+            unsafe { scores_512::<R>(qa, kt, ks, lkp, j0, valid, hd, sc) }
         }
 
         #[inline(always)]
+        #[allow(clippy::too_many_arguments)]
         unsafe fn values<const R: usize>(
             sc: *const f32,
             lkp: usize,
@@ -427,10 +474,11 @@ mod x86 {
             dvp: usize,
             d0: usize,
             lk: usize,
+            dims: usize,
             acc: *mut f32,
         ) {
             // SAFETY: forwarded; only reached from `head_avx512`, after detection.
-            unsafe { values_512::<R>(sc, lkp, vp, dvp, d0, lk, acc) }
+            unsafe { values_512::<R>(sc, lkp, vp, dvp, d0, lk, dims, acc) }
         }
     }
 
@@ -442,6 +490,7 @@ mod x86 {
     unsafe fn scores_256<const R: usize>(
         qa: *const f32,
         kt: *const f32,
+        ks: usize,
         lkp: usize,
         j0: usize,
         hd: usize,
@@ -452,8 +501,8 @@ mod x86 {
             let mut a0 = [_mm256_setzero_ps(); R];
             let mut a1 = [_mm256_setzero_ps(); R];
             for d in 0..hd {
-                let k0 = _mm256_loadu_ps(kt.add(d * lkp + j0));
-                let k1 = _mm256_loadu_ps(kt.add(d * lkp + j0 + 8));
+                let k0 = _mm256_loadu_ps(kt.add(d * ks + j0));
+                let k1 = _mm256_loadu_ps(kt.add(d * ks + j0 + 8));
                 for r in 0..R {
                     let x = _mm256_set1_ps(*qa.add(d * MAX_ROWS + r));
                     a0[r] = _mm256_fmadd_ps(x, k0, a0[r]);
@@ -502,19 +551,23 @@ mod x86 {
         const J: usize = 16;
 
         #[inline(always)]
+        #[allow(clippy::too_many_arguments)]
         unsafe fn scores<const R: usize>(
             qa: *const f32,
             kt: *const f32,
+            ks: usize,
             lkp: usize,
             j0: usize,
+            _valid: usize,
             hd: usize,
             sc: *mut f32,
         ) {
             // SAFETY: forwarded; only reached from `head_avx2`, after detection.
-            unsafe { scores_256::<R>(qa, kt, lkp, j0, hd, sc) }
+            unsafe { scores_256::<R>(qa, kt, ks, lkp, j0, hd, sc) }
         }
 
         #[inline(always)]
+        #[allow(clippy::too_many_arguments)]
         unsafe fn values<const R: usize>(
             sc: *const f32,
             lkp: usize,
@@ -522,6 +575,7 @@ mod x86 {
             dvp: usize,
             d0: usize,
             lk: usize,
+            _dims: usize,
             acc: *mut f32,
         ) {
             // SAFETY: forwarded; only reached from `head_avx2`, after detection.
@@ -544,9 +598,10 @@ unsafe fn head_avx2(sh: &Shape, h: usize, q: *const f32, k: *const f32, v: *cons
     unsafe { head_body::<x86::Avx2, 4>(sh, h, q, k, v, out, s) }
 }
 
-/// One head: pack its keys (hd x keys) and values (lk x dims) into scratch, then per block of
-/// `R` query rows: the scores, softmax in place, and the weighted sum of values 16 dimensions at
-/// a time, written to `out` already divided by the softmax's sum.
+/// One head: its keys (hd x keys) and values (lk x dims) packed into scratch (or read where they
+/// lie, see below), then per block of `R` query rows: the scores, softmax in place, and the
+/// weighted sum of values 16 dimensions at a time, written to `out` already divided by the
+/// softmax's sum.
 #[inline(always)]
 unsafe fn head_body<T: Tiles, const R: usize>(
     sh: &Shape,
@@ -558,54 +613,111 @@ unsafe fn head_body<T: Tiles, const R: usize>(
     scratch: *mut f32,
 ) {
     let (lk, hd) = (sh.lk, sh.hd);
-    let (lkp, dvp) = (sh.keys_padded(), sh.dims_padded());
+    let lkp = sh.keys_padded();
     let a = |x: usize| x.div_ceil(16) * 16;
+    // A single block of queries (cross-attention from the trajectory, the gripper's context) reads
+    // each key and value once: packing them would cost more than the attention. Keys already
+    // dim-major (cached from the encoder) and values with contiguous dims are then read where they
+    // lie, through masked loads. Otherwise the packed keys' rows are one cache line longer than
+    // the padded key count, so rows of 1024 keys do not all fall in one L1 set.
+    let few = T::DIRECT && sh.lq <= R;
+    let direct_k = few && sh.k.token == 1 && sh.k.dim > 0;
+    let direct_v = few && sh.v.dim == 1 && sh.v.token > 0;
     // SAFETY (whole body): the three scratch parts lie inside `scratch_per_thread`; every read of
-    // q, k, v and write of out is at a (head, token, dim) inside the views (the caller's contract);
-    // T::J divides KEY_BLOCK and R <= MAX_ROWS, so the tiles stay inside the padded rows.
+    // q, k, v and write of out is at a (head, token, dim) inside the views (the caller's contract),
+    // direct reads stay below `lk` keys and `hd` dims through the tiles' masks; T::J divides
+    // KEY_BLOCK and R <= MAX_ROWS, so the tiles stay inside the padded rows.
     unsafe {
+        let ks = lkp + 16;
         let kt = scratch;
-        let vp = scratch.add(a(hd * lkp));
-        let sc = vp.add(a(lk * dvp));
-        for d in 0..hd {
-            let row = kt.add(d * lkp);
-            for j in 0..lk {
-                *row.add(j) = *k.offset(sh.k.at(h, j, d));
-            }
-            std::ptr::write_bytes(row.add(lk), 0, lkp - lk);
-        }
-        for j in 0..lk {
-            let row = vp.add(j * dvp);
-            for d in 0..hd {
-                *row.add(d) = *v.offset(sh.v.at(h, j, d));
-            }
-            std::ptr::write_bytes(row.add(hd), 0, dvp - hd);
-        }
-        // Queries of one block, transposed (dim-major) so each tile broadcasts from one line.
-        let mut qa = [0.0f32; MAX_HEAD_DIM * MAX_ROWS];
-        let mut acc = [0.0f32; MAX_ROWS * DIM_BLOCK];
-        let mut inv = [0.0f32; MAX_ROWS];
-        for i0 in (0..sh.lq).step_by(R) {
-            let rows = R.min(sh.lq - i0);
-            for d in 0..hd {
-                for r in 0..R {
-                    qa[d * MAX_ROWS + r] = if r < rows { *q.offset(sh.q.at(h, i0 + r, d)) * sh.scale } else { 0.0 };
+        let vp = scratch.add(a(hd * ks));
+        let sc = vp.add(a(lk * sh.dims_padded()));
+        let (kt, ks) = if direct_k {
+            (k.offset(sh.k.at(h, 0, 0)), sh.k.dim as usize)
+        } else {
+            for j0 in (0..lk).step_by(16) {
+                // Sixteen keys at a time, dims inner: the source's rows are read once each.
+                for j in j0..(j0 + 16).min(lk) {
+                    for d in 0..hd {
+                        *kt.add(d * ks + j) = *k.offset(sh.k.at(h, j, d));
+                    }
                 }
             }
-            for j0 in (0..lkp).step_by(T::J) {
-                T::scores::<R>(qa.as_ptr(), kt, lkp, j0, hd, sc);
+            for d in 0..hd {
+                std::ptr::write_bytes(kt.add(d * ks + lk), 0, lkp - lk);
             }
-            // Softmax over the lk real keys of each real row, left unnormalised.
-            for (r, inv) in inv.iter_mut().enumerate().take(rows) {
-                let row = std::slice::from_raw_parts_mut(sc.add(r * lkp), lk);
-                *inv = 1.0 / T::softmax(row);
+            (kt as *const f32, ks)
+        };
+        let (vp, dvp) = if direct_v {
+            (v.offset(sh.v.at(h, 0, 0)), sh.v.token as usize)
+        } else {
+            let dvp = sh.dims_padded();
+            for j in 0..lk {
+                let row = vp.add(j * dvp);
+                for d in 0..hd {
+                    *row.add(d) = *v.offset(sh.v.at(h, j, d));
+                }
+                std::ptr::write_bytes(row.add(hd), 0, dvp - hd);
             }
-            for d0 in (0..dvp).step_by(DIM_BLOCK) {
-                T::values::<R>(sc, lkp, vp, dvp, d0, lk, acc.as_mut_ptr());
-                for r in 0..rows {
-                    for l in 0..DIM_BLOCK.min(hd - d0) {
-                        *out.offset(sh.out.at(h, i0 + r, d0 + l)) = acc[r * DIM_BLOCK + l] * inv[r];
-                    }
+            (vp as *const f32, dvp)
+        };
+        let keys = Keys { kt, ks, vp, dvp, sc };
+        for i0 in (0..sh.lq).step_by(R) {
+            // The shortest tile that holds the rows (one or two trajectory queries in
+            // cross-attention would otherwise pay for eight).
+            match R.min(sh.lq - i0) {
+                1 | 2 if R > 2 => block::<T, 2>(sh, h, i0, q, &keys, out),
+                3 | 4 if R > 4 => block::<T, 4>(sh, h, i0, q, &keys, out),
+                _ => block::<T, R>(sh, h, i0, q, &keys, out),
+            }
+        }
+    }
+}
+
+/// One head's keys and values as the tiles read them, and its block of scores.
+#[derive(Clone, Copy)]
+struct Keys {
+    kt: *const f32,
+    ks: usize,
+    vp: *const f32,
+    dvp: usize,
+    sc: *mut f32,
+}
+
+/// Rows `i0..i0 + R` (fewer at the end) of head `h`: scores, softmax, values, output.
+///
+/// # Safety
+/// As [`head_body`], with `keys` prepared there.
+#[inline(always)]
+unsafe fn block<T: Tiles, const R: usize>(sh: &Shape, h: usize, i0: usize, q: *const f32, keys: &Keys, out: *mut f32) {
+    let (lk, hd, lkp) = (sh.lk, sh.hd, sh.keys_padded());
+    let Keys { kt, ks, vp, dvp, sc } = *keys;
+    // Queries of one block, transposed (dim-major) so each tile broadcasts from one line.
+    let mut qa = [0.0f32; MAX_HEAD_DIM * MAX_ROWS];
+    let mut acc = [0.0f32; MAX_ROWS * DIM_BLOCK];
+    let mut inv = [0.0f32; MAX_ROWS];
+    let rows = R.min(sh.lq - i0);
+    // SAFETY: as in `head_body` (the caller's).
+    unsafe {
+        for d in 0..hd {
+            for r in 0..R {
+                qa[d * MAX_ROWS + r] = if r < rows { *q.offset(sh.q.at(h, i0 + r, d)) * sh.scale } else { 0.0 };
+            }
+        }
+        for j0 in (0..lkp).step_by(T::J) {
+            T::scores::<R>(qa.as_ptr(), kt, ks, lkp, j0, lk - j0.min(lk), hd, sc);
+        }
+        // Softmax over the lk real keys of each real row, left unnormalised.
+        for (r, inv) in inv.iter_mut().enumerate().take(rows) {
+            let row = std::slice::from_raw_parts_mut(sc.add(r * lkp), lk);
+            *inv = 1.0 / T::softmax(row);
+        }
+        for d0 in (0..hd).step_by(DIM_BLOCK) {
+            let dims = DIM_BLOCK.min(hd - d0);
+            T::values::<R>(sc, lkp, vp, dvp, d0, lk, dims, acc.as_mut_ptr());
+            for r in 0..rows {
+                for l in 0..dims {
+                    *out.offset(sh.out.at(h, i0 + r, d0 + l)) = acc[r * DIM_BLOCK + l] * inv[r];
                 }
             }
         }
@@ -684,7 +796,10 @@ mod tests {
             kinds.push(KernelKind::Avx2);
         }
         // Odd sizes: partial row blocks, partial key blocks, a head wider than one dim block.
-        for &(heads, lq, lk, hd) in &[(8, 13, 37, 15), (3, 1, 70, 20), (2, 17, 5, 7), (1, 9, 33, 64)] {
+        // One block of queries or fewer (keys and values read where they lie) and more (packed).
+        for &(heads, lq, lk, hd) in
+            &[(8, 13, 37, 15), (3, 1, 70, 20), (2, 17, 5, 7), (1, 9, 33, 64), (2, 6, 64, 15), (4, 2, 45, 16)]
+        {
             let c = heads * hd;
             let tokens = View::tokens(heads, hd);
             // Keys and values either as projections (L, C) or already split (H, hd, L) / (H, L, hd).

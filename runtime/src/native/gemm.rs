@@ -15,6 +15,28 @@ use super::pool::Pool;
 
 /// Depth of one packed block: a `KC x NR` panel of B and an `MR x KC` panel of A stay in L1.
 pub(crate) const KC: usize = 256;
+/// Up to this depth a product is one block: a remainder block (32 of the stem's 288) would cost a
+/// second pass over C for an eighth of the work, and the A panel (12 x 384) still stays in L1.
+pub(crate) const KC_ONE: usize = 384;
+
+/// The depth block `(k0, kc)` holding depth row `kk` of a product of depth `k`: what packing,
+/// panel writers and the product agree on.
+#[inline]
+pub(crate) fn depth_block(k: usize, kk: usize) -> (usize, usize) {
+    if k <= KC_ONE {
+        (0, k)
+    } else {
+        let k0 = kk / KC * KC;
+        (k0, KC.min(k - k0))
+    }
+}
+
+/// Depth blocks of a product of depth `k` (one for `k == 0`).
+#[inline]
+pub(crate) fn depth_blocks(k: usize) -> usize {
+    if k <= KC_ONE { 1 } else { k.div_ceil(KC) }
+}
+
 /// Rows of A per task block (a multiple of every MR).
 pub(crate) const MC: usize = 96;
 /// Columns of B per task block (a multiple of every NR).
@@ -258,9 +280,8 @@ impl Packed {
         let pad = rows.div_ceil(r) * r;
         let mut data = Aligned::zeroed(pad * k);
         let base = data.as_mut_ptr();
-        for kb in 0..k.div_ceil(KC) {
-            let k0 = kb * KC;
-            let kc = KC.min(k - k0);
+        for kb in 0..depth_blocks(k) {
+            let (k0, kc) = depth_block(k, kb * KC);
             // SAFETY: block kb starts at k0 * pad and holds pad * kc values; src is rows x k.
             unsafe { pack(base.add(k0 * pad), src.as_ptr(), outer, depth, rows, r, k0, kc) };
         }
@@ -275,8 +296,7 @@ impl Packed {
     /// The panels of block `kb` starting at row `row` (a multiple of `r`).
     fn block(&self, kb: usize, row: usize) -> *const f32 {
         let pad = self.rows.div_ceil(self.r) * self.r;
-        let k0 = kb * KC;
-        let kc = KC.min(self.k - k0);
+        let (k0, kc) = depth_block(self.k, kb * KC);
         self.data.as_slice()[k0 * pad + row * kc..].as_ptr()
     }
 }
@@ -342,7 +362,7 @@ unsafe impl Sync for Scratch {}
 impl Scratch {
     pub(crate) fn new(threads: usize) -> Self {
         let slots = (0..threads.max(1))
-            .map(|_| std::cell::UnsafeCell::new((Aligned::zeroed(4 * MC * KC), Aligned::zeroed(KC * NC))))
+            .map(|_| std::cell::UnsafeCell::new((Aligned::zeroed(4 * MC * KC_ONE), Aligned::zeroed(KC_ONE * NC))))
             .collect();
         Self { slots }
     }
@@ -414,18 +434,17 @@ pub(crate) unsafe fn gemm(
         let (ml, nl) = (mc.min(m - i0), nc.min(n - j0));
         // SAFETY: slot `th` belongs to this task's thread (see `Scratch`).
         let slot = unsafe { &mut *scratch.slots[on_thread.unwrap_or(th)].get() };
-        let kbs = k.div_ceil(KC).max(1);
+        let kbs = depth_blocks(k);
         let mut acc = [0.0f32; MAX_TILE];
         for kb in 0..kbs {
-            let k0 = kb * KC;
-            let kc = KC.min(k - k0);
+            let (k0, kc) = depth_block(k, kb * KC);
             let ap = match a {
                 Operand::Packed(p) => p.block(kb, i0),
                 // Only B comes as arena panels or image columns (the planner never passes A so).
                 Operand::Panels { ptr, .. } | Operand::Im2col { x: ptr, .. } => ptr,
                 Operand::Strided { ptr, outer, depth } => {
                     let dst = slot.0.as_mut_ptr();
-                    // SAFETY: rows i0..i0 + ml of A are readable (caller); the slot holds MC * KC.
+                    // SAFETY: rows i0..i0 + ml of A are readable (caller); the slot holds 4 MC * KC_ONE.
                     unsafe { pack(dst, ptr.offset(i0 as isize * outer), outer, depth, ml, mr, k0, kc) };
                     dst as *const f32
                 }
@@ -434,20 +453,20 @@ pub(crate) unsafe fn gemm(
                 Operand::Packed(p) => p.block(kb, j0),
                 Operand::Panels { ptr, rows, k: depth } => {
                     let pad = rows.div_ceil(nr) * nr;
-                    let kcl = KC.min(depth - k0);
+                    let kcl = depth_block(depth, k0).1;
                     // SAFETY: block kb, panel j0 / nr of the caller's panel buffer.
                     unsafe { ptr.add(k0 * pad + j0 * kcl) }
                 }
                 Operand::Im2col { x, shape } => {
                     let dst = slot.1.as_mut_ptr();
                     // SAFETY: the image holds the convolution's input (caller); the slot holds
-                    // KC * NC and the block is kc x nl with nl <= NC.
+                    // KC_ONE * NC and the block is kc x nl with nl <= NC.
                     unsafe { im2col_block(x, shape, dst, k0, kc, j0, nl, nr) };
                     dst as *const f32
                 }
                 Operand::Strided { ptr, outer, depth } => {
                     let dst = slot.1.as_mut_ptr();
-                    // SAFETY: columns j0..j0 + nl of B are readable (caller); the slot holds KC * NC.
+                    // SAFETY: columns j0..j0 + nl of B are readable (caller); the slot holds KC_ONE * NC.
                     unsafe { pack(dst, ptr.offset(j0 as isize * outer), outer, depth, nl, nr, k0, kc) };
                     dst as *const f32
                 }
@@ -653,6 +672,8 @@ mod tests {
                 (1, 1, 1),
                 (5, 7, 3),
                 (13, 33, 257),
+                // Deeper than one block (KC_ONE): blocks of KC and a remainder.
+                (37, 70, 700),
                 (100, 600, 300),
                 (64, 1024, 27),
                 (2, 120, 9),
@@ -690,6 +711,61 @@ mod tests {
                     unsafe { gemm(kind, m, n, k, fa, fb, c.as_mut_ptr(), n, &ep, &pool, &scratch, None) };
                     let err = c.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
                     assert!(err < 1e-4, "{kind:?} {m}x{n}x{k}: max error {err}");
+                }
+            }
+        }
+    }
+}
+#[cfg(test)]
+mod tmp_timing {
+    use super::*;
+    use crate::native::test_values::values;
+    #[test]
+    fn tmp_gemm_rates() {
+        let kind = KernelKind::detect();
+        let pool = Pool::new(2, false).unwrap();
+        let scratch = Scratch::new(2);
+        for &(m, n, k) in
+            &[(258, 120, 120), (258, 480, 120), (258, 120, 480), (1024, 1024, 1024), (256, 4096, 64), (64, 16384, 288)]
+        {
+            let a = values(m * k, 1);
+            let b = values(k * n, 2);
+            let pb = Packed::rhs(kind, &b, k, n);
+            let pa = Packed::lhs(kind, &a, m, k);
+            let mut c = vec![0.0f32; m * n];
+            for (label, threads) in [("1t", 1), ("2t", 2)] {
+                for form in ["Bpacked", "Apacked"] {
+                    let reps = (2e9 / (m * n * k) as f64).max(3.0) as usize;
+                    let t = std::time::Instant::now();
+                    for _ in 0..reps {
+                        let (fa, fb) = if form == "Bpacked" {
+                            (Operand::Strided { ptr: a.as_ptr(), outer: k as isize, depth: 1 }, Operand::Packed(&pb))
+                        } else {
+                            (Operand::Packed(&pa), Operand::Strided { ptr: b.as_ptr(), outer: 1, depth: n as isize })
+                        };
+                        unsafe {
+                            gemm(
+                                kind,
+                                m,
+                                n,
+                                k,
+                                fa,
+                                fb,
+                                c.as_mut_ptr(),
+                                n,
+                                &Epilogue::default(),
+                                &pool,
+                                &scratch,
+                                if threads == 1 { Some(0) } else { None },
+                            )
+                        };
+                    }
+                    let s = t.elapsed().as_secs_f64() / reps as f64;
+                    println!(
+                        "{m}x{n}x{k} {label} {form}: {:.1} us, {:.0} GFLOP/s",
+                        s * 1e6,
+                        2.0 * (m * n * k) as f64 / s / 1e9
+                    );
                 }
             }
         }

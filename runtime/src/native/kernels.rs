@@ -421,6 +421,14 @@ fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
 /// # Safety
 /// `x` holds `outer * axis * inner`, `out` `outer * inner` elements.
 pub(crate) unsafe fn reduce_sum(x: *const f32, out: *mut f32, outer: usize, axis: usize, inner: usize) {
+    if inner == 1 {
+        // Over the last axis (density-biased sampling's squared norms): one sum per row, in lanes.
+        for o in 0..outer {
+            // SAFETY: caller.
+            unsafe { *out.add(o) = lane_sum(std::slice::from_raw_parts(x.add(o * axis), axis), |v| v) };
+        }
+        return;
+    }
     for o in 0..outer {
         // SAFETY: caller.
         unsafe {
@@ -676,8 +684,8 @@ pub(crate) unsafe fn im2col_block(
     }
 }
 
-/// A write cursor along one depth row of a right operand in the product's panel layout (blocks of
-/// `KC` rows, panels of `nr` columns): `nr` lanes per panel, panels `jump` apart.
+/// A write cursor along one depth row of a right operand in the product's panel layout (the
+/// depth blocks of `gemm::depth_block`, panels of `nr` columns): `nr` lanes per panel, panels `jump` apart.
 pub(crate) struct PanelRow {
     at: *mut f32,
     lane: usize,
@@ -692,9 +700,7 @@ impl PanelRow {
     /// `panels` holds `depth * ceil(cols / nr) * nr` values; the cursor then writes at most
     /// `ceil(cols / nr) * nr` lanes.
     pub(crate) unsafe fn new(panels: *mut f32, kk: usize, depth: usize, cols: usize, nr: usize) -> Self {
-        let kc_max = super::gemm::KC;
-        let k0 = kk / kc_max * kc_max;
-        let kcl = kc_max.min(depth - k0);
+        let (k0, kcl) = super::gemm::depth_block(depth, kk);
         let pad = cols.div_ceil(nr) * nr;
         // SAFETY: row kk of block k0 lies inside the panels (caller).
         Self { at: unsafe { panels.add(k0 * pad + (kk - k0) * nr) }, lane: 0, nr, jump: kcl * nr }
@@ -765,11 +771,12 @@ mod tests {
 
     #[test]
     fn im2col_blocks_equal_blocks_of_the_packed_im2col_matrix() {
-        use crate::native::gemm::{KC, KernelKind, Packed};
-        // 300 rows of depth (more than one KC block) and a partial last panel; stride 1 and 2,
+        use crate::native::gemm::{KC, KernelKind, Packed, depth_block, depth_blocks};
+        // 306 rows of depth (one block) and 450 (two), a partial last panel; stride 1 and 2,
         // padding wider than the kernel's reach, and a 7x7 stem.
         let shapes = [
             ConvShape { cin: 34, h: 9, w: 7, k: [3, 3], stride: [2, 1], pad: [1, 1], ho: 5, wo: 7 },
+            ConvShape { cin: 50, h: 6, w: 7, k: [3, 3], stride: [1, 1], pad: [1, 1], ho: 6, wo: 7 },
             ConvShape { cin: 5, h: 11, w: 13, k: [3, 3], stride: [1, 1], pad: [1, 1], ho: 11, wo: 13 },
             ConvShape { cin: 3, h: 12, w: 10, k: [3, 3], stride: [2, 2], pad: [1, 1], ho: 6, wo: 5 },
             ConvShape { cin: 2, h: 16, w: 15, k: [7, 7], stride: [2, 2], pad: [3, 3], ho: 8, wo: 8 },
@@ -784,8 +791,8 @@ mod tests {
             let packed = Packed::rhs(kind, &plain, rows, n);
             let nr = kind.nr();
             let pad = n.div_ceil(nr) * nr;
-            for k0 in (0..rows).step_by(KC) {
-                let kc = KC.min(rows - k0);
+            for kb in 0..depth_blocks(rows) {
+                let (k0, kc) = depth_block(rows, kb * KC);
                 // Blocks starting at every panel, running to the end of the columns.
                 for j0 in (0..n).step_by(nr) {
                     let nl = n - j0;

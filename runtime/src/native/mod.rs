@@ -408,12 +408,17 @@ impl NativeGraph {
                         let (out, scratch) = (SendPtr(w(*out)), SendPtr(w(*scratch)));
                         let per = shape.scratch_per_thread();
                         let kind = th.kind;
-                        th.pool.run(shape.heads, &move |h, t| {
+                        let head = move |h: usize, t: usize| {
                             let [q, k, v] = bases.get();
                             // Heads write disjoint columns of `out`; thread t owns scratch block t
                             // (the outer SAFETY).
                             attention::run_head(kind, shape, h, q, k, v, out.get(), scratch.get().add(t * per));
-                        });
+                        };
+                        if shape.macs() < attention::PARALLEL_MIN {
+                            (0..shape.heads).for_each(|h| head(h, 0));
+                        } else {
+                            th.pool.run(shape.heads, &head);
+                        }
                     }
                     Step::Rotary { x, cos, sin, out, pairs } => {
                         let bases = Bases([r(*x), r(*cos), r(*sin)]);

@@ -206,7 +206,7 @@ fn worker(s: &Shared, id: usize) {
                 s.busy.fetch_sub(1, Ordering::SeqCst);
             }
             polls += 1;
-            if polls % 64 != 0 {
+            if !polls.is_multiple_of(64) {
                 std::hint::spin_loop();
                 continue;
             }

@@ -289,10 +289,12 @@ mod tests {
     fn matches_a_direct_convolution_with_bias_shortcut_and_relu() {
         let pool = Pool::new(1, false).unwrap();
         let scratch = Scratch::new(1);
-        // Odd and even sizes (partial tiles), depth over one KC block, channels not a panel multiple.
-        // Odd and even sizes (partial tiles), depth over one KC block, channels not a panel
-        // multiple; each as one block and in blocks of one panel of tiles (the last partial).
-        for &(cin, cout, h, w) in &[(8, 5, 7, 9), (300, 13, 4, 4), (16, 40, 11, 6), (9, 3, 1, 1), (4, 6, 23, 30)] {
+        // Odd and even sizes (partial tiles), depth in one block and over two (`gemm::KC_ONE`),
+        // channels not a panel multiple; each as one block and in blocks of one panel of tiles
+        // (the last partial).
+        for &(cin, cout, h, w) in
+            &[(8, 5, 7, 9), (300, 13, 4, 4), (420, 7, 3, 5), (16, 40, 11, 6), (9, 3, 1, 1), (4, 6, 23, 30)]
+        {
             for (kind, blocked) in
                 [KernelKind::Portable, KernelKind::detect()].into_iter().flat_map(|k| [(k, false), (k, true)])
             {
