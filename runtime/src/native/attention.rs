@@ -208,9 +208,11 @@ trait Tiles {
     /// Keys per score tile (divides [`KEY_BLOCK`]).
     const J: usize;
 
-    /// `row <- exp(row - max(row))`, returning the sum.
+    /// `row <- exp(row - max(row))`, returning the sum. `max` holds the 16 lanes this kind's
+    /// [`Self::scores`] kept the row's running maximum in, when it keeps one (then the softmax
+    /// needs no pass of its own to find it); kinds that do not ignore it.
     #[inline(always)]
-    unsafe fn softmax(row: &mut [f32]) -> f32 {
+    unsafe fn softmax(row: &mut [f32], _max: &[f32; 16]) -> f32 {
         softmax_unnormalised(row)
     }
 
@@ -220,7 +222,8 @@ trait Tiles {
     const DIRECT: bool = false;
 
     /// `sc[r * lkp + j0 + l] = sum_d qa[d * MAX_ROWS + r] kt[d * ks + j0 + l]` for r < R, l < J
-    /// (0 for `l >= valid`).
+    /// (0 for `l >= valid`); a kind whose softmax uses `max` also sets `max[r * 16..]` to the
+    /// lane-wise maximum of itself and row r's first `valid` scores.
     #[allow(clippy::too_many_arguments)]
     unsafe fn scores<const R: usize>(
         qa: *const f32,
@@ -231,6 +234,7 @@ trait Tiles {
         valid: usize,
         hd: usize,
         sc: *mut f32,
+        max: *mut f32,
     );
 
     /// `acc[r * 16 + l] = sum_{j < lk} sc[r * lkp + j] vp[j * dvp + d0 + l]` for r < R, l < 16
@@ -265,6 +269,7 @@ impl Tiles for Portable {
         _valid: usize,
         hd: usize,
         sc: *mut f32,
+        _max: *mut f32,
     ) {
         // SAFETY: the caller's ranges (see the trait).
         unsafe {
@@ -331,6 +336,7 @@ mod x86 {
         valid: usize,
         hd: usize,
         sc: *mut f32,
+        max: *mut f32,
     ) {
         let lanes = |n: usize| if n >= 16 { u16::MAX } else { ((1u32 << n) - 1) as u16 };
         let (m0, m1) = (lanes(valid), lanes(valid.saturating_sub(16)));
@@ -350,6 +356,10 @@ mod x86 {
             for r in 0..R {
                 _mm512_storeu_ps(sc.add(r * lkp + j0), a0[r]);
                 _mm512_storeu_ps(sc.add(r * lkp + j0 + 16), a1[r]);
+                // Padding keys (lanes past `valid`) must not raise the maximum.
+                let mx =
+                    _mm512_mask_max_ps(_mm512_loadu_ps(max.add(r * 16)), m0, _mm512_loadu_ps(max.add(r * 16)), a0[r]);
+                _mm512_storeu_ps(max.add(r * 16), _mm512_mask_max_ps(mx, m1, mx, a1[r]));
             }
         }
     }
@@ -411,31 +421,37 @@ mod x86 {
 
     #[target_feature(enable = "avx512f,fma")]
     #[inline]
-    unsafe fn softmax_512(row: &mut [f32]) -> f32 {
+    unsafe fn softmax_512(row: &mut [f32], max: &[f32; 16]) -> f32 {
         let n = row.len();
         let full = n / 16 * 16;
         let tail: __mmask16 = ((1u32 << (n - full)) - 1) as __mmask16;
         let p = row.as_mut_ptr();
         // SAFETY: full vectors below `full`, the masked tail inside the row.
         unsafe {
-            let mut m = _mm512_set1_ps(f32::NEG_INFINITY);
-            for i in (0..full).step_by(16) {
-                m = _mm512_max_ps(m, _mm512_loadu_ps(p.add(i)));
+            let m = _mm512_set1_ps(_mm512_reduce_max_ps(_mm512_loadu_ps(max.as_ptr())));
+            // Two sums, so consecutive vectors do not wait on one addition chain.
+            let (mut s0, mut s1) = (_mm512_setzero_ps(), _mm512_setzero_ps());
+            let mut i = 0;
+            while i + 32 <= full {
+                let e0 = exp_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i)), m));
+                let e1 = exp_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i + 16)), m));
+                _mm512_storeu_ps(p.add(i), e0);
+                _mm512_storeu_ps(p.add(i + 16), e1);
+                s0 = _mm512_add_ps(s0, e0);
+                s1 = _mm512_add_ps(s1, e1);
+                i += 32;
             }
-            m = _mm512_mask_max_ps(m, tail, m, _mm512_maskz_loadu_ps(tail, p.add(full)));
-            let m = _mm512_set1_ps(_mm512_reduce_max_ps(m));
-            let mut sum = _mm512_setzero_ps();
-            for i in (0..full).step_by(16) {
+            if i < full {
                 let e = exp_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i)), m));
                 _mm512_storeu_ps(p.add(i), e);
-                sum = _mm512_add_ps(sum, e);
+                s0 = _mm512_add_ps(s0, e);
             }
             if tail != 0 {
                 let e = exp_512(_mm512_sub_ps(_mm512_maskz_loadu_ps(tail, p.add(full)), m));
                 _mm512_mask_storeu_ps(p.add(full), tail, e);
-                sum = _mm512_mask_add_ps(sum, tail, sum, e);
+                s1 = _mm512_mask_add_ps(s1, tail, s1, e);
             }
-            _mm512_reduce_add_ps(sum)
+            _mm512_reduce_add_ps(_mm512_add_ps(s0, s1))
         }
     }
 
@@ -444,9 +460,9 @@ mod x86 {
         const DIRECT: bool = true;
 
         #[inline(always)]
-        unsafe fn softmax(row: &mut [f32]) -> f32 {
+        unsafe fn softmax(row: &mut [f32], max: &[f32; 16]) -> f32 {
             // SAFETY: only reached from `head_avx512`, after detection.
-            unsafe { softmax_512(row) }
+            unsafe { softmax_512(row, max) }
         }
 
         #[inline(always)]
@@ -460,9 +476,10 @@ mod x86 {
             valid: usize,
             hd: usize,
             sc: *mut f32,
+            max: *mut f32,
         ) {
             // SAFETY: forwarded; only reached from `head_avx512`, after detection.
-            unsafe { scores_512::<R>(qa, kt, ks, lkp, j0, valid, hd, sc) }
+            unsafe { scores_512::<R>(qa, kt, ks, lkp, j0, valid, hd, sc, max) }
         }
 
         #[inline(always)]
@@ -561,6 +578,7 @@ mod x86 {
             _valid: usize,
             hd: usize,
             sc: *mut f32,
+            _max: *mut f32,
         ) {
             // SAFETY: forwarded; only reached from `head_avx2`, after detection.
             unsafe { scores_256::<R>(qa, kt, ks, lkp, j0, hd, sc) }
@@ -704,13 +722,14 @@ unsafe fn block<T: Tiles, const R: usize>(sh: &Shape, h: usize, i0: usize, q: *c
                 qa[d * MAX_ROWS + r] = if r < rows { *q.offset(sh.q.at(h, i0 + r, d)) * sh.scale } else { 0.0 };
             }
         }
+        let mut max = [[f32::NEG_INFINITY; 16]; MAX_ROWS];
         for j0 in (0..lkp).step_by(T::J) {
-            T::scores::<R>(qa.as_ptr(), kt, ks, lkp, j0, lk - j0.min(lk), hd, sc);
+            T::scores::<R>(qa.as_ptr(), kt, ks, lkp, j0, lk - j0.min(lk), hd, sc, max.as_mut_ptr() as *mut f32);
         }
         // Softmax over the lk real keys of each real row, left unnormalised.
         for (r, inv) in inv.iter_mut().enumerate().take(rows) {
             let row = std::slice::from_raw_parts_mut(sc.add(r * lkp), lk);
-            *inv = 1.0 / T::softmax(row);
+            *inv = 1.0 / T::softmax(row, &max[r]);
         }
         for d0 in (0..hd).step_by(DIM_BLOCK) {
             let dims = DIM_BLOCK.min(hd - d0);
