@@ -113,8 +113,19 @@ impl KernelKind {
         }
     }
 
+    /// The panel height for constant weights of `m` rows, packed once: 8 instead of 12 for a few
+    /// rows that 8 divides and 12 does not (the CLIP stem's and layer1's 32 and 64 output
+    /// channels, which 12-row panels cover at 89%). Taller weights keep 12: their padding is a
+    /// few percent, and 8-row panels would read B's panels half as often again.
+    pub(crate) fn panel_rows(self, m: usize) -> usize {
+        match self {
+            Self::Avx512 if m <= 64 && !m.is_multiple_of(12) && m.is_multiple_of(8) => 8,
+            _ => self.mr(),
+        }
+    }
+
     /// `out[mr x NR] = a_panel(kc x mr)^T b_panel(kc x NR)`, `mr` this kernel's MR or one of
-    /// [`Self::rows_for`]'s.
+    /// [`Self::rows_for`]'s or [`Self::panel_rows`]'.
     #[inline]
     fn tile(self, mr: usize, kc: usize, a: *const f32, b: *const f32, out: &mut [f32; MAX_TILE]) {
         // SAFETY: the callers pass panels of `kc * mr` and `kc * nr` packed values (see `pack`),
@@ -128,6 +139,8 @@ impl KernelKind {
                 (Self::Avx512, 2) => tile_avx512::<2>(kc, a, b, out),
                 #[cfg(target_arch = "x86_64")]
                 (Self::Avx512, 4) => tile_avx512::<4>(kc, a, b, out),
+                #[cfg(target_arch = "x86_64")]
+                (Self::Avx512, 8) => tile_avx512::<8>(kc, a, b, out),
                 #[cfg(target_arch = "x86_64")]
                 (Self::Avx512, _) => tile_avx512::<12>(kc, a, b, out),
                 #[cfg(target_arch = "x86_64")]
@@ -174,8 +187,28 @@ unsafe fn body<const MR: usize, const NR: usize, const FMA: bool>(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn tile_avx512<const MR: usize>(kc: usize, a: *const f32, b: *const f32, out: *mut f32) {
-    // SAFETY: forwarded from `tile`.
-    unsafe { body::<MR, 32, true>(kc, a, b, out) }
+    use std::arch::x86_64::*;
+    // Written with intrinsics rather than through `body`: for some MR (8) the compiler vectorised
+    // the generic loops across rows, with gathers, ten times slower. Same multiply-adds in the
+    // same order as `body`, so the same bits.
+    // SAFETY: forwarded from `tile`: kc rows of MR (A) and 32 (B) values, MR x 32 outputs.
+    unsafe {
+        let mut c0 = [_mm512_setzero_ps(); MR];
+        let mut c1 = [_mm512_setzero_ps(); MR];
+        for p in 0..kc {
+            let b0 = _mm512_loadu_ps(b.add(p * 32));
+            let b1 = _mm512_loadu_ps(b.add(p * 32 + 16));
+            for i in 0..MR {
+                let x = _mm512_set1_ps(*a.add(p * MR + i));
+                c0[i] = _mm512_fmadd_ps(x, b0, c0[i]);
+                c1[i] = _mm512_fmadd_ps(x, b1, c1[i]);
+            }
+        }
+        for i in 0..MR {
+            _mm512_storeu_ps(out.add(i * 32), c0[i]);
+            _mm512_storeu_ps(out.add(i * 32 + 16), c1[i]);
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -267,7 +300,7 @@ pub(crate) struct Packed {
 impl Packed {
     /// Packs row-major `a (m x k)` as the left operand.
     pub(crate) fn lhs(kind: KernelKind, a: &[f32], m: usize, k: usize) -> Self {
-        Self::new(a, m, k, kind.mr(), k as isize, 1)
+        Self::new(a, m, k, kind.panel_rows(m), k as isize, 1)
     }
 
     /// Packs row-major `b (k x n)` as the right operand.
@@ -395,7 +428,11 @@ pub(crate) unsafe fn gemm(
         return;
     }
     let a_packed = matches!(a, Operand::Packed(_));
-    let (mr, nr) = (if a_packed { kind.mr() } else { kind.rows_for(m) }, kind.nr());
+    let mr = match a {
+        Operand::Packed(p) => p.r,
+        _ => kind.rows_for(m),
+    };
+    let nr = kind.nr();
     // One row block when A is not too tall: B (the larger operand of a convolution) is then packed
     // once per column block instead of once per row block.
     // Packed A (weights) costs nothing to revisit: take all its rows in one block, so B (a
