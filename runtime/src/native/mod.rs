@@ -200,8 +200,13 @@ impl NativeGraph {
             // planner from the graph's checked shapes, and no step's output overlaps its inputs.
             unsafe {
                 match step {
-                    Step::MatMul { m, n, k, a, b, c, batch, strides, col_bias, relu } => {
-                        let ep = Epilogue { col_bias: col_bias.map(r), relu: *relu, ..Default::default() };
+                    Step::MatMul { m, n, k, a, b, c, batch, strides, col_bias, residual, relu } => {
+                        let ep = Epilogue {
+                            col_bias: col_bias.map(r),
+                            residual: residual.map(|l| (r(l), *n)),
+                            relu: *relu,
+                            ..Default::default()
+                        };
                         let count = batch.iter().product::<usize>();
                         let bases = Bases([
                             matches!(a, plan::MatOperand::Strided { .. })

@@ -78,6 +78,8 @@ pub(crate) enum Step {
         batch: [usize; 4],
         strides: [[isize; 4]; 3],
         col_bias: Option<Loc>,
+        /// A value of C's shape added after the bias (only when the batch is one product).
+        residual: Option<Loc>,
         relu: bool,
     },
     Conv {
@@ -585,8 +587,10 @@ struct Fuse {
     relu: bool,
     /// A constant per output column (matmul) or row (conv).
     bias: Option<usize>,
-    /// A value added element-wise (conv only).
+    /// A value added element-wise: a ResNet shortcut, a transformer layer's residual.
     residual: Option<usize>,
+    /// Whether the step can take `residual` (a batched product of strided operands cannot).
+    takes_residual: bool,
 }
 
 type FuseCell = std::rc::Rc<std::cell::RefCell<Fuse>>;
@@ -1240,11 +1244,21 @@ fn try_fuse_add(
                 false
             }
         } else {
-            // Bias: a constant over the last axis.
+            // Bias: a constant over the last axis; then a residual of the output's shape, already
+            // computed when the product runs (added after the bias, as the graph does).
             let n = *out.last().unwrap_or(&0);
             let is_bias = b.const_f32(other).is_some_and(|c| c.len() == n) && oshape.last() == Some(&n);
-            if is_bias && cell.borrow().bias.is_none() {
+            let ready = fusion.produced_at.get(&root(&b.values, other)).is_none_or(|&s| s < step);
+            let takes = {
+                let f = cell.borrow();
+                f.takes_residual && f.residual.is_none() && !b.values[other].int
+            };
+            if is_bias && cell.borrow().bias.is_none() && cell.borrow().residual.is_none() {
                 cell.borrow_mut().bias = Some(other);
+                b.steps[step].ins.push(other);
+                true
+            } else if !is_bias && oshape == out && ready && takes {
+                cell.borrow_mut().residual = Some(other);
                 b.steps[step].ins.push(other);
                 true
             } else {
@@ -1454,7 +1468,9 @@ fn plan_matmul(
     let cell = FuseCell::default();
     let flags = cell.clone();
     let kind = b.kind;
-    let step = if b_const_2d && ba.iter().product::<usize>() == batches {
+    let folded = b_const_2d && ba.iter().product::<usize>() == batches;
+    cell.borrow_mut().takes_residual = folded;
+    let step = if folded {
         // Weights on the right: fold the batch into the rows, pack once.
         let packed = Packed::rhs(kind, b.const_f32(y).ok_or("weights vanished")?, k, n);
         let rows = batches * m;
@@ -1476,6 +1492,7 @@ fn plan_matmul(
                     batch: [1; 4],
                     strides: [[0; 4]; 3],
                     col_bias: f.bias.map(l),
+                    residual: f.residual.map(l),
                     relu: f.relu,
                 }
             }),
@@ -1515,6 +1532,7 @@ fn plan_matmul(
                     batch: dims,
                     strides,
                     col_bias: f.bias.map(l),
+                    residual: None,
                     relu: f.relu,
                 }
             }),
