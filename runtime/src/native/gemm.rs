@@ -124,14 +124,25 @@ impl KernelKind {
         }
     }
 
-    /// `out[mr x NR] = a_panel(kc x mr)^T b_panel(kc x NR)`, `mr` this kernel's MR or one of
-    /// [`Self::rows_for`]'s or [`Self::panel_rows`]'.
+    /// `out[mr x nr] = a_panel(kc x mr)^T b_panel(kc x nr)`, `mr` this kernel's MR or one of
+    /// [`Self::rows_for`]'s or [`Self::panel_rows`]', `nr` its NR (or 16 on AVX-512).
     #[inline]
-    fn tile(self, mr: usize, kc: usize, a: *const f32, b: *const f32, out: &mut [f32; MAX_TILE]) {
+    fn tile(self, mr: usize, nr: usize, kc: usize, a: *const f32, b: *const f32, out: &mut [f32; MAX_TILE]) {
         // SAFETY: the callers pass panels of `kc * mr` and `kc * nr` packed values (see `pack`),
         // and `out` holds MAX_TILE >= mr * nr values; the target features were detected at load.
         unsafe {
             let out = out.as_mut_ptr();
+            #[cfg(target_arch = "x86_64")]
+            if self == Self::Avx512 && nr == 16 {
+                match mr {
+                    1 => tile_avx512_16::<1>(kc, a, b, out),
+                    2 => tile_avx512_16::<2>(kc, a, b, out),
+                    4 => tile_avx512_16::<4>(kc, a, b, out),
+                    8 => tile_avx512_16::<8>(kc, a, b, out),
+                    _ => tile_avx512_16::<12>(kc, a, b, out),
+                }
+                return;
+            }
             match (self, mr) {
                 #[cfg(target_arch = "x86_64")]
                 (Self::Avx512, 1) => tile_avx512::<1>(kc, a, b, out),
@@ -207,6 +218,27 @@ unsafe fn tile_avx512<const MR: usize>(kc: usize, a: *const f32, b: *const f32, 
         for i in 0..MR {
             _mm512_storeu_ps(out.add(i * 32), c0[i]);
             _mm512_storeu_ps(out.add(i * 32 + 16), c1[i]);
+        }
+    }
+}
+
+/// [`tile_avx512`] on 16-wide panels: one register per row, for products of 16 columns (the
+/// Winograd tiles of an 8x8 image), which half-fill a 32-wide panel.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn tile_avx512_16<const MR: usize>(kc: usize, a: *const f32, b: *const f32, out: *mut f32) {
+    use std::arch::x86_64::*;
+    // SAFETY: forwarded from `tile`: kc rows of MR (A) and 16 (B) values, MR x 16 outputs.
+    unsafe {
+        let mut c = [_mm512_setzero_ps(); MR];
+        for p in 0..kc {
+            let b0 = _mm512_loadu_ps(b.add(p * 16));
+            for i in 0..MR {
+                c[i] = _mm512_fmadd_ps(_mm512_set1_ps(*a.add(p * MR + i)), b0, c[i]);
+            }
+        }
+        for i in 0..MR {
+            _mm512_storeu_ps(out.add(i * 16), c[i]);
         }
     }
 }
@@ -338,12 +370,14 @@ impl Packed {
 #[derive(Debug, Clone, Copy)]
 pub(crate) enum Operand<'a> {
     Packed(&'a Packed),
-    /// B already in `Packed`'s panel layout (`rows` columns, depth `k`, this kernel's NR) in a
-    /// buffer of the arena: what `kernels::im2col_panels` writes.
+    /// B already in `Packed`'s panel layout (`rows` columns, depth `k`, panels `nr` wide: this
+    /// kernel's NR, or 16 on AVX-512) in a buffer of the arena: what the Winograd input
+    /// transform and the neighbour-distance packing write.
     Panels {
         ptr: *const f32,
         rows: usize,
         k: usize,
+        nr: usize,
     },
     /// B as the im2col columns of image `x` for convolution `shape`, never materialised: each
     /// task unfolds its own block straight into its packing buffer (implicit GEMM).
@@ -432,7 +466,11 @@ pub(crate) unsafe fn gemm(
         Operand::Packed(p) => p.r,
         _ => kind.rows_for(m),
     };
-    let nr = kind.nr();
+    let nr = match b {
+        Operand::Panels { nr, .. } => nr,
+        _ => kind.nr(),
+    };
+    debug_assert!(nr == kind.nr() || (kind == KernelKind::Avx512 && nr == 16), "panels {nr} wide for {kind:?}");
     // One row block when A is not too tall: B (the larger operand of a convolution) is then packed
     // once per column block instead of once per row block.
     // Packed A (weights) costs nothing to revisit: take all its rows in one block, so B (a
@@ -488,7 +526,7 @@ pub(crate) unsafe fn gemm(
             };
             let bp = match b {
                 Operand::Packed(p) => p.block(kb, j0),
-                Operand::Panels { ptr, rows, k: depth } => {
+                Operand::Panels { ptr, rows, k: depth, .. } => {
                     let pad = rows.div_ceil(nr) * nr;
                     let kcl = depth_block(depth, k0).1;
                     // SAFETY: block kb, panel j0 / nr of the caller's panel buffer.
@@ -513,7 +551,7 @@ pub(crate) unsafe fn gemm(
                 // SAFETY: panel offsets stay inside the packed blocks of ml x kc and kc x nl.
                 let (pa, pb) = unsafe { (ap.add(ir * kc), bp.add(jr * kc)) };
                 if kc > 0 {
-                    kind.tile(mr, kc, pa, pb, &mut acc);
+                    kind.tile(mr, nr, kc, pa, pb, &mut acc);
                 } else {
                     acc.fill(0.0);
                 }

@@ -390,7 +390,7 @@ impl NativeGraph {
                                 shape.n,
                                 shape.c,
                                 gemm::Operand::Strided { ptr: f.add(i0 * shape.c), outer: shape.c as isize, depth: 1 },
-                                gemm::Operand::Panels { ptr: panels, rows: shape.n, k: shape.c },
+                                gemm::Operand::Panels { ptr: panels, rows: shape.n, k: shape.c, nr },
                                 g,
                                 shape.n,
                                 &Epilogue::default(),
@@ -518,7 +518,7 @@ unsafe fn winograd(
     transformed: *mut f32,
     products: *mut f32,
 ) {
-    let nr = th.kind.nr();
+    let nr = conv.nr;
     let (plane_in, plane_out) = (conv.cin * conv.h * conv.w, conv.cout * conv.h * conv.w);
     let (stride, pstride) = (conv.transformed_stride(nr), conv.products_stride());
     let parts = th.pool.threads();
@@ -532,7 +532,7 @@ unsafe fn winograd(
                 n,
                 conv.cin,
                 gemm::Operand::Packed(&conv.weights[p]),
-                gemm::Operand::Panels { ptr: v.add(p * stride), rows: n, k: conv.cin },
+                gemm::Operand::Panels { ptr: v.add(p * stride), rows: n, k: conv.cin, nr },
                 m.add(p * pstride),
                 n,
                 &Epilogue::default(),

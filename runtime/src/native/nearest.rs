@@ -246,7 +246,7 @@ mod tests {
                             n,
                             c,
                             Operand::Strided { ptr: f.as_ptr().add(rows.start * c), outer: c as isize, depth: 1 },
-                            Operand::Panels { ptr: panels.as_ptr(), rows: n, k: c },
+                            Operand::Panels { ptr: panels.as_ptr(), rows: n, k: c, nr },
                             g.as_mut_ptr(),
                             n,
                             &Epilogue::default(),

@@ -1375,11 +1375,12 @@ fn plan_conv(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto, ins: &[usiz
     let batch = xs[0];
     if kh == 3 && kw == 3 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 1) && cin >= WINOGRAD_MIN_CHANNELS {
         let mut conv = Winograd::new(b.kind, &weights, cout, cin, h, w);
-        conv.plan_blocks(b.threads, b.kind.nr());
+        conv.narrow_for(b.kind);
+        conv.plan_blocks(b.threads, conv.nr);
         // Blocked, every pool thread works in its own block of the buffers.
         let copies = if conv.blocked() { b.threads } else { 1 };
         let id = b.add(out0, vec![batch, cout, ho, wo], false);
-        let transformed = b.temp(copies * conv.transformed_len(b.kind.nr()));
+        let transformed = b.temp(copies * conv.transformed_len(conv.nr));
         let products = b.temp(copies * conv.products_len());
         let x = ins[0];
         push_conv(b, fusion, &node.name, x, bias, id, vec![transformed, products], move |f, l| Step::Winograd {

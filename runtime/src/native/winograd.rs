@@ -37,6 +37,9 @@ pub(crate) struct Winograd {
     /// pool), or blocks small enough that one block's transformed input and products stay in L2,
     /// each block done start to end by one thread (see [`Self::plan_blocks`]).
     pub(crate) block: usize,
+    /// Width of the panels the input transform writes and the products read: the kernel's NR,
+    /// or 16 on AVX-512 for images of at most 16 tiles ([`Self::narrow_for`]).
+    pub(crate) nr: usize,
 }
 
 impl Winograd {
@@ -65,7 +68,7 @@ impl Winograd {
             }
         }
         let weights = u.iter().map(|m| Packed::lhs(kind, m, cout, cin)).collect();
-        let mut conv = Self { cin, cout, h, w, weights, block: 0 };
+        let mut conv = Self { cin, cout, h, w, weights, block: 0, nr: kind.nr() };
         conv.block = conv.tiles();
         conv
     }
@@ -81,6 +84,14 @@ impl Winograd {
         let budget = (1 << 17) / (POSITIONS * self.cin.max(self.cout));
         let block = (budget / nr).max(1) * nr;
         self.block = if threads > 1 && tiles >= 2 * threads * block { block } else { tiles };
+    }
+
+    /// Products on 16-wide panels when the whole image is at most 16 tiles and the kernel has
+    /// them: ResNet's last 8x8 images have 16, which left half of every 32-wide panel padding.
+    pub(crate) fn narrow_for(&mut self, kind: KernelKind) {
+        if kind == KernelKind::Avx512 && self.tiles() <= 16 {
+            self.nr = 16;
+        }
     }
 
     pub(crate) fn tiles(&self) -> usize {
@@ -301,7 +312,8 @@ mod tests {
                 let (x, wt, bias, res) =
                     (values(cin * h * w, 1), values(cout * cin * 9, 2), values(cout, 3), values(cout * h * w, 4));
                 let mut conv = Winograd::new(kind, &wt, cout, cin, h, w);
-                let nr = kind.nr();
+                conv.narrow_for(kind);
+                let nr = conv.nr;
                 if blocked {
                     conv.block = nr;
                 }
@@ -325,6 +337,7 @@ mod tests {
                                     ptr: v.as_ptr().add(p * conv.transformed_stride(nr)),
                                     rows: tiles.len(),
                                     k: cin,
+                                    nr,
                                 },
                                 m.as_mut_ptr().add(p * conv.products_stride()),
                                 tiles.len(),
