@@ -226,6 +226,7 @@ unsafe fn tile_avx512<const MR: usize>(kc: usize, a: *const f32, b: *const f32, 
 /// Winograd tiles of an 8x8 image), which half-fill a 32-wide panel.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
+#[allow(clippy::needless_range_loop)] // the register tile's rows, indexed as in `tile_avx512`
 unsafe fn tile_avx512_16<const MR: usize>(kc: usize, a: *const f32, b: *const f32, out: *mut f32) {
     use std::arch::x86_64::*;
     // SAFETY: forwarded from `tile`: kc rows of MR (A) and 16 (B) values, MR x 16 outputs.
