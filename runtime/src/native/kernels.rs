@@ -489,15 +489,37 @@ pub(crate) unsafe fn top_k_row(x: &[f32], values: *mut f32, indices: *mut i64, k
         let mut count = 0usize;
         const L: usize = 16;
         let mut i = 0usize;
+        // The lanes of 16 values that beat `worst`, as bits (branch-free, so it vectorises).
+        let winners = |c: &[f32], worst: f32| {
+            c.iter().enumerate().fold(0u32, |m, (l, &y)| m | (u32::from(better(y, worst)) << l))
+        };
         while i < len {
             if count == k && i.is_multiple_of(L) && i + L <= len {
-                // Once k are kept most values lose: test 16 against the k-th at once
-                // (branch-free, so it vectorises) and skip them all when none wins.
-                let worst = vals[k - 1];
-                if !x[i..i + L].iter().fold(false, |hit, &y| hit | better(y, worst)) {
-                    i += L;
-                    continue;
+                // Once k are kept most values lose: test 16 against the k-th at once, then visit
+                // only the winners, in index order; each one kept raises the k-th, so the rest
+                // are tested again (a value that lost to a lower k-th loses to this one too).
+                let c = &x[i..i + L];
+                let mut m = winners(c, vals[k - 1]);
+                while m != 0 {
+                    let l = m.trailing_zeros() as usize;
+                    let v = c[l];
+                    let mut at = k - 1;
+                    while at > 0 && better(v, vals[at - 1]) {
+                        at -= 1;
+                    }
+                    let mut j = k - 1;
+                    while j > at {
+                        vals[j] = vals[j - 1];
+                        idx[j] = idx[j - 1];
+                        j -= 1;
+                    }
+                    vals[at] = v;
+                    idx[at] = (i + l) as i64;
+                    m &= m - 1;
+                    m &= winners(c, vals[k - 1]);
                 }
+                i += L;
+                continue;
             }
             let v = x[i];
             i += 1;
