@@ -237,11 +237,13 @@ enum Graph {
 }
 
 impl Graph {
+    #[allow(clippy::too_many_arguments)]
     fn load(
         graph: &'static str,
         artifact: &Artifact,
         spec: &GraphSpec,
         bytes: &[u8],
+        varying: &[&str],
         threads: Option<&Arc<Threads>>,
         fallback: bool,
         cuda: bool,
@@ -255,7 +257,7 @@ impl Graph {
                 .map_err(|e| LoadError::Layout(format!("{}: not an ONNX model: {e}", path.display())))?;
             let shapes: Vec<(String, Vec<usize>)> =
                 spec.inputs.iter().map(|t| (t.name.clone(), t.shape.clone())).collect();
-            match NativeGraph::new(&proto, &shapes, threads.clone()) {
+            match NativeGraph::new(&proto, &shapes, varying, threads.clone()) {
                 Ok(g) => return Ok(Self::Native(Box::new(g))),
                 Err(e) if !fallback => return Err(LoadError::Plan { graph, source: e }),
                 Err(_) => {}
@@ -283,9 +285,14 @@ impl Graph {
         }
     }
 
-    fn run(&mut self, graph: &'static str) -> Result<(), StepError> {
+    /// Runs the graph; with `again`, only its inputs named varying at load changed since the last
+    /// run (the native plan then skips what depends on none of them).
+    fn run(&mut self, graph: &'static str, again: bool) -> Result<(), StepError> {
         match self {
-            Self::Native(g) => g.run().map_err(|e| StepError::Engine { graph, reason: e.to_string() }),
+            Self::Native(g) => {
+                let r = if again { g.run_again() } else { g.run() };
+                r.map_err(|e| StepError::Engine { graph, reason: e.to_string() })
+            }
             Self::Tract { graph: g, inputs, outputs, names } => {
                 let named: Vec<(&str, &[f32])> =
                     names.iter().map(|n| n.as_str()).zip(inputs.iter().map(|v| v.as_slice())).collect();
@@ -363,8 +370,10 @@ impl Policy {
         };
         let g = &artifact.manifest.graphs;
         let (fb, gpu) = (options.fallback_to_tract, options.engine == Engine::Cuda);
-        let encoder = Graph::load("encoder", &artifact, &g.encoder, &artifact.encoder, threads.as_ref(), fb, gpu)?;
-        let denoiser = Graph::load("denoiser", &artifact, &g.denoiser, &artifact.denoiser, threads.as_ref(), fb, gpu)?;
+        let t = threads.as_ref();
+        let encoder = Graph::load("encoder", &artifact, &g.encoder, &artifact.encoder, &[], t, fb, gpu)?;
+        // Only the trajectory and the time change across the Euler loop (see `denoise`).
+        let denoiser = Graph::load("denoiser", &artifact, &g.denoiser, &artifact.denoiser, &["x_t", "t"], t, fb, gpu)?;
         let m = artifact.manifest.clone();
         let find = |list: &[crate::artifact::TensorSpec], name: &str| {
             list.iter().position(|t| t.name == name).ok_or_else(|| LoadError::Layout(format!("graph has no `{name}`")))
@@ -505,7 +514,7 @@ impl Policy {
     /// The encoder graph, then its cache into the denoiser's inputs (once per control step: the
     /// cache does not change across denoising steps).
     fn encode(&mut self) -> Result<(), StepError> {
-        self.encoder.run("encoder")?;
+        self.encoder.run("encoder", false)?;
         for &(di, eo) in &self.cache {
             self.denoiser.input(di).copy_from_slice(self.encoder.output(eo));
         }
@@ -521,7 +530,8 @@ impl Policy {
             let t_next = (steps - k - 1) as f32 / steps as f32;
             self.denoiser.input(self.x_t).copy_from_slice(&self.x);
             self.denoiser.input(self.t)[0] = t_now;
-            self.denoiser.run("denoiser")?;
+            // After the first step only x_t and t have changed (the cache is the encoder's).
+            self.denoiser.run("denoiser", k > 0)?;
             let v = self.denoiser.output(self.velocity);
             if k == 0 {
                 first(v, self.denoiser.output(self.open_logit));

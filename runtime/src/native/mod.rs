@@ -43,7 +43,7 @@ impl StaticGraph {
         threads: usize,
     ) -> Result<Self, PlanError> {
         let threads = Threads::new(threads, false).map_err(|e| PlanError::Graph(format!("thread pool: {e}")))?;
-        Ok(Self { graph: NativeGraph::new(model, inputs, threads)? })
+        Ok(Self { graph: NativeGraph::new(model, inputs, &[], threads)? })
     }
 
     /// Input `i`, to fill before [`Self::run`].
@@ -102,19 +102,21 @@ pub(crate) struct NativeGraph {
     arena: Aligned,
     index: Vec<i64>,
     threads: Arc<Threads>,
-    /// Accumulated nanoseconds per step and the number of runs, when profiling (allocated when
-    /// switched on, never in `run`).
-    profile: Option<(Vec<u64>, u64)>,
+    /// Accumulated nanoseconds and runs per step, when profiling (allocated when switched on,
+    /// never in `run`).
+    profile: Option<(Vec<u64>, Vec<u64>)>,
 }
 
 impl NativeGraph {
-    /// Plans `model` for `inputs` (name, shape) with the kernels of `threads`.
+    /// Plans `model` for `inputs` (name, shape) with the kernels of `threads`; `varying` names
+    /// the inputs that change between a run and a [`Self::run_again`].
     pub(crate) fn new(
         model: &tract_onnx::pb::ModelProto,
         inputs: &[(String, Vec<usize>)],
+        varying: &[&str],
         threads: Arc<Threads>,
     ) -> Result<Self, PlanError> {
-        let plan = plan::compile(model, inputs, threads.kind(), threads.count())?;
+        let plan = plan::compile(model, inputs, varying, threads.kind(), threads.count())?;
         let arena = Aligned::zeroed(plan.arena_len);
         let index = vec![0i64; plan.index_len];
         Ok(Self { plan, arena, index, threads, profile: None })
@@ -158,7 +160,7 @@ impl NativeGraph {
 
     /// Switches per-step timing on (or off, clearing it).
     pub(crate) fn set_profiling(&mut self, on: bool) {
-        self.profile = on.then(|| (vec![0; self.plan.steps.len()], 0));
+        self.profile = on.then(|| (vec![0; self.plan.steps.len()], vec![0; self.plan.steps.len()]));
     }
 
     /// Time per planned step so far: (node name, step kind, nanoseconds, multiply-adds done).
@@ -167,13 +169,24 @@ impl NativeGraph {
         self.plan
             .steps
             .iter()
-            .zip(p)
-            .map(|((name, step), &ns)| (name.clone(), step.kind(), ns, step.macs() * runs))
+            .zip(p.iter().zip(runs))
+            .map(|((name, step), (&ns, &runs))| (name.clone(), step.kind(), ns, step.macs() * runs))
             .collect()
     }
 
     /// Runs every step. Allocates nothing.
     pub(crate) fn run(&mut self) -> Result<(), RunError> {
+        self.run_steps(false)
+    }
+
+    /// Runs again after only the `varying` inputs changed: the steps that read none of them
+    /// kept their outputs from the last [`Self::run`] and are skipped (the denoiser's rotary
+    /// encoding of the sampled scene tokens across the Euler loop). Allocates nothing.
+    pub(crate) fn run_again(&mut self) -> Result<(), RunError> {
+        self.run_steps(true)
+    }
+
+    fn run_steps(&mut self, skip_invariant: bool) -> Result<(), RunError> {
         let arena = self.arena.as_mut_ptr();
         let index = self.index.as_mut_ptr();
         let consts = &self.plan.consts;
@@ -196,6 +209,9 @@ impl NativeGraph {
         };
         let mut clock = self.profile.as_ref().map(|_| std::time::Instant::now());
         for (i, (name, step)) in self.plan.steps.iter().enumerate() {
+            if skip_invariant && self.plan.invariant[i] {
+                continue;
+            }
             // SAFETY (whole match): every location, extent and stride below was computed by the
             // planner from the graph's checked shapes, and no step's output overlaps its inputs.
             unsafe {
@@ -456,14 +472,12 @@ impl NativeGraph {
                     }
                 }
             }
-            if let (Some(t), Some((p, _))) = (clock.as_mut(), self.profile.as_mut()) {
+            if let (Some(t), Some((p, runs))) = (clock.as_mut(), self.profile.as_mut()) {
                 let now = std::time::Instant::now();
                 p[i] += (now - *t).as_nanos() as u64;
+                runs[i] += 1;
                 *t = now;
             }
-        }
-        if let Some((_, runs)) = self.profile.as_mut() {
-            *runs += 1;
         }
         Ok(())
     }

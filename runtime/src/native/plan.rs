@@ -218,6 +218,9 @@ pub(crate) enum Step {
 #[derive(Debug)]
 pub(crate) struct Plan {
     pub(crate) steps: Vec<(String, Step)>,
+    /// Per step: it reads none of the inputs named varying at compile, so a run after the first
+    /// (with only those inputs changed) may skip it; its outputs are kept for the later runs.
+    pub(crate) invariant: Vec<bool>,
     pub(crate) inputs: Vec<(String, Loc, usize)>,
     pub(crate) outputs: Vec<(String, Loc, usize)>,
     pub(crate) arena_len: usize,
@@ -352,9 +355,14 @@ impl Builder {
 }
 
 /// Plans `model` for the given input shapes, to run on `threads` pool threads.
+/// Plans `model` for `input_shapes`. The inputs named in `varying` are the only ones that change
+/// between some runs (the denoiser's noisy trajectory and time across the Euler loop): steps that
+/// read none of them, directly or through other steps, are marked [`Plan::invariant`]. With no
+/// name given, no step is.
 pub(crate) fn compile(
     model: &ModelProto,
     input_shapes: &[(String, Vec<usize>)],
+    varying: &[&str],
     kind: KernelKind,
     threads: usize,
 ) -> Result<Plan, PlanError> {
@@ -453,7 +461,13 @@ pub(crate) fn compile(
                 .ok_or_else(|| PlanError::Graph(format!("graph output `{}` is never produced", o.name)))
         })
         .collect::<Result<_, _>>()?;
-    allocate(b, &inputs, &outputs)
+    let varying: Vec<usize> = input_shapes
+        .iter()
+        .zip(&inputs)
+        .filter(|((n, _), _)| varying.contains(&n.as_str()))
+        .map(|(_, &id)| id)
+        .collect();
+    allocate(b, &inputs, &varying, &outputs)
 }
 
 fn root(values: &[Value], mut id: usize) -> usize {
@@ -466,7 +480,12 @@ fn root(values: &[Value], mut id: usize) -> usize {
 /// Lifetimes and offsets: a value lives from the step that writes it to the last step that reads
 /// it (or any alias of it); graph inputs and outputs live for the whole run. First fit over a
 /// sorted free list, 16-float aligned.
-fn allocate(mut b: Builder, inputs: &[usize], outputs: &[(String, usize)]) -> Result<Plan, PlanError> {
+fn allocate(
+    mut b: Builder,
+    inputs: &[usize],
+    varying: &[usize],
+    outputs: &[(String, usize)],
+) -> Result<Plan, PlanError> {
     let n = b.values.len();
     let forever = usize::MAX;
     let mut last_use = vec![0usize; n];
@@ -474,6 +493,45 @@ fn allocate(mut b: Builder, inputs: &[usize], outputs: &[(String, usize)]) -> Re
         for &v in d.ins.iter().chain(&d.temps) {
             let r = root(&b.values, v);
             last_use[r] = last_use[r].max(s);
+        }
+    }
+    // Steps that read no varying input; what they produce for a varying step must survive the
+    // runs that skip them: it is placed before the first step and never released, so no step,
+    // not even one before its producer, writes over it.
+    let mut kept = Vec::new();
+    let mut varies = vec![false; n];
+    for &v in varying {
+        varies[root(&b.values, v)] = true;
+    }
+    let mut invariant = vec![false; b.steps.len()];
+    if !varying.is_empty() {
+        let mut made_by_invariant = vec![false; n];
+        for (s, d) in b.steps.iter().enumerate() {
+            let reads_varying = d.ins.iter().any(|&v| varies[root(&b.values, v)]);
+            invariant[s] = !reads_varying;
+            for &o in &d.outs {
+                let r = root(&b.values, o);
+                varies[r] |= reads_varying;
+                made_by_invariant[r] |= !reads_varying;
+            }
+            if reads_varying {
+                for &v in &d.ins {
+                    let r = root(&b.values, v);
+                    if made_by_invariant[r] && !kept.contains(&r) {
+                        kept.push(r);
+                    }
+                }
+            }
+        }
+        // A graph output made by skipped steps must survive as well.
+        for (_, v) in outputs {
+            let r = root(&b.values, *v);
+            if made_by_invariant[r] && !varies[r] && !kept.contains(&r) {
+                kept.push(r);
+            }
+        }
+        for &r in &kept {
+            last_use[r] = forever;
         }
     }
     for &v in inputs {
@@ -520,6 +578,15 @@ fn allocate(mut b: Builder, inputs: &[usize], outputs: &[(String, usize)]) -> Re
         let off = place(b.values[v].len(), &mut free, &mut top);
         b.values[v].loc = Some(Loc::Arena(off));
     }
+    for &v in &kept {
+        let len = b.values[v].len();
+        b.values[v].loc = Some(if b.values[v].int {
+            index_top += len;
+            Loc::Index(index_top - len)
+        } else {
+            Loc::Arena(place(len, &mut free, &mut top))
+        });
+    }
     for s in 0..b.steps.len() {
         let temps = b.steps[s].temps.clone();
         let outs = b.steps[s].outs.clone();
@@ -559,6 +626,7 @@ fn allocate(mut b: Builder, inputs: &[usize], outputs: &[(String, usize)]) -> Re
     let steps: Vec<(String, Step)> = b.steps.into_iter().map(|d| (d.name, (d.build)(&resolve))).collect();
     let io = |v: usize| (loc_of(&values, v), values[v].len());
     Ok(Plan {
+        invariant,
         steps,
         inputs: inputs
             .iter()
@@ -1627,7 +1695,8 @@ mod tests {
 
     #[test]
     fn an_operator_without_kernel_is_a_load_error_naming_node_and_op() {
-        let err = compile(&model("Erf", vec![]), &[("x".into(), vec![1, 4])], KernelKind::Portable, 1).unwrap_err();
+        let err =
+            compile(&model("Erf", vec![]), &[("x".into(), vec![1, 4])], &[], KernelKind::Portable, 1).unwrap_err();
         assert_eq!(err, PlanError::Unsupported { node: "block/odd_node".into(), op: "Erf".into() });
         let msg = err.to_string();
         assert!(msg.contains("block/odd_node") && msg.contains("Erf"), "{msg}");
@@ -1636,12 +1705,57 @@ mod tests {
     #[test]
     fn an_attribute_without_kernel_is_a_load_error_naming_it() {
         let axis = pb::AttributeProto { name: "axis".into(), i: 0, ..Default::default() };
-        let err =
-            compile(&model("Softmax", vec![axis]), &[("x".into(), vec![2, 4])], KernelKind::Portable, 1).unwrap_err();
+        let err = compile(&model("Softmax", vec![axis]), &[("x".into(), vec![2, 4])], &[], KernelKind::Portable, 1)
+            .unwrap_err();
         assert!(
             matches!(&err, PlanError::Node { node, reason, .. } if node == "block/odd_node" && reason.contains("last axis")),
             "{err}"
         );
+    }
+
+    #[test]
+    fn steps_reading_no_varying_input_are_skipped_and_their_outputs_kept() {
+        // x -> neg -> e -> sin -> f (varying); c -> cos -> s2 (invariant); f + s2 -> neg -> sin
+        // -> neg -> y (varying). s2 must be placed apart from everything: by lifetime alone it
+        // takes e's space (e dies once f is made), and a second run, which skips cos but writes e
+        // again, would then read e as s2.
+        let n = |op: &str, i: &[&str], o: &str| NodeProto {
+            name: o.into(),
+            op_type: op.into(),
+            input: i.iter().map(|s| s.to_string()).collect(),
+            output: vec![o.into()],
+            ..Default::default()
+        };
+        let graph = GraphProto {
+            node: vec![
+                n("Neg", &["x"], "e"),
+                n("Sin", &["e"], "f"),
+                n("Cos", &["c"], "s2"),
+                n("Add", &["f", "s2"], "a"),
+                n("Neg", &["a"], "b"),
+                n("Sin", &["b"], "d"),
+                n("Neg", &["d"], "y"),
+            ],
+            output: vec![ValueInfoProto { name: "y".into(), ..Default::default() }],
+            ..Default::default()
+        };
+        let m = ModelProto { graph: Some(graph), ..Default::default() };
+        let inputs = [("x".to_string(), vec![500]), ("c".to_string(), vec![500])];
+        let plan = compile(&m, &inputs, &["x"], KernelKind::Portable, 1).unwrap();
+        assert_eq!(plan.invariant, [false, false, true, false, false, false, false]);
+        assert!(compile(&m, &inputs, &[], KernelKind::Portable, 1).unwrap().invariant.iter().all(|&i| !i));
+        let threads = crate::native::Threads::new(1, false).unwrap();
+        let mut g = crate::native::NativeGraph::new(&m, &inputs, &["x"], threads).unwrap();
+        let c: Vec<f32> = (0..500).map(|i| i as f32 * 0.01).collect();
+        let want =
+            |x: &[f32]| -> Vec<f32> { x.iter().zip(&c).map(|(x, c)| -(-((-x).sin() + c.cos())).sin()).collect() };
+        g.input_mut(1).copy_from_slice(&c);
+        for (round, shift) in [0.0f32, 0.5, -2.0].into_iter().enumerate() {
+            let x: Vec<f32> = (0..500).map(|i| i as f32 * 0.003 + shift).collect();
+            g.input_mut(0).copy_from_slice(&x);
+            if round == 0 { g.run() } else { g.run_again() }.unwrap();
+            assert_eq!(g.output(0), &want(&x)[..], "round {round}");
+        }
     }
 
     #[test]
@@ -1666,7 +1780,7 @@ mod tests {
             ..Default::default()
         };
         let m = ModelProto { graph: Some(graph), ..Default::default() };
-        let plan = compile(&m, &[("x".into(), vec![1000])], KernelKind::Portable, 1).unwrap();
+        let plan = compile(&m, &[("x".into(), vec![1000])], &[], KernelKind::Portable, 1).unwrap();
         assert_eq!(plan.steps.len(), 4);
         // input + output + two temporaries alternating, 16-float aligned
         assert!(plan.arena_len <= 4 * 1008, "arena {} floats", plan.arena_len);
