@@ -23,11 +23,19 @@ fn temp(name: &str) -> PathBuf {
     d
 }
 
+/// Burn's random stream is one per process: tests that seed it and draw weights at the same time
+/// interleave their draws, and each then gets a different model on every run (the density-biased
+/// sample's overlap with tract, checked against 97%, moved with it). One at a time, seed and draws.
+static SEEDED_INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn compact_artifact(dir: &Path) -> FlowMatchActor {
     let device = Device::flex();
-    device.seed(5);
     let cfg = config("compact");
-    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    let model = {
+        let _one = SEEDED_INIT.lock().unwrap_or_else(|e| e.into_inner());
+        device.seed(5);
+        FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device)
+    };
     export(&model, &cfg, 8, dir).unwrap();
     model
 }
