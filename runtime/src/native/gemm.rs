@@ -410,7 +410,22 @@ pub(crate) struct Epilogue {
     /// Added element-wise: same layout as C with row stride `.1`.
     pub(crate) residual: Option<(*const f32, usize)>,
     pub(crate) relu: bool,
+    /// C's columns in groups of `width` (a multiple of NR), the first `cols` of group g written
+    /// to `dsts[g]` with row stride `cols` instead of to C (the rest are padding): one product
+    /// for the q, k and v projections of one input, each to its own value.
+    pub(crate) groups: Option<Groups>,
 }
+
+/// See [`Epilogue::groups`].
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Groups {
+    pub(crate) width: usize,
+    pub(crate) cols: usize,
+    pub(crate) dsts: [*mut f32; MAX_GROUPS],
+}
+
+/// Most outputs one grouped product writes.
+pub(crate) const MAX_GROUPS: usize = 4;
 
 // SAFETY: read-only pointers into constants or the arena, see `Operand`.
 unsafe impl Sync for Epilogue {}
@@ -559,7 +574,22 @@ pub(crate) unsafe fn gemm(
                 let rows = mr.min(ml - ir);
                 let cols = nr.min(nl - jr);
                 // SAFETY: the tile lies inside C (caller).
-                unsafe { store(&acc, nr, c.get(), ldc, i0 + ir, j0 + jr, rows, cols, kb > 0, last, ep) };
+                match &ep.groups {
+                    // SAFETY: the tile lies inside C (caller).
+                    None => unsafe { store(&acc, nr, c.get(), ldc, i0 + ir, j0 + jr, rows, cols, kb > 0, last, ep) },
+                    Some(g) => {
+                        // Groups are whole panels wide, so a tile lies in one group.
+                        let (group, local) = ((j0 + jr) / g.width, (j0 + jr) % g.width);
+                        if local < g.cols {
+                            let ep = Epilogue { col_bias: ep.col_bias.map(|b| b.wrapping_add(group * g.width)), ..*ep };
+                            let cols = cols.min(g.cols - local);
+                            // SAFETY: the tile's real columns lie inside output `group` (caller).
+                            unsafe {
+                                store(&acc, nr, g.dsts[group], g.cols, i0 + ir, local, rows, cols, kb > 0, last, &ep)
+                            };
+                        }
+                    }
+                }
             };
             if ml > 4 * MC || ldc >= SWEEP_MIN_ROW {
                 // A tall block does not stay in L2, and long rows of C are written best along
@@ -732,6 +762,64 @@ mod tests {
             }
         }
         c.into_iter().map(|x| x as f32).collect()
+    }
+
+    #[test]
+    fn grouped_columns_land_in_their_own_outputs() {
+        // Three groups of 120 real columns padded to 128 (the q, k, v projections), rows split
+        // over two threads; each output must equal its own product, plus its own bias.
+        let pool = Pool::new(2, false).unwrap();
+        let scratch = Scratch::new(2);
+        let (m, k, cols, width) = (258, 120, 120, 128);
+        let a = values(m * k, 1);
+        let w: Vec<Vec<f32>> = (0..3).map(|g| values(k * cols, 10 + g)).collect();
+        let bias: Vec<Vec<f32>> = (0..3).map(|g| values(cols, 20 + g)).collect();
+        let mut all = vec![0.0f32; k * 3 * width];
+        let mut all_bias = vec![0.0f32; 3 * width];
+        for g in 0..3 {
+            for r in 0..k {
+                all[r * 3 * width + g * width..][..cols].copy_from_slice(&w[g][r * cols..(r + 1) * cols]);
+            }
+            all_bias[g * width..][..cols].copy_from_slice(&bias[g]);
+        }
+        for kind in [KernelKind::Portable, KernelKind::detect()] {
+            let packed = Packed::rhs(kind, &all, k, 3 * width);
+            let mut outs: Vec<Vec<f32>> = (0..3).map(|_| vec![f32::NAN; m * cols]).collect();
+            let mut dsts = [std::ptr::null_mut(); MAX_GROUPS];
+            for (d, o) in dsts.iter_mut().zip(outs.iter_mut()) {
+                *d = o.as_mut_ptr();
+            }
+            let ep = Epilogue {
+                col_bias: Some(all_bias.as_ptr()),
+                groups: Some(Groups { width, cols, dsts }),
+                ..Default::default()
+            };
+            let mut unused = vec![0.0f32; 1];
+            // SAFETY: A is m x k, B packed k x 3 width, each output m x cols; C is not written.
+            unsafe {
+                gemm(
+                    kind,
+                    m,
+                    3 * width,
+                    k,
+                    Operand::Strided { ptr: a.as_ptr(), outer: k as isize, depth: 1 },
+                    Operand::Packed(&packed),
+                    unused.as_mut_ptr(),
+                    3 * width,
+                    &ep,
+                    &pool,
+                    &scratch,
+                    None,
+                )
+            };
+            for g in 0..3 {
+                let want: Vec<f32> =
+                    reference(&a, &w[g], m, cols, k).iter().enumerate().map(|(i, x)| x + bias[g][i % cols]).collect();
+                assert!(outs[g].iter().all(|v| v.is_finite()), "{kind:?} group {g}: an output left unwritten");
+                let err = outs[g].iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                assert!(err < 1e-4, "{kind:?} group {g}: max error {err}");
+            }
+        }
     }
 
     #[test]

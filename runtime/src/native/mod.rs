@@ -216,11 +216,18 @@ impl NativeGraph {
             // planner from the graph's checked shapes, and no step's output overlaps its inputs.
             unsafe {
                 match step {
-                    Step::MatMul { m, n, k, a, b, c, batch, strides, col_bias, residual, relu } => {
+                    Step::MatMul { m, n, k, a, b, c, batch, strides, col_bias, residual, relu, groups } => {
                         let ep = Epilogue {
                             col_bias: col_bias.map(r),
                             residual: residual.map(|l| (r(l), *n)),
                             relu: *relu,
+                            groups: groups.as_ref().map(|(width, cols, outs)| {
+                                let mut dsts = [std::ptr::null_mut(); gemm::MAX_GROUPS];
+                                for (d, &o) in dsts.iter_mut().zip(outs) {
+                                    *d = w(o);
+                                }
+                                gemm::Groups { width: *width, cols: *cols, dsts }
+                            }),
                             ..Default::default()
                         };
                         let count = batch.iter().product::<usize>();

@@ -81,6 +81,9 @@ pub(crate) enum Step {
         /// A value of C's shape added after the bias (only when the batch is one product).
         residual: Option<Loc>,
         relu: bool,
+        /// C's columns as groups (width, real columns, one output each): see
+        /// `gemm::Epilogue::groups`; `c` is then unused.
+        groups: Option<(usize, usize, Vec<Loc>)>,
     },
     Conv {
         shape: ConvShape,
@@ -429,9 +432,32 @@ pub(crate) fn compile(
         }
         at_last.insert(last, c);
     }
+    // Products of one input by constant weights, each followed by its bias (the q, k and v
+    // projections): one product, planned where the first stands (later nodes read its outputs).
+    let groups: Vec<Vec<(usize, usize)>> = projection_groups(graph)
+        .into_iter()
+        .filter(|g| g.iter().all(|&(mm, add)| !held.contains_key(&mm) && !held.contains_key(&add)))
+        .filter(|g| g.iter().all(|&(mm, add)| !at_last.contains_key(&mm) && !at_last.contains_key(&add)))
+        .collect();
+    let mut group_at: HashMap<usize, usize> = HashMap::new();
+    let mut group_held: std::collections::HashSet<usize> = std::collections::HashSet::new();
+    for (gi, g) in groups.iter().enumerate() {
+        group_at.insert(g[0].0, gi);
+        group_held.extend(g.iter().flat_map(|&(mm, add)| [mm, add]).filter(|&n| n != g[0].0));
+    }
     for (i, node) in graph.node.iter().enumerate() {
-        if held.contains_key(&i) {
+        if held.contains_key(&i) || group_held.contains(&i) {
             continue;
+        }
+        if let Some(&gi) = group_at.get(&i) {
+            if plan_projections(&mut b, &mut fusion, &groups[gi], graph)? {
+                continue;
+            }
+            // Shapes the grouped product does not take: each node where it stands.
+            for &(mm, add) in &groups[gi] {
+                group_held.remove(&mm);
+                group_held.remove(&add);
+            }
         }
         if let Some(&c) = at_last.get(&i) {
             let (nodes, chain) = &chains[c];
@@ -1119,6 +1145,110 @@ fn plan_node(b: &mut Builder, fusion: &mut Fusion, node: &NodeProto) -> Result<(
 
 /// The open fusable product whose output `v` is, when `node` is its only reader.
 /// A chain of nodes the plan runs as one fused step.
+/// Groups of two to four `MatMul`s of one input by constant weights, each read only by an `Add`
+/// of a constant: (MatMul, Add) node indices, in graph order.
+fn projection_groups(graph: &pb::GraphProto) -> Vec<Vec<(usize, usize)>> {
+    let ix = super::chains::GraphIndex::new(graph);
+    let mut by_input: Vec<(String, Vec<(usize, usize)>)> = Vec::new();
+    for (i, n) in graph.node.iter().enumerate() {
+        if n.op_type != "MatMul" || n.input.len() != 2 || !ix.is_initializer(&n.input[1]) {
+            continue;
+        }
+        let Some(add) = ix.only_reader(&n.output[0], "Add") else { continue };
+        let a = ix.node(add);
+        let bias = if a.input[0] == n.output[0] { a.input.get(1) } else { a.input.first() };
+        if !bias.is_some_and(|b| ix.is_initializer(b)) {
+            continue;
+        }
+        match by_input.iter_mut().find(|(x, _)| *x == n.input[0]) {
+            Some((_, g)) => g.push((i, add)),
+            None => by_input.push((n.input[0].clone(), vec![(i, add)])),
+        }
+    }
+    by_input.into_iter().map(|(_, g)| g).filter(|g| (2..=super::gemm::MAX_GROUPS).contains(&g.len())).collect()
+}
+
+/// Plans a projection group as one product whose column groups are its members' outputs;
+/// `false` (nothing planned) when the shapes differ or are not a plain (rows, k) x (k, n).
+fn plan_projections(
+    b: &mut Builder,
+    fusion: &mut Fusion,
+    group: &[(usize, usize)],
+    graph: &pb::GraphProto,
+) -> Result<bool, PlanError> {
+    let node = |i: usize| &graph.node[i];
+    let id = |b: &Builder, n: &str| b.names.get(n).copied();
+    let Some(x) = id(b, &node(group[0].0).input[0]) else { return Ok(false) };
+    let sa = b.values[x].shape.clone();
+    let Some(&k) = sa.last() else { return Ok(false) };
+    if b.values[x].int || sa.len() < 2 {
+        return Ok(false);
+    }
+    let rows = sa[..sa.len() - 1].iter().product::<usize>();
+    let mut parts: Vec<(Vec<f32>, Vec<f32>, String)> = Vec::new();
+    for &(mm, add) in group {
+        let Some(w) = id(b, &node(mm).input[1]) else { return Ok(false) };
+        let a = node(add);
+        let bias_name = if a.input[0] == node(mm).output[0] { &a.input[1] } else { &a.input[0] };
+        let Some(bias) = id(b, bias_name) else { return Ok(false) };
+        let (Some(wv), Some(bv)) = (b.const_f32(w), b.const_f32(bias)) else { return Ok(false) };
+        let ws = &b.values[w].shape;
+        if ws.len() != 2
+            || ws[0] != k
+            || bv.len() != ws[1]
+            || b.values[bias].shape.iter().rev().skip(1).any(|&d| d != 1)
+        {
+            return Ok(false);
+        }
+        parts.push((wv.to_vec(), bv.to_vec(), a.output[0].clone()));
+    }
+    let n = parts[0].1.len();
+    if parts.iter().any(|p| p.1.len() != n) || n == 0 {
+        return Ok(false);
+    }
+    // Groups of whole panels for every kernel (NR divides 32).
+    let width = n.div_ceil(32) * 32;
+    let all = parts.len() * width;
+    let mut weights = vec![0.0f32; k * all];
+    let mut bias = vec![0.0f32; all];
+    for (g, (wv, bv, _)) in parts.iter().enumerate() {
+        for r in 0..k {
+            weights[r * all + g * width..r * all + g * width + n].copy_from_slice(&wv[r * n..(r + 1) * n]);
+        }
+        bias[g * width..g * width + n].copy_from_slice(bv);
+    }
+    let packed = Packed::rhs(b.kind, &weights, k, all);
+    let bias_id = b.add(&format!("{}/grouped_bias", node(group[0].0).name), vec![all], false);
+    b.values[bias_id].loc = Some(Loc::Const(b.consts.len()));
+    b.consts.push(bias);
+    let mut out_shape = sa[..sa.len() - 1].to_vec();
+    out_shape.push(n);
+    let outs: Vec<usize> = parts.iter().map(|(_, _, name)| b.add(name, out_shape.clone(), false)).collect();
+    let outs_c = outs.clone();
+    b.push(
+        fusion,
+        &node(group[0].0).name,
+        vec![x, bias_id],
+        outs,
+        vec![],
+        Box::new(move |l| Step::MatMul {
+            m: rows,
+            n: all,
+            k,
+            a: MatOperand::Strided { loc: l(x), outer: k as isize, depth: 1 },
+            b: MatOperand::Packed(packed),
+            c: l(outs_c[0]),
+            batch: [1; 4],
+            strides: [[0; 4]; 3],
+            col_bias: Some(l(bias_id)),
+            residual: None,
+            relu: false,
+            groups: Some((width, n, outs_c.iter().map(|&o| l(o)).collect())),
+        }),
+    );
+    Ok(true)
+}
+
 enum Chain {
     Attention(attention::Pattern),
     Nearest(nearest::Pattern),
@@ -1563,6 +1693,7 @@ fn plan_matmul(
                     col_bias: f.bias.map(l),
                     residual: f.residual.map(l),
                     relu: f.relu,
+                    groups: None,
                 }
             }),
         )
@@ -1603,6 +1734,7 @@ fn plan_matmul(
                     col_bias: f.bias.map(l),
                     residual: None,
                     relu: f.relu,
+                    groups: None,
                 }
             }),
         )
@@ -1616,6 +1748,8 @@ impl Step {
     /// the convolution's, not the fewer it does), for GFLOP/s in profiles.
     pub(crate) fn macs(&self) -> u64 {
         match self {
+            // A grouped product's padding columns are not the model's.
+            Step::MatMul { m, k, groups: Some((_, cols, outs)), .. } => (m * cols * outs.len() * k) as u64,
             Step::MatMul { m, n, k, batch, .. } => (m * n * k * batch.iter().product::<usize>()) as u64,
             Step::Conv { shape, batch, cout, .. } => {
                 (batch * cout * shape.cin * shape.k[0] * shape.k[1] * shape.ho * shape.wo) as u64
