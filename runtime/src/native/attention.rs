@@ -324,6 +324,12 @@ mod x86 {
     /// 8 rows x 32 keys in 16 zmm accumulators; 8 rows x 16 dims in 8.
     pub(super) struct Avx512;
 
+    /// The mask of the first `n` of 16 lanes (all 16 from 16 on).
+    #[inline(always)]
+    fn first_lanes(n: usize) -> __mmask16 {
+        if n >= 16 { u16::MAX } else { ((1u32 << n) - 1) as u16 }
+    }
+
     #[target_feature(enable = "avx512f,fma")]
     #[inline]
     #[allow(clippy::too_many_arguments)]
@@ -338,8 +344,7 @@ mod x86 {
         sc: *mut f32,
         max: *mut f32,
     ) {
-        let lanes = |n: usize| if n >= 16 { u16::MAX } else { ((1u32 << n) - 1) as u16 };
-        let (m0, m1) = (lanes(valid), lanes(valid.saturating_sub(16)));
+        let (m0, m1) = (first_lanes(valid), first_lanes(valid.saturating_sub(16)));
         // SAFETY: the caller's ranges (see `Tiles`); masked-off lanes are not read.
         unsafe {
             let mut a0 = [_mm512_setzero_ps(); R];
@@ -377,7 +382,7 @@ mod x86 {
         dims: usize,
         acc: *mut f32,
     ) {
-        let m = if dims >= 16 { u16::MAX } else { ((1u32 << dims) - 1) as u16 };
+        let m = first_lanes(dims);
         // SAFETY: the caller's ranges (see `Tiles`); masked-off lanes are not read.
         unsafe {
             let mut a = [_mm512_setzero_ps(); R];
@@ -424,7 +429,7 @@ mod x86 {
     unsafe fn softmax_512(row: &mut [f32], max: &[f32; 16]) -> f32 {
         let n = row.len();
         let full = n / 16 * 16;
-        let tail: __mmask16 = ((1u32 << (n - full)) - 1) as __mmask16;
+        let tail = first_lanes(n - full);
         let p = row.as_mut_ptr();
         // SAFETY: full vectors below `full`, the masked tail inside the row.
         unsafe {

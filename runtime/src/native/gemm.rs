@@ -132,36 +132,30 @@ impl KernelKind {
         // and `out` holds MAX_TILE >= mr * nr values; the target features were detected at load.
         unsafe {
             let out = out.as_mut_ptr();
-            #[cfg(target_arch = "x86_64")]
-            if self == Self::Avx512 && nr == 16 {
-                match mr {
-                    1 => tile_avx512_16::<1>(kc, a, b, out),
-                    2 => tile_avx512_16::<2>(kc, a, b, out),
-                    4 => tile_avx512_16::<4>(kc, a, b, out),
-                    8 => tile_avx512_16::<8>(kc, a, b, out),
-                    _ => tile_avx512_16::<12>(kc, a, b, out),
-                }
-                return;
-            }
-            match (self, mr) {
+            match (self, nr, mr) {
+                // 16-wide panels come only with packed weights (8 or 12 rows).
                 #[cfg(target_arch = "x86_64")]
-                (Self::Avx512, 1) => tile_avx512::<1>(kc, a, b, out),
+                (Self::Avx512, 16, 8) => tile_avx512_16::<8>(kc, a, b, out),
                 #[cfg(target_arch = "x86_64")]
-                (Self::Avx512, 2) => tile_avx512::<2>(kc, a, b, out),
+                (Self::Avx512, 16, _) => tile_avx512_16::<12>(kc, a, b, out),
                 #[cfg(target_arch = "x86_64")]
-                (Self::Avx512, 4) => tile_avx512::<4>(kc, a, b, out),
+                (Self::Avx512, _, 1) => tile_avx512::<1>(kc, a, b, out),
                 #[cfg(target_arch = "x86_64")]
-                (Self::Avx512, 8) => tile_avx512::<8>(kc, a, b, out),
+                (Self::Avx512, _, 2) => tile_avx512::<2>(kc, a, b, out),
                 #[cfg(target_arch = "x86_64")]
-                (Self::Avx512, _) => tile_avx512::<12>(kc, a, b, out),
+                (Self::Avx512, _, 4) => tile_avx512::<4>(kc, a, b, out),
                 #[cfg(target_arch = "x86_64")]
-                (Self::Avx2, 1) => tile_avx2::<1>(kc, a, b, out),
+                (Self::Avx512, _, 8) => tile_avx512::<8>(kc, a, b, out),
                 #[cfg(target_arch = "x86_64")]
-                (Self::Avx2, 2) => tile_avx2::<2>(kc, a, b, out),
+                (Self::Avx512, _, _) => tile_avx512::<12>(kc, a, b, out),
                 #[cfg(target_arch = "x86_64")]
-                (Self::Avx2, _) => tile_avx2::<6>(kc, a, b, out),
+                (Self::Avx2, _, 1) => tile_avx2::<1>(kc, a, b, out),
+                #[cfg(target_arch = "x86_64")]
+                (Self::Avx2, _, 2) => tile_avx2::<2>(kc, a, b, out),
+                #[cfg(target_arch = "x86_64")]
+                (Self::Avx2, _, _) => tile_avx2::<6>(kc, a, b, out),
                 #[cfg(target_arch = "aarch64")]
-                (Self::Neon, _) => body::<8, 8, true>(kc, a, b, out),
+                (Self::Neon, _, _) => body::<8, 8, true>(kc, a, b, out),
                 _ => body::<4, 8, false>(kc, a, b, out),
             }
         }

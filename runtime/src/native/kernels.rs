@@ -502,19 +502,7 @@ pub(crate) unsafe fn top_k_row(x: &[f32], values: *mut f32, indices: *mut i64, k
                 let mut m = winners(c, vals[k - 1]);
                 while m != 0 {
                     let l = m.trailing_zeros() as usize;
-                    let v = c[l];
-                    let mut at = k - 1;
-                    while at > 0 && better(v, vals[at - 1]) {
-                        at -= 1;
-                    }
-                    let mut j = k - 1;
-                    while j > at {
-                        vals[j] = vals[j - 1];
-                        idx[j] = idx[j - 1];
-                        j -= 1;
-                    }
-                    vals[at] = v;
-                    idx[at] = (i + l) as i64;
+                    keep(vals, idx, &mut count, c[l], i + l, largest);
                     m &= m - 1;
                     m &= winners(c, vals[k - 1]);
                 }
@@ -526,23 +514,31 @@ pub(crate) unsafe fn top_k_row(x: &[f32], values: *mut f32, indices: *mut i64, k
             if count == k && !better(v, vals[k - 1]) {
                 continue;
             }
-            // Insertion point: after every kept value at least as good (ties keep the lower index).
-            let mut at = count.min(k - 1);
-            while at > 0 && better(v, vals[at - 1]) {
-                at -= 1;
-            }
-            let end = count.min(k - 1);
-            let mut j = end;
-            while j > at {
-                vals[j] = vals[j - 1];
-                idx[j] = idx[j - 1];
-                j -= 1;
-            }
-            vals[at] = v;
-            idx[at] = (i - 1) as i64;
-            count = (count + 1).min(k);
+            keep(vals, idx, &mut count, v, i - 1, largest);
         }
     }
+}
+
+/// Inserts `v` (index `i`) among the `count` kept, after every kept value at least as good (ties
+/// keep the lower index: values arrive in index order), dropping the last when all k are kept.
+/// The caller has checked that `v` beats the last when they are.
+#[inline(always)]
+fn keep(vals: &mut [f32], idx: &mut [i64], count: &mut usize, v: f32, i: usize, largest: bool) {
+    let k = vals.len();
+    let better = |a: f32, b: f32| if largest { a > b } else { a < b };
+    let mut at = (*count).min(k - 1);
+    while at > 0 && better(v, vals[at - 1]) {
+        at -= 1;
+    }
+    let mut j = (*count).min(k - 1);
+    while j > at {
+        vals[j] = vals[j - 1];
+        idx[j] = idx[j - 1];
+        j -= 1;
+    }
+    vals[at] = v;
+    idx[at] = i as i64;
+    *count = (*count + 1).min(k);
 }
 
 /// 2-D average pooling without padding over `planes` planes of `h x w`.
