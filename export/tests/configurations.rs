@@ -10,6 +10,15 @@ use flowactor_export::import::Checkpoint;
 use flowactor_export::model::{FlowMatchActor, Observation, flops};
 use flowactor_runtime::config::{PolicyConfig, load};
 
+/// Burn's random stream is one per process, and every test here draws from it (weights, inputs):
+/// run concurrently, their draws interleave, and a test that seeds the stream twice to compare two
+/// runs (`saved_record_loads_to_the_same_outputs`) gets different numbers each time. One at a time.
+static RANDOM_STREAM: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    RANDOM_STREAM.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn config(name: &str) -> PolicyConfig {
     load(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../configs/policy/{name}.toml"))).unwrap()
 }
@@ -56,6 +65,7 @@ fn run(model: &FlowMatchActor, cfg: &PolicyConfig, device: &Device) -> Vec<f32> 
 
 #[test]
 fn official_weights_run_with_three_cameras_and_a_trajectory_horizon() {
+    let _one = one_at_a_time();
     let device = Device::flex();
     let mut cfg = config("peract2");
     assert_eq!(cfg.cameras.len(), 3);
@@ -66,6 +76,7 @@ fn official_weights_run_with_three_cameras_and_a_trajectory_horizon() {
 
 #[test]
 fn one_hand_configuration_builds_and_runs() {
+    let _one = one_at_a_time();
     let device = Device::flex();
     let mut cfg = config("peract2");
     cfg.nhand = 1;
@@ -79,6 +90,7 @@ fn one_hand_configuration_builds_and_runs() {
 
 #[test]
 fn compact_configuration_runs_and_its_size_is_documented() {
+    let _one = one_at_a_time();
     let device = Device::flex();
     let cfg = config("compact");
     let model = FlowMatchActor::random(&cfg, ([-0.5; 3], [0.5; 3]), &device);
@@ -91,6 +103,7 @@ fn compact_configuration_runs_and_its_size_is_documented() {
 
 #[test]
 fn flop_count_of_the_one_camera_peract2_model_matches_the_reference_figure() {
+    let _one = one_at_a_time();
     // The official model's 1-camera step is quoted at 19.4 GFLOP (profiled in PyTorch).
     let mut cfg = config("peract2");
     cfg.cameras = vec!["front".into()];
@@ -100,6 +113,7 @@ fn flop_count_of_the_one_camera_peract2_model_matches_the_reference_figure() {
 
 #[test]
 fn saved_record_loads_to_the_same_outputs() {
+    let _one = one_at_a_time();
     let device = Device::flex();
     let cfg = config("compact");
     device.seed(7);
