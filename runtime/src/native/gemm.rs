@@ -162,6 +162,33 @@ impl KernelKind {
     }
 }
 
+impl KernelKind {
+    /// Whether [`Self::tile_rows`] reads A in place for `mr`-row tiles on `nr`-wide panels.
+    fn reads_rows(self, mr: usize, nr: usize) -> bool {
+        cfg!(target_arch = "x86_64") && self == Self::Avx512 && nr == 32 && matches!(mr, 1 | 2 | 4 | 8 | 12)
+    }
+
+    /// [`Self::tile`] with A's `rows` rows at stride `lda` (see [`tile_avx512_rows`]).
+    #[inline]
+    fn tile_rows(self, mr: usize, kc: usize, a: *const f32, lda: usize, rows: usize, b: *const f32, out: &mut [f32; MAX_TILE]) {
+        debug_assert!(self.reads_rows(mr, 32) && rows >= 1);
+        // SAFETY: see `tile_avx512_rows`; only called when `reads_rows` held.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            let out = out.as_mut_ptr();
+            match mr {
+                1 => tile_avx512_rows::<1>(kc, a, lda, rows, b, out),
+                2 => tile_avx512_rows::<2>(kc, a, lda, rows, b, out),
+                4 => tile_avx512_rows::<4>(kc, a, lda, rows, b, out),
+                8 => tile_avx512_rows::<8>(kc, a, lda, rows, b, out),
+                _ => tile_avx512_rows::<12>(kc, a, lda, rows, b, out),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (mr, kc, a, lda, rows, b, out);
+    }
+}
+
 const MAX_TILE: usize = 12 * 32;
 
 /// The micro-kernel, written once: the compiler keeps `c` in vector registers when MR and NR fit
@@ -205,6 +232,44 @@ unsafe fn tile_avx512<const MR: usize>(kc: usize, a: *const f32, b: *const f32, 
             let b1 = _mm512_loadu_ps(b.add(p * 32 + 16));
             for i in 0..MR {
                 let x = _mm512_set1_ps(*a.add(p * MR + i));
+                c0[i] = _mm512_fmadd_ps(x, b0, c0[i]);
+                c1[i] = _mm512_fmadd_ps(x, b1, c1[i]);
+            }
+        }
+        for i in 0..MR {
+            _mm512_storeu_ps(out.add(i * 32), c0[i]);
+            _mm512_storeu_ps(out.add(i * 32 + 16), c1[i]);
+        }
+    }
+}
+
+/// [`tile_avx512`] with A read where it lies, row `i` at `a + i * lda` (depth contiguous), instead
+/// of from a packed panel: a row-major activation (a linear layer's input) then needs no packing,
+/// whose strided gathers cost a tenth of the denoiser's products. Rows past `rows` repeat the last
+/// (their results are never stored), so nothing outside A is read. Same multiply-adds in the same
+/// order, so the same bits as the packed form.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn tile_avx512_rows<const MR: usize>(
+    kc: usize,
+    a: *const f32,
+    lda: usize,
+    rows: usize,
+    b: *const f32,
+    out: *mut f32,
+) {
+    use std::arch::x86_64::*;
+    // SAFETY: forwarded from `Job::task_body`: `rows` rows of kc values at stride lda (A), kc rows
+    // of 32 (B), MR x 32 outputs.
+    unsafe {
+        let row: [*const f32; MR] = std::array::from_fn(|i| a.add(i.min(rows - 1) * lda));
+        let mut c0 = [_mm512_setzero_ps(); MR];
+        let mut c1 = [_mm512_setzero_ps(); MR];
+        for p in 0..kc {
+            let b0 = _mm512_loadu_ps(b.add(p * 32));
+            let b1 = _mm512_loadu_ps(b.add(p * 32 + 16));
+            for i in 0..MR {
+                let x = _mm512_set1_ps(*row[i].add(p));
                 c0[i] = _mm512_fmadd_ps(x, b0, c0[i]);
                 c1[i] = _mm512_fmadd_ps(x, b1, c1[i]);
             }
@@ -277,6 +342,7 @@ impl Aligned {
 /// `src` must be readable at every `row * outer + kk * depth` used, `dst` writable for
 /// `ceil(count / r) * r * kc` values.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 unsafe fn pack(
     dst: *mut f32,
     src: *const f32,
@@ -513,20 +579,84 @@ pub(crate) unsafe fn gemm(
     }
     let nb = n.div_ceil(nc);
     let tasks = m.div_ceil(mc) * nb;
-    let c = SendPtr(c);
-    let task = |t: usize, th: usize| {
+    let job = Job { kind, m, n, k, a, b, c: SendPtr(c), ldc, ep, scratch, on_thread, mc, nc, nb, mr, nr };
+    let task = |t: usize, th: usize| job.task(t, th);
+    if parallel { pool.run(tasks, &task) } else { (0..tasks).for_each(|t| task(t, 0)) }
+}
+
+/// One product split into tasks: what every task of [`gemm`] reads.
+struct Job<'a> {
+    kind: KernelKind,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Operand<'a>,
+    b: Operand<'a>,
+    c: SendPtr,
+    ldc: usize,
+    ep: &'a Epilogue,
+    scratch: &'a Scratch,
+    on_thread: Option<usize>,
+    mc: usize,
+    nc: usize,
+    nb: usize,
+    mr: usize,
+    nr: usize,
+}
+
+impl Job<'_> {
+    /// Task `t` (a block of C) on pool thread `th`, in the copy compiled for this kernel's
+    /// instruction set: the tile stores, the epilogue, the packing and the implicit im2col are
+    /// then vector code of its width, not SSE2's (same operations in the same order, so the same
+    /// bits).
+    fn task(&self, t: usize, th: usize) {
+        // SAFETY: the features of each copy were detected at load (`KernelKind::detect`).
+        unsafe {
+            match self.kind {
+                #[cfg(target_arch = "x86_64")]
+                KernelKind::Avx512 => self.task_avx512(t, th),
+                #[cfg(target_arch = "x86_64")]
+                KernelKind::Avx2 => self.task_avx2(t, th),
+                _ => self.task_body(t, th),
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn task_avx512(&self, t: usize, th: usize) {
+        self.task_body(t, th)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn task_avx2(&self, t: usize, th: usize) {
+        self.task_body(t, th)
+    }
+
+    #[inline(always)]
+    fn task_body(&self, t: usize, th: usize) {
+        let Self { kind, m, n, k, a, b, c, ldc, ep, scratch, on_thread, mc, nc, nb, mr, nr } = *self;
         let (i0, j0) = ((t / nb) * mc, (t % nb) * nc);
         let (ml, nl) = (mc.min(m - i0), nc.min(n - j0));
         // SAFETY: slot `th` belongs to this task's thread (see `Scratch`).
         let slot = unsafe { &mut *scratch.slots[on_thread.unwrap_or(th)].get() };
         let kbs = depth_blocks(k);
         let mut acc = [0.0f32; MAX_TILE];
+        // A row-major A (depth contiguous) is read in place by the kernels that can.
+        let lda = match a {
+            Operand::Strided { outer, depth: 1, .. } if outer > 0 && kind.reads_rows(mr, nr) => Some(outer as usize),
+            _ => None,
+        };
+        let direct_a = lda.is_some();
         for kb in 0..kbs {
             let (k0, kc) = depth_block(k, kb * KC);
             let ap = match a {
                 Operand::Packed(p) => p.block(kb, i0),
                 // Only B comes as arena panels or image columns (the planner never passes A so).
                 Operand::Panels { ptr, .. } | Operand::Im2col { x: ptr, .. } => ptr,
+                // SAFETY: row i0, depth k0 of A (caller).
+                Operand::Strided { ptr, outer, .. } if direct_a => unsafe { ptr.offset(i0 as isize * outer + k0 as isize) },
                 Operand::Strided { ptr, outer, depth } => {
                     let dst = slot.0.as_mut_ptr();
                     // SAFETY: rows i0..i0 + ml of A are readable (caller); the slot holds 4 MC * KC_ONE.
@@ -557,15 +687,27 @@ pub(crate) unsafe fn gemm(
                 }
             };
             let last = kb + 1 == kbs;
-            let mut tile = |ir: usize, jr: usize| {
-                // SAFETY: panel offsets stay inside the packed blocks of ml x kc and kc x nl.
-                let (pa, pb) = unsafe { (ap.add(ir * kc), bp.add(jr * kc)) };
-                if kc > 0 {
-                    kind.tile(mr, nr, kc, pa, pb, &mut acc);
+            // A tall block does not stay in L2, and long rows of C are written best along them:
+            // then sweep B's block (which stays in L2) under each A panel; otherwise go down each
+            // column of tiles. One loop rather than a closure called from two: a closure would be
+            // compiled apart from this target-feature copy, for SSE2.
+            let sweep = ml > 4 * MC || ldc >= SWEEP_MIN_ROW;
+            let (tile_rows, tile_cols) = (ml.div_ceil(mr), nl.div_ceil(nr));
+            for at in 0..tile_rows * tile_cols {
+                let (ir, jr) = if sweep {
+                    (at / tile_cols * mr, at % tile_cols * nr)
                 } else {
-                    acc.fill(0.0);
-                }
+                    (at % tile_rows * mr, at / tile_rows * nr)
+                };
                 let rows = mr.min(ml - ir);
+                // SAFETY: panel offsets stay inside the packed blocks of ml x kc and kc x nl, or
+                // rows ir.. of the block's A (read in place).
+                let (pa, pb) = unsafe { (ap.add(ir * lda.unwrap_or(kc)), bp.add(jr * kc)) };
+                match (kc, lda) {
+                    (0, _) => acc.fill(0.0),
+                    (_, Some(lda)) => kind.tile_rows(mr, kc, pa, lda, rows, pb, &mut acc),
+                    _ => kind.tile(mr, nr, kc, pa, pb, &mut acc),
+                }
                 let cols = nr.min(nl - jr);
                 // SAFETY: the tile lies inside C (caller).
                 match &ep.groups {
@@ -584,25 +726,9 @@ pub(crate) unsafe fn gemm(
                         }
                     }
                 }
-            };
-            if ml > 4 * MC || ldc >= SWEEP_MIN_ROW {
-                // A tall block does not stay in L2, and long rows of C are written best along
-                // them: sweep B's block (which stays in L2) under each A panel.
-                for ir in (0..ml).step_by(mr) {
-                    for jr in (0..nl).step_by(nr) {
-                        tile(ir, jr);
-                    }
-                }
-            } else {
-                for jr in (0..nl).step_by(nr) {
-                    for ir in (0..ml).step_by(mr) {
-                        tile(ir, jr);
-                    }
-                }
             }
         }
-    };
-    if parallel { pool.run(tasks, &task) } else { (0..tasks).for_each(|t| task(t, 0)) }
+    }
 }
 
 /// A destination shared by the tasks of one job (a product's C, a fused attention's output and
@@ -623,7 +749,7 @@ unsafe impl Sync for SendPtr {}
 unsafe impl Send for SendPtr {}
 
 #[allow(clippy::too_many_arguments)]
-#[inline]
+#[inline(always)]
 unsafe fn store(
     acc: &[f32; MAX_TILE],
     nr: usize,
@@ -862,13 +988,23 @@ mod tests {
                     ),
                     (Operand::Packed(&pa), Operand::Strided { ptr: bt.as_ptr(), outer: k as isize, depth: 1 }),
                 ];
-                for (fa, fb) in forms {
+                let mut first: Option<Vec<f32>> = None;
+                for (form, (fa, fb)) in forms.into_iter().enumerate() {
                     let mut c = vec![f32::NAN; m * n];
                     let ep = Epilogue { col_bias: Some(bias.as_ptr()), relu: true, ..Default::default() };
                     // SAFETY: operands sized m x k and k x n, c is m x n.
                     unsafe { gemm(kind, m, n, k, fa, fb, c.as_mut_ptr(), n, &ep, &pool, &scratch, None) };
                     let err = c.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
                     assert!(err < 1e-4, "{kind:?} {m}x{n}x{k}: max error {err}");
+                    // Packed, packed per call or read in place (A's rows on AVX-512): the same
+                    // multiply-adds in the same order, so the same bits.
+                    match &first {
+                        None => first = Some(c),
+                        Some(f) => assert!(
+                            f.iter().zip(&c).all(|(x, y)| x.to_bits() == y.to_bits()),
+                            "{kind:?} {m}x{n}x{k}: operand form {form} differs from form 0"
+                        ),
+                    }
                 }
             }
         }

@@ -652,6 +652,7 @@ pub(crate) unsafe fn im2col(x: *const f32, col: *mut f32, c: &ConvShape, channel
 /// # Safety
 /// `x` holds the convolution's input image, `dst` `ceil(nl / nr) * nr * kc` values.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)] // into each target-feature copy of the product (`gemm::gemm_avx512`)
 pub(crate) unsafe fn im2col_block(
     x: *const f32,
     c: &ConvShape,

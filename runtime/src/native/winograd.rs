@@ -40,6 +40,8 @@ pub(crate) struct Winograd {
     /// Width of the panels the input transform writes and the products read: the kernel's NR,
     /// or 16 on AVX-512 for images of at most 16 tiles ([`Self::narrow_for`]).
     pub(crate) nr: usize,
+    /// The instruction set the transforms are compiled for (they are vectorised over lanes).
+    kind: KernelKind,
 }
 
 impl Winograd {
@@ -68,7 +70,7 @@ impl Winograd {
             }
         }
         let weights = u.iter().map(|m| Packed::lhs(kind, m, cout, cin)).collect();
-        let mut conv = Self { cin, cout, h, w, weights, block: 0, nr: kind.nr() };
+        let mut conv = Self { cin, cout, h, w, weights, block: 0, nr: kind.nr(), kind };
         conv.block = conv.tiles();
         conv
     }
@@ -145,6 +147,58 @@ impl Winograd {
     /// `x` holds `cin * h * w` values, `v` [`Self::transformed_len`]; tasks on disjoint channel
     /// ranges write disjoint rows.
     pub(crate) unsafe fn transform_input(
+        &self,
+        x: *const f32,
+        v: *mut f32,
+        channels: std::ops::Range<usize>,
+        tiles: std::ops::Range<usize>,
+        nr: usize,
+    ) {
+        // SAFETY: forwarded; the features were detected at load (`KernelKind::detect`).
+        unsafe {
+            match self.kind {
+                #[cfg(target_arch = "x86_64")]
+                KernelKind::Avx512 => self.transform_input_avx512(x, v, channels, tiles, nr),
+                #[cfg(target_arch = "x86_64")]
+                KernelKind::Avx2 => self.transform_input_avx2(x, v, channels, tiles, nr),
+                _ => self.transform_input_body(x, v, channels, tiles, nr),
+            }
+        }
+    }
+
+    /// [`Self::transform_input_body`] in AVX-512's lanes: same operations, same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn transform_input_avx512(
+        &self,
+        x: *const f32,
+        v: *mut f32,
+        channels: std::ops::Range<usize>,
+        tiles: std::ops::Range<usize>,
+        nr: usize,
+    ) {
+        // SAFETY: forwarded.
+        unsafe { self.transform_input_body(x, v, channels, tiles, nr) }
+    }
+
+    /// [`Self::transform_input_body`] in AVX2's lanes.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn transform_input_avx2(
+        &self,
+        x: *const f32,
+        v: *mut f32,
+        channels: std::ops::Range<usize>,
+        tiles: std::ops::Range<usize>,
+        nr: usize,
+    ) {
+        // SAFETY: forwarded.
+        unsafe { self.transform_input_body(x, v, channels, tiles, nr) }
+    }
+
+    /// See [`Self::transform_input`].
+    #[inline(always)]
+    unsafe fn transform_input_body(
         &self,
         x: *const f32,
         v: *mut f32,
@@ -234,6 +288,67 @@ impl Winograd {
     /// `cout`; tasks on disjoint channel ranges write disjoint planes.
     #[allow(clippy::too_many_arguments)]
     pub(crate) unsafe fn transform_output(
+        &self,
+        m: *const f32,
+        out: *mut f32,
+        channels: std::ops::Range<usize>,
+        tiles: std::ops::Range<usize>,
+        bias: Option<*const f32>,
+        residual: Option<*const f32>,
+        relu: bool,
+    ) {
+        // SAFETY: forwarded; the features were detected at load (`KernelKind::detect`).
+        unsafe {
+            match self.kind {
+                #[cfg(target_arch = "x86_64")]
+                KernelKind::Avx512 => self.transform_output_avx512(m, out, channels, tiles, bias, residual, relu),
+                #[cfg(target_arch = "x86_64")]
+                KernelKind::Avx2 => self.transform_output_avx2(m, out, channels, tiles, bias, residual, relu),
+                _ => self.transform_output_body(m, out, channels, tiles, bias, residual, relu),
+            }
+        }
+    }
+
+    /// [`Self::transform_output_body`] compiled for AVX-512: same operations, same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn transform_output_avx512(
+        &self,
+        m: *const f32,
+        out: *mut f32,
+        channels: std::ops::Range<usize>,
+        tiles: std::ops::Range<usize>,
+        bias: Option<*const f32>,
+        residual: Option<*const f32>,
+        relu: bool,
+    ) {
+        // SAFETY: forwarded.
+        unsafe { self.transform_output_body(m, out, channels, tiles, bias, residual, relu) }
+    }
+
+    /// [`Self::transform_output_body`] compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn transform_output_avx2(
+        &self,
+        m: *const f32,
+        out: *mut f32,
+        channels: std::ops::Range<usize>,
+        tiles: std::ops::Range<usize>,
+        bias: Option<*const f32>,
+        residual: Option<*const f32>,
+        relu: bool,
+    ) {
+        // SAFETY: forwarded.
+        unsafe { self.transform_output_body(m, out, channels, tiles, bias, residual, relu) }
+    }
+
+    /// See [`Self::transform_output`].
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    unsafe fn transform_output_body(
         &self,
         m: *const f32,
         out: *mut f32,
