@@ -170,7 +170,17 @@ impl KernelKind {
 
     /// [`Self::tile`] with A's `rows` rows at stride `lda` (see [`tile_avx512_rows`]).
     #[inline]
-    fn tile_rows(self, mr: usize, kc: usize, a: *const f32, lda: usize, rows: usize, b: *const f32, out: &mut [f32; MAX_TILE]) {
+    #[allow(clippy::too_many_arguments)]
+    fn tile_rows(
+        self,
+        mr: usize,
+        kc: usize,
+        a: *const f32,
+        lda: usize,
+        rows: usize,
+        b: *const f32,
+        out: &mut [f32; MAX_TILE],
+    ) {
         debug_assert!(self.reads_rows(mr, 32) && rows >= 1);
         // SAFETY: see `tile_avx512_rows`; only called when `reads_rows` held.
         #[cfg(target_arch = "x86_64")]
@@ -656,7 +666,9 @@ impl Job<'_> {
                 // Only B comes as arena panels or image columns (the planner never passes A so).
                 Operand::Panels { ptr, .. } | Operand::Im2col { x: ptr, .. } => ptr,
                 // SAFETY: row i0, depth k0 of A (caller).
-                Operand::Strided { ptr, outer, .. } if direct_a => unsafe { ptr.offset(i0 as isize * outer + k0 as isize) },
+                Operand::Strided { ptr, outer, .. } if direct_a => unsafe {
+                    ptr.offset(i0 as isize * outer + k0 as isize)
+                },
                 Operand::Strided { ptr, outer, depth } => {
                     let dst = slot.0.as_mut_ptr();
                     // SAFETY: rows i0..i0 + ml of A are readable (caller); the slot holds 4 MC * KC_ONE.
