@@ -225,35 +225,18 @@ impl Winograd {
             // at once (the compiler vectorises over them), then write each position's lanes.
             for pi in 0..panels {
                 let mut d = [[[0.0f32; MAX_LANES]; 4]; 4];
-                for l in 0..lanes {
-                    if pi * lanes + l >= tiles {
-                        break;
-                    }
-                    let (y0, x0) = (2 * ty as isize - 1, 2 * tx as isize - 1);
-                    for (r, dr) in d.iter_mut().enumerate() {
-                        let y = y0 + r as isize;
-                        if y < 0 || y >= h as isize {
-                            continue;
-                        }
-                        let line = &plane[y as usize * w..(y as usize + 1) * w];
-                        if x0 >= 0 && x0 + 4 <= w as isize {
-                            let s = &line[x0 as usize..x0 as usize + 4];
-                            for c in 0..4 {
-                                dr[c][l] = s[c];
-                            }
-                        } else {
-                            for (c, e) in dr.iter_mut().enumerate() {
-                                let xx = x0 + c as isize;
-                                e[l] = if xx < 0 || xx >= w as isize { 0.0 } else { line[xx as usize] };
-                            }
-                        }
-                    }
-                    tx += 1;
-                    if tx == tw {
-                        tx = 0;
-                        ty += 1;
-                    }
+                let count = lanes.min(tiles - pi * lanes);
+                #[cfg(target_arch = "x86_64")]
+                if self.kind == KernelKind::Avx512 {
+                    // SAFETY: AVX-512 was detected at load; the plane holds h x w values.
+                    unsafe { gather_avx512(plane, h, w, tw, (ty, tx), count, &mut d) };
+                    let t = ty * tw + tx + count;
+                    (ty, tx) = (t / tw, t % tw);
+                } else {
+                    gather(plane, h, w, tw, (&mut ty, &mut tx), count, &mut d);
                 }
+                #[cfg(not(target_arch = "x86_64"))]
+                gather(plane, h, w, tw, (&mut ty, &mut tx), count, &mut d);
                 // B^T d, then (.) B, per lane.
                 let mut o = [[0.0f32; MAX_LANES]; POSITIONS];
                 for c in 0..4 {
@@ -404,6 +387,121 @@ impl Winograd {
     }
 }
 
+/// The 4x4 input tiles of `count` consecutive tiles from tile `(ty, tx)` on, lane by lane into
+/// `d[row][column][lane]` (zero outside the image), advancing `(ty, tx)` past them.
+#[inline(always)]
+fn gather(
+    plane: &[f32],
+    h: usize,
+    w: usize,
+    tw: usize,
+    (ty, tx): (&mut usize, &mut usize),
+    count: usize,
+    d: &mut [[[f32; MAX_LANES]; 4]; 4],
+) {
+    for l in 0..count {
+        let (y0, x0) = (2 * *ty as isize - 1, 2 * *tx as isize - 1);
+        for (r, dr) in d.iter_mut().enumerate() {
+            let y = y0 + r as isize;
+            if y < 0 || y >= h as isize {
+                continue;
+            }
+            let line = &plane[y as usize * w..(y as usize + 1) * w];
+            if x0 >= 0 && x0 + 4 <= w as isize {
+                let s = &line[x0 as usize..x0 as usize + 4];
+                for c in 0..4 {
+                    dr[c][l] = s[c];
+                }
+            } else {
+                for (c, e) in dr.iter_mut().enumerate() {
+                    let xx = x0 + c as isize;
+                    e[l] = if xx < 0 || xx >= w as isize { 0.0 } else { line[xx as usize] };
+                }
+            }
+        }
+        *tx += 1;
+        if *tx == tw {
+            *tx = 0;
+            *ty += 1;
+        }
+    }
+}
+
+/// [`gather`] in AVX-512: the tiles of one tile row overlap by two columns, so column `c` of
+/// their lanes is every other value of the image row from `2 tx - 1 + c` on. Each run of tiles
+/// within a tile row loads the row once (masked to the image, so nothing outside it is read and
+/// the padding is zero) and splits even and odd values by permutes: 16 loads and 16 permutes per
+/// tile row of 32 lanes instead of 512 scalar moves. The same values, so the same bits.
+///
+/// # Safety
+/// AVX-512F must be available; `count <= MAX_LANES`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gather_avx512(
+    plane: &[f32],
+    h: usize,
+    w: usize,
+    tw: usize,
+    (mut ty, mut tx): (usize, usize),
+    count: usize,
+    d: &mut [[[f32; MAX_LANES]; 4]; 4],
+) {
+    use std::arch::x86_64::*;
+    // Lanes [lo, hi) of a 16-lane mask.
+    let bits = |lo: isize, hi: isize| -> __mmask16 {
+        let (lo, hi) = (lo.clamp(0, 16), hi.clamp(0, 16));
+        if hi <= lo { 0 } else { (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as __mmask16 }
+    };
+    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    let mut l = 0;
+    while l < count {
+        let run = (count - l).min(tw - tx);
+        let x0 = 2 * tx as isize - 1;
+        // Window values i = 0 .. 2 run + 2 (columns x0 + i), inside the row [0, w).
+        let (lo, hi) = ((-x0).max(0), (2 * run as isize + 2).min(w as isize - x0));
+        let halves = if run > 16 { 2 } else { 1 };
+        for r in 0..4 {
+            let y = 2 * ty as isize - 1 + r as isize;
+            if y < 0 || y >= h as isize {
+                continue; // d is zero there already
+            }
+            let line = plane.as_ptr().wrapping_add(y as usize * w).wrapping_offset(x0);
+            for half in 0..halves {
+                // Window values 32 half .. 32 half + 32 (and the same from 2 on, for columns 2, 3).
+                let at = 32 * half as isize;
+                // SAFETY: masked lanes lie inside row y of the plane; the others are not accessed.
+                let (a0, a1, b0, b1) = unsafe {
+                    (
+                        _mm512_maskz_loadu_ps(bits(lo - at, hi - at), line.wrapping_offset(at)),
+                        _mm512_maskz_loadu_ps(bits(lo - at - 16, hi - at - 16), line.wrapping_offset(at + 16)),
+                        _mm512_maskz_loadu_ps(bits(lo - at - 2, hi - at - 2), line.wrapping_offset(at + 2)),
+                        _mm512_maskz_loadu_ps(bits(lo - at - 18, hi - at - 18), line.wrapping_offset(at + 18)),
+                    )
+                };
+                let lane = l + 16 * half;
+                let keep = bits(0, run as isize - 16 * half as isize);
+                let cols = [
+                    _mm512_permutex2var_ps(a0, even, a1),
+                    _mm512_permutex2var_ps(a0, odd, a1),
+                    _mm512_permutex2var_ps(b0, even, b1),
+                    _mm512_permutex2var_ps(b0, odd, b1),
+                ];
+                for (c, v) in cols.into_iter().enumerate() {
+                    // SAFETY: lanes lane .. lane + 16 masked to the run, inside d's MAX_LANES.
+                    unsafe { _mm512_mask_storeu_ps(d[r][c].as_mut_ptr().add(lane), keep, v) };
+                }
+            }
+        }
+        l += run;
+        tx += run;
+        if tx == tw {
+            tx = 0;
+            ty += 1;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -497,6 +595,38 @@ mod tests {
                             );
                         }
                     }
+                }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx512_gather_moves_the_same_values_as_the_lane_by_lane_one() {
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            return;
+        }
+        // Images narrower and wider than a panel, odd sizes (a partial last tile column), runs
+        // that start mid tile row and wrap onto the next ones, up to the last tile.
+        for &(h, w) in &[(1, 1), (3, 5), (8, 8), (7, 9), (16, 16), (23, 30), (64, 64), (5, 70)] {
+            let plane = values(h * w, 7);
+            let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+            let tiles = th * tw;
+            for first in [0, 1, tw.saturating_sub(1), tw, tiles / 2, tiles - 1] {
+                for count in [1, 2, 15, 16, 17, 31, 32] {
+                    let count = count.min(tiles - first);
+                    let (mut want, mut got) = ([[[f32::NAN; MAX_LANES]; 4]; 4], [[[f32::NAN; MAX_LANES]; 4]; 4]);
+                    for d in [&mut want, &mut got] {
+                        d.iter_mut().flatten().flatten().for_each(|v| *v = 0.0);
+                    }
+                    let (mut ty, mut tx) = (first / tw, first % tw);
+                    gather(&plane, h, w, tw, (&mut ty, &mut tx), count, &mut want);
+                    // SAFETY: AVX-512 detected above; count <= MAX_LANES.
+                    unsafe { gather_avx512(&plane, h, w, tw, (first / tw, first % tw), count, &mut got) };
+                    let bits = |d: &[[[f32; MAX_LANES]; 4]; 4]| {
+                        d.iter().flatten().flatten().map(|v| v.to_bits()).collect::<Vec<_>>()
+                    };
+                    assert_eq!(bits(&want), bits(&got), "{h}x{w} from tile {first}, {count} tiles");
                 }
             }
         }
