@@ -351,6 +351,11 @@ impl Winograd {
                 let o = out.add(co * h * w);
                 let res = residual.map(|r| r.add(co * h * w));
                 let src = m.add(co * tiles.len());
+                #[cfg(target_arch = "x86_64")]
+                if self.kind == KernelKind::Avx512 {
+                    output_avx512(src, per, o, res, b, relu, (h, w), tiles.clone());
+                    continue;
+                }
                 for (i, t) in tiles.clone().enumerate() {
                     let (ty, tx) = (t / tw, t % tw);
                     {
@@ -384,6 +389,79 @@ impl Winograd {
                 }
             }
         }
+    }
+}
+
+/// [`Winograd::transform_output`] of one output channel in AVX-512, 16 tiles of a tile row at a
+/// time: the 16 positions' products of consecutive tiles lie side by side, and each output row's
+/// pairs of columns are interleaved by permutes. The same operations in the same order as the
+/// lane-by-lane loop, so the same bits.
+///
+/// # Safety
+/// AVX-512F must be available; `src` is row `co` of the block's products (position p at
+/// `p * per`), `o` and `res` plane `co` of `(h, w)`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn output_avx512(
+    src: *const f32,
+    per: usize,
+    o: *mut f32,
+    res: Option<*const f32>,
+    b: f32,
+    relu: bool,
+    (h, w): (usize, usize),
+    tiles: std::ops::Range<usize>,
+) {
+    use std::arch::x86_64::*;
+    let first = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as __mmask16 };
+    let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+    let hi = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+    let (bv, zero) = (_mm512_set1_ps(b), _mm512_setzero_ps());
+    let tw = w.div_ceil(2);
+    let (mut i, mut t) = (0, tiles.start);
+    while t < tiles.end {
+        let (ty, tx) = (t / tw, t % tw);
+        let run = (tiles.end - t).min(tw - tx).min(16);
+        // SAFETY: lanes i .. i + run of each position's row (caller).
+        let g: [__m512; POSITIONS] =
+            std::array::from_fn(|p| unsafe { _mm512_maskz_loadu_ps(first(run), src.add(p * per + i)) });
+        let (add, sub) = (|a, b| _mm512_add_ps(a, b), |a, b| _mm512_sub_ps(a, b));
+        // A^T m, then (.) A.
+        let s0: [__m512; 4] = std::array::from_fn(|c| add(add(g[c], g[4 + c]), g[8 + c]));
+        let s1: [__m512; 4] = std::array::from_fn(|c| sub(sub(g[4 + c], g[8 + c]), g[12 + c]));
+        let y = [
+            (add(add(s0[0], s0[1]), s0[2]), sub(sub(s0[1], s0[2]), s0[3])),
+            (add(add(s1[0], s1[1]), s1[2]), sub(sub(s1[1], s1[2]), s1[3])),
+        ];
+        // Output columns 2 tx .. in this row: two per tile, the last cut by an odd width.
+        let cols = (2 * run).min(w - 2 * tx);
+        for (dy, (left, right)) in y.into_iter().enumerate() {
+            let yy = 2 * ty + dy;
+            if yy >= h {
+                continue;
+            }
+            let at = yy * w + 2 * tx;
+            for (k, idx) in [lo, hi].into_iter().enumerate() {
+                if cols <= 16 * k {
+                    break;
+                }
+                let mask = first(cols - 16 * k);
+                let mut v = _mm512_add_ps(_mm512_permutex2var_ps(left, idx, right), bv);
+                // SAFETY: the masked columns lie inside row yy of the planes (caller).
+                unsafe {
+                    if let Some(r) = res {
+                        v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(mask, r.add(at + 16 * k)));
+                    }
+                    if relu {
+                        v = _mm512_max_ps(v, zero);
+                    }
+                    _mm512_mask_storeu_ps(o.add(at + 16 * k), mask, v);
+                }
+            }
+        }
+        i += run;
+        t += run;
     }
 }
 
@@ -627,6 +705,55 @@ mod tests {
                         d.iter().flatten().flatten().map(|v| v.to_bits()).collect::<Vec<_>>()
                     };
                     assert_eq!(bits(&want), bits(&got), "{h}x{w} from tile {first}, {count} tiles");
+                }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx512_output_transform_gives_the_same_bits_as_the_lane_by_lane_one() {
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            return;
+        }
+        for &(cout, h, w) in &[(3, 1, 1), (2, 7, 9), (4, 8, 8), (2, 23, 30), (1, 64, 64), (2, 5, 70)] {
+            let fast = Winograd::new(KernelKind::Avx512, &values(cout * 9, 1), cout, 1, h, w);
+            let mut slow = Winograd::new(KernelKind::Avx512, &values(cout * 9, 1), cout, 1, h, w);
+            slow.kind = KernelKind::Portable;
+            let (bias, res) = (values(cout, 2), values(cout * h * w, 3));
+            let tiles = fast.tiles();
+            // Blocks that start and end mid tile row.
+            for blocks in [vec![0..tiles], vec![0..tiles / 3, tiles / 3..tiles]] {
+                for (residual, relu) in [(None, false), (Some(res.as_ptr()), true)] {
+                    let (mut want, mut got) = (vec![f32::NAN; cout * h * w], vec![f32::NAN; cout * h * w]);
+                    // Products laid out for blocks of all tiles (the stride); each block reads the
+                    // first rows of them, as a block of the plan reads its own.
+                    let m = values(POSITIONS * fast.products_stride(), 4);
+                    for block in &blocks {
+                        // SAFETY: m holds a block's products, the planes cout x h x w.
+                        unsafe {
+                            slow.transform_output_body(
+                                m.as_ptr(),
+                                want.as_mut_ptr(),
+                                0..cout,
+                                block.clone(),
+                                Some(bias.as_ptr()),
+                                residual,
+                                relu,
+                            );
+                            fast.transform_output_body(
+                                m.as_ptr(),
+                                got.as_mut_ptr(),
+                                0..cout,
+                                block.clone(),
+                                Some(bias.as_ptr()),
+                                residual,
+                                relu,
+                            );
+                        }
+                    }
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&want), bits(&got), "{cout} x {h}x{w}, blocks {blocks:?}");
                 }
             }
         }
