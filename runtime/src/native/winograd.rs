@@ -723,7 +723,8 @@ mod tests {
             let (bias, res) = (values(cout, 2), values(cout * h * w, 3));
             let tiles = fast.tiles();
             // Blocks that start and end mid tile row.
-            for blocks in [vec![0..tiles], vec![0..tiles / 3, tiles / 3..tiles]] {
+            // One block of all tiles (and an empty one), or blocks that split a tile row.
+            for blocks in [vec![0..tiles, tiles..tiles], vec![0..tiles / 3, tiles / 3..tiles]] {
                 for (residual, relu) in [(None, false), (Some(res.as_ptr()), true)] {
                     let (mut want, mut got) = (vec![f32::NAN; cout * h * w], vec![f32::NAN; cout * h * w]);
                     // Products laid out for blocks of all tiles (the stride); each block reads the
