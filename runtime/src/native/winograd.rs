@@ -722,7 +722,6 @@ mod tests {
             slow.kind = KernelKind::Portable;
             let (bias, res) = (values(cout, 2), values(cout * h * w, 3));
             let tiles = fast.tiles();
-            // Blocks that start and end mid tile row.
             // One block of all tiles (and an empty one), or blocks that split a tile row.
             for blocks in [vec![0..tiles, tiles..tiles], vec![0..tiles / 3, tiles / 3..tiles]] {
                 for (residual, relu) in [(None, false), (Some(res.as_ptr()), true)] {
