@@ -685,13 +685,17 @@ unsafe fn head_body<T: Tiles, const R: usize>(
             (vp as *const f32, dvp)
         };
         let keys = Keys { kt, ks, vp, dvp, sc };
+        // One block's queries, transposed; every block writes all it reads (zeros for rows past
+        // the end), so it is set up once per head, not per block (zeroing its 2 KB was a
+        // `memset` call per block, a tenth of the head).
+        let mut qa = [0.0f32; MAX_HEAD_DIM * MAX_ROWS];
         for i0 in (0..sh.lq).step_by(R) {
             // The shortest tile that holds the rows (one or two trajectory queries in
             // cross-attention would otherwise pay for eight).
             match R.min(sh.lq - i0) {
-                1 | 2 if R > 2 => block::<T, 2>(sh, h, i0, q, &keys, out),
-                3 | 4 if R > 4 => block::<T, 4>(sh, h, i0, q, &keys, out),
-                _ => block::<T, R>(sh, h, i0, q, &keys, out),
+                1 | 2 if R > 2 => block::<T, 2>(sh, h, i0, q, &keys, &mut qa, out),
+                3 | 4 if R > 4 => block::<T, 4>(sh, h, i0, q, &keys, &mut qa, out),
+                _ => block::<T, R>(sh, h, i0, q, &keys, &mut qa, out),
             }
         }
     }
@@ -712,11 +716,19 @@ struct Keys {
 /// # Safety
 /// As [`head_body`], with `keys` prepared there.
 #[inline(always)]
-unsafe fn block<T: Tiles, const R: usize>(sh: &Shape, h: usize, i0: usize, q: *const f32, keys: &Keys, out: *mut f32) {
+unsafe fn block<T: Tiles, const R: usize>(
+    sh: &Shape,
+    h: usize,
+    i0: usize,
+    q: *const f32,
+    keys: &Keys,
+    qa: &mut [f32; MAX_HEAD_DIM * MAX_ROWS],
+    out: *mut f32,
+) {
     let (lk, hd, lkp) = (sh.lk, sh.hd, sh.keys_padded());
     let Keys { kt, ks, vp, dvp, sc } = *keys;
-    // Queries of one block, transposed (dim-major) so each tile broadcasts from one line.
-    let mut qa = [0.0f32; MAX_HEAD_DIM * MAX_ROWS];
+    // Queries of one block, transposed (dim-major) so each tile broadcasts from one line: rows
+    // 0..R of dims 0..hd are all written below.
     let mut acc = [0.0f32; MAX_ROWS * DIM_BLOCK];
     let mut inv = [0.0f32; MAX_ROWS];
     let rows = R.min(sh.lq - i0);
