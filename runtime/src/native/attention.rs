@@ -216,6 +216,44 @@ trait Tiles {
         softmax_unnormalised(row)
     }
 
+    /// `kt[d * ks + j] = k[j * token + d * dim]` for j < lk, d < hd: one head's keys, dim-major.
+    ///
+    /// # Safety
+    /// `k` readable at those offsets, `kt` writable over `hd` rows of `ks >= lk`.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn pack_keys(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
+        for j0 in (0..lk).step_by(16) {
+            // Sixteen keys at a time, dims inner: the source's rows are read once each.
+            for j in j0..(j0 + 16).min(lk) {
+                for d in 0..hd {
+                    // SAFETY: the caller's ranges.
+                    unsafe { *kt.add(d * ks + j) = *k.offset(j as isize * token + d as isize * dim) };
+                }
+            }
+        }
+    }
+
+    /// `vp[j * dvp + d] = v[j * token + d * dim]` for j < lk, d < hd, zeros up to `dvp`: one
+    /// head's values, rows padded to whole dim blocks.
+    ///
+    /// # Safety
+    /// `v` readable at those offsets, `vp` writable over `lk` rows of `dvp >= hd`.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn pack_values(v: *const f32, token: isize, dim: isize, lk: usize, hd: usize, vp: *mut f32, dvp: usize) {
+        for j in 0..lk {
+            // SAFETY: the caller's ranges.
+            unsafe {
+                let row = vp.add(j * dvp);
+                for d in 0..hd {
+                    *row.add(d) = *v.offset(j as isize * token + d as isize * dim);
+                }
+                std::ptr::write_bytes(row.add(hd), 0, dvp - hd);
+            }
+        }
+    }
+
     /// Whether the tiles read keys and values where they lie (masked loads keep them inside
     /// `valid` keys and `dims` dimensions); without it they are only given packed, zero-padded
     /// copies and ignore `valid` and `dims`.
@@ -328,6 +366,56 @@ mod x86 {
     #[inline(always)]
     fn first_lanes(n: usize) -> __mmask16 {
         if n >= 16 { u16::MAX } else { ((1u32 << n) - 1) as u16 }
+    }
+
+    /// [`Tiles::pack_keys`] by gathers: sixteen keys of one dimension per instruction instead of
+    /// sixteen scalar moves (the scalar transpose was a tenth of the denoiser's heads). Falls back
+    /// to the scalar loop when the strides do not fit the gather's 32-bit indices.
+    #[target_feature(enable = "avx512f,fma")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn pack_keys_512(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
+        let fits = |x: isize| i32::try_from(x).is_ok();
+        if !fits(token * 16) || !fits(dim * hd as isize) {
+            for j in 0..lk {
+                for d in 0..hd {
+                    // SAFETY: the caller's ranges.
+                    unsafe { *kt.add(d * ks + j) = *k.offset(j as isize * token + d as isize * dim) };
+                }
+            }
+            return;
+        }
+        let t = token as i32;
+        let idx = _mm512_setr_epi32(
+            0,
+            t,
+            2 * t,
+            3 * t,
+            4 * t,
+            5 * t,
+            6 * t,
+            7 * t,
+            8 * t,
+            9 * t,
+            10 * t,
+            11 * t,
+            12 * t,
+            13 * t,
+            14 * t,
+            15 * t,
+        );
+        for j0 in (0..lk).step_by(16) {
+            let m = first_lanes(lk - j0);
+            for d in 0..hd {
+                // SAFETY: lanes of the mask are keys j0.. below lk (the caller's ranges); masked
+                // lanes are not read.
+                unsafe {
+                    let base = k.offset(j0 as isize * token + d as isize * dim);
+                    let g = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), m, idx, base);
+                    _mm512_mask_storeu_ps(kt.add(d * ks + j0), m, g);
+                }
+            }
+        }
     }
 
     #[target_feature(enable = "avx512f,fma")]
@@ -463,6 +551,39 @@ mod x86 {
     impl Tiles for Avx512 {
         const J: usize = 32;
         const DIRECT: bool = true;
+
+        #[inline(always)]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn pack_keys(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
+            // SAFETY: forwarded; only reached from `head_avx512`, after detection.
+            unsafe { pack_keys_512(k, token, dim, lk, hd, kt, ks) }
+        }
+
+        #[inline(always)]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn pack_values(v: *const f32, token: isize, dim: isize, lk: usize, hd: usize, vp: *mut f32, dvp: usize) {
+            // SAFETY: forwarded; only reached from `head_avx512`, after detection.
+            unsafe {
+                if dim == 1 {
+                    // Contiguous dims: one masked load per 16 of a row (its zeros are the padding).
+                    for j in 0..lk {
+                        let (src, row) = (v.offset(j as isize * token), vp.add(j * dvp));
+                        for d0 in (0..dvp).step_by(16) {
+                            let m = first_lanes(hd.saturating_sub(d0));
+                            _mm512_storeu_ps(row.add(d0), _mm512_maskz_loadu_ps(m, src.add(d0)));
+                        }
+                    }
+                } else {
+                    for j in 0..lk {
+                        let row = vp.add(j * dvp);
+                        for d in 0..hd {
+                            *row.add(d) = *v.offset(j as isize * token + d as isize * dim);
+                        }
+                        std::ptr::write_bytes(row.add(hd), 0, dvp - hd);
+                    }
+                }
+            }
+        }
 
         #[inline(always)]
         unsafe fn softmax(row: &mut [f32], max: &[f32; 16]) -> f32 {
@@ -658,14 +779,7 @@ unsafe fn head_body<T: Tiles, const R: usize>(
         let (kt, ks) = if direct_k {
             (k.offset(sh.k.at(h, 0, 0)), sh.k.dim as usize)
         } else {
-            for j0 in (0..lk).step_by(16) {
-                // Sixteen keys at a time, dims inner: the source's rows are read once each.
-                for j in j0..(j0 + 16).min(lk) {
-                    for d in 0..hd {
-                        *kt.add(d * ks + j) = *k.offset(sh.k.at(h, j, d));
-                    }
-                }
-            }
+            T::pack_keys(k.offset(sh.k.at(h, 0, 0)), sh.k.token, sh.k.dim, lk, hd, kt, ks);
             for d in 0..hd {
                 std::ptr::write_bytes(kt.add(d * ks + lk), 0, lkp - lk);
             }
@@ -675,13 +789,7 @@ unsafe fn head_body<T: Tiles, const R: usize>(
             (v.offset(sh.v.at(h, 0, 0)), sh.v.token as usize)
         } else {
             let dvp = sh.dims_padded();
-            for j in 0..lk {
-                let row = vp.add(j * dvp);
-                for d in 0..hd {
-                    *row.add(d) = *v.offset(sh.v.at(h, j, d));
-                }
-                std::ptr::write_bytes(row.add(hd), 0, dvp - hd);
-            }
+            T::pack_values(v.offset(sh.v.at(h, 0, 0)), sh.v.token, sh.v.dim, lk, hd, vp, dvp);
             (vp as *const f32, dvp)
         };
         let keys = Keys { kt, ks, vp, dvp, sc };
