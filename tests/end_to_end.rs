@@ -31,6 +31,8 @@ use zenoh::Wait;
 /// (arm, joint-group command) in arrival order.
 type Commands = Arc<Mutex<Vec<(usize, Vec<f32>)>>>;
 
+static DRAWS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn replayed_episode_drives_a_real_artifact_on_the_native_plan_within_limits() {
     scenario("native");
@@ -51,9 +53,14 @@ fn scenario(engine: &str) {
     // A compact 3DFA with random weights, traced to an artifact: a real model, quickly.
     let artifact = dir.join("compact");
     let device = Device::flex();
-    device.seed(7);
     let cfg: PolicyConfig = load(root().join("configs/policy/compact.toml")).unwrap();
-    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    let model = {
+        // Burn's random stream is one per process: both engines' tests draw the same model only
+        // if they do not draw at the same time.
+        let _one = DRAWS.lock().unwrap_or_else(|e| e.into_inner());
+        device.seed(7);
+        FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device)
+    };
     export(&model, &cfg, 8, &artifact).unwrap();
     eprintln!("artifact built in {:.1} s", started.elapsed().as_secs_f64());
 

@@ -10,11 +10,10 @@ mod onnx_support;
 use std::time::Instant;
 
 use burn::tensor::Device;
-use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::check::rel_l2;
 use flowactor_export::onnx::export;
 use flowactor_runtime::{ActionChunk, Engine, Observation, Policy, RuntimeOptions};
-use onnx_support::{Scene, config};
+use onnx_support::{Scene, config, seeded_model};
 
 fn median_p99(mut v: Vec<f64>) -> (f64, f64) {
     v.sort_by(f64::total_cmp);
@@ -26,9 +25,8 @@ fn median_p99(mut v: Vec<f64>) -> (f64, f64) {
 fn cuda_engine_loads_or_says_why() {
     let dir = std::env::temp_dir().join(format!("flowactor-cuda-probe-{}", std::process::id()));
     std::fs::remove_dir_all(&dir).ok();
-    let device = Device::flex();
     let cfg = config("compact");
-    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    let model = seeded_model(&cfg, 3, &Device::flex());
     export(&model, &cfg, 8, &dir).unwrap();
     match Policy::load(&dir, RuntimeOptions { engine: Engine::Cuda, ..Default::default() }) {
         Ok(p) => assert_eq!(p.engines(), ["cuda", "cuda"]),
@@ -46,11 +44,9 @@ fn cuda_engine_matches_the_native_plan() {
     for name in ["compact", "peract2"] {
         let dir = std::env::temp_dir().join(format!("flowactor-cuda-{name}-{}", std::process::id()));
         std::fs::remove_dir_all(&dir).ok();
-        let device = Device::flex();
-        device.seed(5);
         let mut cfg = config(name);
         cfg.cameras.truncate(1);
-        let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+        let model = seeded_model(&cfg, 5, &Device::flex());
         export(&model, &cfg, 8, &dir).unwrap();
 
         let mut native = Policy::load(&dir, RuntimeOptions { seed: 11, ..Default::default() }).unwrap();

@@ -7,11 +7,10 @@
 mod onnx_support;
 
 use burn::tensor::Device;
-use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::export;
 use flowactor_runtime::alloc_counter::{CountingAllocator, count};
 use flowactor_runtime::{ActionChunk, Observation, Policy, RuntimeOptions};
-use onnx_support::{Scene, config};
+use onnx_support::{Scene, config, seeded_model};
 
 #[global_allocator]
 static ALLOC: CountingAllocator = CountingAllocator;
@@ -21,9 +20,7 @@ fn steps_without_allocation(name: &str, cameras: usize, steps: usize) {
     std::fs::remove_dir_all(&dir).ok();
     let mut cfg = config(name);
     cfg.cameras.truncate(cameras);
-    let device = Device::flex();
-    device.seed(2);
-    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    let model = seeded_model(&cfg, 2, &Device::flex());
     export(&model, &cfg, 8, &dir).unwrap();
     let mut policy = Policy::load(&dir, RuntimeOptions { threads: 2, ..Default::default() }).unwrap();
     std::fs::remove_dir_all(&dir).ok();

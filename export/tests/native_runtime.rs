@@ -15,7 +15,7 @@ use flowactor_export::onnx::export;
 use flowactor_runtime::artifact::Artifact;
 use flowactor_runtime::artifact::tract::TractPolicy;
 use flowactor_runtime::{ActionChunk, CameraFrame, Depth, Engine, Observation, Policy, RuntimeOptions, StepError};
-use onnx_support::{ReferenceCase, Scene, config};
+use onnx_support::{ReferenceCase, Scene, config, seeded_model};
 
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("flowactor-native-{name}-{}", std::process::id()));
@@ -23,19 +23,9 @@ fn temp(name: &str) -> PathBuf {
     d
 }
 
-/// Burn's random stream is one per process: tests that seed it and draw weights at the same time
-/// interleave their draws, and each then gets a different model on every run (the density-biased
-/// sample's overlap with tract, checked against 97%, moved with it). One at a time, seed and draws.
-static SEEDED_INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 fn compact_artifact(dir: &Path) -> FlowMatchActor {
-    let device = Device::flex();
     let cfg = config("compact");
-    let model = {
-        let _one = SEEDED_INIT.lock().unwrap_or_else(|e| e.into_inner());
-        device.seed(5);
-        FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device)
-    };
+    let model = seeded_model(&cfg, 5, &Device::flex());
     export(&model, &cfg, 8, dir).unwrap();
     model
 }

@@ -12,7 +12,7 @@ use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::check::{check, rel_l2};
 use flowactor_export::onnx::export;
 use flowactor_runtime::config::PolicyConfig;
-use onnx_support::{ReferenceCase, config};
+use onnx_support::{ReferenceCase, config, seeded_model};
 
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("flowactor-{name}-{}", std::process::id()));
@@ -21,10 +21,8 @@ fn temp(name: &str) -> PathBuf {
 }
 
 fn compact_artifact(dir: &Path) -> (FlowMatchActor, PolicyConfig) {
-    let device = Device::flex();
-    device.seed(3);
     let cfg = config("compact");
-    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    let model = seeded_model(&cfg, 3, &Device::flex());
     export(&model, &cfg, 8, dir).unwrap();
     (model, cfg)
 }

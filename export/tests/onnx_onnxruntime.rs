@@ -12,7 +12,7 @@ use burn::tensor::Device;
 use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::check::{Inputs, check};
 use flowactor_export::onnx::export;
-use onnx_support::{ReferenceCase, config};
+use onnx_support::{ReferenceCase, config, seeded_model};
 
 /// Runs tract and Burn on `inputs`, writes everything the Python check needs, runs it.
 fn python_check(dir: &Path, model: &FlowMatchActor, inputs: &Inputs, expected_trajectory: Option<Vec<f32>>) {
@@ -76,10 +76,8 @@ fn temp(name: &str) -> PathBuf {
 
 #[test]
 fn onnxruntime_matches_burn_on_a_random_compact_model() {
-    let device = Device::flex();
-    device.seed(5);
     let cfg = config("compact");
-    let model = FlowMatchActor::random(&cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), &device);
+    let model = seeded_model(&cfg, 5, &Device::flex());
     let dir = temp("ort-compact");
     let m = export(&model, &cfg, 8, &dir).unwrap();
     python_check(&dir, &model, &Inputs::random(&m, 11), None);

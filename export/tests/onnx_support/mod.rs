@@ -20,6 +20,20 @@ pub fn config(name: &str) -> PolicyConfig {
     load(root().join(format!("configs/policy/{name}.toml"))).unwrap()
 }
 
+/// Burn's random stream is one per process: tests that seed it and draw weights at the same time
+/// interleave their draws, and each then gets a different model on every run (a check against a
+/// threshold, such as the density-biased sample's 97% overlap with tract, moves with it). Every
+/// draw of a test binary (seeded models and the reference model's initialisation before its
+/// weights are loaded) holds this lock.
+static DRAWS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// A random model of `cfg` from `seed`, drawn while no other test draws.
+pub fn seeded_model(cfg: &PolicyConfig, seed: u64, device: &Device) -> FlowMatchActor {
+    let _one = DRAWS.lock().unwrap_or_else(|e| e.into_inner());
+    device.seed(seed);
+    FlowMatchActor::random(cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), device)
+}
+
 /// `cam1-keypose`: the imported PerAct2 1-camera model, its config, and every case tensor.
 pub struct ReferenceCase {
     pub model: FlowMatchActor,
@@ -34,9 +48,11 @@ impl ReferenceCase {
         let dir = shared.join("fixtures/3dfa-reference/cam1-keypose");
         let mut cfg = config("peract2");
         cfg.cameras = vec!["front".into()];
-        let model =
+        let model = {
+            let _one = DRAWS.lock().unwrap_or_else(|e| e.into_inner());
             FlowMatchActor::from_checkpoint(&cfg, Checkpoint::from_pth(dir.join("checkpoint.pth")).unwrap(), device)
-                .unwrap();
+                .unwrap()
+        };
         let bytes = std::fs::read(dir.join("case.safetensors")).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         let tensors = st
