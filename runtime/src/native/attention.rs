@@ -33,6 +33,8 @@ const KEY_BLOCK: usize = 32;
 const DIM_BLOCK: usize = 16;
 /// Query rows per block (the tallest tile).
 const MAX_ROWS: usize = 8;
+/// Rows whose softmax runs interleaved.
+const SOFTMAX_ROWS: usize = 4;
 
 /// Where element (head, token, dim) of an operand lies, relative to its base.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -252,6 +254,16 @@ trait Tiles {
                 std::ptr::write_bytes(row.add(hd), 0, dvp - hd);
             }
         }
+    }
+
+    /// [`Self::softmax`] of `N` rows of `n` (a kind may interleave them).
+    ///
+    /// # Safety
+    /// Every row holds `n` values; no two overlap.
+    #[inline(always)]
+    unsafe fn softmax_rows<const N: usize>(rows: [*mut f32; N], n: usize, max: [&[f32; 16]; N]) -> [f32; N] {
+        // SAFETY: the caller's rows.
+        std::array::from_fn(|r| unsafe { Self::softmax(std::slice::from_raw_parts_mut(rows[r], n), max[r]) })
     }
 
     /// Whether the tiles read keys and values where they lie (masked loads keep them inside
@@ -512,6 +524,54 @@ mod x86 {
         _mm512_scalef_ps(p, n)
     }
 
+    /// [`softmax_512`] of `N` rows of `n` at once, interleaved: each row's exp chains are long
+    /// and its sums wait on reductions, so one row at a time left the cores half idle. Each row
+    /// gets the same operations in the same order as alone, so the same bits.
+    #[target_feature(enable = "avx512f,fma")]
+    #[inline]
+    pub(super) unsafe fn softmax_rows_512<const N: usize>(
+        rows: [*mut f32; N],
+        n: usize,
+        max: [&[f32; 16]; N],
+    ) -> [f32; N] {
+        let full = n / 16 * 16;
+        let tail = first_lanes(n - full);
+        // SAFETY: full vectors below `full`, the masked tail inside each row (caller: n values).
+        unsafe {
+            let m: [__m512; N] =
+                std::array::from_fn(|r| _mm512_set1_ps(_mm512_reduce_max_ps(_mm512_loadu_ps(max[r].as_ptr()))));
+            let mut s0 = [_mm512_setzero_ps(); N];
+            let mut s1 = [_mm512_setzero_ps(); N];
+            let mut i = 0;
+            while i + 32 <= full {
+                for r in 0..N {
+                    let p = rows[r];
+                    let e0 = exp_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i)), m[r]));
+                    let e1 = exp_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i + 16)), m[r]));
+                    _mm512_storeu_ps(p.add(i), e0);
+                    _mm512_storeu_ps(p.add(i + 16), e1);
+                    s0[r] = _mm512_add_ps(s0[r], e0);
+                    s1[r] = _mm512_add_ps(s1[r], e1);
+                }
+                i += 32;
+            }
+            for r in 0..N {
+                let p = rows[r];
+                if i < full {
+                    let e = exp_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i)), m[r]));
+                    _mm512_storeu_ps(p.add(i), e);
+                    s0[r] = _mm512_add_ps(s0[r], e);
+                }
+                if tail != 0 {
+                    let e = exp_512(_mm512_sub_ps(_mm512_maskz_loadu_ps(tail, p.add(full)), m[r]));
+                    _mm512_mask_storeu_ps(p.add(full), tail, e);
+                    s1[r] = _mm512_mask_add_ps(s1[r], tail, s1[r], e);
+                }
+            }
+            std::array::from_fn(|r| _mm512_reduce_add_ps(_mm512_add_ps(s0[r], s1[r])))
+        }
+    }
+
     #[target_feature(enable = "avx512f,fma")]
     #[inline]
     unsafe fn softmax_512(row: &mut [f32], max: &[f32; 16]) -> f32 {
@@ -589,6 +649,12 @@ mod x86 {
         unsafe fn softmax(row: &mut [f32], max: &[f32; 16]) -> f32 {
             // SAFETY: only reached from `head_avx512`, after detection.
             unsafe { softmax_512(row, max) }
+        }
+
+        #[inline(always)]
+        unsafe fn softmax_rows<const N: usize>(rows: [*mut f32; N], n: usize, max: [&[f32; 16]; N]) -> [f32; N] {
+            // SAFETY: forwarded; only reached from `head_avx512`, after detection.
+            unsafe { softmax_rows_512::<N>(rows, n, max) }
         }
 
         #[inline(always)]
@@ -852,9 +918,22 @@ unsafe fn block<T: Tiles, const R: usize>(
             T::scores::<R>(qa.as_ptr(), kt, ks, lkp, j0, lk - j0.min(lk), hd, sc, max.as_mut_ptr() as *mut f32);
         }
         // Softmax over the lk real keys of each real row, left unnormalised.
-        for (r, inv) in inv.iter_mut().enumerate().take(rows) {
-            let row = std::slice::from_raw_parts_mut(sc.add(r * lkp), lk);
-            *inv = 1.0 / T::softmax(row, &max[r]);
+        // Four rows at a time, then two, then one.
+        let mut r = 0;
+        while r + SOFTMAX_ROWS <= rows {
+            let sums = T::softmax_rows::<SOFTMAX_ROWS>(
+                std::array::from_fn(|i| sc.add((r + i) * lkp)),
+                lk,
+                std::array::from_fn(|i| &max[r + i]),
+            );
+            for (i, s) in sums.into_iter().enumerate() {
+                inv[r + i] = 1.0 / s;
+            }
+            r += SOFTMAX_ROWS;
+        }
+        while r < rows {
+            inv[r] = 1.0 / T::softmax(std::slice::from_raw_parts_mut(sc.add(r * lkp), lk), &max[r]);
+            r += 1;
         }
         for d0 in (0..hd).step_by(DIM_BLOCK) {
             let dims = DIM_BLOCK.min(hd - d0);
