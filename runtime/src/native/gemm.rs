@@ -257,7 +257,8 @@ unsafe fn tile_avx512<const MR: usize>(kc: usize, a: *const f32, b: *const f32, 
 /// of from a packed panel: a row-major activation (a linear layer's input) then needs no packing,
 /// whose strided gathers cost a tenth of the denoiser's products. Rows past `rows` repeat the last
 /// (their results are never stored), so nothing outside A is read. Same multiply-adds in the same
-/// order, so the same bits as the packed form.
+/// order, so the same bits as the packed form. A twin of [`tile_avx512`] on purpose: one generic
+/// tile over both ways of reading A measured 3-10% slower on the products that read in place.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn tile_avx512_rows<const MR: usize>(
