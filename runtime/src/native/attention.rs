@@ -225,15 +225,8 @@ trait Tiles {
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     unsafe fn pack_keys(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
-        for j0 in (0..lk).step_by(16) {
-            // Sixteen keys at a time, dims inner: the source's rows are read once each.
-            for j in j0..(j0 + 16).min(lk) {
-                for d in 0..hd {
-                    // SAFETY: the caller's ranges.
-                    unsafe { *kt.add(d * ks + j) = *k.offset(j as isize * token + d as isize * dim) };
-                }
-            }
-        }
+        // SAFETY: forwarded.
+        unsafe { pack_keys_scalar(k, token, dim, lk, hd, kt, ks) }
     }
 
     /// `vp[j * dvp + d] = v[j * token + d * dim]` for j < lk, d < hd, zeros up to `dvp`: one
@@ -244,16 +237,8 @@ trait Tiles {
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     unsafe fn pack_values(v: *const f32, token: isize, dim: isize, lk: usize, hd: usize, vp: *mut f32, dvp: usize) {
-        for j in 0..lk {
-            // SAFETY: the caller's ranges.
-            unsafe {
-                let row = vp.add(j * dvp);
-                for d in 0..hd {
-                    *row.add(d) = *v.offset(j as isize * token + d as isize * dim);
-                }
-                std::ptr::write_bytes(row.add(hd), 0, dvp - hd);
-            }
-        }
+        // SAFETY: forwarded.
+        unsafe { pack_values_scalar(v, token, dim, lk, hd, vp, dvp) }
     }
 
     /// [`Self::softmax`] of `N` rows of `n` (a kind may interleave them).
@@ -366,9 +351,46 @@ impl Tiles for Portable {
     }
 }
 
+/// [`Tiles::pack_keys`] one value at a time, sixteen keys at a time with dims inner (the source's
+/// rows are read once each).
+///
+/// # Safety
+/// As [`Tiles::pack_keys`].
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn pack_keys_scalar(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
+    for j0 in (0..lk).step_by(16) {
+        for j in j0..(j0 + 16).min(lk) {
+            for d in 0..hd {
+                // SAFETY: the caller's ranges.
+                unsafe { *kt.add(d * ks + j) = *k.offset(j as isize * token + d as isize * dim) };
+            }
+        }
+    }
+}
+
+/// [`Tiles::pack_values`] one value at a time.
+///
+/// # Safety
+/// As [`Tiles::pack_values`].
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn pack_values_scalar(v: *const f32, token: isize, dim: isize, lk: usize, hd: usize, vp: *mut f32, dvp: usize) {
+    for j in 0..lk {
+        // SAFETY: the caller's ranges.
+        unsafe {
+            let row = vp.add(j * dvp);
+            for d in 0..hd {
+                *row.add(d) = *v.offset(j as isize * token + d as isize * dim);
+            }
+            std::ptr::write_bytes(row.add(hd), 0, dvp - hd);
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{MAX_ROWS, Tiles};
+    use super::{MAX_ROWS, Tiles, pack_keys_scalar, pack_values_scalar};
     use std::arch::x86_64::*;
 
     /// 8 rows x 32 keys in 16 zmm accumulators; 8 rows x 16 dims in 8.
@@ -389,13 +411,8 @@ mod x86 {
     unsafe fn pack_keys_512(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
         let fits = |x: isize| i32::try_from(x).is_ok();
         if !fits(token * 16) || !fits(dim * hd as isize) {
-            for j in 0..lk {
-                for d in 0..hd {
-                    // SAFETY: the caller's ranges.
-                    unsafe { *kt.add(d * ks + j) = *k.offset(j as isize * token + d as isize * dim) };
-                }
-            }
-            return;
+            // SAFETY: forwarded.
+            return unsafe { pack_keys_scalar(k, token, dim, lk, hd, kt, ks) };
         }
         let t = token as i32;
         let idx = _mm512_setr_epi32(
@@ -524,16 +541,13 @@ mod x86 {
         _mm512_scalef_ps(p, n)
     }
 
-    /// [`softmax_512`] of `N` rows of `n` at once, interleaved: each row's exp chains are long
-    /// and its sums wait on reductions, so one row at a time left the cores half idle. Each row
-    /// gets the same operations in the same order as alone, so the same bits.
+    /// `row <- exp(row - max)` of `N` rows of `n` at once, returning their sums: interleaved,
+    /// since each row's exp chains are long and its sums wait on reductions (one row at a time
+    /// left the cores half idle). Two sums per row, so consecutive vectors do not wait on one
+    /// addition chain. Each row gets the same operations in the same order whatever `N`.
     #[target_feature(enable = "avx512f,fma")]
     #[inline]
-    pub(super) unsafe fn softmax_rows_512<const N: usize>(
-        rows: [*mut f32; N],
-        n: usize,
-        max: [&[f32; 16]; N],
-    ) -> [f32; N] {
+    unsafe fn softmax_rows_512<const N: usize>(rows: [*mut f32; N], n: usize, max: [&[f32; 16]; N]) -> [f32; N] {
         let full = n / 16 * 16;
         let tail = first_lanes(n - full);
         // SAFETY: full vectors below `full`, the masked tail inside each row (caller: n values).
@@ -575,37 +589,8 @@ mod x86 {
     #[target_feature(enable = "avx512f,fma")]
     #[inline]
     unsafe fn softmax_512(row: &mut [f32], max: &[f32; 16]) -> f32 {
-        let n = row.len();
-        let full = n / 16 * 16;
-        let tail = first_lanes(n - full);
-        let p = row.as_mut_ptr();
-        // SAFETY: full vectors below `full`, the masked tail inside the row.
-        unsafe {
-            let m = _mm512_set1_ps(_mm512_reduce_max_ps(_mm512_loadu_ps(max.as_ptr())));
-            // Two sums, so consecutive vectors do not wait on one addition chain.
-            let (mut s0, mut s1) = (_mm512_setzero_ps(), _mm512_setzero_ps());
-            let mut i = 0;
-            while i + 32 <= full {
-                let e0 = exp_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i)), m));
-                let e1 = exp_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i + 16)), m));
-                _mm512_storeu_ps(p.add(i), e0);
-                _mm512_storeu_ps(p.add(i + 16), e1);
-                s0 = _mm512_add_ps(s0, e0);
-                s1 = _mm512_add_ps(s1, e1);
-                i += 32;
-            }
-            if i < full {
-                let e = exp_512(_mm512_sub_ps(_mm512_loadu_ps(p.add(i)), m));
-                _mm512_storeu_ps(p.add(i), e);
-                s0 = _mm512_add_ps(s0, e);
-            }
-            if tail != 0 {
-                let e = exp_512(_mm512_sub_ps(_mm512_maskz_loadu_ps(tail, p.add(full)), m));
-                _mm512_mask_storeu_ps(p.add(full), tail, e);
-                s1 = _mm512_mask_add_ps(s1, tail, s1, e);
-            }
-            _mm512_reduce_add_ps(_mm512_add_ps(s0, s1))
-        }
+        // SAFETY: one row of its own length.
+        unsafe { softmax_rows_512::<1>([row.as_mut_ptr()], row.len(), [max])[0] }
     }
 
     impl Tiles for Avx512 {
@@ -634,13 +619,7 @@ mod x86 {
                         }
                     }
                 } else {
-                    for j in 0..lk {
-                        let row = vp.add(j * dvp);
-                        for d in 0..hd {
-                            *row.add(d) = *v.offset(j as isize * token + d as isize * dim);
-                        }
-                        std::ptr::write_bytes(row.add(hd), 0, dvp - hd);
-                    }
+                    pack_values_scalar(v, token, dim, lk, hd, vp, dvp);
                 }
             }
         }
