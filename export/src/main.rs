@@ -166,7 +166,13 @@ fn run(cli: Cli) -> Result<()> {
                 for (what, err) in &c.errors {
                     println!("  {what:<28} relative L2 error vs Burn {err:.2e}");
                 }
-                println!("  density-biased sample: {} of {} tokens shared with Burn", c.shared_samples, c.samples);
+                println!("  density-biased sample vs Burn: {}", c.sample);
+                if !c.sample.only_near_ties(c.sample.samples / 10) {
+                    anyhow::bail!(
+                        "tract's and Burn's density-biased samples differ beyond near-ties of the scores: {}",
+                        c.sample
+                    );
+                }
                 if c.worst() > 1e-4 {
                     anyhow::bail!("tract and Burn differ by {:.2e} (bound 1e-4)", c.worst());
                 }

@@ -44,6 +44,24 @@ fn steps_without_allocation(name: &str, cameras: usize, steps: usize) {
     assert!(ok, "a step failed");
     assert_eq!(allocations, 0, "{name}: {allocations} allocations in {steps} steps");
     assert!(chunk.as_slice().iter().all(|v| v.is_finite()));
+    // A frame of another size (4:3, 1.5x wider than the policy's square input) is cropped and
+    // resized into buffers made at load: no allocation either.
+    let [h, w] = m.image_size;
+    let (bw, bh) = (2 * w, 3 * h / 2);
+    let rgb: Vec<u8> = (0..3 * bw * bh).map(|i| (i % 253) as u8).collect();
+    let depth: Vec<u16> = (0..bw * bh).map(|i| 700 + (i % 300) as u16).collect();
+    let mut big = frames.clone();
+    for f in &mut big {
+        f.width = bw;
+        f.height = bh;
+        f.rgb = &rgb;
+        f.depth = flowactor_runtime::Depth::U16Millimetres(&depth);
+    }
+    let obs = Observation { cameras: &big, ..obs };
+    policy.step(&obs, &mut chunk).unwrap();
+    let (ok, allocations) = count(|| (0..10).all(|_| policy.step(&obs, &mut chunk).is_ok()));
+    assert!(ok, "a step on {bw}x{bh} frames failed");
+    assert_eq!(allocations, 0, "{name}: {allocations} allocations in 10 steps on {bw}x{bh} frames");
 }
 
 #[test]

@@ -10,11 +10,13 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 use flowactor_export::model::FlowMatchActor;
-use flowactor_export::onnx::check::{Inputs, compare, rel_l2};
+use flowactor_export::onnx::check::{Inputs, compare, rel_l2, sample_agreement};
 use flowactor_export::onnx::export;
 use flowactor_runtime::artifact::Artifact;
 use flowactor_runtime::artifact::tract::TractPolicy;
-use flowactor_runtime::{ActionChunk, CameraFrame, Depth, Engine, Observation, Policy, RuntimeOptions, StepError};
+use flowactor_runtime::{
+    ActionChunk, CameraFrame, Depth, Engine, KERNEL_ENV, KernelKind, Observation, Policy, RuntimeOptions, StepError,
+};
 use onnx_support::{ReferenceCase, Scene, config, seeded_model};
 
 fn temp(name: &str) -> PathBuf {
@@ -31,7 +33,11 @@ fn compact_artifact(dir: &Path) -> FlowMatchActor {
 }
 
 fn native(dir: &Path, threads: usize) -> Policy {
-    Policy::load(dir, RuntimeOptions { threads, ..Default::default() }).unwrap()
+    let policy = Policy::load(dir, RuntimeOptions { threads, ..Default::default() }).unwrap();
+    // The whole suite runs again with each kernel kind forced (`.ci/run`): check it took effect.
+    let expected = KernelKind::resolve(None).unwrap();
+    assert_eq!(policy.kernel(), Some(expected), "the plan loaded other kernels than {KERNEL_ENV} asks for");
+    policy
 }
 
 #[test]
@@ -52,28 +58,32 @@ fn native_plan_matches_tract_and_burn_on_every_stage() {
                 .rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise)
                 .unwrap();
             // Density-biased sampling may pick a different token where two scores tie to float
-            // rounding (docs/MODEL.md): compare the sample as a set, the sampled rows that both
-            // chose, and everything downstream only when the samples agree (Burn checks the
-            // denoiser on our sample below either way).
+            // rounding (docs/MODEL.md), and where depends on the CPU's summation order (AVX-512,
+            // AVX2 and the portable kernels each round differently). So the sample is judged by
+            // what matters: every token that differs is a near-tie of the exact scores, the rows
+            // both chose agree, and the denoiser is compared on one sample (tract's denoiser on
+            // ours) whether or not the samples are the same set.
             let get = |r: &flowactor_runtime::artifact::tract::Rollout, n: &str| {
                 r.cache.iter().find(|(k, _)| k == n).unwrap().1.clone()
             };
             let (ox, rx) = (get(&ours, "sampled_xyz"), get(&reference, "sampled_xyz"));
             let (of, rf) = (get(&ours, "sampled_feats"), get(&reference, "sampled_feats"));
+            let agreement = sample_agreement(&inputs.scene_xyz, &get(&reference, "scene_feats"), &rx, &ox);
+            let max_differing = agreement.samples / 10;
+            println!("seed {seed} threads {threads}: sample vs tract: {agreement}");
+            assert!(
+                agreement.only_near_ties(max_differing),
+                "sample vs tract ({max_differing} may differ): {agreement}"
+            );
             let dim = of.len() / (ox.len() / 3);
-            let mut shared = 0;
             let (mut a_rows, mut b_rows) = (Vec::new(), Vec::new());
             for (i, p) in ox.chunks(3).enumerate() {
                 if let Some(j) = rx.chunks(3).position(|q| q == p) {
-                    shared += 1;
                     a_rows.extend_from_slice(&of[i * dim..(i + 1) * dim]);
                     b_rows.extend_from_slice(&rf[j * dim..(j + 1) * dim]);
                 }
             }
-            let samples = ox.len() / 3;
-            let same_sample = shared == samples;
-            println!("seed {seed} threads {threads}: sample {shared} of {samples} tokens shared with tract");
-            assert!(shared * 100 >= samples * 97, "sample overlap {shared} / {samples}");
+            let same_sample = agreement.shared == agreement.samples;
             let e = rel_l2(&a_rows, &b_rows);
             println!("seed {seed} threads {threads}: native vs tract {:<28} {e:.2e}", "sampled_feats (shared rows)");
             assert!(e < 1e-4, "sampled_feats on shared tokens: {e:.3e}");
@@ -85,26 +95,29 @@ fn native_plan_matches_tract_and_burn_on_every_stage() {
                 println!("seed {seed} threads {threads}: native vs tract {name:<28} {e:.2e}");
                 assert!(e < 1e-4, "{name}: {e:.3e}");
             }
-            if same_sample {
-                for (what, a, b) in [
-                    ("first velocity", &ours.first_velocity, &reference.first_velocity),
-                    ("first open logit", &ours.first_open_logit, &reference.first_open_logit),
-                    ("trajectory", &ours.trajectory, &reference.trajectory),
-                ] {
-                    let e = rel_l2(a, b);
-                    println!("seed {seed} threads {threads}: native vs tract {what:<28} {e:.2e}");
-                    assert!(e < 1e-4, "{what}: {e:.3e}");
-                }
+            // The denoiser on one sample: tract's Euler loop over our encoder outputs.
+            let on_ours =
+                if same_sample { reference.clone() } else { tract.denoise(ours.cache.clone(), &inputs.noise).unwrap() };
+            for (what, a, b) in [
+                ("first velocity", &ours.first_velocity, &on_ours.first_velocity),
+                ("first open logit", &ours.first_open_logit, &on_ours.first_open_logit),
+                ("trajectory", &ours.trajectory, &on_ours.trajectory),
+            ] {
+                let e = rel_l2(a, b);
+                println!("seed {seed} threads {threads}: native vs tract {what:<28} {e:.2e} (one sample)");
+                assert!(e < 1e-4, "{what}: {e:.3e}");
             }
             let c = compare(&model, &m, &inputs, &ours).unwrap();
             for (what, e) in &c.errors {
-                println!("seed {seed} threads {threads}: native vs Burn  {what:<28} {e:.2e}");
-                // The end-to-end trajectory includes Burn's own sample: only comparable when it is ours.
-                if what != "trajectory" || c.shared_samples == c.samples {
-                    assert!(*e < 1e-4, "vs Burn {what}: {e:.3e}");
-                }
+                println!("seed {seed} threads {threads}: native vs Burn  {what:<28} {e:.2e} (our sample)");
+                assert!(*e < 1e-4, "vs Burn {what}: {e:.3e}");
             }
-            assert!(c.shared_samples * 100 >= c.samples * 97, "sample overlap {} / {}", c.shared_samples, c.samples);
+            println!("seed {seed} threads {threads}: sample vs Burn: {}", c.sample);
+            assert!(
+                c.sample.only_near_ties(max_differing),
+                "sample vs Burn ({max_differing} may differ): {}",
+                c.sample
+            );
         }
     }
     // The parity above holds whether or not the exporter's chains were found: check they were,
@@ -184,6 +197,91 @@ fn same_seed_gives_bit_identical_chunks_and_engines_agree() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `frame` scaled up `f` times by repeating pixels, with the intrinsics of the larger image.
+fn upscaled(scene: &Scene, m: &flowactor_runtime::artifact::Manifest, f: usize) -> (Vec<u8>, Vec<f32>, [[f32; 3]; 3]) {
+    let [h, w] = m.image_size;
+    let (mut rgb, mut depth) = (Vec::new(), Vec::new());
+    for y in 0..h * f {
+        for x in 0..w * f {
+            let i = (y / f) * w + x / f;
+            rgb.extend_from_slice(&scene.rgb[3 * i..3 * i + 3]);
+            depth.push(scene.depth[i]);
+        }
+    }
+    let mut k = scene.frames(m)[0].intrinsics;
+    let s = f as f32;
+    // Pixel centres: u' + 0.5 = s (u + 0.5).
+    for (r, row) in k.iter_mut().enumerate().take(2) {
+        row[r] *= s;
+        row[2] = s * row[2] + 0.5 * (s - 1.0);
+    }
+    (rgb, depth, k)
+}
+
+#[test]
+fn a_larger_frame_of_the_same_scene_gives_the_same_chunk() {
+    let dir = temp("resample");
+    compact_artifact(&dir);
+    let mut policy = native(&dir, 1);
+    let m = policy.manifest().clone();
+    let scene = Scene::new(&m);
+    let frames = scene.frames(&m);
+    let obs = Observation { cameras: &frames, proprioception: &scene.proprio, instruction: &scene.text };
+    let mut native_size = ActionChunk::for_policy(&policy);
+    policy.reseed(5);
+    policy.step(&obs, &mut native_size).unwrap();
+    // Twice the size (each pixel repeated 2x2) and a wider frame (a 4:3 source: the centred crop
+    // of the policy's square aspect is the same image once padded on both sides).
+    let (rgb, depth, k) = upscaled(&scene, &m, 2);
+    let [h, w] = m.image_size;
+    let big = CameraFrame {
+        width: 2 * w,
+        height: 2 * h,
+        rgb: &rgb,
+        depth: Depth::F32Metres(&depth),
+        intrinsics: k,
+        ..frames[0]
+    };
+    let mut chunk = ActionChunk::for_policy(&policy);
+    policy.reseed(5);
+    policy.step(&Observation { cameras: &[big], ..obs }, &mut chunk).unwrap();
+    let same = chunk.as_slice().iter().zip(native_size.as_slice()).all(|(a, b)| a.to_bits() == b.to_bits());
+    assert!(
+        same,
+        "a 2x frame of the same scene: chunk differs by {:.3e}",
+        rel_l2(chunk.as_slice(), native_size.as_slice())
+    );
+    let pad = w / 2;
+    let (mut wide_rgb, mut wide_depth) = (Vec::new(), Vec::new());
+    for y in 0..2 * h {
+        for x in 0..2 * w + 2 * pad {
+            let inside = x >= pad && x < pad + 2 * w;
+            let i = y * 2 * w + x.saturating_sub(pad).min(2 * w - 1);
+            wide_rgb.extend_from_slice(if inside { &rgb[3 * i..3 * i + 3] } else { &[0, 0, 0] });
+            wide_depth.push(if inside { depth[i] } else { 0.0 });
+        }
+    }
+    let mut wk = k;
+    wk[0][2] += pad as f32;
+    let wide = CameraFrame {
+        width: 2 * w + 2 * pad,
+        height: 2 * h,
+        rgb: &wide_rgb,
+        depth: Depth::F32Metres(&wide_depth),
+        intrinsics: wk,
+        ..frames[0]
+    };
+    policy.reseed(5);
+    policy.step(&Observation { cameras: &[wide], ..obs }, &mut chunk).unwrap();
+    let same = chunk.as_slice().iter().zip(native_size.as_slice()).all(|(a, b)| a.to_bits() == b.to_bits());
+    assert!(
+        same,
+        "a wider frame, centre-cropped: chunk differs by {:.3e}",
+        rel_l2(chunk.as_slice(), native_size.as_slice())
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn bad_observations_are_named_errors_and_the_next_step_still_works() {
     let dir = temp("errors");
@@ -201,8 +299,12 @@ fn bad_observations_are_named_errors_and_the_next_step_still_works() {
     assert!(matches!(err, StepError::CameraCount { expected: 1, got: 0 }), "{err}");
     let err = step(&mut policy, &[CameraFrame { name: "wrist", ..good }], &scene.proprio, &mut chunk).unwrap_err();
     assert!(matches!(err, StepError::CameraOrder { .. }) && err.to_string().contains("wrist"), "{err}");
+    // A frame whose size does not match its buffers, and a frame with no pixels.
     let err = step(&mut policy, &[CameraFrame { width: 128, ..good }], &scene.proprio, &mut chunk).unwrap_err();
-    assert!(matches!(err, StepError::Resolution { .. }), "{err}");
+    assert!(matches!(err, StepError::BufferSize { field: "rgb", .. }), "{err}");
+    let empty = CameraFrame { width: 0, height: 0, rgb: &[], depth: Depth::F32Metres(&[]), ..good };
+    let err = step(&mut policy, &[empty], &scene.proprio, &mut chunk).unwrap_err();
+    assert!(matches!(err, StepError::Resolution { .. }) && err.to_string().contains("0x0"), "{err}");
     let mut k = good.intrinsics;
     k[0][0] = f32::NAN;
     let err = step(&mut policy, &[CameraFrame { intrinsics: k, ..good }], &scene.proprio, &mut chunk).unwrap_err();

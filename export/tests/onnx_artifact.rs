@@ -37,8 +37,8 @@ fn compact_model_matches_burn_on_tract() {
     for (what, err) in &c.errors {
         println!("{what:<30} {err:.2e}");
     }
-    println!("sample: {} of {} shared", c.shared_samples, c.samples);
-    assert!(c.shared_samples * 100 >= c.samples * 97, "sample overlap {} / {}", c.shared_samples, c.samples);
+    println!("sample vs Burn: {}", c.sample);
+    assert!(c.sample.only_near_ties(c.samples / 10), "sample vs Burn: {}", c.sample);
     for (what, err) in &c.errors {
         assert!(*err < 1e-4, "{what}: {err:.3e}");
     }

@@ -31,7 +31,8 @@ fn trained_model_exports_and_matches_on_tract() {
     for (what, err) in &c.errors {
         println!("{what:<30} {err:.2e}");
     }
-    assert!(c.shared_samples * 10 >= c.samples * 9, "sample overlap {} / {}", c.shared_samples, c.samples);
+    println!("sample vs Burn: {}", c.sample);
+    assert!(c.sample.only_near_ties(c.samples / 10), "sample vs Burn: {}", c.sample);
     for (what, err) in &c.errors {
         assert!(*err < 1e-4, "{what}: {err:.3e}");
     }

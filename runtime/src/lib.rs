@@ -31,7 +31,7 @@ pub mod language;
 pub(crate) mod native;
 pub mod policy;
 
-pub use native::{KernelKind, PlanError, RunError, StaticGraph};
+pub use native::{KERNEL_ENV, KernelError, KernelKind, PlanError, RunError, StaticGraph};
 pub use policy::{
     ActionChunk, CameraFrame, Depth, Engine, LoadError, NodeTime, Observation, Policy, RuntimeOptions, StepError,
     StepReport,

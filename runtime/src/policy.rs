@@ -20,8 +20,8 @@ use nalgebra::{Matrix3, Matrix4};
 use crate::artifact::tract::TractGraph;
 use crate::artifact::{Artifact, ArtifactError, GraphSpec, Manifest};
 use crate::config::policy::TOKEN_STRIDE;
-use crate::geometry::{DepthImage, DepthRange, InvalidDepth, PinholeCamera, lift_point_map, unproject};
-use crate::native::{NativeGraph, PlanError, Threads};
+use crate::geometry::{DepthImage, DepthRange, InvalidDepth, PinholeCamera, Resample, lift_point_map, unproject};
+use crate::native::{KernelError, KernelKind, NativeGraph, PlanError, Threads};
 
 /// Which executor runs the graphs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -66,6 +66,10 @@ pub struct RuntimeOptions {
     /// of every step, is the application's to pin, e.g. to the first). Linux only; elsewhere
     /// loading fails with a message saying so.
     pub pin_workers: bool,
+    /// The native plan's kernels: `None` picks [`KernelKind::resolve`]'s default (the
+    /// `FLOWACTOR_KERNEL` environment variable when set, else the best this CPU runs). Loading
+    /// refuses a kind this CPU cannot run.
+    pub kernel: Option<KernelKind>,
 }
 
 impl Default for RuntimeOptions {
@@ -78,6 +82,7 @@ impl Default for RuntimeOptions {
             depth_range: DepthRange { near: 0.0, far: 2.0 },
             invalid_depth: InvalidDepth::FarPlane,
             pin_workers: false,
+            kernel: None,
         }
     }
 }
@@ -189,8 +194,8 @@ pub enum StepError {
     CameraCount { expected: usize, got: usize },
     #[error("camera {index} is `{got}`, the policy expects `{expected}` there (cameras are in the artifact's order)")]
     CameraOrder { index: usize, expected: String, got: String },
-    #[error("camera `{camera}`: {got_w}x{got_h} image, the policy expects {want_w}x{want_h}")]
-    Resolution { camera: String, want_w: usize, want_h: usize, got_w: usize, got_h: usize },
+    #[error("camera `{camera}`: a {got_w}x{got_h} image cannot be taken to the policy's {want_w}x{want_h}: {reason}")]
+    Resolution { camera: String, want_w: usize, want_h: usize, got_w: usize, got_h: usize, reason: String },
     #[error("camera `{camera}`: {field} has {got} values, {expected} expected")]
     BufferSize { camera: String, field: &'static str, expected: usize, got: usize },
     #[error("camera `{camera}`: calibration rejected: {reason}")]
@@ -225,6 +230,8 @@ pub enum LoadError {
     CudaUnavailable,
     #[error("starting the thread pool: {0}")]
     Threads(#[from] std::io::Error),
+    #[error(transparent)]
+    Kernel(#[from] KernelError),
     #[error("artifact: {0}")]
     Layout(String),
 }
@@ -356,6 +363,9 @@ pub struct Policy {
     noise: Noise,
     x: Vec<f32>,
     points: Vec<f32>,
+    /// Per camera, the frame taken to the policy's image size (rgb8, depth in metres) when it
+    /// arrives at another size.
+    resampled: Vec<(Vec<u8>, Vec<f32>)>,
 }
 
 impl Policy {
@@ -363,7 +373,10 @@ impl Policy {
     pub fn load(dir: impl AsRef<Path>, options: RuntimeOptions) -> Result<Self, LoadError> {
         let artifact = Artifact::open(dir.as_ref())?;
         let threads = match options.engine {
-            Engine::Native => Some(Threads::new(options.threads, options.pin_workers)?),
+            Engine::Native => {
+                let kind = KernelKind::resolve(options.kernel)?;
+                Some(Threads::new(options.threads, options.pin_workers, kind)?)
+            }
             Engine::Tract => None,
             Engine::Cuda if cfg!(feature = "cuda") => None,
             Engine::Cuda => return Err(LoadError::CudaUnavailable),
@@ -404,6 +417,7 @@ impl Policy {
             noise: Noise(options.seed),
             x: vec![0.0; m.horizon * m.nhand * 9],
             points: vec![0.0; 3 * h * w],
+            resampled: vec![(vec![0; 3 * h * w], vec![0.0; h * w]); m.cameras.len()],
             manifest: m,
             options,
             encoder,
@@ -428,6 +442,11 @@ impl Policy {
         let on_tract = if self.options.engine == Engine::Cuda { "cuda" } else { "tract" };
         let e = |g: &Graph| if matches!(g, Graph::Native(_)) { "native" } else { on_tract };
         [e(&self.encoder), e(&self.denoiser)]
+    }
+
+    /// The native plan's kernel kind (`None` on tract or cuda).
+    pub fn kernel(&self) -> Option<KernelKind> {
+        self.threads.as_ref().map(|t| t.kind())
     }
 
     /// Threads of the native plan (0 on tract).
@@ -592,20 +611,12 @@ impl Policy {
             if frame.name != name {
                 return Err(StepError::CameraOrder { index: c, expected: named(), got: frame.name.to_string() });
             }
-            if frame.width != w || frame.height != h {
-                return Err(StepError::Resolution {
-                    camera: named(),
-                    want_w: w,
-                    want_h: h,
-                    got_w: frame.width,
-                    got_h: frame.height,
-                });
-            }
-            if frame.rgb.len() != 3 * px {
+            let (fw, fh) = (frame.width, frame.height);
+            if frame.rgb.len() != 3 * fw * fh {
                 return Err(StepError::BufferSize {
                     camera: named(),
                     field: "rgb",
-                    expected: 3 * px,
+                    expected: 3 * fw * fh,
                     got: frame.rgb.len(),
                 });
             }
@@ -614,27 +625,51 @@ impl Policy {
                 Depth::F16Metres(d) => d.len(),
                 Depth::U16Millimetres(d) => d.len(),
             };
-            if dlen != px {
-                return Err(StepError::BufferSize { camera: named(), field: "depth", expected: px, got: dlen });
+            if dlen != fw * fh {
+                return Err(StepError::BufferSize { camera: named(), field: "depth", expected: fw * fh, got: dlen });
             }
-            let k = Matrix3::from_fn(|r, col| frame.intrinsics[r][col]);
+            // A frame of another size: the centred crop of the policy's aspect, scaled to its
+            // size, with the intrinsics that go with it (what training applied to its frames).
+            let resample = Resample::centred([fw, fh], [w, h]).map_err(|err| StepError::Resolution {
+                camera: named(),
+                want_w: w,
+                want_h: h,
+                got_w: fw,
+                got_h: fh,
+                reason: err.to_string(),
+            })?;
+            let intrinsics =
+                if resample.is_identity() { frame.intrinsics } else { resample.intrinsics(frame.intrinsics) };
+            let k = Matrix3::from_fn(|r, col| intrinsics[r][col]);
             let e = Matrix4::from_fn(|r, col| frame.camera_to_world[r][col]);
             let cam = PinholeCamera::new(w, h, &k, &e)
                 .map_err(|err| StepError::Calibration { camera: named(), reason: err.to_string() })?;
             if c < cams.len() {
-                cams[c] = Some(cam);
+                cams[c] = Some((cam, (!resample.is_identity()).then_some(resample)));
             }
         }
         let range = self.options.depth_range;
         let mut invalid = 0usize;
         for (c, frame) in obs.cameras.iter().enumerate() {
-            let Some(cam) = cams.get(c).copied().flatten() else {
+            let Some((cam, resample)) = cams.get(c).copied().flatten() else {
                 return Err(StepError::CameraCount { expected: cams.len(), got: obs.cameras.len() });
             };
             let depth = match frame.depth {
                 Depth::F32Metres(d) => DepthImage::F32Metres(d),
                 Depth::F16Metres(d) => DepthImage::F16Metres(d),
                 Depth::U16Millimetres(d) => DepthImage::U16Millimetres(d),
+            };
+            let (depth, colour) = match (resample, self.resampled.get_mut(c)) {
+                (Some(r), Some((rgb, d))) => {
+                    let reason = |err: crate::geometry::GeometryError| StepError::Calibration {
+                        camera: m.cameras[c].clone(),
+                        reason: err.to_string(),
+                    };
+                    r.rgb(frame.rgb, rgb).map_err(reason)?;
+                    r.depth(depth, d).map_err(reason)?;
+                    (DepthImage::F32Metres(&d[..]), &rgb[..])
+                }
+                _ => (depth, frame.rgb),
             };
             let stats = unproject(&cam, depth, range, self.options.invalid_depth, &mut self.points)
                 .map_err(|err| StepError::Calibration { camera: m.cameras[c].clone(), reason: err.to_string() })?;
@@ -649,7 +684,7 @@ impl Policy {
             let rgb = &mut self.encoder.input(self.enc_inputs[0])[c * 3 * px..(c + 1) * 3 * px];
             let (r, rest) = rgb.split_at_mut(px);
             let (g, b) = rest.split_at_mut(px);
-            for (i, p) in frame.rgb.chunks_exact(3).enumerate() {
+            for (i, p) in colour.chunks_exact(3).enumerate() {
                 r[i] = f32::from(p[0]) / 255.0;
                 g[i] = f32::from(p[1]) / 255.0;
                 b[i] = f32::from(p[2]) / 255.0;

@@ -51,6 +51,10 @@ struct Cli {
     /// Slowest nodes listed by `--profile`.
     #[arg(long, default_value_t = 10)]
     top: usize,
+    /// The native plan's kernels: avx512, avx2, neon or portable (default: FLOWACTOR_KERNEL, else
+    /// the best this CPU runs).
+    #[arg(long)]
+    kernel: Option<flowactor_runtime::KernelKind>,
     /// Latency histogram of the native plan.
     #[arg(long, default_value = "docs/bench/runtime-latency.png")]
     plot: PathBuf,
@@ -203,7 +207,7 @@ fn main() -> Result<()> {
     let mut histograms: Vec<(String, Vec<f64>)> = Vec::new();
     for name in &cli.only {
         let dir = artifact(&cli.work, name)?;
-        let opts = RuntimeOptions { threads: cli.threads, ..Default::default() };
+        let opts = RuntimeOptions { threads: cli.threads, kernel: cli.kernel, ..Default::default() };
         let mut native = Policy::load(&dir, opts.clone())?;
         let m = native.manifest().clone();
         let s = scene(&m);
@@ -214,13 +218,14 @@ fn main() -> Result<()> {
         let p50 = quantile(&t.total, 0.5);
         let sizes = native.plan_sizes().unwrap_or_default();
         println!(
-            "\n== {name}: {} cameras, {:.2} GFLOP per step, arenas {:.1} + {:.1} MB, {} + {} planned steps",
+            "\n== {name}: {} cameras, {:.2} GFLOP per step, arenas {:.1} + {:.1} MB, {} + {} planned steps, {} kernels",
             m.cameras.len(),
             2.0 * macs as f64 / 1e9,
             sizes[0].0 as f64 / 1e6,
             sizes[1].0 as f64 / 1e6,
             sizes[0].1,
-            sizes[1].1
+            sizes[1].1,
+            native.kernel().map_or("no native", |k| k.name())
         );
         println!(
             "native   p50 {:8.2} ms  p99 {:8.2} ms  (preprocess {:.2}, encoder {:.2}, {} denoising steps {:.2})  {:.1} GFLOP/s  {:.3} allocations/step over {} steps",

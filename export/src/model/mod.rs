@@ -189,6 +189,13 @@ impl FlowMatchActor {
             });
         }
         let enc = self.encode(obs)?;
+        self.sample_from(&enc, noise)
+    }
+
+    /// Samples a trajectory from `noise` (B, T, nhand, 9) on given encoder outputs (another
+    /// engine's density-biased sample, for example).
+    pub fn sample_from(&self, enc: &EncoderOutput, noise: Tensor<4>) -> Result<Trajectory, ModelError> {
+        let [b, t, h, _] = noise.dims();
         let device = noise.device();
         let mut x = noise;
         let mut first_step = None;
@@ -196,7 +203,7 @@ impl FlowMatchActor {
         for k in 0..self.steps {
             let t_now = (self.steps - k) as f32 / self.steps as f32;
             let t_next = (self.steps - k - 1) as f32 / self.steps as f32;
-            let out = self.denoise(x.clone(), Tensor::<1>::full([b], t_now, &device), &enc);
+            let out = self.denoise(x.clone(), Tensor::<1>::full([b], t_now, &device), enc);
             let v = out.clone().narrow(3, 0, ACTION_DIM);
             logits = Some(out.clone().narrow(3, ACTION_DIM, 1));
             if first_step.is_none() {

@@ -83,6 +83,92 @@ pub fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
     (num / den).sqrt()
 }
 
+/// Two float32 implementations' density-biased samples differ only in near-ties when every
+/// token one of them holds alone has an exact score within this relative distance of the
+/// selection boundary. The scores are means of float32 distances in the matrix-product form
+/// (||x||^2 + ||y||^2 - 2 x.y, as `torch.cdist` and the native plan compute them), whose rounding
+/// near a token's own distance of 0 is of the order of sqrt(eps) ||x||: up to about a percent of
+/// a score. A selection bug (ranking the wrong way, a wrong neighbour count, a wrong gather)
+/// picks tokens whose scores lie tens of percent from the boundary.
+pub const NEAR_TIE: f64 = 0.02;
+
+/// How two density-biased samples of one scene agree.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SampleAgreement {
+    /// M, the sample's length.
+    pub samples: usize,
+    /// Tokens both samples hold.
+    pub shared: usize,
+    /// The largest relative distance from the selection boundary of the exact (float64) scores
+    /// among the tokens only one sample holds; 0 when the samples are the same set.
+    pub worst_gap: f64,
+}
+
+impl SampleAgreement {
+    /// Whether every token that differs is a near-tie ([`NEAR_TIE`]) and at most `max_differing`
+    /// tokens of each sample differ.
+    pub fn only_near_ties(&self, max_differing: usize) -> bool {
+        self.samples - self.shared <= max_differing && self.worst_gap < NEAR_TIE
+    }
+}
+
+impl std::fmt::Display for SampleAgreement {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} of {} tokens shared; the differing ones at most {:.2e} (relative) from the selection boundary",
+            self.shared, self.samples, self.worst_gap
+        )
+    }
+}
+
+/// Compares two samples (`a_xyz`, `b_xyz`: M positions each) of the scene tokens `scene_xyz`
+/// (N positions) whose features are `scene_feats` (N rows): which tokens both hold, and how
+/// near the selection boundary of the exact scores the others lie. Tokens are identified by
+/// position (a sample gathers the scene's positions bit for bit); a position the scene does not
+/// hold counts as a token at infinite distance from the boundary.
+pub fn sample_agreement(scene_xyz: &[f32], scene_feats: &[f32], a_xyz: &[f32], b_xyz: &[f32]) -> SampleAgreement {
+    let n = scene_xyz.len() / 3;
+    let m = a_xyz.len() / 3;
+    if n == 0 || m == 0 || !scene_feats.len().is_multiple_of(n) {
+        return SampleAgreement { samples: m, shared: 0, worst_gap: f64::INFINITY };
+    }
+    let index = |p: &[f32]| scene_xyz.chunks(3).position(|q| q == p);
+    let a: Vec<Option<usize>> = a_xyz.chunks(3).map(index).collect();
+    let b: Vec<Option<usize>> = b_xyz.chunks(3).map(index).collect();
+    let shared = a.iter().filter(|i| i.is_some() && b.contains(i)).count();
+    let scores = exact_density_scores(scene_feats, n);
+    let mut ranked = scores.clone();
+    ranked.sort_by(|x, y| y.total_cmp(x));
+    let boundary = ranked[m.min(n) - 1];
+    let gap = |i: &Option<usize>| match i {
+        Some(i) => (scores[*i] - boundary).abs() / boundary.abs().max(f64::MIN_POSITIVE),
+        None => f64::INFINITY,
+    };
+    let worst_gap =
+        a.iter().filter(|i| !b.contains(i)).chain(b.iter().filter(|i| !a.contains(i))).map(gap).fold(0.0, f64::max);
+    SampleAgreement { samples: m, shared, worst_gap }
+}
+
+/// Density scores in float64 with exact distances (a token's own at 0): the mean of each token's
+/// k = 8 smallest distances, the ranking without rounding noise.
+fn exact_density_scores(feats: &[f32], n: usize) -> Vec<f64> {
+    let w = feats.len() / n;
+    let k = crate::model::dbs::NEIGHBOURS.min(n);
+    let mut d = vec![0.0f64; n];
+    (0..n)
+        .map(|i| {
+            let x = &feats[i * w..(i + 1) * w];
+            for (j, dj) in d.iter_mut().enumerate() {
+                let y = &feats[j * w..(j + 1) * w];
+                *dj = x.iter().zip(y).map(|(a, b)| (f64::from(*a) - f64::from(*b)).powi(2)).sum::<f64>().sqrt();
+            }
+            d.select_nth_unstable_by(k - 1, f64::total_cmp);
+            d[..k].iter().sum::<f64>() / k as f64
+        })
+        .collect()
+}
+
 /// A comparison of the tract run with the Burn model.
 #[derive(Debug, Clone, Default)]
 pub struct Comparison {
@@ -91,6 +177,8 @@ pub struct Comparison {
     /// Sampled tokens both chose, of M.
     pub shared_samples: usize,
     pub samples: usize,
+    /// The two samples compared token by token ([`sample_agreement`]).
+    pub sample: SampleAgreement,
     /// The Burn model's values compared: `scene_feats`, `instr_feats`, `proprio_feats`,
     /// `first_velocity` and `first_open_logit` (on the ONNX run's sample), `trajectory`.
     pub burn: Vec<(String, Vec<f32>)>,
@@ -159,7 +247,8 @@ pub fn check(dir: &Path, inputs: Option<&Inputs>, burn: Option<&FlowMatchActor>)
 
 /// Compares every stage of `rollout` with the Burn model on the same inputs. The density-biased
 /// sample can differ in near-ties between two float32 implementations (docs/MODEL.md), so the
-/// denoiser is compared on the ONNX run's sample, and the set overlap is reported.
+/// denoiser and the trajectory are computed on the ONNX run's sample, and the two samples are
+/// compared token by token ([`Comparison::sample`]).
 pub fn compare(
     model: &FlowMatchActor,
     m: &Manifest,
@@ -182,8 +271,9 @@ pub fn compare(
     // Sample overlap, by position (scene positions are distinct random points).
     let ours_xyz = read(enc.sampled_xyz.clone())?;
     let onnx_xyz = get("sampled_xyz");
-    c.samples = ours_xyz.len() / 3;
-    c.shared_samples = onnx_xyz.chunks(3).filter(|p| ours_xyz.chunks(3).any(|q| q == *p)).count();
+    c.sample = sample_agreement(&inputs.scene_xyz, &get("scene_feats"), &onnx_xyz, &ours_xyz);
+    c.samples = c.sample.samples;
+    c.shared_samples = c.sample.shared;
 
     let [_, mk, dim] = enc.sampled_feats.dims();
     let on_onnx_sample = EncoderOutput {
@@ -200,8 +290,10 @@ pub fn compare(
     c.errors.push(("denoiser open logit (t = 1)".into(), rel_l2(&rollout.first_open_logit, &logit)));
     c.burn.push(("first_velocity".into(), velocity));
     c.burn.push(("first_open_logit".into(), logit));
+    // On the ONNX run's sample too: two samples that differ in near-ties start the Euler loop
+    // from other keys and values, and their trajectories say nothing about the denoiser.
     let noise = Tensor::from_data(TensorData::new(inputs.noise.clone(), shape), &device);
-    let traj = model.sample(&obs, noise)?;
+    let traj = model.sample_from(&on_onnx_sample, noise)?;
     let mut ours = traj.values.clone();
     for (o, r) in ours.chunks_mut(8).zip(rollout.trajectory.chunks(8)) {
         let dot: f32 = o[3..7].iter().zip(&r[3..7]).map(|(a, b)| a * b).sum();

@@ -195,6 +195,12 @@ impl TractPolicy {
     ) -> Result<Rollout, String> {
         let cache =
             self.encoder.run(&[("rgb", rgb), ("scene_xyz", scene_xyz), ("text", text), ("proprio", proprio)])?;
+        self.denoise(cache, noise)
+    }
+
+    /// The Euler loop from `noise` over the denoiser graph on the encoder outputs `cache` (another
+    /// engine's, for example, to compare two denoisers on one density-biased sample).
+    pub fn denoise(&self, cache: Tensors, noise: &[f32]) -> Result<Rollout, String> {
         let m = &self.manifest;
         let steps = m.denoising_steps;
         let mut x = noise.to_vec();

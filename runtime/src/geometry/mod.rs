@@ -5,6 +5,8 @@
 //! - [`depth`]: depth image to a world-frame point map, `X = R K^-1 [u d, v d, d] + c`, with
 //!   `u` the column and `v` the row index (integer coordinates) and camera-to-world extrinsics;
 //! - [`lift`]: the point map resized to the token grid exactly as 3DFA's bilinear interpolation does;
+//! - [`resample`]: a camera frame of any size cropped and scaled to the policy's image size, its
+//!   intrinsics adjusted (colour box-filtered, depth nearest);
 //! - [`rotation`]: quaternion xyzw, rotation matrix and the 6D representation (first two columns);
 //! - [`workspace`]: positions normalised to [-1, 1] by the workspace bounds, and back.
 //!
@@ -14,11 +16,13 @@
 
 pub mod depth;
 pub mod lift;
+pub mod resample;
 pub mod rotation;
 pub mod workspace;
 
 pub use depth::{DepthImage, DepthRange, InvalidDepth, PinholeCamera, UnprojectStats, unproject};
 pub use lift::{lift_point_map, token_grid};
+pub use resample::{Crop, Resample};
 pub use rotation::{
     canonical_quat_xyzw, matrix_to_quat_xyzw, matrix_to_rot6d, quat_xyzw_to_matrix, quat_xyzw_to_rot6d,
     rot6d_to_matrix, rot6d_to_quat_xyzw,
@@ -49,6 +53,9 @@ pub enum GeometryError {
     /// A quaternion, matrix or 6D vector does not describe a rotation.
     #[error("rotation: {reason}")]
     Rotation { reason: &'static str },
+    /// A frame cannot be taken to the policy's image size.
+    #[error("resampling: {reason}")]
+    Resample { reason: &'static str },
     /// The workspace bounds are empty or not finite.
     #[error("workspace bounds: {reason}")]
     Workspace { reason: &'static str },

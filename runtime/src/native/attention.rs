@@ -992,11 +992,8 @@ mod tests {
 
     #[test]
     fn every_kernel_and_layout_matches_the_reference() {
-        let mut kinds = vec![KernelKind::Portable, KernelKind::detect()];
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            kinds.push(KernelKind::Avx2);
-        }
+        // Every kind this CPU runs, so a regression in a kind other than the best fails here too.
+        let kinds: Vec<KernelKind> = KernelKind::runnable().collect();
         // Odd sizes: partial row blocks, partial key blocks, a head wider than one dim block.
         // One block of queries or fewer (keys and values read where they lie) and more (packed).
         for &(heads, lq, lk, hd) in

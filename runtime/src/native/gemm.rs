@@ -50,7 +50,7 @@ const SWEEP_MIN_ROW: usize = 4096;
 /// Below this many multiply-adds a product runs on the calling thread only.
 const PARALLEL_MIN: usize = 1 << 18;
 
-/// The micro-kernel of this machine.
+/// A set of micro-kernels, each compiled for one instruction set and chosen at load.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum KernelKind {
     /// 12 x 32 tile, 24 zmm accumulators.
@@ -63,24 +63,112 @@ pub enum KernelKind {
     Portable,
 }
 
+/// The environment variable that picks the kernel kind of a policy loaded without an explicit
+/// choice (`avx512`, `avx2`, `neon`, `portable`, or `detect`): how a whole test suite or a
+/// deployed binary runs on a kind other than the best this CPU has.
+pub const KERNEL_ENV: &str = "FLOWACTOR_KERNEL";
+
+/// A kernel kind this CPU cannot run, or a name that is no kernel kind.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum KernelError {
+    #[error("kernel kind `{0}` needs CPU features this machine lacks ({features}); it runs: {runs}", features = .0.features(), runs = KernelKind::runnable_names())]
+    Unsupported(KernelKind),
+    #[error("unknown kernel kind `{0}` (expected detect, avx512, avx2, neon or portable)")]
+    Unknown(String),
+    #[error("{env}: {0}", env = KERNEL_ENV)]
+    Environment(Box<KernelError>),
+}
+
+impl std::fmt::Display for KernelKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for KernelKind {
+    type Err = KernelError;
+    fn from_str(s: &str) -> Result<Self, KernelError> {
+        Self::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| KernelError::Unknown(s.to_owned()))
+    }
+}
+
 impl KernelKind {
+    /// Every kind, fastest first.
+    pub const ALL: [Self; 4] = [Self::Avx512, Self::Avx2, Self::Neon, Self::Portable];
+
+    /// The kind's name as `FromStr` reads it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Avx512 => "avx512",
+            Self::Avx2 => "avx2",
+            Self::Neon => "neon",
+            Self::Portable => "portable",
+        }
+    }
+
+    /// The CPU features this kind's code is compiled with, as `/proc/cpuinfo` names them.
+    fn features(self) -> &'static str {
+        match self {
+            // rustc's `avx512f` implies avx2, fma and f16c: a CPU (or a VM) without one of them
+            // would run instructions it does not have.
+            Self::Avx512 => "x86_64 avx512f avx2 fma f16c",
+            Self::Avx2 => "x86_64 avx2 fma",
+            Self::Neon => "aarch64 neon",
+            Self::Portable => "none",
+        }
+    }
+
+    /// Whether this CPU has every feature this kind's code is compiled with or implies.
+    pub fn supported(self) -> bool {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512 => {
+                std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                    && std::arch::is_x86_feature_detected!("f16c")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2 => std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
+            #[cfg(target_arch = "aarch64")]
+            Self::Neon => true,
+            Self::Portable => true,
+            #[allow(unreachable_patterns)]
+            _ => false,
+        }
+    }
+
+    /// The kinds this CPU runs, fastest first.
+    pub fn runnable() -> impl Iterator<Item = Self> {
+        Self::ALL.into_iter().filter(|k| k.supported())
+    }
+
+    fn runnable_names() -> String {
+        Self::runnable().map(Self::name).collect::<Vec<_>>().join(", ")
+    }
+
     /// The best kernel this CPU runs.
     pub fn detect() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Self::Avx512;
-            }
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                return Self::Avx2;
-            }
-        }
-        #[cfg(target_arch = "aarch64")]
-        {
-            return Self::Neon;
-        }
-        #[allow(unreachable_code)]
-        Self::Portable
+        Self::runnable().next().unwrap_or(Self::Portable)
+    }
+
+    /// The kind to load with: `requested` when given, else [`KERNEL_ENV`] when set (and not
+    /// `detect`), else [`Self::detect`]; an error when the CPU cannot run the kind named.
+    pub fn resolve(requested: Option<Self>) -> Result<Self, KernelError> {
+        let kind = match requested {
+            Some(k) => k,
+            None => match std::env::var(KERNEL_ENV) {
+                Ok(v) if !v.is_empty() && v != "detect" => {
+                    let k: Self = v.parse().map_err(|e| KernelError::Environment(Box::new(e)))?;
+                    if !k.supported() {
+                        return Err(KernelError::Environment(Box::new(KernelError::Unsupported(k))));
+                    }
+                    k
+                }
+                _ => Self::detect(),
+            },
+        };
+        if kind.supported() { Ok(kind) } else { Err(KernelError::Unsupported(kind)) }
     }
 
     pub(crate) fn mr(self) -> usize {
@@ -885,6 +973,46 @@ mod tests {
     use super::*;
     use crate::native::test_values::values;
 
+    /// What CI prints as the machine's kernel kinds (`.ci/run` runs this test with --nocapture).
+    #[test]
+    fn kernel_kinds_this_cpu_runs() {
+        let runnable: Vec<KernelKind> = KernelKind::runnable().collect();
+        let env = std::env::var(KERNEL_ENV).unwrap_or_default();
+        println!(
+            "kernel kinds this CPU runs: {}; detected: {}; {KERNEL_ENV}={env:?}; policies load: {}",
+            KernelKind::runnable_names(),
+            KernelKind::detect(),
+            KernelKind::resolve(None).map_or_else(|e| e.to_string(), |k| k.to_string())
+        );
+        assert_eq!(runnable.last(), Some(&KernelKind::Portable), "the portable kernels run anywhere");
+        assert_eq!(KernelKind::detect(), runnable[0], "detect picks the fastest kind this CPU runs");
+        #[cfg(target_arch = "x86_64")]
+        {
+            assert!(!KernelKind::Neon.supported());
+            // AVX-512 code is compiled with avx2, fma and f16c implied: it needs all of them.
+            if KernelKind::Avx512.supported() {
+                assert!(KernelKind::Avx2.supported() && std::arch::is_x86_feature_detected!("f16c"));
+            }
+        }
+    }
+
+    #[test]
+    fn a_kind_the_cpu_cannot_run_is_refused_by_name() {
+        for kind in KernelKind::ALL {
+            assert_eq!(kind.name().parse::<KernelKind>(), Ok(kind));
+            match KernelKind::resolve(Some(kind)) {
+                Ok(k) => assert!(k == kind && kind.supported()),
+                Err(e) => {
+                    assert!(!kind.supported());
+                    let msg = e.to_string();
+                    assert!(msg.contains(kind.name()) && msg.contains("portable"), "{msg}");
+                }
+            }
+        }
+        let e = "avx1024".parse::<KernelKind>().unwrap_err().to_string();
+        assert!(e.contains("avx1024") && e.contains("avx2"), "{e}");
+    }
+
     fn reference(a: &[f32], b: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
         let mut c = vec![0.0f64; m * n];
         for i in 0..m {
@@ -915,7 +1043,7 @@ mod tests {
             }
             all_bias[g * width..][..cols].copy_from_slice(&bias[g]);
         }
-        for kind in [KernelKind::Portable, KernelKind::detect()] {
+        for kind in KernelKind::runnable() {
             let packed = Packed::rhs(kind, &all, k, 3 * width);
             let mut outs: Vec<Vec<f32>> = (0..3).map(|_| vec![f32::NAN; m * cols]).collect();
             let mut dsts = [std::ptr::null_mut(); MAX_GROUPS];
@@ -959,11 +1087,8 @@ mod tests {
     fn every_kernel_and_operand_form_matches_the_reference() {
         let pool = Pool::new(2, false).unwrap();
         let scratch = Scratch::new(2);
-        let mut kinds = vec![KernelKind::Portable, KernelKind::detect()];
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            kinds.push(KernelKind::Avx2);
-        }
+        // Every kind this CPU runs, so a regression in a kind other than the best fails here too.
+        let kinds: Vec<KernelKind> = KernelKind::runnable().collect();
         for kind in kinds {
             for &(m, n, k) in &[
                 (1, 1, 1),

@@ -801,7 +801,7 @@ mod tests {
             ConvShape { cin: 2, h: 16, w: 15, k: [7, 7], stride: [2, 2], pad: [3, 3], ho: 8, wo: 8 },
             ConvShape { cin: 4, h: 5, w: 5, k: [3, 3], stride: [1, 1], pad: [3, 2], ho: 9, wo: 7 },
         ];
-        for (c, kind) in shapes.iter().flat_map(|c| [(c, KernelKind::Portable), (c, KernelKind::detect())]) {
+        for (c, kind) in shapes.iter().flat_map(|c| KernelKind::runnable().map(move |k| (c, k))) {
             let x: Vec<f32> = (0..c.cin * c.h * c.w).map(|i| i as f32 * 0.5 - 3.0).collect();
             let (rows, n) = (c.cin * c.k[0] * c.k[1], c.ho * c.wo);
             let mut plain = vec![0.0f32; rows * n];

@@ -19,7 +19,7 @@ pub(crate) mod winograd;
 
 use std::sync::Arc;
 
-pub use gemm::KernelKind;
+pub use gemm::{KERNEL_ENV, KernelError, KernelKind};
 pub use plan::PlanError;
 
 use gemm::{Aligned, Epilogue, Scratch, SendPtr, gemm};
@@ -42,7 +42,8 @@ impl StaticGraph {
         inputs: &[(String, Vec<usize>)],
         threads: usize,
     ) -> Result<Self, PlanError> {
-        let threads = Threads::new(threads, false).map_err(|e| PlanError::Graph(format!("thread pool: {e}")))?;
+        let kind = KernelKind::resolve(None).map_err(|e| PlanError::Graph(e.to_string()))?;
+        let threads = Threads::new(threads, false, kind).map_err(|e| PlanError::Graph(format!("thread pool: {e}")))?;
         Ok(Self { graph: NativeGraph::new(model, inputs, &[], threads)? })
     }
 
@@ -71,10 +72,13 @@ pub(crate) struct Threads {
 }
 
 impl Threads {
-    pub(crate) fn new(threads: usize, pin_workers: bool) -> std::io::Result<Arc<Self>> {
+    /// `kind` must be one this CPU runs ([`KernelKind::resolve`] checks it): its code is compiled
+    /// for instructions the CPU may not have.
+    pub(crate) fn new(threads: usize, pin_workers: bool, kind: KernelKind) -> std::io::Result<Arc<Self>> {
+        debug_assert!(kind.supported(), "kernel kind {kind} on a CPU without its features");
         let pool = Pool::new(threads, pin_workers)?;
         let scratch = Scratch::new(pool.threads());
-        Ok(Arc::new(Self { pool, scratch, kind: KernelKind::detect() }))
+        Ok(Arc::new(Self { pool, scratch, kind }))
     }
 
     pub(crate) fn kind(&self) -> KernelKind {

@@ -228,7 +228,7 @@ mod tests {
             let mut f = values(n * c, 9);
             f.copy_within(0..c, c);
             let shape = Shape { n, c, k, two: 2.0, floor: 1e-30 };
-            for kind in [KernelKind::Portable, KernelKind::detect()] {
+            for kind in KernelKind::runnable() {
                 let nr = kind.nr();
                 let mut panels = vec![f32::NAN; shape.panels_len(nr)];
                 let mut g = vec![f32::NAN; shape.rows_len()];

@@ -1878,7 +1878,7 @@ mod tests {
         let plan = compile(&m, &inputs, &["x"], KernelKind::Portable, 1).unwrap();
         assert_eq!(plan.invariant, [false, false, true, false, false, false, false]);
         assert!(compile(&m, &inputs, &[], KernelKind::Portable, 1).unwrap().invariant.iter().all(|&i| !i));
-        let threads = crate::native::Threads::new(1, false).unwrap();
+        let threads = crate::native::Threads::new(1, false, KernelKind::Portable).unwrap();
         let mut g = crate::native::NativeGraph::new(&m, &inputs, &["x"], threads).unwrap();
         let c: Vec<f32> = (0..500).map(|i| i as f32 * 0.01).collect();
         let want =

@@ -597,9 +597,7 @@ mod tests {
         for &(cin, cout, h, w) in
             &[(8, 5, 7, 9), (300, 13, 4, 4), (420, 7, 3, 5), (16, 40, 11, 6), (9, 3, 1, 1), (4, 6, 23, 30)]
         {
-            for (kind, blocked) in
-                [KernelKind::Portable, KernelKind::detect()].into_iter().flat_map(|k| [(k, false), (k, true)])
-            {
+            for (kind, blocked) in KernelKind::runnable().flat_map(|k| [(k, false), (k, true)]) {
                 let (x, wt, bias, res) =
                     (values(cin * h * w, 1), values(cout * cin * 9, 2), values(cout, 3), values(cout * h * w, 4));
                 let mut conv = Winograd::new(kind, &wt, cout, cin, h, w);
@@ -681,7 +679,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_avx512_gather_moves_the_same_values_as_the_lane_by_lane_one() {
-        if !std::arch::is_x86_feature_detected!("avx512f") {
+        if !KernelKind::Avx512.supported() {
             return;
         }
         // Images narrower and wider than a panel, odd sizes (a partial last tile column), runs
@@ -713,7 +711,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_avx512_output_transform_gives_the_same_bits_as_the_lane_by_lane_one() {
-        if !std::arch::is_x86_feature_detected!("avx512f") {
+        if !KernelKind::Avx512.supported() {
             return;
         }
         for &(cout, h, w) in &[(3, 1, 1), (2, 7, 9), (4, 8, 8), (2, 23, 30), (1, 64, 64), (2, 5, 70)] {
