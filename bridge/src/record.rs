@@ -7,7 +7,8 @@
 //! writer thread that converts it to the store's layout and appends it with
 //! [`EpisodeWriter::push`]: one whole chunk per array per frame.
 //!
-//! Per frame: RGB as (ncam, 3, H, W) from rgb8; depth in metres as f16 from `16UC1` millimetres
+//! Per frame: RGB as (ncam, 3, H, W) from the frame's packed rgb8 (whatever colour encoding the
+//! driver published); depth in metres as f16 from `16UC1` millimetres
 //! or `32FC1` metres; intrinsics from the newest `CameraInfo` whose size matches the robot file
 //! (the robot file's `intrinsics` until one arrives); extrinsics from the robot file, composed
 //! with forward kinematics for a wrist camera; joints as the six arm joints and the gripper motor
@@ -343,6 +344,17 @@ fn update_camera(i: usize, cam: &mut CameraInput, robot: &RobotConfig, now: Nano
             }
             if fresh && let (Some((c, rc)), Some((d, rd))) = (&z.color_newest, &z.depth_newest) {
                 match frame_from_images(index, cfg, c, d, (*rc).min(*rd)) {
+                    // The store keeps frames at the robot file's size, which its intrinsics are for.
+                    Ok(f) if (f.width, f.height) != (cfg.width, cfg.height) => {
+                        return Err(RecordError::Robot {
+                            field: format!("cameras.{}", cfg.name),
+                            reason: format!(
+                                "the driver publishes {}x{} images, the robot file says {}x{} (set width, height \
+                                 and intrinsics to what the camera publishes)",
+                                f.width, f.height, cfg.width, cfg.height
+                            ),
+                        });
+                    }
                     Ok(f) => cam.newest = Some(f),
                     // A mismatching image is the driver's misconfiguration: stop and say so.
                     Err(ImageError { camera, what, reason }) => {
@@ -356,12 +368,13 @@ fn update_camera(i: usize, cam: &mut CameraInput, robot: &RobotConfig, now: Nano
         }
         CameraSource::Iceoryx2(sub) => {
             if let Some(mut f) = sub.take_newest(|f| f.to_frame(now, None))? {
-                if (f.width, f.height) != (cfg.width, cfg.height) || f.depth_encoding != cfg.depth.encoding {
+                // The writer converts either depth encoding; the size must be the robot file's.
+                if (f.width, f.height) != (cfg.width, cfg.height) {
                     return Err(RecordError::Robot {
                         field: format!("cameras.{}", cfg.name),
                         reason: format!(
-                            "iceoryx2 frame {}x{} {:?} does not match the robot file's {}x{} {:?}",
-                            f.width, f.height, f.depth_encoding, cfg.width, cfg.height, cfg.depth.encoding
+                            "iceoryx2 frame {}x{} does not match the robot file's {}x{}",
+                            f.width, f.height, cfg.width, cfg.height
                         ),
                     });
                 }
@@ -444,6 +457,7 @@ fn spawn_writer(
         let mut rgb = vec![0u8; l.cameras.len() * 3 * pixels];
         let mut depth = vec![f16::ZERO; l.cameras.len() * pixels];
         let unknown_command = vec![f32::NAN; l.nhand];
+        let unknown_pose = vec![f32::NAN; l.nhand * 8];
         for step in rx {
             for (c, f) in step.frames.iter().enumerate() {
                 hwc_to_chw(&f.rgb, &mut rgb[c * 3 * pixels..(c + 1) * 3 * pixels]);
@@ -458,6 +472,7 @@ fn spawn_writer(
                 ee_pose: &step.ee_pose,
                 // The follower's topics do not say what was commanded.
                 gripper_command: &unknown_command,
+                ee_command: &unknown_pose,
             };
             writer.push(&frame).map_err(&err)?;
             flushed.store(writer.frames(), Ordering::Release);

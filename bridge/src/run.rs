@@ -119,18 +119,24 @@ fn zenoh_feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
     Box::new(move |asm: &mut ObservationAssembler| {
         feed_joints(asm, &joints, &arms_cfg, &mut seen_joints);
         for (i, (color, depth)) in cams.iter().enumerate() {
-            let Some((s, c)) = color.read_if_newer(seen_color[i], |r| (r.message.clone(), r.received)) else {
-                continue;
-            };
-            // The depth image that goes with this colour image: the newest, if captured close enough.
-            let Some((_, d)) = depth.read_if_newer(0, |r| (r.message.clone(), r.received)) else { continue };
-            let stamp = |h: &crate::codecs::Header| i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec);
-            if stamp(&c.0.header).abs_diff(stamp(&d.0.header)) > alignment {
-                continue;
-            }
-            seen_color[i] = s;
             let index = u16::try_from(i).unwrap_or(u16::MAX);
-            if let Ok(frame) = frame_from_images(index, &cams_cfg[i], &c.0, &d.0, c.1.max(d.1)) {
+            // The colour image and the newest depth image that goes with it, if captured close
+            // enough, become a frame straight from the subscribers' slots: one copy.
+            let paired = color.read_if_newer(seen_color[i], |c| {
+                depth
+                    .read_if_newer(0, |d| {
+                        let stamp = |h: &crate::codecs::Header| {
+                            i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec)
+                        };
+                        (stamp(&c.message.header).abs_diff(stamp(&d.message.header)) <= alignment).then(|| {
+                            frame_from_images(index, &cams_cfg[i], &c.message, &d.message, c.received.max(d.received))
+                        })
+                    })
+                    .and_then(|(_, frame)| frame)
+            });
+            let Some((s, Some(frame))) = paired else { continue };
+            seen_color[i] = s;
+            if let Ok(frame) = frame {
                 let _ = asm.push_frame(frame);
             }
         }

@@ -90,7 +90,7 @@ fn commands_status_and_operator_input_reach_the_other_side() {
 }
 
 #[test]
-fn images_become_frames_only_when_they_match_the_camera() {
+fn images_that_cannot_make_a_frame_are_refused_by_name() {
     let robot = support::sim_robot();
     let cam = &robot.cameras[0]; // 256x256, depth 32FC1
     let color = Image {
@@ -111,11 +111,60 @@ fn images_become_frames_only_when_they_match_the_camera() {
     };
     let f = frame_from_images(0, cam, &color, &depth, 99).unwrap();
     assert_eq!((f.width, f.received, f.rgb.len(), f.depth.len()), (256, 99, 196_608, 262_144));
-    let wrong = Image { encoding: "16UC1".into(), step: 512, data: vec![0; 256 * 512], ..depth.clone() };
-    let e = frame_from_images(0, cam, &color, &wrong, 0).unwrap_err().to_string();
-    assert!(e.contains("depth") && e.contains("32FC1"), "{e}");
+    // Millimetre depth is taken whatever the robot file says: the frame carries its encoding.
+    let mm = Image { encoding: "16UC1".into(), step: 512, data: vec![0; 256 * 512], ..depth.clone() };
+    let f = frame_from_images(0, cam, &color, &mm, 0).unwrap();
+    assert_eq!(f.depth_encoding, flowactor_runtime::config::robot::DepthEncoding::U16Millimetres);
+    let e =
+        frame_from_images(0, cam, &color, &Image { encoding: "8UC1".into(), ..mm.clone() }, 0).unwrap_err().to_string();
+    assert!(e.contains("depth") && e.contains("8UC1") && e.contains("16UC1"), "{e}");
     let short = Image { data: vec![0; 10], ..color.clone() };
     assert!(frame_from_images(0, cam, &short, &depth, 0).unwrap_err().to_string().contains("colour"));
+    // Unaligned depth is named, with the driver setting that fixes it.
+    let small = Image { width: 128, height: 128, step: 512, data: vec![0; 128 * 512], ..depth.clone() };
+    let e = frame_from_images(0, cam, &color, &small, 0).unwrap_err().to_string();
+    assert!(e.contains("128x128") && e.contains("align"), "{e}");
+}
+
+#[test]
+fn driver_images_of_any_size_encoding_and_row_padding_become_packed_rgb8_frames() {
+    let robot = support::sim_robot();
+    let cam = &robot.cameras[0];
+    // A 3x2 bgra8 image with 4 bytes of padding per row (zed-ros2-wrapper publishes bgra8), and
+    // 16UC1 depth padded to 8 bytes per row.
+    let (w, h) = (3u32, 2u32);
+    let mut bgra = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            let v = (10 * (y * w + x)) as u8;
+            bgra.extend_from_slice(&[v + 2, v + 1, v, 255]); // b, g, r, a
+        }
+        bgra.extend_from_slice(&[9; 4]);
+    }
+    let color = Image { width: w, height: h, encoding: "bgra8".into(), step: 16, data: bgra, ..Image::default() };
+    let mut mm = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            mm.extend_from_slice(&(1000 + 10 * (y * w + x) as u16).to_le_bytes());
+        }
+        mm.extend_from_slice(&[7, 7]);
+    }
+    let depth = Image { width: w, height: h, encoding: "16UC1".into(), step: 8, data: mm, ..Image::default() };
+    let f = frame_from_images(0, cam, &color, &depth, 0).unwrap();
+    assert_eq!((f.width, f.height), (3, 2));
+    let want: Vec<u8> = (0..6u8).flat_map(|i| [10 * i, 10 * i + 1, 10 * i + 2]).collect();
+    assert_eq!(f.rgb, want, "bgra8 with padding to packed rgb8");
+    let d: Vec<u16> = f.depth.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect();
+    assert_eq!(d, [1000, 1010, 1020, 1030, 1040, 1050]);
+    // The same pixels as bgr8 and rgb8 give the same frame.
+    let bgr: Vec<u8> = want.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
+    let as_bgr = Image { encoding: "bgr8".into(), step: 9, data: bgr, ..color.clone() };
+    assert_eq!(frame_from_images(0, cam, &as_bgr, &depth, 0).unwrap().rgb, want);
+    let as_rgb = Image { encoding: "rgb8".into(), step: 9, data: want.clone(), ..color.clone() };
+    assert_eq!(frame_from_images(0, cam, &as_rgb, &depth, 0).unwrap().rgb, want);
+    // A step shorter than a row is refused by name.
+    let e = frame_from_images(0, cam, &Image { step: 8, ..color }, &depth, 0).unwrap_err().to_string();
+    assert!(e.contains("colour") && e.contains("step 8"), "{e}");
 }
 
 /// The rmw_zenoh graph: another session lists the bridge's node token and one token per topic

@@ -1,5 +1,6 @@
 //! Training refuses unusable datasets with errors that name the path or the field: a missing
-//! store, a camera set that does not match the policy, an empty split.
+//! store, a camera set that does not match the policy, an empty split. A store recorded at
+//! another resolution is not refused: it is resampled as the runtime resamples camera frames.
 
 #![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
 
@@ -61,4 +62,41 @@ fn targets_take_the_commanded_openness_and_proprioception_the_measured_one() {
         held_targets > 0 && held_proprio > 0,
         "{held_targets} held targets, {held_proprio} held proprioception rows"
     );
+}
+
+#[test]
+fn a_store_recorded_at_another_resolution_trains_on_the_same_pixels_and_rays() {
+    let config = tiny_setup("train_resample_native", 2, &tiny_train_file(2, 1, 1, 1e-3));
+    let setup = flowactor_runtime::config::train::TrainingSetup::load(&config).unwrap();
+    let native = flowactor_export::data::Dataset::open(&setup, &config).unwrap();
+    let samples: Vec<_> = native.train.iter().take(3).map(|&i| (i, native.load(i).unwrap())).collect();
+    // The same episodes at twice the size, in place of the first store.
+    let big = config.parent().unwrap().join("episodes.zarr");
+    std::fs::remove_dir_all(&big).unwrap();
+    train_support::write_episodes_with(&big, 2, 2, None);
+    let scaled = flowactor_export::data::Dataset::open(&setup, &config).unwrap();
+    assert_eq!(native.train, scaled.train);
+    for (i, a) in samples {
+        let b = scaled.load(i).unwrap();
+        assert_eq!(a.rgb, b.rgb, "sample {i}: rgb");
+        assert_eq!(a.depth, b.depth, "sample {i}: depth");
+        assert_eq!(a.intrinsics, b.intrinsics, "sample {i}: intrinsics");
+    }
+}
+
+#[test]
+fn targets_take_the_commanded_tool_pose_where_the_store_knows_it() {
+    let config = tiny_setup("train_targets_pose_command", 2, &tiny_train_file(2, 1, 1, 1e-3));
+    let store = config.parent().unwrap().join("episodes.zarr");
+    std::fs::remove_dir_all(&store).unwrap();
+    // Commands 1 m above the measured poses: no measured z comes near.
+    write_episodes_with(&store, 2, 1, Some([0.0, 0.0, 1.0]));
+    let setup = flowactor_runtime::config::train::TrainingSetup::load(&config).unwrap();
+    let data = flowactor_export::data::Dataset::open(&setup, &config).unwrap();
+    for i in data.train.iter().chain(&data.val).copied() {
+        let targets = data.targets(i);
+        assert!(targets.chunks_exact(8).all(|p| p[2] > 0.9), "sample {i}: target z {targets:?}");
+        let proprio = data.load(i).unwrap().proprio;
+        assert!(proprio.chunks_exact(8).all(|p| p[2] < 0.5), "sample {i}: proprioception is measured: {proprio:?}");
+    }
 }

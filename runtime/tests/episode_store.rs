@@ -28,6 +28,7 @@ struct Owned {
     joints: Vec<f32>,
     ee_pose: Vec<f32>,
     gripper_command: Vec<f32>,
+    ee_command: Vec<f32>,
 }
 
 fn frame(t: usize) -> Owned {
@@ -39,6 +40,7 @@ fn frame(t: usize) -> Owned {
         joints: (0..14).map(|i| i as f32 * 0.01 * t as f32).collect(),
         ee_pose: (0..16).map(|i| i as f32 + 100.0 * t as f32).collect(),
         gripper_command: vec![t as f32 * 0.1, 1.0 - t as f32 * 0.1],
+        ee_command: (0..16).map(|i| i as f32 - 100.0 * t as f32).collect(),
     }
 }
 
@@ -52,6 +54,7 @@ fn push(w: &mut EpisodeWriter, t: usize) {
         joints: &f.joints,
         ee_pose: &f.ee_pose,
         gripper_command: &f.gripper_command,
+        ee_command: &f.ee_command,
     })
     .unwrap();
 }
@@ -97,6 +100,7 @@ fn episodes_read_back_exactly_and_a_cut_off_episode_is_not_counted() {
         assert_eq!(s.joints(t), f.joints.as_slice());
         assert_eq!(s.ee_pose(t), f.ee_pose.as_slice());
         assert_eq!(s.gripper_command(t), f.gripper_command.as_slice());
+        assert_eq!(s.ee_command(t), f.ee_command.as_slice());
     }
     assert!(s.rgb(8).is_err(), "frames of the unfinished episode are not served");
     // A store from before `gripper_command` existed: the command reads as unknown.
@@ -104,6 +108,11 @@ fn episodes_read_back_exactly_and_a_cut_off_episode_is_not_counted() {
     let old = EpisodeStore::open(&path).unwrap();
     assert_eq!(old.episodes(), &[0..5, 5..8]);
     assert!(old.gripper_command(3).len() == 2 && old.gripper_command(3).iter().all(|x| x.is_nan()));
+    // And from before `ee_command`: the commanded poses read as unknown too.
+    std::fs::remove_dir_all(path.join("data/ee_command")).unwrap();
+    let older = EpisodeStore::open(&path).unwrap();
+    assert!(older.ee_command(3).len() == 16 && older.ee_command(3).iter().all(|x| x.is_nan()));
+    assert_eq!(older.ee_pose(3), frame(3).ee_pose.as_slice());
     assert_eq!(old.ee_pose(3), frame(3).ee_pose.as_slice());
     // What Diffusion Policy's replay buffer reads: time-major arrays and the episode ends.
     let zarray = std::fs::read_to_string(path.join("data/rgb/.zarray")).unwrap();
@@ -132,6 +141,7 @@ fn misuse_and_bad_stores_are_errors_naming_the_problem() {
             joints: &f.joints,
             ee_pose: &f.ee_pose,
             gripper_command: &f.gripper_command,
+            ee_command: &f.ee_command,
         })
         .unwrap_err();
     assert!(matches!(e, EpisodeError::FrameSize { field: "rgb", .. }), "{e}");

@@ -6,7 +6,8 @@
 //! (`camera_every` ticks: 10 Hz by default, the policy's rate), in the layout `flowactor record`
 //! writes (RGB planes, depth in metres as f16, the robot file's calibration, joints and the
 //! forward kinematics' tool poses with the measured gripper openness), plus the openness the
-//! expert commanded (`gripper_command`), which training uses for its targets. Failed episodes are
+//! expert commanded (`gripper_command`) and the tool pose it commanded (`ee_command`, forward
+//! kinematics of the safe joint command), which training uses for its targets. Failed episodes are
 //! counted and, unless `keep_failures`, not written: the store holds only what a policy should
 //! imitate.
 //!
@@ -68,6 +69,7 @@ struct Row {
     joints: Vec<f32>,
     ee_pose: Vec<f32>,
     gripper_command: Vec<f32>,
+    ee_command: Vec<f32>,
 }
 
 /// Records the demonstrations; prints one line per task.
@@ -113,6 +115,7 @@ pub fn record_demos(s: &DemoSettings) -> Result<Vec<TaskDemos>> {
                         joints: &r.joints,
                         ee_pose: &r.ee_pose,
                         gripper_command: &r.gripper_command,
+                        ee_command: &r.ee_command,
                     })?;
                 }
                 writer.end_episode()?;
@@ -178,7 +181,13 @@ impl Calibration {
     }
 }
 
-fn row(frames: &[Frame], arms: &[ArmSample], kin: &[ArmKinematics], gripper_command: Vec<f32>) -> Result<Row> {
+fn row(
+    frames: &[Frame],
+    arms: &[ArmSample],
+    kin: &[ArmKinematics],
+    gripper_command: Vec<f32>,
+    ee_command: Vec<f32>,
+) -> Result<Row> {
     let Some(first) = frames.first() else { bail!("no camera frame") };
     let pixels = (first.width * first.height) as usize;
     let mut rgb = vec![0u8; frames.len() * 3 * pixels];
@@ -194,7 +203,7 @@ fn row(frames: &[Frame], arms: &[ArmSample], kin: &[ArmKinematics], gripper_comm
         joints.push(s.gripper_joint as f32);
         record::ee_row(&k.forward(&s.joints), s.gripper_openness, &mut ee_pose)?;
     }
-    Ok(Row { rgb, depth, joints, ee_pose, gripper_command })
+    Ok(Row { rgb, depth, joints, ee_pose, gripper_command, ee_command })
 }
 
 /// One expert episode: (success, frames, stats).
@@ -208,8 +217,8 @@ fn episode(
     let mut line = link.reset(seed)?;
     let mut expert = ScriptedExpert::new(link.robot(), task, &line)?;
     // Nothing was commanded before the first tick.
-    let unknown = vec![f32::NAN; link.robot().arms.len()];
-    let mut rows = vec![row(&link.frames()?, &link.arms()?, kin, unknown)?];
+    let arms = link.robot().arms.len();
+    let mut rows = vec![row(&link.frames()?, &link.arms()?, kin, vec![f32::NAN; arms], vec![f32::NAN; arms * 8])?];
     let mut success = false;
     for t in 1..=EPISODE_TICKS {
         let commands = expert.commands(t, &line)?;
@@ -217,12 +226,18 @@ fn episode(
         line = link.advance(&commands, t, camera_tick)?;
         success |= line.success();
         if camera_tick {
-            // The openness this tick's (safe) gripper command asks for: what the policy must learn.
-            let command = commands
-                .iter()
-                .map(|c| gripper_openness(&link.robot().arms[c.arm].gripper, c.command.gripper) as f32)
-                .collect();
-            rows.push(row(&link.frames()?, &link.arms()?, kin, command)?);
+            // The openness and the tool pose this tick's (safe) command asks for: what the policy
+            // must learn (the measured pose trails the command).
+            let mut openness = vec![f32::NAN; arms];
+            let mut pose = vec![f32::NAN; arms * 8];
+            for c in &commands {
+                let (Some(o), Some(k)) = (openness.get_mut(c.arm), kin.get(c.arm)) else { continue };
+                *o = gripper_openness(&link.robot().arms[c.arm].gripper, c.command.gripper) as f32;
+                let mut p = Vec::with_capacity(8);
+                record::ee_row(&k.forward(&c.command.joints), f64::from(*o), &mut p)?;
+                pose[c.arm * 8..c.arm * 8 + 8].copy_from_slice(&p);
+            }
+            rows.push(row(&link.frames()?, &link.arms()?, kin, openness, pose)?);
         }
     }
     Ok((success, rows, expert.stats()))

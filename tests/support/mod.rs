@@ -70,6 +70,7 @@ pub fn write_episode(path: &Path, robot: &RobotConfig, frames: usize, fps: f64) 
             joints: &joints,
             ee_pose: &ee,
             gripper_command: &[f32::NAN; 2],
+            ee_command: &[f32::NAN; 16],
         };
         writer.push(&frame).unwrap();
     }

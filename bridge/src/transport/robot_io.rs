@@ -8,8 +8,8 @@
 //! Interbotix commands.
 //!
 //! What it must never do: publish a command that is not an [`ArmCommand`] from the controller
-//! (which passed the safety layer), or accept an image whose encoding, size or byte count differs
-//! from the robot file.
+//! (which passed the safety layer), or accept an image whose encoding it does not know, whose
+//! depth is not aligned to its colour, or whose bytes do not hold its rows.
 
 use std::sync::Arc;
 
@@ -177,9 +177,33 @@ fn stamp_ns(h: &crate::codecs::Header) -> Nanos {
     (i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec)).max(0) as Nanos
 }
 
-/// Pairs a colour and a depth image of camera `index` into a [`Frame`], checking them against the
-/// configuration (rgb8; `16UC1` or `32FC1` as configured; little endian; the configured size;
-/// rows without padding). The stamp is the colour image's, `received` the later arrival.
+/// Colour encodings drivers publish (realsense2_camera: rgb8; zed-ros2-wrapper: bgra8; others
+/// bgr8, rgba8): bytes per pixel and where red and blue are.
+fn colour_layout(encoding: &str) -> Option<(usize, usize, usize)> {
+    match encoding {
+        "rgb8" => Some((3, 0, 2)),
+        "bgr8" => Some((3, 2, 0)),
+        "rgba8" => Some((4, 0, 2)),
+        "bgra8" => Some((4, 2, 0)),
+        _ => None,
+    }
+}
+
+/// Depth encodings drivers publish: `16UC1` (or `mono16`) millimetres, `32FC1` metres.
+fn depth_layout(encoding: &str) -> Option<(DepthEncoding, usize)> {
+    match encoding {
+        "16UC1" | "mono16" => Some((DepthEncoding::U16Millimetres, 2)),
+        "32FC1" => Some((DepthEncoding::F32Metres, 4)),
+        _ => None,
+    }
+}
+
+/// Pairs a colour and a depth image of camera `index` into a [`Frame`] as real drivers publish
+/// them: colour in rgb8, bgr8, rgba8 or bgra8; depth in `16UC1`/`mono16` millimetres or `32FC1`
+/// metres, aligned to the colour image (the same size); little endian; rows may be padded
+/// (`step` past the row). Any size: the policy and the recorder take frames to their own size
+/// with [`flowactor_runtime::geometry::Resample`]. The pixels are copied once, into the frame's
+/// packed rgb8 and depth rows. The stamp is the colour image's, `received` the later arrival.
 pub fn frame_from_images(
     index: u16,
     cfg: &CameraConfig,
@@ -188,28 +212,53 @@ pub fn frame_from_images(
     received: Nanos,
 ) -> Result<Frame, ImageError> {
     let bad = |what, reason: String| ImageError { camera: cfg.name.clone(), what, reason };
-    let (w, h) = (cfg.width, cfg.height);
-    let (enc, bpp) = match cfg.depth.encoding {
-        DepthEncoding::U16Millimetres => ("16UC1", 2),
-        DepthEncoding::F32Metres => ("32FC1", 4),
-    };
-    for (what, img, want_enc, b) in [("colour", color, "rgb8", 3u32), ("depth", depth, enc, bpp)] {
-        if img.encoding != want_enc {
-            return Err(bad(what, format!("encoding `{}`, expected `{want_enc}`", img.encoding)));
-        }
-        if img.width != w || img.height != h {
-            return Err(bad(what, format!("{}x{}, expected {w}x{h}", img.width, img.height)));
-        }
+    let (bpp, red, blue) = colour_layout(&color.encoding)
+        .ok_or_else(|| bad("colour", format!("encoding `{}`, expected rgb8, bgr8, rgba8 or bgra8", color.encoding)))?;
+    let (encoding, dbpp) = depth_layout(&depth.encoding)
+        .ok_or_else(|| bad("depth", format!("encoding `{}`, expected 16UC1, mono16 or 32FC1", depth.encoding)))?;
+    let (w, h) = (color.width, color.height);
+    if (depth.width, depth.height) != (w, h) {
+        return Err(bad(
+            "depth",
+            format!(
+                "{}x{} next to a {w}x{h} colour image: publish depth aligned to colour (realsense2_camera: \
+                 align_depth.enable:=true)",
+                depth.width, depth.height
+            ),
+        ));
+    }
+    if w == 0 || h == 0 {
+        return Err(bad("colour", format!("an empty {w}x{h} image")));
+    }
+    let rows = |what, img: &Image, b: usize| -> Result<usize, ImageError> {
         if img.is_bigendian != 0 {
             return Err(bad(what, "big endian data is not supported".into()));
         }
-        let row = w as usize * b as usize;
-        if img.step as usize != row || img.data.len() != row * h as usize {
+        let (row, step) = (w as usize * b, img.step as usize);
+        // The last row need not carry its padding.
+        if step < row || img.data.len() < step * (h as usize - 1) + row {
             return Err(bad(
                 what,
-                format!("step {} and {} bytes, expected {row} and {}", img.step, img.data.len(), row * h as usize),
+                format!(
+                    "step {step} and {} bytes do not hold {h} rows of {w} {} pixels ({row} bytes each)",
+                    img.data.len(),
+                    img.encoding
+                ),
             ));
         }
+        Ok(step)
+    };
+    let (cstep, dstep) = (rows("colour", color, bpp)?, rows("depth", depth, dbpp)?);
+    let (wu, hu) = (w as usize, h as usize);
+    let mut rgb = Vec::with_capacity(3 * wu * hu);
+    for row in color.data.chunks(cstep).take(hu) {
+        for p in row[..wu * bpp].chunks_exact(bpp) {
+            rgb.extend_from_slice(&[p[red], p[1], p[blue]]);
+        }
+    }
+    let mut packed = Vec::with_capacity(dbpp * wu * hu);
+    for row in depth.data.chunks(dstep).take(hu) {
+        packed.extend_from_slice(&row[..wu * dbpp]);
     }
     Ok(Frame {
         camera: index,
@@ -218,8 +267,8 @@ pub fn frame_from_images(
         received,
         width: w,
         height: h,
-        rgb: color.data.clone(),
-        depth: depth.data.clone(),
-        depth_encoding: cfg.depth.encoding,
+        rgb,
+        depth: packed,
+        depth_encoding: encoding,
     })
 }

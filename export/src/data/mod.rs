@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 
 use flowactor_runtime::config::train::{DatasetLayout, Targets, TrainingSetup, resolve};
 use flowactor_runtime::episode::{EpisodeError, EpisodeStore};
-use flowactor_runtime::geometry::{DepthRange, InvalidDepth};
+use flowactor_runtime::geometry::{DepthImage, DepthRange, GeometryError, InvalidDepth, Resample};
 use half::f16;
 
 pub use batch::{Batch, Batcher};
@@ -100,7 +100,10 @@ pub struct Dataset {
     pub val: Vec<usize>,
     pub(crate) depth_range: DepthRange,
     pub(crate) invalid: InvalidDepth,
+    /// The store's image size.
     pub(crate) image_size: [usize; 2],
+    /// From the store's image size to the policy's, when they differ.
+    resample: Option<Resample>,
     cameras: usize,
 }
 
@@ -183,10 +186,18 @@ impl Dataset {
                 for (e, frames) in store.episodes().iter().enumerate() {
                     let first = items.len();
                     let poses = |t: usize| store.ee_pose(t).to_vec();
-                    // Targets carry the commanded openness where the store knows it: the measured
-                    // one reads an object's width while it is held (docs/DATASET.md).
+                    // Targets are what was commanded where the store knows it: the commanded tool
+                    // pose (the measured one trails it and sags) and openness (the measured one
+                    // reads an object's width while it is held); docs/DATASET.md.
                     let targets_at = |t: usize| {
                         let mut p = poses(t);
+                        for (hand, c) in store.ee_command(t).chunks_exact(8).enumerate() {
+                            if c[..7].iter().all(|v| v.is_finite())
+                                && let Some(pose) = p.get_mut(hand * 8..hand * 8 + 7)
+                            {
+                                pose.copy_from_slice(&c[..7]);
+                            }
+                        }
                         for (hand, &c) in store.gripper_command(t).iter().enumerate() {
                             if c.is_finite()
                                 && let Some(o) = p.get_mut(hand * 8 + 7)
@@ -231,9 +242,20 @@ impl Dataset {
                 (Source::Episodes { store, cameras }, items, groups, l.image_size, range, InvalidDepth::FarPlane)
             }
         };
-        if image_size != p.image_size {
-            return Err(mismatch("image_size", format!("store {image_size:?}, policy {:?}", p.image_size)));
-        }
+        // A flowactor store of another size is taken to the policy's as the runtime takes camera
+        // frames (the same centred crop and scale); 3DFA rows come preprocessed at their size.
+        let resample = match (&source, image_size == p.image_size) {
+            (_, true) => None,
+            (Source::Episodes { .. }, false) => {
+                let ([sh, sw], [dh, dw]) = (image_size, p.image_size);
+                Some(Resample::centred([sw, sh], [dw, dh]).map_err(|e| {
+                    mismatch("image_size", format!("store {image_size:?} to policy {:?}: {e}", p.image_size))
+                })?)
+            }
+            (Source::Rows(_), false) => {
+                return Err(mismatch("image_size", format!("store {image_size:?}, policy {:?}", p.image_size)));
+            }
+        };
         let (train, val) = split(&groups, d.validation_fraction);
         let what = match d.layout {
             DatasetLayout::ThreeDfa => "rows",
@@ -261,7 +283,18 @@ impl Dataset {
                 ),
             });
         }
-        Ok(Self { path, source, items, train, val, depth_range: range, invalid, image_size, cameras: p.cameras.len() })
+        Ok(Self {
+            path,
+            source,
+            items,
+            train,
+            val,
+            depth_range: range,
+            invalid,
+            image_size,
+            resample,
+            cameras: p.cameras.len(),
+        })
     }
 
     pub fn path(&self) -> &Path {
@@ -315,9 +348,36 @@ impl Dataset {
                 let mut ks = Vec::with_capacity(cameras.len() * 9);
                 let mut es = Vec::with_capacity(cameras.len() * 16);
                 for &c in cameras {
-                    rgb.extend_from_slice(&all_rgb[c * 3 * px..(c + 1) * 3 * px]);
-                    depth.extend_from_slice(&all_depth[c * px..(c + 1) * px]);
-                    ks.extend_from_slice(&k[c * 9..(c + 1) * 9]);
+                    let (planes, d) = (&all_rgb[c * 3 * px..(c + 1) * 3 * px], &all_depth[c * px..(c + 1) * px]);
+                    let k: [f32; 9] = k[c * 9..(c + 1) * 9].try_into().map_err(|_| DataError::Sample {
+                        index: i,
+                        reason: format!("camera {c}: intrinsics are not 3x3"),
+                    })?;
+                    match &self.resample {
+                        None => {
+                            rgb.extend_from_slice(planes);
+                            depth.extend_from_slice(d);
+                            ks.extend_from_slice(&k);
+                        }
+                        Some(r) => {
+                            let bad = |e: GeometryError| DataError::Sample { index: i, reason: e.to_string() };
+                            let [dw, dh] = r.destination();
+                            // The store's planes to packed rgb8, resampled, back to planes.
+                            let packed: Vec<u8> =
+                                (0..px).flat_map(|p| [planes[p], planes[px + p], planes[2 * px + p]]).collect();
+                            let mut small = vec![0u8; 3 * dw * dh];
+                            r.rgb(&packed, &mut small).map_err(bad)?;
+                            for ch in 0..3 {
+                                rgb.extend(small.iter().skip(ch).step_by(3));
+                            }
+                            let mut metres = vec![0.0f32; dw * dh];
+                            r.depth(DepthImage::F16Metres(d), &mut metres).map_err(bad)?;
+                            depth.extend(metres.iter().map(|&m| f16::from_f32(m)));
+                            let k3 =
+                                r.intrinsics(std::array::from_fn(|row| std::array::from_fn(|col| k[row * 3 + col])));
+                            ks.extend(k3.iter().flatten());
+                        }
+                    }
                     es.extend_from_slice(&e[c * 16..(c + 1) * 16]);
                 }
                 (rgb, depth, ks, es, store.instruction(item.episode).to_string())

@@ -113,9 +113,17 @@ pub const HELD_OPENNESS: f32 = 0.6;
 
 /// Writes `episodes` episodes of a table seen from above with one cube per episode.
 pub fn write_episodes(path: &Path, episodes: usize) {
+    write_episodes_with(path, episodes, 1, None);
+}
+
+/// As [`write_episodes`], with every image `scale` times larger (each pixel repeated) and the
+/// intrinsics of the larger image (the same scene, recorded at another resolution), and, with
+/// `command_offset`, commanded tool poses (`ee_command`) that are the measured ones moved by it
+/// (without, the commands are unknown).
+pub fn write_episodes_with(path: &Path, episodes: usize, scale: usize, command_offset: Option<[f32; 3]>) {
     let layout = EpisodeLayout {
         cameras: vec!["top".into()],
-        image_size: [H, W],
+        image_size: [H * scale, W * scale],
         nhand: 2,
         joints_per_arm: 7,
         fps: 10.0,
@@ -124,7 +132,10 @@ pub fn write_episodes(path: &Path, episodes: usize) {
     let mut w = EpisodeWriter::create(path, layout).unwrap();
     // Camera 1 m above the table looking down: camera x = world x, camera y = -world y.
     let (f, c) = (60.0f32, (W as f32 - 1.0) / 2.0);
-    let intrinsics = [f, 0.0, c, 0.0, f, c, 0.0, 0.0, 1.0];
+    let sf = scale as f32;
+    // Pixel centres: u' + 0.5 = s (u + 0.5).
+    let (fs, cs) = (f * sf, c * sf + 0.5 * (sf - 1.0));
+    let intrinsics = [fs, 0.0, cs, 0.0, fs, cs, 0.0, 0.0, 1.0];
     let extrinsics = [1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, 1.0];
     for e in 0..episodes {
         w.begin_episode("pick up the cube").unwrap();
@@ -149,10 +160,29 @@ pub fn write_episodes(path: &Path, episodes: usize) {
                     }
                 }
             }
+            let (rgb, depth) = if scale == 1 {
+                (rgb, depth)
+            } else {
+                let (sh, sw) = (H * scale, W * scale);
+                let at = |v: usize, u: usize| (v / scale) * W + u / scale;
+                let rgb: Vec<u8> = (0..3)
+                    .flat_map(|ch| (0..sh * sw).map(move |i| (ch, i)))
+                    .map(|(ch, i)| rgb[ch * H * W + at(i / sw, i % sw)])
+                    .collect();
+                let depth: Vec<f16> = (0..sh * sw).map(|i| depth[at(i / sw, i % sw)]).collect();
+                (rgb, depth)
+            };
             let mut ee: Vec<f32> = (0..2).flat_map(|arm| ee_pose(e, arm, t)).collect();
             // The commanded openness is the plan's; the measured one reads the cube's width while
             // a gripper holds it, as on the robot (training targets must use the command).
             let command = [ee[7], ee[15]];
+            let ee_command: Vec<f32> = match command_offset {
+                Some(d) => ee
+                    .chunks_exact(8)
+                    .flat_map(|p| [p[0] + d[0], p[1] + d[1], p[2] + d[2], p[3], p[4], p[5], p[6], p[7]])
+                    .collect(),
+                None => vec![f32::NAN; 16],
+            };
             for arm in 0..2 {
                 if ee[arm * 8 + 7] == 0.0 {
                     ee[arm * 8 + 7] = HELD_OPENNESS;
@@ -167,6 +197,7 @@ pub fn write_episodes(path: &Path, episodes: usize) {
                 joints: &joints,
                 ee_pose: &ee,
                 gripper_command: &command,
+                ee_command: &ee_command,
             })
             .unwrap();
         }

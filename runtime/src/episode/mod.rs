@@ -12,6 +12,7 @@
 //! <store>/data/joints             (T, nhand, J)       float32, joint positions (rad) + gripper
 //! <store>/data/ee_pose            (T, nhand, 8)       float32, xyz (m), quaternion xyzw, openness [0, 1]
 //! <store>/data/gripper_command    (T, nhand)          float32, commanded openness [0, 1]; NaN: unknown
+//! <store>/data/ee_command         (T, nhand, 8)       float32, commanded tool pose and openness; NaN: unknown
 //! <store>/meta/episode_ends       (E,)                int64, exclusive end frame of each episode
 //! <store>/meta/.zattrs            {"instructions": [one string per episode]}
 //! ```
@@ -21,7 +22,10 @@
 //! command the fingers to the object's surface and let go, so training targets take the
 //! commanded openness from `gripper_command` where it is known (the simulator's demonstrations;
 //! a teleoperation recorder would store the leader's gripper) and the measured one elsewhere.
-//! Stores written before the array existed read as all NaN.
+//! Likewise the arm: the measured pose trails the command by a few ticks and sags under gravity,
+//! so a policy that learns measured poses and has them executed as commands moves late and
+//! low; training targets take `ee_command` (the forward kinematics of the joints commanded at the
+//! frame) where it is known. Stores written before either array existed read it as all NaN.
 //!
 //! Time is the first axis of every `data/` array; episode `e` spans frames
 //! `episode_ends[e-1] .. episode_ends[e]`, as in Diffusion Policy's replay buffer. Calibration

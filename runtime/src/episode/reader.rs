@@ -25,6 +25,7 @@ pub struct EpisodeStore {
     joints: Vec<f32>,
     ee_pose: Vec<f32>,
     gripper_command: Vec<f32>,
+    ee_command: Vec<f32>,
     episodes: Vec<Range<usize>>,
     instructions: Vec<String>,
     unfinished: usize,
@@ -52,15 +53,18 @@ impl EpisodeStore {
 
         let mut arrays = Vec::new();
         for (name, per_frame, _) in frame_shapes(&layout) {
-            // Stores written before `gripper_command` existed lack it: read as unknown (NaN).
-            if name == "gripper_command" && !root.join("data/gripper_command/.zarray").exists() {
+            // Stores written before `gripper_command` or `ee_command` existed lack them: read as
+            // unknown (NaN).
+            let optional = matches!(name, "gripper_command" | "ee_command");
+            if optional && !root.join(format!("data/{name}/.zarray")).exists() {
+                arrays.push(None);
                 continue;
             }
             let trailing: Vec<Option<u64>> = per_frame.iter().map(|&s| Some(s)).collect();
-            arrays.push(store::open_array(&storage, &root, &format!("/data/{name}"), &trailing)?);
+            arrays.push(Some(store::open_array(&storage, &root, &format!("/data/{name}"), &trailing)?));
         }
         // A crash can leave arrays one frame apart: only frames present everywhere count.
-        let frames = arrays.iter().map(|a| a.shape()[0]).min().unwrap_or(0) as usize;
+        let frames = arrays.iter().flatten().map(|a| a.shape()[0]).min().unwrap_or(0) as usize;
         let ends_array = store::open_array(&storage, &root, "/meta/episode_ends", &[])?;
         let ends: Vec<i64> = store::read_all(&ends_array, &root)?;
         let mut episodes = Vec::with_capacity(ends.len());
@@ -92,17 +96,21 @@ impl EpisodeStore {
         }
         let finished = start as u64;
         let mut arrays = arrays.into_iter();
-        let mut next = || arrays.next().ok_or_else(|| format("internal: array list".into()));
+        let mut next = || arrays.next().flatten().ok_or_else(|| format("internal: array list".into()));
         let rgb = next()?;
         let depth = next()?;
         let intrinsics = store::read_rows(&next()?, &root, 0..finished)?;
         let extrinsics = store::read_rows(&next()?, &root, 0..finished)?;
         let joints = store::read_rows(&next()?, &root, 0..finished)?;
         let ee_pose = store::read_rows(&next()?, &root, 0..finished)?;
-        let gripper_command = match arrays.next() {
-            Some(a) => store::read_rows(&a, &root, 0..finished)?,
-            None => vec![f32::NAN; start * layout.nhand],
+        let mut optional = |per_frame: usize| -> Result<Vec<f32>, EpisodeError> {
+            match arrays.next().flatten() {
+                Some(a) => store::read_rows(&a, &root, 0..finished),
+                None => Ok(vec![f32::NAN; start * per_frame]),
+            }
         };
+        let gripper_command = optional(layout.nhand)?;
+        let ee_command = optional(layout.nhand * 8)?;
         Ok(Self {
             unfinished: frames - start,
             root,
@@ -114,6 +122,7 @@ impl EpisodeStore {
             joints,
             ee_pose,
             gripper_command,
+            ee_command,
             episodes,
             instructions,
         })
@@ -194,5 +203,11 @@ impl EpisodeStore {
     /// Commanded gripper openness of frame `t`, (nhand,); NaN where unknown.
     pub fn gripper_command(&self, t: usize) -> &[f32] {
         Self::row(&self.gripper_command, t, self.layout.nhand)
+    }
+
+    /// Commanded tool poses of frame `t`, (nhand, 8) like [`EpisodeStore::ee_pose`]; NaN where
+    /// unknown.
+    pub fn ee_command(&self, t: usize) -> &[f32] {
+        Self::row(&self.ee_command, t, self.layout.nhand * 8)
     }
 }

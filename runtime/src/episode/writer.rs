@@ -31,10 +31,15 @@ pub struct Frame<'a> {
     /// hold an object; NaN where the recorder does not know the command (training then falls back
     /// to the measured openness).
     pub gripper_command: &'a [f32],
+    /// (nhand, 8): the tool pose the arm was commanded to at this frame (forward kinematics of
+    /// the joint command) with the commanded openness: what was executed, which the measured pose
+    /// trails by a few ticks and sags below under gravity. NaN where the recorder does not know
+    /// the command (training then falls back to `ee_pose`).
+    pub ee_command: &'a [f32],
 }
 
 /// The `data/` arrays in write order, with their per-frame shape.
-pub(crate) fn frame_shapes(l: &EpisodeLayout) -> [(&'static str, Vec<u64>, DType); 7] {
+pub(crate) fn frame_shapes(l: &EpisodeLayout) -> [(&'static str, Vec<u64>, DType); 8] {
     let (c, h, w) = (l.cameras.len() as u64, l.image_size[0] as u64, l.image_size[1] as u64);
     let n = l.nhand as u64;
     [
@@ -46,6 +51,7 @@ pub(crate) fn frame_shapes(l: &EpisodeLayout) -> [(&'static str, Vec<u64>, DType
         ("ee_pose", vec![n, 8], DType::F32),
         // Added after format 1's first stores: readers treat a missing array as all NaN.
         ("gripper_command", vec![n], DType::F32),
+        ("ee_command", vec![n, 8], DType::F32),
     ]
 }
 
@@ -139,6 +145,7 @@ impl EpisodeWriter {
             ("joints", l.nhand * l.joints_per_arm, frame.joints.len()),
             ("ee_pose", l.nhand * 8, frame.ee_pose.len()),
             ("gripper_command", l.nhand, frame.gripper_command.len()),
+            ("ee_command", l.nhand * 8, frame.ee_command.len()),
         ];
         for (field, expected, got) in sizes {
             if expected != got {
@@ -161,7 +168,8 @@ impl EpisodeWriter {
                 3 => array.store_chunk(&index, frame.extrinsics),
                 4 => array.store_chunk(&index, frame.joints),
                 5 => array.store_chunk(&index, frame.ee_pose),
-                _ => array.store_chunk(&index, frame.gripper_command),
+                6 => array.store_chunk(&index, frame.gripper_command),
+                _ => array.store_chunk(&index, frame.ee_command),
             };
             stored.map_err(|e| zarr_err(&root, e))?;
             store::store_array_shape(&self.storage, &root, array)?;
