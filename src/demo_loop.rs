@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, anyhow, bail};
 use flowactor_bridge::clock::ms_to_nanos;
 use flowactor_bridge::codecs::{BoolMsg, TypeHashMode};
-use flowactor_bridge::control::{ActionChunk, Policy, PolicyError};
+use flowactor_bridge::control::{ActionChunk, ControlSettings, Policy, PolicyError};
 use flowactor_bridge::observation::Observation;
 use flowactor_bridge::replay::ReplaySettings;
 use flowactor_bridge::run::{RunReport, RunSettings};
@@ -33,7 +33,7 @@ use flowactor_runtime::episode::EpisodeStore;
 use flowactor_runtime::policy::Engine;
 
 use crate::policy::{AdapterOptions, ArtifactPolicy};
-use crate::sim::eval::{EvalSettings, TaskEval, artifact_image_size, evaluate};
+use crate::sim::eval::{Driver, EvalSettings, TaskEval, artifact_image_size, evaluate};
 use crate::sim::{quantile, sim_python, with_camera_size};
 
 /// The committed artifact and episode, relative to the repository root.
@@ -102,6 +102,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
         seed: 0,
         chunk_step: ms_to_nanos(100.0),
         pin_workers: false,
+        kernel: None,
     };
     let inner = ArtifactPolicy::open(&artifact, &bridge_robot, text, options)?;
     let history_len = inner.nhist();
@@ -183,10 +184,11 @@ pub fn run(root: &Path) -> Result<LoopReport> {
         println!("   the simulator's Python environment is missing: run sim/setup.sh to add this part; skipped");
         return Ok(report);
     }
+    let control = ControlSettings::from_robot(&robot, ms_to_nanos(100.0));
     let results = evaluate(&EvalSettings {
         root: root.to_path_buf(),
         robot,
-        model: artifact,
+        driver: Driver::Model(artifact),
         tasks: crate::sim::TASKS.iter().map(|(t, _)| (*t).to_owned()).collect(),
         episodes: 1,
         first_seed: 1000,
@@ -196,7 +198,8 @@ pub fn run(root: &Path) -> Result<LoopReport> {
         pin_workers: false,
         seed: 0,
         chunk_step: ms_to_nanos(100.0),
-        blend: ms_to_nanos(100.0),
+        control,
+        kernel: None,
         strip_dir: None,
     })?;
     report.closed_loop = Some(results);

@@ -5,6 +5,8 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 use flowactor::robot::{self, Endpoints};
+use flowactor_bridge::control::ControlSettings;
+use flowactor_runtime::config::RobotConfig;
 
 #[derive(Debug, Parser)]
 #[command(name = "flowactor", version, about = "3D FlowMatch Actor on a Mobile ALOHA")]
@@ -111,13 +113,27 @@ enum Command {
         #[arg(long)]
         keep_failures: bool,
     },
-    /// Closed-loop evaluation of a model artifact in the simulated ALOHA (lockstep).
+    /// Closed-loop evaluation of a model artifact (or an oracle) in the simulated ALOHA (lockstep).
     Eval {
         #[command(flatten)]
         sim: SimArgs,
         /// Model artifact directory (its image size sets the cameras').
+        #[arg(long, required_unless_present = "oracle", conflicts_with = "oracle")]
+        model: Option<PathBuf>,
+        /// Drive the arms with an oracle instead of a model, through the same path: `replay` (the
+        /// expert's episode of the seed, by time), `nearest` (its tick nearest the observed
+        /// state), `noisy-nearest` (nearest with 5 mm / 3 degree noise per chunk).
         #[arg(long)]
-        model: PathBuf,
+        oracle: Option<flowactor::sim::oracle::OracleKind>,
+        /// What the oracle's targets are: `commanded` (the expert's commands) or `measured` (the
+        /// poses the arm reached, as the episode store records them).
+        #[arg(long, default_value = "commanded")]
+        oracle_targets: flowactor::sim::oracle::Targets,
+        /// The oracle's steps per chunk.
+        #[arg(long, default_value_t = 8)]
+        oracle_horizon: usize,
+        #[command(flatten)]
+        execution: ExecutionArgs,
         #[arg(long, default_value_t = 50)]
         episodes: u32,
         /// First seed: pick seeds the demonstrations did not use.
@@ -141,6 +157,66 @@ enum Command {
     },
 }
 
+/// Camera frames of an oracle's evaluation (width, height).
+const ORACLE_CAMERA_SIZE: [u32; 2] = [64, 64];
+
+/// How the controller executes chunks (`eval`); each left out keeps the controller's default.
+#[derive(Debug, Args)]
+struct ExecutionArgs {
+    /// IK warm start: `previous-solution` or `previous-command`.
+    #[arg(long)]
+    ik_seed: Option<String>,
+    /// How a step too fast for a joint is shortened: `per-joint` or `uniform` (the whole step).
+    #[arg(long)]
+    velocity_limit: Option<String>,
+    /// How chunks combine: `blend` (newest wins, blended in) or `ensemble:N` (mean of the newest N).
+    #[arg(long)]
+    execution: Option<String>,
+    /// Gripper command: `threshold` (open or closed, with hysteresis) or `continuous`.
+    #[arg(long)]
+    gripper: Option<String>,
+}
+
+impl ExecutionArgs {
+    fn settings(&self, robot: &RobotConfig, blend_ms: f64) -> anyhow::Result<ControlSettings> {
+        use flowactor_bridge::control::{Execution, GripperRule, IkSeed, MAX_ENSEMBLE};
+        use flowactor_bridge::safety::VelocityLimit;
+        let mut s = ControlSettings::from_robot(robot, flowactor_bridge::clock::ms_to_nanos(blend_ms));
+        if let Some(v) = &self.ik_seed {
+            s.ik_seed = match v.as_str() {
+                "previous-solution" => IkSeed::PreviousSolution,
+                "previous-command" => IkSeed::PreviousCommand,
+                o => anyhow::bail!("--ik-seed `{o}`: expected previous-solution or previous-command"),
+            };
+        }
+        if let Some(v) = &self.velocity_limit {
+            s.velocity_limit = match v.as_str() {
+                "per-joint" => VelocityLimit::PerJoint,
+                "uniform" => VelocityLimit::Uniform,
+                o => anyhow::bail!("--velocity-limit `{o}`: expected per-joint or uniform"),
+            };
+        }
+        if let Some(v) = &self.execution {
+            s.execution = match v.split_once(':') {
+                None if v == "blend" => Execution::Blend,
+                Some(("ensemble", n)) => match n.parse::<usize>() {
+                    Ok(chunks) if (1..=MAX_ENSEMBLE).contains(&chunks) => Execution::Ensemble { chunks },
+                    _ => anyhow::bail!("--execution `{v}`: N must be 1..={MAX_ENSEMBLE}"),
+                },
+                _ => anyhow::bail!("--execution `{v}`: expected blend or ensemble:N"),
+            };
+        }
+        if let Some(v) = &self.gripper {
+            s.gripper = match v.as_str() {
+                "threshold" => GripperRule::THRESHOLD,
+                "continuous" => GripperRule::Continuous,
+                o => anyhow::bail!("--gripper `{o}`: expected threshold or continuous"),
+            };
+        }
+        Ok(s)
+    }
+}
+
 /// How a command runs a model artifact (`run`, `eval`).
 #[derive(Debug, Args)]
 struct PolicyArgs {
@@ -162,6 +238,11 @@ struct PolicyArgs {
     /// Pin the native plan's worker threads, one allowed core each after the first (Linux).
     #[arg(long)]
     pin_workers: bool,
+    /// The native plan's kernels: `avx512`, `avx2`, `neon` or `portable` (default: the
+    /// FLOWACTOR_KERNEL environment variable, else the best this CPU runs). A kind this CPU
+    /// cannot run is refused at load.
+    #[arg(long)]
+    kernel: Option<flowactor_runtime::KernelKind>,
 }
 
 #[derive(Debug, Args)]
@@ -263,6 +344,7 @@ fn main() -> ExitCode {
                 engine: p.engine,
                 threads: p.threads,
                 pin_workers: p.pin_workers,
+                kernel: p.kernel,
                 record,
             })
         }
@@ -281,14 +363,38 @@ fn main() -> ExitCode {
             })
             .map(|_| ())
         })(),
-        Command::Eval { sim, model, episodes, first_seed, policy: p, strip } => (|| {
+        Command::Eval {
+            sim,
+            model,
+            oracle,
+            oracle_targets,
+            oracle_horizon,
+            execution,
+            episodes,
+            first_seed,
+            policy: p,
+            strip,
+        } => (|| {
+            use flowactor::sim::eval::{Driver, OracleSettings};
             let robot = flowactor::robot::load_robot(&sim.robot, &Endpoints::default())?;
-            let size = flowactor::sim::eval::artifact_image_size(&model)?;
+            let (driver, robot) = match (model, oracle) {
+                (Some(model), _) => {
+                    let size = flowactor::sim::eval::artifact_image_size(&model)?;
+                    (Driver::Model(model), flowactor::sim::with_camera_size(&robot, Some(size)))
+                }
+                (None, Some(kind)) => {
+                    let o = OracleSettings { kind, targets: oracle_targets, horizon: oracle_horizon };
+                    // An oracle does not look at the images: small frames keep rendering cheap.
+                    (Driver::Oracle(o), flowactor::sim::with_camera_size(&robot, Some(ORACLE_CAMERA_SIZE)))
+                }
+                (None, None) => anyhow::bail!("eval needs --model or --oracle"),
+            };
             let engine = p.engine.parse().map_err(|e: String| anyhow::anyhow!("--engine: {e}"))?;
+            let control = execution.settings(&robot, p.blend_ms)?;
             flowactor::sim::eval::evaluate(&flowactor::sim::eval::EvalSettings {
                 root: sim.root,
-                robot: flowactor::sim::with_camera_size(&robot, Some(size)),
-                model,
+                robot,
+                driver,
                 tasks: sim.tasks,
                 episodes,
                 first_seed,
@@ -296,9 +402,10 @@ fn main() -> ExitCode {
                 engine,
                 threads: p.threads,
                 pin_workers: p.pin_workers,
+                kernel: p.kernel,
                 seed: p.seed,
                 chunk_step: flowactor_bridge::clock::ms_to_nanos(p.chunk_step_ms),
-                blend: flowactor_bridge::clock::ms_to_nanos(p.blend_ms),
+                control,
                 strip_dir: strip,
             })
             .map(|_| ())

@@ -18,6 +18,7 @@ use std::path::Path;
 use flowactor_bridge::clock::Nanos;
 use flowactor_bridge::control::{ActionChunk, HandAction, MAX_HORIZON, Policy, PolicyError};
 use flowactor_bridge::observation::{MAX_ARMS, MAX_CAMERAS, Observation};
+use flowactor_runtime::KernelKind;
 use flowactor_runtime::config::robot::{DepthEncoding, RobotConfig};
 use flowactor_runtime::geometry::{DepthRange, InvalidDepth};
 use flowactor_runtime::language::{FALLBACK_TOKENS, fallback_features};
@@ -50,6 +51,8 @@ struct Camera {
     /// Arm index for a wrist camera.
     mount_arm: Option<usize>,
     camera_to_mount: Matrix4<f64>,
+    /// The robot file's image size: what the camera publishes, what `intrinsics` are for.
+    size: (u32, u32),
     intrinsics: [[f32; 3]; 3],
 }
 
@@ -64,6 +67,8 @@ pub struct AdapterOptions {
     pub chunk_step: Nanos,
     /// Pin the native plan's workers to their own cores (`RuntimeOptions::pin_workers`).
     pub pin_workers: bool,
+    /// The native plan's kernels (`None`: `FLOWACTOR_KERNEL` when set, else the best this CPU runs).
+    pub kernel: Option<KernelKind>,
 }
 
 /// A model artifact behind the bridge's [`Policy`] trait.
@@ -113,6 +118,7 @@ impl ArtifactPolicy {
                 robot_index,
                 mount_arm,
                 camera_to_mount: cfg.camera_to_mount.matrix(),
+                size: (cfg.width, cfg.height),
                 intrinsics: std::array::from_fn(|r| std::array::from_fn(|c| k[(r, c)])),
             });
         }
@@ -150,20 +156,22 @@ impl ArtifactPolicy {
             depth_range,
             invalid_depth: InvalidDepth::FarPlane,
             pin_workers: o.pin_workers,
+            kernel: o.kernel,
         };
         let policy = RuntimePolicy::load(dir, options)
             .map_err(|source| AdapterError::Load { artifact: dir.to_path_buf(), source })?;
         let m = policy.manifest();
-        let pixels = m.image_size[0] * m.image_size[1];
-        let n = cameras.len();
+        // The depth buffers hold a frame as the camera publishes it; the runtime takes it to the
+        // policy's size.
+        let pixels = |c: &Camera| c.size.0 as usize * c.size.1 as usize;
         Ok(Self {
             chunk: RuntimeChunk::for_policy(&policy),
             text: fallback_features(instruction, m.policy.text_dim),
             nhist: m.nhist,
             nhand: m.nhand,
             proprio: vec![0.0; m.nhist * m.nhand * 8],
-            depth_f32: vec![vec![0.0; pixels]; n],
-            depth_u16: vec![vec![0; pixels]; n],
+            depth_f32: cameras.iter().map(|c| vec![0.0; pixels(c)]).collect(),
+            depth_u16: cameras.iter().map(|c| vec![0; pixels(c)]).collect(),
             policy,
             cameras,
             chunk_step: o.chunk_step,
@@ -207,6 +215,12 @@ impl Policy for ArtifactPolicy {
         for (ci, cam) in self.cameras.iter().enumerate() {
             let f =
                 obs.frames.get(cam.robot_index).ok_or_else(|| PolicyError(format!("no frame of `{}`", cam.name)))?;
+            if (f.width, f.height) != cam.size {
+                return Err(PolicyError(format!(
+                    "camera `{}`: a {}x{} frame, but the robot file's camera is {}x{} (its intrinsics are for that size)",
+                    cam.name, f.width, f.height, cam.size.0, cam.size.1
+                )));
+            }
             match f.depth_encoding {
                 DepthEncoding::U16Millimetres => {
                     for (d, b) in self.depth_u16[ci].iter_mut().zip(f.depth.chunks_exact(2)) {

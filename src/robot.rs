@@ -199,6 +199,8 @@ pub struct RunArgs {
     pub threads: usize,
     /// Pin the native plan's workers to their own cores.
     pub pin_workers: bool,
+    /// The native plan's kernels (`None`: `FLOWACTOR_KERNEL`, else the best this CPU runs).
+    pub kernel: Option<flowactor_runtime::KernelKind>,
     /// Also record the run's inputs into this store.
     pub record: Option<PathBuf>,
 }
@@ -213,6 +215,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         seed: a.seed,
         chunk_step: ms_to_nanos(a.chunk_step_ms),
         pin_workers: a.pin_workers,
+        kernel: a.kernel,
     };
     let policy = ArtifactPolicy::open(&a.model, &robot, &a.instruction, options)?;
     let [encoder, denoiser] = policy.engines();

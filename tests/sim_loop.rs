@@ -150,3 +150,24 @@ fn committed_artifact_runs_closed_loop_episodes_with_a_strip() {
         assert_eq!((w, h), (8 * 128 + 7 * 4, 128), "{task}.png");
     }
 }
+
+/// The oracle ladder's first rung through `flowactor eval`: the expert's own episode of each
+/// evaluated seed, replayed as chunks by time through the same observation, chunk, IK and safety
+/// path a model's chunks take. If this fails, no policy trained on the expert can succeed.
+#[test]
+fn the_replay_oracle_does_both_tasks_through_the_policy_path() {
+    let run = Command::new(env!("CARGO_BIN_EXE_flowactor"))
+        .current_dir(root())
+        .args(["eval", "--oracle", "replay", "--episodes", "2", "--first-seed", "1000"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&run.stderr));
+    for task in ["transfer_cube", "insertion"] {
+        let line = stdout.lines().find(|l| l.starts_with(&format!("{task}: ")) && l.contains("successes")).unwrap();
+        assert!(line.contains(": 2/2 successes") && line.contains(" 0 chunks refused"), "{line}");
+        let execution = stdout.lines().find(|l| l.starts_with(&format!("{task}: execution:"))).unwrap();
+        assert!(execution.contains("velocity-limited on"), "{execution}");
+        assert!(!stdout.contains("the expert itself failed"), "{stdout}");
+    }
+}

@@ -19,8 +19,9 @@
 //! 2. A non-finite joint target or gripper openness: hold (a policy that emits NaN is not trusted
 //!    for the other numbers either).
 //! 3. Joint targets clamped into the limits minus the margin.
-//! 4. The step from the reference scaled down (as a whole, so the joint-space direction is kept)
-//!    until every joint is within `velocity_scale * max_velocity * dt`.
+//! 4. The step from the reference shortened until every joint is within
+//!    `velocity_scale * max_velocity * dt`: as a whole, so the joint-space direction is kept
+//!    ([`VelocityLimit::Uniform`]), or joint by joint ([`VelocityLimit::PerJoint`]).
 //! 5. The step scaled down again until the tool (FK) moves at most `max_tool_speed * dt`.
 //! 6. A tool position outside the workspace box: hold, unless the arm is already outside and the
 //!    step brings it closer (so an arm can always come back).
@@ -42,6 +43,17 @@ const TOOL_SPEED_PASSES: usize = 6;
 
 /// Each tool-speed pass aims this far below the limit, so the passes converge from below.
 const TOOL_SPEED_MARGIN: f64 = 0.98;
+
+/// How step 4 shortens a step that is too fast for some joint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VelocityLimit {
+    /// One factor for the whole step, so the joint-space direction is kept: one fast joint slows
+    /// every other joint with it.
+    Uniform,
+    /// Each joint's step clamped to its own limit: the other joints keep their speed, and the
+    /// joints that were clamped catch up on later ticks.
+    PerJoint,
+}
 
 /// An arm's joints and gripper motor angle (radians), measured or commanded.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -204,6 +216,7 @@ pub struct SafetyLayer {
     workspace_min: Vector3<f64>,
     workspace_max: Vector3<f64>,
     gripper: GripperConfig,
+    velocity_limit: VelocityLimit,
 }
 
 impl SafetyLayer {
@@ -245,7 +258,19 @@ impl SafetyLayer {
             workspace_min,
             workspace_max,
             gripper: g,
+            velocity_limit: VelocityLimit::Uniform,
         })
+    }
+
+    /// The layer with step 4 done as `v` says.
+    pub fn with_velocity_limit(mut self, v: VelocityLimit) -> Self {
+        self.velocity_limit = v;
+        self
+    }
+
+    /// How step 4 shortens a step.
+    pub fn velocity_limit(&self) -> VelocityLimit {
+        self.velocity_limit
     }
 
     /// The kinematics the layer uses (its limits include the safety margin).
@@ -321,14 +346,18 @@ impl SafetyLayer {
             iv.insert(Intervention::JointLimit);
         }
 
-        // 4. Joint velocity: one scale for the whole step.
+        // 4. Joint velocity: one scale for the whole step, or each joint clamped on its own
+        // (either way each joint moves toward its goal by at most its limit).
         let mut step = goal - reference.joints;
         let mut scale = 1.0f64;
         for i in 0..JOINT_COUNT {
             let allowed = self.joint_speed[i] * dt;
             if step[i].abs() > allowed {
                 iv.velocity_limited_joints |= 1 << i;
-                scale = scale.min(allowed / step[i].abs());
+                match self.velocity_limit {
+                    VelocityLimit::Uniform => scale = scale.min(allowed / step[i].abs()),
+                    VelocityLimit::PerJoint => step[i] = step[i].clamp(-allowed, allowed),
+                }
             }
         }
         if iv.velocity_limited_joints != 0 {

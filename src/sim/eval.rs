@@ -1,13 +1,18 @@
-//! `flowactor eval`: closed-loop evaluation of a model artifact in the simulated ALOHA.
+//! `flowactor eval`: closed-loop evaluation of a model artifact, or of an oracle, in the
+//! simulated ALOHA.
 //!
 //! Per episode: a seeded reset (seeds the training never saw: pick them past the demos'), then
 //! up to 400 control ticks of what `flowactor run` does on the robot, in lockstep: the bridge's
 //! [`ObservationAssembler`] builds the observation (newest frame, joint states, proprioception
-//! history at the policy's period), the artifact runs on the runtime (`native` plan by default)
-//! on every camera tick, and the [`Controller`] turns the chunk into joint commands through IK and
-//! the safety layer at 50 Hz. The episode ends at the task's success (gym-aloha's highest
-//! reward) or after 400 ticks. Reported per task: the success rate with a 95% Wilson interval,
-//! the policy step's latency (median, p99), safety interventions, holds and refused chunks.
+//! history at the policy's period), the policy runs on every camera tick, and the [`Controller`]
+//! turns the chunk into joint commands through IK and the safety layer at 50 Hz. The policy is a
+//! model artifact on the runtime (`native` plan by default) or an [`Oracle`] serving the scripted
+//! expert's episode of the same seed, recorded on a second, non-rendering simulator just before
+//! (the ladder that tells the execution path's failures from learning's). The episode ends at
+//! the task's success (gym-aloha's highest reward) or after 400 ticks. Reported per task: the
+//! success rate with a 95% Wilson interval, the policy step's latency (median, p99), safety
+//! interventions (by kind and by joint), holds and refused chunks, and the execution path's
+//! diagnostics: IK seeds and jumps, and how far the commands fell behind the schedule.
 //!
 //! What it must never do: skip the safety layer or count an episode the simulator did not report
 //! as a success.
@@ -18,15 +23,57 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, anyhow, bail};
 use flowactor_bridge::clock::{Nanos, ms_to_nanos};
 use flowactor_bridge::control::{ControlInputs, ControlSettings, Controller, Policy};
+use flowactor_bridge::kinematics::JOINT_COUNT;
 use flowactor_bridge::observation::{MAX_CAMERAS, ObservationAssembler, ObservationSettings};
 use flowactor_bridge::safety::Intervention;
 use flowactor_runtime::config::RobotConfig;
 use flowactor_runtime::policy::Engine;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
+use super::oracle::{Oracle, OracleKind, Targets, record_expert};
 use super::strip::Strip;
 use super::{EPISODE_TICKS, SimLink, instruction, quantile, wilson_interval};
 use crate::policy::{AdapterOptions, ArtifactPolicy};
+
+/// An oracle instead of a model artifact.
+#[derive(Debug, Clone, Copy)]
+pub struct OracleSettings {
+    pub kind: OracleKind,
+    pub targets: Targets,
+    /// Steps per chunk (the compact policy's 8).
+    pub horizon: usize,
+}
+
+/// What drives the arms.
+#[derive(Debug, Clone)]
+pub enum Driver {
+    /// A model artifact directory.
+    Model(PathBuf),
+    Oracle(OracleSettings),
+}
+
+/// The policy of one task's episodes.
+enum TaskPolicy {
+    Model(Box<ArtifactPolicy>),
+    /// The oracle and the simulator its expert runs on.
+    Oracle(Box<Oracle>, Box<SimLink>),
+}
+
+impl TaskPolicy {
+    fn policy(&mut self) -> &mut dyn Policy {
+        match self {
+            Self::Model(p) => p.as_mut(),
+            Self::Oracle(o, _) => o.as_mut(),
+        }
+    }
+
+    fn nhist(&self) -> usize {
+        match self {
+            Self::Model(p) => p.nhist(),
+            Self::Oracle(..) => 1,
+        }
+    }
+}
 
 /// What to evaluate.
 #[derive(Debug, Clone)]
@@ -34,7 +81,7 @@ pub struct EvalSettings {
     pub root: PathBuf,
     /// The robot file, cameras already at the artifact's image size.
     pub robot: RobotConfig,
-    pub model: PathBuf,
+    pub driver: Driver,
     pub tasks: Vec<String>,
     pub episodes: u32,
     pub first_seed: u64,
@@ -42,10 +89,13 @@ pub struct EvalSettings {
     pub engine: Engine,
     pub threads: usize,
     pub pin_workers: bool,
+    /// The native plan's kernels (`None`: `FLOWACTOR_KERNEL`, else the best this CPU runs).
+    pub kernel: Option<flowactor_runtime::KernelKind>,
     pub seed: u64,
     /// Time between the policy's trajectory steps (training's `trajectory_interval / fps`).
     pub chunk_step: Nanos,
-    pub blend: Nanos,
+    /// The controller's execution choices (`blend` included); its timing comes from the robot.
+    pub control: ControlSettings,
     /// Where to write each task's image strip of its first episode (`<dir>/<task>.png`).
     pub strip_dir: Option<PathBuf>,
 }
@@ -72,7 +122,20 @@ pub struct TaskEval {
     pub policy_errors: u64,
     pub elapsed: Duration,
     pub strip: Option<PathBuf>,
+    /// Per joint: ticks on which some arm's step was shortened for that joint's velocity limit.
+    pub velocity_limited_joints: [u64; JOINT_COUNT],
+    /// Arm-ticks whose IK solution came from a seed other than the warm start.
+    pub ik_cold_seeds: u64,
+    /// Arm-ticks whose IK solution is more than [`IK_JUMP_RAD`] from the warm start in some joint.
+    pub ik_jumps: u64,
+    /// Per running arm-tick: how far the command's tool position is from the schedule's (m).
+    pub tracking_m: Vec<f64>,
+    /// Oracle runs: seeds the expert itself failed on its own simulator.
+    pub expert_failures: Vec<u64>,
 }
+
+/// An IK solution this far from its warm start in some joint (radians) counts as a jump.
+pub const IK_JUMP_RAD: f64 = 0.5;
 
 impl TaskEval {
     /// The interventions that happened, most frequent first: `reason (ticks)`.
@@ -82,6 +145,27 @@ impl TaskEval {
         kinds.sort_by_key(|k| std::cmp::Reverse(k.0));
         let parts: Vec<String> = kinds.iter().map(|(n, k)| format!("{} ({n})", k.reason())).collect();
         if parts.is_empty() { "none".into() } else { parts.join("; ") }
+    }
+
+    /// The velocity-limited share of ticks and the execution path's diagnostics, one line.
+    pub fn execution_summary(&self) -> String {
+        let limited = self.intervention_kinds
+            [Intervention::ALL.iter().position(|&k| k == Intervention::JointVelocity).unwrap_or(0)];
+        let names = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate"];
+        let joints: Vec<String> =
+            names.iter().zip(&self.velocity_limited_joints).map(|(n, c)| format!("{n} {c}")).collect();
+        format!(
+            "velocity-limited on {limited} of {} ticks ({:.1}%; by joint: {}); IK from a cold seed on {} arm-ticks, \
+             jumps over {IK_JUMP_RAD} rad on {}; command behind the schedule by median {:.1} mm, p99 {:.1} mm, max {:.1} mm",
+            self.ticks,
+            100.0 * limited as f64 / self.ticks.max(1) as f64,
+            joints.join(", "),
+            self.ik_cold_seeds,
+            self.ik_jumps,
+            1e3 * quantile(&self.tracking_m, 0.5),
+            1e3 * quantile(&self.tracking_m, 0.99),
+            1e3 * self.tracking_m.iter().copied().fold(0.0, f64::max),
+        )
     }
 
     /// One line for people.
@@ -117,15 +201,26 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
     let mut out = Vec::new();
     for task in &s.tasks {
         let text = instruction(task)?;
-        let options = AdapterOptions {
-            engine: s.engine,
-            threads: s.threads,
-            seed: s.seed,
-            chunk_step: s.chunk_step,
-            pin_workers: s.pin_workers,
-        };
-        let mut policy = ArtifactPolicy::open(&s.model, &s.robot, text, options)?;
         let started = Instant::now();
+        let mut policy = match &s.driver {
+            Driver::Model(model) => {
+                let options = AdapterOptions {
+                    engine: s.engine,
+                    threads: s.threads,
+                    seed: s.seed,
+                    chunk_step: s.chunk_step,
+                    pin_workers: s.pin_workers,
+                    kernel: s.kernel,
+                };
+                TaskPolicy::Model(Box::new(ArtifactPolicy::open(model, &s.robot, text, options)?))
+            }
+            Driver::Oracle(o) => {
+                let oracle = Oracle::new(&s.robot, o.kind, o.targets, o.horizon, s.chunk_step, s.seed)?;
+                // The expert's own simulator renders nothing but the reset's frame.
+                let expert = SimLink::start(&s.root, &s.robot, task, 1_000_000)?;
+                TaskPolicy::Oracle(Box::new(oracle), Box::new(expert))
+            }
+        };
         let mut link = SimLink::start(&s.root, &s.robot, task, s.camera_every)?;
         let mut r = TaskEval { task: task.clone(), episodes: s.episodes, ..TaskEval::default() };
         let bar = ProgressBar::with_draw_target(Some(u64::from(s.episodes)), ProgressDrawTarget::stderr());
@@ -164,6 +259,10 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
         r.elapsed = started.elapsed();
         println!("{}", r.summary());
         println!("{task}: interventions by kind (ticks): {}", r.intervention_breakdown());
+        println!("{task}: execution: {}", r.execution_summary());
+        if !r.expert_failures.is_empty() {
+            println!("{task}: the expert itself failed on seeds {:?}", r.expert_failures);
+        }
         if let Some(p) = &r.strip {
             println!("{task}: image strip of seed {} in {}", s.first_seed, p.display());
         }
@@ -174,7 +273,7 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
 
 fn episode(
     link: &mut SimLink,
-    policy: &mut ArtifactPolicy,
+    task_policy: &mut TaskPolicy,
     s: &EvalSettings,
     seed: u64,
     r: &mut TaskEval,
@@ -182,10 +281,25 @@ fn episode(
 ) -> Result<(bool, u32, u32)> {
     let robot = link.robot().clone();
     // Staleness is in sim time here; the alignment of a camera tick's inputs is exact.
-    let obs_settings = ObservationSettings::from_robot(&robot, ms_to_nanos(1.0), policy.nhist());
+    let obs_settings = ObservationSettings::from_robot(&robot, ms_to_nanos(1.0), task_policy.nhist());
     let mut asm = ObservationAssembler::new(&robot, obs_settings)?;
-    let mut ctl = Controller::new(&robot, ControlSettings::from_robot(&robot, s.blend))?;
-    link.reset(seed)?;
+    let mut ctl = Controller::new(&robot, s.control)?;
+    let task = r.task.clone();
+    let recording = match task_policy {
+        TaskPolicy::Oracle(_, expert) => {
+            let rec = record_expert(expert, &task, seed).context("recording the expert's episode")?;
+            if !rec.success {
+                r.expert_failures.push(seed);
+            }
+            Some(rec)
+        }
+        TaskPolicy::Model(_) => None,
+    };
+    let reset = link.reset(seed)?;
+    if let (TaskPolicy::Oracle(o, _), Some(rec)) = (&mut *task_policy, recording) {
+        o.begin(rec, reset.stamp()?, seed);
+    }
+    let policy = task_policy.policy();
     let n_cams = robot.cameras.len().min(MAX_CAMERAS);
     let mut cams: [Option<Nanos>; MAX_CAMERAS] = [None; MAX_CAMERAS];
     let mut reward = 0;
@@ -226,6 +340,15 @@ fn episode(
         r.intervention_ticks += u64::from(status.interventions.iter().any(|i| !i.is_empty()));
         for (count, kind) in r.intervention_kinds.iter_mut().zip(Intervention::ALL) {
             *count += u64::from(status.interventions.iter().any(|i| i.contains(kind)));
+        }
+        for (j, count) in r.velocity_limited_joints.iter_mut().enumerate() {
+            *count += u64::from(status.interventions.iter().any(|i| i.velocity_limited_joints & (1 << j) != 0));
+        }
+        if !status.holding {
+            let arms = commands.len();
+            r.ik_cold_seeds += status.ik_seeds.iter().take(arms).filter(|&&k| k != 0 && k != u8::MAX).count() as u64;
+            r.ik_jumps += status.ik_jumps.iter().take(arms).filter(|&&j| j > IK_JUMP_RAD).count() as u64;
+            r.tracking_m.extend(status.tracking_errors.iter().take(arms));
         }
         let line = link.advance(&commands, t + 1, (t + 1) % s.camera_every == 0)?;
         reward = line.highest_reward()?;

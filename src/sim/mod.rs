@@ -20,6 +20,7 @@
 pub mod demos;
 pub mod eval;
 pub mod expert;
+pub mod oracle;
 mod strip;
 
 use std::collections::HashMap;

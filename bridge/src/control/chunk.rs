@@ -6,11 +6,14 @@
 //! steps instead of delaying the whole plan. Between steps the pose is interpolated (position
 //! linearly, rotation by slerp, gripper linearly), which is how 10 Hz plans become 50 Hz targets.
 //!
-//! A new chunk is blended with the one in flight ("newest wins, with smoothing"): over
-//! `blend` nanoseconds from its arrival, the target moves linearly from the old plan's pose to
-//! the new plan's pose at the same instant; after that only the new plan counts. When nothing is
-//! in flight (start, or resuming after a hold) the old "plan" is the pose the arms were last
-//! commanded to, held still.
+//! How successive chunks combine is the [`Execution`]: with [`Execution::Blend`] a new chunk is
+//! blended with the one in flight ("newest wins, with smoothing"): over `blend` nanoseconds from
+//! its arrival, the target moves linearly from the old plan's pose to the new plan's pose at the
+//! same instant; after that only the new plan counts. With [`Execution::Ensemble`] the target is
+//! the mean of what the newest few chunks plan for the same instant (temporal ensembling, as ACT
+//! executes its chunks), so independent errors of successive chunks average out instead of
+//! showing up as jitter. Either way, when nothing is in flight (start, or resuming after a hold)
+//! the first chunk blends in from the pose the arms were last commanded to, held still.
 //!
 //! What it must never do: panic (antipodal slerp falls back to the nearer end), or produce a
 //! non-finite pose from a chunk that passed [`ActionChunk::validate`].
@@ -22,6 +25,19 @@ use crate::observation::{HandPose, MAX_ARMS};
 
 /// Steps one chunk holds at most.
 pub const MAX_HORIZON: usize = 64;
+
+/// Chunks an [`Execution::Ensemble`] averages at most.
+pub const MAX_ENSEMBLE: usize = 16;
+
+/// How successive chunks make one plan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Execution {
+    /// The newest chunk, blended in from the plan in flight over the blend time.
+    Blend,
+    /// The mean of the newest `chunks` chunks (1..=[`MAX_ENSEMBLE`]) that still plan for the
+    /// instant, equally weighted.
+    Ensemble { chunks: usize },
+}
 
 /// One arm's target at one step: a tool pose in the world frame and the gripper openness.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -201,27 +217,60 @@ enum From {
     Still([Option<Pose>; MAX_ARMS]),
 }
 
-/// The plan being executed: the newest chunk, blended in from what came before.
+/// The plan being executed: the newest chunk (or the mean of the newest few), blended in from
+/// what came before.
 #[derive(Debug, Clone)]
 pub struct Schedule {
     from: From,
     to: Box<ActionChunk>,
+    /// Ensemble only: the chunks before `to`, oldest first.
+    older: heapless::Vec<Box<ActionChunk>, MAX_ENSEMBLE>,
+    execution: Execution,
     start: Nanos,
     blend: Nanos,
 }
 
 impl Schedule {
-    /// Starts `chunk` at `now` from still poses.
+    /// Starts `chunk` at `now` from still poses, blended in with [`Execution::Blend`].
     pub fn from_still(still: [Option<Pose>; MAX_ARMS], chunk: Box<ActionChunk>, now: Nanos, blend: Nanos) -> Self {
-        Self { from: From::Still(still), to: chunk, start: now, blend }
+        Self::with_execution(still, chunk, now, blend, Execution::Blend)
     }
 
-    /// Replaces the plan with `chunk`, blending from the current one.
-    pub fn replace(self, chunk: Box<ActionChunk>, now: Nanos) -> Self {
-        let blend = self.blend;
-        // If the previous blend has not finished, blend from where it was heading: the small
-        // jump this makes is bounded by the safety layer's speed limits.
-        Self { from: From::Chunk(self.to), to: chunk, start: now, blend }
+    /// Starts `chunk` at `now` from still poses; later chunks combine as `execution` says.
+    pub fn with_execution(
+        still: [Option<Pose>; MAX_ARMS],
+        chunk: Box<ActionChunk>,
+        now: Nanos,
+        blend: Nanos,
+        execution: Execution,
+    ) -> Self {
+        let execution = match execution {
+            Execution::Ensemble { chunks } => Execution::Ensemble { chunks: chunks.clamp(1, MAX_ENSEMBLE) },
+            Execution::Blend => Execution::Blend,
+        };
+        Self { from: From::Still(still), to: chunk, older: heapless::Vec::new(), execution, start: now, blend }
+    }
+
+    /// Replaces the plan with `chunk`, blending from the current one (or adds it to the ensemble).
+    pub fn replace(mut self, chunk: Box<ActionChunk>, now: Nanos) -> Self {
+        match self.execution {
+            Execution::Blend => {
+                // If the previous blend has not finished, blend from where it was heading: the
+                // small jump this makes is bounded by the safety layer's speed limits.
+                Self { from: From::Chunk(self.to), to: chunk, start: now, ..self }
+            }
+            Execution::Ensemble { chunks } => {
+                let previous = std::mem::replace(&mut self.to, chunk);
+                while self.older.len() + 1 >= chunks && !self.older.is_empty() {
+                    self.older.remove(0);
+                }
+                if chunks > 1 {
+                    // Room was made above (len < chunks - 1 <= MAX_ENSEMBLE - 1).
+                    let _ = self.older.push(previous);
+                }
+                self
+            }
+        }
     }
 
     /// The newest chunk.
@@ -229,9 +278,36 @@ impl Schedule {
         &self.to
     }
 
+    /// The plan of the chunks at `t` before any blend: the newest chunk's, or the ensemble mean.
+    fn planned(&self, hand: usize, t: Nanos) -> Option<Pose> {
+        let newest = self.to.sample(hand, t)?;
+        if self.older.is_empty() {
+            return Some(newest);
+        }
+        let reference = newest.rotation.coords;
+        let (mut position, mut rotation, mut openness, mut n) =
+            (newest.position, reference, newest.gripper_openness, 1.0);
+        for c in &self.older {
+            let Some(p) = c.sample(hand, t) else { continue };
+            position += p.position;
+            // q and -q are one rotation: add the one on the newest's side.
+            let q = p.rotation.coords;
+            rotation += if q.dot(&reference) < 0.0 { -q } else { q };
+            openness += p.gripper_openness;
+            n += 1.0;
+        }
+        let norm = rotation.norm();
+        let rotation = if norm > 1e-9 {
+            UnitQuaternion::from_quaternion(Quaternion::from_vector(rotation / norm))
+        } else {
+            newest.rotation
+        };
+        Some(Pose { position: position / n, rotation, gripper_openness: openness / n })
+    }
+
     /// Target of `hand` at `t`; `None` when the newest chunk has run out.
     pub fn sample(&self, hand: usize, t: Nanos) -> Option<Pose> {
-        let to = self.to.sample(hand, t)?;
+        let to = self.planned(hand, t)?;
         let elapsed = t.saturating_sub(self.start);
         if self.blend == 0 || elapsed >= self.blend {
             return Some(to);
@@ -280,6 +356,23 @@ mod tests {
         assert_eq!(s.sample(0, 300).unwrap().position.x, 0.0, "starts at the old plan");
         assert!((s.sample(0, 350).unwrap().position.x - 0.5).abs() < 1e-12);
         assert_eq!(s.sample(0, 400).unwrap().position.x, 1.0, "then only the new plan");
+    }
+
+    #[test]
+    fn an_ensemble_averages_the_newest_chunks_that_cover_the_instant() {
+        let still = [None; MAX_ARMS];
+        let e = Execution::Ensemble { chunks: 2 };
+        let s = Schedule::with_execution(still, chunk(0, &[0.0; 10]), 0, 0, e);
+        let s = s.replace(chunk(100, &[1.0; 10]), 100);
+        assert!((s.sample(0, 300).unwrap().position.x - 0.5).abs() < 1e-12, "the mean of two");
+        let s = s.replace(chunk(200, &[3.0; 10]), 200);
+        assert!((s.sample(0, 300).unwrap().position.x - 2.0).abs() < 1e-12, "only the newest two");
+        // Past the older chunk's end only the newest plans.
+        let s = s.replace(chunk(300, &[5.0; 20]), 300);
+        assert!((s.sample(0, 1_500).unwrap().position.x - 5.0).abs() < 1e-12);
+        let single = Schedule::with_execution(still, chunk(0, &[0.0; 10]), 0, 0, Execution::Ensemble { chunks: 1 });
+        let single = single.replace(chunk(100, &[1.0; 10]), 100);
+        assert_eq!(single.sample(0, 300).unwrap().position.x, 1.0, "one chunk: the newest only");
     }
 
     #[test]

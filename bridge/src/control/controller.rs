@@ -19,11 +19,11 @@
 
 use flowactor_runtime::config::robot::{GripperConfig, RobotConfig};
 
-use super::chunk::{ActionChunk, ChunkError, Pose, Schedule};
+use super::chunk::{ActionChunk, ChunkError, Execution, Pose, Schedule};
 use crate::clock::{Nanos, ms_to_nanos};
 use crate::kinematics::Joints;
 use crate::observation::{ArmSample, HandPose, MAX_ARMS, MAX_CAMERAS};
-use crate::safety::{ArmState, Interventions, SafetyError, SafetyLayer, Target};
+use crate::safety::{ArmState, Interventions, SafetyError, SafetyLayer, Target, VelocityLimit};
 
 /// Why the arms hold. A bitset: several can be true at once.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -101,7 +101,18 @@ impl HoldReasons {
     }
 }
 
-/// Timing of the controller.
+/// Where the IK starts from on each tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IkSeed {
+    /// The last command sent (after the safety layer): when the velocity limit holds the arm
+    /// back, this is behind the target, and the IK must cover the gap each tick.
+    PreviousCommand,
+    /// The last IK solution: the scheduled pose moves a little per tick, so the previous
+    /// solution is one small step from the new one and on the same branch.
+    PreviousSolution,
+}
+
+/// Timing and execution choices of the controller.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ControlSettings {
     /// The servo period (1 / `control_hz`).
@@ -112,6 +123,27 @@ pub struct ControlSettings {
     pub chunk_timeout: Nanos,
     /// How long a new chunk takes to blend in.
     pub blend: Nanos,
+    pub ik_seed: IkSeed,
+    /// How the safety layer shortens a step too fast for some joint.
+    pub velocity_limit: VelocityLimit,
+    /// How successive chunks make one plan.
+    pub execution: Execution,
+    pub gripper: GripperRule,
+}
+
+/// What the gripper is commanded, from the scheduled openness.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum GripperRule {
+    /// The openness as scheduled.
+    Continuous,
+    /// Fully open or fully closed: it closes when the openness falls below `close_below` and
+    /// opens when it rises above `open_above` (hysteresis: a value between keeps the state).
+    Threshold { close_below: f64, open_above: f64 },
+}
+
+impl GripperRule {
+    /// Closes below 0.4, opens above 0.6.
+    pub const THRESHOLD: Self = Self::Threshold { close_below: 0.4, open_above: 0.6 };
 }
 
 impl ControlSettings {
@@ -123,6 +155,10 @@ impl ControlSettings {
             stale_joint_state: ms_to_nanos(robot.safety.stale_joint_state_ms),
             chunk_timeout: ms_to_nanos(robot.safety.heartbeat_timeout_ms),
             blend,
+            ik_seed: IkSeed::PreviousCommand,
+            velocity_limit: VelocityLimit::Uniform,
+            execution: Execution::Blend,
+            gripper: GripperRule::Continuous,
         }
     }
 }
@@ -163,12 +199,23 @@ pub struct Status {
     /// Chunks accepted and refused so far.
     pub chunks_accepted: u64,
     pub chunks_refused: u64,
+    /// Per arm, this tick's IK: which seed won (0 is the warm start; `u8::MAX` when no IK ran)
+    /// and the largest joint change from the warm start to the solution (radians).
+    pub ik_seeds: [u8; MAX_ARMS],
+    pub ik_jumps: [f64; MAX_ARMS],
+    /// Per arm: how far (metres) the sent command's tool position is from the scheduled pose's
+    /// (0 while holding): what the velocity and speed limits left undone this tick.
+    pub tracking_errors: [f64; MAX_ARMS],
 }
 
 struct ArmControl {
     safety: SafetyLayer,
     gripper: GripperConfig,
     previous: Option<ArmState>,
+    /// The last IK solution (cleared by a hold).
+    solution: Option<Joints>,
+    /// The thresholded gripper's state ([`GripperRule::Threshold`]); `None` until first decided.
+    gripper_open: Option<bool>,
 }
 
 impl std::fmt::Debug for ArmControl {
@@ -202,7 +249,10 @@ impl Controller {
             .arms
             .iter()
             .take(MAX_ARMS)
-            .map(|a| Ok(ArmControl { safety: SafetyLayer::new(a, &robot.safety)?, gripper: a.gripper, previous: None }))
+            .map(|a| {
+                let safety = SafetyLayer::new(a, &robot.safety)?.with_velocity_limit(settings.velocity_limit);
+                Ok(ArmControl { safety, gripper: a.gripper, previous: None, solution: None, gripper_open: None })
+            })
             .collect::<Result<Vec<_>, SafetyError>>()?;
         Ok(Self {
             settings,
@@ -213,7 +263,7 @@ impl Controller {
             policy_fault: false,
             hold_since: Some(0),
             last_tick: None,
-            status: Status { holding: true, ..Status::default() },
+            status: Status { holding: true, ik_seeds: [u8::MAX; MAX_ARMS], ..Status::default() },
             shutting_down: false,
         })
     }
@@ -261,7 +311,10 @@ impl Controller {
         self.status.chunks_accepted += 1;
         self.schedule = Some(match self.schedule.take() {
             Some(s) => s.replace(chunk, now),
-            None => Schedule::from_still(self.commanded_poses(), chunk, now, self.settings.blend),
+            None => {
+                let st = &self.settings;
+                Schedule::with_execution(self.commanded_poses(), chunk, now, st.blend, st.execution)
+            }
         });
         Ok(())
     }
@@ -346,18 +399,45 @@ impl Controller {
         let (mut reasons, arms_bad, cams_bad) = self.watchdogs(now, inputs);
 
         let mut targets = [None::<Target>; MAX_ARMS];
+        let mut scheduled = [None::<Pose>; MAX_ARMS];
+        let (mut ik_seeds, mut ik_jumps) = ([u8::MAX; MAX_ARMS], [0.0; MAX_ARMS]);
         if reasons.is_empty()
             && let Some(schedule) = &self.schedule
         {
-            for (i, a) in self.arms.iter().enumerate() {
+            for (i, a) in self.arms.iter_mut().enumerate() {
                 let Some(pose) = schedule.sample(i, now) else {
                     reasons.insert(HoldReason::ChunkRanOut);
                     break;
                 };
-                let seed = a.previous.map(|p| p.joints).or(inputs.arms.get(i).copied().flatten().map(|s| s.joints));
-                match a.safety.kinematics().inverse(&pose.matrix(), &seed.unwrap_or_else(Joints::zeros)) {
+                let command = a.previous.map(|p| p.joints);
+                let warm = match self.settings.ik_seed {
+                    IkSeed::PreviousCommand => command,
+                    IkSeed::PreviousSolution => a.solution.or(command),
+                };
+                let seed =
+                    warm.or(inputs.arms.get(i).copied().flatten().map(|s| s.joints)).unwrap_or_else(Joints::zeros);
+                match a.safety.kinematics().inverse(&pose.matrix(), &seed) {
                     Ok(sol) => {
-                        targets[i] = Some(Target { joints: sol.joints, gripper_openness: pose.gripper_openness })
+                        ik_seeds[i] = u8::try_from(sol.seed).unwrap_or(u8::MAX - 1);
+                        ik_jumps[i] = (sol.joints - seed).amax();
+                        a.solution = Some(sol.joints);
+                        scheduled[i] = Some(pose);
+                        let gripper_openness = match self.settings.gripper {
+                            GripperRule::Continuous => pose.gripper_openness,
+                            GripperRule::Threshold { close_below, open_above } => {
+                                let o = pose.gripper_openness;
+                                let open = if o > open_above {
+                                    true
+                                } else if o < close_below {
+                                    false
+                                } else {
+                                    a.gripper_open.unwrap_or(o >= 0.5 * (close_below + open_above))
+                                };
+                                a.gripper_open = Some(open);
+                                if open { 1.0 } else { 0.0 }
+                            }
+                        };
+                        targets[i] = Some(Target { joints: sol.joints, gripper_openness })
                     }
                     Err(_) => {
                         reasons.insert(HoldReason::IkFailed);
@@ -375,12 +455,16 @@ impl Controller {
             // A hold ends only with a plan made after it began.
             self.schedule = None;
             self.chunk_accepted_at = None;
+            for a in &mut self.arms {
+                a.solution = None;
+            }
         } else {
             self.hold_since = None;
         }
 
         let mut commands = heapless::Vec::new();
         let mut interventions = [Interventions::default(); MAX_ARMS];
+        let mut tracking_errors = [0.0; MAX_ARMS];
         for (i, a) in self.arms.iter_mut().enumerate() {
             let measured = inputs.arms.get(i).copied().flatten();
             let measured_state = measured.map(|m| ArmState { joints: m.joints, gripper: m.gripper_joint });
@@ -402,6 +486,10 @@ impl Controller {
                 Ok(safe) if safe.command.joints.iter().all(|x| x.is_finite()) && safe.command.gripper.is_finite() => {
                     a.previous = Some(safe.command);
                     interventions[i] = safe.interventions;
+                    if let (false, Some(p)) = (holding, scheduled[i]) {
+                        tracking_errors[i] =
+                            (a.safety.kinematics().tool_position(&safe.command.joints) - p.position).norm();
+                    }
                     // Capacity: at most MAX_ARMS arms were configured.
                     let _ =
                         commands.push(ArmCommand { arm: i, command: safe.command, interventions: safe.interventions });
@@ -421,6 +509,9 @@ impl Controller {
             interventions,
             chunks_accepted: self.status.chunks_accepted,
             chunks_refused: self.status.chunks_refused,
+            ik_seeds: if holding { [u8::MAX; MAX_ARMS] } else { ik_seeds },
+            ik_jumps: if holding { [0.0; MAX_ARMS] } else { ik_jumps },
+            tracking_errors,
         };
         (commands, self.status)
     }
