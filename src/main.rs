@@ -419,7 +419,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", flowactor_runtime::report::error_chain(e.as_ref()));
             ExitCode::FAILURE
         }
     }

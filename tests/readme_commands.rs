@@ -75,3 +75,35 @@ fn check_accepts_the_shipped_configs() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(String::from_utf8_lossy(&out.stdout).lines().count(), 3);
 }
+
+#[test]
+fn a_broken_artifact_is_one_error_line_naming_the_file_once() {
+    let dir = std::env::temp_dir().join(format!("flowactor-broken-artifact-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::create_dir_all(&dir).unwrap();
+    let run = |model: &Path| {
+        let out = flowactor()
+            .args(["run", "--robot", "configs/aloha-sim.toml", "--instruction", "x", "--seconds", "1", "--model"])
+            .arg(model)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let missing = run(&dir);
+    assert_eq!(missing.matches("manifest.toml").count(), 1, "{missing}");
+    assert!(missing.contains("No such file"), "{missing}");
+    // A graph whose bytes changed after export.
+    let copy = dir.join("copy");
+    std::fs::create_dir_all(&copy).unwrap();
+    for f in ["manifest.toml", "encoder.onnx", "denoiser.onnx"] {
+        std::fs::copy(Path::new("assets/sim/compact-128").join(f), copy.join(f)).unwrap();
+    }
+    let mut bytes = std::fs::read(copy.join("encoder.onnx")).unwrap();
+    bytes.push(0);
+    std::fs::write(copy.join("encoder.onnx"), bytes).unwrap();
+    let corrupt = run(&copy);
+    assert_eq!(corrupt.matches("sha256").count(), 1, "{corrupt}");
+    assert!(corrupt.contains("encoder.onnx") && corrupt.contains("corrupted"), "{corrupt}");
+    std::fs::remove_dir_all(&dir).ok();
+}

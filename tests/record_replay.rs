@@ -437,13 +437,19 @@ fn replay_over_iceoryx2_records_back_to_the_source_frames() {
         assert!(rec.depth(t).unwrap() == src.depth(s).unwrap(), "frame {t}: depth differs from source frame {s}");
         assert_eq!(rec.intrinsics(t), src.intrinsics(s), "frame {t}: intrinsics");
         assert_eq!(rec.extrinsics(t), src.extrinsics(s), "frame {t}: extrinsics");
+        // Each arm's joint states arrive on their own topic, so a tick can sample one arm's newest
+        // state a moment before the other's arrives: each arm's joints are some source frame's,
+        // at most one frame apart.
         let j = rec.joints(t);
-        let matching = (0..source_frames).find(|&k| src.joints(k) == j);
-        let k = matching.unwrap_or_else(|| panic!("frame {t}: joints {j:?} are no source frame's"));
-        for a in 0..2 {
-            let (got, want) = (rec.ee_pose(t)[a * 8 + 7], src.ee_pose(k)[a * 8 + 7]);
+        let mut frames = [0usize; 2];
+        for (a, f) in frames.iter_mut().enumerate() {
+            let arm = |k: usize| src.joints(k)[a * 7..(a + 1) * 7].to_vec();
+            let matching = (0..source_frames).find(|&k| arm(k) == j[a * 7..(a + 1) * 7]);
+            *f = matching.unwrap_or_else(|| panic!("frame {t} arm {a}: joints {j:?} are no source frame's"));
+            let (got, want) = (rec.ee_pose(t)[a * 8 + 7], src.ee_pose(*f)[a * 8 + 7]);
             assert!((got - want).abs() < 1e-5, "frame {t} arm {a}: openness {got} vs {want}");
         }
+        assert!(frames[0].abs_diff(frames[1]) <= 1, "frame {t}: arms from source frames {frames:?}");
     }
     assert!(seen.len() >= 5, "the recording followed the replay: source frames {seen:?}");
     std::fs::remove_dir_all(&dir).ok();

@@ -105,7 +105,7 @@ fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", flowactor_runtime::report::error_chain(e.as_ref()));
             ExitCode::FAILURE
         }
     }

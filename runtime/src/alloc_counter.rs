@@ -12,6 +12,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
 
+/// Held for the whole of each [`count`].
+static COUNT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 thread_local! {
     static COUNTING: Cell<bool> = const { Cell::new(false) };
 }
@@ -48,6 +51,9 @@ unsafe impl GlobalAlloc for CountingAllocator {
 /// Runs `f` and returns its result with the number of heap allocations this thread made in it
 /// (zero unless [`CountingAllocator`] is the global allocator).
 pub fn count<R>(f: impl FnOnce() -> R) -> (R, usize) {
+    // One count at a time: the total is shared, so two tests counting at once (the test harness
+    // runs them on parallel threads) would see each other's allocations.
+    let _one = COUNT_LOCK.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
     let before = ALLOCATIONS.load(Ordering::Relaxed);
     COUNTING.with(|c| c.set(true));
     let r = f();

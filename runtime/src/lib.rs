@@ -12,7 +12,8 @@
 //!   reference executor;
 //! - [`config`]: the typed robot, policy and training configurations read from `configs/`;
 //! - [`language`]: the fallback instruction features (training and the robot compute the same);
-//! - `episode` (cargo feature `episodes`): the recorded-episode store the bridge writes and training reads.
+//! - `episode` (cargo feature `episodes`): the recorded-episode store the bridge writes and training reads;
+//! - [`report`]: an error and its causes as one line, each cause once (what the tools print).
 //!
 //! It must never depend on a training framework (Burn) or a transport (Zenoh, iceoryx2): the
 //! `export` and `bridge` crates depend on it, never the reverse.
@@ -30,6 +31,7 @@ pub mod geometry;
 pub mod language;
 pub(crate) mod native;
 pub mod policy;
+pub mod report;
 
 pub use native::{KERNEL_ENV, KernelError, KernelKind, PlanError, RunError, StaticGraph};
 pub use policy::{

@@ -286,6 +286,15 @@ pub struct SafetyConfig {
     pub stale_joint_state_ms: f64,
     /// Without a heartbeat from the policy side for this long (milliseconds), the arms hold.
     pub heartbeat_timeout_ms: f64,
+    /// The operator's enable is a dead-man switch: a `true` enables motion for this long
+    /// (milliseconds) after it arrives; the operator's publisher refreshes it (20 Hz or faster
+    /// for the default).
+    #[serde(default = "default_enable_timeout_ms")]
+    pub enable_timeout_ms: f64,
+    /// The arms hold when a measured joint trails the last command by more than this (radians):
+    /// a collision, a blocked joint or a servo that stopped following.
+    #[serde(default = "default_max_tracking_error")]
+    pub max_tracking_error: f64,
     /// Joint targets stay this far inside the joint limits (radians).
     pub joint_limit_margin: f64,
     /// Fraction of each joint's velocity limit the commands may use (0, 1].
@@ -299,6 +308,14 @@ pub struct SafetyConfig {
     /// Predicted tool positions outside this box (world frame, metres) are rejected.
     pub workspace_min: [f64; 3],
     pub workspace_max: [f64; 3],
+}
+
+fn default_enable_timeout_ms() -> f64 {
+    250.0
+}
+
+fn default_max_tracking_error() -> f64 {
+    0.5
 }
 
 fn topic(key: &str, t: &str) -> Result<(), Invalid> {
@@ -415,6 +432,8 @@ impl Validate for RobotConfig {
         positive("safety.stale_camera_ms", s.stale_camera_ms)?;
         positive("safety.stale_joint_state_ms", s.stale_joint_state_ms)?;
         positive("safety.heartbeat_timeout_ms", s.heartbeat_timeout_ms)?;
+        positive("safety.enable_timeout_ms", s.enable_timeout_ms)?;
+        positive("safety.max_tracking_error", s.max_tracking_error)?;
         non_negative("safety.joint_limit_margin", s.joint_limit_margin)?;
         positive("safety.velocity_scale", s.velocity_scale)?;
         fraction("safety.velocity_scale", s.velocity_scale, true)?;
