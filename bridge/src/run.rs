@@ -219,6 +219,7 @@ pub fn run(
     let n_cams = robot.cameras.len().min(MAX_CAMERAS);
     let mut arms: [Option<ArmSample>; MAX_ARMS] = [None; MAX_ARMS];
     let mut cams: [Option<Nanos>; MAX_CAMERAS] = [None; MAX_CAMERAS];
+    let mut enable = None;
     let (mut seen_arms, mut seen_cams) = ([0u64; MAX_ARMS], [0u64; MAX_CAMERAS]);
     let mut report = RunReport::default();
     let start = Instant::now();
@@ -256,11 +257,10 @@ pub fn run(
                 cams[i] = Some(received);
             }
         }
-        let inputs = ControlInputs {
-            arms: &arms[..n_arms],
-            cameras_received: &cams[..n_cams],
-            operator_enabled: io.operator_enabled(),
-        };
+        if let Some(e) = io.enable_input() {
+            enable = Some(e);
+        }
+        let inputs = ControlInputs { arms: &arms[..n_arms], cameras_received: &cams[..n_cams], enable };
         let (commands, status) = ctl.tick(now, &inputs);
         let unix = unix_ns();
         for c in &commands {

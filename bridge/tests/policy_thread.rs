@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 
 use flowactor_bridge::clock::{Clock, MS, MonotonicClock};
 use flowactor_bridge::control::{
-    ActionChunk, ControlInputs, ControlSettings, Controller, HandAction, HoldReason, Policy, PolicyError, PolicyWorker,
-    WorkerSettings,
+    ActionChunk, ControlInputs, ControlSettings, Controller, Enable, HandAction, HoldReason, Policy, PolicyError,
+    PolicyWorker, WorkerSettings,
 };
 use flowactor_bridge::handoff::{Latest, Mailbox};
 use flowactor_bridge::kinematics::{Joints, START_ARM_POSE};
@@ -131,7 +131,7 @@ fn run(policy: SlowPolicy, seconds: f64) -> Outcome {
             seen[2] = s;
             cams[0] = Some(v);
         }
-        let inputs = ControlInputs { arms: &arms, cameras_received: &cams, operator_enabled: true };
+        let inputs = ControlInputs { arms: &arms, cameras_received: &cams, enable: Enable::at(now) };
         let (_, status) = ctl.tick(now, &inputs);
         ran |= !status.holding;
         max_tick = max_tick.max(t0.elapsed());

@@ -58,10 +58,10 @@ fn commands_status_and_operator_input_reach_the_other_side() {
     let status = LatestSubscriber::<StringMsg>::declare(&driver, &keys, STATUS_TOPIC, clock.clone()).unwrap();
     let mut enable = RosPublisher::<BoolMsg>::declare(&driver, &keys, ENABLE_TOPIC, 1, Delivery::Block).unwrap();
 
-    assert!(!io.operator_enabled(), "no operator input yet: disabled");
+    assert!(io.enable_input().is_none(), "no operator input yet");
     wait_for("the enable subscriber", || enable.has_subscribers());
     enable.publish(&BoolMsg { data: true }, 0).unwrap();
-    wait_for("enable", || io.operator_enabled());
+    wait_for("enable", || io.enable_input().is_some_and(|e| e.on));
 
     let cmd = ArmCommand {
         arm: 1,

@@ -1,7 +1,9 @@
 #![allow(clippy::unwrap_used)]
 //! Watchdogs on a controllable clock: every hold starts within 100 ms of its input going stale
-//! (one 20 ms tick in fact), commands during a hold never go beyond the measured position, and
-//! control resumes only once the inputs are fresh again and a chunk newer than the hold arrives.
+//! (one 20 ms tick in fact), the operator's enable included (a dead-man switch that expires), and
+//! a joint that trails its command holds at once; commands during a hold never go beyond the
+//! measured position, and control resumes only once the inputs are fresh again and a chunk newer
+//! than the hold arrives.
 
 mod support;
 
@@ -140,4 +142,45 @@ fn non_finite_joint_state_holds_and_never_publishes_nan() {
     for c in &cmds {
         assert!(c.command.joints.iter().all(|x| x.is_finite()) && c.command.gripper.is_finite());
     }
+}
+
+#[test]
+fn an_enable_that_is_not_refreshed_expires_within_one_tick_of_its_timeout() {
+    let mut rig = running_rig();
+    let timeout = flowactor_bridge::clock::ms_to_nanos(rig.robot.safety.enable_timeout_ms);
+    let last = rig.enable_received;
+    // The operator's publisher stops (a dead-man switch let go, or its link died); the policy
+    // keeps planning.
+    rig.operator_live = false;
+    rig.run(2 * timeout, true);
+    let held = rig.first_hold_since(last, HoldReason::EnableExpired).unwrap();
+    assert!(held > last + timeout && held <= last + timeout + PERIOD, "expired at {held}, last enable {last}");
+    assert!(rig.history.iter().filter(|(t, ..)| *t < held && *t > last).all(|(_, s, _)| !s.holding));
+    let (s, _) = rig.tick();
+    let mut text = String::new();
+    flowactor_bridge::control::status_text(&s, &mut text);
+    assert!(text.contains("state=hold") && text.contains("enable_expired"), "{text}");
+    // Refreshed again, motion resumes with a new chunk.
+    rig.operator_live = true;
+    rig.run(300 * MS, true);
+    assert!(rig.first_run_since(rig.now - 200 * MS).is_some());
+}
+
+#[test]
+fn a_joint_that_trails_its_command_holds_the_arms_on_the_next_tick() {
+    let mut rig = running_rig();
+    let limit = rig.robot.safety.max_tracking_error;
+    // A collision pushes the left arm's shoulder away from where it was commanded.
+    rig.measured[0].joints[1] += limit + 0.1;
+    let pushed = rig.measured[0].joints;
+    let (s, cmds) = rig.tick();
+    assert!(s.holding && s.reasons.contains(HoldReason::TrackingError), "{:?}", s.reasons.iter().collect::<Vec<_>>());
+    assert_eq!(s.arms_affected & 1, 1);
+    assert!(s.joint_lags[0] > limit && s.joint_lags[1] < 1e-9, "{:?}", s.joint_lags);
+    // Held as every hold is: toward where the arm is measured, not back against the obstacle.
+    let left = cmds.iter().find(|c| c.arm == 0).unwrap();
+    assert!((left.command.joints - pushed).amax() < limit + 0.1, "{:?} vs {pushed:?}", left.command.joints);
+    let mut text = String::new();
+    flowactor_bridge::control::status_text(&s, &mut text);
+    assert!(text.contains("tracking_error"), "{text}");
 }

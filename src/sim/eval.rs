@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use flowactor_bridge::clock::{Nanos, ms_to_nanos};
-use flowactor_bridge::control::{ControlInputs, ControlSettings, Controller, Policy};
+use flowactor_bridge::control::{ControlInputs, ControlSettings, Controller, Enable, Policy};
 use flowactor_bridge::kinematics::JOINT_COUNT;
 use flowactor_bridge::observation::{MAX_CAMERAS, ObservationAssembler, ObservationSettings};
 use flowactor_bridge::safety::Intervention;
@@ -130,6 +130,8 @@ pub struct TaskEval {
     pub ik_jumps: u64,
     /// Per running arm-tick: how far the command's tool position is from the schedule's (m).
     pub tracking_m: Vec<f64>,
+    /// The largest lag of a measured joint behind the last command (radians), over every tick.
+    pub joint_lag_max: f64,
     /// Oracle runs: seeds the expert itself failed on its own simulator.
     pub expert_failures: Vec<u64>,
 }
@@ -156,7 +158,8 @@ impl TaskEval {
             names.iter().zip(&self.velocity_limited_joints).map(|(n, c)| format!("{n} {c}")).collect();
         format!(
             "velocity-limited on {limited} of {} ticks ({:.1}%; by joint: {}); IK from a cold seed on {} arm-ticks, \
-             jumps over {IK_JUMP_RAD} rad on {}; command behind the schedule by median {:.1} mm, p99 {:.1} mm, max {:.1} mm",
+             jumps over {IK_JUMP_RAD} rad on {}; command behind the schedule by median {:.1} mm, p99 {:.1} mm, max {:.1} mm; \
+             measured joints behind the command by at most {:.3} rad",
             self.ticks,
             100.0 * limited as f64 / self.ticks.max(1) as f64,
             joints.join(", "),
@@ -165,6 +168,7 @@ impl TaskEval {
             1e3 * quantile(&self.tracking_m, 0.5),
             1e3 * quantile(&self.tracking_m, 0.99),
             1e3 * self.tracking_m.iter().copied().fold(0.0, f64::max),
+            self.joint_lag_max,
         )
     }
 
@@ -333,7 +337,7 @@ fn episode(
             }
         }
         let arm_opts: Vec<_> = arms.iter().copied().map(Some).collect();
-        let inputs = ControlInputs { arms: &arm_opts, cameras_received: &cams[..n_cams], operator_enabled: true };
+        let inputs = ControlInputs { arms: &arm_opts, cameras_received: &cams[..n_cams], enable: Enable::at(now) };
         let (commands, status) = ctl.tick(now, &inputs);
         r.ticks += 1;
         r.held_ticks += u64::from(status.holding);
@@ -350,6 +354,7 @@ fn episode(
             r.ik_jumps += status.ik_jumps.iter().take(arms).filter(|&&j| j > IK_JUMP_RAD).count() as u64;
             r.tracking_m.extend(status.tracking_errors.iter().take(arms));
         }
+        r.joint_lag_max = status.joint_lags.iter().take(commands.len()).fold(r.joint_lag_max, |m, &l| m.max(l));
         let line = link.advance(&commands, t + 1, (t + 1) % s.camera_every == 0)?;
         reward = line.highest_reward()?;
         if line.success() {

@@ -42,10 +42,14 @@ pub enum HoldReason {
     IkFailed = 1 << 10,
     /// The loop is stopping (Ctrl-C or the end of the run): the last ticks hold the arms.
     Shutdown = 1 << 11,
+    /// The operator's last `true` is older than the enable timeout (a dead-man switch let go).
+    EnableExpired = 1 << 12,
+    /// A measured joint trails the last command by more than the tracking limit.
+    TrackingError = 1 << 13,
 }
 
 impl HoldReason {
-    pub const ALL: [HoldReason; 12] = [
+    pub const ALL: [HoldReason; 14] = [
         HoldReason::OperatorDisabled,
         HoldReason::JointStateMissing,
         HoldReason::JointStateStale,
@@ -58,6 +62,8 @@ impl HoldReason {
         HoldReason::PolicyNonFinite,
         HoldReason::IkFailed,
         HoldReason::Shutdown,
+        HoldReason::EnableExpired,
+        HoldReason::TrackingError,
     ];
 
     /// The name on the status topic.
@@ -75,6 +81,8 @@ impl HoldReason {
             HoldReason::PolicyNonFinite => "policy_non_finite",
             HoldReason::IkFailed => "ik_failed",
             HoldReason::Shutdown => "shutdown",
+            HoldReason::EnableExpired => "enable_expired",
+            HoldReason::TrackingError => "tracking_error",
         }
     }
 }
@@ -129,6 +137,10 @@ pub struct ControlSettings {
     /// How successive chunks make one plan.
     pub execution: Execution,
     pub gripper: GripperRule,
+    /// How long an operator's `true` enables motion.
+    pub enable_timeout: Nanos,
+    /// Largest lag of a measured joint behind the last command before the arms hold (radians).
+    pub max_tracking_error: f64,
 }
 
 /// What the gripper is commanded, from the scheduled openness.
@@ -159,6 +171,8 @@ impl ControlSettings {
             velocity_limit: VelocityLimit::Uniform,
             execution: Execution::Blend,
             gripper: GripperRule::Continuous,
+            enable_timeout: ms_to_nanos(robot.safety.enable_timeout_ms),
+            max_tracking_error: robot.safety.max_tracking_error,
         }
     }
 }
@@ -170,7 +184,22 @@ pub struct ControlInputs<'a> {
     pub arms: &'a [Option<ArmSample>],
     /// When the newest frame of each camera was received (bridge time).
     pub cameras_received: &'a [Option<Nanos>],
-    pub operator_enabled: bool,
+    /// The operator's newest enable input (`None`: none yet).
+    pub enable: Option<Enable>,
+}
+
+/// An operator enable input: its value and when it was received (bridge time).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Enable {
+    pub on: bool,
+    pub received: Nanos,
+}
+
+impl Enable {
+    /// Enabled as of `now`: for loops without an operator (lockstep evaluation, tests).
+    pub fn at(now: Nanos) -> Option<Self> {
+        Some(Self { on: true, received: now })
+    }
 }
 
 /// One arm's command for this tick.
@@ -206,6 +235,9 @@ pub struct Status {
     /// Per arm: how far (metres) the sent command's tool position is from the scheduled pose's
     /// (0 while holding): what the velocity and speed limits left undone this tick.
     pub tracking_errors: [f64; MAX_ARMS],
+    /// Per arm: the largest lag of a measured joint behind the last command sent (radians; 0
+    /// before the first command), which [`HoldReason::TrackingError`] limits.
+    pub joint_lags: [f64; MAX_ARMS],
 }
 
 struct ArmControl {
@@ -336,8 +368,20 @@ impl Controller {
         let st = &self.settings;
         let mut r = HoldReasons::default();
         let (mut arms_bad, mut cams_bad) = (0u8, 0u8);
-        if !inputs.operator_enabled {
-            r.insert(HoldReason::OperatorDisabled);
+        match inputs.enable {
+            Some(Enable { on: true, received }) if now.saturating_sub(received) > st.enable_timeout => {
+                r.insert(HoldReason::EnableExpired)
+            }
+            Some(Enable { on: true, .. }) => {}
+            Some(Enable { on: false, .. }) | None => r.insert(HoldReason::OperatorDisabled),
+        }
+        for (i, a) in self.arms.iter().enumerate() {
+            if let (Some(sent), Some(m)) = (a.previous, inputs.arms.get(i).copied().flatten())
+                && (m.joints - sent.joints).amax() > st.max_tracking_error
+            {
+                r.insert(HoldReason::TrackingError);
+                arms_bad |= 1 << i;
+            }
         }
         for i in 0..self.arms.len() {
             match inputs.arms.get(i).copied().flatten() {
@@ -397,6 +441,12 @@ impl Controller {
         self.last_tick = Some(now);
         let dt = dt_ns as f64 * 1e-9;
         let (mut reasons, arms_bad, cams_bad) = self.watchdogs(now, inputs);
+        let mut joint_lags = [0.0; MAX_ARMS];
+        for ((lag, a), m) in joint_lags.iter_mut().zip(&self.arms).zip(inputs.arms) {
+            if let (Some(sent), Some(m)) = (a.previous, m) {
+                *lag = (m.joints - sent.joints).amax();
+            }
+        }
 
         let mut targets = [None::<Target>; MAX_ARMS];
         let mut scheduled = [None::<Pose>; MAX_ARMS];
@@ -512,6 +562,7 @@ impl Controller {
             ik_seeds: if holding { [u8::MAX; MAX_ARMS] } else { ik_seeds },
             ik_jumps: if holding { [0.0; MAX_ARMS] } else { ik_jumps },
             tracking_errors,
+            joint_lags,
         };
         (commands, self.status)
     }

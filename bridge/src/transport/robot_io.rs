@@ -19,12 +19,14 @@ use super::graph::{Endpoint, EndpointKind, GraphTokens};
 use super::zenoh_io::{Delivery, Keys, LatestSubscriber, RosPublisher, ZenohError};
 use crate::clock::{Clock, Nanos};
 use crate::codecs::{BoolMsg, CameraInfo, Image, JointGroupCommand, JointSingleCommand, JointState, StringMsg};
-use crate::control::{ArmCommand, Status, status_text};
+use crate::control::{ArmCommand, Enable, Status, status_text};
 use crate::observation::Frame;
 
 /// Our status/heartbeat topic: one `std_msgs/String` line per control tick.
 pub const STATUS_TOPIC: &str = "/flowactor/status";
-/// Operator input: `std_msgs/Bool`, `true` enables motion. Absent or `false` holds the arms.
+/// Operator input: `std_msgs/Bool`, `true` enables motion for the robot file's
+/// `safety.enable_timeout_ms` (a dead-man switch: the operator's publisher refreshes it). Absent,
+/// `false` or expired holds the arms.
 pub const ENABLE_TOPIC: &str = "/flowactor/enable";
 
 /// One camera's subscriptions.
@@ -138,9 +140,11 @@ impl RobotIo {
         self.status.publish(&self.status_msg, unix_ns)
     }
 
-    /// Whether the operator's newest input enables motion (none yet: disabled).
-    pub fn operator_enabled(&self) -> bool {
-        self.enable.latest().try_read(0, |r| r.message.data).is_some_and(|(_, on)| on)
+    /// The operator's newest enable input, without waiting: `None` when none has arrived or
+    /// the subscriber is writing one this instant (the caller keeps the last it read, so a busy
+    /// slot never reads as disabled).
+    pub fn enable_input(&self) -> Option<Enable> {
+        self.enable.latest().try_read(0, |r| Enable { on: r.message.data, received: r.received }).map(|(_, e)| e)
     }
 }
 

@@ -4,7 +4,7 @@
 
 use flowactor_bridge::clock::{MS, Nanos};
 use flowactor_bridge::control::{
-    ActionChunk, ArmCommand, ControlInputs, ControlSettings, Controller, HandAction, Status,
+    ActionChunk, ArmCommand, ControlInputs, ControlSettings, Controller, Enable, HandAction, Status,
 };
 use flowactor_bridge::kinematics::{Joints, START_ARM_POSE};
 use flowactor_bridge::observation::{ArmSample, MAX_ARMS};
@@ -18,6 +18,9 @@ pub struct Rig {
     pub measured: [ArmSample; MAX_ARMS],
     pub camera_received: Option<Nanos>,
     pub operator_enabled: bool,
+    /// The operator's publisher refreshes its input every tick while true.
+    pub operator_live: bool,
+    pub enable_received: Nanos,
     /// Joint states stop updating while false.
     pub joints_live: bool,
     pub camera_live: bool,
@@ -42,6 +45,8 @@ impl Rig {
             measured: [s; MAX_ARMS],
             camera_received: None,
             operator_enabled: true,
+            operator_live: true,
+            enable_received: 0,
             joints_live: true,
             camera_live: true,
             history: Vec::new(),
@@ -86,7 +91,11 @@ impl Rig {
         }
         let arms = [Some(self.measured[0]), Some(self.measured[1])];
         let cams = [self.camera_received];
-        let inputs = ControlInputs { arms: &arms, cameras_received: &cams, operator_enabled: self.operator_enabled };
+        if self.operator_live {
+            self.enable_received = self.now - MS;
+        }
+        let enable = Some(Enable { on: self.operator_enabled, received: self.enable_received });
+        let inputs = ControlInputs { arms: &arms, cameras_received: &cams, enable };
         let (cmds, status) = self.ctl.tick(self.now, &inputs);
         let cmds: Vec<ArmCommand> = cmds.into_iter().collect();
         if self.joints_live {
