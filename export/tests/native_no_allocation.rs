@@ -66,6 +66,8 @@ fn steps_without_allocation(name: &str, cameras: usize, steps: usize) {
 
 #[test]
 fn control_steps_allocate_nothing_on_the_native_plan() {
-    steps_without_allocation("compact", 1, 1000);
-    steps_without_allocation("peract2", 1, 100);
+    // Every step runs the same plan, so a few hundred steps show a per-step allocation as well
+    // as thousands would; CI runs this once per kernel kind.
+    steps_without_allocation("compact", 1, 200);
+    steps_without_allocation("peract2", 1, 20);
 }
