@@ -134,8 +134,8 @@ pub fn run(root: &Path) -> Result<Report> {
         t_unproject.push((t1 - t0).as_secs_f64() * 1e6);
         t_lift.push(t1.elapsed().as_secs_f64() * 1e6);
     }
-    report.unproject_median_us = median(&mut t_unproject);
-    report.lift_median_us = median(&mut t_lift);
+    report.unproject_median_us = flowactor_runtime::stats::quantile(&t_unproject, 0.5);
+    report.lift_median_us = flowactor_runtime::stats::quantile(&t_lift, 0.5);
     println!(
         "   per camera frame ({runs} runs): unproject median {:.0} us, lift median {:.0} us",
         report.unproject_median_us, report.lift_median_us
@@ -156,11 +156,6 @@ pub fn run(root: &Path) -> Result<Report> {
     report.closed_loop = Some(crate::demo_loop::run(root)?);
     println!("\nall checks passed");
     Ok(report)
-}
-
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }
 
 /// Ray-casts a table top (z = 0) with a cube resting on it. Returns the depth image (along the

@@ -33,7 +33,7 @@ use flowactor_runtime::episode::EpisodeStore;
 use flowactor_runtime::policy::Engine;
 
 use crate::policy::{AdapterOptions, ArtifactPolicy};
-use crate::sim::eval::{Driver, EvalSettings, TaskEval, artifact_image_size, evaluate};
+use crate::sim::eval::{Driver, EvalSettings, TaskEval, evaluate};
 use crate::sim::{quantile, sim_python, with_camera_size};
 
 /// The committed artifact and episode, relative to the repository root.
@@ -75,7 +75,11 @@ impl Policy for Timed {
 pub fn run(root: &Path) -> Result<LoopReport> {
     let artifact = root.join(ARTIFACT);
     let episode = root.join(EPISODE);
-    let size = artifact_image_size(&artifact)?;
+    let manifest = crate::policy::artifact_manifest(&artifact)?;
+    let [h, w] = manifest.image_size;
+    let size = [u32::try_from(w)?, u32::try_from(h)?];
+    // The artifact says how its chunks are executed, as `flowactor run` and `eval` read it.
+    let (chunk_step, choices) = crate::policy::execution_choices(&manifest.execution);
     let robot = with_camera_size(&load::<RobotConfig>(root.join("configs/aloha-sim.toml"))?, Some(size));
     let mut report = LoopReport::default();
 
@@ -96,14 +100,8 @@ pub fn run(root: &Path) -> Result<LoopReport> {
     let driver_session = open_session(&driver_robot.transport.zenoh)?;
 
     let text = crate::sim::instruction("transfer_cube")?;
-    let options = AdapterOptions {
-        engine: Engine::Native,
-        threads: 0,
-        seed: 0,
-        chunk_step: ms_to_nanos(100.0),
-        pin_workers: false,
-        kernel: None,
-    };
+    let options =
+        AdapterOptions { engine: Engine::Native, threads: 0, seed: 0, chunk_step, pin_workers: false, kernel: None };
     let inner = ArtifactPolicy::open(&artifact, &bridge_robot, text, options)?;
     let history_len = inner.nhist();
     let times = Arc::new(Mutex::new(Vec::with_capacity(4096)));
@@ -141,7 +139,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
     };
     let settings = RunSettings {
         hash,
-        blend: ms_to_nanos(100.0),
+        execution: choices,
         alignment_tolerance: ms_to_nanos(60.0),
         history_len,
         // The replay waits for the bridge's subscriptions, then plays; a second more shows the hold.
@@ -184,7 +182,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
         println!("   the simulator's Python environment is missing: run sim/setup.sh to add this part; skipped");
         return Ok(report);
     }
-    let control = ControlSettings::from_robot(&robot, ms_to_nanos(100.0));
+    let control = ControlSettings::from_robot(&robot, choices);
     let results = evaluate(&EvalSettings {
         root: root.to_path_buf(),
         robot,
@@ -197,7 +195,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
         threads: 0,
         pin_workers: false,
         seed: 0,
-        chunk_step: ms_to_nanos(100.0),
+        chunk_step,
         control,
         kernel: None,
         strip_dir: None,

@@ -55,6 +55,7 @@ pub fn check_config(path: &Path) -> Result<String> {
     Ok(match ConfigKind::detect(path)? {
         ConfigKind::Robot => {
             let r: RobotConfig = load(path)?;
+            flowactor_bridge::run::check_runnable(&r).with_context(|| path.display().to_string())?;
             format!(
                 "robot `{}`: {} camera(s), {} arm(s), control {} Hz",
                 r.name,

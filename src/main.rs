@@ -5,8 +5,9 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 use flowactor::robot::{self, Endpoints};
-use flowactor_bridge::control::ControlSettings;
-use flowactor_runtime::config::RobotConfig;
+use flowactor_bridge::clock::Nanos;
+use flowactor_bridge::control::ExecutionChoices;
+use flowactor_runtime::artifact::{ExecutionSpec, GripperSpec};
 
 #[derive(Debug, Parser)]
 #[command(name = "flowactor", version, about = "3D FlowMatch Actor on a Mobile ALOHA")]
@@ -132,8 +133,6 @@ enum Command {
         /// The oracle's steps per chunk.
         #[arg(long, default_value_t = 8)]
         oracle_horizon: usize,
-        #[command(flatten)]
-        execution: ExecutionArgs,
         #[arg(long, default_value_t = 50)]
         episodes: u32,
         /// First seed: pick seeds the demonstrations did not use.
@@ -160,13 +159,21 @@ enum Command {
 /// Camera frames of an oracle's evaluation (width, height).
 const ORACLE_CAMERA_SIZE: [u32; 2] = [64, 64];
 
-/// How the controller executes chunks (`eval`); each left out keeps the controller's default.
+/// How the controller executes chunks (`run`, `eval`); each left out keeps the artifact's
+/// `execution` (an oracle: the defaults).
 #[derive(Debug, Args)]
 struct ExecutionArgs {
-    /// IK warm start: `previous-solution` or `previous-command`.
+    /// Time between the policy's trajectory steps (training's trajectory_interval / fps).
+    #[arg(long)]
+    chunk_step_ms: Option<f64>,
+    /// How long a new chunk takes to blend in.
+    #[arg(long)]
+    blend_ms: Option<f64>,
+    /// IK warm start: `previous-command` (default) or `previous-solution`.
     #[arg(long)]
     ik_seed: Option<String>,
-    /// How a step too fast for a joint is shortened: `per-joint` or `uniform` (the whole step).
+    /// How a step too fast for a joint is shortened: `uniform` (the whole step; default) or
+    /// `per-joint`.
     #[arg(long)]
     velocity_limit: Option<String>,
     /// How chunks combine: `blend` (newest wins, blended in) or `ensemble:N` (mean of the newest N).
@@ -178,54 +185,59 @@ struct ExecutionArgs {
 }
 
 impl ExecutionArgs {
-    fn settings(&self, robot: &RobotConfig, blend_ms: f64) -> anyhow::Result<ControlSettings> {
-        use flowactor_bridge::control::{Execution, GripperRule, IkSeed, MAX_ENSEMBLE};
+    /// The artifact's `spec` with these flags over it: the chunk step and the controller's choices.
+    fn resolve(&self, spec: &ExecutionSpec) -> anyhow::Result<(Nanos, ExecutionChoices)> {
+        use flowactor_bridge::control::{IkSeed, MAX_ENSEMBLE};
         use flowactor_bridge::safety::VelocityLimit;
-        let mut s = ControlSettings::from_robot(robot, flowactor_bridge::clock::ms_to_nanos(blend_ms));
-        if let Some(v) = &self.ik_seed {
-            s.ik_seed = match v.as_str() {
-                "previous-solution" => IkSeed::PreviousSolution,
-                "previous-command" => IkSeed::PreviousCommand,
-                o => anyhow::bail!("--ik-seed `{o}`: expected previous-solution or previous-command"),
-            };
+        let mut spec = *spec;
+        if let Some(v) = self.chunk_step_ms {
+            spec.chunk_step_ms = v;
         }
-        if let Some(v) = &self.velocity_limit {
-            s.velocity_limit = match v.as_str() {
-                "per-joint" => VelocityLimit::PerJoint,
-                "uniform" => VelocityLimit::Uniform,
-                o => anyhow::bail!("--velocity-limit `{o}`: expected per-joint or uniform"),
-            };
+        if let Some(v) = self.blend_ms {
+            spec.blend_ms = v;
         }
         if let Some(v) = &self.execution {
-            s.execution = match v.split_once(':') {
-                None if v == "blend" => Execution::Blend,
+            spec.ensemble = match v.split_once(':') {
+                None if v == "blend" => 1,
                 Some(("ensemble", n)) => match n.parse::<usize>() {
-                    Ok(chunks) if (1..=MAX_ENSEMBLE).contains(&chunks) => Execution::Ensemble { chunks },
+                    Ok(chunks) if (1..=MAX_ENSEMBLE).contains(&chunks) => chunks,
                     _ => anyhow::bail!("--execution `{v}`: N must be 1..={MAX_ENSEMBLE}"),
                 },
                 _ => anyhow::bail!("--execution `{v}`: expected blend or ensemble:N"),
             };
         }
         if let Some(v) = &self.gripper {
-            s.gripper = match v.as_str() {
-                "threshold" => GripperRule::THRESHOLD,
-                "continuous" => GripperRule::Continuous,
+            spec.gripper = match v.as_str() {
+                "threshold" => GripperSpec::THRESHOLD,
+                "continuous" => GripperSpec::Continuous,
                 o => anyhow::bail!("--gripper `{o}`: expected threshold or continuous"),
             };
         }
-        Ok(s)
+        spec.validate().map_err(|(key, reason)| anyhow::anyhow!("--{}: {reason}", key.replace('_', "-")))?;
+        let (chunk_step, mut choices) = flowactor::policy::execution_choices(&spec);
+        if let Some(v) = &self.ik_seed {
+            choices.ik_seed = match v.as_str() {
+                "previous-solution" => IkSeed::PreviousSolution,
+                "previous-command" => IkSeed::PreviousCommand,
+                o => anyhow::bail!("--ik-seed `{o}`: expected previous-solution or previous-command"),
+            };
+        }
+        if let Some(v) = &self.velocity_limit {
+            choices.velocity_limit = match v.as_str() {
+                "per-joint" => VelocityLimit::PerJoint,
+                "uniform" => VelocityLimit::Uniform,
+                o => anyhow::bail!("--velocity-limit `{o}`: expected per-joint or uniform"),
+            };
+        }
+        Ok((chunk_step, choices))
     }
 }
 
 /// How a command runs a model artifact (`run`, `eval`).
 #[derive(Debug, Args)]
 struct PolicyArgs {
-    /// Time between the policy's trajectory steps (training's trajectory_interval / fps).
-    #[arg(long, default_value_t = 100.0)]
-    chunk_step_ms: f64,
-    /// How long a new chunk takes to blend in.
-    #[arg(long, default_value_t = 100.0)]
-    blend_ms: f64,
+    #[command(flatten)]
+    execution: ExecutionArgs,
     /// Seed of the denoising noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -329,15 +341,17 @@ fn main() -> ExitCode {
                 wait_for_subscribers,
             })
         }
-        Command::Run { robot: r, model, instruction, policy: p, alignment_ms, seconds, record } => {
+        Command::Run { robot: r, model, instruction, policy: p, alignment_ms, seconds, record } => (|| {
+            let spec = flowactor::policy::artifact_manifest(&model)?.execution;
+            let (chunk_step, execution) = p.execution.resolve(&spec)?;
             robot::run(&robot::RunArgs {
                 endpoints: r.endpoints(),
                 robot: r.robot,
                 model,
                 instruction,
                 ros: r.ros,
-                chunk_step_ms: p.chunk_step_ms,
-                blend_ms: p.blend_ms,
+                chunk_step,
+                execution,
                 alignment_ms,
                 seconds,
                 seed: p.seed,
@@ -347,7 +361,7 @@ fn main() -> ExitCode {
                 kernel: p.kernel,
                 record,
             })
-        }
+        })(),
         Command::Demos { sim, out, episodes, first_seed, camera_size, keep_failures } => (|| {
             let robot = flowactor::robot::load_robot(&sim.robot, &Endpoints::default())?;
             flowactor::sim::demos::record_demos(&flowactor::sim::demos::DemoSettings {
@@ -369,7 +383,6 @@ fn main() -> ExitCode {
             oracle,
             oracle_targets,
             oracle_horizon,
-            execution,
             episodes,
             first_seed,
             policy: p,
@@ -377,20 +390,24 @@ fn main() -> ExitCode {
         } => (|| {
             use flowactor::sim::eval::{Driver, OracleSettings};
             let robot = flowactor::robot::load_robot(&sim.robot, &Endpoints::default())?;
-            let (driver, robot) = match (model, oracle) {
+            let (driver, robot, spec) = match (model, oracle) {
                 (Some(model), _) => {
-                    let size = flowactor::sim::eval::artifact_image_size(&model)?;
-                    (Driver::Model(model), flowactor::sim::with_camera_size(&robot, Some(size)))
+                    let m = flowactor::policy::artifact_manifest(&model)?;
+                    let [h, w] = m.image_size;
+                    let size = [u32::try_from(w)?, u32::try_from(h)?];
+                    (Driver::Model(model), flowactor::sim::with_camera_size(&robot, Some(size)), m.execution)
                 }
                 (None, Some(kind)) => {
                     let o = OracleSettings { kind, targets: oracle_targets, horizon: oracle_horizon };
                     // An oracle does not look at the images: small frames keep rendering cheap.
-                    (Driver::Oracle(o), flowactor::sim::with_camera_size(&robot, Some(ORACLE_CAMERA_SIZE)))
+                    let robot = flowactor::sim::with_camera_size(&robot, Some(ORACLE_CAMERA_SIZE));
+                    (Driver::Oracle(o), robot, ExecutionSpec::default())
                 }
                 (None, None) => anyhow::bail!("eval needs --model or --oracle"),
             };
             let engine = p.engine.parse().map_err(|e: String| anyhow::anyhow!("--engine: {e}"))?;
-            let control = execution.settings(&robot, p.blend_ms)?;
+            let (chunk_step, choices) = p.execution.resolve(&spec)?;
+            let control = flowactor_bridge::control::ControlSettings::from_robot(&robot, choices);
             flowactor::sim::eval::evaluate(&flowactor::sim::eval::EvalSettings {
                 root: sim.root,
                 robot,
@@ -404,7 +421,7 @@ fn main() -> ExitCode {
                 pin_workers: p.pin_workers,
                 kernel: p.kernel,
                 seed: p.seed,
-                chunk_step: flowactor_bridge::clock::ms_to_nanos(p.chunk_step_ms),
+                chunk_step,
                 control,
                 strip_dir: strip,
             })

@@ -15,10 +15,13 @@
 
 use std::path::Path;
 
-use flowactor_bridge::clock::Nanos;
-use flowactor_bridge::control::{ActionChunk, HandAction, MAX_HORIZON, Policy, PolicyError};
+use flowactor_bridge::clock::{Nanos, ms_to_nanos};
+use flowactor_bridge::control::{
+    ActionChunk, Execution, ExecutionChoices, GripperRule, HandAction, MAX_HORIZON, Policy, PolicyError,
+};
 use flowactor_bridge::observation::{MAX_ARMS, MAX_CAMERAS, Observation};
 use flowactor_runtime::KernelKind;
+use flowactor_runtime::artifact::{ExecutionSpec, GripperSpec, Manifest};
 use flowactor_runtime::config::robot::{DepthEncoding, RobotConfig};
 use flowactor_runtime::geometry::{DepthRange, InvalidDepth};
 use flowactor_runtime::language::{FALLBACK_TOKENS, fallback_features};
@@ -54,6 +57,27 @@ struct Camera {
     /// The robot file's image size: what the camera publishes, what `intrinsics` are for.
     size: (u32, u32),
     intrinsics: [[f32; 3]; 3],
+}
+
+/// The manifest of the artifact at `dir`, verified as the runtime opens it.
+pub fn artifact_manifest(dir: &Path) -> anyhow::Result<Manifest> {
+    use anyhow::Context;
+    Ok(flowactor_runtime::artifact::Artifact::open(dir)
+        .with_context(|| format!("opening the artifact {}", dir.display()))?
+        .manifest)
+}
+
+/// The chunk step and the controller's choices that an artifact's `execution` stands for (the
+/// IK seed and the velocity limit are the controller's own defaults).
+pub fn execution_choices(spec: &ExecutionSpec) -> (Nanos, ExecutionChoices) {
+    let mut choices = ExecutionChoices::basic(ms_to_nanos(spec.blend_ms));
+    choices.execution =
+        if spec.ensemble <= 1 { Execution::Blend } else { Execution::Ensemble { chunks: spec.ensemble } };
+    choices.gripper = match spec.gripper {
+        GripperSpec::Continuous => GripperRule::Continuous,
+        GripperSpec::Threshold { close_below, open_above } => GripperRule::Threshold { close_below, open_above },
+    };
+    (ms_to_nanos(spec.chunk_step_ms), choices)
 }
 
 /// How the adapter loads the artifact.

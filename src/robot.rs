@@ -15,8 +15,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
-use flowactor_bridge::clock::ms_to_nanos;
+use flowactor_bridge::clock::{Nanos, ms_to_nanos};
 use flowactor_bridge::codecs::TypeHashMode;
+use flowactor_bridge::control::ExecutionChoices;
 use flowactor_bridge::record::{RecordProgress, RecordSettings};
 use flowactor_bridge::replay::{ReplayProgress, ReplaySettings};
 use flowactor_bridge::run::RunSettings;
@@ -188,8 +189,9 @@ pub struct RunArgs {
     pub instruction: String,
     pub ros: String,
     /// Time between the policy's trajectory steps (training's `trajectory_interval / fps`).
-    pub chunk_step_ms: f64,
-    pub blend_ms: f64,
+    pub chunk_step: Nanos,
+    /// How the controller executes the chunks.
+    pub execution: ExecutionChoices,
     pub alignment_ms: f64,
     pub seconds: Option<f64>,
     pub seed: u64,
@@ -213,7 +215,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         engine,
         threads: a.threads,
         seed: a.seed,
-        chunk_step: ms_to_nanos(a.chunk_step_ms),
+        chunk_step: a.chunk_step,
         pin_workers: a.pin_workers,
         kernel: a.kernel,
     };
@@ -221,7 +223,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let [encoder, denoiser] = policy.engines();
     let settings = RunSettings {
         hash,
-        blend: ms_to_nanos(a.blend_ms),
+        execution: a.execution,
         alignment_tolerance: ms_to_nanos(a.alignment_ms),
         history_len: policy.nhist(),
         duration: duration(a.seconds, "--seconds")?,
@@ -260,10 +262,11 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let recorded = recorder.map(|t| t.join());
     let report = result?;
     println!(
-        "ticks={} held_ticks={} commands={} publish_errors={} policy_steps={} policy_errors={} chunks_accepted={} chunks_refused={}",
+        "ticks={} held_ticks={} commands={} commands_superseded={} publish_errors={} policy_steps={} policy_errors={} chunks_accepted={} chunks_refused={}",
         report.ticks,
         report.held_ticks,
         report.commands,
+        report.commands_superseded,
         report.publish_errors,
         report.policy_steps,
         report.policy_errors,

@@ -219,6 +219,9 @@ fn scenario(engine: &str) {
     );
     assert!(checked[0] >= 50 && checked[1] >= 50, "commands at the servo rate while the episode played: {checked:?}");
     assert!(accepted >= 1, "the control loop accepted the artifact's chunks");
+    // Accepted chunks are not enough: the loop must have been in `run` (commands from the policy,
+    // not holds) for a part of the episode.
+    assert!(ran >= 3, "the policy drove the arms: {ran} of {} status lines said state=run", statuses.len());
     let final_status = statuses.last().unwrap();
     assert!(final_status.contains("state=hold") && final_status.contains("shutdown"), "{final_status}");
     let recorded = flowactor_runtime::episode::EpisodeStore::open(&recording).unwrap();

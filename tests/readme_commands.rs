@@ -107,3 +107,40 @@ fn a_broken_artifact_is_one_error_line_naming_the_file_once() {
     assert!(corrupt.contains("encoder.onnx") && corrupt.contains("corrupted"), "{corrupt}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn an_execution_flag_out_of_range_is_refused_by_name_before_anything_runs() {
+    for (flag, value) in
+        [("--execution", "ensemble:0"), ("--execution", "mean"), ("--gripper", "half"), ("--chunk-step-ms", "0")]
+    {
+        let out = flowactor()
+            .args(["run", "--robot", "configs/aloha-sim.toml", "--instruction", "x", "--seconds", "1"])
+            .args(["--model", "assets/sim/compact-128", flag, value])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{flag} {value} was accepted");
+        assert!(stderr.contains(flag) && stderr.lines().count() == 1, "{flag} {value}: {stderr}");
+    }
+}
+
+#[test]
+fn check_refuses_shared_memory_frames_the_layout_cannot_hold() {
+    let dir = std::env::temp_dir().join(format!("flowactor-cli-shm-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/mobile-aloha.toml")).unwrap();
+    assert!(text.contains("shared_memory_frames = false"));
+    let bad = dir.join("shm-robot.toml");
+    std::fs::write(&bad, text.replace("shared_memory_frames = false", "shared_memory_frames = true")).unwrap();
+    let out = flowactor().arg("check").arg(&bad).output().unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("shm-robot.toml")
+            && stderr.contains("transport.shared_memory_frames")
+            && stderr.contains("640x480"),
+        "{stderr}"
+    );
+}

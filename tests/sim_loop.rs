@@ -1,4 +1,4 @@
-//! The simulated ALOHA's loop through the `flowactor` library and command (issue 8): scripted
+//! The simulated ALOHA's loop through the `flowactor` library and command: scripted
 //! experts through the bridge's IK and safety layer, demonstrations recorded into an episode
 //! store, and closed-loop evaluation of the committed artifact. Needs the simulator's Python
 //! environment (`sim/setup.sh`, which `.ci/run` calls); without it these tests fail and say so.

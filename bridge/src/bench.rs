@@ -313,12 +313,10 @@ fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64) -> Result
     Ok(lat)
 }
 
-fn pct(sorted: &[u64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() - 1) as f64 * p).round() as usize;
-    sorted[i] as f64 / 1000.0
+/// The `p` quantile of latencies in nanoseconds, in microseconds.
+fn pct(latencies_ns: &[u64], p: f64) -> f64 {
+    let us: Vec<f64> = latencies_ns.iter().map(|&x| x as f64 / 1000.0).collect();
+    flowactor_runtime::stats::quantile(&us, p)
 }
 
 /// Measures every path with `frames` frames at `rate` Hz; the children are started as

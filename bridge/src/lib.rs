@@ -6,7 +6,7 @@
 //! zarr. It depends on `flowactor-runtime` (robot configuration, geometry, the policy) and never
 //! on the training crate.
 //!
-//! Built so far (issue 7, in part):
+//! Its modules:
 //!
 //! - [`kinematics`]: vx300s forward kinematics in the world frame and a damped-least-squares IK
 //!   that reports unreachable targets instead of dropping them;
@@ -22,6 +22,7 @@
 //!   alignment and staleness;
 //! - [`control`]: the policy thread, chunk scheduling and blending, the control tick with its
 //!   watchdogs; [`handoff`]: the lock-free mailbox and newest-sample slots between threads;
+//!   commands leave through a publisher thread ([`transport::command_link`]);
 //!   [`clock`]: the injectable time base;
 //! - [`run`]: the robot loop `flowactor run` calls: Zenoh topics, policy thread, control ticks;
 //! - [`record`]: episodes from the robot's topics into the zarr episode store, on a writer

@@ -4,7 +4,9 @@
 //! ([`RobotIo`]), feeds the policy thread's [`ObservationAssembler`] from the newest joint states
 //! and camera images, and runs the [`Controller`] every servo period on the calling thread:
 //! newest chunk from the mailbox, newest joint states and camera arrival times (never waiting for
-//! a lock), one tick, the arms' commands and the status line published.
+//! a lock), one tick, the arms' commands handed to the [`CommandLink`]'s publisher thread (a
+//! stalled link holds the arms instead of stopping this thread) and the status line published
+//! (best effort: it drops rather than waits).
 //!
 //! Camera frames come over Zenoh, or, with `transport.shared_memory_frames`, from iceoryx2: the
 //! frame subscribers are created on the policy thread (iceoryx2 ports are not `Send`), which
@@ -28,7 +30,8 @@ use flowactor_runtime::config::robot::RobotConfig;
 use crate::clock::{Clock, MonotonicClock, Nanos};
 use crate::codecs::TypeHashMode;
 use crate::control::{
-    ControlInputs, ControlSettings, Controller, Feed, FeedFactory, LocalFeed, Policy, PolicyWorker, WorkerSettings,
+    ControlInputs, ControlSettings, Controller, ExecutionChoices, Feed, FeedFactory, LocalFeed, Policy, PolicyWorker,
+    WorkerSettings,
 };
 use crate::handoff::Mailbox;
 use crate::observation::{
@@ -36,6 +39,7 @@ use crate::observation::{
     arm_sample_from_joint_state,
 };
 use crate::safety::SafetyError;
+use crate::transport::command_link::CommandLink;
 use crate::transport::frames::FrameSubscriber;
 use crate::transport::robot_io::{RobotIo, frame_from_images};
 use crate::transport::zenoh_io::{Keys, ZenohError};
@@ -45,8 +49,8 @@ use crate::transport::zenoh_io::{Keys, ZenohError};
 pub struct RunSettings {
     /// Type-hash mode of the drivers' ROS 2 distribution (ALOHA 2 runs Humble).
     pub hash: TypeHashMode,
-    /// How long a new chunk takes to blend in.
-    pub blend: Nanos,
+    /// How the controller executes the policy's chunks.
+    pub execution: ExecutionChoices,
     /// Largest spread of capture stamps in one observation.
     pub alignment_tolerance: Nanos,
     /// Proprioception history entries per observation (the policy's `nhist`).
@@ -60,7 +64,11 @@ pub struct RunSettings {
 pub struct RunReport {
     pub ticks: u64,
     pub held_ticks: u64,
+    /// Commands the drivers' link accepted.
     pub commands: u64,
+    /// Commands replaced by a newer one before the link could send them (a slow link), or not
+    /// handed over at all.
+    pub commands_superseded: u64,
     pub publish_errors: u64,
     pub chunks_accepted: u64,
     pub chunks_refused: u64,
@@ -80,6 +88,30 @@ pub enum RunError {
     Observation(#[from] ObservationError),
     #[error("the policy thread could not be started: {0}")]
     Spawn(#[from] std::io::Error),
+    #[error("robot `{robot}`: `{key}`: {reason}")]
+    Unrunnable { robot: String, key: String, reason: String },
+}
+
+/// Refuses a robot file the loop cannot run, naming the key: what the file's own validation
+/// cannot know because it depends on the bridge (the shared-memory frame layout's capacity).
+pub fn check_runnable(robot: &RobotConfig) -> Result<(), RunError> {
+    use crate::transport::frames::{FRAME_MAX_HEIGHT, FRAME_MAX_WIDTH};
+    if robot.transport.shared_memory_frames {
+        for c in &robot.cameras {
+            if c.width as usize > FRAME_MAX_WIDTH || c.height as usize > FRAME_MAX_HEIGHT {
+                return Err(RunError::Unrunnable {
+                    robot: robot.name.clone(),
+                    key: "transport.shared_memory_frames".into(),
+                    reason: format!(
+                        "camera `{}` publishes {}x{}, beyond the iceoryx2 frame layout's {FRAME_MAX_WIDTH}x{FRAME_MAX_HEIGHT}: \
+                         every frame would be refused (set it to false to take the drivers' Zenoh image topics)",
+                        c.name, c.width, c.height
+                    ),
+                });
+            }
+        }
+    }
+    Ok(())
 }
 
 fn unix_ns() -> i64 {
@@ -192,12 +224,18 @@ pub fn run(
     settings: &RunSettings,
     stop: &AtomicBool,
 ) -> Result<RunReport, RunError> {
+    check_runnable(robot)?;
     let clock = Arc::new(MonotonicClock::new());
     let keys = Keys::new(&robot.transport, settings.hash);
     let mut io = RobotIo::declare(session, robot, &keys, clock.clone())?;
+    // Commands go out from their own thread: a stalled link must not stop the control thread.
+    let publishers = io
+        .take_command_publishers()
+        .ok_or_else(|| RunError::Spawn(std::io::Error::other("the command publishers were already taken")))?;
+    let link = CommandLink::spawn(publishers, clock.clone())?;
     let obs_settings = ObservationSettings::from_robot(robot, settings.alignment_tolerance, settings.history_len);
     let assembler = ObservationAssembler::new(robot, obs_settings)?;
-    let mut ctl = Controller::new(robot, ControlSettings::from_robot(robot, settings.blend))?;
+    let mut ctl = Controller::new(robot, ControlSettings::from_robot(robot, settings.execution))?;
     let mailbox = Arc::new(Mailbox::new());
     let worker_settings = WorkerSettings {
         min_period: Duration::from_secs_f64(1.0 / robot.rates.policy_hz),
@@ -222,6 +260,7 @@ pub fn run(
     let mut enable = None;
     let (mut seen_arms, mut seen_cams) = ([0u64; MAX_ARMS], [0u64; MAX_CAMERAS]);
     let mut report = RunReport::default();
+    let mut status_errors = 0u64;
     let start = Instant::now();
     let mut next = start;
     let mut last_round = false;
@@ -260,17 +299,19 @@ pub fn run(
         if let Some(e) = io.enable_input() {
             enable = Some(e);
         }
-        let inputs = ControlInputs { arms: &arms[..n_arms], cameras_received: &cams[..n_cams], enable };
+        let inputs = ControlInputs {
+            arms: &arms[..n_arms],
+            cameras_received: &cams[..n_cams],
+            enable,
+            publish_busy_since: link.busy_since(),
+        };
         let (commands, status) = ctl.tick(now, &inputs);
         let unix = unix_ns();
         for c in &commands {
-            match io.publish_command(c, unix) {
-                Ok(()) => report.commands += 1,
-                Err(_) => report.publish_errors += 1,
-            }
+            link.send(c, unix);
         }
         if io.publish_status(&status, unix).is_err() {
-            report.publish_errors += 1;
+            status_errors += 1;
         }
         report.ticks += 1;
         report.held_ticks += u64::from(status.holding);
@@ -287,6 +328,12 @@ pub fn run(
         }
     }
     worker.stop();
+    // The last tick's hold commands still go out; a link stuck for longer is left behind.
+    let stats = link.stats();
+    let _ = link.finish(Duration::from_secs(1));
+    report.commands = stats.sent;
+    report.commands_superseded = stats.superseded + stats.missed;
+    report.publish_errors = stats.errors + status_errors;
     let s = ctl.status();
     report.chunks_accepted = s.chunks_accepted;
     report.chunks_refused = s.chunks_refused;

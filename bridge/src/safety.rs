@@ -26,7 +26,8 @@
 //! 6. A tool position outside the workspace box: hold, unless the arm is already outside and the
 //!    step brings it closer (so an arm can always come back).
 //! 7. Gripper openness clamped to [0, 1] and mapped to the motor angle
-//!    `joint_close + o * (joint_open - joint_close)` (ALOHA's unnormalize).
+//!    `joint_close + o * (joint_open - joint_close)` (ALOHA's unnormalize), then moved from the
+//!    reference by at most `max_gripper_speed` full strokes per second.
 
 use flowactor_runtime::config::robot::{ArmConfig, GripperConfig, SafetyConfig};
 use nalgebra::Vector3;
@@ -101,11 +102,13 @@ pub enum Intervention {
     WorkspaceRecovery = 1 << 8,
     /// The gripper openness was outside [0, 1] and was clamped.
     GripperClamped = 1 << 9,
+    /// The gripper's step was shortened to its speed limit.
+    GripperSpeed = 1 << 10,
 }
 
 impl Intervention {
     /// Every intervention, in bit order.
-    pub const ALL: [Intervention; 10] = [
+    pub const ALL: [Intervention; 11] = [
         Intervention::BadDt,
         Intervention::DtCapped,
         Intervention::NonFiniteTarget,
@@ -116,6 +119,7 @@ impl Intervention {
         Intervention::Workspace,
         Intervention::WorkspaceRecovery,
         Intervention::GripperClamped,
+        Intervention::GripperSpeed,
     ];
 
     /// A short reason for the status topic.
@@ -131,6 +135,7 @@ impl Intervention {
             Intervention::Workspace => "tool would leave the workspace box: holding",
             Intervention::WorkspaceRecovery => "tool outside the workspace box, moving back toward it",
             Intervention::GripperClamped => "gripper openness clamped into [0, 1]",
+            Intervention::GripperSpeed => "gripper step shortened to its speed limit",
         }
     }
 
@@ -213,6 +218,8 @@ pub struct SafetyLayer {
     /// `velocity_scale * max_velocity` per joint (radians per second).
     joint_speed: Joints,
     max_tool_speed: f64,
+    /// Largest gripper motor speed (radians per second).
+    gripper_speed: f64,
     workspace_min: Vector3<f64>,
     workspace_max: Vector3<f64>,
     gripper: GripperConfig,
@@ -251,10 +258,14 @@ impl SafetyLayer {
         if !(g.joint_open.is_finite() && g.joint_close.is_finite()) {
             return Err(bad("gripper.joint_open/joint_close", g.joint_open - g.joint_close));
         }
+        if !(safety.max_gripper_speed.is_finite() && safety.max_gripper_speed > 0.0) {
+            return Err(bad("max_gripper_speed", safety.max_gripper_speed));
+        }
         Ok(Self {
             kinematics,
             joint_speed,
             max_tool_speed: safety.max_tool_speed,
+            gripper_speed: safety.max_gripper_speed * (g.joint_open - g.joint_close).abs(),
             workspace_min,
             workspace_max,
             gripper: g,
@@ -398,7 +409,15 @@ impl SafetyLayer {
         if !(0.0..=1.0).contains(&o) {
             iv.insert(Intervention::GripperClamped);
         }
-        let command = ArmState { joints: reference.joints + step, gripper: self.gripper_joint(o) };
+        let wanted = self.gripper_joint(o);
+        let allowed = self.gripper_speed * dt;
+        let gripper = if (wanted - reference.gripper).abs() > allowed {
+            iv.insert(Intervention::GripperSpeed);
+            reference.gripper + (wanted - reference.gripper).clamp(-allowed, allowed)
+        } else {
+            wanted
+        };
+        let command = ArmState { joints: reference.joints + step, gripper };
         Ok(SafeCommand { command, interventions: iv })
     }
 

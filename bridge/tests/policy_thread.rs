@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 
 use flowactor_bridge::clock::{Clock, MS, MonotonicClock};
 use flowactor_bridge::control::{
-    ActionChunk, ControlInputs, ControlSettings, Controller, Enable, HandAction, HoldReason, Policy, PolicyError,
-    PolicyWorker, WorkerSettings,
+    ActionChunk, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, HandAction, HoldReason, Policy,
+    PolicyError, PolicyWorker, WorkerSettings,
 };
 use flowactor_bridge::handoff::{Latest, Mailbox};
 use flowactor_bridge::kinematics::{Joints, START_ARM_POSE};
@@ -108,7 +108,8 @@ fn run(policy: SlowPolicy, seconds: f64) -> Outcome {
     let mut worker =
         PolicyWorker::spawn(Box::new(policy), assembler, feed, clock.clone(), mailbox.clone(), settings).unwrap();
 
-    let mut ctl = Controller::new(&robot, ControlSettings::from_robot(&robot, 100 * MS)).unwrap();
+    let mut ctl =
+        Controller::new(&robot, ControlSettings::from_robot(&robot, ExecutionChoices::basic(100 * MS))).unwrap();
     let (mut arms, mut cams) = ([None; 2], [None]);
     let mut seen = [0u64; 3];
     let mut max_tick = Duration::ZERO;
@@ -131,7 +132,8 @@ fn run(policy: SlowPolicy, seconds: f64) -> Outcome {
             seen[2] = s;
             cams[0] = Some(v);
         }
-        let inputs = ControlInputs { arms: &arms, cameras_received: &cams, enable: Enable::at(now) };
+        let inputs =
+            ControlInputs { arms: &arms, cameras_received: &cams, enable: Enable::at(now), publish_busy_since: None };
         let (_, status) = ctl.tick(now, &inputs);
         ran |= !status.holding;
         max_tick = max_tick.max(t0.elapsed());

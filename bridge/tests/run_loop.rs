@@ -15,7 +15,7 @@ use flowactor_bridge::clock::MS;
 use flowactor_bridge::codecs::{
     BoolMsg, Header, Image, JointGroupCommand, JointState, RosMessage, StringMsg, Time, TypeHashMode,
 };
-use flowactor_bridge::control::{ActionChunk, HandAction, Policy, PolicyError};
+use flowactor_bridge::control::{ActionChunk, ExecutionChoices, HandAction, Policy, PolicyError};
 use flowactor_bridge::kinematics::{ArmKinematics, START_ARM_POSE};
 use flowactor_bridge::observation::Observation;
 use flowactor_bridge::run::{RunSettings, run};
@@ -219,7 +219,7 @@ fn scenario(shm: bool) {
 
     let settings = RunSettings {
         hash: TypeHashMode::Humble,
-        blend: 100 * MS,
+        execution: ExecutionChoices::basic(100 * MS),
         alignment_tolerance: 60 * MS,
         history_len: 2,
         duration: Some(Duration::from_millis(2500)),

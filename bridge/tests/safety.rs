@@ -15,8 +15,11 @@ fn layer() -> SafetyLayer {
     SafetyLayer::new(&robot.arms[0], &robot.safety).unwrap()
 }
 
+/// Gripper half open (openness 0.5), so the tests' half-open targets leave it where it is.
+const HALF_OPEN: f64 = -0.6213 + 0.5 * (1.491 + 0.6213);
+
 fn start() -> ArmState {
-    ArmState { joints: Joints::from(START_ARM_POSE), gripper: 0.0 }
+    ArmState { joints: Joints::from(START_ARM_POSE), gripper: HALF_OPEN }
 }
 
 fn target(joints: Joints, gripper_openness: f64) -> Target {
@@ -31,7 +34,7 @@ fn a_small_step_inside_every_limit_passes_unchanged() {
     assert!(out.interventions.is_empty(), "{:?}", out.interventions.iter().collect::<Vec<_>>());
     assert_eq!(out.command.joints, goal);
     // Gripper: joint_close + 0.5 (joint_open - joint_close) with ALOHA's puppet constants.
-    assert!((out.command.gripper - (-0.6213 + 0.5 * (1.491 + 0.6213))).abs() < 1e-12);
+    assert!((out.command.gripper - HALF_OPEN).abs() < 1e-12);
 }
 
 #[test]
@@ -126,10 +129,42 @@ fn gripper_openness_maps_to_the_motor_angle_and_is_clamped() {
     let s = layer();
     let q = Joints::from(START_ARM_POSE);
     for (o, joint, clamped) in [(0.0, -0.6213, false), (1.0, 1.491, false), (-3.0, -0.6213, true), (7.0, 1.491, true)] {
-        let out = s.limit(Some(&start()), &start(), &target(q, o), DT).unwrap();
+        assert!((s.gripper_joint(o) - joint).abs() < 1e-12, "openness {o}");
+        // From a gripper already there, the command is the mapped angle itself.
+        let at = ArmState { joints: q, gripper: joint };
+        let out = s.limit(Some(&at), &at, &target(q, o), DT).unwrap();
         assert!((out.command.gripper - joint).abs() < 1e-12, "openness {o}");
         assert_eq!(out.interventions.contains(Intervention::GripperClamped), clamped);
+        assert!(!out.interventions.contains(Intervention::GripperSpeed));
     }
+}
+
+#[test]
+fn the_gripper_moves_at_most_its_speed_limit_and_says_so() {
+    let robot = support::sim_robot();
+    let s = layer();
+    let q = Joints::from(START_ARM_POSE);
+    let stroke = 1.491 + 0.6213;
+    let per_tick = robot.safety.max_gripper_speed * stroke * DT;
+    // Open to closed in one target: the command walks there, one limited step per tick.
+    let mut state = ArmState { joints: q, gripper: 1.491 };
+    let mut ticks = 0;
+    while (state.gripper - -0.6213).abs() > 1e-12 {
+        let remaining = (state.gripper - -0.6213).abs();
+        let out = s.limit(Some(&state), &state, &target(q, 0.0), DT).unwrap();
+        let step = (out.command.gripper - state.gripper).abs();
+        assert!(step <= per_tick + 1e-12, "step {step}");
+        assert_eq!(out.interventions.contains(Intervention::GripperSpeed), remaining > per_tick, "tick {ticks}");
+        state = out.command;
+        ticks += 1;
+        assert!(ticks < 100);
+    }
+    // Five strokes a second at 50 Hz: ten ticks from open to closed.
+    assert_eq!(ticks, 10, "{per_tick} rad per tick");
+    // The speed is a safety setting: a zero or non-finite one is refused by name.
+    let mut cfg = robot.safety.clone();
+    cfg.max_gripper_speed = 0.0;
+    assert!(SafetyLayer::new(&robot.arms[0], &cfg).unwrap_err().to_string().contains("max_gripper_speed"));
 }
 
 #[test]
@@ -219,6 +254,9 @@ proptest! {
             prop_assert_eq!(c, prev_state);
         } else {
             prop_assert!((-0.6213..=1.491).contains(&c.gripper));
+            let reference = if first { measured.gripper } else { prev_state.gripper };
+            let g_step = (c.gripper - reference).abs();
+            prop_assert!(g_step <= robot.safety.max_gripper_speed * (1.491 + 0.6213) * dt_eff + 1e-12, "gripper step {g_step}");
         }
     }
 }

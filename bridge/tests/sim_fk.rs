@@ -1,4 +1,4 @@
-//! The bridge's vx300s FK against the simulator's MuJoCo model (issue 8, item 2).
+//! The bridge's vx300s FK against the simulator's MuJoCo model.
 //!
 //! For random joint vectors within the limits of configs/aloha-sim.toml, `sim/fk_poses.py` sets
 //! the arm's joints in gym-aloha's scene and prints MuJoCo's world poses; this test compares them

@@ -1,7 +1,8 @@
 #![allow(clippy::unwrap_used)]
 //! Watchdogs on a controllable clock: every hold starts within 100 ms of its input going stale
 //! (one 20 ms tick in fact), the operator's enable included (a dead-man switch that expires), and
-//! a joint that trails its command holds at once; commands during a hold never go beyond the
+//! a joint that trails its command holds at once, and a command publish that does not return holds
+//! once it passes the stall limit; commands during a hold never go beyond the
 //! measured position, and control resumes only once the inputs are fresh again and a chunk newer
 //! than the hold arrives.
 
@@ -183,4 +184,26 @@ fn a_joint_that_trails_its_command_holds_the_arms_on_the_next_tick() {
     let mut text = String::new();
     flowactor_bridge::control::status_text(&s, &mut text);
     assert!(text.contains("tracking_error"), "{text}");
+}
+
+#[test]
+fn a_command_publish_that_does_not_return_holds_within_100_ms() {
+    let mut rig = running_rig();
+    let limit = flowactor_bridge::clock::ms_to_nanos(rig.robot.safety.max_publish_stall_ms);
+    // The link to the drivers stalls: the publish the command link began does not return.
+    let stalled = rig.now;
+    rig.publish_busy_since = Some(stalled);
+    rig.run(200 * MS, true);
+    let held = rig.first_hold_since(stalled, HoldReason::CommandLinkStalled).unwrap();
+    assert!(held > stalled + limit && held <= stalled + limit + PERIOD, "held at {held}, stalled at {stalled}");
+    assert!(held - stalled <= 100 * MS);
+    assert!(rig.history.iter().filter(|(t, ..)| *t < held && *t >= stalled).all(|(_, s, _)| !s.holding));
+    let (s, _) = rig.tick();
+    let mut text = String::new();
+    flowactor_bridge::control::status_text(&s, &mut text);
+    assert!(text.contains("state=hold") && text.contains("command_link_stalled"), "{text}");
+    // The link moves again: control resumes with a chunk made after the hold.
+    rig.publish_busy_since = None;
+    rig.run(300 * MS, true);
+    assert!(rig.first_run_since(rig.now - 200 * MS).is_some());
 }

@@ -1,5 +1,5 @@
 //! flowactor-export: the 3D FlowMatch Actor model in Burn, the import of official PyTorch
-//! checkpoints, and (next) its training and tracing to ONNX model artifacts.
+//! checkpoints, its training, and its tracing to ONNX model artifacts.
 //!
 //! - [`model`]: every 3DFA component in Burn, one file each, driven by the policy config;
 //! - [`import`]: official `.pth` checkpoints read without Python into the Burn model;

@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 use flowactor_export::import::Checkpoint;
 use flowactor_export::model::{FlowMatchActor, flops};
 use flowactor_export::train::{self, TrainOptions};
+use flowactor_runtime::artifact::{ExecutionSpec, GripperSpec};
 use flowactor_runtime::config::{PolicyConfig, load};
 
 #[derive(Debug, Parser)]
@@ -82,6 +83,19 @@ enum Command {
         /// instruction, or the fallback's 8).
         #[arg(long, default_value_t = flowactor_export::language::FALLBACK_TOKENS)]
         text_tokens: usize,
+        /// Time between the trajectory's poses: the training's trajectory_interval / fps
+        /// (recorded into the manifest, which `flowactor run` and `eval` execute by).
+        #[arg(long, default_value_t = 100.0)]
+        chunk_step_ms: f64,
+        /// How long a new chunk takes to blend in.
+        #[arg(long, default_value_t = 100.0)]
+        blend_ms: f64,
+        /// Chunks averaged per scheduled pose (temporal ensembling; 1: the newest alone).
+        #[arg(long, default_value_t = 4)]
+        ensemble: usize,
+        /// Gripper command: `threshold` (closed below 0.4, open above 0.6) or `continuous`.
+        #[arg(long, default_value = "threshold")]
+        gripper: String,
     },
     /// Open an artifact with tract, run it on random inputs, and optionally compare with Burn.
     Check {
@@ -130,12 +144,19 @@ fn run(cli: Cli) -> Result<()> {
                 out.display()
             );
         }
-        Command::Export { checkpoint, config, out, text_tokens } => {
+        Command::Export { checkpoint, config, out, text_tokens, chunk_step_ms, blend_ms, ensemble, gripper } => {
             let cfg: PolicyConfig = load(&config)?;
+            let gripper = match gripper.as_str() {
+                "threshold" => GripperSpec::THRESHOLD,
+                "continuous" => GripperSpec::Continuous,
+                o => anyhow::bail!("--gripper `{o}`: expected threshold or continuous"),
+            };
+            let execution = ExecutionSpec { chunk_step_ms, blend_ms, ensemble, gripper };
+            execution.validate().map_err(|(key, reason)| anyhow::anyhow!("--{}: {reason}", key.replace('_', "-")))?;
             // A training checkpoint folder holds its weights as model.bpk.
             let record = if checkpoint.is_dir() { checkpoint.join("model.bpk") } else { checkpoint.clone() };
             let model = FlowMatchActor::load(&cfg, &record, &device)?;
-            let m = flowactor_export::onnx::export(&model, &cfg, text_tokens, &out)?;
+            let m = flowactor_export::onnx::export_with(&model, &cfg, text_tokens, execution, &out)?;
             println!(
                 "exported policy `{}` to {}: {} cameras, {} instruction tokens, encoder {} inputs / {} outputs, denoiser {} inputs",
                 cfg.name,

@@ -15,9 +15,9 @@ use flowactor_export::onnx::export;
 use flowactor_runtime::{ActionChunk, Engine, Observation, Policy, RuntimeOptions};
 use onnx_support::{Scene, config, seeded_model};
 
-fn median_p99(mut v: Vec<f64>) -> (f64, f64) {
-    v.sort_by(f64::total_cmp);
-    (v[v.len() / 2], v[(v.len() * 99 / 100).min(v.len() - 1)])
+fn median_p99(v: Vec<f64>) -> (f64, f64) {
+    use flowactor_runtime::stats::quantile;
+    (quantile(&v, 0.5), quantile(&v, 0.99))
 }
 
 /// Without a GPU the engine must refuse to load with an error, not crash.

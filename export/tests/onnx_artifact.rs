@@ -133,3 +133,37 @@ fn manifest_of_another_format_version_is_refused() {
     });
     assert!(msg.contains("format_version"), "{msg}");
 }
+
+#[test]
+fn the_manifest_carries_its_execution_and_refuses_one_out_of_range() {
+    let dir = temp("artifact-execution");
+    compact_artifact(&dir);
+    let m = flowactor_runtime::artifact::Artifact::open(&dir).unwrap().manifest;
+    assert_eq!(m.execution, flowactor_runtime::artifact::ExecutionSpec::default());
+    let text = std::fs::read_to_string(dir.join("manifest.toml")).unwrap();
+    assert!(text.contains("[execution]") && text.contains("ensemble = 4"), "{text}");
+    // A manifest written before `execution` existed reads the defaults.
+    let start = text.find("[execution]").unwrap();
+    let rest = &text[start..];
+    let end = rest
+        .match_indices("\n[")
+        .find(|(i, _)| !rest[i + 2..].starts_with("execution"))
+        .map_or(text.len(), |(i, _)| start + i);
+    let without = format!("{}{}", &text[..start], &text[end..]);
+    assert!(!without.contains("ensemble"), "{without}");
+    std::fs::write(dir.join("manifest.toml"), &without).unwrap();
+    let m = flowactor_runtime::artifact::Artifact::open(&dir).unwrap().manifest;
+    assert_eq!(m.execution, flowactor_runtime::artifact::ExecutionSpec::default());
+    std::fs::remove_dir_all(&dir).ok();
+
+    let msg = broken("artifact-ensemble", |d| {
+        let m = std::fs::read_to_string(d.join("manifest.toml")).unwrap();
+        std::fs::write(d.join("manifest.toml"), m.replace("ensemble = 4", "ensemble = 0")).unwrap();
+    });
+    assert!(msg.contains("execution.ensemble") && msg.contains("1..=16"), "{msg}");
+    let msg = broken("artifact-gripper", |d| {
+        let m = std::fs::read_to_string(d.join("manifest.toml")).unwrap();
+        std::fs::write(d.join("manifest.toml"), m.replace("close_below = 0.4", "close_below = 0.9")).unwrap();
+    });
+    assert!(msg.contains("execution.gripper"), "{msg}");
+}

@@ -30,8 +30,10 @@ pub mod episode;
 pub mod geometry;
 pub mod language;
 pub(crate) mod native;
+pub mod noise;
 pub mod policy;
 pub mod report;
+pub mod stats;
 
 pub use native::{KERNEL_ENV, KernelError, KernelKind, PlanError, RunError, StaticGraph};
 pub use policy::{

@@ -22,6 +22,7 @@ use crate::artifact::{Artifact, ArtifactError, GraphSpec, Manifest};
 use crate::config::policy::TOKEN_STRIDE;
 use crate::geometry::{DepthImage, DepthRange, InvalidDepth, PinholeCamera, Resample, lift_point_map, unproject};
 use crate::native::{KernelError, KernelKind, NativeGraph, PlanError, Threads};
+use crate::noise::Noise;
 
 /// Which executor runs the graphs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -313,38 +314,6 @@ impl Graph {
     }
 }
 
-/// A small, fast, seedable generator (SplitMix64) for the denoising noise: same seed, same
-/// stream, on every machine.
-#[derive(Debug, Clone)]
-struct Noise(u64);
-
-impl Noise {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn uniform(&mut self) -> f64 {
-        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-
-    /// Standard normal values (Box-Muller).
-    fn fill_normal(&mut self, out: &mut [f32]) {
-        for pair in out.chunks_mut(2) {
-            let (u, v) = (self.uniform(), self.uniform());
-            let r = (-2.0 * u.ln()).sqrt();
-            let a = std::f64::consts::TAU * v;
-            pair[0] = (r * a.cos()) as f32;
-            if pair.len() > 1 {
-                pair[1] = (r * a.sin()) as f32;
-            }
-        }
-    }
-}
-
 /// A loaded policy.
 #[derive(Debug)]
 pub struct Policy {
@@ -414,7 +383,7 @@ impl Policy {
             open_logit: find(dout, "open_logit")?,
             enc_inputs,
             cache,
-            noise: Noise(options.seed),
+            noise: Noise::new(options.seed),
             x: vec![0.0; m.horizon * m.nhand * 9],
             points: vec![0.0; 3 * h * w],
             resampled: vec![(vec![0; 3 * h * w], vec![0.0; h * w]); m.cameras.len()],
@@ -432,7 +401,7 @@ impl Policy {
 
     /// Restarts the noise stream: the same seed and observation give a bit-identical chunk.
     pub fn reseed(&mut self, seed: u64) {
-        self.noise = Noise(seed);
+        self.noise = Noise::new(seed);
         self.options.seed = seed;
     }
 

@@ -213,3 +213,9 @@ fn missing_file_is_named() {
     assert!(matches!(err, ConfigError::Io { .. }));
     assert!(err.to_string().contains("does-not-exist.toml"), "{err}");
 }
+
+#[test]
+fn a_heartbeat_shorter_than_a_policy_step_is_refused() {
+    let msg = broken::<RobotConfig>("aloha-sim.toml", "heartbeat_timeout_ms = 500.0", "heartbeat_timeout_ms = 80.0");
+    assert!(msg.contains("safety.heartbeat_timeout_ms") && msg.contains("policy step"), "{msg}");
+}

@@ -17,7 +17,7 @@
 //! What it must never do: skip the safety layer or count an episode the simulator did not report
 //! as a success.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
@@ -337,7 +337,12 @@ fn episode(
             }
         }
         let arm_opts: Vec<_> = arms.iter().copied().map(Some).collect();
-        let inputs = ControlInputs { arms: &arm_opts, cameras_received: &cams[..n_cams], enable: Enable::at(now) };
+        let inputs = ControlInputs {
+            arms: &arm_opts,
+            cameras_received: &cams[..n_cams],
+            enable: Enable::at(now),
+            publish_busy_since: None,
+        };
         let (commands, status) = ctl.tick(now, &inputs);
         r.ticks += 1;
         r.held_ticks += u64::from(status.holding);
@@ -362,13 +367,4 @@ fn episode(
         }
     }
     Ok((false, EPISODE_TICKS, reward))
-}
-
-/// The artifact's image size, for resizing the robot file's cameras to it.
-pub fn artifact_image_size(model: &Path) -> Result<[u32; 2]> {
-    let m = flowactor_runtime::artifact::Artifact::open(model)
-        .with_context(|| format!("opening the artifact {}", model.display()))?
-        .manifest;
-    let [h, w] = m.image_size;
-    Ok([u32::try_from(w)?, u32::try_from(h)?])
 }

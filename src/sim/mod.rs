@@ -1,7 +1,8 @@
 //! The simulated ALOHA (`sim/`) driven in lockstep through the bridge: scripted demonstrations
 //! (`flowactor demos`) and closed-loop evaluation of a model artifact (`flowactor eval`).
 //!
-//! What it is for: the loop of issue 8 on a machine without a robot. [`SimLink`] starts
+//! What it is for: the whole loop (demonstrations, training data, closed-loop evaluation) on a
+//! machine without a robot. [`SimLink`] starts
 //! `python -m flowactor_sim --lockstep` on a free loopback port (the venv `sim/setup.sh` makes),
 //! talks to it over the drivers' topics exactly as `flowactor run` talks to the real drivers
 //! ([`RobotIo`]: joint states, camera frames, arm and gripper commands) and uses only the
@@ -385,12 +386,7 @@ impl SimLink {
     }
 }
 
-/// The `q` quantile of `v` (nearest rank; NaN when empty).
-pub(crate) fn quantile(v: &[f64], q: f64) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    s.get(((s.len().max(1) - 1) as f64 * q).round() as usize).copied().unwrap_or(f64::NAN)
-}
+pub(crate) use flowactor_runtime::stats::quantile;
 
 /// Wilson score interval (95%) of `k` successes in `n` trials, as fractions.
 pub fn wilson_interval(k: u64, n: u64) -> (f64, f64) {

@@ -37,6 +37,7 @@ use flowactor_bridge::control::{ActionChunk, HandAction, MAX_HORIZON, Policy, Po
 use flowactor_bridge::kinematics::ArmKinematics;
 use flowactor_bridge::observation::{HandPose, MAX_ARMS, Observation};
 use flowactor_runtime::config::RobotConfig;
+use flowactor_runtime::noise::Noise;
 use nalgebra::{UnitQuaternion, Vector3};
 
 use super::expert::ScriptedExpert;
@@ -189,33 +190,9 @@ pub fn record_expert(link: &mut SimLink, task: &str, seed: u64) -> Result<Record
     Ok(Recording { commanded, measured, arms: robot.arms.len(), success })
 }
 
-/// SplitMix64 and Box-Muller: a seeded normal source without a dependency.
-#[derive(Debug, Clone)]
-struct Normal(u64);
-
-impl Normal {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-
-    fn uniform(&mut self) -> f64 {
-        // 53 random bits in (0, 1].
-        ((self.next_u64() >> 11) as f64 + 1.0) / (1u64 << 53) as f64
-    }
-
-    fn sample(&mut self) -> f64 {
-        let (u, v) = (self.uniform(), self.uniform());
-        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-    }
-
-    fn vector(&mut self, rms: f64) -> Vector3<f64> {
-        // Per-axis sigma rms / sqrt(3): the vector's root mean square norm is `rms`.
-        Vector3::new(self.sample(), self.sample(), self.sample()) * (rms / 3f64.sqrt())
-    }
+/// A random vector whose root mean square norm is `rms` (per-axis sigma rms / sqrt(3)).
+fn random_vector(noise: &mut Noise, rms: f64) -> Vector3<f64> {
+    Vector3::new(noise.normal(), noise.normal(), noise.normal()) * (rms / 3f64.sqrt())
 }
 
 /// An oracle behind the bridge's [`Policy`] trait, for one episode at a time.
@@ -231,7 +208,7 @@ pub struct Oracle {
     recording: Option<Recording>,
     reset_stamp: Nanos,
     last_match: usize,
-    noise: Normal,
+    noise: Noise,
     seed: u64,
 }
 
@@ -263,7 +240,7 @@ impl Oracle {
             recording: None,
             reset_stamp: 0,
             last_match: 0,
-            noise: Normal(seed),
+            noise: Noise::new(seed),
             seed,
         })
     }
@@ -274,7 +251,7 @@ impl Oracle {
         self.reset_stamp = reset_stamp;
         self.last_match = 0;
         // Each episode's noise depends on its seed only, not on the episodes before it.
-        self.noise = Normal(self.seed ^ episode_seed.wrapping_mul(0x2545_f491_4f6c_dd1d));
+        self.noise = Noise::new(self.seed ^ episode_seed.wrapping_mul(0x2545_f491_4f6c_dd1d));
     }
 
     fn tick_of(&self, t: Nanos) -> usize {
@@ -328,8 +305,8 @@ impl Policy for Oracle {
         let mut offsets = [(Vector3::zeros(), UnitQuaternion::identity()); MAX_ARMS];
         if self.kind == OracleKind::NoisyNearest {
             for o in offsets.iter_mut().take(rec.arms) {
-                let p = self.noise.vector(NOISE_POSITION_M);
-                let r = UnitQuaternion::from_scaled_axis(self.noise.vector(NOISE_ROTATION_RAD));
+                let p = random_vector(&mut self.noise, NOISE_POSITION_M);
+                let r = UnitQuaternion::from_scaled_axis(random_vector(&mut self.noise, NOISE_ROTATION_RAD));
                 *o = (p, r);
             }
         }
@@ -357,9 +334,9 @@ mod tests {
 
     #[test]
     fn noise_has_the_asked_root_mean_square() {
-        let mut n = Normal(7);
+        let mut n = Noise::new(7);
         let count = 20_000;
-        let ms: f64 = (0..count).map(|_| n.vector(0.005).norm_squared()).sum::<f64>() / f64::from(count);
+        let ms: f64 = (0..count).map(|_| random_vector(&mut n, 0.005).norm_squared()).sum::<f64>() / f64::from(count);
         assert!((ms.sqrt() - 0.005).abs() < 1e-4, "{}", ms.sqrt());
     }
 

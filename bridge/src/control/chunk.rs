@@ -26,8 +26,8 @@ use crate::observation::{HandPose, MAX_ARMS};
 /// Steps one chunk holds at most.
 pub const MAX_HORIZON: usize = 64;
 
-/// Chunks an [`Execution::Ensemble`] averages at most.
-pub const MAX_ENSEMBLE: usize = 16;
+/// Chunks an [`Execution::Ensemble`] averages at most (an artifact's `execution.ensemble` too).
+pub use flowactor_runtime::artifact::MAX_ENSEMBLE;
 
 /// How successive chunks make one plan.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -8,7 +8,8 @@
 //!
 //! Watchdogs (any one holds both arms; all are re-checked every tick, so a hold starts at the
 //! first tick after the threshold is crossed, one control period at most):
-//! operator disable; a joint state missing, stale or non-finite; a camera frame missing or stale;
+//! operator disable or an expired enable; a measured joint trailing its command; a command
+//! publish that has not returned; a joint state missing, stale or non-finite; a camera frame missing or stale;
 //! no chunk, a chunk older than `heartbeat_timeout_ms`, a chunk run out, a non-finite chunk; IK
 //! failing on a scheduled pose. Entering a hold drops the plan; control resumes only with a chunk
 //! whose observation was taken after the hold began, and only on a tick where every watchdog is
@@ -46,10 +47,13 @@ pub enum HoldReason {
     EnableExpired = 1 << 12,
     /// A measured joint trails the last command by more than the tracking limit.
     TrackingError = 1 << 13,
+    /// A command publish has not returned for longer than the stall limit (the link to the
+    /// drivers is stuck; the hold goes out as soon as it moves).
+    CommandLinkStalled = 1 << 14,
 }
 
 impl HoldReason {
-    pub const ALL: [HoldReason; 14] = [
+    pub const ALL: [HoldReason; 15] = [
         HoldReason::OperatorDisabled,
         HoldReason::JointStateMissing,
         HoldReason::JointStateStale,
@@ -64,6 +68,7 @@ impl HoldReason {
         HoldReason::Shutdown,
         HoldReason::EnableExpired,
         HoldReason::TrackingError,
+        HoldReason::CommandLinkStalled,
     ];
 
     /// The name on the status topic.
@@ -83,6 +88,7 @@ impl HoldReason {
             HoldReason::Shutdown => "shutdown",
             HoldReason::EnableExpired => "enable_expired",
             HoldReason::TrackingError => "tracking_error",
+            HoldReason::CommandLinkStalled => "command_link_stalled",
         }
     }
 }
@@ -141,6 +147,8 @@ pub struct ControlSettings {
     pub enable_timeout: Nanos,
     /// Largest lag of a measured joint behind the last command before the arms hold (radians).
     pub max_tracking_error: f64,
+    /// Longest a command publish may take before the arms hold (`max_publish_stall_ms`).
+    pub publish_stall: Nanos,
 }
 
 /// What the gripper is commanded, from the scheduled openness.
@@ -158,21 +166,49 @@ impl GripperRule {
     pub const THRESHOLD: Self = Self::Threshold { close_below: 0.4, open_above: 0.6 };
 }
 
+/// The controller's execution choices: what a model artifact's manifest and the command line
+/// decide. The rest of [`ControlSettings`] comes from the robot file.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExecutionChoices {
+    /// How long a new chunk takes to blend in.
+    pub blend: Nanos,
+    pub ik_seed: IkSeed,
+    pub velocity_limit: VelocityLimit,
+    pub execution: Execution,
+    pub gripper: GripperRule,
+}
+
+impl ExecutionChoices {
+    /// The simplest execution: the newest chunk blended in over `blend`, IK warm-started from the
+    /// last command, one scale for a step too fast for any joint, the openness as scheduled.
+    pub const fn basic(blend: Nanos) -> Self {
+        Self {
+            blend,
+            ik_seed: IkSeed::PreviousCommand,
+            velocity_limit: VelocityLimit::Uniform,
+            execution: Execution::Blend,
+            gripper: GripperRule::Continuous,
+        }
+    }
+}
+
 impl ControlSettings {
-    /// From the robot file; `blend` as given (the file has no key for it yet).
-    pub fn from_robot(robot: &RobotConfig, blend: Nanos) -> Self {
+    /// The robot file's rates and limits with these execution choices.
+    pub fn from_robot(robot: &RobotConfig, choices: ExecutionChoices) -> Self {
+        let ExecutionChoices { blend, ik_seed, velocity_limit, execution, gripper } = choices;
         Self {
             period: ms_to_nanos(1000.0 / robot.rates.control_hz),
             stale_camera: ms_to_nanos(robot.safety.stale_camera_ms),
             stale_joint_state: ms_to_nanos(robot.safety.stale_joint_state_ms),
             chunk_timeout: ms_to_nanos(robot.safety.heartbeat_timeout_ms),
             blend,
-            ik_seed: IkSeed::PreviousCommand,
-            velocity_limit: VelocityLimit::Uniform,
-            execution: Execution::Blend,
-            gripper: GripperRule::Continuous,
+            ik_seed,
+            velocity_limit,
+            execution,
+            gripper,
             enable_timeout: ms_to_nanos(robot.safety.enable_timeout_ms),
             max_tracking_error: robot.safety.max_tracking_error,
+            publish_stall: ms_to_nanos(robot.safety.max_publish_stall_ms),
         }
     }
 }
@@ -186,6 +222,9 @@ pub struct ControlInputs<'a> {
     pub cameras_received: &'a [Option<Nanos>],
     /// The operator's newest enable input (`None`: none yet).
     pub enable: Option<Enable>,
+    /// When the command publish in progress began (`None`: none in progress, or commands are
+    /// published on the calling thread).
+    pub publish_busy_since: Option<Nanos>,
 }
 
 /// An operator enable input: its value and when it was received (bridge time).
@@ -364,7 +403,9 @@ impl Controller {
         out
     }
 
-    fn watchdogs(&self, now: Nanos, inputs: &ControlInputs<'_>) -> (HoldReasons, u8, u8) {
+    /// Why the arms must hold at `now`, and which arms and cameras are affected; `joint_lags`
+    /// is each arm's largest lag of a measured joint behind its last command.
+    fn watchdogs(&self, now: Nanos, inputs: &ControlInputs<'_>, joint_lags: &[f64; MAX_ARMS]) -> (HoldReasons, u8, u8) {
         let st = &self.settings;
         let mut r = HoldReasons::default();
         let (mut arms_bad, mut cams_bad) = (0u8, 0u8);
@@ -375,10 +416,11 @@ impl Controller {
             Some(Enable { on: true, .. }) => {}
             Some(Enable { on: false, .. }) | None => r.insert(HoldReason::OperatorDisabled),
         }
-        for (i, a) in self.arms.iter().enumerate() {
-            if let (Some(sent), Some(m)) = (a.previous, inputs.arms.get(i).copied().flatten())
-                && (m.joints - sent.joints).amax() > st.max_tracking_error
-            {
+        if inputs.publish_busy_since.is_some_and(|t| now.saturating_sub(t) > st.publish_stall) {
+            r.insert(HoldReason::CommandLinkStalled);
+        }
+        for (i, &lag) in joint_lags.iter().enumerate().take(self.arms.len()) {
+            if lag > st.max_tracking_error {
                 r.insert(HoldReason::TrackingError);
                 arms_bad |= 1 << i;
             }
@@ -440,13 +482,13 @@ impl Controller {
         let dt_ns = self.last_tick.map_or(self.settings.period, |t| now.saturating_sub(t));
         self.last_tick = Some(now);
         let dt = dt_ns as f64 * 1e-9;
-        let (mut reasons, arms_bad, cams_bad) = self.watchdogs(now, inputs);
         let mut joint_lags = [0.0; MAX_ARMS];
         for ((lag, a), m) in joint_lags.iter_mut().zip(&self.arms).zip(inputs.arms) {
             if let (Some(sent), Some(m)) = (a.previous, m) {
                 *lag = (m.joints - sent.joints).amax();
             }
         }
+        let (mut reasons, arms_bad, cams_bad) = self.watchdogs(now, inputs, &joint_lags);
 
         let mut targets = [None::<Target>; MAX_ARMS];
         let mut scheduled = [None::<Pose>; MAX_ARMS];

@@ -15,7 +15,7 @@ pub mod worker;
 
 pub use chunk::{ActionChunk, ChunkError, Execution, HandAction, MAX_ENSEMBLE, MAX_HORIZON, Pose, Schedule};
 pub use controller::{
-    ArmCommand, ControlInputs, ControlSettings, Controller, Enable, GripperRule, HoldReason, HoldReasons, IkSeed,
-    Status, gripper_openness, status_text,
+    ArmCommand, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, GripperRule, HoldReason,
+    HoldReasons, IkSeed, Status, gripper_openness, status_text,
 };
 pub use worker::{Feed, FeedFactory, LocalFeed, Policy, PolicyError, PolicyWorker, WorkerSettings, WorkerStats};

@@ -7,6 +7,7 @@
 //! What it must never do: block the control thread, or open a network socket the robot file did
 //! not ask for.
 
+pub mod command_link;
 pub mod frames;
 pub mod graph;
 pub mod robot_io;

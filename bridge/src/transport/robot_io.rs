@@ -2,7 +2,8 @@
 //!
 //! What it is for: subscribing to each arm's joint states and each camera's colour, depth and
 //! camera info (newest only), publishing each arm's joint-group and gripper commands (blocking
-//! congestion control), our status line and reading the operator enable input
+//! congestion control, so `flowactor run` publishes them from a
+//! [`CommandLink`](super::command_link::CommandLink)'s thread), our status line and reading the operator enable input
 //! ([`STATUS_TOPIC`], [`ENABLE_TOPIC`], see docs/PROTOCOL.md). Also the conversions between
 //! these messages and the bridge's types: ROS images to a [`Frame`], an [`ArmCommand`] to the two
 //! Interbotix commands.
@@ -15,6 +16,7 @@ use std::sync::Arc;
 
 use flowactor_runtime::config::robot::{CameraConfig, DepthEncoding, KeyStyle, RobotConfig};
 
+use super::command_link::CommandSink;
 use super::graph::{Endpoint, EndpointKind, GraphTokens};
 use super::zenoh_io::{Delivery, Keys, LatestSubscriber, RosPublisher, ZenohError};
 use crate::clock::{Clock, Nanos};
@@ -37,14 +39,39 @@ pub struct CameraIo {
     pub info: LatestSubscriber<CameraInfo>,
 }
 
-/// One arm's subscription and publishers.
+/// One arm's subscription.
 #[derive(Debug)]
 pub struct ArmIo {
     pub joint_states: LatestSubscriber<JointState>,
+}
+
+/// One arm's command publishers and their reused messages.
+#[derive(Debug)]
+struct ArmPublishers {
     joint_group: RosPublisher<JointGroupCommand>,
     joint_single: RosPublisher<JointSingleCommand>,
     group_msg: JointGroupCommand,
     single_msg: JointSingleCommand,
+}
+
+/// Every arm's command publishers: the drivers' end of a [`CommandLink`](super::command_link::CommandLink).
+#[derive(Debug)]
+pub struct CommandPublishers {
+    arms: Vec<ArmPublishers>,
+}
+
+impl CommandSink for CommandPublishers {
+    /// One arm's command: six joints (`joint_group`, name `arm`) then the gripper angle
+    /// (`joint_single`, name `gripper`). `unix_ns` stamps the attachments.
+    fn publish(&mut self, c: &ArmCommand, unix_ns: i64) -> Result<(), ZenohError> {
+        let Some(arm) = self.arms.get_mut(c.arm) else { return Ok(()) };
+        for (dst, src) in arm.group_msg.cmd.iter_mut().zip(c.command.joints.iter()) {
+            *dst = *src as f32;
+        }
+        arm.joint_group.publish(&arm.group_msg, unix_ns)?;
+        arm.single_msg.cmd = c.command.gripper as f32;
+        arm.joint_single.publish(&arm.single_msg, unix_ns)
+    }
 }
 
 /// All of a robot's topics on one session.
@@ -53,6 +80,8 @@ pub struct RobotIo {
     pub cameras: Vec<CameraIo>,
     pub arms: Vec<ArmIo>,
     pub enable: LatestSubscriber<BoolMsg>,
+    /// `None` once [`RobotIo::take_command_publishers`] handed them to a publisher thread.
+    commands: Option<CommandPublishers>,
     status: RosPublisher<StringMsg>,
     status_msg: StringMsg,
     /// rmw_zenoh graph tokens (rmw_zenoh key style only).
@@ -89,6 +118,14 @@ impl RobotIo {
             .map(|a| {
                 Ok(ArmIo {
                     joint_states: LatestSubscriber::declare(session, keys, &a.topics.joint_states, clock.clone())?,
+                })
+            })
+            .collect::<Result<Vec<_>, ZenohError>>()?;
+        let publishers = robot
+            .arms
+            .iter()
+            .map(|a| {
+                Ok(ArmPublishers {
                     joint_group: RosPublisher::declare(session, keys, &a.topics.joint_group, next(), Delivery::Block)?,
                     joint_single: RosPublisher::declare(
                         session,
@@ -110,6 +147,7 @@ impl RobotIo {
         Ok(Self {
             cameras,
             arms,
+            commands: Some(CommandPublishers { arms: publishers }),
             enable: LatestSubscriber::declare(session, keys, ENABLE_TOPIC, clock)?,
             status: RosPublisher::declare(session, keys, STATUS_TOPIC, next(), Delivery::Drop)?,
             status_msg: StringMsg::default(),
@@ -122,16 +160,21 @@ impl RobotIo {
         self.graph.as_ref().map_or(&[], GraphTokens::keys)
     }
 
-    /// Publishes one arm's command: six joints (`joint_group`, name `arm`) then the gripper
-    /// angle (`joint_single`, name `gripper`). `unix_ns` stamps the attachments.
+    /// Publishes one arm's command on the calling thread (lockstep loops; `flowactor run` hands
+    /// the publishers to a [`CommandLink`](super::command_link::CommandLink) instead).
     pub fn publish_command(&mut self, c: &ArmCommand, unix_ns: i64) -> Result<(), ZenohError> {
-        let Some(arm) = self.arms.get_mut(c.arm) else { return Ok(()) };
-        for (dst, src) in arm.group_msg.cmd.iter_mut().zip(c.command.joints.iter()) {
-            *dst = *src as f32;
+        match &mut self.commands {
+            Some(p) => p.publish(c, unix_ns),
+            None => Err(ZenohError::Put {
+                key: format!("arm {} commands", c.arm),
+                reason: "the publishers were handed to a command link".into(),
+            }),
         }
-        arm.joint_group.publish(&arm.group_msg, unix_ns)?;
-        arm.single_msg.cmd = c.command.gripper as f32;
-        arm.joint_single.publish(&arm.single_msg, unix_ns)
+    }
+
+    /// The command publishers, for a publisher thread (once; `None` after).
+    pub fn take_command_publishers(&mut self) -> Option<CommandPublishers> {
+        self.commands.take()
     }
 
     /// Publishes the status line.

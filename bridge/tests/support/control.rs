@@ -4,7 +4,7 @@
 
 use flowactor_bridge::clock::{MS, Nanos};
 use flowactor_bridge::control::{
-    ActionChunk, ArmCommand, ControlInputs, ControlSettings, Controller, Enable, HandAction, Status,
+    ActionChunk, ArmCommand, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, HandAction, Status,
 };
 use flowactor_bridge::kinematics::{Joints, START_ARM_POSE};
 use flowactor_bridge::observation::{ArmSample, MAX_ARMS};
@@ -27,6 +27,8 @@ pub struct Rig {
     pub history: Vec<(Nanos, Status, Vec<ArmCommand>)>,
     /// When `run` last offered a chunk.
     pub last_offer: Nanos,
+    /// A command publish in progress since this time (a stuck link), as the command link reports it.
+    pub publish_busy_since: Option<Nanos>,
 }
 
 pub const PERIOD: Nanos = 20 * MS;
@@ -34,7 +36,7 @@ pub const PERIOD: Nanos = 20 * MS;
 impl Rig {
     pub fn new() -> Self {
         let robot = super::sim_robot();
-        let settings = ControlSettings::from_robot(&robot, 100 * MS);
+        let settings = ControlSettings::from_robot(&robot, ExecutionChoices::basic(100 * MS));
         let ctl = Controller::new(&robot, settings).unwrap();
         let start = Joints::from(START_ARM_POSE);
         let s = ArmSample { joints: start, gripper_joint: 0.0, gripper_openness: 0.3, stamp: 0, received: 0 };
@@ -51,6 +53,7 @@ impl Rig {
             camera_live: true,
             history: Vec::new(),
             last_offer: 0,
+            publish_busy_since: None,
         }
     }
 
@@ -95,7 +98,8 @@ impl Rig {
             self.enable_received = self.now - MS;
         }
         let enable = Some(Enable { on: self.operator_enabled, received: self.enable_received });
-        let inputs = ControlInputs { arms: &arms, cameras_received: &cams, enable };
+        let inputs =
+            ControlInputs { arms: &arms, cameras_received: &cams, enable, publish_busy_since: self.publish_busy_since };
         let (cmds, status) = self.ctl.tick(self.now, &inputs);
         let cmds: Vec<ArmCommand> = cmds.into_iter().collect();
         if self.joints_live {

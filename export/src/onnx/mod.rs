@@ -23,7 +23,8 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 use flowactor_runtime::artifact::{
-    DType, FORMAT_VERSION, GraphSpec, Graphs, MANIFEST, Manifest, TensorSpec, WorkspaceBounds, sha256_hex,
+    DType, ExecutionSpec, FORMAT_VERSION, GraphSpec, Graphs, MANIFEST, Manifest, TensorSpec, WorkspaceBounds,
+    sha256_hex,
 };
 use flowactor_runtime::config::PolicyConfig;
 use prost::Message;
@@ -375,11 +376,23 @@ fn trace_denoiser(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize
 }
 
 /// Traces `model` (configured by `cfg`) for `text_tokens` instruction tokens into `out_dir`:
-/// `encoder.onnx`, `denoiser.onnx` and `manifest.toml`. Returns the manifest.
+/// `encoder.onnx`, `denoiser.onnx` and `manifest.toml`, with the default execution. Returns the
+/// manifest.
 pub fn export(
     model: &FlowMatchActor,
     cfg: &PolicyConfig,
     text_tokens: usize,
+    out_dir: &Path,
+) -> Result<Manifest, ExportError> {
+    export_with(model, cfg, text_tokens, ExecutionSpec::default(), out_dir)
+}
+
+/// [`export`] with the manifest's `execution` as given.
+pub fn export_with(
+    model: &FlowMatchActor,
+    cfg: &PolicyConfig,
+    text_tokens: usize,
+    execution: ExecutionSpec,
     out_dir: &Path,
 ) -> Result<Manifest, ExportError> {
     let io = |path: &Path| {
@@ -409,6 +422,7 @@ pub fn export(
         rotation_format: "quat_xyzw".into(),
         graphs: Graphs { encoder, denoiser },
         policy: cfg.clone(),
+        execution,
     };
     let text = toml::to_string(&manifest).map_err(|e| ExportError::Manifest(e.to_string()))?;
     let path = out_dir.join(MANIFEST);

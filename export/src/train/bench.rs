@@ -27,15 +27,7 @@ pub struct BenchResult {
     pub optimizer: Vec<f64>,
 }
 
-/// The `q` quantile of `v` (nearest rank).
-pub fn quantile(v: &[f64], q: f64) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    if s.is_empty() {
-        return f64::NAN;
-    }
-    s[((s.len() as f64 * q).ceil() as usize).clamp(1, s.len()) - 1]
-}
+pub use flowactor_runtime::stats::quantile;
 
 impl BenchResult {
     /// Samples per second at the median step.

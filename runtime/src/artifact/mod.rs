@@ -117,7 +117,76 @@ pub struct Manifest {
     pub graphs: Graphs,
     /// The policy configuration the graphs were traced from.
     pub policy: PolicyConfig,
+    /// How `run` and `eval` execute the chunks (a manifest without it reads the defaults).
+    #[serde(default)]
+    pub execution: ExecutionSpec,
 }
+
+/// How the policy's chunks are meant to be executed: what training meant by a trajectory step,
+/// and the execution measured best with it. `flowactor run` and `flowactor eval` both read it, so
+/// they cannot disagree; their flags override it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExecutionSpec {
+    /// Time between the trajectory's poses (milliseconds): training's trajectory_interval / fps.
+    pub chunk_step_ms: f64,
+    /// How long a new chunk takes to blend into the plan in flight (milliseconds).
+    pub blend_ms: f64,
+    /// Chunks averaged per scheduled pose (temporal ensembling); 1: the newest chunk alone.
+    pub ensemble: usize,
+    pub gripper: GripperSpec,
+}
+
+/// What the gripper is commanded from the predicted openness.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "rule", rename_all = "snake_case", deny_unknown_fields)]
+pub enum GripperSpec {
+    /// The openness as predicted.
+    Continuous,
+    /// Closed below `close_below`, open above `open_above`, unchanged between (hysteresis).
+    Threshold { close_below: f64, open_above: f64 },
+}
+
+impl GripperSpec {
+    /// Closes below 0.4, opens above 0.6.
+    pub const THRESHOLD: Self = Self::Threshold { close_below: 0.4, open_above: 0.6 };
+}
+
+impl Default for ExecutionSpec {
+    /// The recorded demonstrations' 10 Hz step, with the execution the simulator's oracle ladder
+    /// measured best (docs/BENCHMARKS.md): the mean of the newest four chunks, blended in over one
+    /// step, and a thresholded gripper.
+    fn default() -> Self {
+        Self { chunk_step_ms: 100.0, blend_ms: 100.0, ensemble: 4, gripper: GripperSpec::THRESHOLD }
+    }
+}
+
+impl ExecutionSpec {
+    /// The key that is out of range, and why.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        if !(self.chunk_step_ms.is_finite() && self.chunk_step_ms > 0.0) {
+            return Err(("chunk_step_ms", format!("{} is not a positive time", self.chunk_step_ms)));
+        }
+        if !(self.blend_ms.is_finite() && self.blend_ms >= 0.0) {
+            return Err(("blend_ms", format!("{} is not a time of zero or more", self.blend_ms)));
+        }
+        if !(1..=MAX_ENSEMBLE).contains(&self.ensemble) {
+            return Err(("ensemble", format!("{} is not 1..={MAX_ENSEMBLE}", self.ensemble)));
+        }
+        if let GripperSpec::Threshold { close_below, open_above } = self.gripper
+            && !(0.0 <= close_below && close_below <= open_above && open_above <= 1.0)
+        {
+            return Err((
+                "gripper",
+                format!("thresholds {close_below} and {open_above} are not 0 <= close_below <= open_above <= 1"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Most chunks an execution may average.
+pub const MAX_ENSEMBLE: usize = 16;
 
 /// Why an artifact cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -210,6 +279,7 @@ impl Manifest {
                 return Err(field(name, "disagrees with the policy configuration in the same manifest".into()));
             }
         }
+        self.execution.validate().map_err(|(key, reason)| field(&format!("execution.{key}"), reason))?;
         if self.rotation_format != "quat_xyzw" {
             return Err(field("rotation_format", format!("`{}` is not `quat_xyzw`", self.rotation_format)));
         }

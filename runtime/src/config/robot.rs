@@ -295,6 +295,13 @@ pub struct SafetyConfig {
     /// a collision, a blocked joint or a servo that stopped following.
     #[serde(default = "default_max_tracking_error")]
     pub max_tracking_error: f64,
+    /// The arms hold when publishing a command has taken longer than this (milliseconds): the
+    /// link to the drivers is stuck.
+    #[serde(default = "default_max_publish_stall_ms")]
+    pub max_publish_stall_ms: f64,
+    /// The gripper's command moves at most this many full strokes (open to closed) per second.
+    #[serde(default = "default_max_gripper_speed")]
+    pub max_gripper_speed: f64,
     /// Joint targets stay this far inside the joint limits (radians).
     pub joint_limit_margin: f64,
     /// Fraction of each joint's velocity limit the commands may use (0, 1].
@@ -316,6 +323,18 @@ fn default_enable_timeout_ms() -> f64 {
 
 fn default_max_tracking_error() -> f64 {
     0.5
+}
+
+/// A Zenoh put returns in microseconds; 50 ms is a stuck link, and the hold starts within one
+/// 50 Hz tick of it (inside 100 ms of the stall).
+fn default_max_publish_stall_ms() -> f64 {
+    50.0
+}
+
+/// Five full strokes a second: a 0-to-1 openness step takes 0.2 s (ten 50 Hz ticks), faster than
+/// the simulated experts close (0.5 s) and about what the ALOHA gripper servo does on its own.
+fn default_max_gripper_speed() -> f64 {
+    5.0
 }
 
 fn topic(key: &str, t: &str) -> Result<(), Invalid> {
@@ -432,8 +451,21 @@ impl Validate for RobotConfig {
         positive("safety.stale_camera_ms", s.stale_camera_ms)?;
         positive("safety.stale_joint_state_ms", s.stale_joint_state_ms)?;
         positive("safety.heartbeat_timeout_ms", s.heartbeat_timeout_ms)?;
+        let policy_period_ms = 1000.0 / self.rates.policy_hz;
+        if s.heartbeat_timeout_ms <= policy_period_ms {
+            return Err(Invalid::new(
+                "safety.heartbeat_timeout_ms",
+                format!(
+                    "{} ms is not longer than one policy step ({policy_period_ms} ms at rates.policy_hz = {}): \
+                     every chunk would time out before the next could arrive",
+                    s.heartbeat_timeout_ms, self.rates.policy_hz
+                ),
+            ));
+        }
         positive("safety.enable_timeout_ms", s.enable_timeout_ms)?;
         positive("safety.max_tracking_error", s.max_tracking_error)?;
+        positive("safety.max_gripper_speed", s.max_gripper_speed)?;
+        positive("safety.max_publish_stall_ms", s.max_publish_stall_ms)?;
         non_negative("safety.joint_limit_margin", s.joint_limit_margin)?;
         positive("safety.velocity_scale", s.velocity_scale)?;
         fraction("safety.velocity_scale", s.velocity_scale, true)?;
