@@ -81,8 +81,14 @@ enum Command {
         /// Model artifact directory (flowactor-export export).
         #[arg(long)]
         model: PathBuf,
+        /// The task's instruction: a name in the artifact's instruction table (an unknown one is
+        /// refused with the table's names), or any text for the fallback features.
         #[arg(long)]
         instruction: String,
+        /// Take the instruction's features from this table (safetensors, (tokens, 512) f32 per
+        /// instruction; docs/ARTIFACT.md) instead of the artifact's.
+        #[arg(long)]
+        instruction_features: Option<PathBuf>,
         #[command(flatten)]
         policy: PolicyArgs,
         /// Largest spread of capture stamps in one observation.
@@ -341,7 +347,16 @@ fn main() -> ExitCode {
                 wait_for_subscribers,
             })
         }
-        Command::Run { robot: r, model, instruction, policy: p, alignment_ms, seconds, record } => (|| {
+        Command::Run {
+            robot: r,
+            model,
+            instruction,
+            instruction_features,
+            policy: p,
+            alignment_ms,
+            seconds,
+            record,
+        } => (|| {
             let spec = flowactor::policy::artifact_manifest(&model)?.execution;
             let (chunk_step, execution) = p.execution.resolve(&spec)?;
             robot::run(&robot::RunArgs {
@@ -349,6 +364,7 @@ fn main() -> ExitCode {
                 robot: r.robot,
                 model,
                 instruction,
+                instruction_features,
                 ros: r.ros,
                 chunk_step,
                 execution,

@@ -7,7 +7,8 @@
 //! rgb8 and depth (decoded from its little-endian bytes), the robot file's intrinsics and the
 //! camera pose (the configured one, composed with the arm's forward kinematics for a wrist
 //! camera); proprioception from the observation's history (xyz, quaternion xyzw, openness,
-//! oldest first); the instruction's fallback features. The trajectory becomes an
+//! oldest first); the instruction's features (from a file the user gives, else the artifact's
+//! table, else the fallback features). The trajectory becomes an
 //! [`ActionChunk`] whose step `i` is due `(i + 1) * chunk_step` after the observation.
 //!
 //! What it must never do: panic on an observation (a mismatch is a [`PolicyError`], which the
@@ -24,7 +25,7 @@ use flowactor_runtime::KernelKind;
 use flowactor_runtime::artifact::{ExecutionSpec, GripperSpec, Manifest};
 use flowactor_runtime::config::robot::{DepthEncoding, RobotConfig};
 use flowactor_runtime::geometry::{DepthRange, InvalidDepth};
-use flowactor_runtime::language::{FALLBACK_TOKENS, fallback_features};
+use flowactor_runtime::language::{FALLBACK_TOKENS, InstructionBank, fallback_features};
 use flowactor_runtime::policy::{
     ActionChunk as RuntimeChunk, CameraFrame, Depth, Engine, Observation as RuntimeObservation,
     Policy as RuntimePolicy, RuntimeOptions,
@@ -80,6 +81,37 @@ pub fn execution_choices(spec: &ExecutionSpec) -> (Nanos, ExecutionChoices) {
     (ms_to_nanos(spec.chunk_step_ms), choices)
 }
 
+/// The (text_tokens, dim) features of `instruction`: from the `file` the user gives, else the
+/// artifact's `table`, else the fallback features (when the encoder takes their token count).
+fn instruction_features(
+    table: Option<&InstructionBank>,
+    file: Option<&Path>,
+    instruction: &str,
+    text_tokens: usize,
+    dim: usize,
+) -> Result<Vec<f32>, String> {
+    let take = |bank: &InstructionBank, from: &str| -> Result<Vec<f32>, String> {
+        let (lt, f) = bank.get(instruction).map_err(|e| format!("{from}: {e}"))?;
+        if lt != text_tokens {
+            return Err(format!("{from}: `{instruction}` has {lt} tokens; the encoder takes {text_tokens}"));
+        }
+        Ok(f.to_vec())
+    };
+    match (file, table) {
+        (Some(path), _) => {
+            let bank = InstructionBank::load(path, dim).map_err(|e| e.to_string())?;
+            take(&bank, &format!("--instruction-features {}", path.display()))
+        }
+        (None, Some(table)) => take(table, "the artifact's instruction table"),
+        (None, None) if text_tokens == FALLBACK_TOKENS => Ok(fallback_features(instruction, dim)),
+        (None, None) => Err(format!(
+            "the encoder takes {text_tokens} instruction tokens and the artifact carries no instruction table; \
+             give the instruction's features with --instruction-features FILE (docs/ARTIFACT.md), or export \
+             the artifact with --instructions"
+        )),
+    }
+}
+
 /// How the adapter loads the artifact.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdapterOptions {
@@ -112,8 +144,21 @@ pub struct ArtifactPolicy {
 }
 
 impl ArtifactPolicy {
-    /// Loads the artifact at `dir` for `robot`, conditioned on `instruction`.
+    /// Loads the artifact at `dir` for `robot`, conditioned on `instruction` (the artifact's
+    /// features of it, or the fallback features when it carries none).
     pub fn open(dir: &Path, robot: &RobotConfig, instruction: &str, o: AdapterOptions) -> Result<Self, AdapterError> {
+        Self::open_with_features(dir, robot, instruction, None, o)
+    }
+
+    /// [`ArtifactPolicy::open`], the instruction's features taken from `features` (an
+    /// [`InstructionBank`] file) when given.
+    pub fn open_with_features(
+        dir: &Path,
+        robot: &RobotConfig,
+        instruction: &str,
+        features: Option<&Path>,
+        o: AdapterOptions,
+    ) -> Result<Self, AdapterError> {
         let mismatch = |reason: String| AdapterError::Mismatch { artifact: dir.to_path_buf(), reason };
         if o.chunk_step == 0 {
             return Err(mismatch("the chunk step must be positive".into()));
@@ -160,13 +205,6 @@ impl ArtifactPolicy {
                 cameras.len()
             )));
         }
-        if manifest.text_tokens != FALLBACK_TOKENS {
-            return Err(mismatch(format!(
-                "the encoder takes {} instruction tokens; the fallback instruction features have {FALLBACK_TOKENS} \
-                 (export the artifact with --text-tokens {FALLBACK_TOKENS})",
-                manifest.text_tokens
-            )));
-        }
         // As training on flowactor episodes: the cameras' depth range, invalid pixels at the far plane.
         let depth_range = DepthRange::new(near as f32, far as f32)
             .map_err(|e| mismatch(format!("depth range of the policy's cameras: {e}")))?;
@@ -185,12 +223,14 @@ impl ArtifactPolicy {
         let policy = RuntimePolicy::load(dir, options)
             .map_err(|source| AdapterError::Load { artifact: dir.to_path_buf(), source })?;
         let m = policy.manifest();
+        let text = instruction_features(policy.instructions(), features, instruction, m.text_tokens, m.policy.text_dim)
+            .map_err(mismatch)?;
         // The depth buffers hold a frame as the camera publishes it; the runtime takes it to the
         // policy's size.
         let pixels = |c: &Camera| c.size.0 as usize * c.size.1 as usize;
         Ok(Self {
             chunk: RuntimeChunk::for_policy(&policy),
-            text: fallback_features(instruction, m.policy.text_dim),
+            text,
             nhist: m.nhist,
             nhand: m.nhand,
             proprio: vec![0.0; m.nhist * m.nhand * 8],

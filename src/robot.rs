@@ -37,6 +37,12 @@ pub struct Endpoints {
 /// Loads the robot file and applies endpoint overrides.
 pub fn load_robot(path: &Path, endpoints: &Endpoints) -> Result<RobotConfig> {
     let mut robot: RobotConfig = load(path)?;
+    // The Zenoh configuration file is named relative to the robot file.
+    if let Some(file) = &mut robot.transport.zenoh.config
+        && file.is_relative()
+    {
+        *file = path.parent().unwrap_or(Path::new(".")).join(&*file);
+    }
     if let Some(c) = &endpoints.connect {
         robot.transport.zenoh.connect = c.clone();
     }
@@ -187,6 +193,9 @@ pub struct RunArgs {
     pub model: PathBuf,
     pub endpoints: Endpoints,
     pub instruction: String,
+    /// An instruction feature table to take the instruction's features from (instead of the
+    /// artifact's).
+    pub instruction_features: Option<PathBuf>,
     pub ros: String,
     /// Time between the policy's trajectory steps (training's `trajectory_interval / fps`).
     pub chunk_step: Nanos,
@@ -219,7 +228,13 @@ pub fn run(a: &RunArgs) -> Result<()> {
         pin_workers: a.pin_workers,
         kernel: a.kernel,
     };
-    let policy = ArtifactPolicy::open(&a.model, &robot, &a.instruction, options)?;
+    let policy = ArtifactPolicy::open_with_features(
+        &a.model,
+        &robot,
+        &a.instruction,
+        a.instruction_features.as_deref(),
+        options,
+    )?;
     let [encoder, denoiser] = policy.engines();
     let settings = RunSettings {
         hash,

@@ -227,8 +227,11 @@ fn scenario(engine: &str) {
     let recorded = flowactor_runtime::episode::EpisodeStore::open(&recording).unwrap();
     let frames = recorded.episodes().first().map_or(0, |r| r.len());
     eprintln!("the run recorded {frames} frames");
+    // The recorder samples the newest inputs at the control rate while the 50-frame episode plays
+    // for a second: about 50 frames, fewer when the machine is loaded (46 seen under a parallel
+    // build). What matters here is that the episode was closed with what was sampled.
     assert!(
-        recorded.episodes().len() == 1 && frames >= 50,
+        recorded.episodes().len() == 1 && frames >= 25,
         "the run's recording was closed on Ctrl-C: {frames} frames"
     );
     assert!(run_out.contains(&format!("recorded {frames} frames")), "{run_out}");

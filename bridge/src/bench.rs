@@ -1,8 +1,8 @@
 //! Transport latency benchmark: one-way latency of 256x256 RGB-D frames between two processes.
 //!
-//! What it is for: `flowactor bench-transport` and the `flowactor-bench-transport` binary (both
-//! call [`run`]; the publishing child is the calling program re-executed with
-//! `<child command> --child <mode> <arg> <frames> <rate>`, served by [`child`]). Four paths, each
+//! What it is for: `flowactor bench-transport`, which calls [`run`]; the publishing child is the
+//! calling program re-executed with `<child command> --child <mode> <arg> <frames> <rate>`,
+//! served by [`child`]. Four paths, each
 //! measured with a child process publishing at a fixed rate and this process receiving;
 //! latency = receive time - the publisher's `CLOCK_REALTIME` stamp (same host, same clock):
 //!
@@ -72,6 +72,7 @@ fn zenoh_cfg(port: u16, listen: bool) -> ZenohConfig {
         connect: if listen { vec![] } else { ep.clone() },
         listen: if listen { ep } else { vec![] },
         multicast_scouting: false,
+        config: None,
     }
 }
 

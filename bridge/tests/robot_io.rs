@@ -31,10 +31,20 @@ fn commands_status_and_operator_input_reach_the_other_side() {
     let robot = support::sim_robot();
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let ep = format!("tcp/127.0.0.1:{port}");
-    let bridge_cfg =
-        ZenohConfig { mode: ZenohMode::Peer, connect: vec![], listen: vec![ep.clone()], multicast_scouting: false };
-    let driver_cfg =
-        ZenohConfig { mode: ZenohMode::Peer, connect: vec![ep], listen: vec![], multicast_scouting: false };
+    let bridge_cfg = ZenohConfig {
+        mode: ZenohMode::Peer,
+        connect: vec![],
+        listen: vec![ep.clone()],
+        multicast_scouting: false,
+        config: None,
+    };
+    let driver_cfg = ZenohConfig {
+        mode: ZenohMode::Peer,
+        connect: vec![ep],
+        listen: vec![],
+        multicast_scouting: false,
+        config: None,
+    };
     let (bridge, driver) = (open_session(&bridge_cfg).unwrap(), open_session(&driver_cfg).unwrap());
     let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
@@ -180,6 +190,7 @@ fn graph_tokens_are_visible_to_another_session_and_retracted_on_drop() {
         connect: vec![],
         listen: vec![ep.clone()],
         multicast_scouting: false,
+        config: None,
     })
     .unwrap();
     let tool = open_session(&ZenohConfig {
@@ -187,6 +198,7 @@ fn graph_tokens_are_visible_to_another_session_and_retracted_on_drop() {
         connect: vec![ep],
         listen: vec![],
         multicast_scouting: false,
+        config: None,
     })
     .unwrap();
     let keys = Keys::new(&robot.transport, TypeHashMode::Humble);

@@ -80,6 +80,7 @@ fn scenario(shm: bool) {
         connect: vec![],
         listen: vec![ep.clone()],
         multicast_scouting: false,
+        config: None,
     })
     .unwrap();
     let driver = open_session(&ZenohConfig {
@@ -87,6 +88,7 @@ fn scenario(shm: bool) {
         connect: vec![ep],
         listen: vec![],
         multicast_scouting: false,
+        config: None,
     })
     .unwrap();
     let keys = Keys::new(&robot.transport, TypeHashMode::Humble);

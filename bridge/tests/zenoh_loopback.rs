@@ -53,6 +53,7 @@ fn zenoh_child_process() {
         connect: vec![format!("tcp/127.0.0.1:{port}")],
         listen: vec![],
         multicast_scouting: false,
+        config: None,
     };
     let session = open_session(&z).unwrap();
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
@@ -87,6 +88,7 @@ fn round_trip(style: &str) {
         connect: vec![],
         listen: vec![format!("tcp/127.0.0.1:{port}")],
         multicast_scouting: false,
+        config: None,
     };
     let session = open_session(&z).unwrap();
     let k = keys(style_from(style));
@@ -155,7 +157,8 @@ fn ros2dds_round_trip_between_two_processes() {
 
 #[test]
 fn session_config_is_exactly_the_robot_file() {
-    let z = ZenohConfig { mode: ZenohMode::Peer, connect: vec![], listen: vec![], multicast_scouting: false };
+    let z =
+        ZenohConfig { mode: ZenohMode::Peer, connect: vec![], listen: vec![], multicast_scouting: false, config: None };
     let c = session_config(&z).unwrap();
     assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
     assert_eq!(c.get_json("mode").unwrap(), "\"peer\"");
@@ -169,6 +172,7 @@ fn session_config_is_exactly_the_robot_file() {
         connect: vec!["not an endpoint".into()],
         listen: vec![],
         multicast_scouting: false,
+        config: None,
     };
     let err = session_config(&bad).map(|_| ()).unwrap_err().to_string();
     assert!(err.contains("connect/endpoints"), "{err}");

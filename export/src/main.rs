@@ -79,10 +79,15 @@ enum Command {
         /// Output directory.
         #[arg(long)]
         out: PathBuf,
-        /// Instruction tokens the encoder takes (static shape; CLIP features of the deployed
-        /// instruction, or the fallback's 8).
-        #[arg(long, default_value_t = flowactor_export::language::FALLBACK_TOKENS)]
-        text_tokens: usize,
+        /// Instruction tokens the encoder takes (static shape). Default: the --instructions
+        /// table's, else the fallback features' 8.
+        #[arg(long)]
+        text_tokens: Option<usize>,
+        /// The instruction features the policy was trained with (the training file's
+        /// `dataset.instructions` table): the artifact carries them, so `flowactor run
+        /// --instruction` can pick one by name.
+        #[arg(long)]
+        instructions: Option<PathBuf>,
         /// Time between the trajectory's poses: the training's trajectory_interval / fps
         /// (recorded into the manifest, which `flowactor run` and `eval` execute by).
         #[arg(long, default_value_t = 100.0)]
@@ -93,8 +98,9 @@ enum Command {
         /// Chunks averaged per scheduled pose (temporal ensembling; 1: the newest alone).
         #[arg(long, default_value_t = 4)]
         ensemble: usize,
-        /// Gripper command: `threshold` (closed below 0.4, open above 0.6) or `continuous`.
-        #[arg(long, default_value = "threshold")]
+        /// Gripper command: `continuous` (the openness as predicted) or `threshold` (closed below
+        /// 0.4, open above 0.6, with hysteresis).
+        #[arg(long, default_value = "continuous")]
         gripper: String,
     },
     /// Open an artifact with tract, run it on random inputs, and optionally compare with Burn.
@@ -144,8 +150,32 @@ fn run(cli: Cli) -> Result<()> {
                 out.display()
             );
         }
-        Command::Export { checkpoint, config, out, text_tokens, chunk_step_ms, blend_ms, ensemble, gripper } => {
+        Command::Export {
+            checkpoint,
+            config,
+            out,
+            text_tokens,
+            instructions,
+            chunk_step_ms,
+            blend_ms,
+            ensemble,
+            gripper,
+        } => {
             let cfg: PolicyConfig = load(&config)?;
+            let bank = match &instructions {
+                Some(p) => Some(flowactor_export::language::InstructionBank::load(p, cfg.text_dim)?),
+                None => None,
+            };
+            let text_tokens = match (text_tokens, &bank) {
+                (Some(n), _) => n,
+                (None, Some(b)) => match b.token_counts()[..] {
+                    [n] => n,
+                    ref lts => anyhow::bail!(
+                        "--instructions: entries have {lts:?} tokens; the encoder takes one count (pad them to one length)"
+                    ),
+                },
+                (None, None) => flowactor_export::language::FALLBACK_TOKENS,
+            };
             let gripper = match gripper.as_str() {
                 "threshold" => GripperSpec::THRESHOLD,
                 "continuous" => GripperSpec::Continuous,
@@ -156,7 +186,7 @@ fn run(cli: Cli) -> Result<()> {
             // A training checkpoint folder holds its weights as model.bpk.
             let record = if checkpoint.is_dir() { checkpoint.join("model.bpk") } else { checkpoint.clone() };
             let model = FlowMatchActor::load(&cfg, &record, &device)?;
-            let m = flowactor_export::onnx::export_with(&model, &cfg, text_tokens, execution, &out)?;
+            let m = flowactor_export::onnx::export_with(&model, &cfg, text_tokens, execution, bank.as_ref(), &out)?;
             println!(
                 "exported policy `{}` to {}: {} cameras, {} instruction tokens, encoder {} inputs / {} outputs, denoiser {} inputs",
                 cfg.name,

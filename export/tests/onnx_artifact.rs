@@ -163,7 +163,9 @@ fn the_manifest_carries_its_execution_and_refuses_one_out_of_range() {
     assert!(msg.contains("execution.ensemble") && msg.contains("1..=16"), "{msg}");
     let msg = broken("artifact-gripper", |d| {
         let m = std::fs::read_to_string(d.join("manifest.toml")).unwrap();
-        std::fs::write(d.join("manifest.toml"), m.replace("close_below = 0.4", "close_below = 0.9")).unwrap();
+        assert!(m.contains("rule = \"continuous\""), "{m}");
+        let bad = m.replace("rule = \"continuous\"", "rule = \"threshold\"\nclose_below = 0.9\nopen_above = 0.6");
+        std::fs::write(d.join("manifest.toml"), bad).unwrap();
     });
     assert!(msg.contains("execution.gripper"), "{msg}");
 }

@@ -318,6 +318,8 @@ impl Graph {
 #[derive(Debug)]
 pub struct Policy {
     manifest: Manifest,
+    /// The artifact's instruction table, if it carries one.
+    instructions: Option<crate::language::InstructionBank>,
     options: RuntimeOptions,
     encoder: Graph,
     denoiser: Graph,
@@ -388,6 +390,7 @@ impl Policy {
             points: vec![0.0; 3 * h * w],
             resampled: vec![(vec![0; 3 * h * w], vec![0.0; h * w]); m.cameras.len()],
             manifest: m,
+            instructions: artifact.instructions,
             options,
             encoder,
             denoiser,
@@ -397,6 +400,11 @@ impl Policy {
 
     pub fn manifest(&self) -> &Manifest {
         &self.manifest
+    }
+
+    /// The instruction features the artifact carries (what it was trained with), if any.
+    pub fn instructions(&self) -> Option<&crate::language::InstructionBank> {
+        self.instructions.as_ref()
     }
 
     /// Restarts the noise stream: the same seed and observation give a bit-identical chunk.

@@ -213,6 +213,7 @@ impl SimLink {
             connect: vec![endpoint.clone()],
             listen: vec![],
             multicast_scouting: false,
+            config: None,
         };
         let started = Instant::now();
         let session = loop {

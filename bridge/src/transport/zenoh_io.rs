@@ -5,7 +5,8 @@
 //! configured the same way: the mode from the file (`peer`, the embedded default, needs no
 //! router), exactly the configured `connect` and `listen` endpoints (an empty `listen` list means
 //! no listener, not Zenoh's default of every interface), multicast scouting only when the file
-//! asks for it. On top: typed publishers ([`RosPublisher`]) that CDR-encode with the existing
+//! asks for it; TLS, authentication and access control from the Zenoh configuration file it
+//! names (`config`), which the session starts from. On top: typed publishers ([`RosPublisher`]) that CDR-encode with the existing
 //! codecs, key the topic in the configured style and add the rmw_zenoh attachment, and
 //! newest-only subscribers ([`LatestSubscriber`]) that decode on Zenoh's thread into a
 //! [`Latest`] slot and count what they overwrite unread and what they cannot decode.
@@ -32,6 +33,8 @@ use crate::handoff::Latest;
 pub enum ZenohError {
     #[error("zenoh config `{key}` = {value}: {reason}")]
     Config { key: &'static str, value: String, reason: String },
+    #[error("{}: zenoh configuration: {reason}", .path.display())]
+    ConfigFile { path: std::path::PathBuf, reason: String },
     #[error("zenoh session could not be opened: {0}")]
     Open(String),
     #[error("zenoh: declaring `{key}` failed: {reason}")]
@@ -51,17 +54,25 @@ fn json_list(items: &[String]) -> String {
 
 /// The Zenoh config for the robot file's `[transport.zenoh]`.
 pub fn session_config(z: &ZenohConfig) -> Result<zenoh::Config, ZenohError> {
-    let mut c = zenoh::Config::default();
+    let mut c = match &z.config {
+        Some(path) => zenoh::Config::from_file(path)
+            .map_err(|e| ZenohError::ConfigFile { path: path.clone(), reason: e.to_string() })?,
+        None => zenoh::Config::default(),
+    };
     let mode = match z.mode {
         ZenohMode::Peer => "\"peer\"",
         ZenohMode::Client => "\"client\"",
     };
-    let entries: [(&'static str, String); 4] = [
-        ("mode", mode.to_owned()),
-        ("connect/endpoints", json_list(&z.connect)),
-        ("listen/endpoints", json_list(&z.listen)),
-        ("scouting/multicast/enabled", z.multicast_scouting.to_string()),
-    ];
+    let mut entries: Vec<(&'static str, String)> =
+        vec![("mode", mode.to_owned()), ("scouting/multicast/enabled", z.multicast_scouting.to_string())];
+    // Without a file the endpoints are exactly the robot file's (none means none); with one, the
+    // file's stand unless the robot file (or --connect / --listen) names others.
+    if z.config.is_none() || !z.connect.is_empty() {
+        entries.push(("connect/endpoints", json_list(&z.connect)));
+    }
+    if z.config.is_none() || !z.listen.is_empty() {
+        entries.push(("listen/endpoints", json_list(&z.listen)));
+    }
     for (key, value) in entries {
         c.insert_json5(key, &value).map_err(|e| ZenohError::Config { key, value, reason: e.to_string() })?;
     }

@@ -23,10 +23,11 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 use flowactor_runtime::artifact::{
-    DType, ExecutionSpec, FORMAT_VERSION, GraphSpec, Graphs, MANIFEST, Manifest, TensorSpec, WorkspaceBounds,
-    sha256_hex,
+    DType, ExecutionSpec, FORMAT_VERSION, GraphSpec, Graphs, InstructionsSpec, MANIFEST, Manifest, TensorSpec,
+    WorkspaceBounds, sha256_hex,
 };
 use flowactor_runtime::config::PolicyConfig;
+use flowactor_runtime::language::InstructionBank;
 use prost::Message;
 use tract_onnx::pb;
 
@@ -49,6 +50,8 @@ pub enum ExportError {
     },
     #[error("manifest: {0}")]
     Manifest(String),
+    #[error("instruction table: {0}")]
+    Instructions(String),
     #[error("internal error while tracing {0}")]
     Internal(&'static str),
 }
@@ -384,15 +387,20 @@ pub fn export(
     text_tokens: usize,
     out_dir: &Path,
 ) -> Result<Manifest, ExportError> {
-    export_with(model, cfg, text_tokens, ExecutionSpec::default(), out_dir)
+    export_with(model, cfg, text_tokens, ExecutionSpec::default(), None, out_dir)
 }
 
-/// [`export`] with the manifest's `execution` as given.
+/// The artifact's instruction table file.
+pub const INSTRUCTIONS_FILE: &str = "instructions.safetensors";
+
+/// [`export`] with the manifest's `execution` as given and, when the policy was trained with
+/// precomputed instruction features, their table (each entry must have `text_tokens` tokens).
 pub fn export_with(
     model: &FlowMatchActor,
     cfg: &PolicyConfig,
     text_tokens: usize,
     execution: ExecutionSpec,
+    instructions: Option<&InstructionBank>,
     out_dir: &Path,
 ) -> Result<Manifest, ExportError> {
     let io = |path: &Path| {
@@ -406,10 +414,24 @@ pub fn export_with(
         std::fs::write(&path, &bytes).map_err(io(&path))?;
         Ok(GraphSpec { file: file.into(), sha256: sha256_hex(&bytes), inputs: traced.inputs, outputs: traced.outputs })
     };
+    if let Some(bank) = instructions {
+        if bank.dim() != cfg.text_dim {
+            return Err(ExportError::Instructions(format!(
+                "features are {} wide, the policy's text_dim is {}",
+                bank.dim(),
+                cfg.text_dim
+            )));
+        }
+        if let Some(lt) = bank.token_counts().into_iter().find(|&lt| lt != text_tokens) {
+            return Err(ExportError::Instructions(format!(
+                "an instruction has {lt} tokens; the encoder is traced for {text_tokens} (--text-tokens)"
+            )));
+        }
+    }
     let encoder = write("encoder.onnx", trace_encoder(model, cfg, text_tokens)?)?;
     let denoiser = write("denoiser.onnx", trace_denoiser(model, cfg, text_tokens)?)?;
     let (min, max) = model.workspace()?;
-    let manifest = Manifest {
+    let mut manifest = Manifest {
         format_version: FORMAT_VERSION,
         cameras: cfg.cameras.clone(),
         image_size: cfg.image_size,
@@ -423,7 +445,18 @@ pub fn export_with(
         graphs: Graphs { encoder, denoiser },
         policy: cfg.clone(),
         execution,
+        instructions: None,
     };
+    if let Some(bank) = instructions {
+        let bytes = bank.to_bytes().map_err(|e| ExportError::Instructions(e.to_string()))?;
+        let path = out_dir.join(INSTRUCTIONS_FILE);
+        std::fs::write(&path, &bytes).map_err(io(&path))?;
+        manifest.instructions = Some(InstructionsSpec {
+            file: INSTRUCTIONS_FILE.into(),
+            sha256: sha256_hex(&bytes),
+            names: bank.names().map(String::from).collect(),
+        });
+    }
     let text = toml::to_string(&manifest).map_err(|e| ExportError::Manifest(e.to_string()))?;
     let path = out_dir.join(MANIFEST);
     std::fs::write(&path, text).map_err(io(&path))?;

@@ -1,6 +1,7 @@
 //! The model artifact: a directory with `manifest.toml` and the ONNX graphs it names
-//! (`encoder.onnx`, run once per observation; `denoiser.onnx`, one denoising step). See
-//! docs/ARTIFACT.md for the contract.
+//! (`encoder.onnx`, run once per observation; `denoiser.onnx`, one denoising step) and, when the
+//! policy was trained with precomputed instruction features, the table of them
+//! (`instructions.safetensors`). See docs/ARTIFACT.md for the contract.
 //!
 //! [`Artifact::open`] refuses an artifact whose manifest and graphs disagree, with an error naming
 //! the field or file: wrong format version, a missing or corrupted graph (sha256), inputs or
@@ -15,6 +16,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::config::{PolicyConfig, Validate};
+use crate::language::InstructionBank;
 
 /// The manifest format this runtime reads and the exporter writes.
 pub const FORMAT_VERSION: u32 = 1;
@@ -96,6 +98,18 @@ impl WorkspaceBounds {
     }
 }
 
+/// The instruction features an artifact carries.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InstructionsSpec {
+    /// File name inside the artifact directory (an [`InstructionBank`] file).
+    pub file: String,
+    /// Hex sha256 of the file.
+    pub sha256: String,
+    /// The instructions it has, normalised (what `run --instruction` may name).
+    pub names: Vec<String>,
+}
+
 /// `manifest.toml`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -120,6 +134,10 @@ pub struct Manifest {
     /// How `run` and `eval` execute the chunks (a manifest without it reads the defaults).
     #[serde(default)]
     pub execution: ExecutionSpec,
+    /// The instruction features the policy was trained with, each (text_tokens, text_dim); none:
+    /// the policy takes the fallback features (or a file the user gives).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instructions: Option<InstructionsSpec>,
 }
 
 /// How the policy's chunks are meant to be executed: what training meant by a trajectory step,
@@ -155,9 +173,10 @@ impl GripperSpec {
 impl Default for ExecutionSpec {
     /// The recorded demonstrations' 10 Hz step, with the execution the simulator's oracle ladder
     /// measured best (docs/BENCHMARKS.md): the mean of the newest four chunks, blended in over one
-    /// step, and a thresholded gripper.
+    /// step, and the gripper commanded as predicted (the demonstrations' openness is continuous;
+    /// a threshold cost the nearest-frame oracle 14 of 50 transfer-cube episodes).
     fn default() -> Self {
-        Self { chunk_step_ms: 100.0, blend_ms: 100.0, ensemble: 4, gripper: GripperSpec::THRESHOLD }
+        Self { chunk_step_ms: 100.0, blend_ms: 100.0, ensemble: 4, gripper: GripperSpec::Continuous }
     }
 }
 
@@ -216,6 +235,8 @@ pub struct Artifact {
     /// Bytes of encoder.onnx and denoiser.onnx, verified against their sha256.
     pub encoder: Vec<u8>,
     pub denoiser: Vec<u8>,
+    /// The instruction table, verified against its sha256, names and shapes.
+    pub instructions: Option<InstructionBank>,
 }
 
 /// Hex sha256 of `bytes`.
@@ -246,8 +267,39 @@ impl Artifact {
         };
         let encoder = read_graph(&manifest.graphs.encoder)?;
         let denoiser = read_graph(&manifest.graphs.denoiser)?;
-        Ok(Self { dir, manifest, encoder, denoiser })
+        let instructions = match &manifest.instructions {
+            Some(spec) => Some(read_instructions(&dir, &manifest, spec)?),
+            None => None,
+        };
+        Ok(Self { dir, manifest, encoder, denoiser, instructions })
     }
+}
+
+/// Reads and verifies the instruction table `spec` names: its sha256, that it has exactly the
+/// manifest's names, and that every entry is (text_tokens, text_dim).
+fn read_instructions(dir: &Path, m: &Manifest, spec: &InstructionsSpec) -> Result<InstructionBank, ArtifactError> {
+    let p = dir.join(&spec.file);
+    let bytes = std::fs::read(&p).map_err(|source| ArtifactError::Io { path: p.clone(), source })?;
+    let found = sha256_hex(&bytes);
+    if found != spec.sha256 {
+        return Err(ArtifactError::Checksum { path: p, expected: spec.sha256.clone(), found });
+    }
+    let bank = InstructionBank::from_bytes(&bytes, m.policy.text_dim, &p)
+        .map_err(|e| ArtifactError::Graph { path: p.clone(), reason: e.to_string() })?;
+    let names: Vec<&str> = bank.names().collect();
+    if names != spec.names.iter().map(String::as_str).collect::<Vec<_>>() {
+        return Err(ArtifactError::Graph {
+            path: p,
+            reason: format!("holds instructions {names:?}, the manifest names {:?}", spec.names),
+        });
+    }
+    if let Some(lt) = bank.token_counts().into_iter().find(|&lt| lt != m.text_tokens) {
+        return Err(ArtifactError::Graph {
+            path: p,
+            reason: format!("has an instruction of {lt} tokens; the encoder takes {}", m.text_tokens),
+        });
+    }
+    Ok(bank)
 }
 
 impl Manifest {

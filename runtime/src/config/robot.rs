@@ -244,6 +244,13 @@ pub struct ZenohConfig {
     pub listen: Vec<String>,
     /// Multicast scouting (off unless the network is yours).
     pub multicast_scouting: bool,
+    /// A Zenoh configuration file (JSON5, the format rmw_zenoh's `ZENOH_SESSION_CONFIG_URI` takes)
+    /// the session starts from: TLS, authentication and access control live there
+    /// (docs/PROTOCOL.md, configs/zenoh/). Relative to the robot file. The robot file's `mode`
+    /// and `multicast_scouting` always apply; its `connect` and `listen` replace the file's when
+    /// not empty.
+    #[serde(default)]
+    pub config: Option<std::path::PathBuf>,
 }
 
 /// Zenoh session mode.
