@@ -80,6 +80,26 @@ fn subscribe(session: &zenoh::Session, key: &str, into: &Received) -> zenoh::pub
         .unwrap()
 }
 
+/// The operator's puts on every key arrive (retried until its session is up, at most 10 s), and
+/// nothing else had arrived before or with them.
+fn only_the_operator_gets_through(operator: &zenoh::Session, keys: &[&str], received: &Received) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let got = received.lock().unwrap().clone();
+        if keys.iter().all(|k| got.iter().any(|(key, p)| key == k && p == b"operator")) {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the operator's puts never arrived: {got:?}");
+        for k in keys {
+            operator.put(*k, "operator").wait().unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let got = received.lock().unwrap().clone();
+    let others: Vec<_> = got.iter().filter(|(_, p)| p != b"operator").collect();
+    assert!(others.is_empty(), "a peer without rights got through: {others:?}");
+}
+
 #[test]
 fn only_the_operator_can_enable_motion_or_command_the_arms() {
     let dir = std::env::temp_dir().join(format!("flowactor-acl-{}", std::process::id()));
@@ -133,21 +153,7 @@ fn only_the_operator_can_enable_motion_or_command_the_arms() {
 
     // The operator gets through, on both keys.
     let operator = connect(Some(("operator", "operator-secret"))).unwrap();
-    let deadline = Instant::now() + Duration::from_secs(10);
-    loop {
-        let got = received.lock().unwrap().clone();
-        let from_operator = |k: &str| got.iter().any(|(key, p)| key == k && p == b"operator");
-        if from_operator(&enable) && from_operator(&commands) {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the operator's enable and command never arrived: {got:?}");
-        operator.put(&enable, "operator").wait().unwrap();
-        operator.put(&commands, "operator").wait().unwrap();
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let got = received.lock().unwrap().clone();
-    let others: Vec<_> = got.iter().filter(|(_, p)| p != b"operator").collect();
-    assert!(others.is_empty(), "a peer without rights got through: {others:?}");
+    only_the_operator_gets_through(&operator, &[&enable, &commands], &received);
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -260,20 +266,6 @@ fn with_tls_only_certificates_of_the_robots_ca_and_the_operators_name_move_the_a
         tries(&s, "rogue");
     }
     let operator = connect(d("robot-ca.pem"), d("operator-key.pem"), d("operator-cert.pem"), "operator").unwrap();
-    let deadline = Instant::now() + Duration::from_secs(10);
-    loop {
-        let got = received.lock().unwrap().clone();
-        let from_operator = |k: &str| got.iter().any(|(key, p)| key == k && p == b"operator");
-        if from_operator(&enable) && from_operator(&commands) {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the operator's enable and command never arrived over TLS: {got:?}");
-        operator.put(&enable, "operator").wait().unwrap();
-        operator.put(&commands, "operator").wait().unwrap();
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let got = received.lock().unwrap().clone();
-    let others: Vec<_> = got.iter().filter(|(_, p)| p != b"operator").collect();
-    assert!(others.is_empty(), "a peer without rights got through over TLS: {others:?}");
+    only_the_operator_gets_through(&operator, &[&enable, &commands], &received);
     std::fs::remove_dir_all(&dir).ok();
 }
