@@ -49,7 +49,7 @@ fn shipped_configurations_load() {
 
 #[test]
 fn unknown_key_is_named() {
-    let msg = broken::<RobotConfig>("aloha-sim.toml", "fx = 158.066836", "fx = 158.066836, fz = 1.0");
+    let msg = broken::<RobotConfig>("aloha-sim.toml", "fx = 309.019336", "fx = 309.019336, fz = 1.0");
     assert!(msg.contains("fz"), "{msg}");
     let msg = broken::<TrainConfig>("train/compact-sim.toml", "batch_size = 16", "batch_sise = 16");
     assert!(msg.contains("batch_sise"), "{msg}");
@@ -69,7 +69,7 @@ fn wrong_type_is_named() {
 
 #[test]
 fn non_positive_focal_length_is_named() {
-    let msg = broken::<RobotConfig>("aloha-sim.toml", "fx = 158.066836", "fx = -158.0");
+    let msg = broken::<RobotConfig>("aloha-sim.toml", "fx = 309.019336", "fx = -158.0");
     assert!(msg.contains("cameras[top].intrinsics.fx") && msg.contains("positive"), "{msg}");
 }
 

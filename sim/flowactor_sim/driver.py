@@ -37,7 +37,8 @@ import numpy as np
 import zenoh
 
 from . import wire
-from .scene import ARMS, JOINT_STATE_NAMES, MAX_REWARD, Camera, CommandError, Gripper, Scene, fovy_intrinsics
+from .scene import (ARMS, JOINT_STATE_NAMES, MAX_REWARD, Camera, CommandError, Gripper, Scene, fovy_intrinsics,
+                    intrinsics_fovy)
 
 DEFAULT_ROBOT = Path(__file__).resolve().parents[2] / "configs" / "aloha-sim.toml"
 DEPTH_ENCODINGS = {"f32_metres": "32FC1", "u16_millimetres": "16UC1"}
@@ -220,6 +221,17 @@ class Driver:
         robot = load_robot(opts.robot, opts.hash_mode)
         self.robot = robot
         self.scene = Scene(opts.task, opts.substeps, {a.name: a.gripper for a in robot.arms})
+        # The robot file states each camera's lens; the sim renders that lens (a zoom of the
+        # scene's camera), so frames, CameraInfo and the file agree whatever the file says.
+        for spec in robot.cameras:
+            try:
+                fovy = intrinsics_fovy(spec.intrinsics, spec.width, spec.height)
+                if abs(fovy - self.scene.camera_fovy(spec.name)) > 1e-9:
+                    self.log(f"camera `{spec.name}`: fovy {self.scene.camera_fovy(spec.name):.4f} -> {fovy:.4f} "
+                             f"degrees, the robot file's intrinsics {spec.intrinsics}")
+                    self.scene.set_camera_fovy(spec.name, fovy)
+            except ValueError as e:
+                raise SystemExit(f"flowactor_sim: {opts.robot}: camera `{spec.name}`: {e}") from None
         self.scene.reset(opts.seed)
         self.episode = 1
         self.rejected = 0

@@ -14,7 +14,7 @@ What it is for: everything the driver needs from the physics, in the drivers' un
   gripper command (motor radians) goes the other way: angle -> openness -> left finger position,
   right finger = -left, exactly as gym-aloha's `before_step` drives the slides.
 - Rendering (RGB and metric z-depth) through mujoco.Renderer on OSMesa, and the pinhole
-  intrinsics implied by the MuJoCo camera's fovy.
+  intrinsics implied by the MuJoCo camera's fovy (which the driver sets from the robot file).
 - The task reward of gym_aloha/tasks/sim.py (contact pairs, 0..4; 4 is success).
 
 What it must never do: let a malformed command reach the actuators (wrong length, wrong name or a
@@ -81,6 +81,19 @@ def fovy_intrinsics(fovy_deg: float, width: int, height: int) -> tuple[float, fl
     the top-left pixel at (0, 0) so the principal point is ((W-1)/2, (H-1)/2)."""
     fy = (height / 2.0) / math.tan(math.radians(fovy_deg) / 2.0)
     return fy, fy, (width - 1) / 2.0, (height - 1) / 2.0
+
+
+def intrinsics_fovy(k: dict, width: int, height: int) -> float:
+    """The MuJoCo fovy (degrees) that renders the pinhole `k` (fx, fy, cx, cy) at width x height,
+    the inverse of `fovy_intrinsics`. MuJoCo's cameras have square pixels and a centred principal
+    point, so other intrinsics are refused, naming what differs."""
+    fx, fy, cx, cy = (float(k[n]) for n in ("fx", "fy", "cx", "cy"))
+    if not (fy > 0.0 and abs(fx - fy) <= 1e-6 * fy):
+        raise ValueError(f"intrinsics {k}: the sim renders square pixels only (fx = fy > 0)")
+    if abs(cx - (width - 1) / 2.0) > 1e-6 or abs(cy - (height - 1) / 2.0) > 1e-6:
+        raise ValueError(f"intrinsics {k}: the sim renders a centred principal point only "
+                         f"(cx = {(width - 1) / 2.0}, cy = {(height - 1) / 2.0} at {width}x{height})")
+    return math.degrees(2.0 * math.atan((height / 2.0) / fy))
 
 
 class CommandError(ValueError):
@@ -249,6 +262,16 @@ class Scene:
         if cid < 0:
             raise ValueError(f"the scene has no camera `{camera}`")
         return float(self.model.cam_fovy[cid])
+
+    def set_camera_fovy(self, camera: str, fovy_deg: float) -> None:
+        """Change a camera's lens (its vertical field of view), as a zoom: renderers made before
+        read the new value at their next frame."""
+        if not 1.0 <= fovy_deg <= 170.0:
+            raise ValueError(f"camera `{camera}`: fovy {fovy_deg} degrees is outside 1..170")
+        cid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cid < 0:
+            raise ValueError(f"the scene has no camera `{camera}`")
+        self.model.cam_fovy[cid] = fovy_deg
 
     def camera_pose(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
         """(position, rotation) of the camera in the world, OpenCV axes (x right, y down, z forward):

@@ -55,7 +55,7 @@ def test_lockstep_episode(sim_factory):
     assert (depth.encoding, depth.step, len(depth.data), depth.is_bigendian) == ("32FC1", 1024, 262144, 0)
     d = np.frombuffer(depth.data, "<f4").reshape(256, 256)
     assert abs(d[60, 20] - 0.8) < 2e-3  # the table top, 0.8 m below the camera
-    assert info.k == pytest.approx([158.066836, 0, 127.5, 0, 158.066836, 127.5, 0, 0, 1], abs=1e-6)
+    assert info.k == pytest.approx([309.019336, 0, 127.5, 0, 309.019336, 127.5, 0, 0, 1], abs=1e-6)
     assert info.distortion_model == "plumb_bob" and info.d == [0.0] * 5
 
     # Joint states in the driver's order and units.
@@ -126,7 +126,7 @@ def test_configurable_size_and_16uc1_depth(sim_factory):
     assert (depth.width, depth.height, depth.encoding, depth.step) == (128, 96, "16UC1", 256)
     mm = np.frombuffer(depth.data, "<u2").reshape(96, 128)
     assert abs(int(mm[30, 40]) - 800) <= 2  # the table top, in millimetres
-    fy = 48 / np.tan(np.radians(78) / 2)
+    fy = 48 / np.tan(np.radians(45) / 2)  # the robot file's lens, whatever the size
     assert info.k == pytest.approx([fy, 0, 63.5, 0, fy, 47.5, 0, 0, 1])
 
 

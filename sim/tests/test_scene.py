@@ -8,7 +8,7 @@ import pytest
 from gym_aloha.utils import sample_box_pose, sample_insertion_pose
 
 from flowactor_sim.driver import DEFAULT_ROBOT
-from flowactor_sim.scene import Camera, Gripper, Scene, fovy_intrinsics
+from flowactor_sim.scene import Camera, Gripper, Scene, fovy_intrinsics, intrinsics_fovy
 
 ROBOT = tomllib.loads(DEFAULT_ROBOT.read_text())
 TOP = next(c for c in ROBOT["cameras"] if c["name"] == "top")
@@ -32,8 +32,15 @@ def test_resets_sample_objects_as_gym_aloha(cube):
 
 def test_robot_file_camera_is_mujocos_top_camera(cube):
     """configs/aloha-sim.toml's intrinsics and extrinsics of `top`, checked three ways: against the
-    fovy formula, against MuJoCo's camera pose, and by projecting the box into a rendered image."""
+    fovy formula once the sim has set the file's lens, against MuJoCo's camera pose, and by
+    projecting the box into a rendered image."""
     cube.reset(3)
+    xml_fovy = cube.camera_fovy("top")
+    # The XML's own lens (78 degrees) sees past the table: nothing there reads 0 (no return).
+    cam = Camera(cube.model, "top", TOP["width"], TOP["height"])
+    _, depth = cam.render(cube.data)
+    assert xml_fovy == pytest.approx(78.0) and depth[10, 128] == 0.0 and abs(depth[60, 20] - 0.8) < 2e-3
+    cube.set_camera_fovy("top", intrinsics_fovy(TOP["intrinsics"], TOP["width"], TOP["height"]))
     fx, fy, cx, cy = fovy_intrinsics(cube.camera_fovy("top"), TOP["width"], TOP["height"])
     k = TOP["intrinsics"]
     assert abs(fx - k["fx"]) < 1e-6 and abs(fy - k["fy"]) < 1e-6 and (cx, cy) == (k["cx"], k["cy"])
@@ -41,7 +48,6 @@ def test_robot_file_camera_is_mujocos_top_camera(cube):
     ext = TOP["camera_to_mount"]
     assert np.allclose(pos, ext["translation"], atol=1e-9) and np.allclose(rot, ext["rotation"], atol=1e-9)
 
-    cam = Camera(cube.model, "top", TOP["width"], TOP["height"])
     rgb, depth = cam.render(cube.data)
     box = np.array(cube.object_poses()["red_box"][:3]) + [0, 0, 0.02]  # centre of the top face
     p = np.array(ext["rotation"]).T @ (box - np.array(ext["translation"]))
@@ -53,11 +59,20 @@ def test_robot_file_camera_is_mujocos_top_camera(cube):
     # Depth is metric z (along the optical axis), not the length of the ray: the box's top face
     # reads its height below the camera.
     assert abs(depth[int(round(v)), int(round(u))] - p[2]) < 2e-3
-    # Off-centre table pixels read 0.8 m too (the table top is z = 0): z-depth, not range. Beyond
-    # the table there is nothing, which reads 0 (no return).
-    assert abs(depth[60, 20] - 0.8) < 2e-3 and abs(depth[195, 240] - 0.8) < 2e-3, (depth[60, 20], depth[195, 240])
-    assert depth[10, 128] == 0.0
+    # Off-centre table pixels read 0.8 m too (the table top is z = 0): z-depth, not range. With
+    # the file's 45 degree lens the table fills the image.
+    assert abs(depth[60, 20] - 0.8) < 2e-3 and abs(depth[10, 128] - 0.8) < 2e-3, (depth[60, 20], depth[10, 128])
     cam.close()
+    cube.set_camera_fovy("top", xml_fovy)
+
+
+def test_lenses_the_sim_cannot_render_are_refused():
+    k = TOP["intrinsics"]
+    assert intrinsics_fovy(k, TOP["width"], TOP["height"]) == pytest.approx(45.0, abs=1e-5)
+    with pytest.raises(ValueError, match="square pixels"):
+        intrinsics_fovy({**k, "fx": k["fy"] * 1.1}, TOP["width"], TOP["height"])
+    with pytest.raises(ValueError, match="centred principal point"):
+        intrinsics_fovy({**k, "cx": 100.0}, TOP["width"], TOP["height"])
 
 
 def test_gripper_mapping_follows_the_calibration(cube):
