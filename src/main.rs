@@ -187,7 +187,7 @@ struct ExecutionArgs {
     execution: Option<String>,
     /// Gripper command: `threshold` (open or closed, with hysteresis) or `continuous`.
     #[arg(long)]
-    gripper: Option<String>,
+    gripper: Option<GripperSpec>,
 }
 
 impl ExecutionArgs {
@@ -212,12 +212,8 @@ impl ExecutionArgs {
                 _ => anyhow::bail!("--execution `{v}`: expected blend or ensemble:N"),
             };
         }
-        if let Some(v) = &self.gripper {
-            spec.gripper = match v.as_str() {
-                "threshold" => GripperSpec::THRESHOLD,
-                "continuous" => GripperSpec::Continuous,
-                o => anyhow::bail!("--gripper `{o}`: expected threshold or continuous"),
-            };
+        if let Some(g) = self.gripper {
+            spec.gripper = g;
         }
         spec.validate().map_err(|(key, reason)| anyhow::anyhow!("--{}: {reason}", key.replace('_', "-")))?;
         let (chunk_step, mut choices) = flowactor::policy::execution_choices(&spec);

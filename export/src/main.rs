@@ -101,7 +101,7 @@ enum Command {
         /// Gripper command: `continuous` (the openness as predicted) or `threshold` (closed below
         /// 0.4, open above 0.6, with hysteresis).
         #[arg(long, default_value = "continuous")]
-        gripper: String,
+        gripper: GripperSpec,
     },
     /// Open an artifact with tract, run it on random inputs, and optionally compare with Burn.
     Check {
@@ -175,11 +175,6 @@ fn run(cli: Cli) -> Result<()> {
                     ),
                 },
                 (None, None) => flowactor_export::language::FALLBACK_TOKENS,
-            };
-            let gripper = match gripper.as_str() {
-                "threshold" => GripperSpec::THRESHOLD,
-                "continuous" => GripperSpec::Continuous,
-                o => anyhow::bail!("--gripper `{o}`: expected threshold or continuous"),
             };
             let execution = ExecutionSpec { chunk_step_ms, blend_ms, ensemble, gripper };
             execution.validate().map_err(|(key, reason)| anyhow::anyhow!("--{}: {reason}", key.replace('_', "-")))?;

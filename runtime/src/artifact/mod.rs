@@ -170,6 +170,19 @@ impl GripperSpec {
     pub const THRESHOLD: Self = Self::Threshold { close_below: 0.4, open_above: 0.6 };
 }
 
+impl std::str::FromStr for GripperSpec {
+    type Err = String;
+
+    /// `continuous` or `threshold` (the 0.4 / 0.6 hysteresis): the command-line spelling.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "continuous" => Ok(Self::Continuous),
+            "threshold" => Ok(Self::THRESHOLD),
+            o => Err(format!("`{o}`: expected threshold or continuous")),
+        }
+    }
+}
+
 impl Default for ExecutionSpec {
     /// The recorded demonstrations' 10 Hz step, with the execution the simulator's oracle ladder
     /// measured best (docs/BENCHMARKS.md): the mean of the newest four chunks, blended in over one
