@@ -22,6 +22,11 @@
 //! 4. The step from the reference shortened until every joint is within
 //!    `velocity_scale * max_velocity * dt`: as a whole, so the joint-space direction is kept
 //!    ([`VelocityLimit::Uniform`]), or joint by joint ([`VelocityLimit::PerJoint`]).
+//!    With `max_acceleration` set for a joint and the previous command's velocity given
+//!    ([`SafetyLayer::limit_moving`]), that joint's velocity then changes by at most
+//!    `max_acceleration * dt` per tick, and approaches its goal no faster than it can brake
+//!    (about `sqrt(2 * max_acceleration * distance)`), unless that would break step 3 or the velocity
+//!    limit: the hard limits win over smoothness, and a hold stops at once.
 //! 5. The step scaled down again until the tool (FK) moves at most `max_tool_speed * dt`.
 //! 6. A tool position outside the workspace box: hold, unless the arm is already outside and the
 //!    step brings it closer (so an arm can always come back).
@@ -92,6 +97,8 @@ pub enum Intervention {
     JointLimit = 1 << 3,
     /// The step was shortened to the joint velocity limit.
     JointVelocity = 1 << 4,
+    /// A joint's velocity change was limited to its acceleration limit.
+    JointAcceleration = 1 << 11,
     /// The step was shortened to the tool speed limit.
     ToolSpeed = 1 << 5,
     /// The tool speed limit could not be met by shortening the step: held.
@@ -108,7 +115,7 @@ pub enum Intervention {
 
 impl Intervention {
     /// Every intervention, in bit order.
-    pub const ALL: [Intervention; 11] = [
+    pub const ALL: [Intervention; 12] = [
         Intervention::BadDt,
         Intervention::DtCapped,
         Intervention::NonFiniteTarget,
@@ -120,6 +127,7 @@ impl Intervention {
         Intervention::WorkspaceRecovery,
         Intervention::GripperClamped,
         Intervention::GripperSpeed,
+        Intervention::JointAcceleration,
     ];
 
     /// A short reason for the status topic.
@@ -136,6 +144,7 @@ impl Intervention {
             Intervention::WorkspaceRecovery => "tool outside the workspace box, moving back toward it",
             Intervention::GripperClamped => "gripper openness clamped into [0, 1]",
             Intervention::GripperSpeed => "gripper step shortened to its speed limit",
+            Intervention::JointAcceleration => "joint velocity change limited to the acceleration limit",
         }
     }
 
@@ -217,6 +226,8 @@ pub struct SafetyLayer {
     kinematics: ArmKinematics,
     /// `velocity_scale * max_velocity` per joint (radians per second).
     joint_speed: Joints,
+    /// `max_acceleration` per joint (radians per second squared); infinite where unlimited.
+    joint_acceleration: Joints,
     max_tool_speed: f64,
     /// Largest gripper motor speed (radians per second).
     gripper_speed: f64,
@@ -236,12 +247,19 @@ impl SafetyLayer {
             return Err(bad("velocity_scale", scale));
         }
         let mut joint_speed = Joints::zeros();
+        let mut joint_acceleration = Joints::repeat(f64::INFINITY);
         for (i, j) in arm.joints.iter().enumerate().take(JOINT_COUNT) {
             let v = scale * j.max_velocity;
             if !(v.is_finite() && v > 0.0) {
                 return Err(bad("joints[].max_velocity", j.max_velocity));
             }
             joint_speed[i] = v;
+            if let Some(a) = j.max_acceleration {
+                if !(a.is_finite() && a > 0.0) {
+                    return Err(bad("joints[].max_acceleration", a));
+                }
+                joint_acceleration[i] = a;
+            }
         }
         if !(safety.max_tool_speed.is_finite() && safety.max_tool_speed > 0.0) {
             return Err(bad("max_tool_speed", safety.max_tool_speed));
@@ -264,6 +282,7 @@ impl SafetyLayer {
         Ok(Self {
             kinematics,
             joint_speed,
+            joint_acceleration,
             max_tool_speed: safety.max_tool_speed,
             gripper_speed: safety.max_gripper_speed * (g.joint_open - g.joint_close).abs(),
             workspace_min,
@@ -312,6 +331,21 @@ impl SafetyLayer {
     pub fn limit(
         &self,
         previous: Option<&ArmState>,
+        measured: &ArmState,
+        target: &Target,
+        dt: f64,
+    ) -> Result<SafeCommand, SafetyError> {
+        self.limit_moving(previous, None, measured, target, dt)
+    }
+
+    /// [`limit`](Self::limit) for an arm in motion: `velocity` is the velocity of the previous
+    /// command (its step over its `dt`, radians per second), which the joints' acceleration
+    /// limits apply to. `None` (the first command, or after a hold) starts from rest without a
+    /// limit on stopping: a hold must be able to stop the arm at once.
+    pub fn limit_moving(
+        &self,
+        previous: Option<&ArmState>,
+        velocity: Option<&Joints>,
         measured: &ArmState,
         target: &Target,
         dt: f64,
@@ -375,6 +409,9 @@ impl SafetyLayer {
             iv.insert(Intervention::JointVelocity);
             step *= scale;
         }
+        if let Some(v) = velocity.filter(|v| v.iter().all(|x| x.is_finite())) {
+            self.limit_acceleration(&mut step, v, &goal, &reference.joints, dt, &mut iv);
+        }
 
         // 5. Tool speed. Shortening the step only ever shrinks the joint motion, so 3 and 4 hold.
         let p_ref = self.kinematics.tool_position(&reference.joints);
@@ -419,6 +456,49 @@ impl SafetyLayer {
         };
         let command = ArmState { joints: reference.joints + step, gripper };
         Ok(SafeCommand { command, interventions: iv })
+    }
+
+    /// Step 4's acceleration part, joint by joint: the velocity `step / dt` is kept within
+    /// `a * dt` of `v` and, toward the goal, under the braking speed (about `sqrt(2 a d)`), as far as the
+    /// joint limits and the velocity limit allow (they win).
+    fn limit_acceleration(
+        &self,
+        step: &mut Joints,
+        v: &Joints,
+        goal: &Joints,
+        from: &Joints,
+        dt: f64,
+        iv: &mut Interventions,
+    ) {
+        let (lower, upper) = (self.kinematics.lower_limits(), self.kinematics.upper_limits());
+        let mut limited = false;
+        for i in 0..JOINT_COUNT {
+            let a = self.joint_acceleration[i];
+            if !a.is_finite() {
+                continue;
+            }
+            let wanted = step[i] / dt;
+            // Braking: the largest speed toward the goal from which the joint still stops on it,
+            // slowing by `a * dt` a tick after this one (u^2 / 2a + u dt <= d: the discrete
+            // stopping distance with a tick of margin, so the goal is not overshot).
+            let d = goal[i] - from[i];
+            let h = a * dt;
+            let brake = (h * h + 2.0 * a * d.abs()).sqrt() - h;
+            let toward = wanted.clamp(-brake, brake);
+            let (lo, hi) = (v[i] - a * dt, v[i] + a * dt);
+            // The hard limits win: the velocity limit, then the joint range.
+            let vmax = self.joint_speed[i];
+            let u = toward.clamp(lo, hi).clamp(-vmax, vmax);
+            if u == wanted {
+                continue;
+            }
+            let q = (from[i] + u * dt).clamp(lower[i].min(from[i]), upper[i].max(from[i]));
+            limited = true;
+            step[i] = q - from[i];
+        }
+        if limited {
+            iv.insert(Intervention::JointAcceleration);
+        }
     }
 
     /// Euclidean distance from `p` to the workspace box (0 inside).

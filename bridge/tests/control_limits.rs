@@ -6,7 +6,7 @@
 
 mod support;
 
-use flowactor_bridge::clock::MS;
+use flowactor_bridge::clock::{MS, Nanos};
 use flowactor_bridge::control::HandAction;
 use flowactor_bridge::observation::MAX_ARMS;
 use flowactor_bridge::safety::MAX_DT;
@@ -134,4 +134,64 @@ fn a_far_target_is_slowed_to_the_limits_while_running() {
         | flowactor_bridge::safety::Intervention::ToolSpeed as u16
         | flowactor_bridge::safety::Intervention::Workspace as u16;
     assert!(seen & limited != 0, "a far target was limited (interventions {seen:#06x})");
+}
+
+/// With acceleration limits in the robot file, the controller's commands change velocity by at
+/// most `max_acceleration * dt` per tick while it runs toward a far target, and it still gets
+/// there (the same chunk without limits is the baseline).
+#[test]
+fn acceleration_limits_from_the_robot_file_smooth_the_commands() {
+    use flowactor_bridge::safety::Intervention;
+    let a = 3.0;
+    let mut robot = support::sim_robot();
+    for arm in &mut robot.arms {
+        for j in &mut arm.joints {
+            j.max_acceleration = Some(a);
+        }
+    }
+    let mut rig = Rig::with_robot(robot);
+    let mut c = rig.chunk(rig.now - 5 * MS, 40, 0.0);
+    for step in c.actions.iter_mut() {
+        for h in step.iter_mut() {
+            h.position[2] += 0.08;
+        }
+    }
+    rig.ctl.offer_chunk(c, rig.now).unwrap();
+    let mut last: [Option<(flowactor_bridge::kinematics::Joints, Nanos)>; MAX_ARMS] = [None; MAX_ARMS];
+    let mut velocity = [flowactor_bridge::kinematics::Joints::zeros(); MAX_ARMS];
+    let (mut accel_limited, mut moved) = (0, 0.0f64);
+    let mut ran = 0;
+    for _ in 0..30 {
+        let (status, cmds) = rig.tick();
+        // The chunk ages out after about half a second: what matters is the motion before.
+        if status.holding {
+            break;
+        }
+        ran += 1;
+        for cmd in cmds {
+            let iv = cmd.interventions;
+            accel_limited += usize::from(iv.contains(Intervention::JointAcceleration));
+            if let Some((q, t)) = last[cmd.arm] {
+                let dt = (rig.now - t) as f64 * 1e-9;
+                let v = (cmd.command.joints - q) / dt;
+                if !iv.contains(Intervention::ToolSpeed) {
+                    for i in 0..6 {
+                        assert!(
+                            (v[i] - velocity[cmd.arm][i]).abs() <= a * dt + 1e-6,
+                            "arm {} joint {i}: velocity {} -> {}",
+                            cmd.arm,
+                            velocity[cmd.arm][i],
+                            v[i]
+                        );
+                    }
+                }
+                moved = moved.max((cmd.command.joints - q).amax());
+                velocity[cmd.arm] = v;
+            }
+            last[cmd.arm] = Some((cmd.command.joints, rig.now));
+        }
+    }
+    assert!(ran >= 10, "ran {ran} ticks");
+    assert!(accel_limited > 0, "the limit never acted");
+    assert!(moved > 0.0, "the arms did not move");
 }

@@ -260,3 +260,96 @@ proptest! {
         }
     }
 }
+
+/// The left arm with every joint's acceleration limited to `a` (radians per second squared).
+fn accelerating_layer(a: [f64; JOINT_COUNT]) -> SafetyLayer {
+    let mut robot = support::sim_robot();
+    for (j, a) in robot.arms[0].joints.iter_mut().zip(a) {
+        j.max_acceleration = Some(a);
+    }
+    SafetyLayer::new(&robot.arms[0], &robot.safety).unwrap()
+}
+
+#[test]
+fn an_acceleration_limit_ramps_up_brakes_and_stops_on_the_goal() {
+    let a = 4.0;
+    let s = accelerating_layer([a; JOINT_COUNT]);
+    let vmax = s.joint_speed_limits()[0];
+    let from = start();
+    let mut goal = from.joints;
+    goal[0] += 1.0; // the waist, 1 rad away
+    let (mut state, mut velocity) = (from, Joints::zeros());
+    let mut peak = 0.0f64;
+    let mut ticks = 0;
+    while (state.joints[0] - goal[0]).abs() > 1e-6 {
+        ticks += 1;
+        assert!(ticks < 1000, "never arrived: {} of {}", state.joints[0], goal[0]);
+        let out = s.limit_moving(Some(&state), Some(&velocity), &state, &target(goal, 0.5), DT).unwrap();
+        assert!(!out.interventions.is_hold(), "{:?}", out.interventions);
+        let v = (out.command.joints - state.joints) / DT;
+        assert!((v[0] - velocity[0]).abs() <= a * DT + 1e-9, "tick {ticks}: velocity {} -> {}", velocity[0], v[0]);
+        assert!(out.command.joints[0] <= goal[0] + 1e-9, "overshot the goal at tick {ticks}");
+        peak = peak.max(v[0]);
+        (state, velocity) = (out.command, v);
+    }
+    // The trapezoid's duration for 1 rad: ramp to vmax, cruise, brake (plus a tick or two of
+    // discretisation).
+    let ramp = vmax / a;
+    let ideal =
+        if a * ramp * ramp >= 1.0 { 2.0 * (1.0 / a).sqrt() } else { 2.0 * ramp + (1.0 - a * ramp * ramp) / vmax };
+    let took = f64::from(ticks) * DT;
+    assert!(took >= ideal - DT && took <= ideal * 1.25 + 2.0 * DT, "took {took} s, the trapezoid {ideal} s");
+    assert!(peak <= vmax + 1e-9);
+    // Without the velocity, the same layer starts from rest and holds stop at once.
+    let out = s.limit_moving(Some(&from), None, &from, &target(goal, 0.5), DT).unwrap();
+    assert!(out.interventions.contains(Intervention::JointVelocity));
+    assert!(!out.interventions.contains(Intervention::JointAcceleration));
+}
+
+#[test]
+fn a_non_positive_acceleration_limit_is_refused() {
+    let mut robot = support::sim_robot();
+    robot.arms[0].joints[2].max_acceleration = Some(0.0);
+    let err = SafetyLayer::new(&robot.arms[0], &robot.safety).unwrap_err();
+    assert!(err.to_string().contains("max_acceleration"), "{err}");
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 1024, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// With acceleration limits, every command still keeps the hard limits, and each joint's
+    /// velocity changes by at most its limit unless a hard limit forced more (the joint at its
+    /// range, or the tool speed or workspace shortening the whole step).
+    #[test]
+    fn acceleration_limits_hold_unless_a_hard_limit_wins(
+        prev in inside_limits(),
+        accel in proptest::array::uniform6(0.5f64..40.0),
+        velocity_frac in proptest::array::uniform6(-1.0f64..1.0),
+        goal in proptest::array::uniform6(wild()),
+        near in any::<bool>(),
+        dt in wild_dt(),
+    ) {
+        let s = accelerating_layer(accel);
+        let kin = s.kinematics();
+        let v = Joints::from_iterator((0..JOINT_COUNT).map(|i| velocity_frac[i] * s.joint_speed_limits()[i]));
+        let state = ArmState { joints: prev, gripper: 0.1 };
+        let goal = if near { prev + Joints::from(goal).map(|x| if x.is_finite() { x.clamp(-1.0, 1.0) * 0.05 } else { x }) }
+            else { Joints::from(goal) };
+        let out = s.limit_moving(Some(&state), Some(&v), &state, &target(goal, 0.5), dt).unwrap();
+        let c = out.command;
+        prop_assert!(c.joints.iter().all(|x| x.is_finite()));
+        let dt_eff = if dt.is_finite() && dt > 0.0 { dt.min(MAX_DT) } else { 0.0 };
+        let shortened = out.interventions.contains(Intervention::ToolSpeed) || out.interventions.is_hold();
+        for i in 0..JOINT_COUNT {
+            let (lo, hi) = (kin.lower_limits()[i], kin.upper_limits()[i]);
+            prop_assert!(c.joints[i] >= lo && c.joints[i] <= hi, "joint {i}: {}", c.joints[i]);
+            let step = c.joints[i] - prev[i];
+            prop_assert!(step.abs() <= s.joint_speed_limits()[i] * dt_eff + 1e-12, "joint {i} step {step}");
+            let at_range = c.joints[i] == lo || c.joints[i] == hi;
+            if !shortened && !at_range && dt_eff > 0.0 {
+                let u = step / dt_eff;
+                prop_assert!((u - v[i]).abs() <= accel[i] * dt_eff + 1e-6, "joint {i}: {} -> {u}", v[i]);
+            }
+        }
+    }
+}

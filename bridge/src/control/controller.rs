@@ -283,6 +283,9 @@ struct ArmControl {
     safety: SafetyLayer,
     gripper: GripperConfig,
     previous: Option<ArmState>,
+    /// The velocity of the last command (radians per second), what acceleration limits apply
+    /// to; `None` after a hold or before the first command (the arm is taken to be at rest).
+    velocity: Option<Joints>,
     /// The last IK solution (cleared by a hold).
     solution: Option<Joints>,
     /// The thresholded gripper's state ([`GripperRule::Threshold`]); `None` until first decided.
@@ -322,7 +325,14 @@ impl Controller {
             .take(MAX_ARMS)
             .map(|a| {
                 let safety = SafetyLayer::new(a, &robot.safety)?.with_velocity_limit(settings.velocity_limit);
-                Ok(ArmControl { safety, gripper: a.gripper, previous: None, solution: None, gripper_open: None })
+                Ok(ArmControl {
+                    safety,
+                    gripper: a.gripper,
+                    previous: None,
+                    velocity: None,
+                    solution: None,
+                    gripper_open: None,
+                })
             })
             .collect::<Result<Vec<_>, SafetyError>>()?;
         Ok(Self {
@@ -574,8 +584,16 @@ impl Controller {
             };
             let reference = measured_state.or(a.previous);
             let Some(reference) = reference else { continue };
-            match a.safety.limit(a.previous.as_ref(), &reference, &target, dt) {
+            // In motion the acceleration limits apply from the last command's velocity (from rest
+            // after a hold); a hold itself stops at once.
+            let velocity = if holding { None } else { Some(a.velocity.unwrap_or_else(Joints::zeros)) };
+            match a.safety.limit_moving(a.previous.as_ref(), velocity.as_ref(), &reference, &target, dt) {
                 Ok(safe) if safe.command.joints.iter().all(|x| x.is_finite()) && safe.command.gripper.is_finite() => {
+                    let step_dt = dt.min(crate::safety::MAX_DT);
+                    a.velocity = match (holding || safe.interventions.is_hold(), a.previous) {
+                        (false, Some(p)) if step_dt > 0.0 => Some((safe.command.joints - p.joints) / step_dt),
+                        _ => None,
+                    };
                     a.previous = Some(safe.command);
                     interventions[i] = safe.interventions;
                     if let (false, Some(p)) = (holding, scheduled[i]) {

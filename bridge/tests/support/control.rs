@@ -35,7 +35,11 @@ pub const PERIOD: Nanos = 20 * MS;
 
 impl Rig {
     pub fn new() -> Self {
-        let robot = super::sim_robot();
+        Self::with_robot(super::sim_robot())
+    }
+
+    /// The rig around `robot` (the simulated ALOHA's file, changed by a test).
+    pub fn with_robot(robot: RobotConfig) -> Self {
         let settings = ControlSettings::from_robot(&robot, ExecutionChoices::basic(100 * MS));
         let ctl = Controller::new(&robot, settings).unwrap();
         let start = Joints::from(START_ARM_POSE);

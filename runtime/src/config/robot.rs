@@ -191,6 +191,10 @@ pub struct JointConfig {
     pub upper: f64,
     /// Radians per second.
     pub max_velocity: f64,
+    /// Largest change of the commanded velocity (radians per second squared); none: unlimited
+    /// (the ALOHA servos run with profile acceleration 0, so this layer is the only limit there is).
+    #[serde(default)]
+    pub max_acceleration: Option<f64>,
 }
 
 /// The gripper's normalisation: 0 = closed, 1 = open, as ALOHA's constants define it.
@@ -426,6 +430,9 @@ impl Validate for RobotConfig {
                     ));
                 }
                 positive(&format!("{jkey}.max_velocity"), j.max_velocity)?;
+                if let Some(a) = j.max_acceleration {
+                    positive(&format!("{jkey}.max_acceleration"), a)?;
+                }
             }
             let g = &a.gripper;
             for (k, v) in [
