@@ -1,5 +1,8 @@
 //! Who produces and who reads each value of an ONNX graph: what the fused-chain finders
-//! (`attention::find`, `nearest::find`, `rotary::find`) walk to check that a chain's intermediates are its own.
+//! (`ops::attention::find`, `ops::nearest::find`, `ops::rotary::find`) walk to check that a
+//! chain's intermediates are its own, and what the planner's fusion asks before it folds a node
+//! into the step before it (a value with one reader). A graph output counts as read once more
+//! (by the caller), so it is never fused away.
 //!
 //! It reads the graph only; it never decides what is fused.
 

@@ -1,6 +1,7 @@
 //! Matrix multiplication for the native plan: `C = A B` (+ bias, residual, ReLU) in f32, blocked
 //! for the caches, with a register-tiled micro-kernel per instruction set (AVX-512, AVX2+FMA,
-//! NEON, portable) chosen once at load.
+//! NEON, portable) chosen once at load. The panel layout its operands come in is
+//! [`super::panel`]'s.
 //!
 //! Why our own: the `gemm` and `matrixmultiply` crates allocate their packing buffers on every
 //! call, and the plan's contract is no allocation per step. Here constant operands (weights) are
@@ -10,32 +11,10 @@
 //! It must never allocate in [`gemm`] and never read outside the operands it was given: every
 //! pointer passed in is checked by the plan against the arena at load.
 
-use super::kernels::{ConvShape, im2col_block};
-use super::pool::Pool;
-
-/// Depth of one packed block: a `KC x NR` panel of B and an `MR x KC` panel of A stay in L1.
-pub(crate) const KC: usize = 256;
-/// Up to this depth a product is one block: a remainder block (32 of the stem's 288) would cost a
-/// second pass over C for an eighth of the work, and the A panel (12 x 384) still stays in L1.
-pub(crate) const KC_ONE: usize = 384;
-
-/// The depth block `(k0, kc)` holding depth row `kk` of a product of depth `k`: what packing,
-/// panel writers and the product agree on.
-#[inline]
-pub(crate) fn depth_block(k: usize, kk: usize) -> (usize, usize) {
-    if k <= KC_ONE {
-        (0, k)
-    } else {
-        let k0 = kk / KC * KC;
-        (k0, KC.min(k - k0))
-    }
-}
-
-/// Depth blocks of a product of depth `k` (one for `k == 0`).
-#[inline]
-pub(crate) fn depth_blocks(k: usize) -> usize {
-    if k <= KC_ONE { 1 } else { k.div_ceil(KC) }
-}
+use super::arena::Aligned;
+use super::isa::{KernelKind, multiversion};
+use super::panel::{ConvShape, KC, KC_ONE, Packed, depth_block, depth_blocks, im2col_block, pack};
+use super::pool::{Pool, SharedPtrs};
 
 /// Rows of A per task block (a multiple of every MR).
 pub(crate) const MC: usize = 96;
@@ -50,168 +29,7 @@ const SWEEP_MIN_ROW: usize = 4096;
 /// Below this many multiply-adds a product runs on the calling thread only.
 const PARALLEL_MIN: usize = 1 << 18;
 
-/// A set of micro-kernels, each compiled for one instruction set and chosen at load.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum KernelKind {
-    /// 12 x 32 tile, 24 zmm accumulators.
-    Avx512,
-    /// 6 x 16 tile, 12 ymm accumulators.
-    Avx2,
-    /// 8 x 8 tile, 16 q accumulators.
-    Neon,
-    /// 4 x 8 tile, whatever the compiler makes of it.
-    Portable,
-}
-
-/// The environment variable that picks the kernel kind of a policy loaded without an explicit
-/// choice (`avx512`, `avx2`, `neon`, `portable`, or `detect`): how a whole test suite or a
-/// deployed binary runs on a kind other than the best this CPU has.
-pub const KERNEL_ENV: &str = "FLOWACTOR_KERNEL";
-
-/// A kernel kind this CPU cannot run, or a name that is no kernel kind.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum KernelError {
-    #[error("kernel kind `{0}` needs CPU features this machine lacks ({features}); it runs: {runs}", features = .0.features(), runs = KernelKind::runnable_names())]
-    Unsupported(KernelKind),
-    #[error("unknown kernel kind `{0}` (expected detect, avx512, avx2, neon or portable)")]
-    Unknown(String),
-    #[error("{env}: {0}", env = KERNEL_ENV)]
-    Environment(Box<KernelError>),
-}
-
-impl std::fmt::Display for KernelKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for KernelKind {
-    type Err = KernelError;
-    fn from_str(s: &str) -> Result<Self, KernelError> {
-        Self::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| KernelError::Unknown(s.to_owned()))
-    }
-}
-
 impl KernelKind {
-    /// Every kind, fastest first.
-    pub const ALL: [Self; 4] = [Self::Avx512, Self::Avx2, Self::Neon, Self::Portable];
-
-    /// The kind's name as `FromStr` reads it.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Avx512 => "avx512",
-            Self::Avx2 => "avx2",
-            Self::Neon => "neon",
-            Self::Portable => "portable",
-        }
-    }
-
-    /// The CPU features this kind's code is compiled with, as `/proc/cpuinfo` names them.
-    fn features(self) -> &'static str {
-        match self {
-            // rustc's `avx512f` implies avx2, fma and f16c: a CPU (or a VM) without one of them
-            // would run instructions it does not have.
-            Self::Avx512 => "x86_64 avx512f avx2 fma f16c",
-            Self::Avx2 => "x86_64 avx2 fma",
-            Self::Neon => "aarch64 neon",
-            Self::Portable => "none",
-        }
-    }
-
-    /// Whether this CPU has every feature this kind's code is compiled with or implies.
-    pub fn supported(self) -> bool {
-        match self {
-            #[cfg(target_arch = "x86_64")]
-            Self::Avx512 => {
-                std::arch::is_x86_feature_detected!("avx512f")
-                    && std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                    && std::arch::is_x86_feature_detected!("f16c")
-            }
-            #[cfg(target_arch = "x86_64")]
-            Self::Avx2 => std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
-            #[cfg(target_arch = "aarch64")]
-            Self::Neon => true,
-            Self::Portable => true,
-            #[allow(unreachable_patterns)]
-            _ => false,
-        }
-    }
-
-    /// The kinds this CPU runs, fastest first.
-    pub fn runnable() -> impl Iterator<Item = Self> {
-        Self::ALL.into_iter().filter(|k| k.supported())
-    }
-
-    fn runnable_names() -> String {
-        Self::runnable().map(Self::name).collect::<Vec<_>>().join(", ")
-    }
-
-    /// The best kernel this CPU runs.
-    pub fn detect() -> Self {
-        Self::runnable().next().unwrap_or(Self::Portable)
-    }
-
-    /// The kind to load with: `requested` when given, else [`KERNEL_ENV`] when set (and not
-    /// `detect`), else [`Self::detect`]; an error when the CPU cannot run the kind named.
-    pub fn resolve(requested: Option<Self>) -> Result<Self, KernelError> {
-        let kind = match requested {
-            Some(k) => k,
-            None => match std::env::var(KERNEL_ENV) {
-                Ok(v) if !v.is_empty() && v != "detect" => {
-                    let k: Self = v.parse().map_err(|e| KernelError::Environment(Box::new(e)))?;
-                    if !k.supported() {
-                        return Err(KernelError::Environment(Box::new(KernelError::Unsupported(k))));
-                    }
-                    k
-                }
-                _ => Self::detect(),
-            },
-        };
-        if kind.supported() { Ok(kind) } else { Err(KernelError::Unsupported(kind)) }
-    }
-
-    pub(crate) fn mr(self) -> usize {
-        match self {
-            Self::Avx512 => 12,
-            Self::Avx2 => 6,
-            Self::Neon => 8,
-            Self::Portable => 4,
-        }
-    }
-
-    pub(crate) fn nr(self) -> usize {
-        match self {
-            Self::Avx512 => 32,
-            Self::Avx2 => 16,
-            Self::Neon => 8,
-            Self::Portable => 8,
-        }
-    }
-
-    /// The panel height for a product whose left operand has `m` rows and is packed per call: a
-    /// shorter tile when `m` is below the kernel's (adaLN's modulation and the prediction heads
-    /// multiply one or two rows, which in a 12-row tile wasted 11 of 12 multiply-adds).
-    pub(crate) fn rows_for(self, m: usize) -> usize {
-        match (self, m) {
-            (Self::Avx512 | Self::Avx2, 1) => 1,
-            (Self::Avx512 | Self::Avx2, 2) => 2,
-            (Self::Avx512, 3 | 4) => 4,
-            _ => self.mr(),
-        }
-    }
-
-    /// The panel height for constant weights of `m` rows, packed once: 8 instead of 12 for a few
-    /// rows that 8 divides and 12 does not (the CLIP stem's and layer1's 32 and 64 output
-    /// channels, which 12-row panels cover at 89%). Taller weights keep 12: their padding is a
-    /// few percent, and 8-row panels would read B's panels half as often again.
-    pub(crate) fn panel_rows(self, m: usize) -> usize {
-        match self {
-            Self::Avx512 if m <= 64 && !m.is_multiple_of(12) && m.is_multiple_of(8) => 8,
-            _ => self.mr(),
-        }
-    }
-
     /// `out[mr x nr] = a_panel(kc x mr)^T b_panel(kc x nr)`, `mr` this kernel's MR or one of
     /// [`Self::rows_for`]'s or [`Self::panel_rows`]', `nr` its NR (or 16 on AVX-512).
     #[inline]
@@ -409,123 +227,6 @@ unsafe fn tile_avx2<const MR: usize>(kc: usize, a: *const f32, b: *const f32, ou
     unsafe { body::<MR, 16, true>(kc, a, b, out) }
 }
 
-/// A 64-byte aligned f32 buffer (aligned loads of packed panels), allocated once.
-#[derive(Debug, Default)]
-pub(crate) struct Aligned {
-    raw: Vec<f32>,
-    offset: usize,
-    len: usize,
-}
-
-impl Aligned {
-    pub(crate) fn zeroed(len: usize) -> Self {
-        let raw = vec![0.0f32; len + 16];
-        let offset = raw.as_ptr().align_offset(64).min(16);
-        Self { raw, offset, len }
-    }
-
-    pub(crate) fn as_slice(&self) -> &[f32] {
-        &self.raw[self.offset..self.offset + self.len]
-    }
-
-    pub(crate) fn as_mut_ptr(&mut self) -> *mut f32 {
-        self.raw[self.offset..].as_mut_ptr()
-    }
-}
-
-/// Packs `count` rows (along the output dimension) of depth `k0..k0 + kc` into panels of `r` rows,
-/// zero-padding the last panel: `dst[(panel * kc + kk) * r + i]`. `outer` is the stride between
-/// rows, `depth` the stride along k.
-///
-/// # Safety
-/// `src` must be readable at every `row * outer + kk * depth` used, `dst` writable for
-/// `ceil(count / r) * r * kc` values.
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-unsafe fn pack(
-    dst: *mut f32,
-    src: *const f32,
-    outer: isize,
-    depth: isize,
-    count: usize,
-    r: usize,
-    k0: usize,
-    kc: usize,
-) {
-    let panels = count.div_ceil(r);
-    for p in 0..panels {
-        let rows = r.min(count - p * r);
-        for kk in 0..kc {
-            // SAFETY: within the ranges the caller guarantees.
-            unsafe {
-                let d = dst.add((p * kc + kk) * r);
-                let s = src.offset((k0 + kk) as isize * depth + (p * r) as isize * outer);
-                if outer == 1 && rows == 32 {
-                    // The AVX-512 panel: a fixed-size copy the compiler keeps inline (a
-                    // `memmove` call per 32 floats cost more than the copy).
-                    (d as *mut [f32; 32]).write_unaligned((s as *const [f32; 32]).read_unaligned());
-                } else if outer == 1 {
-                    std::ptr::copy_nonoverlapping(s, d, rows);
-                } else {
-                    for i in 0..rows {
-                        *d.add(i) = *s.offset(i as isize * outer);
-                    }
-                }
-                for i in rows..r {
-                    *d.add(i) = 0.0;
-                }
-            }
-        }
-    }
-}
-
-/// A constant operand packed once for one kernel: A as `MR` panels or B as `NR` panels, per
-/// `KC` block.
-#[derive(Debug)]
-pub(crate) struct Packed {
-    data: Aligned,
-    rows: usize,
-    k: usize,
-    r: usize,
-}
-
-impl Packed {
-    /// Packs row-major `a (m x k)` as the left operand.
-    pub(crate) fn lhs(kind: KernelKind, a: &[f32], m: usize, k: usize) -> Self {
-        Self::new(a, m, k, kind.panel_rows(m), k as isize, 1)
-    }
-
-    /// Packs row-major `b (k x n)` as the right operand.
-    pub(crate) fn rhs(kind: KernelKind, b: &[f32], k: usize, n: usize) -> Self {
-        Self::new(b, n, k, kind.nr(), 1, n as isize)
-    }
-
-    fn new(src: &[f32], rows: usize, k: usize, r: usize, outer: isize, depth: isize) -> Self {
-        assert_eq!(src.len(), rows * k, "packed operand size");
-        let pad = rows.div_ceil(r) * r;
-        let mut data = Aligned::zeroed(pad * k);
-        let base = data.as_mut_ptr();
-        for kb in 0..depth_blocks(k) {
-            let (k0, kc) = depth_block(k, kb * KC);
-            // SAFETY: block kb starts at k0 * pad and holds pad * kc values; src is rows x k.
-            unsafe { pack(base.add(k0 * pad), src.as_ptr(), outer, depth, rows, r, k0, kc) };
-        }
-        Self { data, rows, k, r }
-    }
-
-    #[cfg(test)]
-    pub(crate) fn data_for_test(&self) -> &[f32] {
-        self.data.as_slice()
-    }
-
-    /// The panels of block `kb` starting at row `row` (a multiple of `r`).
-    fn block(&self, kb: usize, row: usize) -> *const f32 {
-        let pad = self.rows.div_ceil(self.r) * self.r;
-        let (k0, kc) = depth_block(self.k, kb * KC);
-        self.data.as_slice()[k0 * pad + row * kc..].as_ptr()
-    }
-}
-
 /// One operand of a product.
 #[derive(Debug, Clone, Copy)]
 pub(crate) enum Operand<'a> {
@@ -678,8 +379,9 @@ pub(crate) unsafe fn gemm(
     }
     let nb = n.div_ceil(nc);
     let tasks = m.div_ceil(mc) * nb;
-    let job = Job { kind, m, n, k, a, b, c: SendPtr(c), ldc, ep, scratch, on_thread, mc, nc, nb, mr, nr };
-    let task = |t: usize, th: usize| job.task(t, th);
+    let job = Job { kind, m, n, k, a, b, c: SharedPtrs(c), ldc, ep, scratch, on_thread, mc, nc, nb, mr, nr };
+    // SAFETY: the caller's contract, for every task of the job.
+    let task = |t: usize, th: usize| unsafe { run_task(kind, &job, t, th) };
     if parallel { pool.run(tasks, &task) } else { (0..tasks).for_each(|t| task(t, 0)) }
 }
 
@@ -691,7 +393,7 @@ struct Job<'a> {
     k: usize,
     a: Operand<'a>,
     b: Operand<'a>,
-    c: SendPtr,
+    c: SharedPtrs<*mut f32>,
     ldc: usize,
     ep: &'a Epilogue,
     scratch: &'a Scratch,
@@ -703,151 +405,120 @@ struct Job<'a> {
     nr: usize,
 }
 
-impl Job<'_> {
-    /// Task `t` (a block of C) on pool thread `th`, in the copy compiled for this kernel's
+multiversion! {
+    /// Task `t` (a block of C) of `job` on pool thread `th`, in the copy compiled for the kernel's
     /// instruction set: the tile stores, the epilogue, the packing and the implicit im2col are
     /// then vector code of its width, not SSE2's (same operations in the same order, so the same
     /// bits).
-    fn task(&self, t: usize, th: usize) {
-        // SAFETY: the features of each copy were detected at load (`KernelKind::detect`).
-        unsafe {
-            match self.kind {
-                #[cfg(target_arch = "x86_64")]
-                KernelKind::Avx512 => self.task_avx512(t, th),
-                #[cfg(target_arch = "x86_64")]
-                KernelKind::Avx2 => self.task_avx2(t, th),
-                _ => self.task_body(t, th),
+    ///
+    /// # Safety
+    /// As [`gemm`], for the job's operands.
+    unsafe fn run_task(job: &Job<'_>, t: usize, th: usize) {
+        avx512 => task_body,
+        avx2 => task_body,
+        other => task_body,
+    }
+}
+
+/// See [`run_task`].
+///
+/// # Safety
+/// As [`gemm`], for the job's operands.
+#[inline(always)]
+unsafe fn task_body(job: &Job<'_>, t: usize, th: usize) {
+    let Job { kind, m, n, k, a, b, c, ldc, ep, scratch, on_thread, mc, nc, nb, mr, nr } = *job;
+    let (i0, j0) = ((t / nb) * mc, (t % nb) * nc);
+    let (ml, nl) = (mc.min(m - i0), nc.min(n - j0));
+    // SAFETY: slot `th` belongs to this task's thread (see `Scratch`).
+    let slot = unsafe { &mut *scratch.slots[on_thread.unwrap_or(th)].get() };
+    let kbs = depth_blocks(k);
+    let mut acc = [0.0f32; MAX_TILE];
+    // A row-major A (depth contiguous) is read in place by the kernels that can.
+    let lda = match a {
+        Operand::Strided { outer, depth: 1, .. } if outer > 0 && kind.reads_rows(mr, nr) => Some(outer as usize),
+        _ => None,
+    };
+    let direct_a = lda.is_some();
+    for kb in 0..kbs {
+        let (k0, kc) = depth_block(k, kb * KC);
+        let ap = match a {
+            Operand::Packed(p) => p.block(kb, i0),
+            // Only B comes as arena panels or image columns (the planner never passes A so).
+            Operand::Panels { ptr, .. } | Operand::Im2col { x: ptr, .. } => ptr,
+            // SAFETY: row i0, depth k0 of A (caller).
+            Operand::Strided { ptr, outer, .. } if direct_a => unsafe { ptr.offset(i0 as isize * outer + k0 as isize) },
+            Operand::Strided { ptr, outer, depth } => {
+                let dst = slot.0.as_mut_ptr();
+                // SAFETY: rows i0..i0 + ml of A are readable (caller); the slot holds 4 MC * KC_ONE.
+                unsafe { pack(dst, ptr.offset(i0 as isize * outer), outer, depth, ml, mr, k0, kc) };
+                dst as *const f32
             }
-        }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,fma")]
-    unsafe fn task_avx512(&self, t: usize, th: usize) {
-        self.task_body(t, th)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn task_avx2(&self, t: usize, th: usize) {
-        self.task_body(t, th)
-    }
-
-    #[inline(always)]
-    fn task_body(&self, t: usize, th: usize) {
-        let Self { kind, m, n, k, a, b, c, ldc, ep, scratch, on_thread, mc, nc, nb, mr, nr } = *self;
-        let (i0, j0) = ((t / nb) * mc, (t % nb) * nc);
-        let (ml, nl) = (mc.min(m - i0), nc.min(n - j0));
-        // SAFETY: slot `th` belongs to this task's thread (see `Scratch`).
-        let slot = unsafe { &mut *scratch.slots[on_thread.unwrap_or(th)].get() };
-        let kbs = depth_blocks(k);
-        let mut acc = [0.0f32; MAX_TILE];
-        // A row-major A (depth contiguous) is read in place by the kernels that can.
-        let lda = match a {
-            Operand::Strided { outer, depth: 1, .. } if outer > 0 && kind.reads_rows(mr, nr) => Some(outer as usize),
-            _ => None,
         };
-        let direct_a = lda.is_some();
-        for kb in 0..kbs {
-            let (k0, kc) = depth_block(k, kb * KC);
-            let ap = match a {
-                Operand::Packed(p) => p.block(kb, i0),
-                // Only B comes as arena panels or image columns (the planner never passes A so).
-                Operand::Panels { ptr, .. } | Operand::Im2col { x: ptr, .. } => ptr,
-                // SAFETY: row i0, depth k0 of A (caller).
-                Operand::Strided { ptr, outer, .. } if direct_a => unsafe {
-                    ptr.offset(i0 as isize * outer + k0 as isize)
-                },
-                Operand::Strided { ptr, outer, depth } => {
-                    let dst = slot.0.as_mut_ptr();
-                    // SAFETY: rows i0..i0 + ml of A are readable (caller); the slot holds 4 MC * KC_ONE.
-                    unsafe { pack(dst, ptr.offset(i0 as isize * outer), outer, depth, ml, mr, k0, kc) };
-                    dst as *const f32
-                }
+        let bp = match b {
+            Operand::Packed(p) => p.block(kb, j0),
+            Operand::Panels { ptr, rows, k: depth, .. } => {
+                let pad = rows.div_ceil(nr) * nr;
+                let kcl = depth_block(depth, k0).1;
+                // SAFETY: block kb, panel j0 / nr of the caller's panel buffer.
+                unsafe { ptr.add(k0 * pad + j0 * kcl) }
+            }
+            Operand::Im2col { x, shape } => {
+                let dst = slot.1.as_mut_ptr();
+                // SAFETY: the image holds the convolution's input (caller); the slot holds
+                // KC_ONE * NC and the block is kc x nl with nl <= NC.
+                unsafe { im2col_block(x, shape, dst, k0, kc, j0, nl, nr) };
+                dst as *const f32
+            }
+            Operand::Strided { ptr, outer, depth } => {
+                let dst = slot.1.as_mut_ptr();
+                // SAFETY: columns j0..j0 + nl of B are readable (caller); the slot holds KC_ONE * NC.
+                unsafe { pack(dst, ptr.offset(j0 as isize * outer), outer, depth, nl, nr, k0, kc) };
+                dst as *const f32
+            }
+        };
+        let last = kb + 1 == kbs;
+        // A tall block does not stay in L2, and long rows of C are written best along them:
+        // then sweep B's block (which stays in L2) under each A panel; otherwise go down each
+        // column of tiles. One loop rather than a closure called from two: a closure would be
+        // compiled apart from this target-feature copy, for SSE2.
+        let sweep = ml > 4 * MC || ldc >= SWEEP_MIN_ROW;
+        let (tile_rows, tile_cols) = (ml.div_ceil(mr), nl.div_ceil(nr));
+        for at in 0..tile_rows * tile_cols {
+            let (ir, jr) = if sweep {
+                (at / tile_cols * mr, at % tile_cols * nr)
+            } else {
+                (at % tile_rows * mr, at / tile_rows * nr)
             };
-            let bp = match b {
-                Operand::Packed(p) => p.block(kb, j0),
-                Operand::Panels { ptr, rows, k: depth, .. } => {
-                    let pad = rows.div_ceil(nr) * nr;
-                    let kcl = depth_block(depth, k0).1;
-                    // SAFETY: block kb, panel j0 / nr of the caller's panel buffer.
-                    unsafe { ptr.add(k0 * pad + j0 * kcl) }
-                }
-                Operand::Im2col { x, shape } => {
-                    let dst = slot.1.as_mut_ptr();
-                    // SAFETY: the image holds the convolution's input (caller); the slot holds
-                    // KC_ONE * NC and the block is kc x nl with nl <= NC.
-                    unsafe { im2col_block(x, shape, dst, k0, kc, j0, nl, nr) };
-                    dst as *const f32
-                }
-                Operand::Strided { ptr, outer, depth } => {
-                    let dst = slot.1.as_mut_ptr();
-                    // SAFETY: columns j0..j0 + nl of B are readable (caller); the slot holds KC_ONE * NC.
-                    unsafe { pack(dst, ptr.offset(j0 as isize * outer), outer, depth, nl, nr, k0, kc) };
-                    dst as *const f32
-                }
-            };
-            let last = kb + 1 == kbs;
-            // A tall block does not stay in L2, and long rows of C are written best along them:
-            // then sweep B's block (which stays in L2) under each A panel; otherwise go down each
-            // column of tiles. One loop rather than a closure called from two: a closure would be
-            // compiled apart from this target-feature copy, for SSE2.
-            let sweep = ml > 4 * MC || ldc >= SWEEP_MIN_ROW;
-            let (tile_rows, tile_cols) = (ml.div_ceil(mr), nl.div_ceil(nr));
-            for at in 0..tile_rows * tile_cols {
-                let (ir, jr) = if sweep {
-                    (at / tile_cols * mr, at % tile_cols * nr)
-                } else {
-                    (at % tile_rows * mr, at / tile_rows * nr)
-                };
-                let rows = mr.min(ml - ir);
-                // SAFETY: panel offsets stay inside the packed blocks of ml x kc and kc x nl, or
-                // rows ir.. of the block's A (read in place).
-                let (pa, pb) = unsafe { (ap.add(ir * lda.unwrap_or(kc)), bp.add(jr * kc)) };
-                match (kc, lda) {
-                    (0, _) => acc.fill(0.0),
-                    (_, Some(lda)) => kind.tile_rows(mr, kc, pa, lda, rows, pb, &mut acc),
-                    _ => kind.tile(mr, nr, kc, pa, pb, &mut acc),
-                }
-                let cols = nr.min(nl - jr);
+            let rows = mr.min(ml - ir);
+            // SAFETY: panel offsets stay inside the packed blocks of ml x kc and kc x nl, or
+            // rows ir.. of the block's A (read in place).
+            let (pa, pb) = unsafe { (ap.add(ir * lda.unwrap_or(kc)), bp.add(jr * kc)) };
+            match (kc, lda) {
+                (0, _) => acc.fill(0.0),
+                (_, Some(lda)) => kind.tile_rows(mr, kc, pa, lda, rows, pb, &mut acc),
+                _ => kind.tile(mr, nr, kc, pa, pb, &mut acc),
+            }
+            let cols = nr.min(nl - jr);
+            // SAFETY: the tile lies inside C (caller).
+            match &ep.groups {
                 // SAFETY: the tile lies inside C (caller).
-                match &ep.groups {
-                    // SAFETY: the tile lies inside C (caller).
-                    None => unsafe { store(&acc, nr, c.get(), ldc, i0 + ir, j0 + jr, rows, cols, kb > 0, last, ep) },
-                    Some(g) => {
-                        // Groups are whole panels wide, so a tile lies in one group.
-                        let (group, local) = ((j0 + jr) / g.width, (j0 + jr) % g.width);
-                        if local < g.cols {
-                            let ep = Epilogue { col_bias: ep.col_bias.map(|b| b.wrapping_add(group * g.width)), ..*ep };
-                            let cols = cols.min(g.cols - local);
-                            // SAFETY: the tile's real columns lie inside output `group` (caller).
-                            unsafe {
-                                store(&acc, nr, g.dsts[group], g.cols, i0 + ir, local, rows, cols, kb > 0, last, &ep)
-                            };
-                        }
+                None => unsafe { store(&acc, nr, c.get(), ldc, i0 + ir, j0 + jr, rows, cols, kb > 0, last, ep) },
+                Some(g) => {
+                    // Groups are whole panels wide, so a tile lies in one group.
+                    let (group, local) = ((j0 + jr) / g.width, (j0 + jr) % g.width);
+                    if local < g.cols {
+                        let ep = Epilogue { col_bias: ep.col_bias.map(|b| b.wrapping_add(group * g.width)), ..*ep };
+                        let cols = cols.min(g.cols - local);
+                        // SAFETY: the tile's real columns lie inside output `group` (caller).
+                        unsafe {
+                            store(&acc, nr, g.dsts[group], g.cols, i0 + ir, local, rows, cols, kb > 0, last, &ep)
+                        };
                     }
                 }
             }
         }
     }
 }
-
-/// A destination shared by the tasks of one job (a product's C, a fused attention's output and
-/// scratch).
-#[derive(Clone, Copy)]
-pub(crate) struct SendPtr(pub(crate) *mut f32);
-
-impl SendPtr {
-    /// Through a method, so closures capture the `Sync` wrapper and not its raw field.
-    pub(crate) fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-// SAFETY: every job that shares one has its tasks write disjoint parts of what it points to
-// (tiles of C; heads of an attention output and each thread's own scratch block).
-unsafe impl Sync for SendPtr {}
-// SAFETY: as above.
-unsafe impl Send for SendPtr {}
 
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
@@ -971,6 +642,7 @@ unsafe fn store_rows<const N: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::native::isa::KERNEL_ENV;
     use crate::native::test_values::values;
 
     /// What CI prints as the machine's kernel kinds (`.ci/run` runs this test with --nocapture).

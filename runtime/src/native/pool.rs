@@ -66,6 +66,25 @@ unsafe impl Send for Shared {}
 
 fn noop(_: usize, _: usize) {}
 
+/// Pointers the tasks of one job share (the operands' bases, a product's C, each thread's
+/// scratch): a `Copy` value the job's closure can capture although raw pointers are not `Sync`.
+/// Read it through [`Self::get`], so a closure captures the wrapper and not the raw pointers.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct SharedPtrs<T>(pub(crate) T);
+
+impl<T: Copy> SharedPtrs<T> {
+    pub(crate) fn get(&self) -> T {
+        self.0
+    }
+}
+
+// SAFETY: a job's tasks only read through the pointers they share and write disjoint parts of
+// what they point to (tiles or row ranges of an output, heads of an attention output, each
+// thread's own scratch block); every job that makes one keeps to this.
+unsafe impl<T> Sync for SharedPtrs<T> {}
+// SAFETY: as above.
+unsafe impl<T> Send for SharedPtrs<T> {}
+
 /// The pool. Dropping it stops and joins the workers.
 pub(crate) struct Pool {
     shared: Arc<Shared>,

@@ -14,8 +14,13 @@
 // the 4x4 structure of B^T d B.
 #![allow(clippy::needless_range_loop)]
 
-use super::gemm::{KernelKind, Packed};
-use super::kernels::PanelRow;
+use super::{Ctx, Op, OutOfRange};
+use crate::native::Threads;
+use crate::native::arena::Loc;
+use crate::native::gemm::{Epilogue, Operand, gemm};
+use crate::native::isa::{KernelKind, multiversion};
+use crate::native::panel::{Packed, PanelRow};
+use crate::native::pool::SharedPtrs;
 
 /// Tile positions: a 4x4 input tile.
 pub(crate) const POSITIONS: usize = 16;
@@ -154,46 +159,8 @@ impl Winograd {
         tiles: std::ops::Range<usize>,
         nr: usize,
     ) {
-        // SAFETY: forwarded; the features were detected at load (`KernelKind::detect`).
-        unsafe {
-            match self.kind {
-                #[cfg(target_arch = "x86_64")]
-                KernelKind::Avx512 => self.transform_input_avx512(x, v, channels, tiles, nr),
-                #[cfg(target_arch = "x86_64")]
-                KernelKind::Avx2 => self.transform_input_avx2(x, v, channels, tiles, nr),
-                _ => self.transform_input_body(x, v, channels, tiles, nr),
-            }
-        }
-    }
-
-    /// [`Self::transform_input_body`] in AVX-512's lanes: same operations, same bits.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn transform_input_avx512(
-        &self,
-        x: *const f32,
-        v: *mut f32,
-        channels: std::ops::Range<usize>,
-        tiles: std::ops::Range<usize>,
-        nr: usize,
-    ) {
         // SAFETY: forwarded.
-        unsafe { self.transform_input_body(x, v, channels, tiles, nr) }
-    }
-
-    /// [`Self::transform_input_body`] in AVX2's lanes.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn transform_input_avx2(
-        &self,
-        x: *const f32,
-        v: *mut f32,
-        channels: std::ops::Range<usize>,
-        tiles: std::ops::Range<usize>,
-        nr: usize,
-    ) {
-        // SAFETY: forwarded.
-        unsafe { self.transform_input_body(x, v, channels, tiles, nr) }
+        unsafe { input_transform(self.kind, self, x, v, channels, tiles, nr) }
     }
 
     /// See [`Self::transform_input`].
@@ -280,52 +247,8 @@ impl Winograd {
         residual: Option<*const f32>,
         relu: bool,
     ) {
-        // SAFETY: forwarded; the features were detected at load (`KernelKind::detect`).
-        unsafe {
-            match self.kind {
-                #[cfg(target_arch = "x86_64")]
-                KernelKind::Avx512 => self.transform_output_avx512(m, out, channels, tiles, bias, residual, relu),
-                #[cfg(target_arch = "x86_64")]
-                KernelKind::Avx2 => self.transform_output_avx2(m, out, channels, tiles, bias, residual, relu),
-                _ => self.transform_output_body(m, out, channels, tiles, bias, residual, relu),
-            }
-        }
-    }
-
-    /// [`Self::transform_output_body`] compiled for AVX-512: same operations, same bits.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn transform_output_avx512(
-        &self,
-        m: *const f32,
-        out: *mut f32,
-        channels: std::ops::Range<usize>,
-        tiles: std::ops::Range<usize>,
-        bias: Option<*const f32>,
-        residual: Option<*const f32>,
-        relu: bool,
-    ) {
         // SAFETY: forwarded.
-        unsafe { self.transform_output_body(m, out, channels, tiles, bias, residual, relu) }
-    }
-
-    /// [`Self::transform_output_body`] compiled for AVX2.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn transform_output_avx2(
-        &self,
-        m: *const f32,
-        out: *mut f32,
-        channels: std::ops::Range<usize>,
-        tiles: std::ops::Range<usize>,
-        bias: Option<*const f32>,
-        residual: Option<*const f32>,
-        relu: bool,
-    ) {
-        // SAFETY: forwarded.
-        unsafe { self.transform_output_body(m, out, channels, tiles, bias, residual, relu) }
+        unsafe { output_transform(self.kind, self, m, out, channels, tiles, bias, residual, relu) }
     }
 
     /// See [`Self::transform_output`].
@@ -389,6 +312,46 @@ impl Winograd {
                 }
             }
         }
+    }
+}
+
+multiversion! {
+    /// [`Winograd::transform_input_body`] compiled for `kind`'s lanes: same operations, same bits.
+    ///
+    /// # Safety
+    /// As [`Winograd::transform_input`].
+    unsafe fn input_transform(
+        conv: &Winograd,
+        x: *const f32,
+        v: *mut f32,
+        channels: std::ops::Range<usize>,
+        tiles: std::ops::Range<usize>,
+        nr: usize,
+    ) {
+        avx512 => Winograd::transform_input_body,
+        avx2 => Winograd::transform_input_body,
+        other => Winograd::transform_input_body,
+    }
+}
+
+multiversion! {
+    /// [`Winograd::transform_output_body`] compiled for `kind`'s lanes: same operations, same bits.
+    ///
+    /// # Safety
+    /// As [`Winograd::transform_output`].
+    unsafe fn output_transform(
+        conv: &Winograd,
+        m: *const f32,
+        out: *mut f32,
+        channels: std::ops::Range<usize>,
+        tiles: std::ops::Range<usize>,
+        bias: Option<*const f32>,
+        residual: Option<*const f32>,
+        relu: bool,
+    ) {
+        avx512 => Winograd::transform_output_body,
+        avx2 => Winograd::transform_output_body,
+        other => Winograd::transform_output_body,
     }
 }
 
@@ -580,10 +543,167 @@ unsafe fn gather_avx512(
     }
 }
 
+/// A 3x3 stride-1 convolution with padding 1 by Winograd F(2x2, 3x3) (see [`Winograd`]); planned
+/// by Conv's lowering (`super::conv`) for the convolutions it pays off on.
+#[derive(Debug)]
+pub(crate) struct WinogradConv {
+    pub(crate) conv: Winograd,
+    pub(crate) batch: usize,
+    pub(crate) bias: Option<Loc>,
+    pub(crate) relu: bool,
+    pub(crate) x: Loc,
+    pub(crate) out: Loc,
+    /// The transformed input and the 16 products.
+    pub(crate) transformed: Loc,
+    pub(crate) products: Loc,
+    pub(crate) residual: Option<Loc>,
+}
+
+impl Op for WinogradConv {
+    const KIND: &'static str = "conv_winograd";
+
+    /// The convolution's multiply-adds, not the fewer it does.
+    fn macs(&self) -> u64 {
+        let Self { conv, batch, .. } = self;
+        (batch * conv.cout * conv.cin * 9 * conv.h * conv.w) as u64
+    }
+
+    unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
+        let Self { conv, batch, bias, relu, x, out, transformed, products, residual } = self;
+        // SAFETY: the locations as planned for this step (the caller's).
+        unsafe {
+            run_images(
+                cx.th,
+                conv,
+                *batch,
+                bias.map(|l| cx.r(l)),
+                residual.map(|l| cx.r(l)),
+                *relu,
+                cx.r(*x),
+                cx.w(*out),
+                cx.w(*transformed),
+                cx.w(*products),
+            )
+        };
+        Ok(())
+    }
+}
+
+/// One Winograd convolution per image. Blocked (a large image): each block of tiles goes
+/// through the input transform, its 16 products and the output transform on one thread, in that
+/// thread's part of the buffers. Otherwise three passes on the whole pool: the input transform
+/// by input channel, the 16 products one per task, the output transform by output channel.
+///
+/// # Safety
+/// Pointers as planned for this step (the buffers hold one block per pool thread when blocked).
+#[allow(clippy::too_many_arguments)]
+unsafe fn run_images(
+    th: &Threads,
+    conv: &Winograd,
+    batch: usize,
+    bias: Option<*const f32>,
+    residual: Option<*const f32>,
+    relu: bool,
+    x: *const f32,
+    out: *mut f32,
+    transformed: *mut f32,
+    products: *mut f32,
+) {
+    let nr = conv.nr;
+    let (plane_in, plane_out) = (conv.cin * conv.h * conv.w, conv.cout * conv.h * conv.w);
+    let (stride, pstride) = (conv.transformed_stride(nr), conv.products_stride());
+    let parts = th.pool.threads();
+    // Position p's product of one block (tiles `n` wide), on thread `t`.
+    let product = |v: *const f32, m: *mut f32, n: usize, p: usize, t: usize| {
+        // SAFETY: position p's matrices inside the block's buffers (the caller's SAFETY).
+        unsafe {
+            gemm(
+                th.kind,
+                conv.cout,
+                n,
+                conv.cin,
+                Operand::Packed(&conv.weights[p]),
+                Operand::Panels { ptr: v.add(p * stride), rows: n, k: conv.cin, nr },
+                m.add(p * pstride),
+                n,
+                &Epilogue::default(),
+                &th.pool,
+                &th.scratch,
+                Some(t),
+            )
+        }
+    };
+    for i in 0..batch {
+        // SAFETY: image i of the planned batch; tasks write disjoint rows, products, planes or
+        // per-thread buffers (the comments at each pool run).
+        unsafe {
+            let xi = x.add(i * plane_in);
+            let bases = SharedPtrs([xi, transformed as *const f32, products as *const f32]);
+            let outs = SharedPtrs([
+                out.add(i * plane_out) as *const f32,
+                residual.map_or(std::ptr::null(), |r| r.add(i * plane_out)),
+                bias.unwrap_or(std::ptr::null()),
+            ]);
+            if conv.blocked() {
+                // Block b on thread t, in thread t's buffers.
+                th.pool.run(conv.blocks(), &|b, t| {
+                    let [x, v, m] = bases.get();
+                    let [o, res, bias] = outs.get();
+                    let (v, m) = (
+                        (v as *mut f32).add(t * conv.transformed_len(nr)),
+                        (m as *mut f32).add(t * conv.products_len()),
+                    );
+                    let tiles = conv.block_tiles(b);
+                    conv.transform_input(x, v, 0..conv.cin, tiles.clone(), nr);
+                    (0..POSITIONS).for_each(|p| product(v, m, tiles.len(), p, t));
+                    conv.transform_output(
+                        m,
+                        o as *mut f32,
+                        0..conv.cout,
+                        tiles,
+                        (!bias.is_null()).then_some(bias),
+                        (!res.is_null()).then_some(res),
+                        relu,
+                    );
+                });
+                continue;
+            }
+            let tiles = conv.block_tiles(0);
+            let per = conv.cin.div_ceil(parts);
+            // Disjoint input channels per task.
+            th.pool.run(parts, &|p, _| {
+                let [x, v, _] = bases.get();
+                conv.transform_input(x, v as *mut f32, p * per..((p + 1) * per).min(conv.cin), tiles.clone(), nr);
+            });
+            // One product per task, on the task's own thread and packing slot; the products write
+            // disjoint position matrices.
+            th.pool.run(POSITIONS, &|p, t| {
+                let [_, v, m] = bases.get();
+                product(v, m as *mut f32, tiles.len(), p, t);
+            });
+            let per = conv.cout.div_ceil(parts);
+            // Disjoint output planes per task.
+            th.pool.run(parts, &|p, _| {
+                let [o, res, bias] = outs.get();
+                let [_, _, m] = bases.get();
+                conv.transform_output(
+                    m,
+                    o as *mut f32,
+                    p * per..((p + 1) * per).min(conv.cout),
+                    tiles.clone(),
+                    (!bias.is_null()).then_some(bias),
+                    (!res.is_null()).then_some(res),
+                    relu,
+                );
+            });
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::native::gemm::{Epilogue, Operand, Scratch, gemm};
+    use crate::native::gemm::Scratch;
     use crate::native::pool::Pool;
     use crate::native::test_values::values;
 
@@ -591,7 +711,7 @@ mod tests {
     fn matches_a_direct_convolution_with_bias_shortcut_and_relu() {
         let pool = Pool::new(1, false).unwrap();
         let scratch = Scratch::new(1);
-        // Odd and even sizes (partial tiles), depth in one block and over two (`gemm::KC_ONE`),
+        // Odd and even sizes (partial tiles), depth in one block and over two (`panel::KC_ONE`),
         // channels not a panel multiple; each as one block and in blocks of one panel of tiles
         // (the last partial).
         for &(cin, cout, h, w) in

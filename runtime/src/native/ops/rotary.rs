@@ -9,9 +9,14 @@
 //!
 //! It must never allocate; a chain of any other shape is planned node by node.
 
-use tract_onnx::pb::GraphProto;
+use tract_onnx::pb::{GraphProto, NodeProto};
 
-use super::chains::GraphIndex;
+use super::{Ctx, Op, OutOfRange, Step};
+use crate::native::arena::Loc;
+use crate::native::chains::GraphIndex;
+use crate::native::kernels::outer_part;
+use crate::native::plan::{Builder, Fusion, PlanError};
+use crate::native::pool::SharedPtrs;
 
 /// One found chain.
 #[derive(Debug, Clone)]
@@ -83,7 +88,7 @@ pub(crate) fn find(graph: &GraphProto) -> Vec<Pattern> {
 ///
 /// # Safety
 /// `x`, `cos`, `sin` and `out` hold the pairs' elements; `out` overlaps none of the others.
-pub(crate) unsafe fn run(
+pub(crate) unsafe fn rotate(
     x: *const f32,
     cos: *const f32,
     sin: *const f32,
@@ -109,6 +114,77 @@ pub(crate) unsafe fn run(
     }
 }
 
+/// The fused step: `out = x cos + rot(x) sin` over `pairs` pairs.
+#[derive(Debug)]
+pub(crate) struct Rotary {
+    x: Loc,
+    cos: Loc,
+    sin: Loc,
+    out: Loc,
+    pairs: usize,
+}
+
+/// Plans a found rotary chain as one [`Rotary`] step; `false` (nothing planned) when its shapes,
+/// reshapes or slices are not the pairs the fused kernel takes.
+pub(crate) fn lower_chain(
+    b: &mut Builder,
+    fusion: &mut Fusion<'_>,
+    p: &Pattern,
+    last: &NodeProto,
+) -> Result<bool, PlanError> {
+    let id_of = |n: &str| b.names.get(n).copied();
+    let (Some(x), Some(cos), Some(sin)) = (id_of(&p.x), id_of(&p.cos), id_of(&p.sin)) else { return Ok(false) };
+    let ints = |n: &str| id_of(n).and_then(|id| b.values[id].ints.clone());
+    let sh = b.values[x].shape.clone();
+    let Some(&c) = sh.last() else { return Ok(false) };
+    let rank = sh.len() as i64;
+    let mut pairs_shape: Vec<i64> = sh[..sh.len() - 1].iter().map(|&d| d as i64).collect();
+    pairs_shape.extend([c as i64 / 2, 2]);
+    let slice_ok = |s: &[String; 3], start: i64| {
+        let [st, en, ax] = [ints(&s[0]), ints(&s[1]), ints(&s[2])];
+        st.as_deref() == Some(&[start])
+            && en.as_deref() == Some(&[start + 1])
+            && matches!(ax.as_deref(), Some(&[a]) if a == rank || a == -1)
+    };
+    let fits = c % 2 == 0
+        && [x, cos, sin].iter().all(|&v| b.values[v].shape == sh && !b.values[v].int)
+        && ints(&p.pairs_shape).as_deref() == Some(pairs_shape.as_slice())
+        && ints(&p.back_shape).is_some_and(|s| s.iter().map(|&d| d as usize).eq(sh.iter().copied()))
+        && slice_ok(&p.even, 0)
+        && slice_ok(&p.odd, 1);
+    if !fits {
+        return Ok(false);
+    }
+    let pairs = sh.iter().product::<usize>() / 2;
+    let out = b.add(&p.out, sh, false);
+    b.push(
+        fusion,
+        &last.name,
+        vec![x, cos, sin],
+        vec![out],
+        vec![],
+        Box::new(move |l| Step::Rotary(Rotary { x: l(x), cos: l(cos), sin: l(sin), out: l(out), pairs })),
+    );
+    Ok(true)
+}
+
+impl Op for Rotary {
+    const KIND: &'static str = "rotary";
+
+    unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
+        let Self { x, cos, sin, out, pairs } = self;
+        let bases = SharedPtrs([cx.r(*x), cx.r(*cos), cx.r(*sin)]);
+        let out = SharedPtrs(cx.w(*out));
+        cx.spread(2 * pairs, &|p, parts| {
+            let [x, c, s] = bases.get();
+            let (n, lo) = outer_part(*pairs, p, parts);
+            // SAFETY: parts write disjoint pairs of the planned operands (the caller's).
+            unsafe { rotate(x, c, s, out.get(), lo..lo + n) };
+        });
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -123,8 +199,8 @@ mod tests {
         let mut out = vec![f32::NAN; n];
         // SAFETY: every buffer holds n values; two calls over disjoint pair ranges.
         unsafe {
-            run(x.as_ptr(), cos.as_ptr(), sin.as_ptr(), out.as_mut_ptr(), 0..10);
-            run(x.as_ptr(), cos.as_ptr(), sin.as_ptr(), out.as_mut_ptr(), 10..37);
+            rotate(x.as_ptr(), cos.as_ptr(), sin.as_ptr(), out.as_mut_ptr(), 0..10);
+            rotate(x.as_ptr(), cos.as_ptr(), sin.as_ptr(), out.as_mut_ptr(), 10..37);
         }
         assert_eq!(
             out.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),

@@ -15,12 +15,15 @@
 // register tile's shape.
 #![allow(clippy::needless_range_loop)]
 
-use tract_onnx::pb::GraphProto;
+use tract_onnx::pb::{GraphProto, NodeProto};
 
-use super::chains::GraphIndex;
-
-use super::KernelKind;
-use super::kernels::exp;
+use super::{Ctx, Op, OutOfRange, Step};
+use crate::native::arena::Loc;
+use crate::native::chains::GraphIndex;
+use crate::native::isa::multiversion;
+use crate::native::kernels::exp;
+use crate::native::plan::{Builder, Fusion, PlanError};
+use crate::native::pool::SharedPtrs;
 
 /// Widest head the fused step takes (the scratch and the query block are sized by it).
 pub(crate) const MAX_HEAD_DIM: usize = 64;
@@ -175,32 +178,24 @@ pub(crate) fn find(graph: &GraphProto) -> Vec<Pattern> {
     found
 }
 
-/// Runs head `h` of `sh`.
-///
-/// # Safety
-/// `q`, `k`, `v` readable and `out` writable over every (head, token, dim) of their views,
-/// `scratch` writable over [`Shape::scratch_per_thread`] floats and used by no other thread, and
-/// `kind`'s target features present.
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn run_head(
-    kind: KernelKind,
-    sh: &Shape,
-    h: usize,
-    q: *const f32,
-    k: *const f32,
-    v: *const f32,
-    out: *mut f32,
-    scratch: *mut f32,
-) {
-    // SAFETY: forwarded; the kind was detected on this CPU.
-    unsafe {
-        match kind {
-            #[cfg(target_arch = "x86_64")]
-            KernelKind::Avx512 => head_avx512(sh, h, q, k, v, out, scratch),
-            #[cfg(target_arch = "x86_64")]
-            KernelKind::Avx2 => head_avx2(sh, h, q, k, v, out, scratch),
-            _ => head_body::<Portable, 1>(sh, h, q, k, v, out, scratch),
-        }
+multiversion! {
+    /// Runs head `h` of `sh`.
+    ///
+    /// # Safety
+    /// `q`, `k`, `v` readable and `out` writable over every (head, token, dim) of their views,
+    /// `scratch` writable over [`Shape::scratch_per_thread`] floats and used by no other thread.
+    pub(crate) unsafe fn run_head(
+        sh: &Shape,
+        h: usize,
+        q: *const f32,
+        k: *const f32,
+        v: *const f32,
+        out: *mut f32,
+        scratch: *mut f32,
+    ) {
+        avx512 => head_body::<x86::Avx512, 8>,
+        avx2 => head_body::<x86::Avx2, 4>,
+        other => head_body::<Portable, 1>,
     }
 }
 
@@ -600,14 +595,14 @@ mod x86 {
         #[inline(always)]
         #[allow(clippy::too_many_arguments)]
         unsafe fn pack_keys(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
-            // SAFETY: forwarded; only reached from `head_avx512`, after detection.
+            // SAFETY: forwarded; only reached from `run_head`'s AVX-512 copy, after detection.
             unsafe { pack_keys_512(k, token, dim, lk, hd, kt, ks) }
         }
 
         #[inline(always)]
         #[allow(clippy::too_many_arguments)]
         unsafe fn pack_values(v: *const f32, token: isize, dim: isize, lk: usize, hd: usize, vp: *mut f32, dvp: usize) {
-            // SAFETY: forwarded; only reached from `head_avx512`, after detection.
+            // SAFETY: forwarded; only reached from `run_head`'s AVX-512 copy, after detection.
             unsafe {
                 if dim == 1 {
                     // Contiguous dims: one masked load per 16 of a row (its zeros are the padding).
@@ -626,13 +621,13 @@ mod x86 {
 
         #[inline(always)]
         unsafe fn softmax(row: &mut [f32], max: &[f32; 16]) -> f32 {
-            // SAFETY: only reached from `head_avx512`, after detection.
+            // SAFETY: only reached from `run_head`'s AVX-512 copy, after detection.
             unsafe { softmax_512(row, max) }
         }
 
         #[inline(always)]
         unsafe fn softmax_rows<const N: usize>(rows: [*mut f32; N], n: usize, max: [&[f32; 16]; N]) -> [f32; N] {
-            // SAFETY: forwarded; only reached from `head_avx512`, after detection.
+            // SAFETY: forwarded; only reached from `run_head`'s AVX-512 copy, after detection.
             unsafe { softmax_rows_512::<N>(rows, n, max) }
         }
 
@@ -649,7 +644,7 @@ mod x86 {
             sc: *mut f32,
             max: *mut f32,
         ) {
-            // SAFETY: forwarded; only reached from `head_avx512`, after detection.
+            // SAFETY: forwarded; only reached from `run_head`'s AVX-512 copy, after detection.
             unsafe { scores_512::<R>(qa, kt, ks, lkp, j0, valid, hd, sc, max) }
         }
 
@@ -665,7 +660,7 @@ mod x86 {
             dims: usize,
             acc: *mut f32,
         ) {
-            // SAFETY: forwarded; only reached from `head_avx512`, after detection.
+            // SAFETY: forwarded; only reached from `run_head`'s AVX-512 copy, after detection.
             unsafe { values_512::<R>(sc, lkp, vp, dvp, d0, lk, dims, acc) }
         }
     }
@@ -751,7 +746,7 @@ mod x86 {
             sc: *mut f32,
             _max: *mut f32,
         ) {
-            // SAFETY: forwarded; only reached from `head_avx2`, after detection.
+            // SAFETY: forwarded; only reached from `run_head`'s AVX2 copy, after detection.
             unsafe { scores_256::<R>(qa, kt, ks, lkp, j0, hd, sc) }
         }
 
@@ -767,24 +762,10 @@ mod x86 {
             _dims: usize,
             acc: *mut f32,
         ) {
-            // SAFETY: forwarded; only reached from `head_avx2`, after detection.
+            // SAFETY: forwarded; only reached from `run_head`'s AVX2 copy, after detection.
             unsafe { values_256::<R>(sc, lkp, vp, dvp, d0, lk, acc) }
         }
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn head_avx512(sh: &Shape, h: usize, q: *const f32, k: *const f32, v: *const f32, out: *mut f32, s: *mut f32) {
-    // SAFETY: forwarded.
-    unsafe { head_body::<x86::Avx512, 8>(sh, h, q, k, v, out, s) }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn head_avx2(sh: &Shape, h: usize, q: *const f32, k: *const f32, v: *const f32, out: *mut f32, s: *mut f32) {
-    // SAFETY: forwarded.
-    unsafe { head_body::<x86::Avx2, 4>(sh, h, q, k, v, out, s) }
 }
 
 /// One head: its keys (hd x keys) and values (lk x dims) packed into scratch (or read where they
@@ -955,9 +936,117 @@ fn softmax_unnormalised(row: &mut [f32]) -> f32 {
     sum + sums.iter().sum::<f32>()
 }
 
+/// The fused step: all heads of one attention chain.
+#[derive(Debug)]
+pub(crate) struct Attention {
+    shape: Shape,
+    q: Loc,
+    k: Loc,
+    v: Loc,
+    out: Loc,
+    /// One block of [`Shape::scratch_per_thread`] floats per pool thread.
+    scratch: Loc,
+}
+
+/// Plans a found attention chain as one [`Attention`] step; `false` (nothing planned) when its
+/// shapes are not the ones the fused kernel takes.
+pub(crate) fn lower_chain(
+    b: &mut Builder,
+    fusion: &mut Fusion<'_>,
+    p: &Pattern,
+    last: &NodeProto,
+) -> Result<bool, PlanError> {
+    let id_of = |b: &Builder, n: &str| b.names.get(n).copied();
+    let (Some(q), Some(scale_id), Some(split)) = (id_of(b, &p.q), id_of(b, &p.scale), id_of(b, &p.head_shape)) else {
+        return Ok(false);
+    };
+    let Some(&[1, lq, heads, hd]) = b.values[split].ints.as_deref() else { return Ok(false) };
+    let (lq, heads, hd) = (lq as usize, heads as usize, hd as usize);
+    let c = heads * hd;
+    let Some(&[scale]) = b.const_f32(scale_id) else { return Ok(false) };
+    if b.values[q].shape != [1, lq, c] || hd == 0 || hd > MAX_HEAD_DIM || b.values[q].int {
+        return Ok(false);
+    }
+    let tokens = View::tokens(heads, hd);
+    let source = |b: &Builder, s: &Source, keys: bool| -> Option<(usize, usize, View)> {
+        match s {
+            Source::Tokens(n) => {
+                let id = id_of(b, n)?;
+                match b.values[id].shape.as_slice() {
+                    &[1, l, cc] if cc == c => Some((id, l, tokens)),
+                    _ => None,
+                }
+            }
+            Source::Heads(n) => {
+                let id = id_of(b, n)?;
+                let sh = b.values[id].shape.as_slice();
+                match (keys, sh) {
+                    (true, &[1, hh, d, l]) if hh == heads && d == hd => {
+                        Some((id, l, View { head: (hd * l) as isize, token: 1, dim: l as isize }))
+                    }
+                    (false, &[1, hh, l, d]) if hh == heads && d == hd => {
+                        Some((id, l, View { head: (l * hd) as isize, token: hd as isize, dim: 1 }))
+                    }
+                    _ => None,
+                }
+            }
+        }
+    };
+    let (Some((k, lk, kv)), Some((v, lv, vv))) = (source(b, &p.k, true), source(b, &p.v, false)) else {
+        return Ok(false);
+    };
+    if lk != lv || lk == 0 || b.values[k].int || b.values[v].int {
+        return Ok(false);
+    }
+    let shape = Shape { heads, lq, lk, hd, scale, q: tokens, k: kv, v: vv, out: tokens };
+    let out = b.add(&p.out, vec![1, lq, c], false);
+    let scratch = b.temp(shape.scratch_per_thread() * b.threads);
+    b.push(
+        fusion,
+        &last.name,
+        vec![q, k, v],
+        vec![out],
+        vec![scratch],
+        Box::new(move |l| {
+            Step::Attention(Attention { shape, q: l(q), k: l(k), v: l(v), out: l(out), scratch: l(scratch) })
+        }),
+    );
+    Ok(true)
+}
+
+impl Op for Attention {
+    const KIND: &'static str = "attention";
+
+    fn macs(&self) -> u64 {
+        self.shape.macs()
+    }
+
+    unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
+        let Self { shape, q, k, v, out, scratch } = self;
+        let th = cx.th;
+        let bases = SharedPtrs([cx.r(*q), cx.r(*k), cx.r(*v)]);
+        let (out, scratch) = (SharedPtrs(cx.w(*out)), SharedPtrs(cx.w(*scratch)));
+        let per = shape.scratch_per_thread();
+        let kind = th.kind;
+        let head = move |h: usize, t: usize| {
+            let [q, k, v] = bases.get();
+            // SAFETY: heads write disjoint columns of `out`; thread t owns scratch block t; the
+            // views were checked against the operands when planned (the caller's).
+            unsafe { run_head(kind, shape, h, q, k, v, out.get(), scratch.get().add(t * per)) };
+        };
+        if shape.macs() < PARALLEL_MIN {
+            (0..shape.heads).for_each(|h| head(h, 0));
+        } else {
+            th.pool.run(shape.heads, &head);
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::native::isa::KernelKind;
     use crate::native::test_values::values;
 
     fn reference(sh: &Shape, q: &[f32], k: &[f32], v: &[f32]) -> Vec<Vec<Vec<f64>>> {

@@ -9,13 +9,17 @@
 //! the result is the same to the bit.
 //!
 //! It must never allocate; a chain of any other shape is planned node by node.
+use tract_onnx::pb::{GraphProto, NodeProto};
 
-use tract_onnx::pb::GraphProto;
-
-use super::chains::GraphIndex;
-
-use super::KernelKind;
-use super::kernels::PanelRow;
+use super::{Ctx, Op, OutOfRange, Step};
+use crate::native::arena::Loc;
+use crate::native::chains::GraphIndex;
+use crate::native::gemm::{Epilogue, Operand, gemm};
+use crate::native::isa::{KernelKind, multiversion};
+use crate::native::kernels::outer_part;
+use crate::native::panel::PanelRow;
+use crate::native::plan::{Builder, Fusion, PlanError};
+use crate::native::pool::SharedPtrs;
 
 /// Rows of the distance matrix per task.
 pub(crate) const ROWS: usize = 24;
@@ -143,33 +147,35 @@ impl Shape {
         out: *mut f32,
         index: *mut i64,
     ) {
-        // SAFETY: forwarded; the kind was detected on this CPU.
-        unsafe {
-            match kind {
-                #[cfg(target_arch = "x86_64")]
-                KernelKind::Avx512 => select_avx512(self, g, norms, rows, out, index),
-                _ => select_rows(self, g, norms, rows, out, index),
-            }
-        }
+        // SAFETY: forwarded.
+        unsafe { select_in(kind, self, g, norms, rows, out, index) }
     }
 }
 
-/// [`select_rows`] compiled for AVX-512: the distance pass and top-k's 16-wide skip test then
-/// run 16 lanes at a time instead of SSE's 4.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn select_avx512(
-    sh: &Shape,
-    g: *mut f32,
-    norms: *const f32,
-    rows: std::ops::Range<usize>,
-    out: *mut f32,
-    index: *mut i64,
-) {
-    // SAFETY: forwarded.
-    unsafe { select_rows(sh, g, norms, rows, out, index) }
+multiversion! {
+    /// [`select_rows`] compiled for `kind`: the distance pass and top-k's 16-wide skip test then
+    /// run in the kind's lanes (16 on AVX-512) instead of SSE's 4.
+    ///
+    /// # Safety
+    /// As [`Shape::select`].
+    unsafe fn select_in(
+        sh: &Shape,
+        g: *mut f32,
+        norms: *const f32,
+        rows: std::ops::Range<usize>,
+        out: *mut f32,
+        index: *mut i64,
+    ) {
+        avx512 => select_rows,
+        avx2 => select_rows,
+        other => select_rows,
+    }
 }
 
+/// See [`Shape::select`].
+///
+/// # Safety
+/// As [`Shape::select`].
 #[inline(always)]
 unsafe fn select_rows(
     sh: &Shape,
@@ -190,14 +196,129 @@ unsafe fn select_rows(
             *d = -((ni + nj) - *d * sh.two).max(sh.floor).sqrt();
         }
         // SAFETY: row i of the output, k indices (caller).
-        unsafe { super::kernels::top_k_row(row, out.add(i * sh.k), index, sh.k, true) };
+        unsafe { super::top_k::top_k_row(row, out.add(i * sh.k), index, sh.k, true) };
+    }
+}
+
+/// The fused step: every token's `k` nearest distances.
+#[derive(Debug)]
+pub(crate) struct Nearest {
+    shape: Shape,
+    feats: Loc,
+    norms: Loc,
+    out: Loc,
+    /// The tokens transposed into the product's panels, each thread's block of rows, and
+    /// each thread's k indices (discarded).
+    panels: Loc,
+    rows: Loc,
+    index: Loc,
+}
+
+/// Plans a found neighbour-distance chain as one [`Nearest`] step; `false` (nothing planned)
+/// when its shapes are not the ones the fused kernel takes.
+pub(crate) fn lower_chain(
+    b: &mut Builder,
+    fusion: &mut Fusion<'_>,
+    p: &Pattern,
+    last: &NodeProto,
+) -> Result<bool, PlanError> {
+    let id_of = |b: &Builder, n: &str| b.names.get(n).copied();
+    let (Some(f), Some(norms), Some(two), Some(floor), Some(k)) =
+        (id_of(b, &p.feats), id_of(b, &p.norms), id_of(b, &p.two), id_of(b, &p.floor), id_of(b, &p.k))
+    else {
+        return Ok(false);
+    };
+    let (Some(&[two]), Some(&[floor])) = (b.const_f32(two), b.const_f32(floor)) else { return Ok(false) };
+    let Some(&[k]) = b.values[k].ints.as_deref() else { return Ok(false) };
+    let (n, c) = match b.values[f].shape.as_slice() {
+        &[1, n, c] => (n, c),
+        _ => return Ok(false),
+    };
+    if b.values[norms].shape != [1, n, 1] || k < 1 || k as usize > n || b.values[f].int || b.values[norms].int {
+        return Ok(false);
+    }
+    let shape = Shape { n, c, k: k as usize, two, floor };
+    let out = b.add(&p.out, vec![1, n, k as usize], false);
+    let panels = b.temp(shape.panels_len(b.kind.nr()));
+    let rows = b.temp(b.threads * shape.rows_len());
+    let index = b.temp_index(b.threads * k as usize);
+    b.push(
+        fusion,
+        &last.name,
+        vec![f, norms],
+        vec![out],
+        vec![panels, rows, index],
+        Box::new(move |l| {
+            Step::Nearest(Nearest {
+                shape,
+                feats: l(f),
+                norms: l(norms),
+                out: l(out),
+                panels: l(panels),
+                rows: l(rows),
+                index: l(index),
+            })
+        }),
+    );
+    Ok(true)
+}
+
+impl Op for Nearest {
+    const KIND: &'static str = "nearest";
+
+    fn macs(&self) -> u64 {
+        let Self { shape, .. } = self;
+        (shape.n * shape.n * shape.c) as u64
+    }
+
+    unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
+        let Self { shape, feats, norms, out, panels, rows, index } = self;
+        let th = cx.th;
+        let nr = th.kind.nr();
+        let bases = SharedPtrs([cx.r(*feats), cx.r(*panels), cx.r(*norms)]);
+        let outs = SharedPtrs((cx.w(*rows), cx.w(*out), cx.ix(*index)));
+        // Disjoint channels (depth rows of the panels) per part.
+        cx.spread(shape.n * shape.c, &|p, parts| {
+            let [f, panels, _] = bases.get();
+            let (n, lo) = outer_part(shape.c, p, parts);
+            // SAFETY: the planned tokens and panels (the caller's); parts write disjoint rows.
+            unsafe { shape.pack(f, panels as *mut f32, lo..lo + n, nr) };
+        });
+        // Block b of rows on thread t, in thread t's rows and indices.
+        th.pool.run(shape.blocks(), &|blk, t| {
+            let [f, panels, norms] = bases.get();
+            let (g, out, index) = outs.get();
+            let i0 = blk * ROWS;
+            let rows = i0..(i0 + ROWS).min(shape.n);
+            // SAFETY: thread t's block of rows and indices; blocks write disjoint rows of `out`;
+            // the operands as planned (the caller's).
+            unsafe {
+                let g = g.add(t * shape.rows_len());
+                gemm(
+                    th.kind,
+                    rows.len(),
+                    shape.n,
+                    shape.c,
+                    Operand::Strided { ptr: f.add(i0 * shape.c), outer: shape.c as isize, depth: 1 },
+                    Operand::Panels { ptr: panels, rows: shape.n, k: shape.c, nr },
+                    g,
+                    shape.n,
+                    &Epilogue::default(),
+                    &th.pool,
+                    &th.scratch,
+                    Some(t),
+                );
+                shape.select(th.kind, g, norms, rows, out, index.add(t * shape.k));
+            }
+        });
+        Ok(())
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::native::gemm::{Epilogue, Operand, Scratch, gemm};
+    use crate::native::gemm::Scratch;
     use crate::native::pool::Pool;
     use crate::native::test_values::values;
 

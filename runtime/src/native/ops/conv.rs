@@ -1,0 +1,222 @@
+//! Convolutions (2-D, one group, no dilation): as a product of the weights packed at load by the
+//! image's im2col columns, each task unfolding its own block into its packing buffer (implicit
+//! GEMM; no im2col matrix exists); 1x1 stride-1 convolutions straight from the image; 3x3
+//! stride-1 convolutions of enough channels by Winograd (`super::winograd`). A bias, the ResNet
+//! shortcut Add and a ReLU that follow are folded into the step.
+//!
+//! It must never allocate; grouped, dilated and auto-padded convolutions are refused at load.
+
+use super::winograd::{Winograd, WinogradConv};
+use super::{Ctx, Op, OutOfRange, Step};
+use crate::native::Threads;
+use crate::native::arena::Loc;
+use crate::native::gemm::{Epilogue, Operand, gemm};
+use crate::native::panel::{ConvShape, Packed};
+use crate::native::plan::{Builder, Fusion, Node, PlanError, push_conv};
+
+/// A convolution by packed weights over `batch` images.
+#[derive(Debug)]
+pub(crate) struct Conv {
+    shape: ConvShape,
+    batch: usize,
+    cout: usize,
+    weights: Packed,
+    bias: Option<Loc>,
+    relu: bool,
+    x: Loc,
+    out: Loc,
+    /// A 1x1 stride-1 unpadded convolution: the image is the product's right operand as is.
+    direct: bool,
+    /// A same-shape value added before the ReLU (the ResNet block's shortcut).
+    residual: Option<Loc>,
+}
+
+pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> Result<(), PlanError> {
+    lower_conv(b, fusion, n).map_err(|e| n.err(e))
+}
+
+/// Below this many input channels a 3x3 convolution stays on im2col: the 16 Winograd products
+/// are then too shallow (depth = channels) to pay for writing and reading them (measured on the
+/// CLIP stem: 32 -> 64 channels at 128x128 took 10.3 ms by Winograd, 5.4 ms by im2col).
+const WINOGRAD_MIN_CHANNELS: usize = 64;
+
+fn lower_conv(b: &mut Builder, fusion: &mut Fusion<'_>, node: &Node<'_>) -> Result<(), String> {
+    let (ins, out0) = (&node.ins[..], node.out0.as_str());
+    if ins.len() < 2 {
+        return Err("needs input and weights".into());
+    }
+    let xs = b.values[ins[0]].shape.clone();
+    let ws = b.values[ins[1]].shape.clone();
+    if xs.len() != 4 || ws.len() != 4 {
+        return Err(format!("2-D convolution only, input {xs:?} weights {ws:?}"));
+    }
+    if node.attr_i("group", 1) != 1 {
+        return Err("grouped convolution is not planned".into());
+    }
+    if node.attr_ints("dilations").is_some_and(|d| d.iter().any(|&x| x != 1)) {
+        return Err("dilated convolution is not planned".into());
+    }
+    if node.attr("auto_pad").is_some_and(|a| !a.s.is_empty() && a.s != b"NOTSET") {
+        return Err("auto_pad is not planned: export explicit pads".into());
+    }
+    let weights = b.const_f32(ins[1]).ok_or("weights must be a constant")?.to_vec();
+    let (cout, cin, kh, kw) = (ws[0], ws[1], ws[2], ws[3]);
+    if xs[1] != cin {
+        return Err(format!("input has {} channels, weights expect {cin}", xs[1]));
+    }
+    let st = node.attr_ints("strides").unwrap_or(vec![1, 1]);
+    let pads = node.attr_ints("pads").unwrap_or(vec![0, 0, 0, 0]);
+    if st.len() != 2 || pads.len() != 4 || st.iter().any(|&s| s < 1) || pads.iter().any(|&p| p < 0) {
+        return Err(format!("strides {st:?} pads {pads:?}"));
+    }
+    let (h, w) = (xs[2], xs[3]);
+    let (ph, pw) = (h + pads[0] as usize + pads[2] as usize, w + pads[1] as usize + pads[3] as usize);
+    if ph < kh || pw < kw {
+        return Err(format!("kernel {kh}x{kw} larger than the padded input {ph}x{pw}"));
+    }
+    let (ho, wo) = ((ph - kh) / st[0] as usize + 1, (pw - kw) / st[1] as usize + 1);
+    let shape = ConvShape {
+        cin,
+        h,
+        w,
+        k: [kh, kw],
+        stride: [st[0] as usize, st[1] as usize],
+        pad: [pads[0] as usize, pads[1] as usize],
+        ho,
+        wo,
+    };
+    let bias = match ins.get(2) {
+        Some(&v) if b.const_f32(v).is_some_and(|c| c.len() == cout) => Some(v),
+        Some(_) => return Err("bias must be a constant of one value per output channel".into()),
+        None => None,
+    };
+    let batch = xs[0];
+    if kh == 3 && kw == 3 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 1) && cin >= WINOGRAD_MIN_CHANNELS {
+        let mut conv = Winograd::new(b.kind, &weights, cout, cin, h, w);
+        conv.narrow_for(b.kind);
+        conv.plan_blocks(b.threads, conv.nr);
+        // Blocked, every pool thread works in its own block of the buffers.
+        let copies = if conv.blocked() { b.threads } else { 1 };
+        let id = b.add(out0, vec![batch, cout, ho, wo], false);
+        let transformed = b.temp(copies * conv.transformed_len(conv.nr));
+        let products = b.temp(copies * conv.products_len());
+        let x = ins[0];
+        push_conv(b, fusion, node.name(), x, bias, id, vec![transformed, products], move |f, l| {
+            Step::Winograd(WinogradConv {
+                conv,
+                batch,
+                bias: bias.map(l),
+                relu: f.relu,
+                x: l(x),
+                out: l(id),
+                transformed: l(transformed),
+                products: l(products),
+                residual: f.residual.map(l),
+            })
+        });
+        return Ok(());
+    }
+    let packed = Packed::lhs(b.kind, &weights, cout, cin * kh * kw);
+    let direct = kh == 1 && kw == 1 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 0);
+    let id = b.add(out0, vec![batch, cout, ho, wo], false);
+    let x = ins[0];
+    push_conv(b, fusion, node.name(), x, bias, id, vec![], move |f, l| {
+        Step::Conv(Conv {
+            shape,
+            batch,
+            cout,
+            weights: packed,
+            bias: bias.map(l),
+            relu: f.relu,
+            x: l(x),
+            out: l(id),
+            direct,
+            residual: f.residual.map(l),
+        })
+    });
+    Ok(())
+}
+
+impl Op for Conv {
+    const KIND: &'static str = "conv";
+
+    fn macs(&self) -> u64 {
+        let Self { shape, batch, cout, .. } = self;
+        (batch * cout * shape.cin * shape.k[0] * shape.k[1] * shape.ho * shape.wo) as u64
+    }
+
+    unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
+        let Self { shape, batch, cout, weights, bias, relu, x, out, direct, residual } = self;
+        // SAFETY: the locations as planned for this step (the caller's).
+        unsafe {
+            run_images(
+                cx.th,
+                shape,
+                *batch,
+                *cout,
+                weights,
+                bias.map(|l| cx.r(l)),
+                residual.map(|l| cx.r(l)),
+                *relu,
+                cx.r(*x),
+                cx.w(*out),
+                *direct,
+            )
+        };
+        Ok(())
+    }
+}
+
+/// One convolution per image: the packed-weights product over the image itself (1x1) or over
+/// its im2col columns, unfolded block by block inside the product.
+///
+/// # Safety
+/// Pointers as planned for this step.
+#[allow(clippy::too_many_arguments)]
+unsafe fn run_images(
+    th: &Threads,
+    shape: &ConvShape,
+    batch: usize,
+    cout: usize,
+    weights: &Packed,
+    bias: Option<*const f32>,
+    residual: Option<*const f32>,
+    relu: bool,
+    x: *const f32,
+    out: *mut f32,
+    direct: bool,
+) {
+    let hw = shape.h * shape.w;
+    let howo = shape.ho * shape.wo;
+    let k = shape.cin * shape.k[0] * shape.k[1];
+    for i in 0..batch {
+        // SAFETY: image i of the planned batch.
+        unsafe {
+            let xi = x.add(i * shape.cin * hw);
+            let ep = Epilogue {
+                row_bias: bias,
+                residual: residual.map(|p| (p.add(i * cout * howo), howo)),
+                relu,
+                ..Default::default()
+            };
+            gemm(
+                th.kind,
+                cout,
+                howo,
+                k,
+                Operand::Packed(weights),
+                if direct {
+                    Operand::Strided { ptr: xi, outer: 1, depth: howo as isize }
+                } else {
+                    Operand::Im2col { x: xi, shape }
+                },
+                out.add(i * cout * howo),
+                howo,
+                &ep,
+                &th.pool,
+                &th.scratch,
+                None,
+            );
+        }
+    }
+}

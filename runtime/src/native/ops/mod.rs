@@ -1,0 +1,195 @@
+//! The ops of the native plan, one file each: its step's payload (what the planner decided, with
+//! the arena locations of its operands), its lowering from the ONNX node, how it runs, its
+//! multiply-add count, and its tests.
+//!
+//! What it is for: the one place an op is read or changed. [`ops!`] below lists every op once;
+//! that line makes it a variant of [`Step`], runs it from [`Step::run`], counts it in
+//! [`Step::macs`], names it in profiles, and routes the ONNX operator types it names to its
+//! `lower`. What it must never do: allocate, lock or panic in a step's run; everything a run
+//! relies on was checked by its lowering.
+
+pub(crate) mod attention;
+pub(crate) mod average_pool;
+pub(crate) mod binary;
+pub(crate) mod concat;
+pub(crate) mod conv;
+pub(crate) mod copy;
+pub(crate) mod gather;
+pub(crate) mod layer_norm;
+pub(crate) mod matmul;
+pub(crate) mod nearest;
+pub(crate) mod reduce_sum;
+pub(crate) mod rotary;
+pub(crate) mod softmax;
+pub(crate) mod top_k;
+pub(crate) mod unary;
+pub(crate) mod view;
+pub(crate) mod winograd;
+
+use super::Threads;
+use super::arena::Loc;
+use super::isa::KernelKind;
+use super::plan::{Builder, Fusion, Node, PlanError};
+
+/// What a step is: its name in profiles, its multiply-adds, how it runs.
+pub(crate) trait Op {
+    /// The kernel's short name, for profiles.
+    const KIND: &'static str;
+
+    /// Multiply-adds of one run in the model's count, for GFLOP/s in profiles (0 for the ops
+    /// that are not products).
+    fn macs(&self) -> u64 {
+        0
+    }
+
+    /// Runs the step on `cx`'s arena and pool.
+    ///
+    /// # Safety
+    /// `cx` holds the arena, index arena and constants of the plan the step belongs to, sized as
+    /// that plan says; no other step runs at the same time.
+    unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange>;
+}
+
+/// An index read from the data outside the axis it indexes (only Gather reads indices so).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct OutOfRange {
+    pub(crate) index: i64,
+    pub(crate) len: usize,
+}
+
+/// How one ONNX node is lowered into steps.
+pub(crate) type Lower = fn(&mut Builder, &mut Fusion<'_>, &Node<'_>) -> Result<(), PlanError>;
+
+/// Every op, once: `Variant(module::Payload) <- "OnnxType" | ..;`. The ONNX operator types are
+/// lowered by `module::lower`; an op without them is only planned by another op's lowering (a
+/// Winograd convolution by Conv's) or by the fused-chain finders (attention, neighbour
+/// distances, rotary encoding).
+macro_rules! ops {
+    ($($variant:ident($module:ident::$payload:ident) $(<- $($onnx:literal)|+)?;)*) => {
+        /// One step of the plan.
+        #[derive(Debug)]
+        pub(crate) enum Step {
+            $($variant($module::$payload),)*
+        }
+
+        impl Step {
+            /// A short name of the kernel, for profiles.
+            pub(crate) fn kind(&self) -> &'static str {
+                match self {
+                    $(Self::$variant(_) => <$module::$payload as Op>::KIND,)*
+                }
+            }
+
+            /// Multiply-adds of one run of this step in the model's count.
+            pub(crate) fn macs(&self) -> u64 {
+                match self {
+                    $(Self::$variant(s) => s.macs(),)*
+                }
+            }
+
+            /// Runs the step.
+            ///
+            /// # Safety
+            /// As [`Op::run`].
+            pub(crate) unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
+                match self {
+                    // SAFETY: the caller's contract.
+                    $(Self::$variant(s) => unsafe { s.run(cx) },)*
+                }
+            }
+        }
+
+        /// The lowering of ONNX operator type `op`, when an op takes it.
+        pub(crate) fn lowering(op: &str) -> Option<Lower> {
+            match op {
+                $($($($onnx)|+ => Some($module::lower as Lower),)?)*
+                _ => None,
+            }
+        }
+    };
+}
+
+ops! {
+    MatMul(matmul::MatMul) <- "MatMul";
+    Conv(conv::Conv) <- "Conv";
+    Winograd(winograd::WinogradConv);
+    Binary(binary::Binary) <- "Add" | "Sub" | "Mul" | "Div" | "Max";
+    Unary(unary::Unary) <- "Relu" | "Neg" | "Sqrt" | "Sin" | "Cos" | "Sigmoid";
+    Softmax(softmax::Softmax) <- "Softmax";
+    LayerNorm(layer_norm::LayerNorm) <- "LayerNormalization";
+    Copy(copy::CopyStep) <- "Transpose" | "Slice" | "Expand";
+    Concat(concat::Concat) <- "Concat";
+    ReduceSum(reduce_sum::ReduceSum) <- "ReduceSum";
+    TopK(top_k::TopK) <- "TopK";
+    Gather(gather::Gather) <- "Gather";
+    AveragePool(average_pool::AveragePool) <- "AveragePool";
+    Nearest(nearest::Nearest);
+    Attention(attention::Attention);
+    Rotary(rotary::Rotary);
+}
+
+/// What a step runs on: the arena, the index arena and the constants of its plan, and the pool.
+pub(crate) struct Ctx<'a> {
+    arena: *mut f32,
+    index: *mut i64,
+    consts: &'a [Vec<f32>],
+    pub(crate) th: &'a Threads,
+}
+
+// SAFETY: a `Ctx` only turns planned locations into addresses; the tasks that share one (through
+// a step's pool job) write disjoint parts of the arena, as each step's run documents.
+unsafe impl Sync for Ctx<'_> {}
+
+impl std::fmt::Debug for Ctx<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ctx").field("kind", &self.th.kind).finish_non_exhaustive()
+    }
+}
+
+impl<'a> Ctx<'a> {
+    pub(crate) fn new(arena: *mut f32, index: *mut i64, consts: &'a [Vec<f32>], th: &'a Threads) -> Self {
+        Self { arena, index, consts, th }
+    }
+
+    /// Where `l` is, to read (null for an index location).
+    pub(crate) fn r(&self, l: Loc) -> *const f32 {
+        match l {
+            // SAFETY: offsets were planned inside the arena.
+            Loc::Arena(o) => unsafe { self.arena.add(o) as *const f32 },
+            Loc::Const(c) => self.consts[c].as_ptr(),
+            Loc::Index(_) => std::ptr::null(),
+        }
+    }
+
+    /// Where `l` is, to write.
+    pub(crate) fn w(&self, l: Loc) -> *mut f32 {
+        self.r(l) as *mut f32
+    }
+
+    /// Where index location `l` is (null for any other location).
+    pub(crate) fn ix(&self, l: Loc) -> *mut i64 {
+        match l {
+            // SAFETY: planned inside the index arena.
+            Loc::Index(o) => unsafe { self.index.add(o) },
+            _ => std::ptr::null_mut(),
+        }
+    }
+
+    pub(crate) fn kind(&self) -> KernelKind {
+        self.th.kind
+    }
+
+    /// Runs `f(part, parts)` for every part, on the pool when `elements` is large enough.
+    pub(crate) fn spread(&self, elements: usize, f: &(dyn Fn(usize, usize) + Sync)) {
+        let parts = self.th.pool.threads();
+        if parts > 1 && elements >= SPREAD_MIN {
+            self.th.pool.run(parts, &|p, _| f(p, parts));
+        } else {
+            f(0, 1);
+        }
+    }
+}
+
+/// Below this many elements a memory-bound step runs on the calling thread: waking the pool
+/// costs more than it saves.
+const SPREAD_MIN: usize = 1 << 14;
