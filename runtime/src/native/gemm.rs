@@ -642,8 +642,10 @@ unsafe fn store_rows<const N: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::native::isa::KERNEL_ENV;
+    use crate::native::isa::{KERNEL_ENV, kernel_tests};
     use crate::native::test_values::values;
+
+    kernel_tests!(grouped_columns_land_in_their_own_outputs, every_kernel_and_operand_form_matches_the_reference);
 
     /// What CI prints as the machine's kernel kinds (`.ci/run` runs this test with --nocapture).
     #[test]
@@ -697,8 +699,7 @@ mod tests {
         c.into_iter().map(|x| x as f32).collect()
     }
 
-    #[test]
-    fn grouped_columns_land_in_their_own_outputs() {
+    fn grouped_columns_land_in_their_own_outputs(kind: KernelKind) {
         // Three groups of 120 real columns padded to 128 (the q, k, v projections), rows split
         // over two threads; each output must equal its own product, plus its own bias.
         let pool = Pool::new(2, false).unwrap();
@@ -715,106 +716,99 @@ mod tests {
             }
             all_bias[g * width..][..cols].copy_from_slice(&bias[g]);
         }
-        for kind in KernelKind::runnable() {
-            let packed = Packed::rhs(kind, &all, k, 3 * width);
-            let mut outs: Vec<Vec<f32>> = (0..3).map(|_| vec![f32::NAN; m * cols]).collect();
-            let mut dsts = [std::ptr::null_mut(); MAX_GROUPS];
-            for (d, o) in dsts.iter_mut().zip(outs.iter_mut()) {
-                *d = o.as_mut_ptr();
-            }
-            let ep = Epilogue {
-                col_bias: Some(all_bias.as_ptr()),
-                groups: Some(Groups { width, cols, dsts }),
-                ..Default::default()
-            };
-            let mut unused = vec![0.0f32; 1];
-            // SAFETY: A is m x k, B packed k x 3 width, each output m x cols; C is not written.
-            unsafe {
-                gemm(
-                    kind,
-                    m,
-                    3 * width,
-                    k,
-                    Operand::Strided { ptr: a.as_ptr(), outer: k as isize, depth: 1 },
-                    Operand::Packed(&packed),
-                    unused.as_mut_ptr(),
-                    3 * width,
-                    &ep,
-                    &pool,
-                    &scratch,
-                    None,
-                )
-            };
-            for g in 0..3 {
-                let want: Vec<f32> =
-                    reference(&a, &w[g], m, cols, k).iter().enumerate().map(|(i, x)| x + bias[g][i % cols]).collect();
-                assert!(outs[g].iter().all(|v| v.is_finite()), "{kind:?} group {g}: an output left unwritten");
-                let err = outs[g].iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-                assert!(err < 1e-4, "{kind:?} group {g}: max error {err}");
-            }
+        let packed = Packed::rhs(kind, &all, k, 3 * width);
+        let mut outs: Vec<Vec<f32>> = (0..3).map(|_| vec![f32::NAN; m * cols]).collect();
+        let mut dsts = [std::ptr::null_mut(); MAX_GROUPS];
+        for (d, o) in dsts.iter_mut().zip(outs.iter_mut()) {
+            *d = o.as_mut_ptr();
+        }
+        let ep = Epilogue {
+            col_bias: Some(all_bias.as_ptr()),
+            groups: Some(Groups { width, cols, dsts }),
+            ..Default::default()
+        };
+        let mut unused = vec![0.0f32; 1];
+        // SAFETY: A is m x k, B packed k x 3 width, each output m x cols; C is not written.
+        unsafe {
+            gemm(
+                kind,
+                m,
+                3 * width,
+                k,
+                Operand::Strided { ptr: a.as_ptr(), outer: k as isize, depth: 1 },
+                Operand::Packed(&packed),
+                unused.as_mut_ptr(),
+                3 * width,
+                &ep,
+                &pool,
+                &scratch,
+                None,
+            )
+        };
+        for g in 0..3 {
+            let want: Vec<f32> =
+                reference(&a, &w[g], m, cols, k).iter().enumerate().map(|(i, x)| x + bias[g][i % cols]).collect();
+            assert!(outs[g].iter().all(|v| v.is_finite()), "{kind:?} group {g}: an output left unwritten");
+            let err = outs[g].iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(err < 1e-4, "{kind:?} group {g}: max error {err}");
         }
     }
 
-    #[test]
-    fn every_kernel_and_operand_form_matches_the_reference() {
+    fn every_kernel_and_operand_form_matches_the_reference(kind: KernelKind) {
         let pool = Pool::new(2, false).unwrap();
         let scratch = Scratch::new(2);
-        // Every kind this CPU runs, so a regression in a kind other than the best fails here too.
-        let kinds: Vec<KernelKind> = KernelKind::runnable().collect();
-        for kind in kinds {
-            for &(m, n, k) in &[
-                (1, 1, 1),
-                (5, 7, 3),
-                (13, 33, 257),
-                // Deeper than one block (KC_ONE): blocks of KC and a remainder.
-                (37, 70, 700),
-                (100, 600, 300),
-                (64, 1024, 27),
-                (2, 120, 9),
-                // Short tiles for one to four rows of a strided A.
-                (1, 240, 120),
-                (3, 70, 130),
-                (4, 64, 300),
-                (272, 15, 272),
-                (16, 3072, 15),
-                // Taller than four row blocks: packed A is swept in one block, B under it.
-                (500, 96, 300),
-            ] {
-                let a = values(m * k, 1);
-                let b = values(k * n, 2);
-                let bias = values(n, 3);
-                let want: Vec<f32> =
-                    reference(&a, &b, m, n, k).iter().enumerate().map(|(i, x)| (x + bias[i % n]).max(0.0)).collect();
-                let pa = Packed::lhs(kind, &a, m, k);
-                let pb = Packed::rhs(kind, &b, k, n);
-                // B transposed in memory (n x k), read through strides.
-                let bt: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect();
-                let forms = [
-                    (Operand::Packed(&pa), Operand::Strided { ptr: b.as_ptr(), outer: 1, depth: n as isize }),
-                    (Operand::Strided { ptr: a.as_ptr(), outer: k as isize, depth: 1 }, Operand::Packed(&pb)),
-                    (
-                        Operand::Strided { ptr: a.as_ptr(), outer: k as isize, depth: 1 },
-                        Operand::Strided { ptr: b.as_ptr(), outer: 1, depth: n as isize },
+        for &(m, n, k) in &[
+            (1, 1, 1),
+            (5, 7, 3),
+            (13, 33, 257),
+            // Deeper than one block (KC_ONE): blocks of KC and a remainder.
+            (37, 70, 700),
+            (100, 600, 300),
+            (64, 1024, 27),
+            (2, 120, 9),
+            // Short tiles for one to four rows of a strided A.
+            (1, 240, 120),
+            (3, 70, 130),
+            (4, 64, 300),
+            (272, 15, 272),
+            (16, 3072, 15),
+            // Taller than four row blocks: packed A is swept in one block, B under it.
+            (500, 96, 300),
+        ] {
+            let a = values(m * k, 1);
+            let b = values(k * n, 2);
+            let bias = values(n, 3);
+            let want: Vec<f32> =
+                reference(&a, &b, m, n, k).iter().enumerate().map(|(i, x)| (x + bias[i % n]).max(0.0)).collect();
+            let pa = Packed::lhs(kind, &a, m, k);
+            let pb = Packed::rhs(kind, &b, k, n);
+            // B transposed in memory (n x k), read through strides.
+            let bt: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect();
+            let forms = [
+                (Operand::Packed(&pa), Operand::Strided { ptr: b.as_ptr(), outer: 1, depth: n as isize }),
+                (Operand::Strided { ptr: a.as_ptr(), outer: k as isize, depth: 1 }, Operand::Packed(&pb)),
+                (
+                    Operand::Strided { ptr: a.as_ptr(), outer: k as isize, depth: 1 },
+                    Operand::Strided { ptr: b.as_ptr(), outer: 1, depth: n as isize },
+                ),
+                (Operand::Packed(&pa), Operand::Strided { ptr: bt.as_ptr(), outer: k as isize, depth: 1 }),
+            ];
+            let mut first: Option<Vec<f32>> = None;
+            for (form, (fa, fb)) in forms.into_iter().enumerate() {
+                let mut c = vec![f32::NAN; m * n];
+                let ep = Epilogue { col_bias: Some(bias.as_ptr()), relu: true, ..Default::default() };
+                // SAFETY: operands sized m x k and k x n, c is m x n.
+                unsafe { gemm(kind, m, n, k, fa, fb, c.as_mut_ptr(), n, &ep, &pool, &scratch, None) };
+                let err = c.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                assert!(err < 1e-4, "{kind:?} {m}x{n}x{k}: max error {err}");
+                // Packed, packed per call or read in place (A's rows on AVX-512): the same
+                // multiply-adds in the same order, so the same bits.
+                match &first {
+                    None => first = Some(c),
+                    Some(f) => assert!(
+                        f.iter().zip(&c).all(|(x, y)| x.to_bits() == y.to_bits()),
+                        "{kind:?} {m}x{n}x{k}: operand form {form} differs from form 0"
                     ),
-                    (Operand::Packed(&pa), Operand::Strided { ptr: bt.as_ptr(), outer: k as isize, depth: 1 }),
-                ];
-                let mut first: Option<Vec<f32>> = None;
-                for (form, (fa, fb)) in forms.into_iter().enumerate() {
-                    let mut c = vec![f32::NAN; m * n];
-                    let ep = Epilogue { col_bias: Some(bias.as_ptr()), relu: true, ..Default::default() };
-                    // SAFETY: operands sized m x k and k x n, c is m x n.
-                    unsafe { gemm(kind, m, n, k, fa, fb, c.as_mut_ptr(), n, &ep, &pool, &scratch, None) };
-                    let err = c.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-                    assert!(err < 1e-4, "{kind:?} {m}x{n}x{k}: max error {err}");
-                    // Packed, packed per call or read in place (A's rows on AVX-512): the same
-                    // multiply-adds in the same order, so the same bits.
-                    match &first {
-                        None => first = Some(c),
-                        Some(f) => assert!(
-                            f.iter().zip(&c).all(|(x, y)| x.to_bits() == y.to_bits()),
-                            "{kind:?} {m}x{n}x{k}: operand form {form} differs from form 0"
-                        ),
-                    }
                 }
             }
         }

@@ -179,3 +179,59 @@ macro_rules! multiversion {
     };
 }
 pub(crate) use multiversion;
+
+/// Stamps one test per kernel kind for each test body `fn $name(kind: KernelKind)` named: a module
+/// `$name` beside it with the tests `avx512`, `avx2`, `neon` and `portable`, so a failure names
+/// its kind and hides no other. A kind this CPU cannot run is not run: its test checks that the
+/// kind is refused by name at load and says on stderr that the body did not run (see
+/// [`run_or_report`]).
+#[cfg(test)]
+macro_rules! kernel_tests {
+    ($($name:ident),+ $(,)?) => {$(
+        mod $name {
+            use $crate::native::isa::{KernelKind, run_or_report};
+
+            #[test]
+            fn avx512() {
+                run_or_report(KernelKind::Avx512, super::$name)
+            }
+
+            #[test]
+            fn avx2() {
+                run_or_report(KernelKind::Avx2, super::$name)
+            }
+
+            #[test]
+            fn neon() {
+                run_or_report(KernelKind::Neon, super::$name)
+            }
+
+            #[test]
+            fn portable() {
+                run_or_report(KernelKind::Portable, super::$name)
+            }
+        }
+    )+};
+}
+#[cfg(test)]
+pub(crate) use kernel_tests;
+
+/// Runs `test` on `kind` when this CPU runs it. Otherwise the kind's code must not run here: it
+/// checks that loading with the kind is refused by name (as a policy would be) and reports on
+/// stderr that the test's body did not run (`cargo test -- --nocapture` shows it).
+#[cfg(test)]
+pub(crate) fn run_or_report(kind: KernelKind, test: fn(KernelKind)) {
+    if kind.supported() {
+        test(kind);
+        return;
+    }
+    match KernelKind::resolve(Some(kind)) {
+        Err(KernelError::Unsupported(k)) => assert_eq!(k, kind),
+        other => panic!("kernel kind {kind} is not supported here, yet resolving it gave {other:?}"),
+    }
+    eprintln!(
+        "kernel kind {kind}: not run, this CPU lacks {} (it runs: {})",
+        kind.features(),
+        KernelKind::runnable_names()
+    );
+}

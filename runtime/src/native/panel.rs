@@ -351,9 +351,11 @@ impl PanelRow {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::native::isa::kernel_tests;
 
-    #[test]
-    fn im2col_blocks_equal_blocks_of_the_packed_im2col_matrix() {
+    kernel_tests!(im2col_blocks_equal_blocks_of_the_packed_im2col_matrix);
+
+    fn im2col_blocks_equal_blocks_of_the_packed_im2col_matrix(kind: KernelKind) {
         // 306 rows of depth (one block) and 450 (two), a partial last panel; stride 1 and 2,
         // padding wider than the kernel's reach, and a 7x7 stem.
         let shapes = [
@@ -364,7 +366,7 @@ mod tests {
             ConvShape { cin: 2, h: 16, w: 15, k: [7, 7], stride: [2, 2], pad: [3, 3], ho: 8, wo: 8 },
             ConvShape { cin: 4, h: 5, w: 5, k: [3, 3], stride: [1, 1], pad: [3, 2], ho: 9, wo: 7 },
         ];
-        for (c, kind) in shapes.iter().flat_map(|c| KernelKind::runnable().map(move |k| (c, k))) {
+        for c in &shapes {
             let x: Vec<f32> = (0..c.cin * c.h * c.w).map(|i| i as f32 * 0.5 - 3.0).collect();
             let (rows, n) = (c.cin * c.k[0] * c.k[1], c.ho * c.wo);
             let mut plain = vec![0.0f32; rows * n];

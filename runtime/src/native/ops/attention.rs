@@ -1046,8 +1046,10 @@ impl Op for Attention {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::native::isa::KernelKind;
+    use crate::native::isa::{KernelKind, kernel_tests};
     use crate::native::test_values::values;
+
+    kernel_tests!(every_kernel_and_layout_matches_the_reference);
 
     fn reference(sh: &Shape, q: &[f32], k: &[f32], v: &[f32]) -> Vec<Vec<Vec<f64>>> {
         (0..sh.heads)
@@ -1079,10 +1081,7 @@ mod tests {
             .collect()
     }
 
-    #[test]
-    fn every_kernel_and_layout_matches_the_reference() {
-        // Every kind this CPU runs, so a regression in a kind other than the best fails here too.
-        let kinds: Vec<KernelKind> = KernelKind::runnable().collect();
+    fn every_kernel_and_layout_matches_the_reference(kind: KernelKind) {
         // Odd sizes: partial row blocks, partial key blocks, a head wider than one dim block.
         // One block of queries or fewer (keys and values read where they lie) and more (packed).
         for &(heads, lq, lk, hd) in
@@ -1107,34 +1106,32 @@ mod tests {
                 };
                 let (q, k, v) = (values(lq * c, 1), values(lk * c, 2), values(lk * c, 3));
                 let want = reference(&sh, &q, &k, &v);
-                for &kind in &kinds {
-                    let mut out = vec![f32::NAN; lq * c];
-                    let mut scratch = vec![f32::NAN; sh.scratch_per_thread()];
-                    for h in 0..heads {
-                        // SAFETY: buffers sized for the views above; the kind was detected.
-                        unsafe {
-                            run_head(
-                                kind,
-                                &sh,
-                                h,
-                                q.as_ptr(),
-                                k.as_ptr(),
-                                v.as_ptr(),
-                                out.as_mut_ptr(),
-                                scratch.as_mut_ptr(),
-                            )
-                        };
-                    }
-                    for h in 0..heads {
-                        for i in 0..lq {
-                            for d in 0..hd {
-                                let got = f64::from(out[sh.out.at(h, i, d) as usize]);
-                                let w = want[h][i][d];
-                                assert!(
-                                    (got - w).abs() <= 1e-5 * (1.0 + w.abs()),
-                                    "{kind:?} {heads}x{lq}x{lk}x{hd} split {split}: head {h} row {i} dim {d}: {got} vs {w}"
-                                );
-                            }
+                let mut out = vec![f32::NAN; lq * c];
+                let mut scratch = vec![f32::NAN; sh.scratch_per_thread()];
+                for h in 0..heads {
+                    // SAFETY: buffers sized for the views above; the kind was detected.
+                    unsafe {
+                        run_head(
+                            kind,
+                            &sh,
+                            h,
+                            q.as_ptr(),
+                            k.as_ptr(),
+                            v.as_ptr(),
+                            out.as_mut_ptr(),
+                            scratch.as_mut_ptr(),
+                        )
+                    };
+                }
+                for h in 0..heads {
+                    for i in 0..lq {
+                        for d in 0..hd {
+                            let got = f64::from(out[sh.out.at(h, i, d) as usize]);
+                            let w = want[h][i][d];
+                            assert!(
+                                (got - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                                "{kind:?} {heads}x{lq}x{lk}x{hd} split {split}: head {h} row {i} dim {d}: {got} vs {w}"
+                            );
                         }
                     }
                 }

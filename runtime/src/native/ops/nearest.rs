@@ -319,8 +319,11 @@ impl Op for Nearest {
 mod tests {
     use super::*;
     use crate::native::gemm::Scratch;
+    use crate::native::isa::kernel_tests;
     use crate::native::pool::Pool;
     use crate::native::test_values::values;
+
+    kernel_tests!(fused_rows_match_the_unfused_chain);
 
     /// The unfused steps, one operation at a time as the plan ran them: the product, then
     /// `(|a|^2 + |b|^2) - 2 g`, `max(., floor)`, `sqrt`, `neg`, and top-k by a stable sort.
@@ -340,8 +343,7 @@ mod tests {
         out
     }
 
-    #[test]
-    fn fused_rows_match_the_unfused_chain() {
+    fn fused_rows_match_the_unfused_chain(kind: KernelKind) {
         let pool = Pool::new(1, false).unwrap();
         let scratch = Scratch::new(1);
         // Partial row blocks and panels; duplicated tokens give exact ties (distance 0 twice).
@@ -349,48 +351,46 @@ mod tests {
             let mut f = values(n * c, 9);
             f.copy_within(0..c, c);
             let shape = Shape { n, c, k, two: 2.0, floor: 1e-30 };
-            for kind in KernelKind::runnable() {
-                let nr = kind.nr();
-                let mut panels = vec![f32::NAN; shape.panels_len(nr)];
-                let mut g = vec![f32::NAN; shape.rows_len()];
-                let mut out = vec![f32::NAN; n * k];
-                let mut index = vec![0i64; k];
-                let norms: Vec<f32> = (0..n).map(|i| (0..c).map(|d| f[i * c + d] * f[i * c + d]).sum()).collect();
-                // SAFETY: buffers sized by the shape's methods.
-                unsafe {
-                    shape.pack(f.as_ptr(), panels.as_mut_ptr(), 0..c, nr);
-                    for b in 0..shape.blocks() {
-                        let rows = b * ROWS..((b + 1) * ROWS).min(n);
-                        gemm(
-                            kind,
-                            rows.len(),
-                            n,
-                            c,
-                            Operand::Strided { ptr: f.as_ptr().add(rows.start * c), outer: c as isize, depth: 1 },
-                            Operand::Panels { ptr: panels.as_ptr(), rows: n, k: c, nr },
-                            g.as_mut_ptr(),
-                            n,
-                            &Epilogue::default(),
-                            &pool,
-                            &scratch,
-                            None,
-                        );
-                        shape.select(kind, g.as_mut_ptr(), norms.as_ptr(), rows, out.as_mut_ptr(), index.as_mut_ptr());
-                    }
+            let nr = kind.nr();
+            let mut panels = vec![f32::NAN; shape.panels_len(nr)];
+            let mut g = vec![f32::NAN; shape.rows_len()];
+            let mut out = vec![f32::NAN; n * k];
+            let mut index = vec![0i64; k];
+            let norms: Vec<f32> = (0..n).map(|i| (0..c).map(|d| f[i * c + d] * f[i * c + d]).sum()).collect();
+            // SAFETY: buffers sized by the shape's methods.
+            unsafe {
+                shape.pack(f.as_ptr(), panels.as_mut_ptr(), 0..c, nr);
+                for b in 0..shape.blocks() {
+                    let rows = b * ROWS..((b + 1) * ROWS).min(n);
+                    gemm(
+                        kind,
+                        rows.len(),
+                        n,
+                        c,
+                        Operand::Strided { ptr: f.as_ptr().add(rows.start * c), outer: c as isize, depth: 1 },
+                        Operand::Panels { ptr: panels.as_ptr(), rows: n, k: c, nr },
+                        g.as_mut_ptr(),
+                        n,
+                        &Epilogue::default(),
+                        &pool,
+                        &scratch,
+                        None,
+                    );
+                    shape.select(kind, g.as_mut_ptr(), norms.as_ptr(), rows, out.as_mut_ptr(), index.as_mut_ptr());
                 }
-                let want = unfused(&f, n, c, k, 1e-30);
-                // Compared as squared distances: |a|^2 + |b|^2 - 2 a.b cancels, so near zero (the
-                // self distance, the duplicated token) the product's summation order (FMA or not)
-                // moves the square root by up to sqrt(eps |a|^2), as in torch.cdist itself.
-                let tol = 1e-5 * (1.0 + 2.0 * norms.iter().copied().fold(0.0f32, f32::max));
-                for (i, (a, b)) in out.iter().zip(&want).enumerate() {
-                    assert!(*a <= 0.0, "{kind:?}: value {i} is {a}, not a negated distance");
-                    assert!((a * a - b * b).abs() <= tol, "{kind:?} n {n} c {c}: value {i}: {a} vs {b}");
-                }
-                // Every row keeps its own token (distance ~0) first.
-                for i in 0..n {
-                    assert!(out[i * k].abs() < 1e-2, "{kind:?}: row {i} starts with {}", out[i * k]);
-                }
+            }
+            let want = unfused(&f, n, c, k, 1e-30);
+            // Compared as squared distances: |a|^2 + |b|^2 - 2 a.b cancels, so near zero (the
+            // self distance, the duplicated token) the product's summation order (FMA or not)
+            // moves the square root by up to sqrt(eps |a|^2), as in torch.cdist itself.
+            let tol = 1e-5 * (1.0 + 2.0 * norms.iter().copied().fold(0.0f32, f32::max));
+            for (i, (a, b)) in out.iter().zip(&want).enumerate() {
+                assert!(*a <= 0.0, "{kind:?}: value {i} is {a}, not a negated distance");
+                assert!((a * a - b * b).abs() <= tol, "{kind:?} n {n} c {c}: value {i}: {a} vs {b}");
+            }
+            // Every row keeps its own token (distance ~0) first.
+            for i in 0..n {
+                assert!(out[i * k].abs() < 1e-2, "{kind:?}: row {i} starts with {}", out[i * k]);
             }
         }
     }

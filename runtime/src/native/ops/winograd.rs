@@ -704,11 +704,13 @@ unsafe fn run_images(
 mod tests {
     use super::*;
     use crate::native::gemm::Scratch;
+    use crate::native::isa::{kernel_tests, run_or_report};
     use crate::native::pool::Pool;
     use crate::native::test_values::values;
 
-    #[test]
-    fn matches_a_direct_convolution_with_bias_shortcut_and_relu() {
+    kernel_tests!(matches_a_direct_convolution_with_bias_shortcut_and_relu);
+
+    fn matches_a_direct_convolution_with_bias_shortcut_and_relu(kind: KernelKind) {
         let pool = Pool::new(1, false).unwrap();
         let scratch = Scratch::new(1);
         // Odd and even sizes (partial tiles), depth in one block and over two (`panel::KC_ONE`),
@@ -717,7 +719,7 @@ mod tests {
         for &(cin, cout, h, w) in
             &[(8, 5, 7, 9), (300, 13, 4, 4), (420, 7, 3, 5), (16, 40, 11, 6), (9, 3, 1, 1), (4, 6, 23, 30)]
         {
-            for (kind, blocked) in KernelKind::runnable().flat_map(|k| [(k, false), (k, true)]) {
+            for blocked in [false, true] {
                 let (x, wt, bias, res) =
                     (values(cin * h * w, 1), values(cout * cin * 9, 2), values(cout, 3), values(cout * h * w, 4));
                 let mut conv = Winograd::new(kind, &wt, cout, cin, h, w);
@@ -799,81 +801,79 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_avx512_gather_moves_the_same_values_as_the_lane_by_lane_one() {
-        if !KernelKind::Avx512.supported() {
-            return;
-        }
-        // Images narrower and wider than a panel, odd sizes (a partial last tile column), runs
-        // that start mid tile row and wrap onto the next ones, up to the last tile.
-        for &(h, w) in &[(1, 1), (3, 5), (8, 8), (7, 9), (16, 16), (23, 30), (64, 64), (5, 70)] {
-            let plane = values(h * w, 7);
-            let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
-            let tiles = th * tw;
-            for first in [0, 1, tw.saturating_sub(1), tw, tiles / 2, tiles - 1] {
-                for count in [1, 2, 15, 16, 17, 31, 32] {
-                    let count = count.min(tiles - first);
-                    let (mut want, mut got) = ([[[f32::NAN; MAX_LANES]; 4]; 4], [[[f32::NAN; MAX_LANES]; 4]; 4]);
-                    for d in [&mut want, &mut got] {
-                        d.iter_mut().flatten().flatten().for_each(|v| *v = 0.0);
+        run_or_report(KernelKind::Avx512, |_| {
+            // Images narrower and wider than a panel, odd sizes (a partial last tile column), runs
+            // that start mid tile row and wrap onto the next ones, up to the last tile.
+            for &(h, w) in &[(1, 1), (3, 5), (8, 8), (7, 9), (16, 16), (23, 30), (64, 64), (5, 70)] {
+                let plane = values(h * w, 7);
+                let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+                let tiles = th * tw;
+                for first in [0, 1, tw.saturating_sub(1), tw, tiles / 2, tiles - 1] {
+                    for count in [1, 2, 15, 16, 17, 31, 32] {
+                        let count = count.min(tiles - first);
+                        let (mut want, mut got) = ([[[f32::NAN; MAX_LANES]; 4]; 4], [[[f32::NAN; MAX_LANES]; 4]; 4]);
+                        for d in [&mut want, &mut got] {
+                            d.iter_mut().flatten().flatten().for_each(|v| *v = 0.0);
+                        }
+                        let (mut ty, mut tx) = (first / tw, first % tw);
+                        gather(&plane, h, w, tw, (&mut ty, &mut tx), count, &mut want);
+                        // SAFETY: `run_or_report` runs this only where AVX-512 was detected; count <= MAX_LANES.
+                        unsafe { gather_avx512(&plane, h, w, tw, (first / tw, first % tw), count, &mut got) };
+                        let bits = |d: &[[[f32; MAX_LANES]; 4]; 4]| {
+                            d.iter().flatten().flatten().map(|v| v.to_bits()).collect::<Vec<_>>()
+                        };
+                        assert_eq!(bits(&want), bits(&got), "{h}x{w} from tile {first}, {count} tiles");
                     }
-                    let (mut ty, mut tx) = (first / tw, first % tw);
-                    gather(&plane, h, w, tw, (&mut ty, &mut tx), count, &mut want);
-                    // SAFETY: AVX-512 detected above; count <= MAX_LANES.
-                    unsafe { gather_avx512(&plane, h, w, tw, (first / tw, first % tw), count, &mut got) };
-                    let bits = |d: &[[[f32; MAX_LANES]; 4]; 4]| {
-                        d.iter().flatten().flatten().map(|v| v.to_bits()).collect::<Vec<_>>()
-                    };
-                    assert_eq!(bits(&want), bits(&got), "{h}x{w} from tile {first}, {count} tiles");
                 }
             }
-        }
+        });
     }
 
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_avx512_output_transform_gives_the_same_bits_as_the_lane_by_lane_one() {
-        if !KernelKind::Avx512.supported() {
-            return;
-        }
-        for &(cout, h, w) in &[(3, 1, 1), (2, 7, 9), (4, 8, 8), (2, 23, 30), (1, 64, 64), (2, 5, 70)] {
-            let fast = Winograd::new(KernelKind::Avx512, &values(cout * 9, 1), cout, 1, h, w);
-            let mut slow = Winograd::new(KernelKind::Avx512, &values(cout * 9, 1), cout, 1, h, w);
-            slow.kind = KernelKind::Portable;
-            let (bias, res) = (values(cout, 2), values(cout * h * w, 3));
-            let tiles = fast.tiles();
-            // One block of all tiles (and an empty one), or blocks that split a tile row.
-            for blocks in [vec![0..tiles, tiles..tiles], vec![0..tiles / 3, tiles / 3..tiles]] {
-                for (residual, relu) in [(None, false), (Some(res.as_ptr()), true)] {
-                    let (mut want, mut got) = (vec![f32::NAN; cout * h * w], vec![f32::NAN; cout * h * w]);
-                    // Products laid out for blocks of all tiles (the stride); each block reads the
-                    // first rows of them, as a block of the plan reads its own.
-                    let m = values(POSITIONS * fast.products_stride(), 4);
-                    for block in &blocks {
-                        // SAFETY: m holds a block's products, the planes cout x h x w.
-                        unsafe {
-                            slow.transform_output_body(
-                                m.as_ptr(),
-                                want.as_mut_ptr(),
-                                0..cout,
-                                block.clone(),
-                                Some(bias.as_ptr()),
-                                residual,
-                                relu,
-                            );
-                            fast.transform_output_body(
-                                m.as_ptr(),
-                                got.as_mut_ptr(),
-                                0..cout,
-                                block.clone(),
-                                Some(bias.as_ptr()),
-                                residual,
-                                relu,
-                            );
+        run_or_report(KernelKind::Avx512, |_| {
+            for &(cout, h, w) in &[(3, 1, 1), (2, 7, 9), (4, 8, 8), (2, 23, 30), (1, 64, 64), (2, 5, 70)] {
+                let fast = Winograd::new(KernelKind::Avx512, &values(cout * 9, 1), cout, 1, h, w);
+                let mut slow = Winograd::new(KernelKind::Avx512, &values(cout * 9, 1), cout, 1, h, w);
+                slow.kind = KernelKind::Portable;
+                let (bias, res) = (values(cout, 2), values(cout * h * w, 3));
+                let tiles = fast.tiles();
+                // One block of all tiles (and an empty one), or blocks that split a tile row.
+                for blocks in [vec![0..tiles, tiles..tiles], vec![0..tiles / 3, tiles / 3..tiles]] {
+                    for (residual, relu) in [(None, false), (Some(res.as_ptr()), true)] {
+                        let (mut want, mut got) = (vec![f32::NAN; cout * h * w], vec![f32::NAN; cout * h * w]);
+                        // Products laid out for blocks of all tiles (the stride); each block reads the
+                        // first rows of them, as a block of the plan reads its own.
+                        let m = values(POSITIONS * fast.products_stride(), 4);
+                        for block in &blocks {
+                            // SAFETY: m holds a block's products, the planes cout x h x w.
+                            unsafe {
+                                slow.transform_output_body(
+                                    m.as_ptr(),
+                                    want.as_mut_ptr(),
+                                    0..cout,
+                                    block.clone(),
+                                    Some(bias.as_ptr()),
+                                    residual,
+                                    relu,
+                                );
+                                fast.transform_output_body(
+                                    m.as_ptr(),
+                                    got.as_mut_ptr(),
+                                    0..cout,
+                                    block.clone(),
+                                    Some(bias.as_ptr()),
+                                    residual,
+                                    relu,
+                                );
+                            }
                         }
+                        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                        assert_eq!(bits(&want), bits(&got), "{cout} x {h}x{w}, blocks {blocks:?}");
                     }
-                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                    assert_eq!(bits(&want), bits(&got), "{cout} x {h}x{w}, blocks {blocks:?}");
                 }
             }
-        }
+        });
     }
 }
