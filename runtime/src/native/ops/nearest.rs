@@ -9,13 +9,17 @@
 //! the result is the same to the bit.
 //!
 //! It must never allocate; a chain of any other shape is planned node by node.
+use tract_onnx::pb::{GraphProto, NodeProto};
 
-use tract_onnx::pb::GraphProto;
-
-use super::chains::GraphIndex;
-
-use super::KernelKind;
-use super::kernels::PanelRow;
+use super::{Ctx, Op, OutOfRange, Step};
+use crate::native::arena::Loc;
+use crate::native::chains::GraphIndex;
+use crate::native::gemm::{Epilogue, Operand, gemm};
+use crate::native::isa::{KernelKind, multiversion};
+use crate::native::kernels::outer_part;
+use crate::native::panel::PanelRow;
+use crate::native::plan::{Builder, Fusion, PlanError};
+use crate::native::pool::SharedPtrs;
 
 /// Rows of the distance matrix per task.
 pub(crate) const ROWS: usize = 24;
@@ -143,33 +147,35 @@ impl Shape {
         out: *mut f32,
         index: *mut i64,
     ) {
-        // SAFETY: forwarded; the kind was detected on this CPU.
-        unsafe {
-            match kind {
-                #[cfg(target_arch = "x86_64")]
-                KernelKind::Avx512 => select_avx512(self, g, norms, rows, out, index),
-                _ => select_rows(self, g, norms, rows, out, index),
-            }
-        }
+        // SAFETY: forwarded.
+        unsafe { select_in(kind, self, g, norms, rows, out, index) }
     }
 }
 
-/// [`select_rows`] compiled for AVX-512: the distance pass and top-k's 16-wide skip test then
-/// run 16 lanes at a time instead of SSE's 4.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn select_avx512(
-    sh: &Shape,
-    g: *mut f32,
-    norms: *const f32,
-    rows: std::ops::Range<usize>,
-    out: *mut f32,
-    index: *mut i64,
-) {
-    // SAFETY: forwarded.
-    unsafe { select_rows(sh, g, norms, rows, out, index) }
+multiversion! {
+    /// [`select_rows`] compiled for `kind`: the distance pass and top-k's 16-wide skip test then
+    /// run in the kind's lanes (16 on AVX-512) instead of SSE's 4.
+    ///
+    /// # Safety
+    /// As [`Shape::select`].
+    unsafe fn select_in(
+        sh: &Shape,
+        g: *mut f32,
+        norms: *const f32,
+        rows: std::ops::Range<usize>,
+        out: *mut f32,
+        index: *mut i64,
+    ) {
+        avx512 => select_rows,
+        avx2 => select_rows,
+        other => select_rows,
+    }
 }
 
+/// See [`Shape::select`].
+///
+/// # Safety
+/// As [`Shape::select`].
 #[inline(always)]
 unsafe fn select_rows(
     sh: &Shape,
@@ -190,16 +196,134 @@ unsafe fn select_rows(
             *d = -((ni + nj) - *d * sh.two).max(sh.floor).sqrt();
         }
         // SAFETY: row i of the output, k indices (caller).
-        unsafe { super::kernels::top_k_row(row, out.add(i * sh.k), index, sh.k, true) };
+        unsafe { super::top_k::top_k_row(row, out.add(i * sh.k), index, sh.k, true) };
+    }
+}
+
+/// The fused step: every token's `k` nearest distances.
+#[derive(Debug)]
+pub(crate) struct Nearest {
+    shape: Shape,
+    feats: Loc,
+    norms: Loc,
+    out: Loc,
+    /// The tokens transposed into the product's panels, each thread's block of rows, and
+    /// each thread's k indices (discarded).
+    panels: Loc,
+    rows: Loc,
+    index: Loc,
+}
+
+/// Plans a found neighbour-distance chain as one [`Nearest`] step; `false` (nothing planned)
+/// when its shapes are not the ones the fused kernel takes.
+pub(crate) fn lower_chain(
+    b: &mut Builder,
+    fusion: &mut Fusion<'_>,
+    p: &Pattern,
+    last: &NodeProto,
+) -> Result<bool, PlanError> {
+    let id_of = |b: &Builder, n: &str| b.names.get(n).copied();
+    let (Some(f), Some(norms), Some(two), Some(floor), Some(k)) =
+        (id_of(b, &p.feats), id_of(b, &p.norms), id_of(b, &p.two), id_of(b, &p.floor), id_of(b, &p.k))
+    else {
+        return Ok(false);
+    };
+    let (Some(&[two]), Some(&[floor])) = (b.const_f32(two), b.const_f32(floor)) else { return Ok(false) };
+    let Some(&[k]) = b.values[k].ints.as_deref() else { return Ok(false) };
+    let (n, c) = match b.values[f].shape.as_slice() {
+        &[1, n, c] => (n, c),
+        _ => return Ok(false),
+    };
+    if b.values[norms].shape != [1, n, 1] || k < 1 || k as usize > n || b.values[f].int || b.values[norms].int {
+        return Ok(false);
+    }
+    let shape = Shape { n, c, k: k as usize, two, floor };
+    let out = b.add(&p.out, vec![1, n, k as usize], false);
+    let panels = b.temp(shape.panels_len(b.kind.nr()));
+    let rows = b.temp(b.threads * shape.rows_len());
+    let index = b.temp_index(b.threads * k as usize);
+    b.push(
+        fusion,
+        &last.name,
+        vec![f, norms],
+        vec![out],
+        vec![panels, rows, index],
+        Box::new(move |l| {
+            Step::Nearest(Nearest {
+                shape,
+                feats: l(f),
+                norms: l(norms),
+                out: l(out),
+                panels: l(panels),
+                rows: l(rows),
+                index: l(index),
+            })
+        }),
+    );
+    Ok(true)
+}
+
+impl Op for Nearest {
+    const KIND: &'static str = "nearest";
+
+    fn macs(&self) -> u64 {
+        let Self { shape, .. } = self;
+        (shape.n * shape.n * shape.c) as u64
+    }
+
+    unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
+        let Self { shape, feats, norms, out, panels, rows, index } = self;
+        let th = cx.th;
+        let nr = th.kind.nr();
+        let bases = SharedPtrs([cx.r(*feats), cx.r(*panels), cx.r(*norms)]);
+        let outs = SharedPtrs((cx.w(*rows), cx.w(*out), cx.ix(*index)));
+        // Disjoint channels (depth rows of the panels) per part.
+        cx.spread(shape.n * shape.c, &|p, parts| {
+            let [f, panels, _] = bases.get();
+            let (n, lo) = outer_part(shape.c, p, parts);
+            // SAFETY: the planned tokens and panels (the caller's); parts write disjoint rows.
+            unsafe { shape.pack(f, panels as *mut f32, lo..lo + n, nr) };
+        });
+        // Block b of rows on thread t, in thread t's rows and indices.
+        th.pool.run(shape.blocks(), &|blk, t| {
+            let [f, panels, norms] = bases.get();
+            let (g, out, index) = outs.get();
+            let i0 = blk * ROWS;
+            let rows = i0..(i0 + ROWS).min(shape.n);
+            // SAFETY: thread t's block of rows and indices; blocks write disjoint rows of `out`;
+            // the operands as planned (the caller's).
+            unsafe {
+                let g = g.add(t * shape.rows_len());
+                gemm(
+                    th.kind,
+                    rows.len(),
+                    shape.n,
+                    shape.c,
+                    Operand::Strided { ptr: f.add(i0 * shape.c), outer: shape.c as isize, depth: 1 },
+                    Operand::Panels { ptr: panels, rows: shape.n, k: shape.c, nr },
+                    g,
+                    shape.n,
+                    &Epilogue::default(),
+                    &th.pool,
+                    &th.scratch,
+                    Some(t),
+                );
+                shape.select(th.kind, g, norms, rows, out, index.add(t * shape.k));
+            }
+        });
+        Ok(())
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::native::gemm::{Epilogue, Operand, Scratch, gemm};
+    use crate::native::gemm::Scratch;
+    use crate::native::isa::kernel_tests;
     use crate::native::pool::Pool;
     use crate::native::test_values::values;
+
+    kernel_tests!(fused_rows_match_the_unfused_chain);
 
     /// The unfused steps, one operation at a time as the plan ran them: the product, then
     /// `(|a|^2 + |b|^2) - 2 g`, `max(., floor)`, `sqrt`, `neg`, and top-k by a stable sort.
@@ -219,8 +343,7 @@ mod tests {
         out
     }
 
-    #[test]
-    fn fused_rows_match_the_unfused_chain() {
+    fn fused_rows_match_the_unfused_chain(kind: KernelKind) {
         let pool = Pool::new(1, false).unwrap();
         let scratch = Scratch::new(1);
         // Partial row blocks and panels; duplicated tokens give exact ties (distance 0 twice).
@@ -228,48 +351,46 @@ mod tests {
             let mut f = values(n * c, 9);
             f.copy_within(0..c, c);
             let shape = Shape { n, c, k, two: 2.0, floor: 1e-30 };
-            for kind in KernelKind::runnable() {
-                let nr = kind.nr();
-                let mut panels = vec![f32::NAN; shape.panels_len(nr)];
-                let mut g = vec![f32::NAN; shape.rows_len()];
-                let mut out = vec![f32::NAN; n * k];
-                let mut index = vec![0i64; k];
-                let norms: Vec<f32> = (0..n).map(|i| (0..c).map(|d| f[i * c + d] * f[i * c + d]).sum()).collect();
-                // SAFETY: buffers sized by the shape's methods.
-                unsafe {
-                    shape.pack(f.as_ptr(), panels.as_mut_ptr(), 0..c, nr);
-                    for b in 0..shape.blocks() {
-                        let rows = b * ROWS..((b + 1) * ROWS).min(n);
-                        gemm(
-                            kind,
-                            rows.len(),
-                            n,
-                            c,
-                            Operand::Strided { ptr: f.as_ptr().add(rows.start * c), outer: c as isize, depth: 1 },
-                            Operand::Panels { ptr: panels.as_ptr(), rows: n, k: c, nr },
-                            g.as_mut_ptr(),
-                            n,
-                            &Epilogue::default(),
-                            &pool,
-                            &scratch,
-                            None,
-                        );
-                        shape.select(kind, g.as_mut_ptr(), norms.as_ptr(), rows, out.as_mut_ptr(), index.as_mut_ptr());
-                    }
+            let nr = kind.nr();
+            let mut panels = vec![f32::NAN; shape.panels_len(nr)];
+            let mut g = vec![f32::NAN; shape.rows_len()];
+            let mut out = vec![f32::NAN; n * k];
+            let mut index = vec![0i64; k];
+            let norms: Vec<f32> = (0..n).map(|i| (0..c).map(|d| f[i * c + d] * f[i * c + d]).sum()).collect();
+            // SAFETY: buffers sized by the shape's methods.
+            unsafe {
+                shape.pack(f.as_ptr(), panels.as_mut_ptr(), 0..c, nr);
+                for b in 0..shape.blocks() {
+                    let rows = b * ROWS..((b + 1) * ROWS).min(n);
+                    gemm(
+                        kind,
+                        rows.len(),
+                        n,
+                        c,
+                        Operand::Strided { ptr: f.as_ptr().add(rows.start * c), outer: c as isize, depth: 1 },
+                        Operand::Panels { ptr: panels.as_ptr(), rows: n, k: c, nr },
+                        g.as_mut_ptr(),
+                        n,
+                        &Epilogue::default(),
+                        &pool,
+                        &scratch,
+                        None,
+                    );
+                    shape.select(kind, g.as_mut_ptr(), norms.as_ptr(), rows, out.as_mut_ptr(), index.as_mut_ptr());
                 }
-                let want = unfused(&f, n, c, k, 1e-30);
-                // Compared as squared distances: |a|^2 + |b|^2 - 2 a.b cancels, so near zero (the
-                // self distance, the duplicated token) the product's summation order (FMA or not)
-                // moves the square root by up to sqrt(eps |a|^2), as in torch.cdist itself.
-                let tol = 1e-5 * (1.0 + 2.0 * norms.iter().copied().fold(0.0f32, f32::max));
-                for (i, (a, b)) in out.iter().zip(&want).enumerate() {
-                    assert!(*a <= 0.0, "{kind:?}: value {i} is {a}, not a negated distance");
-                    assert!((a * a - b * b).abs() <= tol, "{kind:?} n {n} c {c}: value {i}: {a} vs {b}");
-                }
-                // Every row keeps its own token (distance ~0) first.
-                for i in 0..n {
-                    assert!(out[i * k].abs() < 1e-2, "{kind:?}: row {i} starts with {}", out[i * k]);
-                }
+            }
+            let want = unfused(&f, n, c, k, 1e-30);
+            // Compared as squared distances: |a|^2 + |b|^2 - 2 a.b cancels, so near zero (the
+            // self distance, the duplicated token) the product's summation order (FMA or not)
+            // moves the square root by up to sqrt(eps |a|^2), as in torch.cdist itself.
+            let tol = 1e-5 * (1.0 + 2.0 * norms.iter().copied().fold(0.0f32, f32::max));
+            for (i, (a, b)) in out.iter().zip(&want).enumerate() {
+                assert!(*a <= 0.0, "{kind:?}: value {i} is {a}, not a negated distance");
+                assert!((a * a - b * b).abs() <= tol, "{kind:?} n {n} c {c}: value {i}: {a} vs {b}");
+            }
+            // Every row keeps its own token (distance ~0) first.
+            for i in 0..n {
+                assert!(out[i * k].abs() < 1e-2, "{kind:?}: row {i} starts with {}", out[i * k]);
             }
         }
     }
