@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, anyhow, bail};
 use flowactor_bridge::clock::ms_to_nanos;
 use flowactor_bridge::codecs::{BoolMsg, TypeHashMode};
-use flowactor_bridge::control::{ActionChunk, ControlSettings, Policy, PolicyError};
+use flowactor_bridge::control::{ChunkSource, ControlSettings, PolicyError, TimedChunk};
 use flowactor_bridge::observation::Observation;
 use flowactor_bridge::replay::ReplaySettings;
 use flowactor_bridge::run::{RunReport, RunSettings};
@@ -51,14 +51,14 @@ pub struct LoopReport {
     pub closed_loop: Option<Vec<TaskEval>>,
 }
 
-/// The artifact behind the bridge's `Policy`, timing each step.
+/// The artifact behind the bridge's `ChunkSource`, timing each step.
 struct Timed {
     inner: ArtifactPolicy,
     times: Arc<Mutex<Vec<f64>>>,
 }
 
-impl Policy for Timed {
-    fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk, PolicyError> {
+impl ChunkSource for Timed {
+    fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
         let t = Instant::now();
         let out = self.inner.step(obs);
         if let Ok(mut v) = self.times.lock() {

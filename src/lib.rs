@@ -7,7 +7,7 @@
 //!   ([`demo`], [`demo_loop`]).
 //! - `flowactor check FILE...`: validate configuration files.
 //! - `flowactor record`, `replay`, `run`, `bench-transport` ([`robot`]): the robot workflow over
-//!   the bridge; [`policy`] plugs a model artifact into the bridge's `Policy` trait.
+//!   the bridge; [`policy`] plugs a model artifact into the bridge's `ChunkSource` trait.
 //! - `flowactor demos`, `eval` ([`sim`]): scripted demonstrations and closed-loop evaluation in
 //!   the simulated ALOHA.
 //!

@@ -1,6 +1,6 @@
-//! The adapter that plugs a model artifact into the bridge's [`Policy`] trait.
+//! The adapter that plugs a model artifact into the bridge's [`ChunkSource`] trait.
 //!
-//! What it is for: `flowactor run`. The artifact runs on the runtime's [`RuntimePolicy`] (the
+//! What it is for: `flowactor run`. The artifact runs on the runtime's [`Policy`] (the
 //! native static plan by default, tract on request), which does the preprocessing training did
 //! (RGB to planar floats, depth to world points, lifting to the token grid). The adapter only
 //! turns the bridge's [`Observation`] into the runtime's: per policy camera the newest frame's
@@ -9,7 +9,7 @@
 //! camera); proprioception from the observation's history (xyz, quaternion xyzw, openness,
 //! oldest first); the instruction's features (from a file the user gives, else the artifact's
 //! table, else the fallback features). The trajectory becomes an
-//! [`ActionChunk`] whose step `i` is due `(i + 1) * chunk_step` after the observation.
+//! [`TimedChunk`] whose step `i` is due `(i + 1) * chunk_step` after the observation.
 //!
 //! What it must never do: panic on an observation (a mismatch is a [`PolicyError`], which the
 //! control loop counts and holds on), or hand out a chunk with a different arm count.
@@ -18,7 +18,7 @@ use std::path::Path;
 
 use flowactor_bridge::clock::{Nanos, ms_to_nanos};
 use flowactor_bridge::control::{
-    ActionChunk, Execution, ExecutionChoices, GripperRule, HandAction, MAX_HORIZON, Policy, PolicyError,
+    ChunkSource, Execution, ExecutionChoices, GripperRule, HandAction, MAX_HORIZON, PolicyError, TimedChunk,
 };
 use flowactor_bridge::observation::{MAX_ARMS, MAX_CAMERAS, Observation};
 use flowactor_runtime::KernelKind;
@@ -27,8 +27,7 @@ use flowactor_runtime::config::robot::{DepthEncoding, RobotConfig};
 use flowactor_runtime::geometry::{DepthRange, InvalidDepth};
 use flowactor_runtime::language::{FALLBACK_TOKENS, InstructionBank, fallback_features};
 use flowactor_runtime::policy::{
-    ActionChunk as RuntimeChunk, CameraFrame, Depth, Engine, Observation as RuntimeObservation,
-    Policy as RuntimePolicy, RuntimeOptions,
+    ActionChunk, CameraFrame, Depth, Engine, Observation as RuntimeObservation, Policy, RuntimeOptions,
 };
 use nalgebra::Matrix4;
 
@@ -127,11 +126,11 @@ pub struct AdapterOptions {
     pub kernel: Option<KernelKind>,
 }
 
-/// A model artifact behind the bridge's [`Policy`] trait.
+/// A model artifact behind the bridge's [`ChunkSource`] trait.
 #[derive(Debug)]
 pub struct ArtifactPolicy {
-    policy: RuntimePolicy,
-    chunk: RuntimeChunk,
+    policy: Policy,
+    chunk: ActionChunk,
     cameras: Vec<Camera>,
     text: Vec<f32>,
     chunk_step: Nanos,
@@ -220,8 +219,8 @@ impl ArtifactPolicy {
             pin_workers: o.pin_workers,
             kernel: o.kernel,
         };
-        let policy = RuntimePolicy::load(dir, options)
-            .map_err(|source| AdapterError::Load { artifact: dir.to_path_buf(), source })?;
+        let policy =
+            Policy::load(dir, options).map_err(|source| AdapterError::Load { artifact: dir.to_path_buf(), source })?;
         let m = policy.manifest();
         let text = instruction_features(policy.instructions(), features, instruction, m.text_tokens, m.policy.text_dim)
             .map_err(mismatch)?;
@@ -229,7 +228,7 @@ impl ArtifactPolicy {
         // policy's size.
         let pixels = |c: &Camera| c.size.0 as usize * c.size.1 as usize;
         Ok(Self {
-            chunk: RuntimeChunk::for_policy(&policy),
+            chunk: ActionChunk::for_policy(&policy),
             text,
             nhist: m.nhist,
             nhand: m.nhand,
@@ -253,8 +252,8 @@ impl ArtifactPolicy {
     }
 }
 
-impl Policy for ArtifactPolicy {
-    fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk, PolicyError> {
+impl ChunkSource for ArtifactPolicy {
+    fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
         if obs.history.len() != self.nhist {
             return Err(PolicyError(format!(
                 "observation has {} history entries, the policy takes {}",
@@ -341,6 +340,6 @@ impl Policy for ArtifactPolicy {
             }
             actions.push(a).map_err(|_| PolicyError(format!("trajectory longer than {MAX_HORIZON} steps")))?;
         }
-        Ok(ActionChunk { observation_time: obs.time, step: self.chunk_step, hands: self.nhand, actions })
+        Ok(TimedChunk { observation_time: obs.time, step: self.chunk_step, hands: self.nhand, actions })
     }
 }

@@ -29,9 +29,9 @@
 //!   thread; [`replay`]: a recorded episode published as the drivers would (Zenoh or iceoryx2);
 //! - [`bench`]: the transport latency benchmark behind `flowactor bench-transport`.
 //!
-//! Not built yet: temporal ensembling. The policy behind
-//! [`control::Policy`] is plugged in by the `flowactor` command (today the runtime's tract
-//! reference executor, through an adapter in the root crate).
+//! The policy behind [`control::ChunkSource`] is plugged in by the `flowactor` command: the runtime's
+//! engine the artifact was loaded on (native plan, tract reference or tract-cuda), through an
+//! adapter in the root crate.
 
 pub mod bench;
 pub mod clock;

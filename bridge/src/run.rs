@@ -30,8 +30,8 @@ use flowactor_runtime::config::robot::RobotConfig;
 use crate::clock::{Clock, MonotonicClock, Nanos};
 use crate::codecs::TypeHashMode;
 use crate::control::{
-    ControlInputs, ControlSettings, Controller, ExecutionChoices, Feed, FeedFactory, LocalFeed, Policy, PolicyWorker,
-    WorkerSettings,
+    ChunkSource, ControlInputs, ControlSettings, Controller, ExecutionChoices, Feed, FeedFactory, LocalFeed,
+    PolicyWorker, WorkerSettings,
 };
 use crate::handoff::Mailbox;
 use crate::observation::{
@@ -220,7 +220,7 @@ fn iceoryx2_feed(
 pub fn run(
     robot: &RobotConfig,
     session: &zenoh::Session,
-    policy: Box<dyn Policy>,
+    policy: Box<dyn ChunkSource>,
     settings: &RunSettings,
     stop: &AtomicBool,
 ) -> Result<RunReport, RunError> {

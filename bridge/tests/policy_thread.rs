@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 
 use flowactor_bridge::clock::{Clock, MS, MonotonicClock};
 use flowactor_bridge::control::{
-    ActionChunk, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, HandAction, HoldReason, Policy,
-    PolicyError, PolicyWorker, WorkerSettings,
+    ChunkSource, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, HandAction, HoldReason,
+    PolicyError, PolicyWorker, TimedChunk, WorkerSettings,
 };
 use flowactor_bridge::handoff::{Latest, Mailbox};
 use flowactor_bridge::kinematics::{Joints, START_ARM_POSE};
@@ -27,8 +27,8 @@ struct SlowPolicy {
     panic_at: Option<u32>,
 }
 
-impl Policy for SlowPolicy {
-    fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk, PolicyError> {
+impl ChunkSource for SlowPolicy {
+    fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
         self.steps += 1;
         if Some(self.steps) == self.panic_at {
             panic!("test double: policy crashed");
@@ -43,7 +43,7 @@ impl Policy for SlowPolicy {
         for _ in 0..30 {
             actions.push(step).map_err(|_| PolicyError("horizon".into()))?;
         }
-        Ok(ActionChunk { observation_time: obs.time, step: 20 * MS, hands: 2, actions })
+        Ok(TimedChunk { observation_time: obs.time, step: 20 * MS, hands: 2, actions })
     }
 }
 
@@ -103,7 +103,7 @@ fn run(policy: SlowPolicy, seconds: f64) -> Outcome {
             }
         })
     };
-    let mailbox = Arc::new(Mailbox::<ActionChunk>::new());
+    let mailbox = Arc::new(Mailbox::<TimedChunk>::new());
     let settings = WorkerSettings { min_period: Duration::from_millis(100), poll: Duration::from_millis(2) };
     let mut worker =
         PolicyWorker::spawn(Box::new(policy), assembler, feed, clock.clone(), mailbox.clone(), settings).unwrap();

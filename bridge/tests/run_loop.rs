@@ -15,7 +15,7 @@ use flowactor_bridge::clock::MS;
 use flowactor_bridge::codecs::{
     BoolMsg, Header, Image, JointGroupCommand, JointState, RosMessage, StringMsg, Time, TypeHashMode,
 };
-use flowactor_bridge::control::{ActionChunk, ExecutionChoices, HandAction, Policy, PolicyError};
+use flowactor_bridge::control::{ChunkSource, ExecutionChoices, HandAction, PolicyError, TimedChunk};
 use flowactor_bridge::kinematics::{ArmKinematics, START_ARM_POSE};
 use flowactor_bridge::observation::Observation;
 use flowactor_bridge::run::{RunSettings, run};
@@ -32,8 +32,8 @@ type Command = (usize, Vec<f32>);
 /// Moves each tool 2 cm up over the chunk from where it is observed.
 struct Lift;
 
-impl Policy for Lift {
-    fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk, PolicyError> {
+impl ChunkSource for Lift {
+    fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
         let mut actions = heapless::Vec::new();
         for i in 0..20 {
             let mut step =
@@ -45,7 +45,7 @@ impl Policy for Lift {
             }
             actions.push(step).map_err(|_| PolicyError("horizon".into()))?;
         }
-        Ok(ActionChunk { observation_time: obs.time, step: 20 * MS, hands: 2, actions })
+        Ok(TimedChunk { observation_time: obs.time, step: 20 * MS, hands: 2, actions })
     }
 }
 

@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use flowactor_bridge::clock::{Nanos, ms_to_nanos};
-use flowactor_bridge::control::{ControlInputs, ControlSettings, Controller, Enable, Policy};
+use flowactor_bridge::control::{ChunkSource, ControlInputs, ControlSettings, Controller, Enable};
 use flowactor_bridge::kinematics::JOINT_COUNT;
 use flowactor_bridge::observation::{MAX_CAMERAS, ObservationAssembler, ObservationSettings};
 use flowactor_bridge::safety::Intervention;
@@ -60,7 +60,7 @@ enum TaskPolicy {
 }
 
 impl TaskPolicy {
-    fn policy(&mut self) -> &mut dyn Policy {
+    fn policy(&mut self) -> &mut dyn ChunkSource {
         match self {
             Self::Model(p) => p.as_mut(),
             Self::Oracle(o, _) => o.as_mut(),

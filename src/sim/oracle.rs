@@ -3,7 +3,7 @@
 //!
 //! What it is for: separating the execution path (observation, chunk schedule, IK, safety layer)
 //! from learning. An oracle sees the same [`Observation`] a model artifact sees and answers with
-//! an [`ActionChunk`] of the same shape (`horizon` steps `chunk_step` apart), which goes through
+//! an [`TimedChunk`] of the same shape (`horizon` steps `chunk_step` apart), which goes through
 //! the same [`Controller`]; if the task fails under an oracle, no policy trained on the expert's
 //! demonstrations can do better through this path. The rungs:
 //!
@@ -33,7 +33,7 @@
 
 use anyhow::{Result, bail};
 use flowactor_bridge::clock::Nanos;
-use flowactor_bridge::control::{ActionChunk, HandAction, MAX_HORIZON, Policy, PolicyError, gripper_openness};
+use flowactor_bridge::control::{ChunkSource, HandAction, MAX_HORIZON, PolicyError, TimedChunk, gripper_openness};
 use flowactor_bridge::kinematics::ArmKinematics;
 use flowactor_bridge::observation::{HandPose, MAX_ARMS, Observation};
 use flowactor_runtime::config::RobotConfig;
@@ -195,7 +195,7 @@ fn random_vector(noise: &mut Noise, rms: f64) -> Vector3<f64> {
     Vector3::new(noise.normal(), noise.normal(), noise.normal()) * (rms / 3f64.sqrt())
 }
 
-/// An oracle behind the bridge's [`Policy`] trait, for one episode at a time.
+/// An oracle behind the bridge's [`ChunkSource`] trait, for one episode at a time.
 #[derive(Debug)]
 pub struct Oracle {
     kind: OracleKind,
@@ -289,8 +289,8 @@ fn rotation(a: &HandAction) -> UnitQuaternion<f64> {
     UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z))
 }
 
-impl Policy for Oracle {
-    fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk, PolicyError> {
+impl ChunkSource for Oracle {
+    fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
         let rec =
             self.recording.take().ok_or_else(|| PolicyError("the oracle has no recording: begin() first".into()))?;
         if obs.hands.len() != rec.arms {
@@ -324,7 +324,7 @@ impl Policy for Oracle {
         }
         let hands = rec.arms;
         self.recording = Some(rec);
-        Ok(ActionChunk { observation_time: obs.time, step: self.chunk_step, hands, actions })
+        Ok(TimedChunk { observation_time: obs.time, step: self.chunk_step, hands, actions })
     }
 }
 

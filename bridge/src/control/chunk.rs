@@ -16,7 +16,7 @@
 //! the first chunk blends in from the pose the arms were last commanded to, held still.
 //!
 //! What it must never do: panic (antipodal slerp falls back to the nearer end), or produce a
-//! non-finite pose from a chunk that passed [`ActionChunk::validate`].
+//! non-finite pose from a chunk that passed [`TimedChunk::validate`].
 
 use nalgebra::{Matrix4, Quaternion, Translation3, UnitQuaternion, Vector3};
 
@@ -79,9 +79,10 @@ impl HandAction {
     }
 }
 
-/// One inference's output.
+/// One inference's output on the bridge's clock: a policy's action chunk (the runtime's
+/// `ActionChunk`) with the time of the observation it answers and the time between its steps.
 #[derive(Debug, Clone, PartialEq)]
-pub struct ActionChunk {
+pub struct TimedChunk {
     /// The observation's time (bridge time, [`crate::observation::Observation::time`]).
     pub observation_time: Nanos,
     /// Time between steps.
@@ -112,7 +113,7 @@ pub enum ChunkError {
     NotNewer { observation_time: Nanos, newest: Nanos },
 }
 
-impl ActionChunk {
+impl TimedChunk {
     /// Checks the chunk for the robot's `arms`: steps present, finite, proper rotations.
     pub fn validate(&self, arms: usize) -> Result<(), ChunkError> {
         if self.actions.is_empty() {
@@ -211,7 +212,7 @@ impl Pose {
 #[derive(Debug, Clone)]
 enum From {
     /// The chunk that was in flight.
-    Chunk(Box<ActionChunk>),
+    Chunk(Box<TimedChunk>),
     /// Fixed poses (what the arms were last commanded to); `None` for an arm never commanded,
     /// which then starts on the new plan directly (the safety layer limits that first step).
     Still([Option<Pose>; MAX_ARMS]),
@@ -222,9 +223,9 @@ enum From {
 #[derive(Debug, Clone)]
 pub struct Schedule {
     from: From,
-    to: Box<ActionChunk>,
+    to: Box<TimedChunk>,
     /// Ensemble only: the chunks before `to`, oldest first.
-    older: heapless::Vec<Box<ActionChunk>, MAX_ENSEMBLE>,
+    older: heapless::Vec<Box<TimedChunk>, MAX_ENSEMBLE>,
     execution: Execution,
     start: Nanos,
     blend: Nanos,
@@ -232,14 +233,14 @@ pub struct Schedule {
 
 impl Schedule {
     /// Starts `chunk` at `now` from still poses, blended in with [`Execution::Blend`].
-    pub fn from_still(still: [Option<Pose>; MAX_ARMS], chunk: Box<ActionChunk>, now: Nanos, blend: Nanos) -> Self {
+    pub fn from_still(still: [Option<Pose>; MAX_ARMS], chunk: Box<TimedChunk>, now: Nanos, blend: Nanos) -> Self {
         Self::with_execution(still, chunk, now, blend, Execution::Blend)
     }
 
     /// Starts `chunk` at `now` from still poses; later chunks combine as `execution` says.
     pub fn with_execution(
         still: [Option<Pose>; MAX_ARMS],
-        chunk: Box<ActionChunk>,
+        chunk: Box<TimedChunk>,
         now: Nanos,
         blend: Nanos,
         execution: Execution,
@@ -252,7 +253,7 @@ impl Schedule {
     }
 
     /// Replaces the plan with `chunk`, blending from the current one (or adds it to the ensemble).
-    pub fn replace(mut self, chunk: Box<ActionChunk>, now: Nanos) -> Self {
+    pub fn replace(mut self, chunk: Box<TimedChunk>, now: Nanos) -> Self {
         match self.execution {
             Execution::Blend => {
                 // If the previous blend has not finished, blend from where it was heading: the
@@ -274,7 +275,7 @@ impl Schedule {
     }
 
     /// The newest chunk.
-    pub fn chunk(&self) -> &ActionChunk {
+    pub fn chunk(&self) -> &TimedChunk {
         &self.to
     }
 
@@ -324,13 +325,13 @@ impl Schedule {
 mod tests {
     use super::*;
 
-    fn chunk(obs: Nanos, xs: &[f64]) -> Box<ActionChunk> {
+    fn chunk(obs: Nanos, xs: &[f64]) -> Box<TimedChunk> {
         let mut actions = heapless::Vec::new();
         for &x in xs {
             let h = HandAction { position: [x, 0.0, 0.3], rotation_xyzw: [0.0, 0.0, 0.0, 1.0], gripper_openness: x };
             actions.push([h; MAX_ARMS]).unwrap();
         }
-        Box::new(ActionChunk { observation_time: obs, step: 100, hands: 2, actions })
+        Box::new(TimedChunk { observation_time: obs, step: 100, hands: 2, actions })
     }
 
     #[test]

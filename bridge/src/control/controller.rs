@@ -20,7 +20,7 @@
 
 use flowactor_runtime::config::robot::{GripperConfig, RobotConfig};
 
-use super::chunk::{ActionChunk, ChunkError, Execution, Pose, Schedule};
+use super::chunk::{ChunkError, Execution, Pose, Schedule, TimedChunk};
 use crate::clock::{Nanos, ms_to_nanos};
 use crate::kinematics::Joints;
 use crate::observation::{ArmSample, HandPose, MAX_ARMS, MAX_CAMERAS};
@@ -368,7 +368,7 @@ impl Controller {
     /// Offers a new chunk at `now`. A non-finite chunk raises [`HoldReason::PolicyNonFinite`]
     /// until a good one arrives; a chunk observed before the current hold began (or before the
     /// chunk in flight) is refused, so a hold ends only on a plan made after it.
-    pub fn offer_chunk(&mut self, chunk: Box<ActionChunk>, now: Nanos) -> Result<(), ChunkError> {
+    pub fn offer_chunk(&mut self, chunk: Box<TimedChunk>, now: Nanos) -> Result<(), ChunkError> {
         if let Err(e) = chunk.validate(self.arms.len()) {
             if matches!(e, ChunkError::NonFinite { .. } | ChunkError::DegenerateRotation { .. }) {
                 self.policy_fault = true;

@@ -13,9 +13,9 @@ pub mod chunk;
 pub mod controller;
 pub mod worker;
 
-pub use chunk::{ActionChunk, ChunkError, Execution, HandAction, MAX_ENSEMBLE, MAX_HORIZON, Pose, Schedule};
+pub use chunk::{ChunkError, Execution, HandAction, MAX_ENSEMBLE, MAX_HORIZON, Pose, Schedule, TimedChunk};
 pub use controller::{
     ArmCommand, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, GripperRule, HoldReason,
     HoldReasons, IkSeed, Status, gripper_openness, status_text,
 };
-pub use worker::{Feed, FeedFactory, LocalFeed, Policy, PolicyError, PolicyWorker, WorkerSettings, WorkerStats};
+pub use worker::{ChunkSource, Feed, FeedFactory, LocalFeed, PolicyError, PolicyWorker, WorkerSettings, WorkerStats};

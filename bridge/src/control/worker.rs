@@ -1,6 +1,6 @@
 //! The policy thread: observations in, action chunks out, never in the control thread's way.
 //!
-//! What it is for: running [`Policy::step`] (slow: tens to hundreds of milliseconds) on its own
+//! What it is for: running [`ChunkSource::step`] (slow: tens to hundreds of milliseconds) on its own
 //! thread, paced to at most `policy_hz`, each time on an observation newer than the last one, and
 //! leaving each chunk in a [`Mailbox`] that the control thread empties without waiting.
 //!
@@ -12,7 +12,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use super::chunk::ActionChunk;
+use super::chunk::TimedChunk;
 use crate::clock::{Clock, Nanos};
 use crate::handoff::Mailbox;
 use crate::observation::{Observation, ObservationAssembler};
@@ -23,9 +23,9 @@ use crate::observation::{Observation, ObservationAssembler};
 pub struct PolicyError(pub String);
 
 /// What the bridge needs from a policy (the runtime's artifact implements it; tests use doubles).
-pub trait Policy: Send {
+pub trait ChunkSource: Send {
     /// One inference on `observation`. The chunk's `observation_time` must be `observation.time`.
-    fn step(&mut self, observation: &Observation<'_>) -> Result<ActionChunk, PolicyError>;
+    fn step(&mut self, observation: &Observation<'_>) -> Result<TimedChunk, PolicyError>;
 }
 
 /// Moves new inputs (from the transports) into the assembler; called before each attempt.
@@ -72,11 +72,11 @@ pub struct PolicyWorker {
 impl PolicyWorker {
     /// Starts the thread. Chunks land in `chunks`.
     pub fn spawn(
-        policy: Box<dyn Policy>,
+        policy: Box<dyn ChunkSource>,
         assembler: ObservationAssembler,
         feed: Feed,
         clock: Arc<dyn Clock>,
-        chunks: Arc<Mailbox<ActionChunk>>,
+        chunks: Arc<Mailbox<TimedChunk>>,
         settings: WorkerSettings,
     ) -> std::io::Result<Self> {
         let factory: FeedFactory = Box::new(move || Ok(feed as LocalFeed));
@@ -85,11 +85,11 @@ impl PolicyWorker {
 
     /// As [`PolicyWorker::spawn`], with the feed built on the policy thread.
     pub fn spawn_with(
-        mut policy: Box<dyn Policy>,
+        mut policy: Box<dyn ChunkSource>,
         mut assembler: ObservationAssembler,
         make_feed: FeedFactory,
         clock: Arc<dyn Clock>,
-        chunks: Arc<Mailbox<ActionChunk>>,
+        chunks: Arc<Mailbox<TimedChunk>>,
         settings: WorkerSettings,
     ) -> std::io::Result<Self> {
         let stop = Arc::new(AtomicBool::new(false));

@@ -4,7 +4,7 @@
 
 use flowactor_bridge::clock::{MS, Nanos};
 use flowactor_bridge::control::{
-    ActionChunk, ArmCommand, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, HandAction, Status,
+    ArmCommand, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, HandAction, Status, TimedChunk,
 };
 use flowactor_bridge::kinematics::{Joints, START_ARM_POSE};
 use flowactor_bridge::observation::{ArmSample, MAX_ARMS};
@@ -62,7 +62,7 @@ impl Rig {
     }
 
     /// The start pose of every arm as a chunk of `steps` 20 ms steps observed at `obs`, shifted by `dx`.
-    pub fn chunk(&self, obs: Nanos, steps: usize, dx: f64) -> Box<ActionChunk> {
+    pub fn chunk(&self, obs: Nanos, steps: usize, dx: f64) -> Box<TimedChunk> {
         let mut actions = heapless::Vec::new();
         for i in 0..steps {
             let mut step =
@@ -80,7 +80,7 @@ impl Rig {
             }
             actions.push(step).unwrap();
         }
-        Box::new(ActionChunk { observation_time: obs, step: PERIOD, hands: 2, actions })
+        Box::new(TimedChunk { observation_time: obs, step: PERIOD, hands: 2, actions })
     }
 
     /// One 20 ms tick: inputs refresh (unless frozen), then the controller runs; the arms then
