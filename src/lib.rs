@@ -6,7 +6,7 @@
 //!   through the bridge and, when the simulator's environment exists, in closed loop
 //!   ([`demo`], [`demo_loop`]).
 //! - `flowactor check FILE...`: validate configuration files.
-//! - `flowactor record`, `replay`, `run`, `bench-transport` ([`robot`]): the robot workflow over
+//! - `flowactor record`, `replay`, `run`, `frames-gateway`, `bench-transport` ([`robot`]): the robot workflow over
 //!   the bridge; [`policy`] plugs a model artifact into the bridge's `ChunkSource` trait.
 //! - `flowactor demos`, `eval` ([`sim`]): scripted demonstrations and closed-loop evaluation in
 //!   the simulated ALOHA.

@@ -54,6 +54,21 @@ enum Command {
         #[arg(long)]
         print_flushed: bool,
     },
+    /// Serve the drivers' Zenoh camera images over iceoryx2 shared memory to every reader on this
+    /// host (`run` and `record` with `transport.shared_memory_frames = true`).
+    FramesGateway {
+        #[command(flatten)]
+        robot: RobotArgs,
+        /// Largest capture-time gap between a colour image and the depth image it is paired with.
+        #[arg(long, default_value_t = 60.0)]
+        alignment_ms: f64,
+        /// Stop after this many frames, all cameras together (default: until Ctrl-C).
+        #[arg(long)]
+        frames: Option<u64>,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
     /// Publish a recorded episode on the drivers' topics (Zenoh, or iceoryx2 frames).
     Replay {
         #[command(flatten)]
@@ -156,8 +171,11 @@ enum Command {
         frames: u64,
         #[arg(long, default_value_t = 100.0)]
         rate: f64,
-        /// Internal: the publishing child (mode, argument, frames, rate).
-        #[arg(long, num_args = 4, hide = true)]
+        /// Frame size, WxH (a RealSense's colour stream by default).
+        #[arg(long, default_value = "640x480")]
+        size: flowactor_bridge::bench::FrameSize,
+        /// Internal: the publishing child (mode, argument, frames, rate, size).
+        #[arg(long, num_args = 5, hide = true)]
         child: Option<Vec<String>>,
     },
 }
@@ -317,6 +335,16 @@ fn main() -> ExitCode {
             println!("ok  {}: {summary}", f.display());
             Ok(())
         }),
+        Command::FramesGateway { robot: r, alignment_ms, frames, seconds } => {
+            robot::frames_gateway(&robot::GatewayArgs {
+                endpoints: r.endpoints(),
+                robot: r.robot,
+                ros: r.ros,
+                alignment_ms,
+                frames,
+                seconds,
+            })
+        }
         Command::Record { robot: r, out, instruction, frames, seconds, rate, queue, print_flushed } => {
             robot::record(&robot::RecordArgs {
                 endpoints: r.endpoints(),
@@ -441,9 +469,12 @@ fn main() -> ExitCode {
         })(),
         Command::BenchTransport { child: Some(c), .. } => {
             let (frames, rate) = (c[2].parse().unwrap_or(0), c[3].parse().unwrap_or(1.0));
-            robot::bench_child(&c[0], &c[1], frames, rate)
+            match c[4].parse() {
+                Ok(size) => robot::bench_child(&c[0], &c[1], frames, rate, size),
+                Err(e) => Err(anyhow::anyhow!("bench child: {e}")),
+            }
         }
-        Command::BenchTransport { frames, rate, child: None } => robot::bench_transport(frames, rate),
+        Command::BenchTransport { frames, rate, size, child: None } => robot::bench_transport(frames, rate, size),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

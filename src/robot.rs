@@ -1,7 +1,7 @@
-//! The robot commands: `record`, `replay`, `run`, `bench-transport`.
+//! The robot commands: `record`, `replay`, `run`, `frames-gateway`, `bench-transport`.
 //!
 //! What it is for: turning command-line options into calls of the bridge's library functions
-//! (`flowactor_bridge::{record, replay, run, bench}`), with a Zenoh session from the robot file
+//! (`flowactor_bridge::{record, replay, run, gateway, bench}`), with a Zenoh session from the robot file
 //! (endpoints optionally overridden on the command line), Ctrl-C / SIGTERM as a stop flag, and
 //! progress bars on stderr. It computes nothing the bridge computes.
 //!
@@ -15,6 +15,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
+use flowactor_bridge::bench::FrameSize;
 use flowactor_bridge::clock::{Nanos, ms_to_nanos};
 use flowactor_bridge::codecs::TypeHashMode;
 use flowactor_bridge::control::ExecutionChoices;
@@ -141,6 +142,56 @@ pub fn record(a: &RecordArgs) -> Result<()> {
         p.waiting,
         if report.episode_closed { "closed" } else { "empty, not closed" }
     );
+    Ok(())
+}
+
+/// `flowactor frames-gateway`.
+#[derive(Debug, Clone)]
+pub struct GatewayArgs {
+    pub robot: PathBuf,
+    pub endpoints: Endpoints,
+    pub ros: String,
+    pub alignment_ms: f64,
+    pub frames: Option<u64>,
+    pub seconds: Option<f64>,
+}
+
+/// `flowactor frames-gateway`.
+pub fn frames_gateway(a: &GatewayArgs) -> Result<()> {
+    let robot = load_robot(&a.robot, &a.endpoints)?;
+    if !(a.alignment_ms.is_finite() && a.alignment_ms >= 0.0) {
+        bail!("--alignment-ms must be a non-negative number of milliseconds, got {}", a.alignment_ms);
+    }
+    let stop = stop_on_signals()?;
+    let session = open_session(&robot.transport.zenoh)?;
+    let keys = flowactor_bridge::transport::zenoh_io::Keys::new(&robot.transport, hash_mode(&a.ros)?);
+    let settings = flowactor_bridge::gateway::GatewaySettings {
+        alignment: ms_to_nanos(a.alignment_ms),
+        max_frames: a.frames,
+        max_duration: duration(a.seconds, "--seconds")?,
+    };
+    let names: Vec<&str> = robot.cameras.iter().map(|c| c.name.as_str()).collect();
+    eprintln!("serving {} over iceoryx2 shared memory (Ctrl-C stops)", names.join(", "));
+    let pb = bar(a.frames, "{spinner} {pos} frames served [{elapsed_precise}] {msg}");
+    let p = flowactor_bridge::gateway::run(&robot.cameras, &keys, &session, &settings, &stop, &mut |p| {
+        pb.set_position(p.published.iter().sum());
+        pb.set_message(format!(
+            "unpaired {} refused {}",
+            p.unpaired.iter().sum::<u64>(),
+            p.refused.iter().sum::<u64>()
+        ));
+    })?;
+    pb.finish_and_clear();
+    for (i, name) in names.iter().enumerate() {
+        println!(
+            "{name}: {} frames served, {} colour images without depth within {} ms, {} refused{}",
+            p.published[i],
+            p.unpaired[i],
+            a.alignment_ms,
+            p.refused[i],
+            p.last_refusal[i].as_ref().map(|r| format!(" (last: {r})")).unwrap_or_default()
+        );
+    }
     Ok(())
 }
 
@@ -299,14 +350,15 @@ pub fn run(a: &RunArgs) -> Result<()> {
 
 /// `flowactor bench-transport`: the bridge's benchmark, children started as
 /// `flowactor bench-transport --child ...`.
-pub fn bench_transport(frames: u64, rate: f64) -> Result<()> {
+pub fn bench_transport(frames: u64, rate: f64, size: FrameSize) -> Result<()> {
     let exe = std::env::current_exe().context("cannot find the flowactor executable to start the publisher")?;
     let child: Vec<OsString> = vec![exe.into_os_string(), "bench-transport".into()];
-    print!("{}", flowactor_bridge::bench::run(&child, frames, rate));
+    print!("{}", flowactor_bridge::bench::run(&child, frames, rate, size));
     Ok(())
 }
 
 /// The publishing side of a benchmark path.
-pub fn bench_child(mode: &str, arg: &str, frames: u64, rate: f64) -> Result<()> {
-    flowactor_bridge::bench::child(mode, arg, frames, rate).map_err(|e| anyhow::anyhow!("bench child {mode}: {e}"))
+pub fn bench_child(mode: &str, arg: &str, frames: u64, rate: f64, size: FrameSize) -> Result<()> {
+    flowactor_bridge::bench::child(mode, arg, frames, rate, size)
+        .map_err(|e| anyhow::anyhow!("bench child {mode}: {e}"))
 }

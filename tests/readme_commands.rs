@@ -125,7 +125,7 @@ fn an_execution_flag_out_of_range_is_refused_by_name_before_anything_runs() {
 }
 
 #[test]
-fn check_refuses_shared_memory_frames_the_layout_cannot_hold() {
+fn check_takes_shared_memory_frames_sized_from_the_robot_file_up_to_their_limit() {
     let dir = std::env::temp_dir().join(format!("flowactor-cli-shm-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let text =
@@ -134,13 +134,17 @@ fn check_refuses_shared_memory_frames_the_layout_cannot_hold() {
     let bad = dir.join("shm-robot.toml");
     std::fs::write(&bad, text.replace("shared_memory_frames = false", "shared_memory_frames = true")).unwrap();
     let out = flowactor().arg("check").arg(&bad).output().unwrap();
+    assert!(out.status.success(), "640x480 frames fit: {}", String::from_utf8_lossy(&out.stderr));
+    let shm = text.replace("shared_memory_frames = false", "shared_memory_frames = true");
+    std::fs::write(&bad, shm.replacen("width = 640", "width = 9000", 1)).unwrap();
+    let out = flowactor().arg("check").arg(&bad).output().unwrap();
     std::fs::remove_dir_all(&dir).ok();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(
         stderr.contains("shm-robot.toml")
             && stderr.contains("transport.shared_memory_frames")
-            && stderr.contains("640x480"),
+            && stderr.contains("9000x480"),
         "{stderr}"
     );
 }

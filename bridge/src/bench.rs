@@ -1,62 +1,95 @@
-//! Transport latency benchmark: one-way latency of 256x256 RGB-D frames between two processes.
+//! Transport latency benchmark: one-way latency of RGB-D frames (640x480 unless told) between two
+//! processes.
 //!
 //! What it is for: `flowactor bench-transport`, which calls [`run`]; the publishing child is the
-//! calling program re-executed with `<child command> --child <mode> <arg> <frames> <rate>`,
-//! served by [`child`]. Four paths, each
+//! calling program re-executed with `<child command> --child <mode> <arg> <frames> <rate> <WxH>`,
+//! served by [`child`]. Five paths, each
 //! measured with a child process publishing at a fixed rate and this process receiving;
 //! latency = receive time - the publisher's `CLOCK_REALTIME` stamp (same host, same clock):
 //!
-//! - `iceoryx2-raw`: the library floor: a plain `#[repr(C)]` struct of the same size, loan, copy,
-//!   send, notify; the reader wakes on the event and reads the stamp in place;
+//! - `iceoryx2-raw`: the library floor: a byte slice of the same size with the stamp as its user
+//!   header, loan, copy, send, notify; the reader wakes on the event and reads the stamp in place;
 //! - `iceoryx2-bridge`: `FramePublisher` -> `FrameSubscriber::take_newest` with header checks and
 //!   the copy into the observation's `Frame` (what the policy thread pays);
 //! - `zenoh-raw`: the library floor: one `put` of the same number of bytes (TCP loopback,
 //!   blocking congestion control), read in the subscriber callback;
 //! - `zenoh-bridge`: the ROS path: colour and depth as two CDR `sensor_msgs/Image` samples with
-//!   attachments (`RosPublisher`), decoded in the callback; latency is taken at the depth image.
+//!   attachments (`RosPublisher`), decoded in the callback; latency is taken at the depth image;
+//! - `zenoh-gateway-iceoryx2`: what a robot with real drivers and `shared_memory_frames` runs:
+//!   the child publishes as in `zenoh-bridge`, this process runs the frames gateway
+//!   ([`crate::gateway`]: decode, pair, convert, publish into shared memory) on a thread and reads
+//!   the frame as `iceoryx2-bridge` does; latency is taken when the frame is in the observation's
+//!   `Frame`.
 //!
 //! What it must never do: leave loopback, turn multicast scouting on, or report a path that
 //! failed as measured (a failed path is a table row saying so).
 
 use std::ffi::OsString;
 use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crate::codecs::{Header, Image, RosMessage, Time, TypeHashMode};
+use crate::gateway::GatewaySettings;
 use crate::transport::frames::{FrameData, FramePublisher, FrameSubscriber};
 use crate::transport::zenoh_io::{Delivery, Keys, RosPublisher, open_session};
-use flowactor_runtime::config::robot::{DepthEncoding, KeyStyle, ZenohConfig, ZenohMode};
+use flowactor_runtime::config::robot::{
+    CameraConfig, CameraTopics, DepthConfig, DepthEncoding, Intrinsics, KeyStyle, Pose, ZenohConfig, ZenohMode,
+};
 use iceoryx2::prelude::*;
 use zenoh::Wait;
 
-const W: usize = 256;
-const RGB: usize = W * W * 3;
-const DEPTH: usize = W * W * 2;
 const TOPIC_RGB: &str = "/bench/color";
 const TOPIC_DEPTH: &str = "/bench/depth";
+
+/// A frame size, written `WxH` (or `N` for N x N).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameSize {
+    pub width: u32,
+    pub height: u32,
+}
+
+impl FrameSize {
+    fn pixels(self) -> usize {
+        self.width as usize * self.height as usize
+    }
+}
+
+impl std::fmt::Display for FrameSize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}x{}", self.width, self.height)
+    }
+}
+
+impl std::str::FromStr for FrameSize {
+    type Err = String;
+    fn from_str(v: &str) -> Result<Self, String> {
+        let side = |t: &str| match t.parse::<u32>() {
+            Ok(n) if (1..=8192).contains(&n) => Ok(n),
+            _ => Err(format!("`{v}` is not a frame size: expected WxH (or N), 1 to 8192 pixels a side")),
+        };
+        match v.split_once('x') {
+            Some((w, h)) => Ok(Self { width: side(w)?, height: side(h)? }),
+            None => side(v).map(|n| Self { width: n, height: n }),
+        }
+    }
+}
 
 /// Any failure of a benchmark path, as text for its table row.
 pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
 
 /// Paths measured, in table order.
-pub const MODES: [&str; 4] = ["iceoryx2-raw", "iceoryx2-bridge", "zenoh-raw", "zenoh-bridge"];
-
-#[derive(Debug, ZeroCopySend)]
-#[repr(C)]
-struct RawFrame {
-    stamp_ns: u64,
-    data: [u8; RGB + DEPTH],
-}
+pub const MODES: [&str; 5] = ["iceoryx2-raw", "iceoryx2-bridge", "zenoh-raw", "zenoh-bridge", "zenoh-gateway-iceoryx2"];
 
 fn unix_ns() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
 }
 
-fn source() -> (Vec<u8>, Vec<u8>) {
+fn source(size: FrameSize) -> (Vec<u8>, Vec<u8>) {
     // A camera-like buffer (not zeros: zero pages are unrealistically cheap to read).
-    let rgb = (0..RGB).map(|i| (i * 31 % 251) as u8).collect();
-    let depth = (0..DEPTH).map(|i| (i * 17 % 253) as u8).collect();
+    let rgb = (0..size.pixels() * 3).map(|i| (i * 31 % 251) as u8).collect();
+    let depth = (0..size.pixels() * 2).map(|i| (i * 17 % 253) as u8).collect();
     (rgb, depth)
 }
 
@@ -76,6 +109,26 @@ fn zenoh_cfg(port: u16, listen: bool) -> ZenohConfig {
     }
 }
 
+/// The camera the gateway path serves: the child's two topics at `size`.
+fn bench_camera(name: &str, size: FrameSize) -> CameraConfig {
+    CameraConfig {
+        name: name.to_owned(),
+        width: size.width,
+        height: size.height,
+        // Unused by the gateway (it moves pixels, not geometry).
+        intrinsics: Intrinsics {
+            fx: f64::from(size.width),
+            fy: f64::from(size.width),
+            cx: f64::from(size.width) / 2.0,
+            cy: f64::from(size.height) / 2.0,
+        },
+        mount: "world".into(),
+        camera_to_mount: Pose { translation: [0.0; 3], rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] },
+        depth: DepthConfig { encoding: DepthEncoding::U16Millimetres, near: 0.1, far: 2.0 },
+        topics: CameraTopics { color: TOPIC_RGB.into(), depth: TOPIC_DEPTH.into(), info: "/bench/camera_info".into() },
+    }
+}
+
 fn keys() -> Keys {
     Keys { style: KeyStyle::RmwZenoh, domain: 0, hash: TypeHashMode::Jazzy }
 }
@@ -83,10 +136,11 @@ fn keys() -> Keys {
 fn iox_raw_service(
     node: &Node<ipc::Service>,
     name: &str,
-) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, RawFrame, ()>, BoxError> {
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], u64>, BoxError> {
     Ok(node
         .service_builder(&ServiceName::new(name)?)
-        .publish_subscribe::<RawFrame>()
+        .publish_subscribe::<[u8]>()
+        .user_header::<u64>()
         .enable_safe_overflow(true)
         .subscriber_max_buffer_size(2)
         .history_size(0)
@@ -94,8 +148,8 @@ fn iox_raw_service(
 }
 
 /// The publishing side of `mode` (what `--child` runs).
-pub fn child(mode: &str, arg: &str, frames: u64, rate: f64) -> Result<(), BoxError> {
-    let (rgb, depth) = source();
+pub fn child(mode: &str, arg: &str, frames: u64, rate: f64, size: FrameSize) -> Result<(), BoxError> {
+    let (rgb, depth) = source(size);
     let period = Duration::from_secs_f64(1.0 / rate);
     // Give the reader time to connect.
     std::thread::sleep(Duration::from_millis(300));
@@ -105,31 +159,27 @@ pub fn child(mode: &str, arg: &str, frames: u64, rate: f64) -> Result<(), BoxErr
             let node = NodeBuilder::new().create::<ipc::Service>()?;
             let svc = iox_raw_service(&node, arg)?;
             let ev = node.service_builder(&ServiceName::new(&format!("{arg}/event"))?).event().open_or_create()?;
-            let publisher = svc.publisher_builder().create()?;
+            let publisher = svc.publisher_builder().initial_max_slice_len(rgb.len() + depth.len()).create()?;
             let notifier = ev.notifier_builder().create()?;
             for n in 1..=frames {
-                let mut s = publisher.loan_uninit()?;
-                let p: *mut RawFrame = s.payload_mut().as_mut_ptr();
-                // SAFETY: `p` is the loaned, aligned sample; both fields are written in full below
-                // (integers and bytes only), so the sample is initialised before `assume_init`.
-                let s = unsafe {
-                    let data = std::ptr::addr_of_mut!((*p).data).cast::<u8>();
-                    std::ptr::copy_nonoverlapping(rgb.as_ptr(), data, RGB);
-                    std::ptr::copy_nonoverlapping(depth.as_ptr(), data.add(RGB), DEPTH);
-                    std::ptr::addr_of_mut!((*p).stamp_ns).write(unix_ns());
-                    s.assume_init()
-                };
+                let mut s = publisher.loan_slice_uninit(rgb.len() + depth.len())?;
+                let (a, b) = s.payload_mut().split_at_mut(rgb.len());
+                a.write_copy_of_slice(&rgb);
+                b.write_copy_of_slice(&depth);
+                *s.user_header_mut() = unix_ns();
+                // SAFETY: both parts of the payload were written just above.
+                let s = unsafe { s.assume_init() };
                 s.send()?;
                 notifier.notify()?;
                 pace(start, period, n);
             }
         }
         "iceoryx2-bridge" => {
-            let mut p = FramePublisher::create(arg, 0)?;
+            let mut p = FramePublisher::create(arg, 0, size.width, size.height)?;
             for n in 1..=frames {
                 let data = FrameData {
-                    width: W as u32,
-                    height: W as u32,
+                    width: size.width,
+                    height: size.height,
                     rgb: &rgb,
                     depth: &depth,
                     depth_encoding: DepthEncoding::U16Millimetres,
@@ -147,7 +197,7 @@ pub fn child(mode: &str, arg: &str, frames: u64, rate: f64) -> Result<(), BoxErr
                 .express(true)
                 .wait()
                 .map_err(|e| e.to_string())?;
-            let mut buf = Vec::with_capacity(RGB + DEPTH + 8);
+            let mut buf = Vec::with_capacity(rgb.len() + depth.len() + 8);
             for n in 1..=frames {
                 buf.clear();
                 buf.extend_from_slice(&unix_ns().to_le_bytes());
@@ -158,23 +208,23 @@ pub fn child(mode: &str, arg: &str, frames: u64, rate: f64) -> Result<(), BoxErr
             }
             std::thread::sleep(Duration::from_millis(200));
         }
-        "zenoh-bridge" => {
+        "zenoh-bridge" | "zenoh-gateway-iceoryx2" => {
             let session = open_session(&zenoh_cfg(arg.parse()?, false))?;
             let mut pc = RosPublisher::<Image>::declare(&session, &keys(), TOPIC_RGB, 1, Delivery::Block)?;
             let mut pd = RosPublisher::<Image>::declare(&session, &keys(), TOPIC_DEPTH, 2, Delivery::Block)?;
             let mut color = Image {
-                height: W as u32,
-                width: W as u32,
+                height: size.height,
+                width: size.width,
                 encoding: "rgb8".into(),
-                step: (W * 3) as u32,
+                step: size.width * 3,
                 data: rgb.clone(),
                 ..Image::default()
             };
             let mut dimg = Image {
-                height: W as u32,
-                width: W as u32,
+                height: size.height,
+                width: size.width,
                 encoding: "16UC1".into(),
-                step: (W * 2) as u32,
+                step: size.width * 2,
                 data: depth.clone(),
                 ..Image::default()
             };
@@ -200,17 +250,18 @@ fn spawn(
     arg: &str,
     frames: u64,
     rate: f64,
+    size: FrameSize,
 ) -> Result<std::process::Child, BoxError> {
     let (program, prefix) = child_cmd.split_first().ok_or("empty child command")?;
     Ok(Command::new(program)
         .args(prefix)
-        .args(["--child", mode, arg, &frames.to_string(), &rate.to_string()])
+        .args(["--child", mode, arg, &frames.to_string(), &rate.to_string(), &size.to_string()])
         .stdout(Stdio::null())
         .spawn()?)
 }
 
 /// The receiving side; returns latencies in nanoseconds.
-fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64) -> Result<Vec<u64>, BoxError> {
+fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64, size: FrameSize) -> Result<Vec<u64>, BoxError> {
     let deadline = Instant::now() + Duration::from_secs_f64(frames as f64 / rate + 20.0);
     let name = format!("flowactor/bench/{}/{mode}", std::process::id());
     let mut lat = Vec::with_capacity(frames as usize);
@@ -221,11 +272,11 @@ fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64) -> Result
             let ev = node.service_builder(&ServiceName::new(&format!("{name}/event"))?).event().open_or_create()?;
             let sub = svc.subscriber_builder().create()?;
             let listener = ev.listener_builder().create()?;
-            let mut child = spawn(child_cmd, mode, &name, frames, rate)?;
+            let mut child = spawn(child_cmd, mode, &name, frames, rate, size)?;
             while (lat.len() as u64) < frames && Instant::now() < deadline {
                 listener.timed_wait(|_| {}, Duration::from_millis(100))?;
                 while let Some(s) = sub.receive()? {
-                    lat.push(unix_ns().saturating_sub(s.payload().stamp_ns));
+                    lat.push(unix_ns().saturating_sub(*s.user_header()));
                 }
                 if child.try_wait()?.is_some() && !sub.has_samples()? {
                     break;
@@ -236,7 +287,7 @@ fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64) -> Result
         "iceoryx2-bridge" => {
             let cam = format!("bench{}", std::process::id());
             let mut sub = FrameSubscriber::create(&cam, "bench")?;
-            let mut child = spawn(child_cmd, mode, &cam, frames, rate)?;
+            let mut child = spawn(child_cmd, mode, &cam, frames, rate, size)?;
             let mut reuse = None;
             while (lat.len() as u64) < frames && Instant::now() < deadline {
                 sub.wait(Duration::from_millis(100))?;
@@ -249,6 +300,39 @@ fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64) -> Result
                 }
             }
             child.wait()?;
+        }
+        "zenoh-gateway-iceoryx2" => {
+            let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+            let session = open_session(&zenoh_cfg(port, true))?;
+            let camera = bench_camera(&format!("benchgw{}", std::process::id()), size);
+            let mut sub = FrameSubscriber::create(&camera.name, "bench")?;
+            let stop = Arc::new(AtomicBool::new(false));
+            let gateway = {
+                let (stop, session) = (stop.clone(), session.clone());
+                let settings = GatewaySettings {
+                    alignment: 5_000_000,
+                    max_frames: None,
+                    max_duration: Some(Duration::from_secs_f64(frames as f64 / rate + 30.0)),
+                };
+                std::thread::spawn(move || {
+                    crate::gateway::run(&[camera], &keys(), &session, &settings, &stop, &mut |_| {}).map(|_| ())
+                })
+            };
+            let mut child = spawn(child_cmd, mode, &port.to_string(), frames, rate, size)?;
+            let mut reuse = None;
+            while (lat.len() as u64) < frames && Instant::now() < deadline {
+                let woke = sub.wait(Duration::from_millis(100))?;
+                if let Some(f) = sub.take_newest(|f| f.to_frame(0, reuse.take()))? {
+                    lat.push(unix_ns().saturating_sub(f.stamp));
+                    reuse = Some(f);
+                }
+                if !woke && child.try_wait()?.is_some() {
+                    break;
+                }
+            }
+            child.wait()?;
+            stop.store(true, Ordering::Relaxed);
+            gateway.join().map_err(|_| "the gateway thread panicked")??;
         }
         "zenoh-raw" | "zenoh-bridge" => {
             let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
@@ -304,7 +388,7 @@ fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64) -> Result
             } else {
                 None
             };
-            let mut child = spawn(child_cmd, mode, &port.to_string(), frames, rate)?;
+            let mut child = spawn(child_cmd, mode, &port.to_string(), frames, rate, size)?;
             child.wait()?;
             std::thread::sleep(Duration::from_millis(100));
             lat = std::mem::take(&mut *out.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
@@ -322,17 +406,20 @@ fn pct(latencies_ns: &[u64], p: f64) -> f64 {
 
 /// Measures every path with `frames` frames at `rate` Hz; the children are started as
 /// `child_cmd --child ...`. Returns the Markdown report.
-pub fn run(child_cmd: &[OsString], frames: u64, rate: f64) -> String {
+pub fn run(child_cmd: &[OsString], frames: u64, rate: f64, size: FrameSize) -> String {
     use std::fmt::Write as _;
     let mut out = String::new();
     // Writing to a String cannot fail.
-    let _ =
-        writeln!(out, "256x256 RGB-D ({} bytes of pixels), {frames} frames at {rate} Hz, two processes", RGB + DEPTH);
+    let _ = writeln!(
+        out,
+        "{size} RGB-D, 16-bit depth ({} bytes of pixels), {frames} frames at {rate} Hz, two processes",
+        size.pixels() * 5
+    );
     let _ = writeln!(out);
     let _ = writeln!(out, "| path | received | one-way p50 (us) | p90 (us) | p99 (us) | max (us) |");
     let _ = writeln!(out, "|---|---|---|---|---|---|");
     for mode in MODES {
-        match measure(child_cmd, mode, frames, rate) {
+        match measure(child_cmd, mode, frames, rate, size) {
             Ok(mut l) => {
                 l.sort_unstable();
                 let _ = writeln!(

@@ -16,8 +16,10 @@
 //!   the rmw_zenoh sample attachment;
 //! - [`transport`]: Zenoh sessions from the robot file, typed publishers and newest-only
 //!   subscribers for every configured topic, our status and enable topics, rmw_zenoh graph
-//!   (liveliness) tokens so ROS tools see the bridge; iceoryx2 RGB-D frames
-//!   for same-host cameras (and the `flowactor-frames` publisher);
+//!   (liveliness) tokens so ROS tools see the bridge; iceoryx2 RGB-D frames, sized from the
+//!   robot file, for same-host cameras (and the `flowactor-frames` publisher);
+//! - [`gateway`]: the drivers' Zenoh camera images taken once per host and served over iceoryx2
+//!   to every local reader (`flowactor frames-gateway`);
 //! - [`observation`]: newest frame per camera, joint states, FK poses, proprioception history,
 //!   alignment and staleness;
 //! - [`control`]: the policy thread, chunk scheduling and blending, the control tick with its
@@ -37,6 +39,7 @@ pub mod bench;
 pub mod clock;
 pub mod codecs;
 pub mod control;
+pub mod gateway;
 pub mod handoff;
 pub mod kinematics;
 pub mod observation;

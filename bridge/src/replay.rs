@@ -158,7 +158,7 @@ pub fn replay(
             depth: RosPublisher::declare(session, &keys, &c.topics.depth, next(), Delivery::Block)?,
             info: RosPublisher::declare(session, &keys, &c.topics.info, next(), Delivery::Block)?,
             frames: if shm {
-                Some(FramePublisher::create(&c.name, u32::try_from(ci).unwrap_or(u32::MAX))?)
+                Some(FramePublisher::create(&c.name, u32::try_from(ci).unwrap_or(u32::MAX), c.width, c.height)?)
             } else {
                 None
             },

@@ -93,17 +93,17 @@ pub enum RunError {
 }
 
 /// Refuses a robot file the loop cannot run, naming the key: what the file's own validation
-/// cannot know because it depends on the bridge (the shared-memory frame layout's capacity).
+/// cannot know because it depends on the bridge (the shared-memory frames' largest size).
 pub fn check_runnable(robot: &RobotConfig) -> Result<(), RunError> {
-    use crate::transport::frames::{FRAME_MAX_HEIGHT, FRAME_MAX_WIDTH};
+    use crate::transport::frames::FRAME_MAX_SIDE;
     if robot.transport.shared_memory_frames {
         for c in &robot.cameras {
-            if c.width as usize > FRAME_MAX_WIDTH || c.height as usize > FRAME_MAX_HEIGHT {
+            if c.width > FRAME_MAX_SIDE || c.height > FRAME_MAX_SIDE {
                 return Err(RunError::Unrunnable {
                     robot: robot.name.clone(),
                     key: "transport.shared_memory_frames".into(),
                     reason: format!(
-                        "camera `{}` publishes {}x{}, beyond the iceoryx2 frame layout's {FRAME_MAX_WIDTH}x{FRAME_MAX_HEIGHT}: \
+                        "camera `{}` publishes {}x{}, beyond the iceoryx2 frames' {FRAME_MAX_SIDE} pixels a side: \
                          every frame would be refused (set it to false to take the drivers' Zenoh image topics)",
                         c.name, c.width, c.height
                     ),

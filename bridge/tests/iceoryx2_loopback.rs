@@ -89,7 +89,7 @@ fn a_killed_publisher_is_cleaned_up_at_the_next_start() {
     child.kill().unwrap(); // SIGKILL: no destructor runs, the node and its publisher port stay behind
     child.wait().unwrap();
     let dead_before = count_dead_nodes().unwrap();
-    let mut publisher = FramePublisher::create(&camera, 3).unwrap();
+    let mut publisher = FramePublisher::create(&camera, 3, 256, 256).unwrap();
     eprintln!("dead nodes before restart: {dead_before}, cleanup: {:?}", publisher.cleanup());
     assert!(dead_before >= 1, "the killed feeder left a dead node");
     assert_eq!(count_dead_nodes().unwrap(), 0, "the restart removed it");

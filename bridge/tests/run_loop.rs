@@ -2,8 +2,10 @@
 //! The whole robot loop over Zenoh on 127.0.0.1: a driver stand-in (its own session) publishes
 //! joint states that track the commands, camera images and the operator enable; the bridge runs
 //! `run::run` with a test-double policy. Every command the driver receives is counted and checked
-//! against the limits; when the joint states stop, the status line reports the hold. Run twice:
-//! camera frames over Zenoh, and over iceoryx2 (`transport.shared_memory_frames = true`).
+//! against the limits; when the joint states stop, the status line reports the hold. Run three
+//! times: camera frames over Zenoh; over iceoryx2 (`transport.shared_memory_frames = true`) from
+//! a frame publisher; and over iceoryx2 from the frames gateway, which takes the driver's Zenoh
+//! images (what a robot with real drivers runs).
 
 mod support;
 
@@ -16,6 +18,7 @@ use flowactor_bridge::codecs::{
     BoolMsg, Header, Image, JointGroupCommand, JointState, RosMessage, StringMsg, Time, TypeHashMode,
 };
 use flowactor_bridge::control::{ChunkSource, ExecutionChoices, HandAction, PolicyError, TimedChunk};
+use flowactor_bridge::gateway::{self, GatewaySettings};
 use flowactor_bridge::kinematics::{ArmKinematics, START_ARM_POSE};
 use flowactor_bridge::observation::Observation;
 use flowactor_bridge::run::{RunSettings, run};
@@ -56,22 +59,37 @@ fn stamp() -> Time {
 
 #[test]
 fn the_loop_runs_on_zenoh_inputs_publishes_safe_commands_and_holds_when_joints_stop() {
-    scenario(false);
+    scenario(Frames::Zenoh);
 }
 
 #[test]
 fn the_loop_runs_on_iceoryx2_frames() {
-    scenario(true);
+    scenario(Frames::Iceoryx2);
 }
 
-/// With `shm`, camera frames come from iceoryx2 (`flowactor_bridge::transport::frames`) instead
-/// of Zenoh images.
-fn scenario(shm: bool) {
+#[test]
+fn the_loop_runs_on_iceoryx2_frames_from_the_gateway() {
+    scenario(Frames::Gateway);
+}
+
+/// Where the bridge's camera frames come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Frames {
+    /// The driver's Zenoh images.
+    Zenoh,
+    /// iceoryx2 (`flowactor_bridge::transport::frames`), written by the driver.
+    Iceoryx2,
+    /// iceoryx2, written by `flowactor_bridge::gateway` from the driver's Zenoh images.
+    Gateway,
+}
+
+fn scenario(source: Frames) {
+    let shm = source != Frames::Zenoh;
     let mut robot = support::sim_robot();
     if shm {
         robot.transport.shared_memory_frames = true;
         // iceoryx2 services are host-wide: a name of this process's own.
-        robot.cameras[0].name = format!("top{}", std::process::id());
+        robot.cameras[0].name = format!("top{}{source:?}", std::process::id());
     }
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let ep = format!("tcp/127.0.0.1:{port}");
@@ -83,14 +101,28 @@ fn scenario(shm: bool) {
         config: None,
     })
     .unwrap();
-    let driver = open_session(&ZenohConfig {
-        mode: ZenohMode::Peer,
-        connect: vec![ep],
-        listen: vec![],
-        multicast_scouting: false,
-        config: None,
-    })
-    .unwrap();
+    let peer = |connect: Vec<String>, listen: Vec<String>| {
+        open_session(&ZenohConfig { mode: ZenohMode::Peer, connect, listen, multicast_scouting: false, config: None })
+            .unwrap()
+    };
+    // The gateway listens on its own endpoint, and the driver connects to both: peers without
+    // scouting do not route for each other.
+    let gateway_ep = {
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        format!("tcp/127.0.0.1:{port}")
+    };
+    let gateway_session = (source == Frames::Gateway).then(|| peer(vec![], vec![gateway_ep.clone()]));
+    let driver = if source == Frames::Gateway { peer(vec![ep, gateway_ep], vec![]) } else { peer(vec![ep], vec![]) };
+    let gateway_stop = Arc::new(AtomicBool::new(false));
+    let gateway = gateway_session.map(|session| {
+        let (robot, stop) = (robot.clone(), gateway_stop.clone());
+        std::thread::spawn(move || {
+            let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
+            let settings =
+                GatewaySettings { alignment: 5 * MS, max_frames: None, max_duration: Some(Duration::from_secs(30)) };
+            gateway::run(&robot.cameras, &keys, &session, &settings, &stop, &mut |_| {}).unwrap()
+        })
+    });
     let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
 
     // Driver side: every command and status line, in arrival order.
@@ -178,7 +210,8 @@ fn scenario(shm: bool) {
                 data: 0.7f32.to_le_bytes().repeat((w * h) as usize),
                 ..Image::default()
             };
-            let mut frames = shm.then(|| FramePublisher::create(&cam.name, 0).unwrap());
+            let mut frames = (source == Frames::Iceoryx2)
+                .then(|| FramePublisher::create(&cam.name, 0, cam.width, cam.height).unwrap());
             let mut tick = 0u64;
             while !done.load(Ordering::Acquire) {
                 let header = Header { stamp: stamp(), frame_id: String::new() };
@@ -239,6 +272,12 @@ fn scenario(shm: bool) {
     stopper.join().unwrap();
     done.store(true, Ordering::Release);
     driver_thread.join().unwrap();
+    gateway_stop.store(true, Ordering::Release);
+    if let Some(g) = gateway {
+        let served = g.join().unwrap();
+        eprintln!("gateway: {served:?}");
+        assert!(served.published[0] >= 10 && served.refused[0] == 0, "{served:?}");
+    }
     std::thread::sleep(Duration::from_millis(100));
     eprintln!("{report:?}");
 

@@ -5,7 +5,7 @@
 //! its sequence number, so a reader can check it received the right bytes.
 //!
 //! ```text
-//! flowactor-frames --camera cam_high [--id 0] [--count 100] [--rate 30] [--depth u16|f32] [--size 256]
+//! flowactor-frames --camera cam_high [--id 0] [--count 100] [--rate 30] [--depth u16|f32] [--size 256|640x480]
 //! ```
 //! It exits after `--count` frames (0 = until killed).
 
@@ -21,12 +21,29 @@ struct Args {
     count: u64,
     rate: f64,
     depth: DepthEncoding,
-    size: u32,
+    width: u32,
+    height: u32,
+}
+
+/// `N` (square) or `WxH`.
+fn size(v: &str) -> Result<(u32, u32), String> {
+    let bad = |e: std::num::ParseIntError| format!("--size `{v}`: {e} (expected N or WxH)");
+    match v.split_once('x') {
+        Some((w, h)) => Ok((w.parse().map_err(bad)?, h.parse().map_err(bad)?)),
+        None => v.parse().map(|n| (n, n)).map_err(bad),
+    }
 }
 
 fn parse() -> Result<Args, String> {
-    let mut a =
-        Args { camera: String::new(), id: 0, count: 100, rate: 30.0, depth: DepthEncoding::U16Millimetres, size: 256 };
+    let mut a = Args {
+        camera: String::new(),
+        id: 0,
+        count: 100,
+        rate: 30.0,
+        depth: DepthEncoding::U16Millimetres,
+        width: 256,
+        height: 256,
+    };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let mut value = || it.next().ok_or_else(|| format!("{flag} needs a value"));
@@ -35,7 +52,7 @@ fn parse() -> Result<Args, String> {
             "--id" => a.id = value()?.parse().map_err(|e| format!("--id: {e}"))?,
             "--count" => a.count = value()?.parse().map_err(|e| format!("--count: {e}"))?,
             "--rate" => a.rate = value()?.parse().map_err(|e| format!("--rate: {e}"))?,
-            "--size" => a.size = value()?.parse().map_err(|e| format!("--size: {e}"))?,
+            "--size" => (a.width, a.height) = size(&value()?)?,
             "--depth" => {
                 a.depth = match value()?.as_str() {
                     "u16" => DepthEncoding::U16Millimetres,
@@ -70,14 +87,14 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let mut publisher = match FramePublisher::create(&args.camera, args.id) {
+    let mut publisher = match FramePublisher::create(&args.camera, args.id, args.width, args.height) {
         Ok(p) => p,
         Err(e) => {
             eprintln!("flowactor-frames: {e}");
             return ExitCode::FAILURE;
         }
     };
-    let pixels = (args.size * args.size) as usize;
+    let pixels = (args.width * args.height) as usize;
     let depth_bytes = if args.depth == DepthEncoding::F32Metres { 4 } else { 2 };
     let (mut rgb, mut depth) = (vec![0u8; pixels * 3], vec![0u8; pixels * depth_bytes]);
     let period = Duration::from_secs_f64(1.0 / args.rate);
@@ -89,8 +106,8 @@ fn main() -> ExitCode {
         pattern(n + 7, &mut depth);
         let capture_time_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
         let data = FrameData {
-            width: args.size,
-            height: args.size,
+            width: args.width,
+            height: args.height,
             rgb: &rgb,
             depth: &depth,
             depth_encoding: args.depth,

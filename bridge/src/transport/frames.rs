@@ -1,16 +1,20 @@
 //! Same-host RGB-D frames over iceoryx2 shared memory.
 //!
-//! What it is for: a camera driver on the robot computer (or `flowactor-frames`, or a test)
-//! writes each frame once into shared memory; the bridge reads it in place. Layout:
-//! [`RgbdFrame`], `#[repr(C)]`: a [`FrameHeader`] (magic, layout version, camera id, depth
-//! encoding, sequence, capture time, width, height) then fixed-capacity RGB and depth arrays for
-//! up to [`FRAME_MAX_WIDTH`] x [`FRAME_MAX_HEIGHT`] pixels, row-major, packed from the start.
+//! What it is for: a camera driver on the robot computer (or `flowactor frames-gateway`, which
+//! takes the drivers' Zenoh images once per host, or `flowactor-frames`, or a test) writes each
+//! frame once into shared memory; every local reader reads it in place. A sample is a
+//! [`FrameHeader`] (iceoryx2's user header: magic, layout version, camera id, depth encoding,
+//! sequence, capture time, width, height) and a byte payload: `width * height * 3` bytes of
+//! rgb8, then `width * height` depth pixels (2 or 4 bytes each, little endian), rows packed.
+//! Each publisher reserves room for the frame size it is created for (the robot file's camera
+//! size, [`frame_capacity`]), so 1280x720 RGB-D costs what it needs and a small camera no more.
 //!
 //! Service names (docs/PROTOCOL.md): `flowactor/frames/<camera>/<layout hash>` for the data
-//! (publish-subscribe of `RgbdFrame`) and the same name plus `/event` for the wake-up (event
-//! service: the publisher notifies after each send, so the reader sleeps in the kernel instead of
-//! polling). The layout hash ([`LAYOUT_HASH`]) changes with the frame's size or field layout, so
-//! two builds with different layouts never open the same service and misread each other.
+//! (publish-subscribe of `[u8]` with the header) and the same name plus `/event` for the wake-up
+//! (event service: the publisher notifies after each send, so the reader sleeps in the kernel
+//! instead of polling). The layout hash ([`LAYOUT_HASH`]) changes with the header or the payload's
+//! layout, so two builds with different layouts never open the same service and misread each
+//! other.
 //!
 //! Startup removes what processes killed earlier left behind: their shared memory segments and
 //! their ports in the services, which would otherwise count against the service's port limits
@@ -20,12 +24,10 @@
 //! also happens under an `iceoryx2.toml` that turns the default off, and reports what it removed.
 //!
 //! What it must never do: trust a header (width, height and encoding are checked against the
-//! layout before any pixel is read), copy a frame on the publish path more than once, or build a
-//! 450 KB frame on the stack. iceoryx2 ports are not `Send`: create them on the thread that
-//! uses them.
+//! payload's length before any pixel is read), or copy a frame on the publish path more than
+//! once. iceoryx2 ports are not `Send`: create them on the thread that uses them.
 
 use std::mem::MaybeUninit;
-use std::ptr;
 use std::time::Duration;
 
 use flowactor_runtime::config::robot::DepthEncoding;
@@ -38,24 +40,21 @@ use iceoryx2::prelude::*;
 use crate::clock::Nanos;
 use crate::observation::Frame;
 
-/// Widest frame the layout holds.
-pub const FRAME_MAX_WIDTH: usize = 256;
-/// Tallest frame the layout holds.
-pub const FRAME_MAX_HEIGHT: usize = 256;
-const PIXELS: usize = FRAME_MAX_WIDTH * FRAME_MAX_HEIGHT;
-/// Bytes per depth pixel the layout reserves (enough for `32FC1`).
-const DEPTH_STRIDE: usize = 4;
+/// The widest or tallest frame a header may claim (8K); anything larger is refused unread.
+pub const FRAME_MAX_SIDE: u32 = 8192;
+/// Bytes per pixel a publisher reserves: rgb8 and the widest depth (`32FC1`).
+const RESERVED_BYTES_PER_PIXEL: usize = 3 + 4;
 /// `"FAF1"`: identifies a flowactor frame.
 pub const FRAME_MAGIC: u32 = u32::from_le_bytes(*b"FAF1");
-/// Bumped whenever [`RgbdFrame`] changes.
-pub const LAYOUT_VERSION: u32 = 1;
+/// Bumped whenever the header or the payload's layout changes.
+pub const LAYOUT_VERSION: u32 = 2;
 
 /// Depth encodings on the wire (`FrameHeader::depth_encoding`).
 pub const DEPTH_U16_MM: u32 = 1;
 pub const DEPTH_F32_M: u32 = 2;
 
-/// The fixed part of a frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+/// The fixed part of a frame: iceoryx2's user header of each sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]
 pub struct FrameHeader {
     pub magic: u32,
@@ -72,17 +71,6 @@ pub struct FrameHeader {
     pub height: u32,
 }
 
-/// One RGB-D frame in shared memory.
-#[derive(Debug, ZeroCopySend)]
-#[repr(C)]
-pub struct RgbdFrame {
-    pub header: FrameHeader,
-    /// `width * height * 3` bytes of rgb8 from the start.
-    pub rgb: [u8; PIXELS * 3],
-    /// `width * height` depth pixels from the start, little endian, 2 or 4 bytes each.
-    pub depth: [u8; PIXELS * DEPTH_STRIDE],
-}
-
 /// FNV-1a, usable in a `const`.
 const fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
     let mut i = 0;
@@ -94,16 +82,21 @@ const fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
     h
 }
 
-/// A hash of the payload layout: field list, capacities, version and total size.
+/// A hash of the sample layout: the header's fields and size, the payload's layout, the version.
 pub const LAYOUT_HASH: u64 = {
     let h = fnv1a(
-        b"flowactor.RgbdFrame:magic u32,layout_version u32,camera_id u32,depth_encoding u32,sequence u64,\
-          capture_time_ns u64,width u32,height u32,rgb u8[256*256*3],depth u8[256*256*4]",
+        b"flowactor.RgbdFrame:header{magic u32,layout_version u32,camera_id u32,depth_encoding u32,sequence u64,\
+          capture_time_ns u64,width u32,height u32};payload u8[]{rgb8 width*height*3,depth width*height*(2|4) le}",
         0xcbf2_9ce4_8422_2325,
     );
     let h = fnv1a(&(LAYOUT_VERSION as u64).to_le_bytes(), h);
-    fnv1a(&(size_of::<RgbdFrame>() as u64).to_le_bytes(), h)
+    fnv1a(&(size_of::<FrameHeader>() as u64).to_le_bytes(), h)
 };
+
+/// The payload bytes a publisher created for `width x height` frames reserves per sample.
+pub fn frame_capacity(width: u32, height: u32) -> usize {
+    width as usize * height as usize * RESERVED_BYTES_PER_PIXEL
+}
 
 /// The data service name for `camera`.
 pub fn service_name(camera: &str) -> String {
@@ -153,7 +146,7 @@ pub fn count_dead_nodes() -> Result<usize, FrameError> {
 
 struct Ports {
     node: Node<Service>,
-    pubsub: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, RgbdFrame, ()>,
+    pubsub: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, [u8], FrameHeader>,
     event: iceoryx2::service::port_factory::event::PortFactory<Service>,
     cleanup: Cleanup,
 }
@@ -171,7 +164,8 @@ fn open_ports(camera: &str, node_name: &str) -> Result<Ports, FrameError> {
     let sname = ServiceName::new(&service_name(camera)).map_err(|e| ipc(camera, "service name")(format!("{e:?}")))?;
     let pubsub = node
         .service_builder(&sname)
-        .publish_subscribe::<RgbdFrame>()
+        .publish_subscribe::<[u8]>()
+        .user_header::<FrameHeader>()
         // Newest wins: a slow reader loses old frames, never stalls the camera.
         .enable_safe_overflow(true)
         .subscriber_max_buffer_size(2)
@@ -193,7 +187,8 @@ fn open_ports(camera: &str, node_name: &str) -> Result<Ports, FrameError> {
 pub struct FramePublisher {
     camera: String,
     camera_id: u32,
-    publisher: Publisher<Service, RgbdFrame, ()>,
+    capacity: usize,
+    publisher: Publisher<Service, [u8], FrameHeader>,
     notifier: Notifier<Service>,
     sequence: u64,
     cleanup: Cleanup,
@@ -202,7 +197,11 @@ pub struct FramePublisher {
 
 impl std::fmt::Debug for FramePublisher {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FramePublisher").field("camera", &self.camera).field("sequence", &self.sequence).finish()
+        f.debug_struct("FramePublisher")
+            .field("camera", &self.camera)
+            .field("capacity", &self.capacity)
+            .field("sequence", &self.sequence)
+            .finish()
     }
 }
 
@@ -217,6 +216,20 @@ pub struct FrameData<'a> {
     pub capture_time_ns: u64,
 }
 
+impl<'a> FrameData<'a> {
+    /// The pixels of a frame the observation assembler keeps (what the gateway forwards).
+    pub fn of_frame(frame: &'a Frame, capture_time_ns: u64) -> Self {
+        Self {
+            width: frame.width,
+            height: frame.height,
+            rgb: &frame.rgb,
+            depth: &frame.depth,
+            depth_encoding: frame.depth_encoding,
+            capture_time_ns,
+        }
+    }
+}
+
 fn encoding_code(e: DepthEncoding) -> (u32, usize) {
     match e {
         DepthEncoding::U16Millimetres => (DEPTH_U16_MM, 2),
@@ -226,11 +239,21 @@ fn encoding_code(e: DepthEncoding) -> (u32, usize) {
 
 impl FramePublisher {
     /// Opens (or creates) camera `camera`'s services; `camera_id` is its robot-file index.
-    pub fn create(camera: &str, camera_id: u32) -> Result<Self, FrameError> {
+    /// Shared memory is reserved for frames of up to `width x height` pixels (the robot file's
+    /// camera size), with either depth encoding.
+    pub fn create(camera: &str, camera_id: u32, width: u32, height: u32) -> Result<Self, FrameError> {
+        if width == 0 || height == 0 || width > FRAME_MAX_SIDE || height > FRAME_MAX_SIDE {
+            return Err(FrameError::BadFrame {
+                camera: camera.to_owned(),
+                reason: format!("cannot reserve {width}x{height} frames (1 to {FRAME_MAX_SIDE} pixels a side)"),
+            });
+        }
+        let capacity = frame_capacity(width, height);
         let ports = open_ports(camera, &format!("flowactor-frames-pub-{camera}"))?;
         let publisher = ports
             .pubsub
             .publisher_builder()
+            .initial_max_slice_len(capacity)
             .max_loaned_samples(2)
             .create()
             .map_err(|e| ipc(camera, "publisher")(format!("{e:?}")))?;
@@ -239,6 +262,7 @@ impl FramePublisher {
         Ok(Self {
             camera: camera.to_owned(),
             camera_id,
+            capacity,
             publisher,
             notifier,
             sequence: 0,
@@ -257,10 +281,13 @@ impl FramePublisher {
     pub fn publish(&mut self, data: &FrameData<'_>) -> Result<u64, FrameError> {
         let bad = |reason: String| FrameError::BadFrame { camera: self.camera.clone(), reason };
         let (w, h) = (data.width as usize, data.height as usize);
-        if w == 0 || h == 0 || w > FRAME_MAX_WIDTH || h > FRAME_MAX_HEIGHT {
-            return Err(bad(format!("{w}x{h} does not fit the {FRAME_MAX_WIDTH}x{FRAME_MAX_HEIGHT} layout")));
-        }
         let (code, depth_bytes) = encoding_code(data.depth_encoding);
+        if w == 0 || h == 0 || w * h * (3 + depth_bytes) > self.capacity {
+            return Err(bad(format!(
+                "a {w}x{h} frame does not fit the {} bytes this publisher reserved (create it for the camera's size)",
+                self.capacity
+            )));
+        }
         if data.rgb.len() != w * h * 3 || data.depth.len() != w * h * depth_bytes {
             return Err(bad(format!(
                 "{w}x{h} needs {} rgb and {} depth bytes, got {} and {}",
@@ -281,33 +308,36 @@ impl FramePublisher {
             width: data.width,
             height: data.height,
         };
-        let mut sample = self.publisher.loan_uninit().map_err(|e| ipc(&self.camera, "loan")(format!("{e:?}")))?;
-        let p: *mut RgbdFrame = MaybeUninit::as_mut_ptr(sample.payload_mut());
-        // SAFETY: `p` points to a loaned, properly aligned `RgbdFrame` in shared memory that only
-        // this sample can reach. Every byte of it is written below (header; the used parts of
-        // both arrays from `data`, whose lengths were checked against the capacity; the rest of
-        // both arrays zeroed), and all-bytes-initialised is a valid `RgbdFrame` (integers and byte
-        // arrays only), so `assume_init` afterwards is sound.
-        let sample = unsafe {
-            ptr::addr_of_mut!((*p).header).write(header);
-            let rgb = ptr::addr_of_mut!((*p).rgb).cast::<u8>();
-            ptr::copy_nonoverlapping(data.rgb.as_ptr(), rgb, data.rgb.len());
-            ptr::write_bytes(rgb.add(data.rgb.len()), 0, PIXELS * 3 - data.rgb.len());
-            let depth = ptr::addr_of_mut!((*p).depth).cast::<u8>();
-            ptr::copy_nonoverlapping(data.depth.as_ptr(), depth, data.depth.len());
-            ptr::write_bytes(depth.add(data.depth.len()), 0, PIXELS * DEPTH_STRIDE - data.depth.len());
-            sample.assume_init()
-        };
+        let len = data.rgb.len() + data.depth.len();
+        let mut sample =
+            self.publisher.loan_slice_uninit(len).map_err(|e| ipc(&self.camera, "loan")(format!("{e:?}")))?;
+        *sample.user_header_mut() = header;
+        let payload: &mut [MaybeUninit<u8>] = sample.payload_mut();
+        let (rgb, depth) = payload.split_at_mut(data.rgb.len());
+        rgb.write_copy_of_slice(data.rgb);
+        depth.write_copy_of_slice(data.depth);
+        // SAFETY: the payload is exactly `len` bytes and both halves were written just above.
+        let sample = unsafe { sample.assume_init() };
         sample.send().map_err(|e| ipc(&self.camera, "send")(format!("{e:?}")))?;
         self.notifier.notify().map_err(|e| ipc(&self.camera, "notify")(format!("{e:?}")))?;
         Ok(self.sequence)
     }
 }
 
+/// A received frame, read in place in shared memory: its checked header and pixels.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameView<'a> {
+    pub header: FrameHeader,
+    /// `width * height * 3` bytes of rgb8.
+    pub rgb: &'a [u8],
+    /// `width * height` depth pixels, little endian, 2 or 4 bytes each.
+    pub depth: &'a [u8],
+}
+
 /// Reads one camera's frames, newest first.
 pub struct FrameSubscriber {
     camera: String,
-    subscriber: Subscriber<Service, RgbdFrame, ()>,
+    subscriber: Subscriber<Service, [u8], FrameHeader>,
     listener: Listener<Service>,
     last_sequence: u64,
     dropped: u64,
@@ -358,8 +388,9 @@ impl FrameSubscriber {
     }
 
     /// Applies `f` to the newest waiting frame (older waiting frames are released unread and
-    /// counted as dropped); `None` if nothing new arrived. The header is checked first.
-    pub fn take_newest<R>(&mut self, f: impl FnOnce(&RgbdFrame) -> R) -> Result<Option<R>, FrameError> {
+    /// counted as dropped); `None` if nothing new arrived. The header is checked against the
+    /// payload first.
+    pub fn take_newest<R>(&mut self, f: impl FnOnce(FrameView<'_>) -> R) -> Result<Option<R>, FrameError> {
         let mut newest = None;
         loop {
             match self.subscriber.receive() {
@@ -369,44 +400,51 @@ impl FrameSubscriber {
             }
         }
         let Some(sample) = newest else { return Ok(None) };
-        let frame: &RgbdFrame = sample.payload();
-        check_header(&self.camera, &frame.header)?;
-        let seq = frame.header.sequence;
+        let header = *sample.user_header();
+        let rgb_len = check_header(&self.camera, &header, sample.payload().len())?;
+        let seq = header.sequence;
         if seq > self.last_sequence {
             self.dropped += seq - self.last_sequence - 1;
         }
         // A restarted publisher starts again at 1: follow it.
         self.last_sequence = seq;
-        Ok(Some(f(frame)))
+        let (rgb, depth) = sample.payload().split_at(rgb_len);
+        Ok(Some(f(FrameView { header, rgb, depth })))
     }
 }
 
-fn check_header(camera: &str, h: &FrameHeader) -> Result<(), FrameError> {
+/// Checks a header against its payload's length; returns the rgb part's length.
+fn check_header(camera: &str, h: &FrameHeader, payload: usize) -> Result<usize, FrameError> {
     let bad = |reason: String| Err(FrameError::BadFrame { camera: camera.to_owned(), reason });
     if h.magic != FRAME_MAGIC || h.layout_version != LAYOUT_VERSION {
         return bad(format!("magic {:#x} / layout version {} is not ours", h.magic, h.layout_version));
     }
-    let (w, hh) = (h.width as usize, h.height as usize);
-    if w == 0 || hh == 0 || w > FRAME_MAX_WIDTH || hh > FRAME_MAX_HEIGHT {
-        return bad(format!("{w}x{hh} does not fit the layout"));
+    let (w, hh) = (h.width, h.height);
+    if w == 0 || hh == 0 || w > FRAME_MAX_SIDE || hh > FRAME_MAX_SIDE {
+        return bad(format!("{w}x{hh} is not a frame size (1 to {FRAME_MAX_SIDE} pixels a side)"));
     }
-    if h.depth_encoding != DEPTH_U16_MM && h.depth_encoding != DEPTH_F32_M {
-        return bad(format!("unknown depth encoding {}", h.depth_encoding));
+    let depth_bytes = match h.depth_encoding {
+        DEPTH_U16_MM => 2,
+        DEPTH_F32_M => 4,
+        other => return bad(format!("unknown depth encoding {other}")),
+    };
+    let pixels = w as usize * hh as usize;
+    if payload != pixels * (3 + depth_bytes) {
+        return bad(format!(
+            "a {w}x{hh} frame with {depth_bytes}-byte depth needs {} payload bytes, the sample has {payload}",
+            pixels * (3 + depth_bytes)
+        ));
     }
-    Ok(())
+    Ok(pixels * 3)
 }
 
-impl RgbdFrame {
-    /// The frame as the observation assembler keeps it (copies the used pixels into `reuse`'s
-    /// buffers when given). The header must have passed the subscriber's check.
+impl FrameView<'_> {
+    /// The frame as the observation assembler keeps it (copies the pixels into `reuse`'s
+    /// buffers when given).
     pub fn to_frame(&self, received: Nanos, reuse: Option<Frame>) -> Frame {
         let h = &self.header;
-        let pixels = h.width as usize * h.height as usize;
-        let (encoding, stride) = if h.depth_encoding == DEPTH_F32_M {
-            (DepthEncoding::F32Metres, 4)
-        } else {
-            (DepthEncoding::U16Millimetres, 2)
-        };
+        let encoding =
+            if h.depth_encoding == DEPTH_F32_M { DepthEncoding::F32Metres } else { DepthEncoding::U16Millimetres };
         let mut f = reuse.unwrap_or_else(|| Frame {
             camera: 0,
             sequence: 0,
@@ -426,9 +464,9 @@ impl RgbdFrame {
         f.height = h.height;
         f.depth_encoding = encoding;
         f.rgb.clear();
-        f.rgb.extend_from_slice(&self.rgb[..(pixels * 3).min(self.rgb.len())]);
+        f.rgb.extend_from_slice(self.rgb);
         f.depth.clear();
-        f.depth.extend_from_slice(&self.depth[..(pixels * stride).min(self.depth.len())]);
+        f.depth.extend_from_slice(self.depth);
         f
     }
 }
@@ -440,11 +478,37 @@ mod tests {
     #[test]
     fn layout_is_fixed_and_named() {
         assert_eq!(size_of::<FrameHeader>(), 40);
-        assert_eq!(std::mem::offset_of!(RgbdFrame, rgb), 40);
-        assert_eq!(size_of::<RgbdFrame>(), 40 + 256 * 256 * 7);
-        assert_eq!(align_of::<RgbdFrame>(), 8);
+        assert_eq!(align_of::<FrameHeader>(), 8);
+        assert_eq!(frame_capacity(1280, 720), 1280 * 720 * 7);
         let n = service_name("cam_high");
         assert!(n.starts_with("flowactor/frames/cam_high/") && n.len() == "flowactor/frames/cam_high/".len() + 16);
         assert_eq!(event_name("cam_high"), format!("{n}/event"));
+    }
+
+    #[test]
+    fn headers_are_checked_against_the_payload() {
+        let h = FrameHeader {
+            magic: FRAME_MAGIC,
+            layout_version: LAYOUT_VERSION,
+            camera_id: 0,
+            depth_encoding: DEPTH_U16_MM,
+            sequence: 1,
+            capture_time_ns: 0,
+            width: 640,
+            height: 480,
+        };
+        assert_eq!(check_header("c", &h, 640 * 480 * 5).unwrap(), 640 * 480 * 3);
+        let err = check_header("c", &h, 640 * 480 * 5 - 1).unwrap_err().to_string();
+        assert!(err.contains("camera `c`") && err.contains("payload bytes"), "{err}");
+        let f32 = FrameHeader { depth_encoding: DEPTH_F32_M, ..h };
+        assert!(check_header("c", &f32, 640 * 480 * 5).is_err());
+        assert!(
+            check_header("c", &FrameHeader { depth_encoding: 9, ..h }, 0)
+                .unwrap_err()
+                .to_string()
+                .contains("encoding 9")
+        );
+        assert!(check_header("c", &FrameHeader { width: 0, ..h }, 0).is_err());
+        assert!(check_header("c", &FrameHeader { magic: 0, ..h }, 0).unwrap_err().to_string().contains("not ours"));
     }
 }

@@ -299,8 +299,14 @@ pub fn frame_from_images(
     let (wu, hu) = (w as usize, h as usize);
     let mut rgb = Vec::with_capacity(3 * wu * hu);
     for row in color.data.chunks(cstep).take(hu) {
-        for p in row[..wu * bpp].chunks_exact(bpp) {
-            rgb.extend_from_slice(&[p[red], p[1], p[blue]]);
+        let row = &row[..wu * bpp];
+        if (bpp, red) == (3, 0) {
+            // rgb8 already: the row as it is.
+            rgb.extend_from_slice(row);
+        } else {
+            for p in row.chunks_exact(bpp) {
+                rgb.extend_from_slice(&[p[red], p[1], p[blue]]);
+            }
         }
     }
     let mut packed = Vec::with_capacity(dbpp * wu * hu);

@@ -1,0 +1,171 @@
+//! The frames gateway: the drivers' Zenoh camera images, taken once on the robot computer and
+//! served over iceoryx2 shared memory to every local reader.
+//!
+//! What it is for: `flowactor frames-gateway`. Real drivers (realsense2_camera, zed-ros2-wrapper
+//! under rmw_zenoh) publish colour and aligned depth images on Zenoh. With
+//! `transport.shared_memory_frames = true` in the robot file, `run` and `record` read their frames
+//! from iceoryx2 instead, and this gateway is what writes them there: it subscribes to each
+//! camera's two image topics once, pairs each colour image with the newest depth image captured
+//! within the alignment tolerance, converts the pair with the same [`frame_from_images`] the Zenoh
+//! path uses (every encoding and resolution the bridge takes) and publishes it into that camera's
+//! frame service, sized from the robot file's camera. Each further local reader then costs one
+//! read of shared memory instead of another Zenoh subscription and decode.
+//!
+//! What it must never do: publish a colour image without a depth image that goes with it, or stop
+//! on one bad image (bad images are counted, and the last reason kept, per camera).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use flowactor_runtime::config::robot::CameraConfig;
+
+use crate::clock::{Clock, MonotonicClock, Nanos};
+use crate::codecs::{Header, Image};
+use crate::transport::frames::{FrameData, FrameError, FramePublisher};
+use crate::transport::robot_io::frame_from_images;
+use crate::transport::zenoh_io::{Keys, LatestSubscriber, ZenohError};
+
+/// How the gateway runs.
+#[derive(Debug, Clone)]
+pub struct GatewaySettings {
+    /// The largest capture-time gap between a colour image and its depth image.
+    pub alignment: Nanos,
+    /// Stop after this many frames in all (None: until stopped).
+    pub max_frames: Option<u64>,
+    /// Stop after this long (None: until stopped).
+    pub max_duration: Option<Duration>,
+}
+
+/// Per camera, in the robot file's order.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GatewayProgress {
+    /// Frames published into shared memory.
+    pub published: Vec<u64>,
+    /// Colour images with no depth image within the alignment tolerance (yet).
+    pub unpaired: Vec<u64>,
+    /// Image pairs refused (encoding, size, padding), and the newest reason.
+    pub refused: Vec<u64>,
+    pub last_refusal: Vec<Option<String>>,
+}
+
+impl GatewayProgress {
+    fn total(&self) -> u64 {
+        self.published.iter().sum()
+    }
+}
+
+/// The gateway could not start or lost its transport.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum GatewayError {
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
+    #[error(transparent)]
+    Frames(#[from] FrameError),
+    #[error("no camera to serve")]
+    NoCamera,
+}
+
+struct Camera {
+    color: LatestSubscriber<Image>,
+    depth: LatestSubscriber<Image>,
+    publisher: FramePublisher,
+    seen_color: u64,
+    /// The colour image last counted as unpaired (counted once, however long it waits).
+    unpaired_color: u64,
+}
+
+fn stamp_ns(h: &Header) -> i64 {
+    i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec)
+}
+
+/// Serves `cameras` (a robot file's, in its order: the index is each frame's camera id) until
+/// `stop` is set or a limit is reached, with the drivers' topics under `keys` (the robot file's
+/// key style and the drivers' type-hash mode); `progress` is called about ten times a second and
+/// once at the end.
+pub fn run(
+    cameras: &[CameraConfig],
+    keys: &Keys,
+    session: &zenoh::Session,
+    settings: &GatewaySettings,
+    stop: &AtomicBool,
+    progress: &mut dyn FnMut(&GatewayProgress),
+) -> Result<GatewayProgress, GatewayError> {
+    if cameras.is_empty() {
+        return Err(GatewayError::NoCamera);
+    }
+    let configs = cameras;
+    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
+    let mut cameras = Vec::with_capacity(configs.len());
+    for (i, c) in configs.iter().enumerate() {
+        cameras.push(Camera {
+            color: LatestSubscriber::declare(session, keys, &c.topics.color, clock.clone())?,
+            depth: LatestSubscriber::declare(session, keys, &c.topics.depth, clock.clone())?,
+            publisher: FramePublisher::create(&c.name, u32::try_from(i).unwrap_or(u32::MAX), c.width, c.height)?,
+            seen_color: 0,
+            unpaired_color: 0,
+        });
+    }
+    let n = cameras.len();
+    let mut p = GatewayProgress {
+        published: vec![0; n],
+        unpaired: vec![0; n],
+        refused: vec![0; n],
+        last_refusal: vec![None; n],
+    };
+    let start = Instant::now();
+    let mut last_report = start;
+    while !stop.load(Ordering::Relaxed)
+        && settings.max_frames.is_none_or(|m| p.total() < m)
+        && settings.max_duration.is_none_or(|d| start.elapsed() < d)
+    {
+        let mut busy = false;
+        for (i, cam) in cameras.iter_mut().enumerate() {
+            let cfg = &configs[i];
+            let index = u16::try_from(i).unwrap_or(u16::MAX);
+            // The colour image and the newest depth image that goes with it become a frame.
+            let paired = cam.color.latest().read_if_newer(cam.seen_color, |c| {
+                cam.depth
+                    .latest()
+                    .read_if_newer(0, |d| {
+                        (stamp_ns(&c.message.header).abs_diff(stamp_ns(&d.message.header)) <= settings.alignment)
+                            .then(|| frame_from_images(index, cfg, &c.message, &d.message, c.received.max(d.received)))
+                    })
+                    .and_then(|(_, frame)| frame)
+            });
+            let Some((seq, frame)) = paired else { continue };
+            match frame {
+                // Not consumed: the next depth image may still pair with this colour image.
+                None => {
+                    if cam.unpaired_color != seq {
+                        cam.unpaired_color = seq;
+                        p.unpaired[i] += 1;
+                    }
+                }
+                Some(Err(e)) => {
+                    busy = true;
+                    cam.seen_color = seq;
+                    p.refused[i] += 1;
+                    p.last_refusal[i] = Some(e.to_string());
+                }
+                Some(Ok(frame)) => {
+                    busy = true;
+                    cam.seen_color = seq;
+                    cam.publisher.publish(&FrameData::of_frame(&frame, frame.stamp))?;
+                    p.published[i] += 1;
+                }
+            }
+        }
+        if last_report.elapsed() >= Duration::from_millis(100) {
+            last_report = Instant::now();
+            progress(&p);
+        }
+        if !busy {
+            // Zenoh delivers on its own threads; a millisecond's poll adds at most that to a frame.
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    progress(&p);
+    Ok(p)
+}
