@@ -120,7 +120,9 @@ fn an_execution_flag_out_of_range_is_refused_by_name_before_anything_runs() {
             .unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{flag} {value} was accepted");
-        assert!(stderr.contains(flag) && stderr.lines().count() == 1, "{flag} {value}: {stderr}");
+        // One error line naming the flag (clap adds its `--help` hint after the values it parses).
+        let errors: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error")).collect();
+        assert!(errors.len() == 1 && errors[0].contains(flag), "{flag} {value}: {stderr}");
     }
 }
 
