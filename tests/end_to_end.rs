@@ -221,7 +221,13 @@ fn scenario(engine: &str) {
     assert!(accepted >= 1, "the control loop accepted the artifact's chunks");
     // Accepted chunks are not enough: the loop must have been in `run` (commands from the policy,
     // not holds) for a part of the episode.
-    assert!(ran >= 3, "the policy drove the arms: {ran} of {} status lines said state=run", statuses.len());
+    let holds: std::collections::BTreeSet<&str> =
+        statuses.iter().filter_map(|s| s.split_whitespace().find(|w| w.starts_with("reasons="))).collect();
+    assert!(
+        ran >= 3,
+        "the policy drove the arms: {ran} of {} status lines said state=run (hold reasons: {holds:?})",
+        statuses.len()
+    );
     let final_status = statuses.last().unwrap();
     assert!(final_status.contains("state=hold") && final_status.contains("shutdown"), "{final_status}");
     let recorded = flowactor_runtime::episode::EpisodeStore::open(&recording).unwrap();
