@@ -184,7 +184,7 @@ pub fn frames_gateway(a: &GatewayArgs) -> Result<()> {
     pb.finish_and_clear();
     for (i, name) in names.iter().enumerate() {
         println!(
-            "{name}: {} frames served, {} colour images without depth within {} ms, {} refused{}",
+            "{name}: {} frames served, {} colour images never paired with a depth image within {} ms, {} refused{}",
             p.published[i],
             p.unpaired[i],
             a.alignment_ms,

@@ -42,7 +42,8 @@ pub struct GatewaySettings {
 pub struct GatewayProgress {
     /// Frames published into shared memory.
     pub published: Vec<u64>,
-    /// Colour images with no depth image within the alignment tolerance (yet).
+    /// Colour images superseded by a newer one before a depth image within the alignment
+    /// tolerance arrived: never served.
     pub unpaired: Vec<u64>,
     /// Image pairs refused (encoding, size, padding), and the newest reason.
     pub refused: Vec<u64>,
@@ -72,8 +73,8 @@ struct Camera {
     depth: LatestSubscriber<Image>,
     publisher: FramePublisher,
     seen_color: u64,
-    /// The colour image last counted as unpaired (counted once, however long it waits).
-    unpaired_color: u64,
+    /// The colour image waiting for its depth image (0: none).
+    waiting: u64,
 }
 
 fn stamp_ns(h: &Header) -> i64 {
@@ -104,7 +105,7 @@ pub fn run(
             depth: LatestSubscriber::declare(session, keys, &c.topics.depth, clock.clone())?,
             publisher: FramePublisher::create(&c.name, u32::try_from(i).unwrap_or(u32::MAX), c.width, c.height)?,
             seen_color: 0,
-            unpaired_color: 0,
+            waiting: 0,
         });
     }
     let n = cameras.len();
@@ -135,14 +136,14 @@ pub fn run(
                     .and_then(|(_, frame)| frame)
             });
             let Some((seq, frame)) = paired else { continue };
+            if cam.waiting != 0 && cam.waiting != seq {
+                // A newer colour image came before the waiting one found its depth image.
+                p.unpaired[i] += 1;
+            }
+            cam.waiting = 0;
             match frame {
                 // Not consumed: the next depth image may still pair with this colour image.
-                None => {
-                    if cam.unpaired_color != seq {
-                        cam.unpaired_color = seq;
-                        p.unpaired[i] += 1;
-                    }
-                }
+                None => cam.waiting = seq,
                 Some(Err(e)) => {
                     busy = true;
                     cam.seen_color = seq;
