@@ -28,6 +28,9 @@ use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
 use support::{free_port, root, temp};
 use zenoh::Wait;
 
+/// (arm index, joint-group values) as the arms received them.
+type Commands = Arc<Mutex<Vec<(usize, Vec<f32>)>>>;
+
 /// One simulator at a time: each renders 640x480 on the CPU.
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -138,7 +141,7 @@ fn scenario(shared_memory: bool) {
     })
     .unwrap();
     let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
-    let commands: Arc<Mutex<Vec<(usize, Vec<f32>)>>> = Arc::default();
+    let commands: Commands = Arc::default();
     let statuses: Arc<Mutex<Vec<String>>> = Arc::default();
     let mut subs = Vec::new();
     for (i, arm) in robot.arms.iter().enumerate() {
