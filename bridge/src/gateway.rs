@@ -6,7 +6,7 @@
 //! `transport.shared_memory_frames = true` in the robot file, `run` and `record` read their frames
 //! from iceoryx2 instead, and this gateway is what writes them there: it subscribes to each
 //! camera's two image topics once, pairs each colour image with the newest depth image captured
-//! within the alignment tolerance, converts the pair with the same [`frame_from_images`] the Zenoh
+//! within the alignment tolerance, converts the pair with the same [`frame_from_images`](crate::transport::robot_io::frame_from_images) the Zenoh
 //! path uses (every encoding and resolution the bridge takes) and publishes it into that camera's
 //! frame service, sized from the robot file's camera. Each further local reader then costs one
 //! read of shared memory instead of another Zenoh subscription and decode.
@@ -21,9 +21,9 @@ use std::time::{Duration, Instant};
 use flowactor_runtime::config::robot::CameraConfig;
 
 use crate::clock::{Clock, MonotonicClock, Nanos};
-use crate::codecs::{Header, Image};
+use crate::codecs::Image;
 use crate::transport::frames::{FrameData, FrameError, FramePublisher};
-use crate::transport::robot_io::frame_from_images;
+use crate::transport::robot_io::pair_newest;
 use crate::transport::zenoh_io::{Keys, LatestSubscriber, ZenohError};
 
 /// How the gateway runs.
@@ -77,10 +77,6 @@ struct Camera {
     waiting: u64,
 }
 
-fn stamp_ns(h: &Header) -> i64 {
-    i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec)
-}
-
 /// Serves `cameras` (a robot file's, in its order: the index is each frame's camera id) until
 /// `stop` is set or a limit is reached, with the drivers' topics under `keys` (the robot file's
 /// key style and the drivers' type-hash mode); `progress` is called about ten times a second and
@@ -125,16 +121,8 @@ pub fn run(
         for (i, cam) in cameras.iter_mut().enumerate() {
             let cfg = &configs[i];
             let index = u16::try_from(i).unwrap_or(u16::MAX);
-            // The colour image and the newest depth image that goes with it become a frame.
-            let paired = cam.color.latest().read_if_newer(cam.seen_color, |c| {
-                cam.depth
-                    .latest()
-                    .read_if_newer(0, |d| {
-                        (stamp_ns(&c.message.header).abs_diff(stamp_ns(&d.message.header)) <= settings.alignment)
-                            .then(|| frame_from_images(index, cfg, &c.message, &d.message, c.received.max(d.received)))
-                    })
-                    .and_then(|(_, frame)| frame)
-            });
+            let paired =
+                pair_newest(cam.color.latest(), cam.depth.latest(), cam.seen_color, settings.alignment, index, cfg);
             let Some((seq, frame)) = paired else { continue };
             if cam.waiting != 0 && cam.waiting != seq {
                 // A newer colour image came before the waiting one found its depth image.

@@ -41,7 +41,7 @@ use crate::observation::{
 use crate::safety::SafetyError;
 use crate::transport::command_link::CommandLink;
 use crate::transport::frames::FrameSubscriber;
-use crate::transport::robot_io::{RobotIo, frame_from_images};
+use crate::transport::robot_io::{RobotIo, pair_newest};
 use crate::transport::zenoh_io::{Keys, ZenohError};
 
 /// Settings the robot file has no keys for yet.
@@ -152,20 +152,7 @@ fn zenoh_feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
         feed_joints(asm, &joints, &arms_cfg, &mut seen_joints);
         for (i, (color, depth)) in cams.iter().enumerate() {
             let index = u16::try_from(i).unwrap_or(u16::MAX);
-            // The colour image and the newest depth image that goes with it, if captured close
-            // enough, become a frame straight from the subscribers' slots: one copy.
-            let paired = color.read_if_newer(seen_color[i], |c| {
-                depth
-                    .read_if_newer(0, |d| {
-                        let stamp = |h: &crate::codecs::Header| {
-                            i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec)
-                        };
-                        (stamp(&c.message.header).abs_diff(stamp(&d.message.header)) <= alignment).then(|| {
-                            frame_from_images(index, &cams_cfg[i], &c.message, &d.message, c.received.max(d.received))
-                        })
-                    })
-                    .and_then(|(_, frame)| frame)
-            });
+            let paired = pair_newest(color, depth, seen_color[i], alignment, index, &cams_cfg[i]);
             let Some((s, Some(frame))) = paired else { continue };
             seen_color[i] = s;
             if let Ok(frame) = frame {

@@ -18,10 +18,11 @@ use flowactor_runtime::config::robot::{CameraConfig, DepthEncoding, KeyStyle, Ro
 
 use super::command_link::CommandSink;
 use super::graph::{Endpoint, EndpointKind, GraphTokens};
-use super::zenoh_io::{Delivery, Keys, LatestSubscriber, RosPublisher, ZenohError};
+use super::zenoh_io::{Delivery, Keys, LatestSubscriber, Received, RosPublisher, ZenohError};
 use crate::clock::{Clock, Nanos};
 use crate::codecs::{BoolMsg, CameraInfo, Image, JointGroupCommand, JointSingleCommand, JointState, StringMsg};
 use crate::control::{ArmCommand, Enable, Status, status_text};
+use crate::handoff::Latest;
 use crate::observation::Frame;
 
 /// Our status/heartbeat topic: one `std_msgs/String` line per control tick.
@@ -222,6 +223,30 @@ pub struct ImageError {
 /// Seconds and nanoseconds of a ROS stamp as nanoseconds (negative stamps read as 0).
 fn stamp_ns(h: &crate::codecs::Header) -> Nanos {
     (i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec)).max(0) as Nanos
+}
+
+/// The newest colour image newer than `seen_color`, paired with the newest depth image captured
+/// within `alignment` of it and converted by [`frame_from_images`], straight from the
+/// subscribers' slots (one copy). `None`: no new colour image. `Some((seq, None))`: a new colour
+/// image (sequence `seq`) without a depth image close enough yet; the caller keeps `seen_color`
+/// so the next depth image may still pair with it. What the run's Zenoh feed and the frames
+/// gateway share.
+pub fn pair_newest(
+    color: &Latest<Received<Image>>,
+    depth: &Latest<Received<Image>>,
+    seen_color: u64,
+    alignment: Nanos,
+    index: u16,
+    cfg: &CameraConfig,
+) -> Option<(u64, Option<Result<Frame, ImageError>>)> {
+    color.read_if_newer(seen_color, |c| {
+        depth
+            .read_if_newer(0, |d| {
+                (stamp_ns(&c.message.header).abs_diff(stamp_ns(&d.message.header)) <= alignment)
+                    .then(|| frame_from_images(index, cfg, &c.message, &d.message, c.received.max(d.received)))
+            })
+            .and_then(|(_, frame)| frame)
+    })
 }
 
 /// Colour encodings drivers publish (realsense2_camera: rgb8; zed-ros2-wrapper: bgra8; others
