@@ -12,20 +12,19 @@ mod support;
 
 use std::io::Read;
 use std::process::{Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use burn::tensor::Device;
-use flowactor_bridge::codecs::{BoolMsg, JointGroupCommand, JointSingleCommand, RosMessage, StringMsg, TypeHashMode};
+use flowactor_bridge::codecs::{JointGroupCommand, JointSingleCommand, RosMessage, StringMsg, TypeHashMode};
 use flowactor_bridge::kinematics::ArmKinematics;
 use flowactor_bridge::safety::MAX_DT;
-use flowactor_bridge::transport::robot_io::{ENABLE_TOPIC, STATUS_TOPIC};
-use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher};
+use flowactor_bridge::transport::robot_io::STATUS_TOPIC;
+use flowactor_bridge::transport::zenoh_io::Keys;
 use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::export;
 use flowactor_runtime::config::{PolicyConfig, load};
-use support::{free_port, root, session, sim_robot, temp, write_episode};
+use support::{Operator, field, free_port, root, session, sim_robot, temp, write_episode};
 use zenoh::Wait;
 
 /// (arm, joint-group command) in arrival order.
@@ -120,18 +119,7 @@ fn scenario(engine: &str) {
             .wait()
             .unwrap(),
     );
-    let operator_done = Arc::new(AtomicBool::new(false));
-    let operator = {
-        let (done, observer, keys) = (operator_done.clone(), observer.clone(), keys);
-        std::thread::spawn(move || {
-            let mut enable =
-                RosPublisher::<BoolMsg>::declare(&observer, &keys, ENABLE_TOPIC, 1, Delivery::Block).unwrap();
-            while !done.load(Ordering::Acquire) {
-                enable.publish(&BoolMsg { data: true }, 0).unwrap();
-                std::thread::sleep(Duration::from_millis(50));
-            }
-        })
-    };
+    let mut operator = Operator::start(&observer, keys);
 
     // The drivers' stand-in: 50 frames at 50 Hz, played 4 times (4 s).
     let replay = Command::new(env!("CARGO_BIN_EXE_flowactor"))
@@ -164,15 +152,9 @@ fn scenario(engine: &str) {
     run.stdout.take().unwrap().read_to_string(&mut run_out).unwrap();
     assert!(status.success(), "flowactor run exited with {status:?}: {run_out}");
     std::thread::sleep(Duration::from_millis(200));
-    operator_done.store(true, Ordering::Release);
-    operator.join().unwrap();
+    operator.stop();
     drop(subs);
 
-    let field = |line: &str, key: &str| -> u64 {
-        line.split_whitespace()
-            .find_map(|kv| kv.strip_prefix(&format!("{key}=")).and_then(|v| v.parse().ok()))
-            .unwrap_or_else(|| panic!("no {key} in `{line}`"))
-    };
     let report = run_out.lines().find(|l| l.starts_with("ticks=")).unwrap_or_else(|| panic!("no report: {run_out}"));
     eprintln!("flowactor run ({engine}): {report}");
     assert!(field(report, "policy_steps") >= 1, "the artifact ran: {report}");

@@ -15,17 +15,16 @@ mod support;
 
 use std::io::Read;
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use flowactor_bridge::codecs::{BoolMsg, JointGroupCommand, RosMessage, StringMsg, TypeHashMode};
+use flowactor_bridge::codecs::{JointGroupCommand, RosMessage, StringMsg, TypeHashMode};
 use flowactor_bridge::kinematics::ArmKinematics;
 use flowactor_bridge::safety::MAX_DT;
-use flowactor_bridge::transport::robot_io::{ENABLE_TOPIC, STATUS_TOPIC};
-use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher, open_session};
+use flowactor_bridge::transport::robot_io::STATUS_TOPIC;
+use flowactor_bridge::transport::zenoh_io::{Keys, open_session};
 use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
-use support::{free_port, root, temp};
+use support::{Operator, field, free_port, root, temp};
 use zenoh::Wait;
 
 /// (arm index, joint-group values) as the arms received them.
@@ -74,12 +73,6 @@ fn realsense_robot(shared_memory: bool, dir: &std::path::Path) -> std::path::Pat
     let path = dir.join(if shared_memory { "realsense-shm.toml" } else { "realsense.toml" });
     std::fs::write(&path, t).unwrap();
     path
-}
-
-fn field(line: &str, key: &str) -> u64 {
-    line.split_whitespace()
-        .find_map(|kv| kv.strip_prefix(&format!("{key}=")).and_then(|v| v.parse().ok()))
-        .unwrap_or_else(|| panic!("no {key} in `{line}`"))
 }
 
 fn scenario(shared_memory: bool) {
@@ -164,18 +157,7 @@ fn scenario(shared_memory: bool) {
             .wait()
             .unwrap(),
     );
-    let done = Arc::new(AtomicBool::new(false));
-    let operator = {
-        let (done, observer) = (done.clone(), observer.clone());
-        std::thread::spawn(move || {
-            let mut enable =
-                RosPublisher::<BoolMsg>::declare(&observer, &keys, ENABLE_TOPIC, 1, Delivery::Block).unwrap();
-            while !done.load(Ordering::Acquire) {
-                enable.publish(&BoolMsg { data: true }, 0).unwrap();
-                std::thread::sleep(Duration::from_millis(50));
-            }
-        })
-    };
+    let mut operator = Operator::start(&observer, keys);
 
     let deadline = Instant::now() + Duration::from_secs(90);
     let status = loop {
@@ -185,8 +167,7 @@ fn scenario(shared_memory: bool) {
         assert!(Instant::now() < deadline, "flowactor run did not end after its 25 s");
         std::thread::sleep(Duration::from_millis(50));
     };
-    done.store(true, Ordering::Release);
-    operator.join().unwrap();
+    operator.stop();
     let mut out = String::new();
     run.0.stdout.take().unwrap().read_to_string(&mut out).unwrap();
     assert!(status.success(), "flowactor run exited with {status:?}: {out}");

@@ -77,3 +77,43 @@ pub fn write_episode(path: &Path, robot: &RobotConfig, frames: usize, fps: f64) 
     }
     writer.end_episode().unwrap();
 }
+
+/// The operator's dead-man switch: `true` on the enable topic every 50 ms until stopped.
+pub struct Operator {
+    done: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Operator {
+    pub fn start(session: &zenoh::Session, keys: flowactor_bridge::transport::zenoh_io::Keys) -> Self {
+        use flowactor_bridge::codecs::BoolMsg;
+        use flowactor_bridge::transport::robot_io::ENABLE_TOPIC;
+        use flowactor_bridge::transport::zenoh_io::{Delivery, RosPublisher};
+        let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (d, session) = (done.clone(), session.clone());
+        let thread = std::thread::spawn(move || {
+            let mut enable =
+                RosPublisher::<BoolMsg>::declare(&session, &keys, ENABLE_TOPIC, 1, Delivery::Block).unwrap();
+            while !d.load(std::sync::atomic::Ordering::Acquire) {
+                enable.publish(&BoolMsg { data: true }, 0).unwrap();
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+        });
+        Self { done, thread: Some(thread) }
+    }
+
+    /// Stops enabling and waits for the thread.
+    pub fn stop(&mut self) {
+        self.done.store(true, std::sync::atomic::Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            t.join().unwrap();
+        }
+    }
+}
+
+/// The number after `key=` in `flowactor run`'s report line.
+pub fn field(line: &str, key: &str) -> u64 {
+    line.split_whitespace()
+        .find_map(|kv| kv.strip_prefix(&format!("{key}=")).and_then(|v| v.parse().ok()))
+        .unwrap_or_else(|| panic!("no {key} in `{line}`"))
+}
