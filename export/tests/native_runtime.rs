@@ -135,8 +135,18 @@ fn native_plan_matches_tract_and_burn_on_every_stage() {
 
 #[test]
 fn reference_case_survives_import_export_and_the_native_plan() {
-    let case = ReferenceCase::load(&Device::flex());
-    let dir = temp("reference");
+    reference_case_on_the_native_plan("cam1-keypose");
+}
+
+#[test]
+fn single_arm_reference_case_survives_import_export_and_the_native_plan() {
+    reference_case_on_the_native_plan("uni1-keypose");
+}
+
+/// The official case `name` imported, exported to an artifact and run on the native plan.
+fn reference_case_on_the_native_plan(name: &str) {
+    let case = ReferenceCase::load(name, &Device::flex());
+    let dir = temp(name);
     export(&case.model, &case.cfg, 12, &dir).unwrap();
     let inputs = case.inputs();
     let mut policy = native(&dir, 2);
@@ -152,10 +162,15 @@ fn reference_case_survives_import_export_and_the_native_plan() {
         }
     }
     let e_traj = rel_l2(&traj, &reference);
-    println!("native vs official: scene_feats {e_scene:.2e}, output.trajectory {e_traj:.2e}");
+    println!("{name}: native vs official: scene_feats {e_scene:.2e}, output.trajectory {e_traj:.2e}");
     println!("macs per step {:?}, plan sizes {:?}", policy.macs_per_step(), policy.plan_sizes());
     assert!(e_scene < 1e-4, "scene_feats {e_scene:.3e}");
-    assert!(e_traj < 1e-4, "output.trajectory {e_traj:.3e}");
+    // On its own density-biased sample: tokens at the selection boundary are decided by f32
+    // rounding, and on uni1-keypose three of 256 differ from the official sample, which moves
+    // the trajectory to about 1.4e-4 (reference_parity checks the rollout on the official sample
+    // within 1e-4). cam1-keypose holds 1e-4.
+    let bound = if name == "cam1-keypose" { 1e-4 } else { 5e-4 };
+    assert!(e_traj < bound, "output.trajectory {e_traj:.3e} (bound {bound:e})");
 }
 
 #[test]

@@ -46,9 +46,19 @@ fn compact_model_matches_burn_on_tract() {
 
 #[test]
 fn reference_case_survives_import_export_and_tract() {
-    let case = ReferenceCase::load(&Device::flex());
+    reference_case_on_tract("cam1-keypose");
+}
+
+#[test]
+fn single_arm_reference_case_survives_import_export_and_tract() {
+    reference_case_on_tract("uni1-keypose");
+}
+
+/// The official case `name` imported, exported to an artifact and run on tract.
+fn reference_case_on_tract(name: &str) {
+    let case = ReferenceCase::load(name, &Device::flex());
     let (model, cfg) = (&case.model, &case.cfg);
-    let dir = temp("artifact-reference");
+    let dir = temp(&format!("artifact-{name}"));
     export(model, cfg, 12, &dir).unwrap();
     let inputs = case.inputs();
     let get = |n: &str| case.get(n);
@@ -64,12 +74,17 @@ fn reference_case_survives_import_export_and_tract() {
         }
     }
     let e_traj = rel_l2(&traj, &reference);
-    println!("tract vs official: scene_feats {e_scene:.2e}, output.trajectory {e_traj:.2e}");
+    println!("{name}: tract vs official: scene_feats {e_scene:.2e}, output.trajectory {e_traj:.2e}");
     for (what, err) in &report.comparison.as_ref().unwrap().errors {
         println!("tract vs Burn: {what:<30} {err:.2e}");
     }
     assert!(e_scene < 1e-4, "scene_feats {e_scene:.3e}");
-    assert!(e_traj < 1e-4, "output.trajectory {e_traj:.3e}");
+    // On its own density-biased sample: tokens at the selection boundary are decided by f32
+    // rounding, and on uni1-keypose three of 256 differ from the official sample, which moves
+    // the trajectory to about 1.4e-4 (reference_parity checks the rollout on the official sample
+    // within 1e-4). cam1-keypose holds 1e-4.
+    let bound = if name == "cam1-keypose" { 1e-4 } else { 5e-4 };
+    assert!(e_traj < bound, "output.trajectory {e_traj:.3e} (bound {bound:e})");
 }
 
 /// Exports a compact artifact, lets `corrupt` damage it, and returns the check's error message.

@@ -34,7 +34,8 @@ pub fn seeded_model(cfg: &PolicyConfig, seed: u64, device: &Device) -> FlowMatch
     FlowMatchActor::random(cfg, ([-0.5, 0.0, 0.0], [0.5, 1.0, 0.6]), device)
 }
 
-/// `cam1-keypose`: the imported PerAct2 1-camera model, its config, and every case tensor.
+/// A case of shared/fixtures/3dfa-reference (one camera): the imported PerAct2-size model, its
+/// config, and every case tensor.
 pub struct ReferenceCase {
     pub model: FlowMatchActor,
     pub cfg: PolicyConfig,
@@ -42,12 +43,15 @@ pub struct ReferenceCase {
 }
 
 impl ReferenceCase {
-    pub fn load(device: &Device) -> Self {
+    /// `name`: `cam1-keypose` (two arms) or `uni1-keypose` (one arm).
+    pub fn load(name: &str, device: &Device) -> Self {
         let shared =
             std::env::var_os("FLOWACTOR_SHARED").map(PathBuf::from).unwrap_or_else(|| root().join("../shared"));
-        let dir = shared.join("fixtures/3dfa-reference/cam1-keypose");
+        let dir = shared.join("fixtures/3dfa-reference").join(name);
         let mut cfg = config("peract2");
         cfg.cameras = vec!["front".into()];
+        let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("meta.json")).unwrap()).unwrap();
+        cfg.nhand = meta["config"]["nhand"].as_u64().unwrap() as usize;
         let model = {
             let _one = DRAWS.lock().unwrap_or_else(|e| e.into_inner());
             FlowMatchActor::from_checkpoint(&cfg, Checkpoint::from_pth(dir.join("checkpoint.pth")).unwrap(), device)
