@@ -255,7 +255,7 @@ impl ArtifactPolicy {
 impl ChunkSource for ArtifactPolicy {
     fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
         if obs.history.len() != self.nhist {
-            return Err(PolicyError(format!(
+            return Err(PolicyError::new(format_args!(
                 "observation has {} history entries, the policy takes {}",
                 obs.history.len(),
                 self.nhist
@@ -276,10 +276,12 @@ impl ChunkSource for ArtifactPolicy {
         }
         // Depth bytes to typed pixels first; the frames below borrow them.
         for (ci, cam) in self.cameras.iter().enumerate() {
-            let f =
-                obs.frames.get(cam.robot_index).ok_or_else(|| PolicyError(format!("no frame of `{}`", cam.name)))?;
+            let f = obs
+                .frames
+                .get(cam.robot_index)
+                .ok_or_else(|| PolicyError::new(format_args!("no frame of `{}`", cam.name)))?;
             if (f.width, f.height) != cam.size {
-                return Err(PolicyError(format!(
+                return Err(PolicyError::new(format_args!(
                     "camera `{}`: a {}x{} frame, but the robot file's camera is {}x{} (its intrinsics are for that size)",
                     cam.name, f.width, f.height, cam.size.0, cam.size.1
                 )));
@@ -299,14 +301,16 @@ impl ChunkSource for ArtifactPolicy {
         }
         let mut frames: heapless::Vec<CameraFrame<'_>, MAX_CAMERAS> = heapless::Vec::new();
         for (ci, cam) in self.cameras.iter().enumerate() {
-            let f =
-                obs.frames.get(cam.robot_index).ok_or_else(|| PolicyError(format!("no frame of `{}`", cam.name)))?;
+            let f = obs
+                .frames
+                .get(cam.robot_index)
+                .ok_or_else(|| PolicyError::new(format_args!("no frame of `{}`", cam.name)))?;
             let pose = match cam.mount_arm {
                 Some(a) => {
                     let hand = obs
                         .hands
                         .get(a)
-                        .ok_or_else(|| PolicyError(format!("no pose of the arm carrying `{}`", cam.name)))?;
+                        .ok_or_else(|| PolicyError::new(format_args!("no pose of the arm carrying `{}`", cam.name)))?;
                     hand.pose * cam.camera_to_mount
                 }
                 None => cam.camera_to_mount,
@@ -324,10 +328,10 @@ impl ChunkSource for ArtifactPolicy {
                 intrinsics: cam.intrinsics,
                 camera_to_world: std::array::from_fn(|r| std::array::from_fn(|c| pose[(r, c)] as f32)),
             };
-            frames.push(frame).map_err(|_| PolicyError(format!("more than {MAX_CAMERAS} cameras")))?;
+            frames.push(frame).map_err(|_| PolicyError::new(format_args!("more than {MAX_CAMERAS} cameras")))?;
         }
         let robs = RuntimeObservation { cameras: &frames, proprioception: &self.proprio, instruction: &self.text };
-        self.policy.step(&robs, &mut self.chunk).map_err(|e| PolicyError(e.to_string()))?;
+        self.policy.step(&robs, &mut self.chunk).map_err(PolicyError::new)?;
         let mut actions = heapless::Vec::new();
         for t in 0..self.chunk.horizon() {
             let mut a = [HandAction { position: [0.0; 3], rotation_xyzw: [0.0, 0.0, 0.0, 1.0], gripper_openness: 0.0 };
@@ -338,7 +342,9 @@ impl ChunkSource for ArtifactPolicy {
                 out.rotation_xyzw = [v[3], v[4], v[5], v[6]].map(f64::from);
                 out.gripper_openness = f64::from(v[7]);
             }
-            actions.push(a).map_err(|_| PolicyError(format!("trajectory longer than {MAX_HORIZON} steps")))?;
+            actions
+                .push(a)
+                .map_err(|_| PolicyError::new(format_args!("trajectory longer than {MAX_HORIZON} steps")))?;
         }
         Ok(TimedChunk { observation_time: obs.time, step: self.chunk_step, hands: self.nhand, actions })
     }

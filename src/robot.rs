@@ -339,6 +339,9 @@ pub fn run(a: &RunArgs) -> Result<()> {
         report.chunks_accepted,
         report.chunks_refused
     );
+    if let Some(e) = &report.last_policy_error {
+        println!("last policy error ({} in all): {}", report.policy_errors, e.message());
+    }
     match recorded {
         None => {}
         Some(Ok(Ok(r))) => println!("recorded {} frames into {}", r.progress.flushed, r.out.display()),

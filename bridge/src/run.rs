@@ -60,7 +60,7 @@ pub struct RunSettings {
 }
 
 /// What a run did.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct RunReport {
     pub ticks: u64,
     pub held_ticks: u64,
@@ -74,6 +74,8 @@ pub struct RunReport {
     pub chunks_refused: u64,
     pub policy_steps: u64,
     pub policy_errors: u64,
+    /// Why the latest failed policy step failed.
+    pub last_policy_error: Option<crate::control::PolicyError>,
 }
 
 /// The loop could not start.
@@ -326,6 +328,8 @@ pub fn run(
     report.chunks_refused = s.chunks_refused;
     report.policy_steps = worker.stats().steps.load(Ordering::Relaxed);
     report.policy_errors = worker.stats().errors.load(Ordering::Relaxed);
+    report.last_policy_error =
+        worker.stats().last_error.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
     // The last tick held: the arms keep their measured position as the goal.
     Ok(report)
 }

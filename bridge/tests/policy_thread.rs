@@ -41,7 +41,7 @@ impl ChunkSource for SlowPolicy {
             step[i] = HandAction::from_hand_pose(h);
         }
         for _ in 0..30 {
-            actions.push(step).map_err(|_| PolicyError("horizon".into()))?;
+            actions.push(step).map_err(|_| PolicyError::new("horizon"))?;
         }
         Ok(TimedChunk { observation_time: obs.time, step: 20 * MS, hands: 2, actions })
     }

@@ -46,7 +46,7 @@ impl ChunkSource for Lift {
                 h.position[2] += 0.02 * f64::from(i) / 20.0;
                 h.gripper_openness = 0.8;
             }
-            actions.push(step).map_err(|_| PolicyError("horizon".into()))?;
+            actions.push(step).map_err(|_| PolicyError::new("horizon"))?;
         }
         Ok(TimedChunk { observation_time: obs.time, step: 20 * MS, hands: 2, actions })
     }

@@ -1,6 +1,7 @@
-//! Zero heap allocations in `Policy::step` after load, on the native plan, counted over every
-//! thread that works for the step (the caller and the plan's pool, which carries the counting
-//! flag to its workers) by the counting global allocator.
+//! Zero heap allocations in `Policy::step` after load, from the first step on and in failing
+//! steps, on the native plan, counted over every thread that works for the step (the caller and
+//! the plan's pool, which carries the counting flag to its workers) by the counting global
+//! allocator.
 
 #![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
 
@@ -9,7 +10,7 @@ mod onnx_support;
 use burn::tensor::Device;
 use flowactor_export::onnx::export;
 use flowactor_runtime::alloc_counter::{CountingAllocator, count};
-use flowactor_runtime::{ActionChunk, Observation, Policy, RuntimeOptions};
+use flowactor_runtime::{ActionChunk, CameraFrame, Observation, Policy, RuntimeOptions, StepError};
 use onnx_support::{Scene, config, seeded_model};
 
 #[global_allocator]
@@ -37,12 +38,43 @@ fn steps_without_allocation(name: &str, cameras: usize, steps: usize) {
     let frames = scene.frames(&m);
     let obs = Observation { cameras: &frames, proprioception: &scene.proprio, instruction: &scene.text };
     let mut chunk = ActionChunk::for_policy(&policy);
-    // The first step may touch lazily created thread-locals; everything after it must be flat.
-    policy.step(&obs, &mut chunk).unwrap();
+    // From the very first step: whatever a step needs was made at load.
+    let (ok, first) = count(|| policy.step(&obs, &mut chunk).is_ok());
+    assert!(ok, "the first step failed");
     let (ok, allocations) = count(|| (0..steps).all(|_| policy.step(&obs, &mut chunk).is_ok()));
-    println!("{name} ({cameras} camera): {allocations} allocations in {steps} steps on {} threads", policy.threads());
+    println!(
+        "{name} ({cameras} camera): {first} allocations in the first step, {allocations} in {steps} more, on {} threads",
+        policy.threads()
+    );
     assert!(ok, "a step failed");
+    assert_eq!(first, 0, "{name}: {first} allocations in the first step");
     assert_eq!(allocations, 0, "{name}: {allocations} allocations in {steps} steps");
+    // Failing steps allocate nothing either (their errors hold no heap data), and the next
+    // good step still does not.
+    let mut nan_proprio = scene.proprio.clone();
+    nan_proprio[3] = f32::NAN;
+    let renamed: Vec<CameraFrame<'_>> =
+        frames.iter().map(|f| CameraFrame { name: "a camera this policy was never trained with", ..*f }).collect();
+    let no_depth = vec![0.0f32; scene.depth.len()];
+    let dark: Vec<CameraFrame<'_>> =
+        frames.iter().map(|f| CameraFrame { depth: flowactor_runtime::Depth::F32Metres(&no_depth), ..*f }).collect();
+    let (failures, allocations) = count(|| {
+        [
+            policy.step(&Observation { proprioception: &nan_proprio, ..obs }, &mut chunk),
+            policy.step(&Observation { cameras: &renamed, ..obs }, &mut chunk),
+            policy.step(&Observation { cameras: &dark, ..obs }, &mut chunk),
+            policy.step(&Observation { cameras: &[], ..obs }, &mut chunk),
+        ]
+        .map(|r| r.err())
+    });
+    println!("{name}: failing steps {failures:?}");
+    assert!(matches!(failures[0], Some(StepError::NonFinite { .. })), "{:?}", failures[0]);
+    assert!(matches!(failures[1], Some(StepError::CameraOrder { .. })), "{:?}", failures[1]);
+    assert!(matches!(failures[2], Some(StepError::NoValidDepth { .. })), "{:?}", failures[2]);
+    assert!(matches!(failures[3], Some(StepError::CameraCount { .. })), "{:?}", failures[3]);
+    assert_eq!(allocations, 0, "{name}: {allocations} allocations in 4 failing steps");
+    let (ok, allocations) = count(|| policy.step(&obs, &mut chunk).is_ok());
+    assert!(ok && allocations == 0, "{name}: the step after the failures: ok {ok}, {allocations} allocations");
     assert!(chunk.as_slice().iter().all(|v| v.is_finite()));
     // A frame of another size (4:3, 1.5x wider than the policy's square input) is cropped and
     // resized into buffers made at load: no allocation either.

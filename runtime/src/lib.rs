@@ -37,6 +37,6 @@ pub mod stats;
 
 pub use native::{KERNEL_ENV, KernelError, KernelKind, PlanError, RunError, StaticGraph};
 pub use policy::{
-    ActionChunk, CameraFrame, Depth, Engine, LoadError, NodeTime, Observation, Policy, RuntimeOptions, StepError,
-    StepReport,
+    ActionChunk, CameraFrame, CameraName, Depth, Engine, EngineFailure, FOREIGN_NAME_BYTES, ForeignName, LoadError,
+    NodeTime, Observation, Policy, RuntimeOptions, StepError, StepReport,
 };

@@ -20,7 +20,9 @@ use nalgebra::{Matrix3, Matrix4};
 use crate::artifact::tract::TractGraph;
 use crate::artifact::{Artifact, ArtifactError, GraphSpec, Manifest};
 use crate::config::policy::TOKEN_STRIDE;
-use crate::geometry::{DepthImage, DepthRange, InvalidDepth, PinholeCamera, Resample, lift_point_map, unproject};
+use crate::geometry::{
+    DepthImage, DepthRange, GeometryError, InvalidDepth, PinholeCamera, Resample, lift_point_map, unproject,
+};
 use crate::native::{KernelError, KernelKind, NativeGraph, PlanError, Threads};
 use crate::noise::Noise;
 
@@ -187,22 +189,51 @@ pub struct StepReport {
     pub invalid_depth_pixels: usize,
 }
 
+/// A camera's name in a [`StepError`]: shared with the loaded policy, so that building an error
+/// on the step path allocates nothing.
+pub type CameraName = std::sync::Arc<str>;
+
+/// A name taken from the caller's observation into a [`StepError`]: its first
+/// [`FOREIGN_NAME_BYTES`] bytes, held inline (no allocation).
+pub type ForeignName = heapless::String<FOREIGN_NAME_BYTES>;
+
+/// How much of a foreign name an error keeps.
+pub const FOREIGN_NAME_BYTES: usize = 48;
+
+/// Why a graph failed to run.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EngineFailure {
+    /// The native plan read an index outside its axis (holds no heap data).
+    #[error(transparent)]
+    Native(#[from] crate::native::RunError),
+    /// tract's error, as text (the tract engine allocates on every run anyway).
+    #[error("{0}")]
+    Tract(String),
+}
+
 /// Why a step produced no chunk. The policy state is unchanged and the next step may succeed.
+///
+/// On the native engine no variant holds data of its own on the heap: camera names are shared
+/// with the policy ([`CameraName`]), names from the observation are kept inline
+/// ([`ForeignName`]), and geometry errors carry static text, so a failing step allocates nothing
+/// either.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[non_exhaustive]
 pub enum StepError {
     #[error("observation has {got} cameras, the policy was trained with {expected}")]
     CameraCount { expected: usize, got: usize },
     #[error("camera {index} is `{got}`, the policy expects `{expected}` there (cameras are in the artifact's order)")]
-    CameraOrder { index: usize, expected: String, got: String },
+    CameraOrder { index: usize, expected: CameraName, got: ForeignName },
     #[error("camera `{camera}`: a {got_w}x{got_h} image cannot be taken to the policy's {want_w}x{want_h}: {reason}")]
-    Resolution { camera: String, want_w: usize, want_h: usize, got_w: usize, got_h: usize, reason: String },
+    Resolution { camera: CameraName, want_w: usize, want_h: usize, got_w: usize, got_h: usize, reason: GeometryError },
     #[error("camera `{camera}`: {field} has {got} values, {expected} expected")]
-    BufferSize { camera: String, field: &'static str, expected: usize, got: usize },
+    BufferSize { camera: CameraName, field: &'static str, expected: usize, got: usize },
+    #[error("{field} has {got} values, {expected} expected")]
+    Buffer { field: &'static str, expected: usize, got: usize },
     #[error("camera `{camera}`: calibration rejected: {reason}")]
-    Calibration { camera: String, reason: String },
+    Calibration { camera: CameraName, reason: GeometryError },
     #[error("camera `{camera}`: no valid depth pixel (every pixel outside {near}..{far} m or not finite)")]
-    NoValidDepth { camera: String, near: f32, far: f32 },
+    NoValidDepth { camera: CameraName, near: f32, far: f32 },
     #[error("proprioception has {got} values, the policy needs {expected} ({nhist} history steps x {nhand} hands x 8)")]
     Proprioception { expected: usize, got: usize, nhist: usize, nhand: usize },
     #[error("{field} contains a non-finite value at index {index}")]
@@ -210,9 +241,20 @@ pub enum StepError {
     #[error("instruction has {got} values, the policy needs {expected} (tokens x 512)")]
     Instruction { expected: usize, got: usize },
     #[error("the {graph} graph failed: {reason}")]
-    Engine { graph: &'static str, reason: String },
+    Engine { graph: &'static str, reason: EngineFailure },
     #[error("the policy produced a non-finite {what}")]
     NonFiniteOutput { what: &'static str },
+}
+
+/// The first [`FOREIGN_NAME_BYTES`] bytes of `name`, cut at a character boundary.
+fn foreign(name: &str) -> ForeignName {
+    let mut out = ForeignName::new();
+    for ch in name.chars() {
+        if out.push(ch).is_err() {
+            break;
+        }
+    }
+    out
 }
 
 /// Why a policy could not be loaded.
@@ -299,12 +341,14 @@ impl Graph {
         match self {
             Self::Native(g) => {
                 let r = if again { g.run_again() } else { g.run() };
-                r.map_err(|e| StepError::Engine { graph, reason: e.to_string() })
+                r.map_err(|e| StepError::Engine { graph, reason: EngineFailure::Native(e) })
             }
             Self::Tract { graph: g, inputs, outputs, names } => {
                 let named: Vec<(&str, &[f32])> =
                     names.iter().map(|n| n.as_str()).zip(inputs.iter().map(|v| v.as_slice())).collect();
-                let out = g.run(&named).map_err(|reason| StepError::Engine { graph, reason })?;
+                let out = g
+                    .run(&named)
+                    .map_err(|reason| StepError::Engine { graph, reason: EngineFailure::Tract(reason) })?;
                 for (dst, (_, v)) in outputs.iter_mut().zip(out) {
                     *dst = v;
                 }
@@ -337,6 +381,8 @@ pub struct Policy {
     /// Per camera, the frame taken to the policy's image size (rgb8, depth in metres) when it
     /// arrives at another size.
     resampled: Vec<(Vec<u8>, Vec<f32>)>,
+    /// The artifact's camera names, shared with the errors that name them.
+    camera_names: Vec<CameraName>,
 }
 
 impl Policy {
@@ -389,6 +435,7 @@ impl Policy {
             x: vec![0.0; m.horizon * m.nhand * 9],
             points: vec![0.0; 3 * h * w],
             resampled: vec![(vec![0; 3 * h * w], vec![0.0; h * w]); m.cameras.len()],
+            camera_names: m.cameras.iter().map(|c| CameraName::from(c.as_str())).collect(),
             manifest: m,
             instructions: artifact.instructions,
             options,
@@ -481,8 +528,7 @@ impl Policy {
         let start = Instant::now();
         let m = &self.manifest;
         if chunk.poses.len() != m.horizon * m.nhand * 8 {
-            return Err(StepError::BufferSize {
-                camera: String::new(),
+            return Err(StepError::Buffer {
                 field: "action chunk (make it with ActionChunk::for_policy)",
                 expected: m.horizon * m.nhand * 8,
                 got: chunk.poses.len(),
@@ -583,10 +629,9 @@ impl Policy {
         // Check every camera before writing anything, so a bad frame leaves the inputs as they were.
         let mut cams = [None; 8];
         for (c, frame) in obs.cameras.iter().enumerate() {
-            let name = m.cameras[c].as_str();
-            let named = || name.to_string();
-            if frame.name != name {
-                return Err(StepError::CameraOrder { index: c, expected: named(), got: frame.name.to_string() });
+            let named = || self.camera_names[c].clone();
+            if frame.name != &*self.camera_names[c] {
+                return Err(StepError::CameraOrder { index: c, expected: named(), got: foreign(frame.name) });
             }
             let (fw, fh) = (frame.width, frame.height);
             if frame.rgb.len() != 3 * fw * fh {
@@ -613,14 +658,14 @@ impl Policy {
                 want_h: h,
                 got_w: fw,
                 got_h: fh,
-                reason: err.to_string(),
+                reason: err,
             })?;
             let intrinsics =
                 if resample.is_identity() { frame.intrinsics } else { resample.intrinsics(frame.intrinsics) };
             let k = Matrix3::from_fn(|r, col| intrinsics[r][col]);
             let e = Matrix4::from_fn(|r, col| frame.camera_to_world[r][col]);
             let cam = PinholeCamera::new(w, h, &k, &e)
-                .map_err(|err| StepError::Calibration { camera: named(), reason: err.to_string() })?;
+                .map_err(|err| StepError::Calibration { camera: named(), reason: err })?;
             if c < cams.len() {
                 cams[c] = Some((cam, (!resample.is_identity()).then_some(resample)));
             }
@@ -638,9 +683,9 @@ impl Policy {
             };
             let (depth, colour) = match (resample, self.resampled.get_mut(c)) {
                 (Some(r), Some((rgb, d))) => {
-                    let reason = |err: crate::geometry::GeometryError| StepError::Calibration {
-                        camera: m.cameras[c].clone(),
-                        reason: err.to_string(),
+                    let reason = |err: GeometryError| StepError::Calibration {
+                        camera: self.camera_names[c].clone(),
+                        reason: err,
                     };
                     r.rgb(frame.rgb, rgb).map_err(reason)?;
                     r.depth(depth, d).map_err(reason)?;
@@ -649,15 +694,19 @@ impl Policy {
                 _ => (depth, frame.rgb),
             };
             let stats = unproject(&cam, depth, range, self.options.invalid_depth, &mut self.points)
-                .map_err(|err| StepError::Calibration { camera: m.cameras[c].clone(), reason: err.to_string() })?;
+                .map_err(|err| StepError::Calibration { camera: self.camera_names[c].clone(), reason: err })?;
             if stats.valid == 0 {
-                return Err(StepError::NoValidDepth { camera: m.cameras[c].clone(), near: range.near, far: range.far });
+                return Err(StepError::NoValidDepth {
+                    camera: self.camera_names[c].clone(),
+                    near: range.near,
+                    far: range.far,
+                });
             }
             invalid += stats.invalid;
             let tokens = (h / TOKEN_STRIDE) * (w / TOKEN_STRIDE);
             let xyz = &mut self.encoder.input(self.enc_inputs[1])[c * tokens * 3..(c + 1) * tokens * 3];
             lift_point_map(&self.points, h, w, TOKEN_STRIDE, xyz)
-                .map_err(|err| StepError::Calibration { camera: m.cameras[c].clone(), reason: err.to_string() })?;
+                .map_err(|err| StepError::Calibration { camera: self.camera_names[c].clone(), reason: err })?;
             let rgb = &mut self.encoder.input(self.enc_inputs[0])[c * 3 * px..(c + 1) * 3 * px];
             let (r, rest) = rgb.split_at_mut(px);
             let (g, b) = rest.split_at_mut(px);
@@ -690,12 +739,7 @@ impl Policy {
         for (i, v) in [rgb, scene_xyz, text, proprio].into_iter().enumerate() {
             let dst = self.encoder.input(self.enc_inputs[i]);
             if dst.len() != v.len() {
-                return Err(StepError::BufferSize {
-                    camera: String::new(),
-                    field: "graph input",
-                    expected: dst.len(),
-                    got: v.len(),
-                });
+                return Err(StepError::Buffer { field: "graph input", expected: dst.len(), got: v.len() });
             }
             dst.copy_from_slice(v);
         }
@@ -710,12 +754,7 @@ impl Policy {
             .map(|(i, t)| (t.name.clone(), self.encoder.output(i).to_vec()))
             .collect();
         if noise.len() != self.x.len() {
-            return Err(StepError::BufferSize {
-                camera: String::new(),
-                field: "noise",
-                expected: self.x.len(),
-                got: noise.len(),
-            });
+            return Err(StepError::Buffer { field: "noise", expected: self.x.len(), got: noise.len() });
         }
         self.x.copy_from_slice(noise);
         let (mut first_velocity, mut first_open_logit) = (Vec::new(), Vec::new());

@@ -292,11 +292,12 @@ fn rotation(a: &HandAction) -> UnitQuaternion<f64> {
 impl ChunkSource for Oracle {
     fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
         let rec =
-            self.recording.take().ok_or_else(|| PolicyError("the oracle has no recording: begin() first".into()))?;
+            self.recording.take().ok_or_else(|| PolicyError::new("the oracle has no recording: begin() first"))?;
         if obs.hands.len() != rec.arms {
-            let e = format!("observation has {} arms, the recording {}", obs.hands.len(), rec.arms);
+            let e =
+                PolicyError::new(format_args!("observation has {} arms, the recording {}", obs.hands.len(), rec.arms));
             self.recording = Some(rec);
-            return Err(PolicyError(e));
+            return Err(e);
         }
         let from = match self.kind {
             OracleKind::Replay => self.tick_of(obs.time),

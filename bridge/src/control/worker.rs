@@ -17,10 +17,42 @@ use crate::clock::{Clock, Nanos};
 use crate::handoff::Mailbox;
 use crate::observation::{Observation, ObservationAssembler};
 
-/// A policy failed to produce a chunk.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("policy step failed: {0}")]
-pub struct PolicyError(pub String);
+/// A policy failed to produce a chunk. The message is held inline, cut at
+/// [`POLICY_ERROR_BYTES`] bytes on a character boundary, so a failing step allocates nothing.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("policy step failed: {message}")]
+pub struct PolicyError {
+    message: heapless::String<POLICY_ERROR_BYTES>,
+}
+
+/// The longest message a [`PolicyError`] keeps.
+pub const POLICY_ERROR_BYTES: usize = 256;
+
+impl PolicyError {
+    /// Formats `what` into the error's inline buffer (`format_args!` formats without allocating).
+    pub fn new(what: impl std::fmt::Display) -> Self {
+        /// Writes until the buffer is full and drops the rest.
+        struct Cut<'a>(&'a mut heapless::String<POLICY_ERROR_BYTES>);
+        impl std::fmt::Write for Cut<'_> {
+            fn write_str(&mut self, s: &str) -> std::fmt::Result {
+                for ch in s.chars() {
+                    if self.0.push(ch).is_err() {
+                        break;
+                    }
+                }
+                Ok(())
+            }
+        }
+        let mut message = heapless::String::new();
+        let _ = std::fmt::Write::write_fmt(&mut Cut(&mut message), format_args!("{what}"));
+        Self { message }
+    }
+
+    /// The message.
+    pub fn message(&self) -> &str {
+        &self.message
+    }
+}
 
 /// What the bridge needs from a policy (the runtime's artifact implements it; tests use doubles).
 pub trait ChunkSource: Send {
@@ -48,6 +80,9 @@ pub struct WorkerStats {
     pub not_ready: AtomicU64,
     /// Why the feed factory failed (the worker then stopped at once).
     pub feed_error: std::sync::Mutex<Option<String>>,
+    /// Why the latest failed step failed (the policy thread only tries the lock: a reader
+    /// holding it costs one update, never a wait).
+    pub last_error: std::sync::Mutex<Option<PolicyError>>,
     /// Duration of the last step (nanoseconds).
     pub last_step_ns: AtomicU64,
 }
@@ -127,8 +162,11 @@ impl PolicyWorker {
                         let rest = settings.min_period.saturating_sub(started.elapsed());
                         std::thread::sleep(rest);
                     }
-                    Some(Err(_)) => {
+                    Some(Err(e)) => {
                         stats2.errors.fetch_add(1, Ordering::Relaxed);
+                        if let Ok(mut last) = stats2.last_error.try_lock() {
+                            *last = Some(e);
+                        }
                         std::thread::sleep(settings.poll);
                     }
                     None => std::thread::sleep(settings.poll),
@@ -155,5 +193,22 @@ impl PolicyWorker {
 impl Drop for PolicyWorker {
     fn drop(&mut self) {
         self.stop();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_policy_error_keeps_its_message_inline_and_cuts_it_on_a_character_boundary() {
+        let e = PolicyError::new(format_args!("camera `{}`: no frame", "top"));
+        assert_eq!(e.message(), "camera `top`: no frame");
+        assert_eq!(e.to_string(), "policy step failed: camera `top`: no frame");
+        // 200 two-byte characters: 400 bytes do not fit; the cut falls between characters.
+        let long = "é".repeat(200);
+        let e = PolicyError::new(&long);
+        assert_eq!(e.message().len(), POLICY_ERROR_BYTES);
+        assert!(long.starts_with(e.message()));
     }
 }

@@ -101,7 +101,8 @@ impl Threads {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("node `{node}`: index {index} outside an axis of {len}")]
 pub struct RunError {
-    pub node: String,
+    /// The node's name, shared with the plan: building the error allocates nothing.
+    pub node: std::sync::Arc<str>,
     pub index: i64,
     pub len: usize,
 }
@@ -181,7 +182,7 @@ impl NativeGraph {
             .steps
             .iter()
             .zip(p.iter().zip(runs))
-            .map(|((name, step), (&ns, &runs))| (name.clone(), step.kind(), ns, step.macs() * runs))
+            .map(|((name, step), (&ns, &runs))| (name.to_string(), step.kind(), ns, step.macs() * runs))
             .collect()
     }
 

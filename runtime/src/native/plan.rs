@@ -49,7 +49,8 @@ impl Value {
 /// A compiled graph: steps, where inputs and outputs live, the arena sizes and the constants.
 #[derive(Debug)]
 pub(crate) struct Plan {
-    pub(crate) steps: Vec<(String, Step)>,
+    /// Each step with its node's name (shared, so a run-time error can name it without allocating).
+    pub(crate) steps: Vec<(std::sync::Arc<str>, Step)>,
     /// Per step: it reads none of the inputs named varying at compile, so a run after the first
     /// (with only those inputs changed) may skip it; its outputs are kept for the later runs.
     pub(crate) invariant: Vec<bool>,
@@ -436,7 +437,8 @@ fn allocate(
     };
     let values = b.values.clone();
     let resolve = |v: usize| loc_of(&values, v);
-    let steps: Vec<(String, Step)> = b.steps.into_iter().map(|d| (d.name, (d.build)(&resolve))).collect();
+    let steps: Vec<(std::sync::Arc<str>, Step)> =
+        b.steps.into_iter().map(|d| (std::sync::Arc::from(d.name), (d.build)(&resolve))).collect();
     let io = |v: usize| (loc_of(&values, v), values[v].len());
     Ok(Plan {
         invariant,
