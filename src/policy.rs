@@ -4,8 +4,9 @@
 //! native static plan by default, tract on request), which does the preprocessing training did
 //! (RGB to planar floats, depth to world points, lifting to the token grid). The adapter only
 //! turns the bridge's [`Observation`] into the runtime's: per policy camera the newest frame's
-//! rgb8 and depth (decoded from its little-endian bytes), the robot file's intrinsics and the
-//! camera pose (the configured one, composed with the arm's forward kinematics for a wrist
+//! rgb8 and depth (decoded from its little-endian bytes), its intrinsics (the driver's camera
+//! info for the frame's size when one arrived, else the robot file's, for the robot file's size
+//! only; the runtime takes a frame of any size to the policy's) and the camera pose (the configured one, composed with the arm's forward kinematics for a wrist
 //! camera); proprioception from the observation's history (xyz, quaternion xyzw, openness,
 //! oldest first); the instruction's features (from a file the user gives, else the artifact's
 //! table, else the fallback features). The trajectory becomes an
@@ -280,19 +281,26 @@ impl ChunkSource for ArtifactPolicy {
                 .frames
                 .get(cam.robot_index)
                 .ok_or_else(|| PolicyError::new(format_args!("no frame of `{}`", cam.name)))?;
-            if (f.width, f.height) != cam.size {
+            // A frame of another size needs the driver's camera info of that size: the robot
+            // file's intrinsics are for its own size only.
+            if (f.width, f.height) != cam.size && f.intrinsics.is_none() {
                 return Err(PolicyError::new(format_args!(
-                    "camera `{}`: a {}x{} frame, but the robot file's camera is {}x{} (its intrinsics are for that size)",
+                    "camera `{}`: a {}x{} frame without a camera info of that size, and the robot file's camera is {}x{} (its intrinsics are for that size)",
                     cam.name, f.width, f.height, cam.size.0, cam.size.1
                 )));
             }
+            // The buffers are made at load for the robot file's size; another size grows them
+            // once (a driver changes its stream size rarely, never per step).
+            let pixels = f.width as usize * f.height as usize;
             match f.depth_encoding {
                 DepthEncoding::U16Millimetres => {
+                    self.depth_u16[ci].resize(pixels, 0);
                     for (d, b) in self.depth_u16[ci].iter_mut().zip(f.depth.chunks_exact(2)) {
                         *d = u16::from_le_bytes([b[0], b[1]]);
                     }
                 }
                 DepthEncoding::F32Metres => {
+                    self.depth_f32[ci].resize(pixels, 0.0);
                     for (d, b) in self.depth_f32[ci].iter_mut().zip(f.depth.chunks_exact(4)) {
                         *d = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
                     }
@@ -325,7 +333,7 @@ impl ChunkSource for ArtifactPolicy {
                 height: f.height as usize,
                 rgb: &f.rgb,
                 depth,
-                intrinsics: cam.intrinsics,
+                intrinsics: f.intrinsics.map_or(cam.intrinsics, |k| k.map(|row| row.map(|v| v as f32))),
                 camera_to_world: std::array::from_fn(|r| std::array::from_fn(|c| pose[(r, c)] as f32)),
             };
             frames.push(frame).map_err(|_| PolicyError::new(format_args!("more than {MAX_CAMERAS} cameras")))?;

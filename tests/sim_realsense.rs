@@ -6,7 +6,8 @@
 //! control loop must run (not only hold), and every command that reaches the arms must move them
 //! within the joint and velocity limits. Twice: frames over Zenoh, and over iceoryx2 shared memory
 //! filled by `flowactor frames-gateway` from the simulator's images (what a robot computer with
-//! real drivers runs).
+//! real drivers runs). And a third time over Zenoh with `run`'s robot file still saying 256x256:
+//! the driver's camera info gives the 640x480 frames their intrinsics.
 //!
 //! Needs the simulator's Python environment (`sim/setup.sh`; `.ci/run` creates it): without it
 //! the test fails and says so.
@@ -75,10 +76,32 @@ fn realsense_robot(shared_memory: bool, dir: &std::path::Path) -> std::path::Pat
     path
 }
 
-fn scenario(shared_memory: bool) {
+/// `run_knows_the_size`: false gives `run` a robot file whose top camera is still the 256x256 one
+/// (size and intrinsics) while the simulator streams 640x480 with its camera info: the frames
+/// must then be taken with the camera info's intrinsics.
+fn scenario(shared_memory: bool, run_knows_the_size: bool) {
     let _serial = SERIAL.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-    let dir = temp(if shared_memory { "sim-realsense-shm" } else { "sim-realsense-zenoh" });
+    let dir = temp(match (shared_memory, run_knows_the_size) {
+        (true, _) => "sim-realsense-shm",
+        (false, true) => "sim-realsense-zenoh",
+        (false, false) => "sim-realsense-camera-info",
+    });
     let robot_file = realsense_robot(shared_memory, &dir);
+    let run_file = if run_knows_the_size {
+        robot_file.clone()
+    } else {
+        let t = std::fs::read_to_string(&robot_file)
+            .unwrap()
+            .replace("width = 640\nheight = 480\n", "width = 256\nheight = 256\n")
+            .replace(
+                "intrinsics = { fx = 579.411255, fy = 579.411255, cx = 319.5, cy = 239.5 }",
+                "intrinsics = { fx = 309.019336, fy = 309.019336, cx = 127.5, cy = 127.5 }",
+            );
+        assert!(t.contains("width = 256\nheight = 256\n"), "the run's robot file keeps the 256x256 camera");
+        let path = dir.join("run-256.toml");
+        std::fs::write(&path, t).unwrap();
+        path
+    };
     let robot: flowactor_runtime::config::RobotConfig = flowactor_runtime::config::load(&robot_file).unwrap();
     let (sim_port, run_port) = (free_port(), free_port());
     let (sim_ep, run_ep) = (format!("tcp/127.0.0.1:{sim_port}"), format!("tcp/127.0.0.1:{run_port}"));
@@ -111,7 +134,7 @@ fn scenario(shared_memory: bool) {
     let mut run = Killed(
         Command::new(env!("CARGO_BIN_EXE_flowactor"))
             .args(["run", "--robot"])
-            .arg(&robot_file)
+            .arg(&run_file)
             .args(["--connect", &sim_ep, "--listen", &run_ep, "--model"])
             .arg(root().join("assets/sim/compact-128"))
             .args(["--instruction", instruction, "--seconds", "25", "--threads", "1"])
@@ -238,10 +261,15 @@ fn scenario(shared_memory: bool) {
 
 #[test]
 fn run_drives_the_sim_from_640x480_frames_over_zenoh() {
-    scenario(false);
+    scenario(false, true);
 }
 
 #[test]
 fn run_drives_the_sim_from_640x480_frames_through_the_gateway_over_shared_memory() {
-    scenario(true);
+    scenario(true, true);
+}
+
+#[test]
+fn run_takes_frames_of_another_size_with_the_drivers_camera_info() {
+    scenario(false, false);
 }

@@ -67,6 +67,10 @@ pub struct Frame {
     /// `width * height` pixels in `depth_encoding`, little-endian bytes.
     pub depth: Vec<u8>,
     pub depth_encoding: DepthEncoding,
+    /// The camera matrix for this frame's size, row-major, from the driver's camera info when
+    /// one of the same size arrived; `None`: the robot file's intrinsics (then the frame must be
+    /// the robot file's size).
+    pub intrinsics: Option<[[f64; 3]; 3]>,
 }
 
 /// A tool pose in the world frame and the gripper's openness.

@@ -142,26 +142,51 @@ fn feed_joints(
     }
 }
 
-/// The policy thread's feed over Zenoh: newest joint states and colour+depth pairs.
+/// The policy thread's feed over Zenoh: newest joint states and colour+depth pairs, each frame
+/// with the camera matrix of the newest camera info of its size.
 fn zenoh_feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
     let arms_cfg = robot.arms.clone();
     let cams_cfg = robot.cameras.clone();
     let joints: JointSlots = io.arms.iter().map(|a| a.joint_states.latest().clone()).collect();
-    let cams: Vec<_> = io.cameras.iter().map(|c| (c.color.latest().clone(), c.depth.latest().clone())).collect();
+    let cams: Vec<_> = io
+        .cameras
+        .iter()
+        .map(|c| (c.color.latest().clone(), c.depth.latest().clone(), c.info.latest().clone()))
+        .collect();
     let mut seen_joints = vec![0u64; joints.len()];
     let mut seen_color = vec![0u64; cams.len()];
     Box::new(move |asm: &mut ObservationAssembler| {
         feed_joints(asm, &joints, &arms_cfg, &mut seen_joints);
-        for (i, (color, depth)) in cams.iter().enumerate() {
+        for (i, (color, depth, info)) in cams.iter().enumerate() {
             let index = u16::try_from(i).unwrap_or(u16::MAX);
             let paired = pair_newest(color, depth, seen_color[i], alignment, index, &cams_cfg[i]);
             let Some((s, Some(frame))) = paired else { continue };
             seen_color[i] = s;
-            if let Ok(frame) = frame {
+            if let Ok(mut frame) = frame {
+                frame.intrinsics = info
+                    .read_if_newer(0, |r| camera_matrix(&r.message, frame.width, frame.height))
+                    .and_then(|(_, k)| k);
                 let _ = asm.push_frame(frame);
             }
         }
     })
+}
+
+/// The camera matrix of `info` if it describes a `width x height` image and is a pinhole matrix
+/// with positive, finite focal lengths (a driver's info for another stream size, or an
+/// uncalibrated all-zero one, is not used).
+pub(crate) fn camera_matrix(info: &crate::codecs::CameraInfo, width: u32, height: u32) -> Option<[[f64; 3]; 3]> {
+    let k = info.k;
+    let pinhole = k.iter().all(|v| v.is_finite())
+        && k[0] > 0.0
+        && k[4] > 0.0
+        && k[1] == 0.0
+        && k[3] == 0.0
+        && k[6] == 0.0
+        && k[7] == 0.0
+        && k[8] == 1.0;
+    ((info.width, info.height) == (width, height) && pinhole)
+        .then(|| [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]])
 }
 
 /// When each camera's newest frame arrived (bridge time, 0 = none yet), written by the policy
@@ -332,4 +357,33 @@ pub fn run(
         worker.stats().last_error.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
     // The last tick held: the arms keep their measured position as the goal.
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::camera_matrix;
+    use crate::codecs::CameraInfo;
+
+    fn info(width: u32, height: u32, k: [f64; 9]) -> CameraInfo {
+        CameraInfo { width, height, k, ..CameraInfo::default() }
+    }
+
+    #[test]
+    fn a_camera_info_gives_its_matrix_only_for_its_own_size_and_only_if_it_is_a_pinhole() {
+        let k = [615.0, 0.0, 320.5, 0.0, 614.0, 240.5, 0.0, 0.0, 1.0];
+        assert_eq!(
+            camera_matrix(&info(640, 480, k), 640, 480),
+            Some([[615.0, 0.0, 320.5], [0.0, 614.0, 240.5], [0.0, 0.0, 1.0]])
+        );
+        // The info of another stream size (a driver's colour info beside a resized image).
+        assert_eq!(camera_matrix(&info(1280, 720, k), 640, 480), None);
+        // An uncalibrated driver publishes zeros; a skewed or NaN matrix is not a pinhole one.
+        assert_eq!(camera_matrix(&info(640, 480, [0.0; 9]), 640, 480), None);
+        let mut skew = k;
+        skew[1] = 0.5;
+        assert_eq!(camera_matrix(&info(640, 480, skew), 640, 480), None);
+        let mut nan = k;
+        nan[2] = f64::NAN;
+        assert_eq!(camera_matrix(&info(640, 480, nan), 640, 480), None);
+    }
 }

@@ -28,6 +28,7 @@ fn frame(t: u64) -> Frame {
         rgb: vec![0; 6],
         depth: vec![0; 8],
         depth_encoding: DepthEncoding::F32Metres,
+        intrinsics: None,
     }
 }
 

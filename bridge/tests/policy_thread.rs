@@ -98,6 +98,7 @@ fn run(policy: SlowPolicy, seconds: f64) -> Outcome {
                     rgb: vec![0; 3],
                     depth: vec![0; 4],
                     depth_encoding: DepthEncoding::F32Metres,
+                    intrinsics: None,
                 };
                 a.push_frame(f).unwrap();
             }

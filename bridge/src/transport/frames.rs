@@ -455,6 +455,7 @@ impl FrameView<'_> {
             rgb: Vec::new(),
             depth: Vec::new(),
             depth_encoding: encoding,
+            intrinsics: None,
         });
         f.camera = u16::try_from(h.camera_id).unwrap_or(u16::MAX);
         f.sequence = h.sequence;
@@ -463,6 +464,7 @@ impl FrameView<'_> {
         f.width = h.width;
         f.height = h.height;
         f.depth_encoding = encoding;
+        f.intrinsics = None;
         f.rgb.clear();
         f.rgb.extend_from_slice(self.rgb);
         f.depth.clear();

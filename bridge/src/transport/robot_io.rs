@@ -348,5 +348,6 @@ pub fn frame_from_images(
         rgb,
         depth: packed,
         depth_encoding: encoding,
+        intrinsics: None,
     })
 }
