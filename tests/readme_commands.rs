@@ -30,7 +30,17 @@ fn demo_runs_every_check_and_reports_parity() {
 #[test]
 fn demo_library_report_is_consistent() {
     let report = flowactor::demo::run(Path::new(env!("CARGO_MANIFEST_DIR"))).unwrap();
-    assert_eq!(report.configs_checked, 6);
+    // Every configuration file in configs/ (robot, policy and training files) was validated.
+    fn tomls(dir: &Path) -> usize {
+        std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .map(|p| if p.is_dir() { tomls(&p) } else { usize::from(p.extension().is_some_and(|x| x == "toml")) })
+            .sum()
+    }
+    let configs = tomls(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs"));
+    assert!(configs >= 7, "configs/ holds {configs} files");
+    assert_eq!(report.configs_checked, configs);
     assert_eq!(report.tokens, 1024);
     assert!(report.cube_tokens >= 1);
     assert!(report.synthetic_invalid_pixels >= 256, "the dead column alone is 256 invalid pixels");
