@@ -16,7 +16,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use burn::tensor::Device;
-use flowactor_bridge::codecs::{JointGroupCommand, JointSingleCommand, RosMessage, StringMsg, TypeHashMode};
+use flowactor_bridge::codecs::{JointGroupCommand, JointSingleCommand, StringMsg, TypeHashMode};
 use flowactor_bridge::kinematics::ArmKinematics;
 use flowactor_bridge::safety::MAX_DT;
 use flowactor_bridge::transport::robot_io::STATUS_TOPIC;
@@ -24,8 +24,7 @@ use flowactor_bridge::transport::zenoh_io::Keys;
 use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::export;
 use flowactor_runtime::config::{PolicyConfig, load};
-use support::{Operator, field, free_port, root, session, sim_robot, temp, write_episode};
-use zenoh::Wait;
+use support::{Operator, collect, field, free_port, root, session, sim_robot, temp, write_episode};
 
 /// (arm, joint-group command) in arrival order.
 type Commands = Arc<Mutex<Vec<(usize, Vec<f32>)>>>;
@@ -89,36 +88,12 @@ fn scenario(engine: &str) {
     let statuses = Arc::new(Mutex::new(Vec::<String>::new()));
     let mut subs = Vec::new();
     for (i, arm) in robot.arms.iter().enumerate() {
-        let c = commands.clone();
-        subs.push(
-            observer
-                .declare_subscriber(keys.subscribe::<JointGroupCommand>(&arm.topics.joint_group).unwrap())
-                .callback(move |s| {
-                    let m = JointGroupCommand::decode(&s.payload().to_bytes()).unwrap();
-                    c.lock().unwrap().push((i, m.cmd));
-                })
-                .wait()
-                .unwrap(),
-        );
-        let g = grippers.clone();
-        subs.push(
-            observer
-                .declare_subscriber(keys.subscribe::<JointSingleCommand>(&arm.topics.joint_single).unwrap())
-                .callback(move |s| {
-                    g.lock().unwrap().push(JointSingleCommand::decode(&s.payload().to_bytes()).unwrap().cmd)
-                })
-                .wait()
-                .unwrap(),
-        );
+        subs.push(collect(&observer, &keys, &arm.topics.joint_group, &commands, move |m: JointGroupCommand| {
+            (i, m.cmd)
+        }));
+        subs.push(collect(&observer, &keys, &arm.topics.joint_single, &grippers, |m: JointSingleCommand| m.cmd));
     }
-    let st = statuses.clone();
-    subs.push(
-        observer
-            .declare_subscriber(keys.subscribe::<StringMsg>(STATUS_TOPIC).unwrap())
-            .callback(move |s| st.lock().unwrap().push(StringMsg::decode(&s.payload().to_bytes()).unwrap().data))
-            .wait()
-            .unwrap(),
-    );
+    subs.push(collect(&observer, &keys, STATUS_TOPIC, &statuses, |m: StringMsg| m.data));
     let mut operator = Operator::start(&observer, keys);
 
     // The drivers' stand-in: 50 frames at 50 Hz, played 4 times (4 s).

@@ -19,14 +19,12 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use flowactor_bridge::codecs::{JointGroupCommand, RosMessage, StringMsg, TypeHashMode};
+use flowactor_bridge::codecs::{JointGroupCommand, StringMsg, TypeHashMode};
 use flowactor_bridge::kinematics::ArmKinematics;
 use flowactor_bridge::safety::MAX_DT;
 use flowactor_bridge::transport::robot_io::STATUS_TOPIC;
-use flowactor_bridge::transport::zenoh_io::{Keys, open_session};
-use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
-use support::{Operator, field, free_port, root, temp};
-use zenoh::Wait;
+use flowactor_bridge::transport::zenoh_io::Keys;
+use support::{Operator, collect, field, free_port, root, session, temp};
 
 /// (arm index, joint-group values) as the arms received them.
 type Commands = Arc<Mutex<Vec<(usize, Vec<f32>)>>>;
@@ -148,38 +146,19 @@ fn scenario(shared_memory: bool, run_knows_the_size: bool) {
     );
 
     // The operator (and the observer of what reaches the arms) talks to the run directly.
-    let observer = open_session(&ZenohConfig {
-        mode: ZenohMode::Peer,
-        connect: vec![run_ep],
-        listen: vec![],
-        multicast_scouting: false,
-        config: None,
-    })
-    .unwrap();
+    let observer = session(None, Some(run_port));
     let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
     let commands: Commands = Arc::default();
     let statuses: Arc<Mutex<Vec<String>>> = Arc::default();
-    let mut subs = Vec::new();
-    for (i, arm) in robot.arms.iter().enumerate() {
-        let c = commands.clone();
-        subs.push(
-            observer
-                .declare_subscriber(keys.subscribe::<JointGroupCommand>(&arm.topics.joint_group).unwrap())
-                .callback(move |s| {
-                    c.lock().unwrap().push((i, JointGroupCommand::decode(&s.payload().to_bytes()).unwrap().cmd))
-                })
-                .wait()
-                .unwrap(),
-        );
-    }
-    let st = statuses.clone();
-    subs.push(
-        observer
-            .declare_subscriber(keys.subscribe::<StringMsg>(STATUS_TOPIC).unwrap())
-            .callback(move |s| st.lock().unwrap().push(StringMsg::decode(&s.payload().to_bytes()).unwrap().data))
-            .wait()
-            .unwrap(),
-    );
+    let mut subs: Vec<_> = robot
+        .arms
+        .iter()
+        .enumerate()
+        .map(|(i, arm)| {
+            collect(&observer, &keys, &arm.topics.joint_group, &commands, move |m: JointGroupCommand| (i, m.cmd))
+        })
+        .collect();
+    subs.push(collect(&observer, &keys, STATUS_TOPIC, &statuses, |m: StringMsg| m.data));
     let mut operator = Operator::start(&observer, keys);
 
     let deadline = Instant::now() + Duration::from_secs(90);

@@ -154,22 +154,11 @@ fn reference_case_on_the_native_plan(name: &str) {
     std::fs::remove_dir_all(&dir).ok();
     let scene = &out.cache.iter().find(|(n, _)| n == "scene_feats").unwrap().1;
     let e_scene = rel_l2(scene, &case.get("encoder.scene_feats"));
-    let reference = case.get("output.trajectory");
-    let mut traj = out.trajectory.clone();
-    for (o, r) in traj.chunks_mut(8).zip(reference.chunks(8)) {
-        if o[3..7].iter().zip(&r[3..7]).map(|(a, b)| a * b).sum::<f32>() < 0.0 {
-            o[3..7].iter_mut().for_each(|x| *x = -*x);
-        }
-    }
-    let e_traj = rel_l2(&traj, &reference);
+    let e_traj = case.trajectory_error(&out.trajectory);
     println!("{name}: native vs official: scene_feats {e_scene:.2e}, output.trajectory {e_traj:.2e}");
     println!("macs per step {:?}, plan sizes {:?}", policy.macs_per_step(), policy.plan_sizes());
     assert!(e_scene < 1e-4, "scene_feats {e_scene:.3e}");
-    // On its own density-biased sample: tokens at the selection boundary are decided by f32
-    // rounding, and on uni1-keypose three of 256 differ from the official sample, which moves
-    // the trajectory to about 1.4e-4 (reference_parity checks the rollout on the official sample
-    // within 1e-4). cam1-keypose holds 1e-4.
-    let bound = if name == "cam1-keypose" { 1e-4 } else { 5e-4 };
+    let bound = case.trajectory_bound();
     assert!(e_traj < bound, "output.trajectory {e_traj:.3e} (bound {bound:e})");
 }
 

@@ -111,6 +111,23 @@ impl Operator {
     }
 }
 
+/// Appends `f` of every `M` published on `topic` to `into` until the subscriber is dropped.
+pub fn collect<M: flowactor_bridge::codecs::RosMessage + 'static, T: Send + 'static>(
+    session: &zenoh::Session,
+    keys: &flowactor_bridge::transport::zenoh_io::Keys,
+    topic: &str,
+    into: &std::sync::Arc<std::sync::Mutex<Vec<T>>>,
+    f: impl Fn(M) -> T + Send + Sync + 'static,
+) -> zenoh::pubsub::Subscriber<()> {
+    use zenoh::Wait;
+    let into = into.clone();
+    session
+        .declare_subscriber(keys.subscribe::<M>(topic).unwrap())
+        .callback(move |s| into.lock().unwrap().push(f(M::decode(&s.payload().to_bytes()).unwrap())))
+        .wait()
+        .unwrap()
+}
+
 /// The number after `key=` in `flowactor run`'s report line.
 pub fn field(line: &str, key: &str) -> u64 {
     line.split_whitespace()

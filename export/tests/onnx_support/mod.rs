@@ -37,6 +37,7 @@ pub fn seeded_model(cfg: &PolicyConfig, seed: u64, device: &Device) -> FlowMatch
 /// A case of shared/fixtures/3dfa-reference (one camera): the imported PerAct2-size model, its
 /// config, and every case tensor.
 pub struct ReferenceCase {
+    pub name: String,
     pub model: FlowMatchActor,
     pub cfg: PolicyConfig,
     pub tensors: HashMap<String, Vec<f32>>,
@@ -64,11 +65,32 @@ impl ReferenceCase {
             .into_iter()
             .map(|(n, v)| (n, v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()))
             .collect();
-        Self { model, cfg, tensors }
+        Self { name: name.to_string(), model, cfg, tensors }
     }
 
     pub fn get(&self, name: &str) -> Vec<f32> {
         self.tensors.get(name).unwrap_or_else(|| panic!("case has no {name}")).clone()
+    }
+
+    /// Relative L2 error of `trajectory` against the official `output.trajectory`, each quaternion
+    /// taken in the reference's hemisphere (q and -q are one rotation).
+    pub fn trajectory_error(&self, trajectory: &[f32]) -> f64 {
+        let reference = self.get("output.trajectory");
+        let mut ours = trajectory.to_vec();
+        for (o, r) in ours.chunks_mut(8).zip(reference.chunks(8)) {
+            if o[3..7].iter().zip(&r[3..7]).map(|(a, b)| a * b).sum::<f32>() < 0.0 {
+                o[3..7].iter_mut().for_each(|x| *x = -*x);
+            }
+        }
+        flowactor_export::onnx::check::rel_l2(&ours, &reference)
+    }
+
+    /// The bound on an engine's trajectory on its own density-biased sample. Tokens at the
+    /// selection boundary are decided by f32 rounding; on uni1-keypose three of 256 differ from
+    /// the official sample, which moves the trajectory to about 1.4e-4 (reference_parity checks
+    /// the rollout on the official sample within 1e-4). cam1-keypose holds 1e-4.
+    pub fn trajectory_bound(&self) -> f64 {
+        if self.name == "cam1-keypose" { 1e-4 } else { 5e-4 }
     }
 
     /// The case's inputs, token positions lifted from `input.pcd`.
