@@ -161,7 +161,7 @@ impl Checkpoint {
 
 /// Keys the official model builds but never runs: accepted in a checkpoint and ignored.
 pub fn is_ignored(key: &str) -> bool {
-    const PREFIXES: [&str; 11] = [
+    const PREFIXES: [&str; 12] = [
         "encoder.backbone.attnpool.",
         "encoder.text_encoder.",
         "encoder.rgb2d_proj.",
@@ -173,6 +173,9 @@ pub fn is_ignored(key: &str) -> bool {
         "encoder.feature_pyramid.layer_blocks.1.",
         "encoder.feature_pyramid.layer_blocks.3.",
         "encoder.feature_pyramid.layer_blocks.4.",
+        // The head's hand embedding is built for every nhand but added only for two arms: a
+        // two-arm model reads it, a single-arm checkpoint carries it unused.
+        "prediction_head.hand_embed.",
         // Optimiser state and EMA weights of a full training checkpoint live beside `weight`.
         "ema.",
     ];

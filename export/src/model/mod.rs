@@ -97,13 +97,7 @@ impl FlowMatchActor {
     pub fn from_checkpoint(cfg: &PolicyConfig, checkpoint: Checkpoint, device: &Device) -> Result<Self, ImportError> {
         let vars = Vars::checkpoint(checkpoint, device);
         let model = Self::build(&vars, cfg)?;
-        let mut unused = vars.unused_keys();
-        // The official head builds its hand embedding (2 rows) for every nhand but adds it only
-        // when nhand > 1: a single-arm checkpoint carries it unused.
-        if cfg.nhand == 1 {
-            unused.retain(|k| k != "prediction_head.hand_embed.weight");
-        }
-        check_unused(&unused)?;
+        check_unused(&vars.unused_keys())?;
         Ok(model)
     }
 
