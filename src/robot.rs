@@ -342,6 +342,9 @@ pub fn run(a: &RunArgs) -> Result<()> {
     if let Some(e) = &report.last_policy_error {
         println!("last policy error ({} in all): {}", report.policy_errors, e.message());
     }
+    if let Some(why) = &report.last_not_ready {
+        println!("last wait for inputs (the policy waited on {} attempts in all): {why}", report.not_ready);
+    }
     match recorded {
         None => {}
         Some(Ok(Ok(r))) => println!("recorded {} frames into {}", r.progress.flushed, r.out.display()),

@@ -175,6 +175,9 @@ fn scenario(shared_memory: bool, run_knows_the_size: bool) {
     assert!(status.success(), "flowactor run exited with {status:?}: {out}");
     let report = out.lines().find(|l| l.starts_with("ticks=")).unwrap_or_else(|| panic!("no report: {out}"));
     eprintln!("realsense-size run (shared memory: {shared_memory}): {report}");
+    for line in out.lines().filter(|l| l.starts_with("last ")) {
+        eprintln!("  {line}");
+    }
     let served = gateway.map(|mut g| {
         let _ = Command::new("kill").args(["-INT", &g.0.id().to_string()]).status();
         let _ = g.0.wait();

@@ -156,6 +156,10 @@ pub enum NotReady {
     NonFiniteJointState { arm: String },
     #[error("inputs captured {spread_ms:.1} ms apart (tolerance {tolerance_ms:.1} ms)")]
     Misaligned { spread_ms: f64, tolerance_ms: f64 },
+    #[error(
+        "camera `{camera}`: {width}x{height} frames and no camera info of that size yet (the robot file's intrinsics are for {expected_width}x{expected_height})"
+    )]
+    NoCameraInfo { camera: String, width: u32, height: u32, expected_width: u32, expected_height: u32 },
 }
 
 /// What the policy sees at one step.
@@ -182,6 +186,8 @@ fn age_ms(now: Nanos, then: Nanos) -> f64 {
 pub struct ObservationAssembler {
     settings: ObservationSettings,
     camera_names: Vec<String>,
+    /// Each camera's size in the robot file, the size its intrinsics are for.
+    camera_sizes: Vec<(u32, u32)>,
     arm_names: Vec<String>,
     kinematics: Vec<ArmKinematics>,
     frames: Vec<Option<Frame>>,
@@ -206,6 +212,7 @@ impl ObservationAssembler {
         Ok(Self {
             settings,
             camera_names: robot.cameras.iter().map(|c| c.name.clone()).collect(),
+            camera_sizes: robot.cameras.iter().map(|c| (c.width, c.height)).collect(),
             arm_names: robot.arms.iter().map(|a| a.name.clone()).collect(),
             kinematics,
             frames: vec![None; robot.cameras.len()],
@@ -257,8 +264,20 @@ impl ObservationAssembler {
             history: heapless::Vec::new(),
         };
         let (mut lo, mut hi) = (Nanos::MAX, Nanos::MIN);
-        for (f, name) in self.frames.iter().zip(&self.camera_names) {
+        for ((f, name), size) in self.frames.iter().zip(&self.camera_names).zip(&self.camera_sizes) {
             let f = f.as_ref().ok_or_else(|| NotReady::MissingCamera { camera: name.clone() })?;
+            // A frame of another size is usable only with the driver's camera info of that size,
+            // which may arrive after the first frames: the arms wait for it rather than the
+            // policy failing on a frame it cannot project.
+            if (f.width, f.height) != *size && f.intrinsics.is_none() {
+                return Err(NotReady::NoCameraInfo {
+                    camera: name.clone(),
+                    width: f.width,
+                    height: f.height,
+                    expected_width: size.0,
+                    expected_height: size.1,
+                });
+            }
             if now.saturating_sub(f.received) > st.stale_camera {
                 return Err(NotReady::StaleCamera {
                     camera: name.clone(),

@@ -60,7 +60,7 @@ pub struct RunSettings {
 }
 
 /// What a run did.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct RunReport {
     pub ticks: u64,
     pub held_ticks: u64,
@@ -76,6 +76,11 @@ pub struct RunReport {
     pub policy_errors: u64,
     /// Why the latest failed policy step failed.
     pub last_policy_error: Option<crate::control::PolicyError>,
+    /// Policy attempts that found no observation to step on (an input missing, stale,
+    /// misaligned, or a frame without its camera info).
+    pub not_ready: u64,
+    /// Why the latest of them had none.
+    pub last_not_ready: Option<crate::observation::NotReady>,
 }
 
 /// The loop could not start.
@@ -355,6 +360,9 @@ pub fn run(
     report.policy_errors = worker.stats().errors.load(Ordering::Relaxed);
     report.last_policy_error =
         worker.stats().last_error.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
+    report.not_ready = worker.stats().not_ready.load(Ordering::Relaxed);
+    report.last_not_ready =
+        worker.stats().last_not_ready.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
     // The last tick held: the arms keep their measured position as the goal.
     Ok(report)
 }

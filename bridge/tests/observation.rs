@@ -28,9 +28,12 @@ fn frame(t: u64) -> Frame {
         rgb: vec![0; 6],
         depth: vec![0; 8],
         depth_encoding: DepthEncoding::F32Metres,
-        intrinsics: None,
+        // Not the robot file's size: the frame carries its camera info.
+        intrinsics: Some(K),
     }
 }
+
+const K: [[f64; 3]; 3] = [[2.0, 0.0, 0.5], [0.0, 2.0, 0.0], [0.0, 0.0, 1.0]];
 
 fn arm(t: u64, q0: f64) -> ArmSample {
     let mut joints = Joints::from(START_ARM_POSE);
@@ -55,6 +58,35 @@ fn refuses_until_every_input_is_there_and_names_it() {
     assert!((obs.hands[1].pose - k.forward(&Joints::from(START_ARM_POSE))).abs().max() < 1e-12);
     drop(obs);
     assert!(matches!(a.push_frame(Frame { camera: 5, ..frame(0) }), Err(ObservationError::NoSuchCamera(5))));
+}
+
+#[test]
+fn a_frame_of_another_size_waits_for_its_camera_info() {
+    let robot = support::sim_robot();
+    let (w, h) = (robot.cameras[0].width, robot.cameras[0].height);
+    let mut a = ObservationAssembler::new(&robot, settings()).unwrap();
+    a.push_arm(0, arm(1000 * MS, 0.0)).unwrap();
+    a.push_arm(1, arm(1000 * MS, 0.0)).unwrap();
+    a.push_frame(Frame { intrinsics: None, ..frame(1000 * MS) }).unwrap();
+    let err = a.assemble(1002 * MS).unwrap_err();
+    assert_eq!(
+        err,
+        NotReady::NoCameraInfo { camera: "top".into(), width: 2, height: 1, expected_width: w, expected_height: h }
+    );
+    assert!(err.to_string().contains("2x1 frames and no camera info"), "{err}");
+    // The robot file's own size needs none; another size with its info is ready.
+    let own = Frame {
+        width: w,
+        height: h,
+        rgb: vec![0; (w * h * 3) as usize],
+        depth: vec![0; (w * h * 4) as usize],
+        intrinsics: None,
+        ..frame(1000 * MS)
+    };
+    a.push_frame(own).unwrap();
+    assert!(a.assemble(1002 * MS).is_ok());
+    a.push_frame(frame(1000 * MS)).unwrap();
+    assert!(a.assemble(1002 * MS).is_ok());
 }
 
 #[test]

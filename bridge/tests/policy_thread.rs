@@ -98,7 +98,8 @@ fn run(policy: SlowPolicy, seconds: f64) -> Outcome {
                     rgb: vec![0; 3],
                     depth: vec![0; 4],
                     depth_encoding: DepthEncoding::F32Metres,
-                    intrinsics: None,
+                    // A 1x1 frame is not the robot file's size: it carries a camera info.
+                    intrinsics: Some([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]),
                 };
                 a.push_frame(f).unwrap();
             }

@@ -78,6 +78,8 @@ pub struct WorkerStats {
     pub errors: AtomicU64,
     /// Attempts where the observation was not ready (stale, missing, misaligned).
     pub not_ready: AtomicU64,
+    /// Why the latest such attempt had no observation (tried like `last_error`).
+    pub last_not_ready: std::sync::Mutex<Option<crate::observation::NotReady>>,
     /// Why the feed factory failed (the worker then stopped at once).
     pub feed_error: std::sync::Mutex<Option<String>>,
     /// Why the latest failed step failed (the policy thread only tries the lock: a reader
@@ -149,8 +151,11 @@ impl PolicyWorker {
                         Some(policy.step(&obs))
                     }
                     Ok(_) => None,
-                    Err(_) => {
+                    Err(why) => {
                         stats2.not_ready.fetch_add(1, Ordering::Relaxed);
+                        if let Ok(mut last) = stats2.last_not_ready.try_lock() {
+                            *last = Some(why);
+                        }
                         None
                     }
                 };
