@@ -328,7 +328,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let recorded = recorder.map(|t| t.join());
     let report = result?;
     println!(
-        "ticks={} held_ticks={} commands={} commands_superseded={} publish_errors={} policy_steps={} policy_errors={} chunks_accepted={} chunks_refused={}",
+        "ticks={} held_ticks={} commands={} commands_superseded={} publish_errors={} policy_steps={} policy_errors={} chunks_accepted={} chunks_refused={} images={} images_in_shared_memory={}",
         report.ticks,
         report.held_ticks,
         report.commands,
@@ -337,7 +337,9 @@ pub fn run(a: &RunArgs) -> Result<()> {
         report.policy_steps,
         report.policy_errors,
         report.chunks_accepted,
-        report.chunks_refused
+        report.chunks_refused,
+        report.images,
+        report.images_in_shared_memory
     );
     if let Some(e) = &report.last_policy_error {
         println!("last policy error ({} in all): {}", report.policy_errors, e.message());

@@ -4,10 +4,13 @@
 //! which sim/tests checks against rosbags) in real time, its top camera at 640x480 with 16UC1
 //! millimetre depth and camera info, and both arms' joint states. The policy must step, the
 //! control loop must run (not only hold), and every command that reaches the arms must move them
-//! within the joint and velocity limits. Twice: frames over Zenoh, and over iceoryx2 shared memory
-//! filled by `flowactor frames-gateway` from the simulator's images (what a robot computer with
-//! real drivers runs). And a third time over Zenoh with `run`'s robot file still saying 256x256:
-//! the driver's camera info gives the 640x480 frames their intrinsics.
+//! within the joint and velocity limits. Three times: frames over Zenoh, which passes them through
+//! its shared memory (the simulator's zenoh-python has it on, and the test's robot file turns it
+//! on; `run` as root may lock the segments); over
+//! iceoryx2 shared memory filled by `flowactor frames-gateway` from the simulator's images (what a
+//! robot computer with real drivers runs); and over Zenoh with shared memory off (the robot file's
+//! default: every image then comes as bytes on the socket), `run`'s file still saying 256x256: the
+//! driver's camera info gives the 640x480 frames their intrinsics.
 //!
 //! Needs the simulator's Python environment (`sim/setup.sh`; `.ci/run` creates it): without it
 //! the test fails and says so.
@@ -51,7 +54,7 @@ fn sim_python() -> std::path::PathBuf {
 
 /// configs/aloha-sim.toml with its top camera as a RealSense streams: 640x480, the same 45 degree
 /// vertical lens (fx = fy = 240 / tan(22.5 degrees)), 16UC1 millimetre depth.
-fn realsense_robot(shared_memory: bool, dir: &std::path::Path) -> std::path::PathBuf {
+fn realsense_robot(frames: Frames, dir: &std::path::Path) -> std::path::PathBuf {
     let text = std::fs::read_to_string(root().join("configs/aloha-sim.toml")).unwrap();
     let replace = |t: String, a: &str, b: &str| {
         assert!(t.contains(a), "configs/aloha-sim.toml no longer has `{a}`");
@@ -66,26 +69,42 @@ fn realsense_robot(shared_memory: bool, dir: &std::path::Path) -> std::path::Pat
     t = replace(t, "depth = { encoding = \"f32_metres\"", "depth = { encoding = \"u16_millimetres\"");
     // 640x480 RGB-D renders slowly on a CI machine's CPU.
     t = replace(t, "stale_camera_ms = 500.0", "stale_camera_ms = 3000.0");
-    if shared_memory {
-        t = replace(t, "shared_memory_frames = false", "shared_memory_frames = true");
+    match frames {
+        Frames::Iceoryx2 => t = replace(t, "shared_memory_frames = false", "shared_memory_frames = true"),
+        Frames::Zenoh => {
+            t = replace(t, "multicast_scouting = false }", "multicast_scouting = false, shared_memory = true }")
+        }
+        // Zenoh's shared memory stays off, the robot file's default.
+        Frames::ZenohBytesOfAnotherSize => {}
     }
-    let path = dir.join(if shared_memory { "realsense-shm.toml" } else { "realsense.toml" });
+    let path = dir.join(if frames == Frames::Iceoryx2 { "realsense-iceoryx2.toml" } else { "realsense.toml" });
     std::fs::write(&path, t).unwrap();
     path
 }
 
-/// `run_knows_the_size`: false gives `run` a robot file whose top camera is still the 256x256 one
-/// (size and intrinsics) while the simulator streams 640x480 with its camera info: the frames
-/// must then be taken with the camera info's intrinsics.
-fn scenario(shared_memory: bool, run_knows_the_size: bool) {
+/// How the frames reach `run`.
+#[derive(Clone, Copy, PartialEq, Debug)]
+enum Frames {
+    /// Over Zenoh, through its shared memory.
+    Zenoh,
+    /// Over iceoryx2 from `frames-gateway`.
+    Iceoryx2,
+    /// Over Zenoh with `run`'s shared memory off, and `run`'s robot file still giving the top
+    /// camera as the 256x256 one (size and intrinsics) while the simulator streams 640x480 with
+    /// its camera info: the frames must then be taken with the camera info's intrinsics.
+    ZenohBytesOfAnotherSize,
+}
+
+fn scenario(frames: Frames) {
     let _serial = SERIAL.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-    let dir = temp(match (shared_memory, run_knows_the_size) {
-        (true, _) => "sim-realsense-shm",
-        (false, true) => "sim-realsense-zenoh",
-        (false, false) => "sim-realsense-camera-info",
+    let dir = temp(match frames {
+        Frames::Zenoh => "sim-realsense-zenoh",
+        Frames::Iceoryx2 => "sim-realsense-iceoryx2",
+        Frames::ZenohBytesOfAnotherSize => "sim-realsense-camera-info",
     });
-    let robot_file = realsense_robot(shared_memory, &dir);
-    let run_file = if run_knows_the_size {
+    let iceoryx2 = frames == Frames::Iceoryx2;
+    let robot_file = realsense_robot(frames, &dir);
+    let run_file = if frames != Frames::ZenohBytesOfAnotherSize {
         robot_file.clone()
     } else {
         let t = std::fs::read_to_string(&robot_file)
@@ -116,7 +135,7 @@ fn scenario(shared_memory: bool, run_knows_the_size: bool) {
             .spawn()
             .unwrap(),
     );
-    let gateway = shared_memory.then(|| {
+    let gateway = iceoryx2.then(|| {
         Killed(
             Command::new(env!("CARGO_BIN_EXE_flowactor"))
                 .args(["frames-gateway", "--robot"])
@@ -174,7 +193,7 @@ fn scenario(shared_memory: bool, run_knows_the_size: bool) {
     run.0.stdout.take().unwrap().read_to_string(&mut out).unwrap();
     assert!(status.success(), "flowactor run exited with {status:?}: {out}");
     let report = out.lines().find(|l| l.starts_with("ticks=")).unwrap_or_else(|| panic!("no report: {out}"));
-    eprintln!("realsense-size run (shared memory: {shared_memory}): {report}");
+    eprintln!("realsense-size run (iceoryx2 frames: {iceoryx2}): {report}");
     for line in out.lines().filter(|l| l.starts_with("last ")) {
         eprintln!("  {line}");
     }
@@ -194,6 +213,15 @@ fn scenario(shared_memory: bool, run_knows_the_size: bool) {
     assert!(field(report, "policy_steps") >= 3, "the policy stepped on 640x480 frames: {report} ({holds:?})");
     assert!(field(report, "chunks_accepted") >= 1, "{report} ({holds:?})");
     assert_eq!((field(report, "policy_errors"), field(report, "publish_errors")), (0, 0), "{report}");
+    let (images, in_shm) = (field(report, "images"), field(report, "images_in_shared_memory"));
+    match frames {
+        // The first image may go out before the peers agreed on shared memory.
+        Frames::Zenoh => assert!(images >= 6 && in_shm + 2 >= images, "images through Zenoh's shared memory: {report}"),
+        Frames::Iceoryx2 => assert_eq!(images, 0, "the frames came from the gateway: {report}"),
+        Frames::ZenohBytesOfAnotherSize => {
+            assert!(images >= 6 && in_shm == 0, "with shared memory off every image is bytes: {report}")
+        }
+    }
     assert!(ran >= 3, "the policy drove the arms: {ran} of {} status lines said state=run ({holds:?})", statuses.len());
     let commands = commands.lock().unwrap();
     let mut first: [Option<&Vec<f32>>; 2] = [None, None];
@@ -242,16 +270,16 @@ fn scenario(shared_memory: bool, run_knows_the_size: bool) {
 }
 
 #[test]
-fn run_drives_the_sim_from_640x480_frames_over_zenoh() {
-    scenario(false, true);
+fn run_drives_the_sim_from_640x480_frames_through_zenohs_shared_memory() {
+    scenario(Frames::Zenoh);
 }
 
 #[test]
-fn run_drives_the_sim_from_640x480_frames_through_the_gateway_over_shared_memory() {
-    scenario(true, true);
+fn run_drives_the_sim_from_640x480_frames_through_the_gateway_over_iceoryx2() {
+    scenario(Frames::Iceoryx2);
 }
 
 #[test]
-fn run_takes_frames_of_another_size_with_the_drivers_camera_info() {
-    scenario(false, false);
+fn run_takes_frames_of_another_size_with_the_drivers_camera_info_as_bytes_on_the_socket() {
+    scenario(Frames::ZenohBytesOfAnotherSize);
 }

@@ -105,6 +105,7 @@ fn zenoh_cfg(port: u16, listen: bool) -> ZenohConfig {
         connect: if listen { vec![] } else { ep.clone() },
         listen: if listen { ep } else { vec![] },
         multicast_scouting: false,
+        shared_memory: false,
         config: None,
     }
 }

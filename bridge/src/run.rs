@@ -81,6 +81,10 @@ pub struct RunReport {
     pub not_ready: u64,
     /// Why the latest of them had none.
     pub last_not_ready: Option<crate::observation::NotReady>,
+    /// Colour and depth images received over Zenoh, and how many of them arrived in Zenoh's
+    /// shared memory (a driver on this host with it on).
+    pub images: u64,
+    pub images_in_shared_memory: u64,
 }
 
 /// The loop could not start.
@@ -153,10 +157,14 @@ fn zenoh_feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
     let arms_cfg = robot.arms.clone();
     let cams_cfg = robot.cameras.clone();
     let joints: JointSlots = io.arms.iter().map(|a| a.joint_states.latest().clone()).collect();
+    // Only called without iceoryx2 frames, when every camera has its image subscriptions.
     let cams: Vec<_> = io
         .cameras
         .iter()
-        .map(|c| (c.color.latest().clone(), c.depth.latest().clone(), c.info.latest().clone()))
+        .filter_map(|c| {
+            let im = c.images.as_ref()?;
+            Some((im.color.latest().clone(), im.depth.latest().clone(), c.info.latest().clone()))
+        })
         .collect();
     let mut seen_joints = vec![0u64; joints.len()];
     let mut seen_color = vec![0u64; cams.len()];
@@ -310,7 +318,9 @@ pub fn run(
             if shm {
                 let t = arrivals[i].load(Ordering::Acquire);
                 cams[i] = (t != 0).then_some(t);
-            } else if let Some((s, received)) = c.color.latest().try_read(seen_cams[i], |r| r.received) {
+            } else if let Some(im) = &c.images
+                && let Some((s, received)) = im.color.latest().try_read(seen_cams[i], |r| r.received)
+            {
                 seen_cams[i] = s;
                 cams[i] = Some(received);
             }
@@ -361,6 +371,10 @@ pub fn run(
     report.last_policy_error =
         worker.stats().last_error.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
     report.not_ready = worker.stats().not_ready.load(Ordering::Relaxed);
+    for s in io.cameras.iter().filter_map(|c| c.images.as_ref()).flat_map(|im| [im.color.stats(), im.depth.stats()]) {
+        report.images += s.received.load(Ordering::Relaxed);
+        report.images_in_shared_memory += s.shared_memory.load(Ordering::Relaxed);
+    }
     report.last_not_ready =
         worker.stats().last_not_ready.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
     // The last tick held: the arms keep their measured position as the goal.

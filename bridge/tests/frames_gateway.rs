@@ -56,8 +56,15 @@ fn the_gateway_serves_a_realsense_sized_camera_over_shared_memory() {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let ep = format!("tcp/127.0.0.1:{port}");
     let zenoh = |listen: Vec<String>, connect: Vec<String>| {
-        open_session(&ZenohConfig { mode: ZenohMode::Peer, connect, listen, multicast_scouting: false, config: None })
-            .unwrap()
+        open_session(&ZenohConfig {
+            mode: ZenohMode::Peer,
+            connect,
+            listen,
+            multicast_scouting: false,
+            shared_memory: false,
+            config: None,
+        })
+        .unwrap()
     };
     let gateway_session = zenoh(vec![ep.clone()], vec![]);
     let driver = zenoh(vec![], vec![ep]);

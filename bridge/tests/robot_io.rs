@@ -36,6 +36,7 @@ fn commands_status_and_operator_input_reach_the_other_side() {
         connect: vec![],
         listen: vec![ep.clone()],
         multicast_scouting: false,
+        shared_memory: false,
         config: None,
     };
     let driver_cfg = ZenohConfig {
@@ -43,6 +44,7 @@ fn commands_status_and_operator_input_reach_the_other_side() {
         connect: vec![ep],
         listen: vec![],
         multicast_scouting: false,
+        shared_memory: false,
         config: None,
     };
     let (bridge, driver) = (open_session(&bridge_cfg).unwrap(), open_session(&driver_cfg).unwrap());
@@ -190,6 +192,7 @@ fn graph_tokens_are_visible_to_another_session_and_retracted_on_drop() {
         connect: vec![],
         listen: vec![ep.clone()],
         multicast_scouting: false,
+        shared_memory: false,
         config: None,
     })
     .unwrap();
@@ -198,6 +201,7 @@ fn graph_tokens_are_visible_to_another_session_and_retracted_on_drop() {
         connect: vec![ep],
         listen: vec![],
         multicast_scouting: false,
+        shared_memory: false,
         config: None,
     })
     .unwrap();

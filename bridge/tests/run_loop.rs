@@ -98,12 +98,20 @@ fn scenario(source: Frames) {
         connect: vec![],
         listen: vec![ep.clone()],
         multicast_scouting: false,
+        shared_memory: false,
         config: None,
     })
     .unwrap();
     let peer = |connect: Vec<String>, listen: Vec<String>| {
-        open_session(&ZenohConfig { mode: ZenohMode::Peer, connect, listen, multicast_scouting: false, config: None })
-            .unwrap()
+        open_session(&ZenohConfig {
+            mode: ZenohMode::Peer,
+            connect,
+            listen,
+            multicast_scouting: false,
+            shared_memory: false,
+            config: None,
+        })
+        .unwrap()
     };
     // The gateway listens on its own endpoint, and the driver connects to both: peers without
     // scouting do not route for each other.

@@ -47,16 +47,17 @@ fn the_bridge_reads_and_drives_the_simulator() {
         }
         std::thread::sleep(Duration::from_millis(20));
         let cam = &io.cameras[0];
+        let im = cam.images.as_ref().unwrap();
         io.arms.iter().all(|a| a.joint_states.latest().try_read(0, |_| ()).is_some())
-            && cam.color.latest().try_read(0, |_| ()).is_some()
-            && cam.depth.latest().try_read(0, |_| ()).is_some()
+            && im.color.latest().try_read(0, |_| ()).is_some()
+            && im.depth.latest().try_read(0, |_| ()).is_some()
             && cam.info.latest().try_read(0, |_| ()).is_some()
     });
 
     // Images: the configured size and encodings, accepted as a frame; intrinsics as configured.
     // No command is sent now, so the lockstep sim waits and the newest colour and depth images
     // end up being one frame's (same stamp).
-    let cam = &io.cameras[0];
+    let cam = io.cameras[0].images.as_ref().unwrap();
     let mut pair = None;
     wait_for("a colour and a depth image of the same frame", 10, || {
         let c = cam.color.latest().try_read(0, |r| r.clone()).unwrap().1;
@@ -66,7 +67,7 @@ fn the_bridge_reads_and_drives_the_simulator() {
         same
     });
     let (color, depth) = pair.unwrap();
-    let info = cam.info.latest().try_read(0, |r| r.clone()).unwrap().1;
+    let info = io.cameras[0].info.latest().try_read(0, |r| r.clone()).unwrap().1;
     let frame = frame_from_images(0, &robot.cameras[0], &color.message, &depth.message, depth.received).unwrap();
     assert_eq!((frame.width, frame.height, frame.rgb.len(), frame.depth.len()), (256, 256, 196_608, 262_144));
     let k = robot.cameras[0].intrinsics;
@@ -105,7 +106,8 @@ fn the_bridge_reads_and_drives_the_simulator() {
     for a in &io.arms {
         assert_eq!(a.joint_states.stats().decode_errors.load(Ordering::Relaxed), 0);
     }
-    for s in [&io.cameras[0].color, &io.cameras[0].depth] {
+    let im = io.cameras[0].images.as_ref().unwrap();
+    for s in [&im.color, &im.depth] {
         assert_eq!(s.stats().decode_errors.load(Ordering::Relaxed), 0);
     }
     assert!(sim.0.try_wait().unwrap().is_none(), "the simulator died during the test");

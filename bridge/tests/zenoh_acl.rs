@@ -37,6 +37,7 @@ fn zenoh_cfg(listen: Vec<String>, connect: Vec<String>, config: Option<&Path>) -
         connect,
         listen,
         multicast_scouting: false,
+        shared_memory: false,
         config: config.map(Path::to_path_buf),
     }
 }

@@ -53,6 +53,7 @@ fn zenoh_child_process() {
         connect: vec![format!("tcp/127.0.0.1:{port}")],
         listen: vec![],
         multicast_scouting: false,
+        shared_memory: false,
         config: None,
     };
     let session = open_session(&z).unwrap();
@@ -88,6 +89,7 @@ fn round_trip(style: &str) {
         connect: vec![],
         listen: vec![format!("tcp/127.0.0.1:{port}")],
         multicast_scouting: false,
+        shared_memory: false,
         config: None,
     };
     let session = open_session(&z).unwrap();
@@ -157,8 +159,14 @@ fn ros2dds_round_trip_between_two_processes() {
 
 #[test]
 fn session_config_is_exactly_the_robot_file() {
-    let z =
-        ZenohConfig { mode: ZenohMode::Peer, connect: vec![], listen: vec![], multicast_scouting: false, config: None };
+    let z = ZenohConfig {
+        mode: ZenohMode::Peer,
+        connect: vec![],
+        listen: vec![],
+        multicast_scouting: false,
+        shared_memory: false,
+        config: None,
+    };
     let c = session_config(&z).unwrap();
     assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
     assert_eq!(c.get_json("mode").unwrap(), "\"peer\"");
@@ -172,6 +180,7 @@ fn session_config_is_exactly_the_robot_file() {
         connect: vec!["not an endpoint".into()],
         listen: vec![],
         multicast_scouting: false,
+        shared_memory: false,
         config: None,
     };
     let err = session_config(&bad).map(|_| ()).unwrap_err().to_string();

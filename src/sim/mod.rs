@@ -213,6 +213,7 @@ impl SimLink {
             connect: vec![endpoint.clone()],
             listen: vec![],
             multicast_scouting: false,
+            shared_memory: false,
             config: None,
         };
         let started = Instant::now();
@@ -325,7 +326,7 @@ impl SimLink {
                     let at = |l: &LatestSubscriber<flowactor_bridge::codecs::Image>| {
                         l.latest().try_read(0, |r| ns(&r.message.header)).is_some_and(|(_, s)| s as Nanos == stamp)
                     };
-                    at(&c.color) && at(&c.depth)
+                    c.images.as_ref().is_some_and(|im| at(&im.color) && at(&im.depth))
                 });
             if arms_ok && cams_ok {
                 return Ok(());
@@ -365,12 +366,15 @@ impl SimLink {
         let now = self.now();
         let mut out = Vec::new();
         for (i, (c, cfg)) in self.io.cameras.iter().zip(&self.robot.cameras).enumerate() {
-            let (_, color) = c
+            let im = c.images.as_ref().ok_or_else(|| {
+                anyhow!("camera `{}`: the simulator's robot file takes frames from iceoryx2", cfg.name)
+            })?;
+            let (_, color) = im
                 .color
                 .latest()
                 .try_read(0, |r| r.message.clone())
                 .ok_or_else(|| anyhow!("no colour image of `{}`", cfg.name))?;
-            let (_, depth) = c
+            let (_, depth) = im
                 .depth
                 .latest()
                 .try_read(0, |r| r.message.clone())

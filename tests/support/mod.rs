@@ -37,6 +37,7 @@ pub fn session(listen: Option<u16>, connect: Option<u16>) -> zenoh::Session {
         connect: ep(connect),
         listen: ep(listen),
         multicast_scouting: false,
+        shared_memory: false,
         config: None,
     })
     .unwrap()

@@ -35,9 +35,17 @@ pub const ENABLE_TOPIC: &str = "/flowactor/enable";
 /// One camera's subscriptions.
 #[derive(Debug)]
 pub struct CameraIo {
+    /// `None` when the robot file takes frames from iceoryx2 (`shared_memory_frames`): then no
+    /// image is decoded off Zenoh at all.
+    pub images: Option<ImageSubscribers>,
+    pub info: LatestSubscriber<CameraInfo>,
+}
+
+/// A camera's colour and depth image subscriptions.
+#[derive(Debug)]
+pub struct ImageSubscribers {
     pub color: LatestSubscriber<Image>,
     pub depth: LatestSubscriber<Image>,
-    pub info: LatestSubscriber<CameraInfo>,
 }
 
 /// One arm's subscription.
@@ -106,11 +114,15 @@ impl RobotIo {
             .cameras
             .iter()
             .map(|c| {
-                Ok(CameraIo {
-                    color: LatestSubscriber::declare(session, keys, &c.topics.color, clock.clone())?,
-                    depth: LatestSubscriber::declare(session, keys, &c.topics.depth, clock.clone())?,
-                    info: LatestSubscriber::declare(session, keys, &c.topics.info, clock.clone())?,
-                })
+                let images = (!robot.transport.shared_memory_frames)
+                    .then(|| {
+                        Ok::<_, ZenohError>(ImageSubscribers {
+                            color: LatestSubscriber::declare(session, keys, &c.topics.color, clock.clone())?,
+                            depth: LatestSubscriber::declare(session, keys, &c.topics.depth, clock.clone())?,
+                        })
+                    })
+                    .transpose()?;
+                Ok(CameraIo { images, info: LatestSubscriber::declare(session, keys, &c.topics.info, clock.clone())? })
             })
             .collect::<Result<Vec<_>, ZenohError>>()?;
         let arms = robot

@@ -6,7 +6,8 @@
 //! router), exactly the configured `connect` and `listen` endpoints (an empty `listen` list means
 //! no listener, not Zenoh's default of every interface), multicast scouting only when the file
 //! asks for it; TLS, authentication and access control from the Zenoh configuration file it
-//! names (`config`), which the session starts from. On top: typed publishers ([`RosPublisher`]) that CDR-encode with the existing
+//! names (`config`), which the session starts from; Zenoh's shared memory with peers on this host
+//! unless the file turns it off. On top: typed publishers ([`RosPublisher`]) that CDR-encode with the existing
 //! codecs, key the topic in the configured style and add the rmw_zenoh attachment, and
 //! newest-only subscribers ([`LatestSubscriber`]) that decode on Zenoh's thread into a
 //! [`Latest`] slot and count what they overwrite unread and what they cannot decode.
@@ -37,6 +38,10 @@ pub enum ZenohError {
     ConfigFile { path: std::path::PathBuf, reason: String },
     #[error("zenoh session could not be opened: {0}")]
     Open(String),
+    #[error(
+        "zenoh shared memory is on (`transport.zenoh.shared_memory`), but this process may lock only {locked_mib} MiB of memory (RLIMIT_MEMLOCK) and Zenoh locks every segment it maps ({needed_mib} MiB for its own pool and three peers'): a peer's images would be dropped unseen. Raise the limit (`ulimit -l unlimited`, systemd `LimitMEMLOCK=infinity`, docker `--ulimit memlock=-1`) or turn shared_memory off"
+    )]
+    MemoryLock { locked_mib: u64, needed_mib: u64 },
     #[error("zenoh: declaring `{key}` failed: {reason}")]
     Declare { key: String, reason: String },
     #[error("zenoh: publishing on `{key}` failed: {reason}")]
@@ -63,8 +68,11 @@ pub fn session_config(z: &ZenohConfig) -> Result<zenoh::Config, ZenohError> {
         ZenohMode::Peer => "\"peer\"",
         ZenohMode::Client => "\"client\"",
     };
-    let mut entries: Vec<(&'static str, String)> =
-        vec![("mode", mode.to_owned()), ("scouting/multicast/enabled", z.multicast_scouting.to_string())];
+    let mut entries: Vec<(&'static str, String)> = vec![
+        ("mode", mode.to_owned()),
+        ("scouting/multicast/enabled", z.multicast_scouting.to_string()),
+        ("transport/shared_memory/enabled", z.shared_memory.to_string()),
+    ];
     // Without a file the endpoints are exactly the robot file's (none means none); with one, the
     // file's stand unless the robot file (or --connect / --listen) names others.
     if z.config.is_none() || !z.connect.is_empty() {
@@ -79,9 +87,53 @@ pub fn session_config(z: &ZenohConfig) -> Result<zenoh::Config, ZenohError> {
     Ok(c)
 }
 
-/// Opens a session for the robot file's `[transport.zenoh]`.
+/// Opens a session for the robot file's `[transport.zenoh]`; with shared memory on, only if this
+/// process can lock the segments Zenoh maps ([`shared_memory_lock_check`]).
 pub fn open_session(z: &ZenohConfig) -> Result<zenoh::Session, ZenohError> {
+    if z.shared_memory {
+        shared_memory_lock_check(memory_lock_limit(), can_lock_without_limit())?;
+    }
     zenoh::open(session_config(z)?).wait().map_err(|e| ZenohError::Open(e.to_string()))
+}
+
+/// Zenoh's shared-memory pool per session (its default `transport_optimization/pool_size`).
+const SHM_POOL_BYTES: u64 = 16 << 20;
+/// Segments a bridge session maps: its own pool and three drivers' (a camera node each).
+const SHM_SEGMENTS: u64 = 4;
+
+/// Zenoh 1.10 `mlock`s every shared-memory segment it creates or attaches, and a segment it
+/// cannot lock is not read: the samples in it are lost without an error (zenoh issues 2478,
+/// 2788). So a session with shared memory opens only where the locks will succeed: a limit of
+/// `locked` bytes (`None`: unlimited) at least the pools it will map, or the right to lock
+/// without limit (CAP_IPC_LOCK, which root has).
+pub(crate) fn shared_memory_lock_check(locked: Option<u64>, unlimited_right: bool) -> Result<(), ZenohError> {
+    let needed = SHM_POOL_BYTES * SHM_SEGMENTS;
+    match locked {
+        Some(l) if l < needed && !unlimited_right => {
+            Err(ZenohError::MemoryLock { locked_mib: l >> 20, needed_mib: needed >> 20 })
+        }
+        _ => Ok(()),
+    }
+}
+
+/// This process's soft RLIMIT_MEMLOCK in bytes, `None` when unlimited (or unknown: Zenoh then
+/// reports for itself).
+fn memory_lock_limit() -> Option<u64> {
+    let mut r = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+    // SAFETY: getrlimit writes one `rlimit` through a valid pointer to a local.
+    let ok = unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut r) } == 0;
+    (ok && r.rlim_cur != libc::RLIM_INFINITY).then_some(r.rlim_cur)
+}
+
+/// Whether this process holds CAP_IPC_LOCK (bit 14 of the effective set in /proc/self/status).
+fn can_lock_without_limit() -> bool {
+    const CAP_IPC_LOCK: u32 = 14;
+    std::fs::read_to_string("/proc/self/status").ok().is_some_and(|s| {
+        s.lines()
+            .find_map(|l| l.strip_prefix("CapEff:"))
+            .and_then(|v| u64::from_str_radix(v.trim(), 16).ok())
+            .is_some_and(|caps| caps & (1 << CAP_IPC_LOCK) != 0)
+    })
 }
 
 /// How topic names become keys for this robot.
@@ -229,6 +281,9 @@ pub struct SubscriberStats {
     pub decode_errors: AtomicU64,
     /// Samples received.
     pub received: AtomicU64,
+    /// Of those, samples whose payload arrived in Zenoh's shared memory (a peer on this host
+    /// with shared memory on): read in place, never copied off the socket.
+    pub shared_memory: AtomicU64,
 }
 
 /// A subscription that keeps only the newest decoded sample.
@@ -264,6 +319,9 @@ impl<M: RosMessage + Send + Sync + 'static> LatestSubscriber<M> {
             .callback_mut(move |sample: zenoh::sample::Sample| {
                 let received = clock.now();
                 counters.received.fetch_add(1, Ordering::Relaxed);
+                if sample.payload().as_shm().is_some() {
+                    counters.shared_memory.fetch_add(1, Ordering::Relaxed);
+                }
                 let mut r = spare.take().unwrap_or_default();
                 let payload = sample.payload().to_bytes();
                 if r.message.decode_into(&payload).is_err() {
@@ -299,5 +357,21 @@ impl<M> LatestSubscriber<M> {
 
     pub fn stats(&self) -> &SubscriberStats {
         &self.stats
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{ZenohError, shared_memory_lock_check};
+
+    #[test]
+    fn shared_memory_needs_room_to_lock_the_segments_or_the_right_to() {
+        let err = shared_memory_lock_check(Some(8 << 20), false).unwrap_err();
+        assert!(matches!(err, ZenohError::MemoryLock { locked_mib: 8, needed_mib: 64 }), "{err}");
+        let msg = err.to_string();
+        assert!(msg.contains("RLIMIT_MEMLOCK") && msg.contains("ulimit -l") && msg.contains("shared_memory"), "{msg}");
+        assert!(shared_memory_lock_check(Some(8 << 20), true).is_ok(), "CAP_IPC_LOCK locks without limit");
+        assert!(shared_memory_lock_check(Some(64 << 20), false).is_ok());
+        assert!(shared_memory_lock_check(None, false).is_ok(), "unlimited");
     }
 }

@@ -61,6 +61,7 @@ pub fn connect(sim: &mut Sim, endpoint: &str) -> zenoh::Session {
         connect: vec![endpoint.to_owned()],
         listen: vec![],
         multicast_scouting: false,
+        shared_memory: false,
         config: None,
     };
     let start = Instant::now();

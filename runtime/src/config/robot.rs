@@ -248,6 +248,14 @@ pub struct ZenohConfig {
     pub listen: Vec<String>,
     /// Multicast scouting (off unless the network is yours).
     pub multicast_scouting: bool,
+    /// Zenoh's shared memory with peers on this host that have it (an rmw_zenoh driver with
+    /// shared memory on, zenoh-python): a message of 3 KiB or more, a camera image, then passes
+    /// as a reference into a shared segment instead of bytes over the socket; peers elsewhere
+    /// still get bytes. Off unless the file says `true`: Zenoh locks every segment it maps into
+    /// memory, so the process needs a memory-lock limit above its peers' pools (the session
+    /// refuses to open with less, docs/PROTOCOL.md).
+    #[serde(default)]
+    pub shared_memory: bool,
     /// A Zenoh configuration file (JSON5, the format rmw_zenoh's `ZENOH_SESSION_CONFIG_URI` takes)
     /// the session starts from: TLS, authentication and access control live there
     /// (docs/PROTOCOL.md, configs/zenoh/). Relative to the robot file. The robot file's `mode`
