@@ -3,7 +3,7 @@
 //!
 //! What it is for: `flowactor bench-transport`, which calls [`run`]; the publishing child is the
 //! calling program re-executed with `<child command> --child <mode> <arg> <frames> <rate> <WxH>`,
-//! served by [`child`]. Five paths, each
+//! served by [`child`]. Seven paths, each
 //! measured with a child process publishing at a fixed rate and this process receiving;
 //! latency = receive time - the publisher's `CLOCK_REALTIME` stamp (same host, same clock):
 //!
@@ -15,6 +15,9 @@
 //!   blocking congestion control), read in the subscriber callback;
 //! - `zenoh-bridge`: the ROS path: colour and depth as two CDR `sensor_msgs/Image` samples with
 //!   attachments (`RosPublisher`), decoded in the callback; latency is taken at the depth image;
+//! - `zenoh-raw-shm`, `zenoh-bridge-shm`: the same two with Zenoh's shared memory on in both
+//!   processes (`shared_memory = true`): the images pass as references into a shared segment; the
+//!   report says how many arrived that way;
 //! - `zenoh-gateway-iceoryx2`: what a robot with real drivers and `shared_memory_frames` runs:
 //!   the child publishes as in `zenoh-bridge`, this process runs the frames gateway
 //!   ([`crate::gateway`]: decode, pair, convert, publish into shared memory) on a thread and reads
@@ -80,7 +83,21 @@ impl std::str::FromStr for FrameSize {
 pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
 
 /// Paths measured, in table order.
-pub const MODES: [&str; 5] = ["iceoryx2-raw", "iceoryx2-bridge", "zenoh-raw", "zenoh-bridge", "zenoh-gateway-iceoryx2"];
+pub const MODES: [&str; 7] = [
+    "iceoryx2-raw",
+    "iceoryx2-bridge",
+    "zenoh-raw",
+    "zenoh-raw-shm",
+    "zenoh-bridge",
+    "zenoh-bridge-shm",
+    "zenoh-gateway-iceoryx2",
+];
+
+/// The `-shm` paths: both sessions with Zenoh's shared memory on (its implicit transport
+/// optimisation puts each image into the publisher's pool; the reader maps it).
+fn zenoh_shm(mode: &str) -> bool {
+    mode.ends_with("-shm")
+}
 
 fn unix_ns() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
@@ -98,14 +115,14 @@ fn pace(start: Instant, period: Duration, n: u64) {
     std::thread::sleep(next.saturating_duration_since(Instant::now()));
 }
 
-fn zenoh_cfg(port: u16, listen: bool) -> ZenohConfig {
+fn zenoh_cfg(port: u16, listen: bool, shared_memory: bool) -> ZenohConfig {
     let ep = vec![format!("tcp/127.0.0.1:{port}")];
     ZenohConfig {
         mode: ZenohMode::Peer,
         connect: if listen { vec![] } else { ep.clone() },
         listen: if listen { ep } else { vec![] },
         multicast_scouting: false,
-        shared_memory: false,
+        shared_memory,
         config: None,
     }
 }
@@ -190,8 +207,8 @@ pub fn child(mode: &str, arg: &str, frames: u64, rate: f64, size: FrameSize) -> 
                 pace(start, period, n);
             }
         }
-        "zenoh-raw" => {
-            let session = open_session(&zenoh_cfg(arg.parse()?, false))?;
+        "zenoh-raw" | "zenoh-raw-shm" => {
+            let session = open_session(&zenoh_cfg(arg.parse()?, false, zenoh_shm(mode)))?;
             let publisher = session
                 .declare_publisher("bench/raw")
                 .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -209,8 +226,8 @@ pub fn child(mode: &str, arg: &str, frames: u64, rate: f64, size: FrameSize) -> 
             }
             std::thread::sleep(Duration::from_millis(200));
         }
-        "zenoh-bridge" | "zenoh-gateway-iceoryx2" => {
-            let session = open_session(&zenoh_cfg(arg.parse()?, false))?;
+        "zenoh-bridge" | "zenoh-bridge-shm" | "zenoh-gateway-iceoryx2" => {
+            let session = open_session(&zenoh_cfg(arg.parse()?, false, zenoh_shm(mode)))?;
             let mut pc = RosPublisher::<Image>::declare(&session, &keys(), TOPIC_RGB, 1, Delivery::Block)?;
             let mut pd = RosPublisher::<Image>::declare(&session, &keys(), TOPIC_DEPTH, 2, Delivery::Block)?;
             let mut color = Image {
@@ -261,8 +278,16 @@ fn spawn(
         .spawn()?)
 }
 
-/// The receiving side; returns latencies in nanoseconds.
-fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64, size: FrameSize) -> Result<Vec<u64>, BoxError> {
+/// The receiving side; returns latencies in nanoseconds, and how many of the frames arrived in
+/// Zenoh's shared memory.
+fn measure(
+    child_cmd: &[OsString],
+    mode: &str,
+    frames: u64,
+    rate: f64,
+    size: FrameSize,
+) -> Result<(Vec<u64>, u64), BoxError> {
+    let in_shm = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let deadline = Instant::now() + Duration::from_secs_f64(frames as f64 / rate + 20.0);
     let name = format!("flowactor/bench/{}/{mode}", std::process::id());
     let mut lat = Vec::with_capacity(frames as usize);
@@ -304,7 +329,7 @@ fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64, size: Fra
         }
         "zenoh-gateway-iceoryx2" => {
             let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
-            let session = open_session(&zenoh_cfg(port, true))?;
+            let session = open_session(&zenoh_cfg(port, true, false))?;
             let camera = bench_camera(&format!("benchgw{}", std::process::id()), size);
             let mut sub = FrameSubscriber::create(&camera.name, "bench")?;
             let stop = Arc::new(AtomicBool::new(false));
@@ -335,15 +360,19 @@ fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64, size: Fra
             stop.store(true, Ordering::Relaxed);
             gateway.join().map_err(|_| "the gateway thread panicked")??;
         }
-        "zenoh-raw" | "zenoh-bridge" => {
+        "zenoh-raw" | "zenoh-bridge" | "zenoh-raw-shm" | "zenoh-bridge-shm" => {
             let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
-            let session = open_session(&zenoh_cfg(port, true))?;
+            let session = open_session(&zenoh_cfg(port, true, zenoh_shm(mode)))?;
             let out = Arc::new(Mutex::new(Vec::with_capacity(frames as usize)));
             let o = out.clone();
-            let _sub = if mode == "zenoh-raw" {
+            let shm = in_shm.clone();
+            let _sub = if mode.starts_with("zenoh-raw") {
                 session
                     .declare_subscriber("bench/raw")
                     .callback(move |s| {
+                        if s.payload().as_shm().is_some() {
+                            shm.fetch_add(1, Ordering::Relaxed);
+                        }
                         let p = s.payload().to_bytes();
                         if p.len() >= 8 {
                             let mut b = [0u8; 8];
@@ -362,6 +391,9 @@ fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64, size: Fra
                 session
                     .declare_subscriber(key)
                     .callback_mut(move |s| {
+                        if s.payload().as_shm().is_some() {
+                            shm.fetch_add(1, Ordering::Relaxed);
+                        }
                         if img.decode_into(&s.payload().to_bytes()).is_ok() {
                             let t = u64::try_from(img.header.stamp.sec).unwrap_or(0) * 1_000_000_000
                                 + u64::from(img.header.stamp.nanosec);
@@ -374,7 +406,7 @@ fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64, size: Fra
                     .map_err(|e| e.to_string())?
             };
             // The colour subscription exists so the bridge path carries both images.
-            let _color = if mode == "zenoh-bridge" {
+            let _color = if mode.starts_with("zenoh-bridge") {
                 let key = keys().subscribe::<Image>(TOPIC_RGB)?;
                 let mut img = Image::default();
                 Some(
@@ -396,7 +428,7 @@ fn measure(child_cmd: &[OsString], mode: &str, frames: u64, rate: f64, size: Fra
         }
         other => return Err(format!("unknown mode {other}").into()),
     }
-    Ok(lat)
+    Ok((lat, in_shm.load(Ordering::Relaxed)))
 }
 
 /// The `p` quantile of latencies in nanoseconds, in microseconds.
@@ -421,11 +453,12 @@ pub fn run(child_cmd: &[OsString], frames: u64, rate: f64, size: FrameSize) -> S
     let _ = writeln!(out, "|---|---|---|---|---|---|");
     for mode in MODES {
         match measure(child_cmd, mode, frames, rate, size) {
-            Ok(mut l) => {
+            Ok((mut l, in_shm)) => {
                 l.sort_unstable();
+                let shm = if zenoh_shm(mode) { format!(" ({in_shm} in shared memory)") } else { String::new() };
                 let _ = writeln!(
                     out,
-                    "| {mode} | {}/{frames} | {:.0} | {:.0} | {:.0} | {:.0} |",
+                    "| {mode} | {}/{frames}{shm} | {:.0} | {:.0} | {:.0} | {:.0} |",
                     l.len(),
                     pct(&l, 0.5),
                     pct(&l, 0.9),
