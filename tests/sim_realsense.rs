@@ -7,8 +7,9 @@
 //! within the joint and velocity limits. Three times: frames over Zenoh, which passes them through
 //! its shared memory (the simulator's zenoh-python has it on, and the test's robot file turns it
 //! on; `run` as root may lock the segments); over
-//! iceoryx2 shared memory filled by `flowactor frames-gateway` from the simulator's images (what a
-//! robot computer with real drivers runs); and over Zenoh with shared memory off (the robot file's
+//! iceoryx2 shared memory filled by `flowactor frames-gateway` from the simulator's images and
+//! camera info (what a robot computer with real drivers runs), `run`'s robot file still saying
+//! 256x256; and over Zenoh with shared memory off (the robot file's
 //! default: every image then comes as bytes on the socket), `run`'s file still saying 256x256: the
 //! driver's camera info gives the 640x480 frames their intrinsics.
 //!
@@ -87,7 +88,8 @@ fn realsense_robot(frames: Frames, dir: &std::path::Path) -> std::path::PathBuf 
 enum Frames {
     /// Over Zenoh, through its shared memory.
     Zenoh,
-    /// Over iceoryx2 from `frames-gateway`.
+    /// Over iceoryx2 from `frames-gateway`, `run`'s robot file giving the 256x256 camera: the
+    /// intrinsics come in each frame's header.
     Iceoryx2,
     /// Over Zenoh with `run`'s shared memory off, and `run`'s robot file still giving the top
     /// camera as the 256x256 one (size and intrinsics) while the simulator streams 640x480 with
@@ -104,7 +106,9 @@ fn scenario(frames: Frames) {
     });
     let iceoryx2 = frames == Frames::Iceoryx2;
     let robot_file = realsense_robot(frames, &dir);
-    let run_file = if frames != Frames::ZenohBytesOfAnotherSize {
+    // Over iceoryx2 too, `run`'s file keeps the 256x256 camera: the gateway puts the camera
+    // info's intrinsics into each frame's header.
+    let run_file = if frames == Frames::Zenoh {
         robot_file.clone()
     } else {
         let t = std::fs::read_to_string(&robot_file)
@@ -215,11 +219,13 @@ fn scenario(frames: Frames) {
     assert_eq!((field(report, "policy_errors"), field(report, "publish_errors")), (0, 0), "{report}");
     let (images, in_shm) = (field(report, "images"), field(report, "images_in_shared_memory"));
     match frames {
-        // The first image may go out before the peers agreed on shared memory.
-        Frames::Zenoh => assert!(images >= 6 && in_shm + 2 >= images, "images through Zenoh's shared memory: {report}"),
+        // The first images may go out while the publisher's pool is being set up.
+        Frames::Zenoh => {
+            assert!(images >= 20 && in_shm * 10 >= images * 9, "images through Zenoh's shared memory: {report}")
+        }
         Frames::Iceoryx2 => assert_eq!(images, 0, "the frames came from the gateway: {report}"),
         Frames::ZenohBytesOfAnotherSize => {
-            assert!(images >= 6 && in_shm == 0, "with shared memory off every image is bytes: {report}")
+            assert!(images >= 20 && in_shm == 0, "with shared memory off every image is bytes: {report}")
         }
     }
     assert!(ran >= 3, "the policy drove the arms: {ran} of {} status lines said state=run ({holds:?})", statuses.len());

@@ -202,6 +202,7 @@ pub fn child(mode: &str, arg: &str, frames: u64, rate: f64, size: FrameSize) -> 
                     depth: &depth,
                     depth_encoding: DepthEncoding::U16Millimetres,
                     capture_time_ns: unix_ns(),
+                    intrinsics: None,
                 };
                 p.publish(&data)?;
                 pace(start, period, n);

@@ -8,7 +8,8 @@
 //! camera's two image topics once, pairs each colour image with the newest depth image captured
 //! within the alignment tolerance, converts the pair with the same [`frame_from_images`](crate::transport::robot_io::frame_from_images) the Zenoh
 //! path uses (every encoding and resolution the bridge takes) and publishes it into that camera's
-//! frame service, sized from the robot file's camera. Each further local reader then costs one
+//! frame service, sized from the robot file's camera, with the intrinsics of the driver's newest
+//! camera info of the frame's size (so a reader takes a stream of any size). Each further local reader then costs one
 //! read of shared memory instead of another Zenoh subscription and decode.
 //!
 //! What it must never do: publish a colour image without a depth image that goes with it, or stop
@@ -21,7 +22,7 @@ use std::time::{Duration, Instant};
 use flowactor_runtime::config::robot::CameraConfig;
 
 use crate::clock::{Clock, MonotonicClock, Nanos};
-use crate::codecs::Image;
+use crate::codecs::{CameraInfo, Image};
 use crate::transport::frames::{FrameData, FrameError, FramePublisher};
 use crate::transport::robot_io::pair_newest;
 use crate::transport::zenoh_io::{Keys, LatestSubscriber, ZenohError};
@@ -71,6 +72,8 @@ pub enum GatewayError {
 struct Camera {
     color: LatestSubscriber<Image>,
     depth: LatestSubscriber<Image>,
+    /// The driver's camera info: each frame carries the matrix of its size.
+    info: LatestSubscriber<CameraInfo>,
     publisher: FramePublisher,
     seen_color: u64,
     /// The colour image waiting for its depth image (0: none).
@@ -99,6 +102,7 @@ pub fn run(
         cameras.push(Camera {
             color: LatestSubscriber::declare(session, keys, &c.topics.color, clock.clone())?,
             depth: LatestSubscriber::declare(session, keys, &c.topics.depth, clock.clone())?,
+            info: LatestSubscriber::declare(session, keys, &c.topics.info, clock.clone())?,
             publisher: FramePublisher::create(&c.name, u32::try_from(i).unwrap_or(u32::MAX), c.width, c.height)?,
             seen_color: 0,
             waiting: 0,
@@ -138,9 +142,14 @@ pub fn run(
                     p.refused[i] += 1;
                     p.last_refusal[i] = Some(e.to_string());
                 }
-                Some(Ok(frame)) => {
+                Some(Ok(mut frame)) => {
                     busy = true;
                     cam.seen_color = seq;
+                    frame.intrinsics = cam
+                        .info
+                        .latest()
+                        .read_if_newer(0, |r| crate::run::camera_matrix(&r.message, frame.width, frame.height))
+                        .and_then(|(_, k)| k);
                     cam.publisher.publish(&FrameData::of_frame(&frame, frame.stamp))?;
                     p.published[i] += 1;
                 }

@@ -281,6 +281,7 @@ pub fn replay(
                         depth: &c.depth_msg.data,
                         depth_encoding: c.encoding,
                         capture_time_ns: now,
+                        intrinsics: crate::run::camera_matrix(&c.info_msg, w as u32, h as u32),
                     })?;
                 } else {
                     c.color.publish(&c.color_msg, source_time)?;

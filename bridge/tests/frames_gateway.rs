@@ -2,7 +2,8 @@
 //! The frames gateway at a RealSense's size: a driver stand-in (its own Zenoh session) publishes
 //! 640x480 bgr8 colour with padded rows and 16UC1 aligned depth; `gateway::run` serves them over
 //! iceoryx2, sized from the robot file; a local reader gets every pixel in rgb8 with packed rows
-//! and the capture stamp. A second camera whose depth is not aligned to its colour is refused,
+//! and the capture stamp, and, once the driver's camera info of that size has arrived, its
+//! intrinsics in the frame header. A second camera whose depth is not aligned to its colour is refused,
 //! with the reason, and serves nothing. The driver-to-reader latency is printed (p50, p99).
 
 mod support;
@@ -11,7 +12,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use flowactor_bridge::codecs::{Header, Image, Time, TypeHashMode};
+use flowactor_bridge::codecs::{CameraInfo, Header, Image, Time, TypeHashMode};
 use flowactor_bridge::gateway::{GatewaySettings, run};
 use flowactor_bridge::transport::frames::{DEPTH_U16_MM, FrameSubscriber};
 use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher, open_session};
@@ -22,6 +23,8 @@ const W: u32 = 640;
 const H: u32 = 480;
 /// Row padding the driver adds to each colour row.
 const PAD: u32 = 64;
+/// The driver's calibration, `[fx, fy, cx, cy]`: not the robot file's.
+const K: [f64; 4] = [601.5, 602.5, 318.25, 241.75];
 
 fn unix_ns() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_nanos() as u64
@@ -86,6 +89,7 @@ fn the_gateway_serves_a_realsense_sized_camera_over_shared_memory() {
         |topic: &str, id: u32| RosPublisher::<Image>::declare(&driver, &keys, topic, id, Delivery::Block).unwrap();
     let (mut gc, mut gd) = (publisher(&good.topics.color, 30), publisher(&good.topics.depth, 31));
     let (mut bc, mut bd) = (publisher(&bad.topics.color, 32), publisher(&bad.topics.depth, 33));
+    let mut gi = RosPublisher::<CameraInfo>::declare(&driver, &keys, &good.topics.info, 34, Delivery::Block).unwrap();
     std::thread::sleep(Duration::from_millis(300)); // the gateway's subscribers are declared
     const FRAMES: u64 = 40;
     let driver_thread = std::thread::spawn(move || {
@@ -126,6 +130,23 @@ fn the_gateway_serves_a_realsense_sized_camera_over_shared_memory() {
                 data: depth,
             };
             let half = Image { height: H / 2, width: W / 2, step: W, data: vec![0; (W * H / 2) as usize], ..d.clone() };
+            // From the tenth frame on the driver also publishes its camera info (before, the
+            // frames go out without intrinsics: the reader must take the robot file's).
+            if n >= 10 {
+                let [fx, fy, cx, cy] = K;
+                let info = CameraInfo {
+                    header: header.clone(),
+                    height: H,
+                    width: W,
+                    distortion_model: "plumb_bob".into(),
+                    d: vec![0.0; 5],
+                    k: [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+                    r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                    p: [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+                    ..CameraInfo::default()
+                };
+                gi.publish(&info, 0).unwrap();
+            }
             gd.publish(&d, 0).unwrap();
             gc.publish(&c, 0).unwrap();
             bd.publish(&half, 0).unwrap();
@@ -134,7 +155,7 @@ fn the_gateway_serves_a_realsense_sized_camera_over_shared_memory() {
         }
     });
 
-    let (mut got, mut latencies_ms) = (0u64, Vec::new());
+    let (mut got, mut latencies_ms, mut with_info) = (0u64, Vec::new(), 0u64);
     let deadline = Instant::now() + Duration::from_secs(20);
     let mut last = 0;
     while last < FRAMES && Instant::now() < deadline {
@@ -157,11 +178,20 @@ fn the_gateway_serves_a_realsense_sized_camera_over_shared_memory() {
                         assert_eq!(u16::from_le_bytes([f.depth[d], f.depth[d + 1]]), depth_at(n, x, y));
                     }
                 }
-                (n, now.saturating_sub(h.capture_time_ns))
+                // Until the camera info, none; after it, the driver's, as the frame also carries it.
+                let k = h.intrinsics;
+                assert!(k == [0.0; 4] || k == K, "frame {n}: intrinsics {k:?}");
+                // (Two frames of slack: Zenoh orders samples per key, not across the two topics.)
+                assert!(n < 12 || k == K, "frame {n} came after the camera info without it");
+                let frame = f.to_frame(0, None);
+                let matrix = [[K[0], 0.0, K[2]], [0.0, K[1], K[3]], [0.0, 0.0, 1.0]];
+                assert_eq!(frame.intrinsics, (k == K).then_some(matrix));
+                (n, now.saturating_sub(h.capture_time_ns), k == K)
             })
             .unwrap();
-        if let Some((n, latency)) = seen {
+        if let Some((n, latency, info)) = seen {
             got += 1;
+            with_info += u64::from(info);
             last = n;
             latencies_ms.push(latency as f64 / 1e6);
         }
@@ -176,6 +206,7 @@ fn the_gateway_serves_a_realsense_sized_camera_over_shared_memory() {
         quantile(&latencies_ms, 0.99)
     );
     assert!(got >= FRAMES / 2, "the reader got {got} of {FRAMES} frames");
+    assert!(with_info >= got / 2, "{with_info} of {got} frames carried the driver's intrinsics");
     assert!(p.published[0] >= FRAMES * 9 / 10, "{p:?}");
     assert_eq!(p.published[1], 0, "unaligned depth is never served: {p:?}");
     assert!(p.refused[1] >= FRAMES * 9 / 10, "{p:?}");

@@ -102,6 +102,7 @@ fn a_killed_publisher_is_cleaned_up_at_the_next_start() {
         depth: &depth,
         depth_encoding: flowactor_runtime::config::robot::DepthEncoding::U16Millimetres,
         capture_time_ns: 42,
+        intrinsics: None,
     };
     assert_eq!(publisher.publish(&data).unwrap(), 1);
     assert!(sub.wait(Duration::from_secs(2)).unwrap());

@@ -244,6 +244,7 @@ fn scenario(source: Frames) {
                         depth: &img_d.data,
                         depth_encoding: DepthEncoding::F32Metres,
                         capture_time_ns: t,
+                        intrinsics: None,
                     };
                     f.publish(&data).unwrap();
                     enable.publish(&BoolMsg { data: true }, 0).unwrap();

@@ -112,6 +112,7 @@ fn main() -> ExitCode {
             depth: &depth,
             depth_encoding: args.depth,
             capture_time_ns,
+            intrinsics: None,
         };
         if let Err(e) = publisher.publish(&data) {
             eprintln!("flowactor-frames: {e}");

@@ -4,7 +4,8 @@
 //! takes the drivers' Zenoh images once per host, or `flowactor-frames`, or a test) writes each
 //! frame once into shared memory; every local reader reads it in place. A sample is a
 //! [`FrameHeader`] (iceoryx2's user header: magic, layout version, camera id, depth encoding,
-//! sequence, capture time, width, height) and a byte payload: `width * height * 3` bytes of
+//! sequence, capture time, width, height, and the pinhole intrinsics of that size when the
+//! producer has them, from the driver's camera info) and a byte payload: `width * height * 3` bytes of
 //! rgb8, then `width * height` depth pixels (2 or 4 bytes each, little endian), rows packed.
 //! Each publisher reserves room for the frame size it is created for (the robot file's camera
 //! size, [`frame_capacity`]), so 1280x720 RGB-D costs what it needs and a small camera no more.
@@ -47,14 +48,14 @@ const RESERVED_BYTES_PER_PIXEL: usize = 3 + 4;
 /// `"FAF1"`: identifies a flowactor frame.
 pub const FRAME_MAGIC: u32 = u32::from_le_bytes(*b"FAF1");
 /// Bumped whenever the header or the payload's layout changes.
-pub const LAYOUT_VERSION: u32 = 2;
+pub const LAYOUT_VERSION: u32 = 3;
 
 /// Depth encodings on the wire (`FrameHeader::depth_encoding`).
 pub const DEPTH_U16_MM: u32 = 1;
 pub const DEPTH_F32_M: u32 = 2;
 
 /// The fixed part of a frame: iceoryx2's user header of each sample.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 pub struct FrameHeader {
     pub magic: u32,
@@ -69,6 +70,10 @@ pub struct FrameHeader {
     pub capture_time_ns: u64,
     pub width: u32,
     pub height: u32,
+    /// Pinhole intrinsics of this frame's size, `[fx, fy, cx, cy]` in pixels (3DFA's convention:
+    /// the centre of the top-left pixel is (0, 0)); all zero when the producer has none (the
+    /// frame must then be the robot file's size, whose intrinsics apply).
+    pub intrinsics: [f64; 4],
 }
 
 /// FNV-1a, usable in a `const`.
@@ -86,7 +91,7 @@ const fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
 pub const LAYOUT_HASH: u64 = {
     let h = fnv1a(
         b"flowactor.RgbdFrame:header{magic u32,layout_version u32,camera_id u32,depth_encoding u32,sequence u64,\
-          capture_time_ns u64,width u32,height u32};payload u8[]{rgb8 width*height*3,depth width*height*(2|4) le}",
+          capture_time_ns u64,width u32,height u32,intrinsics f64[4]{fx,fy,cx,cy|0}};payload u8[]{rgb8 width*height*3,depth width*height*(2|4) le}",
         0xcbf2_9ce4_8422_2325,
     );
     let h = fnv1a(&(LAYOUT_VERSION as u64).to_le_bytes(), h);
@@ -214,6 +219,8 @@ pub struct FrameData<'a> {
     pub depth: &'a [u8],
     pub depth_encoding: DepthEncoding,
     pub capture_time_ns: u64,
+    /// The camera matrix of this size (the driver's camera info), if known.
+    pub intrinsics: Option<[[f64; 3]; 3]>,
 }
 
 impl<'a> FrameData<'a> {
@@ -226,6 +233,7 @@ impl<'a> FrameData<'a> {
             depth: &frame.depth,
             depth_encoding: frame.depth_encoding,
             capture_time_ns,
+            intrinsics: frame.intrinsics,
         }
     }
 }
@@ -288,6 +296,17 @@ impl FramePublisher {
                 self.capacity
             )));
         }
+        let intrinsics = match data.intrinsics {
+            None => [0.0; 4],
+            Some(k) => {
+                let v = [k[0][0], k[1][1], k[0][2], k[1][2]];
+                let skewless = k[0][1] == 0.0 && k[1][0] == 0.0 && k[2] == [0.0, 0.0, 1.0];
+                if !(skewless && v.iter().all(|x| x.is_finite()) && v[0] > 0.0 && v[1] > 0.0) {
+                    return Err(bad(format!("intrinsics {k:?} are not a pinhole camera matrix")));
+                }
+                v
+            }
+        };
         if data.rgb.len() != w * h * 3 || data.depth.len() != w * h * depth_bytes {
             return Err(bad(format!(
                 "{w}x{h} needs {} rgb and {} depth bytes, got {} and {}",
@@ -307,6 +326,7 @@ impl FramePublisher {
             capture_time_ns: data.capture_time_ns,
             width: data.width,
             height: data.height,
+            intrinsics,
         };
         let len = data.rgb.len() + data.depth.len();
         let mut sample =
@@ -428,6 +448,11 @@ fn check_header(camera: &str, h: &FrameHeader, payload: usize) -> Result<usize, 
         DEPTH_F32_M => 4,
         other => return bad(format!("unknown depth encoding {other}")),
     };
+    let k = h.intrinsics;
+    let none = k == [0.0; 4];
+    if !none && !(k.iter().all(|v| v.is_finite()) && k[0] > 0.0 && k[1] > 0.0) {
+        return bad(format!("intrinsics [fx, fy, cx, cy] = {k:?} are neither a pinhole camera nor all zero"));
+    }
     let pixels = w as usize * hh as usize;
     if payload != pixels * (3 + depth_bytes) {
         return bad(format!(
@@ -464,7 +489,8 @@ impl FrameView<'_> {
         f.width = h.width;
         f.height = h.height;
         f.depth_encoding = encoding;
-        f.intrinsics = None;
+        let [fx, fy, cx, cy] = h.intrinsics;
+        f.intrinsics = (fx > 0.0).then_some([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]);
         f.rgb.clear();
         f.rgb.extend_from_slice(self.rgb);
         f.depth.clear();
@@ -479,7 +505,7 @@ mod tests {
 
     #[test]
     fn layout_is_fixed_and_named() {
-        assert_eq!(size_of::<FrameHeader>(), 40);
+        assert_eq!(size_of::<FrameHeader>(), 72);
         assert_eq!(align_of::<FrameHeader>(), 8);
         assert_eq!(frame_capacity(1280, 720), 1280 * 720 * 7);
         let n = service_name("cam_high");
@@ -498,8 +524,15 @@ mod tests {
             capture_time_ns: 0,
             width: 640,
             height: 480,
+            intrinsics: [0.0; 4],
         };
         assert_eq!(check_header("c", &h, 640 * 480 * 5).unwrap(), 640 * 480 * 3);
+        let k = FrameHeader { intrinsics: [600.0, 600.0, 319.5, 239.5], ..h };
+        assert!(check_header("c", &k, 640 * 480 * 5).is_ok());
+        for bad in [[0.0, 600.0, 319.5, 239.5], [600.0, f64::NAN, 319.5, 239.5], [-1.0, 600.0, 0.0, 0.0]] {
+            let err = check_header("c", &FrameHeader { intrinsics: bad, ..h }, 640 * 480 * 5).unwrap_err().to_string();
+            assert!(err.contains("intrinsics"), "{err}");
+        }
         let err = check_header("c", &h, 640 * 480 * 5 - 1).unwrap_err().to_string();
         assert!(err.contains("camera `c`") && err.contains("payload bytes"), "{err}");
         let f32 = FrameHeader { depth_encoding: DEPTH_F32_M, ..h };
