@@ -301,7 +301,7 @@ impl FramePublisher {
             Some(k) => {
                 let v = [k[0][0], k[1][1], k[0][2], k[1][2]];
                 let skewless = k[0][1] == 0.0 && k[1][0] == 0.0 && k[2] == [0.0, 0.0, 1.0];
-                if !(skewless && v.iter().all(|x| x.is_finite()) && v[0] > 0.0 && v[1] > 0.0) {
+                if !skewless || !pinhole(&v) {
                     return Err(bad(format!("intrinsics {k:?} are not a pinhole camera matrix")));
                 }
                 v
@@ -433,6 +433,11 @@ impl FrameSubscriber {
     }
 }
 
+/// `[fx, fy, cx, cy]` finite, with positive focal lengths.
+fn pinhole(k: &[f64; 4]) -> bool {
+    k.iter().all(|v| v.is_finite()) && k[0] > 0.0 && k[1] > 0.0
+}
+
 /// Checks a header against its payload's length; returns the rgb part's length.
 fn check_header(camera: &str, h: &FrameHeader, payload: usize) -> Result<usize, FrameError> {
     let bad = |reason: String| Err(FrameError::BadFrame { camera: camera.to_owned(), reason });
@@ -449,8 +454,7 @@ fn check_header(camera: &str, h: &FrameHeader, payload: usize) -> Result<usize, 
         other => return bad(format!("unknown depth encoding {other}")),
     };
     let k = h.intrinsics;
-    let none = k == [0.0; 4];
-    if !none && !(k.iter().all(|v| v.is_finite()) && k[0] > 0.0 && k[1] > 0.0) {
+    if k != [0.0; 4] && !pinhole(&k) {
         return bad(format!("intrinsics [fx, fy, cx, cy] = {k:?} are neither a pinhole camera nor all zero"));
     }
     let pixels = w as usize * hh as usize;
