@@ -111,6 +111,20 @@ enum Command {
         #[arg(long)]
         compare: Option<PathBuf>,
     },
+    /// Print an artifact's native plans (encoder, then denoiser) as the runtime compiles them
+    /// for this machine: sizes, where inputs and outputs live, every step with its kernel and
+    /// multiply-adds.
+    Plan {
+        /// The artifact directory.
+        artifact: PathBuf,
+        /// The kernels to plan for: avx512, avx2, neon or portable (default: FLOWACTOR_KERNEL,
+        /// else the best this CPU runs).
+        #[arg(long)]
+        kernel: Option<flowactor_runtime::KernelKind>,
+        /// Threads the plan runs on (per-thread scratch is sized by it).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+    },
     /// Print a policy's parameter count and FLOPs per observation.
     Info {
         #[arg(long)]
@@ -255,6 +269,18 @@ fn run(cli: Cli) -> Result<()> {
                 println!("{}", burn.summary(&format!("{what}, frozen trunk in Burn")));
                 println!("native trunk: {:.2}x the samples/s of Burn's", r.samples_per_s() / burn.samples_per_s());
             }
+        }
+        Command::Plan { artifact, kernel, threads } => {
+            let options = flowactor_runtime::RuntimeOptions { threads, kernel, ..Default::default() };
+            let policy = flowactor_runtime::Policy::load(&artifact, options)
+                .with_context(|| format!("opening the artifact {}", artifact.display()))?;
+            let [encoder, denoiser] = policy.describe().context("the artifact did not plan on the native engine")?;
+            let kind = policy.kernel().map_or("none".to_owned(), |k| k.name().to_owned());
+            println!("encoder ({kind} kernels, {threads} thread(s)):\n{encoder}");
+            println!(
+                "denoiser, run {} times per step (the steps marked skip only the first):\n{denoiser}",
+                policy.manifest().denoising_steps
+            );
         }
         Command::Info { config, text_len } => {
             let cfg: PolicyConfig = load(&config)?;

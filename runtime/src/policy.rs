@@ -486,6 +486,15 @@ impl Policy {
         }
     }
 
+    /// The native plans of (encoder, denoiser) as text: sizes, where inputs and outputs live, and
+    /// each step in run order with its kernel and multiply-adds; native engine only.
+    pub fn describe(&self) -> Option<[String; 2]> {
+        match (&self.encoder, &self.denoiser) {
+            (Graph::Native(e), Graph::Native(d)) => Some([e.describe(), d.describe()]),
+            _ => None,
+        }
+    }
+
     /// Arena bytes and planned steps of (encoder, denoiser), native engine only.
     pub fn plan_sizes(&self) -> Option<[(usize, usize); 2]> {
         match (&self.encoder, &self.denoiser) {

@@ -147,6 +147,11 @@ impl NativeGraph {
         self.plan.steps.len()
     }
 
+    /// The compiled plan as text ([`plan::Plan::describe`]).
+    pub(crate) fn describe(&self) -> String {
+        self.plan.describe()
+    }
+
     /// The arena slice of input `i`, to be filled before [`Self::run`].
     pub(crate) fn input_mut(&mut self, i: usize) -> &mut [f32] {
         let (_, loc, len) = self.plan.inputs[i];

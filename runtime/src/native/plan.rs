@@ -66,6 +66,47 @@ impl Plan {
     pub(crate) fn macs(&self) -> u64 {
         self.steps.iter().map(|(_, s)| s.macs()).sum()
     }
+
+    /// The plan as text: its size, where each input and output lives, then one line per step in
+    /// run order (index, kernel, multiply-adds, `skip` when a run again reuses its outputs, the
+    /// ONNX node it runs, the last of a fused chain).
+    pub(crate) fn describe(&self) -> String {
+        use std::fmt::Write as _;
+        let loc = |l: Loc, len: usize| match l {
+            Loc::Arena(o) => format!("arena[{o}..{}]", o + len),
+            Loc::Const(c) => format!("constant {c} ({len} values)"),
+            Loc::Index(o) => format!("index[{o}..{}]", o + len),
+        };
+        let mut out = String::new();
+        let skipped = self.invariant.iter().filter(|&&i| i).count();
+        let const_values: usize = self.consts.iter().map(Vec::len).sum();
+        // Writing to a String cannot fail.
+        let _ = writeln!(
+            out,
+            "{} steps ({skipped} skipped on a run again), {} multiply-adds; arena {} f32 + {} i64, {} constants ({const_values} f32)",
+            self.steps.len(),
+            self.macs(),
+            self.arena_len,
+            self.index_len,
+            self.consts.len()
+        );
+        for (name, l, len) in &self.inputs {
+            let _ = writeln!(out, "input  {name}: {}", loc(*l, *len));
+        }
+        for (name, l, len) in &self.outputs {
+            let _ = writeln!(out, "output {name}: {}", loc(*l, *len));
+        }
+        for (i, ((name, step), &inv)) in self.steps.iter().zip(&self.invariant).enumerate() {
+            let _ = writeln!(
+                out,
+                "{i:>4} {:<16} {:>12} {:<4} {name}",
+                step.kind(),
+                step.macs(),
+                if inv { "skip" } else { "" }
+            );
+        }
+        out
+    }
 }
 
 fn tensor_f32(t: &TensorProto) -> Result<Vec<f32>, String> {
@@ -787,6 +828,10 @@ mod tests {
         let inputs = [("x".to_string(), vec![500]), ("c".to_string(), vec![500])];
         let plan = compile(&m, &inputs, &["x"], KernelKind::Portable, 1).unwrap();
         assert_eq!(plan.invariant, [false, false, true, false, false, false, false]);
+        let text = plan.describe();
+        assert!(text.starts_with("7 steps (1 skipped on a run again)"), "{text}");
+        let skipped: Vec<&str> = text.lines().filter(|l| l.split_whitespace().nth(3) == Some("skip")).collect();
+        assert!(skipped.len() == 1 && skipped[0].ends_with(" s2"), "the Cos step, by its node: {text}");
         assert!(compile(&m, &inputs, &[], KernelKind::Portable, 1).unwrap().invariant.iter().all(|&i| !i));
         let threads = crate::native::Threads::new(1, false, KernelKind::Portable).unwrap();
         let mut g = crate::native::NativeGraph::new(&m, &inputs, &["x"], threads).unwrap();
@@ -828,5 +873,19 @@ mod tests {
         assert_eq!(plan.steps.len(), 4);
         // input + output + two temporaries alternating, 16-float aligned
         assert!(plan.arena_len <= 4 * 1008, "arena {} floats", plan.arena_len);
+        let text = plan.describe();
+        let lines: Vec<&str> = text.lines().collect();
+        assert!(lines[0].starts_with("4 steps (0 skipped on a run again)"), "{text}");
+        assert!(lines[1].starts_with("input  x: arena[0..1000]"), "{text}");
+        assert!(lines[2].starts_with("output y: arena["), "{text}");
+        let steps: Vec<(&str, &str)> = lines[3..]
+            .iter()
+            .map(|l| {
+                let w: Vec<&str> = l.split_whitespace().collect();
+                (w[1], *w.last().unwrap())
+            })
+            .collect();
+        assert_eq!(steps.len(), 4, "{text}");
+        assert_eq!(steps.iter().map(|s| s.1).collect::<Vec<_>>(), ["a", "b", "c", "d"], "run order, by node: {text}");
     }
 }
