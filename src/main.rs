@@ -154,6 +154,10 @@ enum Command {
         /// The oracle's steps per chunk.
         #[arg(long, default_value_t = 8)]
         oracle_horizon: usize,
+        /// With --oracle: also run this model artifact on every observation, its chunks measured
+        /// against the oracle's and never executed (what the model predicts on the expert's path).
+        #[arg(long, requires = "oracle")]
+        shadow: Option<PathBuf>,
         #[arg(long, default_value_t = 50)]
         episodes: u32,
         /// First seed: pick seeds the demonstrations did not use.
@@ -423,6 +427,7 @@ fn main() -> ExitCode {
             oracle,
             oracle_targets,
             oracle_horizon,
+            shadow,
             episodes,
             first_seed,
             policy: p,
@@ -439,9 +444,18 @@ fn main() -> ExitCode {
                 }
                 (None, Some(kind)) => {
                     let o = OracleSettings { kind, targets: oracle_targets, horizon: oracle_horizon };
-                    // An oracle does not look at the images: small frames keep rendering cheap.
-                    let robot = flowactor::sim::with_camera_size(&robot, Some(ORACLE_CAMERA_SIZE));
-                    (Driver::Oracle(o), robot, ExecutionSpec::default())
+                    // An oracle does not look at the images: small frames keep rendering cheap,
+                    // unless a model beside it does (whose chunk timing the oracle's then takes).
+                    let (size, spec) = match &shadow {
+                        Some(m) => {
+                            let m = flowactor::policy::artifact_manifest(m)?;
+                            let [h, w] = m.image_size;
+                            ([u32::try_from(w)?, u32::try_from(h)?], m.execution)
+                        }
+                        None => (ORACLE_CAMERA_SIZE, ExecutionSpec::default()),
+                    };
+                    let robot = flowactor::sim::with_camera_size(&robot, Some(size));
+                    (Driver::Oracle(o, shadow), robot, spec)
                 }
                 (None, None) => anyhow::bail!("eval needs --model or --oracle"),
             };

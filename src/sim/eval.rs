@@ -8,7 +8,9 @@
 //! turns the chunk into joint commands through IK and the safety layer at 50 Hz. The policy is a
 //! model artifact on the runtime (`native` plan by default) or an [`Oracle`] serving the scripted
 //! expert's episode of the same seed, recorded on a second, non-rendering simulator just before
-//! (the ladder that tells the execution path's failures from learning's). The episode ends at
+//! (the ladder that tells the execution path's failures from learning's); beside an oracle, a
+//! model can run on every observation without driving (its chunks measured against the oracle's:
+//! [`super::shadow`]). The episode ends at
 //! the task's success (gym-aloha's highest reward) or after 400 ticks. Reported per task: the
 //! success rate with a 95% Wilson interval, the policy step's latency (median, p99), safety
 //! interventions (by kind and by joint), holds and refused chunks, and the execution path's
@@ -31,6 +33,7 @@ use flowactor_runtime::policy::Engine;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::oracle::{Oracle, OracleKind, Targets, record_expert};
+use super::shadow::ShadowStats;
 use super::strip::Strip;
 use super::{EPISODE_TICKS, SimLink, instruction, quantile, wilson_interval};
 use crate::policy::{AdapterOptions, ArtifactPolicy};
@@ -49,28 +52,30 @@ pub struct OracleSettings {
 pub enum Driver {
     /// A model artifact directory.
     Model(PathBuf),
-    Oracle(OracleSettings),
+    /// An oracle, and a model artifact run beside it whose chunks are measured, not executed.
+    Oracle(OracleSettings, Option<PathBuf>),
 }
 
 /// The policy of one task's episodes.
 enum TaskPolicy {
     Model(Box<ArtifactPolicy>),
-    /// The oracle and the simulator its expert runs on.
-    Oracle(Box<Oracle>, Box<SimLink>),
+    /// The oracle, the simulator its expert runs on and the model run beside it, if any.
+    Oracle(Box<Oracle>, Box<SimLink>, Option<Box<ArtifactPolicy>>),
 }
 
 impl TaskPolicy {
-    fn policy(&mut self) -> &mut dyn ChunkSource {
+    /// What drives the arms, and the model that only watches.
+    fn parts(&mut self) -> (&mut dyn ChunkSource, Option<&mut ArtifactPolicy>) {
         match self {
-            Self::Model(p) => p.as_mut(),
-            Self::Oracle(o, _) => o.as_mut(),
+            Self::Model(p) => (p.as_mut(), None),
+            Self::Oracle(o, _, shadow) => (o.as_mut(), shadow.as_deref_mut()),
         }
     }
 
     fn nhist(&self) -> usize {
         match self {
-            Self::Model(p) => p.nhist(),
-            Self::Oracle(..) => 1,
+            Self::Model(p) | Self::Oracle(_, _, Some(p)) => p.nhist(),
+            Self::Oracle(_, _, None) => 1,
         }
     }
 }
@@ -134,6 +139,8 @@ pub struct TaskEval {
     pub joint_lag_max: f64,
     /// Oracle runs: seeds the expert itself failed on its own simulator.
     pub expert_failures: Vec<u64>,
+    /// Oracle runs with a model beside them: how far its chunks are from the oracle's.
+    pub shadow: Option<ShadowStats>,
 }
 
 /// An IK solution this far from its warm start in some joint (radians) counts as a jump.
@@ -206,27 +213,32 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
     for task in &s.tasks {
         let text = instruction(task)?;
         let started = Instant::now();
+        let options = AdapterOptions {
+            engine: s.engine,
+            threads: s.threads,
+            seed: s.seed,
+            chunk_step: s.chunk_step,
+            pin_workers: s.pin_workers,
+            kernel: s.kernel,
+        };
         let mut policy = match &s.driver {
-            Driver::Model(model) => {
-                let options = AdapterOptions {
-                    engine: s.engine,
-                    threads: s.threads,
-                    seed: s.seed,
-                    chunk_step: s.chunk_step,
-                    pin_workers: s.pin_workers,
-                    kernel: s.kernel,
-                };
-                TaskPolicy::Model(Box::new(ArtifactPolicy::open(model, &s.robot, text, options)?))
-            }
-            Driver::Oracle(o) => {
+            Driver::Model(model) => TaskPolicy::Model(Box::new(ArtifactPolicy::open(model, &s.robot, text, options)?)),
+            Driver::Oracle(o, shadow) => {
                 let oracle = Oracle::new(&s.robot, o.kind, o.targets, o.horizon, s.chunk_step, s.seed)?;
                 // The expert's own simulator renders nothing but the reset's frame.
                 let expert = SimLink::start(&s.root, &s.robot, task, 1_000_000)?;
-                TaskPolicy::Oracle(Box::new(oracle), Box::new(expert))
+                let shadow = match shadow {
+                    Some(m) => Some(Box::new(ArtifactPolicy::open(m, &s.robot, text, options)?)),
+                    None => None,
+                };
+                TaskPolicy::Oracle(Box::new(oracle), Box::new(expert), shadow)
             }
         };
         let mut link = SimLink::start(&s.root, &s.robot, task, s.camera_every)?;
         let mut r = TaskEval { task: task.clone(), episodes: s.episodes, ..TaskEval::default() };
+        if matches!(policy, TaskPolicy::Oracle(_, _, Some(_))) {
+            r.shadow = Some(ShadowStats::default());
+        }
         let bar = ProgressBar::with_draw_target(Some(u64::from(s.episodes)), ProgressDrawTarget::stderr());
         if let Ok(style) =
             ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} episodes {msg} [{elapsed}<{eta}]")
@@ -237,11 +249,21 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
         for i in 0..s.episodes {
             let seed = s.first_seed + u64::from(i);
             let mut strip = (i == 0 && s.strip_dir.is_some()).then(Strip::default);
+            let shadow_from = r.shadow.as_ref().map_or(0, |s| s.position_m[1].len());
             let (success, ticks, reward) = episode(&mut link, &mut policy, s, seed, &mut r, strip.as_mut())
                 .with_context(|| format!("{task}, seed {seed}"))?;
+            let beside = r.shadow.as_ref().map_or(String::new(), |sh| {
+                let e = &sh.position_m[1][shadow_from..];
+                let within = e.iter().filter(|&&x| x <= 0.01).count() as f64 / e.len().max(1) as f64;
+                format!(
+                    "; model beside it: median {:.1} mm, {:.0}% within 1 cm",
+                    1e3 * quantile(e, 0.5),
+                    100.0 * within
+                )
+            });
             bar.suspend(|| {
                 println!(
-                    "{task} seed {seed}: {} after {ticks} ticks (highest reward {reward})",
+                    "{task} seed {seed}: {} after {ticks} ticks (highest reward {reward}){beside}",
                     if success { "success" } else { "failure" }
                 )
             });
@@ -264,6 +286,9 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
         println!("{}", r.summary());
         println!("{task}: interventions by kind (ticks): {}", r.intervention_breakdown());
         println!("{task}: execution: {}", r.execution_summary());
+        if let Some(shadow) = &r.shadow {
+            println!("{task}: {}", shadow.summary());
+        }
         if !r.expert_failures.is_empty() {
             println!("{task}: the expert itself failed on seeds {:?}", r.expert_failures);
         }
@@ -290,7 +315,7 @@ fn episode(
     let mut ctl = Controller::new(&robot, s.control)?;
     let task = r.task.clone();
     let recording = match task_policy {
-        TaskPolicy::Oracle(_, expert) => {
+        TaskPolicy::Oracle(_, expert, _) => {
             let rec = record_expert(expert, &task, seed).context("recording the expert's episode")?;
             if !rec.success {
                 r.expert_failures.push(seed);
@@ -300,10 +325,10 @@ fn episode(
         TaskPolicy::Model(_) => None,
     };
     let reset = link.reset(seed)?;
-    if let (TaskPolicy::Oracle(o, _), Some(rec)) = (&mut *task_policy, recording) {
+    if let (TaskPolicy::Oracle(o, _, _), Some(rec)) = (&mut *task_policy, recording) {
         o.begin(rec, reset.stamp()?, seed);
     }
-    let policy = task_policy.policy();
+    let (policy, mut shadow) = task_policy.parts();
     let n_cams = robot.cameras.len().min(MAX_CAMERAS);
     let mut cams: [Option<Nanos>; MAX_CAMERAS] = [None; MAX_CAMERAS];
     let mut reward = 0;
@@ -328,6 +353,12 @@ fn episode(
             match policy.step(&obs) {
                 Ok(chunk) => {
                     r.step_ms.push(began.elapsed().as_secs_f64() * 1e3);
+                    if let (Some(model), Some(stats)) = (shadow.as_deref_mut(), r.shadow.as_mut()) {
+                        match model.step(&obs) {
+                            Ok(m) => stats.compare(&m, &chunk),
+                            Err(_) => stats.errors += 1,
+                        }
+                    }
                     if ctl.offer_chunk(Box::new(chunk), now).is_err() {
                         r.chunks_refused += 1;
                     }

@@ -22,6 +22,7 @@ pub mod demos;
 pub mod eval;
 pub mod expert;
 pub mod oracle;
+pub mod shadow;
 mod strip;
 
 use std::collections::HashMap;
