@@ -19,8 +19,10 @@ use super::quantile;
 
 /// Shifts (in chunk steps) at which the model's step `i` is compared with the oracle's `i + s`.
 pub const SHIFTS: [isize; 3] = [-1, 0, 1];
-/// Oracle openness falling by more than this within a chunk marks the chunk as a grasp.
-const CLOSING: f64 = 0.05;
+/// An oracle step whose openness is inside this range and below the step before it is mid-grasp:
+/// the scripted experts hold the tool still while the gripper closes, so these steps' positions
+/// are the grasp pose.
+const CLOSING: (f64, f64) = (0.05, 0.95);
 
 /// How far a model's chunks are from the oracle's, over every compared step and arm.
 #[derive(Debug, Clone, Default)]
@@ -33,7 +35,7 @@ pub struct ShadowStats {
     pub openness: Vec<f64>,
     /// Position errors at shift 0 of the first step only (metres).
     pub first_step_m: Vec<f64>,
-    /// Position errors at shift 0 on chunks where the oracle's gripper closes (metres).
+    /// Position errors at shift 0 on the oracle's steps mid-grasp (see [`CLOSING`]; metres).
     pub grasp_m: Vec<f64>,
     /// Model steps that failed.
     pub errors: u64,
@@ -49,9 +51,6 @@ impl ShadowStats {
         let hands = model.hands.min(oracle.hands);
         let steps = model.actions.len().min(oracle.actions.len());
         for hand in 0..hands {
-            let closes = oracle.actions.iter().take(steps).any(|s| {
-                oracle.actions.first().map_or(0.0, |f| f[hand].gripper_openness) - s[hand].gripper_openness > CLOSING
-            });
             for i in 0..steps {
                 let m = &model.actions[i][hand];
                 for (k, &s) in SHIFTS.iter().enumerate() {
@@ -68,7 +67,9 @@ impl ShadowStats {
                 if i == 0 {
                     self.first_step_m.push(d);
                 }
-                if closes {
+                let before = if i == 0 { None } else { Some(oracle.actions[i - 1][hand].gripper_openness) };
+                let g = o.gripper_openness;
+                if before.is_some_and(|b| g < b) && g > CLOSING.0 && g < CLOSING.1 {
                     self.grasp_m.push(d);
                 }
                 self.rotation_rad.push(rotation(&m.rotation_xyzw).angle_to(&rotation(&o.rotation_xyzw)));
@@ -88,7 +89,7 @@ impl ShadowStats {
         let all = &self.position_m[1];
         format!(
             "model beside the oracle: tool position error median {:.1} mm, p90 {:.1} mm, {:.1}% within 1 cm, {:.1}% within 5 mm \
-             (first step median {:.1} mm; chunks where the oracle's gripper closes: median {:.1} mm, {:.1}% within 1 cm, {} steps); \
+             (first step median {:.1} mm; mid-grasp, where the oracle's gripper closes on a still tool: median {:.1} mm, {:.1}% within 1 cm, {} steps); \
              rotation median {:.1} degrees; openness median {:.3}; by step shift (model i against oracle i+s, inner steps): {}; \
              {} model steps failed",
             1e3 * quantile(all, 0.5),
@@ -139,5 +140,19 @@ mod tests {
             "{medians:?}"
         );
         assert!(s.summary().contains("+1: 0.0 mm"), "{}", s.summary());
+    }
+
+    #[test]
+    fn only_steps_where_the_oracle_closes_its_gripper_count_as_mid_grasp() {
+        let mut oracle = chunk(std::iter::repeat_n(0.1, 8));
+        for (a, g) in oracle.actions.iter_mut().zip([1.0, 1.0, 0.7, 0.4, 0.1, 0.0, 0.0, 0.5]) {
+            a[0].gripper_openness = g;
+        }
+        let model = chunk(std::iter::repeat_n(0.11, 8));
+        let mut s = ShadowStats::default();
+        s.compare(&model, &oracle);
+        // 0.7, 0.4 and 0.1 are falling and inside the range; the opening 0.5 is not.
+        assert_eq!(s.grasp_m.len(), 3);
+        assert!(s.grasp_m.iter().all(|d| (d - 0.01).abs() < 1e-12), "{:?}", s.grasp_m);
     }
 }
