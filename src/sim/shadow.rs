@@ -37,6 +37,10 @@ pub struct ShadowStats {
     pub first_step_m: Vec<f64>,
     /// Position errors at shift 0 on the oracle's steps mid-grasp (see [`CLOSING`]; metres).
     pub grasp_m: Vec<f64>,
+    /// Their horizontal and vertical parts, and the step index of each in its chunk.
+    pub grasp_xy_m: Vec<f64>,
+    pub grasp_z_m: Vec<f64>,
+    pub grasp_step: Vec<usize>,
     /// Model steps that failed.
     pub errors: u64,
 }
@@ -71,6 +75,9 @@ impl ShadowStats {
                 let g = o.gripper_openness;
                 if before.is_some_and(|b| g < b) && g > CLOSING.0 && g < CLOSING.1 {
                     self.grasp_m.push(d);
+                    self.grasp_xy_m.push((m.position[0] - o.position[0]).hypot(m.position[1] - o.position[1]));
+                    self.grasp_z_m.push(m.position[2] - o.position[2]);
+                    self.grasp_step.push(i);
                 }
                 self.rotation_rad.push(rotation(&m.rotation_xyzw).angle_to(&rotation(&o.rotation_xyzw)));
                 self.openness.push((m.gripper_openness - o.gripper_openness).abs());
@@ -87,9 +94,12 @@ impl ShadowStats {
             .map(|(s, v)| format!("{s:+}: {:.1} mm", 1e3 * quantile(v, 0.5)))
             .collect();
         let all = &self.position_m[1];
+        let early: Vec<f64> =
+            self.grasp_m.iter().zip(&self.grasp_step).filter(|&(_, &i)| i < 2).map(|(&d, _)| d).collect();
         format!(
             "model beside the oracle: tool position error median {:.1} mm, p90 {:.1} mm, {:.1}% within 1 cm, {:.1}% within 5 mm \
-             (first step median {:.1} mm; mid-grasp, where the oracle's gripper closes on a still tool: median {:.1} mm, {:.1}% within 1 cm, {} steps); \
+             (first step median {:.1} mm; mid-grasp, where the oracle's gripper closes on a still tool: median {:.1} mm, {:.1}% within 1 cm, {} steps, \
+             horizontal median {:.1} mm, height above the oracle's median {:+.1} mm, median on the chunk's first two steps {:.1} mm); \
              rotation median {:.1} degrees; openness median {:.3}; by step shift (model i against oracle i+s, inner steps): {}; \
              {} model steps failed",
             1e3 * quantile(all, 0.5),
@@ -100,6 +110,9 @@ impl ShadowStats {
             1e3 * quantile(&self.grasp_m, 0.5),
             within(&self.grasp_m, 0.01),
             self.grasp_m.len(),
+            1e3 * quantile(&self.grasp_xy_m, 0.5),
+            1e3 * quantile(&self.grasp_z_m, 0.5),
+            1e3 * quantile(&early, 0.5),
             quantile(&self.rotation_rad, 0.5).to_degrees(),
             quantile(&self.openness, 0.5),
             shifts.join(", "),
