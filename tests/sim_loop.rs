@@ -171,3 +171,28 @@ fn the_replay_oracle_does_both_tasks_through_the_policy_path() {
         assert!(!stdout.contains("the expert itself failed"), "{stdout}");
     }
 }
+
+/// The committed policy beside the replay oracle: on the expert's own path, through the live
+/// observation path (simulator frames, the bridge's assembler, the runtime), its chunks are as
+/// close to the expert's as on held-out demonstration frames (about 16 mm median, measured over
+/// 20 seeds). A broken camera, depth or proprioception path puts them tens of centimetres off.
+#[test]
+fn the_committed_artifact_beside_the_replay_oracle_predicts_near_the_experts_path() {
+    let run = Command::new(env!("CARGO_BIN_EXE_flowactor"))
+        .current_dir(root())
+        .args(["eval", "--oracle", "replay", "--shadow", "assets/sim/compact-128", "--tasks", "transfer_cube"])
+        .args(["--episodes", "1", "--first-seed", "1000", "--threads", "1"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&run.stderr));
+    let line = stdout.lines().find(|l| l.starts_with("transfer_cube: model beside the oracle:")).unwrap();
+    let median: f64 = line
+        .split("tool position error median ")
+        .nth(1)
+        .and_then(|r| r.split(" mm").next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no median in {line}"));
+    assert!(median > 0.0 && median < 40.0, "{line}");
+    assert!(line.contains(" 0 model steps failed") && !line.contains(", 0 steps,"), "{line}");
+}
