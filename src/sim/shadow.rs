@@ -41,6 +41,11 @@ pub struct ShadowStats {
     pub grasp_xy_m: Vec<f64>,
     pub grasp_z_m: Vec<f64>,
     pub grasp_step: Vec<usize>,
+    pub grasp_hand: Vec<usize>,
+    /// Per chunk with a mid-grasp step, per hand: how close the model's chunk comes to the
+    /// oracle's grasp position at any of its steps (metres), with the hand. Small where the model
+    /// knows the place but not the time, large where it does not know the place.
+    pub grasp_reach_m: Vec<(usize, f64)>,
     /// Model steps that failed.
     pub errors: u64,
 }
@@ -55,6 +60,7 @@ impl ShadowStats {
         let hands = model.hands.min(oracle.hands);
         let steps = model.actions.len().min(oracle.actions.len());
         for hand in 0..hands {
+            let mut grasp_at = None;
             for i in 0..steps {
                 let m = &model.actions[i][hand];
                 for (k, &s) in SHIFTS.iter().enumerate() {
@@ -78,9 +84,18 @@ impl ShadowStats {
                     self.grasp_xy_m.push((m.position[0] - o.position[0]).hypot(m.position[1] - o.position[1]));
                     self.grasp_z_m.push(m.position[2] - o.position[2]);
                     self.grasp_step.push(i);
+                    self.grasp_hand.push(hand);
+                    grasp_at.get_or_insert(o.position);
                 }
                 self.rotation_rad.push(rotation(&m.rotation_xyzw).angle_to(&rotation(&o.rotation_xyzw)));
                 self.openness.push((m.gripper_openness - o.gripper_openness).abs());
+            }
+            if let Some(g) = grasp_at {
+                let reach = model.actions[..steps]
+                    .iter()
+                    .map(|a| (Vector3::from(a[hand].position) - Vector3::from(g)).norm())
+                    .fold(f64::INFINITY, f64::min);
+                self.grasp_reach_m.push((hand, reach));
             }
         }
     }
@@ -94,12 +109,26 @@ impl ShadowStats {
             .map(|(s, v)| format!("{s:+}: {:.1} mm", 1e3 * quantile(v, 0.5)))
             .collect();
         let all = &self.position_m[1];
+        let hands = self.grasp_hand.iter().copied().max().map_or(0, |h| h + 1);
+        let per_hand: Vec<String> = (0..hands)
+            .map(|h| {
+                let v: Vec<f64> =
+                    self.grasp_m.iter().zip(&self.grasp_hand).filter(|&(_, &g)| g == h).map(|(&d, _)| d).collect();
+                let reach: Vec<f64> = self.grasp_reach_m.iter().filter(|r| r.0 == h).map(|r| r.1).collect();
+                format!(
+                    "{h}: {:.1} mm over {} steps, nearest step of the chunk to the grasp {:.1} mm",
+                    1e3 * quantile(&v, 0.5),
+                    v.len(),
+                    1e3 * quantile(&reach, 0.5)
+                )
+            })
+            .collect();
         let early: Vec<f64> =
             self.grasp_m.iter().zip(&self.grasp_step).filter(|&(_, &i)| i < 2).map(|(&d, _)| d).collect();
         format!(
             "model beside the oracle: tool position error median {:.1} mm, p90 {:.1} mm, {:.1}% within 1 cm, {:.1}% within 5 mm \
              (first step median {:.1} mm; mid-grasp, where the oracle's gripper closes on a still tool: median {:.1} mm, {:.1}% within 1 cm, {} steps, \
-             horizontal median {:.1} mm, height above the oracle's median {:+.1} mm, median on the chunk's first two steps {:.1} mm); \
+             horizontal median {:.1} mm, height above the oracle's median {:+.1} mm, median on the chunk's first two steps {:.1} mm, per hand {}); \
              rotation median {:.1} degrees; openness median {:.3}; by step shift (model i against oracle i+s, inner steps): {}; \
              {} model steps failed",
             1e3 * quantile(all, 0.5),
@@ -113,6 +142,7 @@ impl ShadowStats {
             1e3 * quantile(&self.grasp_xy_m, 0.5),
             1e3 * quantile(&self.grasp_z_m, 0.5),
             1e3 * quantile(&early, 0.5),
+            per_hand.join(", "),
             quantile(&self.rotation_rad, 0.5).to_degrees(),
             quantile(&self.openness, 0.5),
             shifts.join(", "),
