@@ -188,7 +188,7 @@ fn the_committed_artifact_beside_the_replay_oracle_predicts_near_the_experts_pat
     assert!(run.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&run.stderr));
     let line = stdout.lines().find(|l| l.starts_with("transfer_cube: model beside the oracle:")).unwrap();
     let median: f64 = line
-        .split("tool position error median ")
+        .split("tool position error (inner steps) median ")
         .nth(1)
         .and_then(|r| r.split(" mm").next())
         .and_then(|v| v.parse().ok())

@@ -27,7 +27,8 @@ const CLOSING: (f64, f64) = (0.05, 0.95);
 /// How far a model's chunks are from the oracle's, over every compared step and arm.
 #[derive(Debug, Clone, Default)]
 pub struct ShadowStats {
-    /// Per shift in [`SHIFTS`]: tool position errors (metres).
+    /// Per shift in [`SHIFTS`]: tool position errors (metres) over each chunk's inner steps (all but
+    /// the first and the last, so that every shift compares the same model steps).
     pub position_m: [Vec<f64>; SHIFTS.len()],
     /// Tool rotation errors at shift 0 (radians).
     pub rotation_rad: Vec<f64>,
@@ -126,7 +127,7 @@ impl ShadowStats {
         let early: Vec<f64> =
             self.grasp_m.iter().zip(&self.grasp_step).filter(|&(_, &i)| i < 2).map(|(&d, _)| d).collect();
         format!(
-            "model beside the oracle: tool position error median {:.1} mm, p90 {:.1} mm, {:.1}% within 1 cm, {:.1}% within 5 mm \
+            "model beside the oracle: tool position error (inner steps) median {:.1} mm, p90 {:.1} mm, {:.1}% within 1 cm, {:.1}% within 5 mm \
              (first step median {:.1} mm; mid-grasp, where the oracle's gripper closes on a still tool: median {:.1} mm, {:.1}% within 1 cm, {} steps, \
              horizontal median {:.1} mm, height above the oracle's median {:+.1} mm, median on the chunk's first two steps {:.1} mm, per hand {}); \
              rotation median {:.1} degrees; openness median {:.3}; by step shift (model i against oracle i+s, inner steps): {}; \
