@@ -7,6 +7,7 @@ mod onnx_support;
 
 use std::path::{Path, PathBuf};
 
+use burn::module::Module;
 use burn::tensor::Device;
 use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::check::{check, rel_l2};
@@ -42,6 +43,55 @@ fn compact_model_matches_burn_on_tract() {
     for (what, err) in &c.errors {
         assert!(*err < 1e-4, "{what}: {err:.3e}");
     }
+}
+
+/// Exports a seeded compact model of `cfg`, checks it against Burn on tract within 1e-4 and
+/// returns its manifest and its trainable parameter count.
+fn survives_export(name: &str, cfg: &PolicyConfig) -> (String, usize) {
+    let dir = temp(name);
+    let model = seeded_model(cfg, 3, &Device::flex());
+    export(&model, cfg, 8, &dir).unwrap();
+    let manifest = std::fs::read_to_string(dir.join("manifest.toml")).unwrap();
+    let report = check(&dir, None, Some(&model)).unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+    let c = report.comparison.unwrap();
+    assert!(c.sample.only_near_ties(c.samples / 10), "sample vs Burn: {}", c.sample);
+    for (what, err) in &c.errors {
+        assert!(*err < 1e-4, "{what}: {err:.3e}");
+    }
+    (manifest, model.num_params())
+}
+
+#[test]
+fn a_scaled_rotary_encoding_reaches_the_graph_and_matches_burn_on_tract() {
+    let mut cfg = config("compact");
+    cfg.rotary_scale = 30.0;
+    // Burn applies the scale from its module; the graph carries it in its frequency weights:
+    // a scale that one side ignored would put every stage after the first rotary apart.
+    let (manifest, _) = survives_export("artifact-rotary-scale", &cfg);
+    assert!(manifest.contains("rotary_scale = 30.0"), "the manifest keeps the scale: {manifest}");
+}
+
+#[test]
+fn a_policy_that_sees_the_gripper_state_matches_burn_on_tract() {
+    let mut cfg = config("compact");
+    let (_, official) = survives_export("artifact-gripper-state-ignored", &cfg);
+    cfg.quirks.ignore_gripper_state = false;
+    let (_, with) = survives_export("artifact-gripper-state", &cfg);
+    let c = cfg.embedding_dim;
+    assert_eq!(with - official, 5 * c + c, "quaternion and openness -> C");
+}
+
+#[test]
+fn a_policy_with_positions_in_its_features_matches_burn_on_tract() {
+    let mut cfg = config("compact");
+    cfg.positions_in_features = true;
+    let (manifest, with) = survives_export("artifact-positions-in-features", &cfg);
+    assert!(manifest.contains("positions_in_features = true"), "{manifest}");
+    cfg.positions_in_features = false;
+    let official = seeded_model(&cfg, 3, &Device::flex()).num_params();
+    let c = cfg.embedding_dim;
+    assert_eq!(with - official, 3 * c + c, "one xyz -> C projection, shared by scene tokens and queries");
 }
 
 #[test]

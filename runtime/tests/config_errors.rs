@@ -42,6 +42,7 @@ fn shipped_configurations_load() {
     let peract2: PolicyConfig = load(configs().join("policy/peract2.toml")).unwrap();
     assert_eq!((peract2.scene_tokens(), peract2.sampled_tokens()), (3072, 768));
     assert_eq!(peract2.rotary_split(), [40, 40, 40]);
+    assert_eq!(peract2.rotary_scale, 1.0, "official checkpoints need the official rotary frequencies");
     let _: PolicyConfig = load(configs().join("policy/compact.toml")).unwrap();
     let setup = TrainingSetup::load(configs().join("train/compact-sim.toml")).unwrap();
     assert_eq!((setup.policy.name.as_str(), setup.policy.image_size), ("compact-128", [128, 128]));
@@ -159,6 +160,18 @@ fn impossible_safety_threshold_is_named() {
 fn heads_that_do_not_divide_the_embedding_are_named() {
     let msg = broken::<PolicyConfig>("policy/peract2.toml", "num_attn_heads = 8", "num_attn_heads = 7");
     assert!(msg.contains("num_attn_heads"), "{msg}");
+}
+
+#[test]
+fn a_rotary_scale_that_is_not_positive_is_named() {
+    for bad in ["0.0", "-2.0", "nan"] {
+        let msg = broken::<PolicyConfig>(
+            "policy/peract2.toml",
+            "denoising_steps = 5",
+            &format!("denoising_steps = 5\nrotary_scale = {bad}"),
+        );
+        assert!(msg.contains("rotary_scale") && msg.contains("positive"), "{bad}: {msg}");
+    }
 }
 
 #[test]

@@ -4,7 +4,11 @@
 //! tokens (B, N, C), camera-major then row-major; instruction features (B, Lt, 512) -> Linear ->
 //! (B, Lt, C); scene tokens cross-attend to the instruction (`vl_attention`, no positions);
 //! proprioception: one learned query per (history, hand) slot, positioned at that slot's xyz,
-//! cross-attends with 3D rotary to all scene tokens (`gripper_context_head`); density-biased
+//! cross-attends with 3D rotary to all scene tokens (`gripper_context_head`), and where the
+//! policy does not ignore the gripper state, that slot's orientation and openness are projected
+//! and added to its query; where the policy puts positions in the features, one learned
+//! projection of world xyz is added to every scene token (before `vl_attention`) and every
+//! proprio query; density-biased
 //! sampling keeps N / f scene tokens for the denoiser's self-attention.
 //!
 //! Token positions come in already lifted (B, N, 3): the runtime geometry core computes them,
@@ -32,6 +36,8 @@ const CLIP_MEAN: [f64; 3] = [0.48145466, 0.4578275, 0.40821073];
 const CLIP_STD: [f64; 3] = [0.26862954, 0.26130258, 0.27577711];
 /// Cross-attention layers of the proprioception head (official value).
 const PROPRIO_LAYERS: usize = 3;
+/// Proprio channels after the position: the orientation quaternion (xyzw) and the openness.
+pub(crate) const GRIPPER_STATE: usize = 5;
 
 /// One observation batch as the network takes it.
 #[derive(Debug, Clone)]
@@ -83,8 +89,15 @@ pub struct Encoder {
     pub(crate) instruction_encoder: Linear,
     pub(crate) vl_attention: AttentionModule,
     pub(crate) curr_gripper_embed: Param<Tensor<2>>,
+    /// Orientation (quaternion) and openness of each proprio slot -> C, added to its query;
+    /// absent where the policy ignores the gripper state (the official model).
+    pub(crate) gripper_state_encoder: Option<Linear>,
+    /// World xyz -> C, added to every scene token and proprio query where the policy puts
+    /// positions in the features (attention's values then carry where a token is).
+    pub(crate) position_encoder: Option<Linear>,
     pub(crate) gripper_context_head: AttentionModule,
     pub(crate) dim: usize,
+    pub(crate) rotary_scale: f32,
     pub(crate) keep: usize,
 }
 
@@ -133,8 +146,19 @@ impl Encoder {
             instruction_encoder: vars.pp("instruction_encoder").linear(cfg.text_dim, c)?,
             vl_attention: AttentionModule::new(&vars.pp("vl_attention"), text(cfg.num_vis_instr_attn_layers, 4 * c))?,
             curr_gripper_embed: vars.pp("curr_gripper_embed").param("weight", [slots, c], Init::Normal(1.0))?,
+            gripper_state_encoder: if cfg.quirks.ignore_gripper_state {
+                None
+            } else {
+                Some(vars.pp("gripper_state_encoder").linear(GRIPPER_STATE, c)?)
+            },
+            position_encoder: if cfg.positions_in_features {
+                Some(vars.pp("position_encoder").linear(3, c)?)
+            } else {
+                None
+            },
             gripper_context_head: AttentionModule::new(&vars.pp("gripper_context_head"), text(PROPRIO_LAYERS, c))?,
             dim: c,
+            rotary_scale: cfg.rotary_scale as f32,
             keep: cfg.sampled_tokens(),
         })
     }
@@ -161,6 +185,10 @@ impl Encoder {
     pub(crate) fn forward(&self, obs: &Observation) -> EncoderOutput {
         let scene = self.scene_tokens(obs.rgb.clone(), obs.trunk.clone());
         let [b, n, _] = scene.dims();
+        let scene = match &self.position_encoder {
+            Some(encoder) => scene + encoder.forward(obs.scene_xyz.clone()),
+            None => scene,
+        };
         let instr_feats = self.instruction_encoder.forward(obs.text.clone());
         let scene_feats = self.vl_attention.forward(
             scene,
@@ -170,13 +198,24 @@ impl Encoder {
                 ..Default::default()
             },
         );
-        let scene_rope = Rotary3d::new(obs.scene_xyz.clone(), self.dim);
+        let scene_rope = Rotary3d::new(obs.scene_xyz.clone(), self.dim, self.rotary_scale);
 
         let [_, nhist, nhand, _] = obs.proprio.dims();
         let slots = nhist * nhand;
         let proprio_xyz = obs.proprio.clone().narrow(3, 0, 3).reshape([b, slots, 3]);
-        let proprio_rope = Rotary3d::new(proprio_xyz, self.dim);
+        let proprio_rope = Rotary3d::new(proprio_xyz.clone(), self.dim, self.rotary_scale);
         let queries = self.curr_gripper_embed.val().unsqueeze_dim::<3>(0).expand([b, slots, self.dim]);
+        let queries = match &self.position_encoder {
+            Some(encoder) => queries + encoder.forward(proprio_xyz),
+            None => queries,
+        };
+        let queries = match &self.gripper_state_encoder {
+            Some(encoder) => {
+                let state = obs.proprio.clone().narrow(3, 3, GRIPPER_STATE).reshape([b, slots, GRIPPER_STATE]);
+                queries + encoder.forward(state)
+            }
+            None => queries,
+        };
         let proprio_feats = self.gripper_context_head.forward(
             queries,
             &Inputs {

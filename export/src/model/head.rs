@@ -63,6 +63,7 @@ pub struct PredictionHead {
     pub(crate) position_predictor: Mlp,
     pub(crate) openess_predictor: Mlp,
     pub(crate) dim: usize,
+    pub(crate) rotary_scale: f32,
     pub(crate) horizon: usize,
     pub(crate) nhand: usize,
     pub(crate) tiled_time_index: bool,
@@ -99,6 +100,7 @@ impl PredictionHead {
             position_predictor: Mlp::new(&vars.pp("position_predictor"), "0", "2", c, c, 3)?,
             openess_predictor: Mlp::new(&vars.pp("openess_predictor"), "0", "2", c, c, 1)?,
             dim: c,
+            rotary_scale: cfg.rotary_scale as f32,
             horizon: cfg.horizon,
             nhand: cfg.nhand,
             tiled_time_index: cfg.quirks.tiled_time_index,
@@ -148,8 +150,8 @@ impl PredictionHead {
         let cond = self.time_emb.forward(sinusoid(t, c))
             + self.curr_gripper_emb.forward(enc.proprio_feats.clone().reshape([b, slots * c]));
 
-        let traj_rope = Rotary3d::new(traj_xyz, c);
-        let scene_rope = Rotary3d::new(enc.scene_xyz.clone(), c);
+        let traj_rope = Rotary3d::new(traj_xyz, c, self.rotary_scale);
+        let scene_rope = Rotary3d::new(enc.scene_xyz.clone(), c, self.rotary_scale);
         let traj = self.cross_attn.forward(
             traj,
             &Inputs {
@@ -161,7 +163,7 @@ impl PredictionHead {
             },
         );
 
-        let sampled_rope = Rotary3d::new(enc.sampled_xyz.clone(), c);
+        let sampled_rope = Rotary3d::new(enc.sampled_xyz.clone(), c, self.rotary_scale);
         let rope = Rotary3d::cat(&traj_rope, &sampled_rope);
         let seq = Tensor::cat(vec![traj, enc.sampled_feats.clone()], 1);
         let inputs =

@@ -35,10 +35,10 @@ pub(crate) struct Rotary3d {
 }
 
 impl Rotary3d {
-    /// Encodes positions (B, L, 3) for width `dim`.
-    pub(crate) fn new(positions: Tensor<3>, dim: usize) -> Self {
+    /// Encodes positions (B, L, 3) for width `dim`, every frequency multiplied by `scale`.
+    pub(crate) fn new(positions: Tensor<3>, dim: usize, scale: f32) -> Self {
         let device = positions.device();
-        let angles = positions.matmul(frequency_matrix(dim, &device).unsqueeze_dim(0));
+        let angles = positions.matmul(frequency_matrix(dim, scale, &device).unsqueeze_dim(0));
         Self { cos: angles.clone().cos(), sin: angles.sin() }
     }
 
@@ -63,12 +63,13 @@ impl Rotary3d {
 
 /// (3, C): row `a` holds the angular frequency of every channel that axis `a` drives, 0 elsewhere,
 /// so `positions @ M` gives each channel's angle with one exact product per entry.
-fn frequency_matrix(dim: usize, device: &Device) -> Tensor<2> {
-    Tensor::from_data(TensorData::new(rotary_frequency_matrix(dim), [3, dim]), device)
+fn frequency_matrix(dim: usize, scale: f32, device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(rotary_frequency_matrix(dim, scale), [3, dim]), device)
 }
 
-/// The values of the (3, C) rotary frequency matrix, row-major.
-pub(crate) fn rotary_frequency_matrix(dim: usize) -> Vec<f32> {
+/// The values of the (3, C) rotary frequency matrix, row-major, multiplied by `scale`
+/// (`PolicyConfig::rotary_scale`; at 1.0 exactly the official values).
+pub(crate) fn rotary_frequency_matrix(dim: usize, scale: f32) -> Vec<f32> {
     let mut d = dim / 3;
     if d % 2 == 1 {
         d -= 1;
@@ -77,13 +78,31 @@ pub(crate) fn rotary_frequency_matrix(dim: usize) -> Vec<f32> {
     let mut m = vec![0.0f32; 3 * dim];
     let mut offset = 0;
     for (axis, &w) in widths.iter().enumerate() {
-        let scale = -(10000f64).ln() as f32 / w as f32;
+        let decay = -(10000f64).ln() as f32 / w as f32;
         for i in 0..w / 2 {
-            let f = ((2 * i) as f32 * scale).exp();
+            let f = ((2 * i) as f32 * decay).exp() * scale;
             m[axis * dim + offset + 2 * i] = f;
             m[axis * dim + offset + 2 * i + 1] = f;
         }
         offset += w;
     }
     m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_rotary_scale_multiplies_every_frequency_and_one_keeps_the_official_values() {
+        let official = rotary_frequency_matrix(60, 1.0);
+        // Axis x drives channels 0..20 at 10000^(-2i/20), i = 0..9: 1 rad/m at the top.
+        assert_eq!(official[0], 1.0);
+        assert!((official[2] - 10000f32.powf(-0.1)).abs() < 1e-6, "{}", official[2]);
+        let scaled = rotary_frequency_matrix(60, 30.0);
+        for (a, b) in official.iter().zip(&scaled) {
+            assert!((b - 30.0 * a).abs() <= 1e-5 * b.abs(), "{a} -> {b}");
+        }
+        assert_eq!(scaled.iter().filter(|f| **f != 0.0).count(), 60, "one axis per channel");
+    }
 }

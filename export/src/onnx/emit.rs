@@ -64,9 +64,9 @@ pub(crate) struct Rope {
 }
 
 impl Rope {
-    pub(crate) fn new(g: &mut Graph, name: &str, positions: &str, dim: usize) -> Self {
+    pub(crate) fn new(g: &mut Graph, name: &str, positions: &str, dim: usize, scale: f32) -> Self {
         g.scoped(name, |g| {
-            let f = g.weight("frequencies", rotary_frequency_matrix(dim), &[3, dim]);
+            let f = g.weight("frequencies", rotary_frequency_matrix(dim, scale), &[3, dim]);
             let angles = g.matmul(positions, &f);
             Rope { cos: g.op("Cos", &[&angles], vec![]), sin: g.op("Sin", &[&angles], vec![]) }
         })

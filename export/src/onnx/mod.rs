@@ -31,6 +31,7 @@ use flowactor_runtime::language::InstructionBank;
 use prost::Message;
 use tract_onnx::pb;
 
+use crate::model::encoder::GRIPPER_STATE;
 use crate::model::position::sinusoid_frequencies;
 use crate::model::{FlowMatchActor, ModelError, read};
 use emit::{Ctx, Rope, attention_module, keys_values, linear, mlp, values};
@@ -137,6 +138,13 @@ fn trace_encoder(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize)
             let tokens = g.reshape(&feats, &[1, ncam, c, per]);
             let tokens = g.transpose(&tokens, &[0, 1, 3, 2]);
             let scene = g.reshape(&tokens, &[1, n, c]);
+            let scene = match &enc.position_encoder {
+                Some(encoder) => {
+                    let e = linear(g, "position_encoder", encoder, &scene_xyz)?;
+                    g.add(&scene, &e)
+                }
+                None => scene,
+            };
             let instr = linear(g, "instruction_encoder", &enc.instruction_encoder, &text)?;
             let scene_feats = attention_module(
                 g,
@@ -149,11 +157,27 @@ fn trace_encoder(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize)
                 Ctx::Tokens { x: &instr, len: lt, rope: None },
                 None,
             )?;
-            let scene_rope = Rope::new(g, "scene_rope", &scene_xyz, c);
+            let scene_rope = Rope::new(g, "scene_rope", &scene_xyz, c, cfg.rotary_scale as f32);
             let pxyz = g.slice(&proprio, 3, 0, 3);
             let pxyz = g.reshape(&pxyz, &[1, slots, 3]);
-            let proprio_rope = Rope::new(g, "proprio_rope", &pxyz, c);
+            let proprio_rope = Rope::new(g, "proprio_rope", &pxyz, c, cfg.rotary_scale as f32);
             let queries = g.weight("curr_gripper_embed.weight", values(&enc.curr_gripper_embed)?, &[1, slots, c]);
+            let queries = match &enc.position_encoder {
+                Some(encoder) => {
+                    let e = linear(g, "position_encoder", encoder, &pxyz)?;
+                    g.add(&queries, &e)
+                }
+                None => queries,
+            };
+            let queries = match &enc.gripper_state_encoder {
+                Some(encoder) => {
+                    let state = g.slice(&proprio, 3, 3, GRIPPER_STATE);
+                    let state = g.reshape(&state, &[1, slots, GRIPPER_STATE]);
+                    let e = linear(g, "gripper_state_encoder", encoder, &state)?;
+                    g.add(&queries, &e)
+                }
+                None => queries,
+            };
             let proprio_feats = attention_module(
                 g,
                 "gripper_context_head",
@@ -312,7 +336,7 @@ fn trace_denoiser(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize
                 linear(g, "3", &head.time_emb.fc2, &a)
             })?;
             let cond = g.add(&cond, &proprio_cond);
-            let traj_rope = Rope::new(g, "trajectory_rope", &world, c);
+            let traj_rope = Rope::new(g, "trajectory_rope", &world, c, cfg.rotary_scale as f32);
             let traj = attention_module(
                 g,
                 "cross_attn",
@@ -324,7 +348,7 @@ fn trace_denoiser(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize
                 Ctx::Cached { kv: &cross },
                 Some(&cond),
             )?;
-            let sampled_rope = Rope::new(g, "sampled_rope", &sampled_xyz, c);
+            let sampled_rope = Rope::new(g, "sampled_rope", &sampled_xyz, c, cfg.rotary_scale as f32);
             let rope = Rope::cat(g, &traj_rope, &sampled_rope);
             let seq = g.concat(&[&traj, &sampled_feats], 1);
             let seq = attention_module(

@@ -35,6 +35,16 @@ pub struct Quirks {
     /// Tile the trajectory-index embedding across hands instead of interleaving it (matters only
     /// for two hands and horizon > 1).
     pub tiled_time_index: bool,
+    /// Give the proprio queries only their positions, as the official 3D model does: the
+    /// current orientation and openness of each gripper are then not inputs. `false` adds a
+    /// learned projection of both to each query, so the model can tell
+    /// a closed gripper from an open one at the same place.
+    #[serde(default = "official")]
+    pub ignore_gripper_state: bool,
+}
+
+fn official() -> bool {
+    true
 }
 
 /// The 3DFA network configuration.
@@ -69,9 +79,25 @@ pub struct PolicyConfig {
     pub subsampling_factor: usize,
     /// Euler steps of the rectified-flow sampler at inference.
     pub denoising_steps: usize,
+    /// Multiplies every 3D rotary frequency. At 1 (the official encoding, and the default) the
+    /// highest frequency is 1 radian per metre, so two points 4 cm apart differ by 0.04 rad: a
+    /// tabletop scene's cube and gripper are nearly indistinguishable by position. A larger
+    /// scale makes centimetres visible to attention; official checkpoints need 1.
+    #[serde(default = "official_rotary_scale")]
+    pub rotary_scale: f64,
+    /// Add one learned projection of world xyz to every scene token's features and every proprio
+    /// query. The official model (false, the default) has positions only in the rotary encoding
+    /// of queries and keys, so attention can choose tokens by where they are but its values never
+    /// say where they were: the model cannot read the cube's or its own gripper's position.
+    #[serde(default)]
+    pub positions_in_features: bool,
     /// Dropout in training (0.1 in the official code).
     pub dropout: f64,
     pub quirks: Quirks,
+}
+
+fn official_rotary_scale() -> f64 {
+    1.0
 }
 
 impl PolicyConfig {
@@ -159,6 +185,12 @@ impl Validate for PolicyConfig {
             ));
         }
         at_least("denoising_steps", self.denoising_steps, 1)?;
+        if !(self.rotary_scale.is_finite() && self.rotary_scale > 0.0) {
+            return Err(Invalid::new(
+                "rotary_scale",
+                format!("must be a positive finite number, got {}", self.rotary_scale),
+            ));
+        }
         fraction("dropout", self.dropout, false)?;
         positive("embedding_dim", self.embedding_dim as f64)
     }
