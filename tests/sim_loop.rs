@@ -174,8 +174,11 @@ fn the_replay_oracle_does_both_tasks_through_the_policy_path() {
 
 /// The committed policy beside the replay oracle: on the expert's own path, through the live
 /// observation path (simulator frames, the bridge's assembler, the runtime), its chunks are as
-/// close to the expert's as on held-out demonstration frames (about 16 mm median, measured over
+/// close to the expert's as on held-out demonstration frames (about 9 mm median, measured over
 /// 20 seeds). A broken camera, depth or proprioception path puts them tens of centimetres off.
+/// At the grasp they stay within centimetres of the cube (about 15 mm median on seed 1000): a
+/// policy that cannot see where the cube is (the official rotary frequencies, 1 rad/m) answers
+/// the demonstrations' average there, 8 to 10 cm away.
 #[test]
 fn the_committed_artifact_beside_the_replay_oracle_predicts_near_the_experts_path() {
     let run = Command::new(env!("CARGO_BIN_EXE_flowactor"))
@@ -194,5 +197,12 @@ fn the_committed_artifact_beside_the_replay_oracle_predicts_near_the_experts_pat
         .and_then(|v| v.parse().ok())
         .unwrap_or_else(|| panic!("no median in {line}"));
     assert!(median > 0.0 && median < 40.0, "{line}");
+    let grasp: f64 = line
+        .split("mid-grasp, where the oracle's gripper closes on a still tool: median ")
+        .nth(1)
+        .and_then(|r| r.split(" mm").next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no mid-grasp median in {line}"));
+    assert!(grasp > 0.0 && grasp < 40.0, "the chunks miss the grasp: {line}");
     assert!(line.contains(" 0 model steps failed") && !line.contains(", 0 steps,"), "{line}");
 }

@@ -26,9 +26,12 @@ fn temp(name: &str) -> PathBuf {
 }
 
 fn compact_artifact(dir: &Path) -> FlowMatchActor {
-    let cfg = config("compact");
-    let model = seeded_model(&cfg, 5, &Device::flex());
-    export(&model, &cfg, 8, dir).unwrap();
+    artifact_of(&config("compact"), dir)
+}
+
+fn artifact_of(cfg: &flowactor_runtime::config::PolicyConfig, dir: &Path) -> FlowMatchActor {
+    let model = seeded_model(cfg, 5, &Device::flex());
+    export(&model, cfg, 8, dir).unwrap();
     model
 }
 
@@ -44,10 +47,25 @@ fn native(dir: &Path, threads: usize) -> Policy {
 fn native_plan_matches_tract_and_burn_on_every_stage() {
     let dir = temp("compact");
     let model = compact_artifact(&dir);
-    let artifact = Artifact::open(&dir).unwrap();
+    matches_tract_and_burn_on_every_stage(&dir, &model, &[1, 2, 3]);
+}
+
+#[test]
+fn native_plan_matches_tract_and_burn_with_scaled_rotary_positions_in_features_and_gripper_state() {
+    let mut cfg = config("compact");
+    cfg.rotary_scale = 30.0;
+    cfg.positions_in_features = true;
+    cfg.quirks.ignore_gripper_state = false;
+    let dir = temp("compact-extended");
+    let model = artifact_of(&cfg, &dir);
+    matches_tract_and_burn_on_every_stage(&dir, &model, &[1]);
+}
+
+fn matches_tract_and_burn_on_every_stage(dir: &Path, model: &FlowMatchActor, seeds: &[u64]) {
+    let artifact = Artifact::open(dir).unwrap();
     let m = artifact.manifest.clone();
     let tract = TractPolicy::new(&artifact).unwrap();
-    for seed in [1, 2, 3] {
+    for &seed in seeds {
         let inputs = Inputs::random(&m, seed);
         let reference =
             tract.rollout(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
