@@ -70,7 +70,7 @@ fn matches_tract_and_burn_on_every_stage(dir: &Path, model: &FlowMatchActor, see
         let reference =
             tract.rollout(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
         for threads in [1, 2] {
-            let mut policy = native(&dir, threads);
+            let mut policy = native(dir, threads);
             assert_eq!(policy.engines(), ["native", "native"]);
             let ours = policy
                 .rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise)
@@ -125,7 +125,7 @@ fn matches_tract_and_burn_on_every_stage(dir: &Path, model: &FlowMatchActor, see
                 println!("seed {seed} threads {threads}: native vs tract {what:<28} {e:.2e} (one sample)");
                 assert!(e < 1e-4, "{what}: {e:.3e}");
             }
-            let c = compare(&model, &m, &inputs, &ours).unwrap();
+            let c = compare(model, &m, &inputs, &ours).unwrap();
             for (what, e) in &c.errors {
                 println!("seed {seed} threads {threads}: native vs Burn  {what:<28} {e:.2e} (our sample)");
                 assert!(*e < 1e-4, "vs Burn {what}: {e:.3e}");
@@ -140,7 +140,7 @@ fn matches_tract_and_burn_on_every_stage(dir: &Path, model: &FlowMatchActor, see
     }
     // The parity above holds whether or not the exporter's chains were found: check they were,
     // so a change to the exporter that breaks a pattern shows here and not only in a benchmark.
-    let mut policy = native(&dir, 2);
+    let mut policy = native(dir, 2);
     policy.set_profiling(true);
     let inputs = Inputs::random(&m, 1);
     policy.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
@@ -148,7 +148,7 @@ fn matches_tract_and_burn_on_every_stage(dir: &Path, model: &FlowMatchActor, see
     for fused in ["attention", "rotary", "nearest"] {
         assert!(kernels.contains(fused), "no `{fused}` step in the compact plan: {kernels:?}");
     }
-    std::fs::remove_dir_all(&dir).ok();
+    std::fs::remove_dir_all(dir).ok();
 }
 
 #[test]
