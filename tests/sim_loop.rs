@@ -190,19 +190,17 @@ fn the_committed_artifact_beside_the_replay_oracle_predicts_near_the_experts_pat
     let stdout = String::from_utf8_lossy(&run.stdout);
     assert!(run.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&run.stderr));
     let line = stdout.lines().find(|l| l.starts_with("transfer_cube: model beside the oracle:")).unwrap();
-    let median: f64 = line
-        .split("tool position error (inner steps) median ")
-        .nth(1)
-        .and_then(|r| r.split(" mm").next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("no median in {line}"));
+    // The millimetres printed right after `label` in the summary line.
+    let mm_after = |label: &str| -> f64 {
+        line.split(label)
+            .nth(1)
+            .and_then(|r| r.split(" mm").next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no `{label}` in {line}"))
+    };
+    let median = mm_after("tool position error (inner steps) median ");
     assert!(median > 0.0 && median < 40.0, "{line}");
-    let grasp: f64 = line
-        .split("mid-grasp, where the oracle's gripper closes on a still tool: median ")
-        .nth(1)
-        .and_then(|r| r.split(" mm").next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("no mid-grasp median in {line}"));
+    let grasp = mm_after("mid-grasp, where the oracle's gripper closes on a still tool: median ");
     assert!(grasp > 0.0 && grasp < 40.0, "the chunks miss the grasp: {line}");
     assert!(line.contains(" 0 model steps failed") && !line.contains(", 0 steps,"), "{line}");
 }

@@ -157,10 +157,10 @@ fn trace_encoder(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize)
                 Ctx::Tokens { x: &instr, len: lt, rope: None },
                 None,
             )?;
-            let scene_rope = Rope::new(g, "scene_rope", &scene_xyz, c, cfg.rotary_scale as f32);
+            let scene_rope = Rope::new(g, "scene_rope", &scene_xyz, c, enc.rotary_scale);
             let pxyz = g.slice(&proprio, 3, 0, 3);
             let pxyz = g.reshape(&pxyz, &[1, slots, 3]);
-            let proprio_rope = Rope::new(g, "proprio_rope", &pxyz, c, cfg.rotary_scale as f32);
+            let proprio_rope = Rope::new(g, "proprio_rope", &pxyz, c, enc.rotary_scale);
             let queries = g.weight("curr_gripper_embed.weight", values(&enc.curr_gripper_embed)?, &[1, slots, c]);
             let queries = match &enc.position_encoder {
                 Some(encoder) => {
@@ -336,7 +336,7 @@ fn trace_denoiser(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize
                 linear(g, "3", &head.time_emb.fc2, &a)
             })?;
             let cond = g.add(&cond, &proprio_cond);
-            let traj_rope = Rope::new(g, "trajectory_rope", &world, c, cfg.rotary_scale as f32);
+            let traj_rope = Rope::new(g, "trajectory_rope", &world, c, head.rotary_scale);
             let traj = attention_module(
                 g,
                 "cross_attn",
@@ -348,7 +348,7 @@ fn trace_denoiser(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize
                 Ctx::Cached { kv: &cross },
                 Some(&cond),
             )?;
-            let sampled_rope = Rope::new(g, "sampled_rope", &sampled_xyz, c, cfg.rotary_scale as f32);
+            let sampled_rope = Rope::new(g, "sampled_rope", &sampled_xyz, c, head.rotary_scale);
             let rope = Rope::cat(g, &traj_rope, &sampled_rope);
             let seq = g.concat(&[&traj, &sampled_feats], 1);
             let seq = attention_module(
