@@ -134,6 +134,16 @@ enum Command {
         /// Also write the episodes the expert failed.
         #[arg(long)]
         keep_failures: bool,
+        /// Push the executed tool poses off the plan by a drifting offset of this root mean
+        /// square (millimetres), recording the unperturbed plan as the target (0: no noise).
+        #[arg(long, default_value_t = 0.0)]
+        noise_mm: f64,
+        /// The drifting offset's rotation, root mean square (degrees).
+        #[arg(long, default_value_t = 0.0)]
+        noise_deg: f64,
+        /// The drift's correlation time (seconds).
+        #[arg(long, default_value_t = 1.0)]
+        noise_correlation_s: f64,
     },
     /// Closed-loop evaluation of a model artifact (or an oracle) in the simulated ALOHA (lockstep).
     Eval {
@@ -406,7 +416,26 @@ fn main() -> ExitCode {
                 record,
             })
         })(),
-        Command::Demos { sim, out, episodes, first_seed, camera_size, keep_failures } => (|| {
+        Command::Demos {
+            sim,
+            out,
+            episodes,
+            first_seed,
+            camera_size,
+            keep_failures,
+            noise_mm,
+            noise_deg,
+            noise_correlation_s,
+        } => (|| {
+            let noise = (noise_mm != 0.0 || noise_deg != 0.0)
+                .then(|| {
+                    flowactor::sim::expert::ToolNoise::new(
+                        noise_mm / 1000.0,
+                        noise_deg.to_radians(),
+                        noise_correlation_s,
+                    )
+                })
+                .transpose()?;
             let robot = flowactor::robot::load_robot(&sim.robot, &Endpoints::default())?;
             flowactor::sim::demos::record_demos(&flowactor::sim::demos::DemoSettings {
                 root: sim.root,
@@ -418,6 +447,7 @@ fn main() -> ExitCode {
                 camera_every: sim.camera_every,
                 out,
                 keep_failures,
+                noise,
             })
             .map(|_| ())
         })(),

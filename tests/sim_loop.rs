@@ -70,6 +70,40 @@ fn insertion_expert_through_the_bridge() {
     experts("insertion");
 }
 
+/// A noisy expert (DART-style demonstrations) is pushed off its plan during the moves, is back on
+/// it for the grasp, and still does the task; its intended joints are the noiseless plan's.
+#[test]
+fn a_noisy_expert_leaves_its_plan_between_grasps_and_still_transfers_the_cube() {
+    use flowactor::sim::expert::ToolNoise;
+    use flowactor_bridge::kinematics::ArmKinematics;
+    let robot = sim_robot();
+    let right = ArmKinematics::new(&robot.arms[1], &robot.safety).unwrap();
+    let mut link = SimLink::start(&root(), &robot, "transfer_cube", 1_000_000).unwrap();
+    let seed = 2002;
+    let mut line = link.reset(seed).unwrap();
+    let noise = ToolNoise::new(0.010, 3f64.to_radians(), 1.0).unwrap();
+    let mut expert = ScriptedExpert::new(link.robot(), "transfer_cube", &line).unwrap().with_noise(noise, seed);
+    let mut success = false;
+    let mut off = Vec::new();
+    for t in 1..=EPISODE_TICKS {
+        let commands = expert.commands(t, &line).unwrap();
+        let intended = expert.intended(1).expect("a noisy expert says what it intended");
+        let (executed, planned) = (right.forward(&commands[1].command.joints), right.forward(&intended));
+        let d = (executed.fixed_view::<3, 1>(0, 3) - planned.fixed_view::<3, 1>(0, 3)).norm();
+        off.push(d);
+        line = link.advance(&commands, t, false).unwrap();
+        success |= line.success();
+    }
+    let most = |r: std::ops::Range<usize>| off[r].iter().copied().fold(0.0, f64::max);
+    // Ticks 1..100: the move above the cube; 125..150: the right hand's grasp (expert.rs).
+    let (moving, grasping) = (most(0..100), most(124..150));
+    println!("right hand off its plan: at most {:.1} mm moving, {:.2} mm grasping", moving * 1e3, grasping * 1e3);
+    assert!(moving > 0.004, "the noise never moved the hand off its plan: {moving} m");
+    assert!(grasping < 0.001, "the hand is off its plan while grasping: {grasping} m");
+    assert!(success, "the noisy expert failed seed {seed} (highest reward {:?})", line.highest_reward());
+    assert!(ToolNoise::new(-1.0, 0.0, 1.0).is_err() && ToolNoise::new(0.01, 0.0, 0.0).is_err());
+}
+
 #[test]
 fn recorded_demonstrations_open_as_a_training_store() {
     let dir = temp("sim-demos");

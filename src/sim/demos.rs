@@ -11,6 +11,10 @@
 //! counted and, unless `keep_failures`, not written: the store holds only what a policy should
 //! imitate.
 //!
+//! With `noise`, the executed tool poses drift off the plan (see [`ToolNoise`]) while the recorded
+//! target stays the unperturbed plan's: the frames show states off the expert's path, labelled
+//! with the way back, which is what a policy needs once its own errors take it there.
+//!
 //! What it must never do: write part of an episode (frames are buffered until the episode ends,
 //! then written and closed together) or overwrite a store.
 
@@ -27,7 +31,7 @@ use flowactor_runtime::episode::{EpisodeWriter, Frame as EpisodeFrame};
 use half::f16;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::expert::{ExpertStats, ScriptedExpert};
+use super::expert::{ExpertStats, ScriptedExpert, ToolNoise};
 use super::{EPISODE_TICKS, SimLink, instruction};
 
 /// What to record.
@@ -46,6 +50,8 @@ pub struct DemoSettings {
     pub camera_every: u32,
     pub out: PathBuf,
     pub keep_failures: bool,
+    /// Perturb the executed poses (None: the plan as it is).
+    pub noise: Option<ToolNoise>,
 }
 
 /// One task's tally.
@@ -94,7 +100,7 @@ pub fn record_demos(s: &DemoSettings) -> Result<Vec<TaskDemos>> {
         let bar = progress(u64::from(s.episodes), task);
         let mut seed = s.first_seed;
         while tally.written < s.episodes && tally.attempts < s.max_attempts {
-            let (success, rows, stats) = episode(&mut link, task, seed, s.camera_every, &kin)?;
+            let (success, rows, stats) = episode(&mut link, task, seed, s.camera_every, &kin, s.noise)?;
             tally.attempts += 1;
             tally.stats.ik_failures += stats.ik_failures;
             tally.stats.interventions += stats.interventions;
@@ -213,9 +219,14 @@ fn episode(
     seed: u64,
     camera_every: u32,
     kin: &[ArmKinematics],
+    noise: Option<ToolNoise>,
 ) -> Result<(bool, Vec<Row>, ExpertStats)> {
     let mut line = link.reset(seed)?;
     let mut expert = ScriptedExpert::new(link.robot(), task, &line)?;
+    if let Some(n) = noise {
+        // Its own stream per episode, apart from the scene's seed.
+        expert = expert.with_noise(n, seed ^ 0xD1B5_4A32_D192_ED03);
+    }
     // Nothing was commanded before the first tick.
     let arms = link.robot().arms.len();
     let mut rows = vec![row(&link.frames()?, &link.arms()?, kin, vec![f32::NAN; arms], vec![f32::NAN; arms * 8])?];
@@ -227,14 +238,16 @@ fn episode(
         success |= line.success();
         if camera_tick {
             // The openness and the tool pose this tick's (safe) command asks for: what the policy
-            // must learn (the measured pose trails the command).
+            // must learn (the measured pose trails the command); with noise, the unperturbed
+            // plan's pose instead.
             let mut openness = vec![f32::NAN; arms];
             let mut pose = vec![f32::NAN; arms * 8];
             for c in &commands {
                 let (Some(o), Some(k)) = (openness.get_mut(c.arm), kin.get(c.arm)) else { continue };
                 *o = gripper_openness(&link.robot().arms[c.arm].gripper, c.command.gripper) as f32;
                 let mut p = Vec::with_capacity(8);
-                record::ee_row(&k.forward(&c.command.joints), f64::from(*o), &mut p)?;
+                let joints = expert.intended(c.arm).unwrap_or(c.command.joints);
+                record::ee_row(&k.forward(&joints), f64::from(*o), &mut p)?;
                 pose[c.arm * 8..c.arm * 8 + 8].copy_from_slice(&p);
             }
             rows.push(row(&link.frames()?, &link.arms()?, kin, openness, pose)?);

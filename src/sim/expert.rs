@@ -16,6 +16,7 @@ use flowactor_bridge::control::ArmCommand;
 use flowactor_bridge::kinematics::{ArmKinematics, Joints, START_ARM_POSE};
 use flowactor_bridge::safety::{ArmState, SafetyLayer, Target};
 use flowactor_runtime::config::RobotConfig;
+use flowactor_runtime::noise::Noise;
 use nalgebra::{Matrix4, Quaternion, Rotation3, UnitQuaternion, Vector3};
 
 use super::EpisodeLine;
@@ -126,6 +127,29 @@ trait Expert {
         Ok(())
     }
     fn plan(&self, t: u32) -> [(Vector3<f64>, UnitQuaternion<f64>, f64); 2];
+    /// How much of the tool noise `arm` takes at tick `t` (0 to 1): none where the task needs
+    /// the plan's precision, so that noisy demonstrations still succeed.
+    fn noise_envelope(&self, arm: usize, t: u32) -> f64;
+}
+
+/// Ticks of full quiet on each side of a grasp or release, and of the ramp beyond them.
+const NOISE_QUIET: u32 = 10;
+const NOISE_RAMP: u32 = 25;
+
+/// 0 from [`NOISE_QUIET`] ticks before each segment of `w` that opens or closes the gripper until
+/// as long after it, rising linearly to 1 over [`NOISE_RAMP`] ticks on both sides.
+fn grasp_envelope(w: &[Waypoint], t: u32) -> f64 {
+    w.windows(2).filter(|p| (p[0].open - p[1].open).abs() > 1e-9).map(|p| quiet(p[0].t, p[1].t, t)).fold(1.0, f64::min)
+}
+
+/// The envelope of quiet from tick `from` to tick `to`: 0 inside, ramps beside.
+fn quiet(from: u32, to: u32, t: u32) -> f64 {
+    ramp(if t < from { from - t } else { t.saturating_sub(to) })
+}
+
+/// 0 up to [`NOISE_QUIET`] ticks away, then linear to 1 over [`NOISE_RAMP`] ticks.
+fn ramp(ticks_away: u32) -> f64 {
+    (f64::from(ticks_away.saturating_sub(NOISE_QUIET)) / f64::from(NOISE_RAMP)).min(1.0)
 }
 
 /// expert.py's TransferCubeExpert: the right arm picks, the left takes over (planned once the box
@@ -138,6 +162,8 @@ struct TransferCube {
 
 impl TransferCube {
     const HANDOVER_PLAN: u32 = 215;
+    /// The right hand has let go of the cube.
+    const RELEASE: u32 = 320;
 
     fn new(line: &EpisodeLine, start: [Waypoint; 2]) -> Result<Self> {
         let (b, _) = pose_of(line, "red_box")?;
@@ -154,7 +180,7 @@ impl TransferCube {
             r(150, grasp, 0.0),
             r(210, meet, 0.0),
             r(300, meet, 0.0),
-            r(320, meet, 1.0),
+            r(Self::RELEASE, meet, 1.0),
             r(360, meet + Vector3::new(0.1, 0.0, 0.05), 1.0),
             r(400, meet + Vector3::new(0.1, 0.0, 0.05), 1.0),
         ];
@@ -192,6 +218,16 @@ impl Expert for TransferCube {
 
     fn plan(&self, t: u32) -> [(Vector3<f64>, UnitQuaternion<f64>, f64); 2] {
         [interpolate(&self.left, t), interpolate(&self.right, t)]
+    }
+
+    /// Quiet around the grasps and releases, and for the right hand from the left's plan (made
+    /// from where the cube is then) until its release: the cube must stay where it was seen.
+    fn noise_envelope(&self, arm: usize, t: u32) -> f64 {
+        if arm == 0 {
+            grasp_envelope(&self.left, t)
+        } else {
+            grasp_envelope(&self.right, t).min(quiet(Self::HANDOVER_PLAN, Self::RELEASE, t))
+        }
     }
 }
 
@@ -278,6 +314,12 @@ impl Expert for Insertion {
         }
         [interpolate(&self.left, t), (pos, r, g)]
     }
+
+    /// Quiet around the grasps and from the servo on: the peg goes in within millimetres.
+    fn noise_envelope(&self, arm: usize, t: u32) -> f64 {
+        let servo = ramp(Self::SERVO_FROM.saturating_sub(t));
+        grasp_envelope(if arm == 0 { &self.left } else { &self.right }, t).min(servo)
+    }
 }
 
 /// Where an arm's tool is at ALOHA's start pose, at tick 0, closed.
@@ -307,6 +349,66 @@ pub struct ExpertStats {
     pub kinds: u16,
 }
 
+/// A perturbation of the expert's executed tool poses (DART-style demonstrations: the arm is
+/// pushed off the plan, the recorded target stays the plan, so a policy learns to come back).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ToolNoise {
+    /// Root mean square of the position offset (metres).
+    pub position_rms: f64,
+    /// Root mean square of the rotation offset (radians).
+    pub rotation_rms: f64,
+    /// Correlation time (seconds): the offset drifts (Ornstein-Uhlenbeck) instead of jittering
+    /// per tick, which position control would only filter out.
+    pub correlation_s: f64,
+}
+
+impl ToolNoise {
+    /// Refuses what is not a finite, non-negative size or a positive correlation time.
+    pub fn new(position_rms: f64, rotation_rms: f64, correlation_s: f64) -> Result<Self> {
+        if !(position_rms.is_finite() && position_rms >= 0.0 && rotation_rms.is_finite() && rotation_rms >= 0.0) {
+            bail!("tool noise must be finite and not negative (got {position_rms} m, {rotation_rms} rad)");
+        }
+        if !(correlation_s.is_finite() && correlation_s > 0.0) {
+            bail!("tool noise correlation time must be positive (got {correlation_s} s)");
+        }
+        Ok(Self { position_rms, rotation_rms, correlation_s })
+    }
+}
+
+/// The drifting offsets of both arms: per arm a position and a rotation vector, each stationary
+/// with the configured root mean square norm.
+struct Drift {
+    config: ToolNoise,
+    noise: Noise,
+    offsets: [[Vector3<f64>; 2]; 2],
+}
+
+impl Drift {
+    fn new(config: ToolNoise, seed: u64) -> Self {
+        let mut d = Self { config, noise: Noise::new(seed), offsets: [[Vector3::zeros(); 2]; 2] };
+        // Start from the stationary distribution, not from zero.
+        for arm in 0..2 {
+            d.offsets[arm] = [d.draw(config.position_rms), d.draw(config.rotation_rms)];
+        }
+        d
+    }
+
+    fn draw(&mut self, rms: f64) -> Vector3<f64> {
+        Vector3::new(self.noise.normal(), self.noise.normal(), self.noise.normal()) * (rms / 3f64.sqrt())
+    }
+
+    /// One tick of the process for `arm`: (position offset, rotation offset).
+    fn step(&mut self, arm: usize) -> (Vector3<f64>, UnitQuaternion<f64>) {
+        let a = (-DT / self.config.correlation_s).exp();
+        let b = (1.0 - a * a).sqrt();
+        let (p, r) = (self.draw(self.config.position_rms), self.draw(self.config.rotation_rms));
+        let [op, or] = &mut self.offsets[arm];
+        *op = *op * a + p * b;
+        *or = *or * a + r * b;
+        (*op, UnitQuaternion::from_scaled_axis(*or))
+    }
+}
+
 /// A scripted expert of one episode, from its plan to safe joint commands.
 pub struct ScriptedExpert {
     plan: Box<dyn Expert>,
@@ -314,6 +416,8 @@ pub struct ScriptedExpert {
     iks: [ArmKinematics; 2],
     previous: [Option<ArmState>; 2],
     ik_seed: [Joints; 2],
+    /// With noise: the IK solution of the unperturbed plan (the target to record) and the drift.
+    intended: Option<([Joints; 2], Drift)>,
     stats: ExpertStats,
 }
 
@@ -340,14 +444,46 @@ impl ScriptedExpert {
             "insertion" => Box::new(Insertion::new(reset, start)?),
             other => bail!("no scripted expert for task `{other}`"),
         };
-        Ok(Self { plan, layers, iks, previous: [None, None], ik_seed: [start_q; 2], stats: ExpertStats::default() })
+        Ok(Self {
+            plan,
+            layers,
+            iks,
+            previous: [None, None],
+            ik_seed: [start_q; 2],
+            intended: None,
+            stats: ExpertStats::default(),
+        })
+    }
+
+    /// Executes the plan pushed off by `noise` (seeded by `seed`); [`Self::intended`] then gives
+    /// the unperturbed targets.
+    pub fn with_noise(mut self, noise: ToolNoise, seed: u64) -> Self {
+        self.intended = Some((self.ik_seed, Drift::new(noise, seed)));
+        self
+    }
+
+    /// With noise, the joints of the unperturbed plan at the last tick (IK of the plan's pose,
+    /// before the safety layer) for `arm`; `None` without noise, where the command is the plan.
+    pub fn intended(&self, arm: usize) -> Option<Joints> {
+        self.intended.as_ref().and_then(|(j, _)| j.get(arm).copied())
     }
 
     /// The commands of tick `t` (1-based) given the previous tick's line.
     pub fn commands(&mut self, t: u32, line: &EpisodeLine) -> Result<Vec<ArmCommand>> {
         self.plan.observe(t, line)?;
         let mut out = Vec::with_capacity(2);
-        for (arm, (pos, rot, open)) in self.plan.plan(t).into_iter().enumerate() {
+        for (arm, (mut pos, mut rot, open)) in self.plan.plan(t).into_iter().enumerate() {
+            if let Some((clean, drift)) = &mut self.intended {
+                // The unperturbed plan keeps its own warm start, so the recorded target is the
+                // one the noiseless expert would command.
+                if let Ok(sol) = self.iks[arm].inverse(&homogeneous(&pos, &rot), &clean[arm]) {
+                    clean[arm] = sol.joints;
+                }
+                let (dp, dr) = drift.step(arm);
+                let e = self.plan.noise_envelope(arm, t);
+                pos += dp * e;
+                rot = UnitQuaternion::from_scaled_axis(dr.scaled_axis() * e) * rot;
+            }
             match self.iks[arm].inverse(&homogeneous(&pos, &rot), &self.ik_seed[arm]) {
                 Ok(sol) => self.ik_seed[arm] = sol.joints,
                 // Keep the last solution: the arm holds its target.

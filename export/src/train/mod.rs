@@ -192,6 +192,13 @@ fn scalar(t: Tensor<1>) -> Result<f32, TrainError> {
 }
 
 /// Runs (or continues) the training run described by the training file at `config_path`.
+/// A checkpoint's `state.json`.
+fn read_state(dir: &Path) -> Result<RunState, TrainError> {
+    let text = std::fs::read(dir.join("state.json")).map_err(io(dir))?;
+    serde_json::from_slice(&text)
+        .map_err(|e| TrainError::Checkpoint { path: dir.to_path_buf(), reason: format!("state.json: {e}") })
+}
+
 pub fn train(config_path: &Path, opts: &TrainOptions) -> Result<TrainReport, TrainError> {
     let setup = TrainingSetup::load(config_path)?;
     let cfg = &setup.policy;
@@ -212,15 +219,29 @@ pub fn train(config_path: &Path, opts: &TrainOptions) -> Result<TrainReport, Tra
             let model = FlowMatchActor::load(cfg, dir.join("model.bpk"), &device)?;
             let mut optim = AdamW::new(&tc.optimizer);
             optim.load(&dir.join("optimizer.safetensors"), &device)?;
-            let text = std::fs::read(dir.join("state.json")).map_err(io(dir))?;
-            let state: RunState = serde_json::from_slice(&text)
-                .map_err(|e| TrainError::Checkpoint { path: dir.clone(), reason: format!("state.json: {e}") })?;
-            (model, optim, state)
+            (model, optim, read_state(dir)?)
         }
         None => {
-            let workspace = dataset.workspace(tc.workspace_buffer);
             device.seed(tc.seed);
-            let model = FlowMatchActor::random(cfg, workspace, &device);
+            let (model, workspace) = match &tc.init {
+                // The checkpoint's workspace, not this dataset's: the weights were learned in its
+                // normalised coordinates.
+                Some(init) => {
+                    let dir = resolve(config_path, init);
+                    let named = |e: TrainError| TrainError::Checkpoint {
+                        path: dir.clone(),
+                        reason: format!("the checkpoint `init` names: {e}"),
+                    };
+                    let state = read_state(&dir).map_err(named)?;
+                    let model =
+                        FlowMatchActor::load(cfg, dir.join("model.bpk"), &device).map_err(|e| named(e.into()))?;
+                    (model, state.workspace)
+                }
+                None => {
+                    let workspace = dataset.workspace(tc.workspace_buffer);
+                    (FlowMatchActor::random(cfg, workspace, &device), workspace)
+                }
+            };
             let state = RunState { step: 0, rng: Rng::new(tc.seed), order: Vec::new(), cursor: 0, workspace };
             (model, AdamW::new(&tc.optimizer), state)
         }

@@ -109,6 +109,11 @@ pub struct TrainConfig {
     pub validate_every: usize,
     /// Checkpoints, logs and curves go here, relative to the training file.
     pub output_dir: PathBuf,
+    /// Fine-tune: start from this checkpoint folder's weights and workspace bounds (relative to
+    /// the training file), with a fresh optimiser, schedule and step count. A resumed run ignores
+    /// it: the run's own checkpoint already holds what it started from.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
 }
 
 impl Validate for TrainConfig {
