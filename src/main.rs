@@ -210,6 +210,11 @@ struct ExecutionArgs {
     /// IK warm start: `previous-command` (default) or `previous-solution`.
     #[arg(long)]
     ik_seed: Option<String>,
+    /// IK continuity: weight of the joint distance from the warm start against the pose error
+    /// (0: the exact solution; near the wrist singularity a small change of orientation then
+    /// swings forearm_roll and wrist_rotate).
+    #[arg(long)]
+    ik_continuity: Option<f64>,
     /// How a step too fast for a joint is shortened: `uniform` (the whole step; default) or
     /// `per-joint`.
     #[arg(long)]
@@ -255,6 +260,12 @@ impl ExecutionArgs {
                 "previous-command" => IkSeed::PreviousCommand,
                 o => anyhow::bail!("--ik-seed `{o}`: expected previous-solution or previous-command"),
             };
+        }
+        if let Some(v) = self.ik_continuity {
+            if !(v.is_finite() && v >= 0.0) {
+                anyhow::bail!("--ik-continuity {v}: expected a finite weight, 0 or more");
+            }
+            choices.ik_continuity = v;
         }
         if let Some(v) = &self.velocity_limit {
             choices.velocity_limit = match v.as_str() {

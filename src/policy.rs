@@ -72,6 +72,7 @@ pub fn artifact_manifest(dir: &Path) -> anyhow::Result<Manifest> {
 /// IK seed and the velocity limit are the controller's own defaults).
 pub fn execution_choices(spec: &ExecutionSpec) -> (Nanos, ExecutionChoices) {
     let mut choices = ExecutionChoices::basic(ms_to_nanos(spec.blend_ms));
+    choices.ik_continuity = spec.ik_continuity;
     choices.execution =
         if spec.ensemble <= 1 { Execution::Blend } else { Execution::Ensemble { chunks: spec.ensemble } };
     choices.gripper = match spec.gripper {

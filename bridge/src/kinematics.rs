@@ -67,6 +67,9 @@ const ROTATION_WEIGHT: f64 = 0.1;
 /// but capping it saves the rejected iterations.
 const MAX_IK_STEP: f64 = 1.0;
 
+/// [`ArmKinematics::inverse_near`] stops once a step moves no joint by more than this (radians).
+const NEAR_STEP_TOLERANCE: f64 = 1e-7;
+
 /// Levenberg-Marquardt damping: start, floor and the point where a seed is given up.
 const DAMPING_START: f64 = 1e-3;
 const DAMPING_MIN: f64 = 1e-9;
@@ -313,6 +316,23 @@ impl ArmKinematics {
     /// on the branch the arm is on; otherwise the best seed is returned if within the accepted
     /// errors, else [`IkError::Unreachable`].
     pub fn inverse(&self, target: &Matrix4<f64>, current: &Joints) -> Result<IkSolution, IkError> {
+        self.inverse_near(target, current, 0.0)
+    }
+
+    /// As [`Self::inverse`], but first the joints nearest `current` that nearly reach `target`:
+    /// the minimum of the weighted pose residual squared plus `continuity` times the squared
+    /// joint distance from `current` (radians). Where the arm is well conditioned that is the
+    /// exact solution to within micrometres; near a singularity (ALOHA's wrist, where
+    /// forearm_roll and wrist_rotate line up) a small change of orientation no longer swings
+    /// those joints by up to pi: the residual it leaves shrinks over the following calls, each
+    /// starting where the last ended. Taken when within the accepted errors; otherwise the seeds
+    /// of [`Self::inverse`] decide. `continuity` 0 is [`Self::inverse`].
+    pub fn inverse_near(
+        &self,
+        target: &Matrix4<f64>,
+        current: &Joints,
+        continuity: f64,
+    ) -> Result<IkSolution, IkError> {
         if target.iter().any(|x| !x.is_finite()) {
             return Err(IkError::NonFiniteTarget { arm: self.arm.clone() });
         }
@@ -335,6 +355,23 @@ impl ArmKinematics {
             Some(Joints::from([aim, -1.2, 1.3, 0.0, 1.2, 0.0])),
         ];
         let mut iterations = 0u32;
+        if continuity > 0.0
+            && let Some(warm) = seeds[0]
+        {
+            let near = self.refine_near(&goal, &self.wrap_into_limits(&warm), continuity);
+            iterations += near.iterations;
+            if near.position_error <= self.options.max_position_error
+                && near.rotation_error <= self.options.max_rotation_error
+            {
+                return Ok(IkSolution {
+                    joints: near.joints,
+                    position_error: near.position_error,
+                    rotation_error: near.rotation_error,
+                    iterations,
+                    seed: 0,
+                });
+            }
+        }
         let mut best: Option<(SeedResult, usize)> = None;
         for (index, seed) in seeds.iter().enumerate() {
             let Some(seed) = seed else { continue };
@@ -382,6 +419,63 @@ impl ArmKinematics {
     /// Levenberg-Marquardt from one seed toward `goal` (base frame), every iterate kept inside
     /// the limits (a projected method: the clamp may stall a seed at a limit, which is why there
     /// are several seeds).
+    /// Levenberg-Marquardt on the weighted residual squared plus `mu` times the squared distance
+    /// from `anchor` (see [`Self::inverse_near`]), from `anchor`; stops when a step no longer
+    /// changes a joint by [`NEAR_STEP_TOLERANCE`].
+    fn refine_near(&self, goal: &Matrix4<f64>, anchor: &Joints, mu: f64) -> SeedResult {
+        let mut q = *anchor;
+        let (pose, mut jac) = self.forward_with_jacobian(&q);
+        let mut err = pose_error(goal, &pose);
+        let mut cost = weighted(&err).norm_squared();
+        let mut damping = DAMPING_START;
+        let mut iterations = 0;
+        while iterations < self.options.max_iterations {
+            iterations += 1;
+            let jw = weight_rows(&jac);
+            let h = jw.transpose() * jw + Matrix6::identity() * (mu + damping);
+            let g = jw.transpose() * weighted(&err) - (q - anchor) * mu;
+            let Some(chol) = h.cholesky() else {
+                damping *= 10.0;
+                if damping > DAMPING_GIVE_UP {
+                    break;
+                }
+                continue;
+            };
+            let mut dq = chol.solve(&g);
+            let largest = dq.amax();
+            if !largest.is_finite() {
+                break;
+            }
+            if largest > MAX_IK_STEP {
+                dq *= MAX_IK_STEP / largest;
+            }
+            let q_new = self.wrap_into_limits(&(q + dq));
+            let (pose_new, jac_new) = self.forward_with_jacobian(&q_new);
+            let err_new = pose_error(goal, &pose_new);
+            let cost_new = weighted(&err_new).norm_squared() + mu * (q_new - anchor).norm_squared();
+            if cost_new < cost + mu * (q - anchor).norm_squared() {
+                let moved = (q_new - q).amax();
+                (q, jac, err, cost) = (q_new, jac_new, err_new, weighted(&err_new).norm_squared());
+                damping = (damping * 0.3).max(DAMPING_MIN);
+                if moved < NEAR_STEP_TOLERANCE {
+                    break;
+                }
+            } else {
+                damping *= 10.0;
+                if damping > DAMPING_GIVE_UP {
+                    break;
+                }
+            }
+        }
+        SeedResult {
+            joints: q,
+            position_error: err.fixed_rows::<3>(3).norm(),
+            rotation_error: err.fixed_rows::<3>(0).norm(),
+            cost,
+            iterations,
+        }
+    }
+
     fn refine(&self, goal: &Matrix4<f64>, seed: &Joints) -> SeedResult {
         let mut q = *seed;
         let (pose, mut jac) = self.forward_with_jacobian(&q);

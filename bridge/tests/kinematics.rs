@@ -174,8 +174,61 @@ fn ik_statistics_warm_and_cold() {
     }
 }
 
+/// Near the wrist singularity (wrist_angle 0.02 rad, forearm_roll and wrist_rotate nearly on one
+/// axis) a 1 degree turn of the tool about the axis the wrist can barely make: the exact IK swings
+/// forearm_roll and wrist_rotate, the continuous one moves no joint by more than 0.05 rad and
+/// stays within the accepted errors; repeated from where it ended, it closes on the target.
+#[test]
+fn continuous_ik_does_not_swing_the_wrist_at_the_singularity() {
+    let robot = support::sim_robot();
+    let kin = ArmKinematics::new(&robot.arms[1], &robot.safety).unwrap();
+    let q = Joints::from([0.1, -0.4, 0.6, 0.0, 0.02, 0.0]);
+    let pose = kin.forward(&q);
+    // The tool's z axis is the one a rotation of forearm_roll against wrist_rotate cannot make
+    // at wrist_angle 0 (both turn the tool about x, its pointing axis).
+    let r = pose.fixed_view::<3, 3>(0, 0).into_owned();
+    let turn =
+        nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(r * Vector3::z()), 1f64.to_radians());
+    let mut target = pose;
+    target.fixed_view_mut::<3, 3>(0, 0).copy_from(&(turn.matrix() * r));
+    let exact = kin.inverse(&target, &q).unwrap();
+    let near = kin.inverse_near(&target, &q, 1e-4).unwrap();
+    let (swing_exact, swing_near) = ((exact.joints - q).amax(), (near.joints - q).amax());
+    assert!(swing_exact > 0.3, "the exact IK did not swing the wrist ({swing_exact} rad): not a singular case");
+    assert!(swing_near < 0.05, "the continuous IK swung a joint by {swing_near} rad");
+    assert!(near.rotation_error <= robot.safety.max_ik_rotation_error && near.position_error < 1e-3);
+    let mut joints = near.joints;
+    for _ in 0..200 {
+        joints = kin.inverse_near(&target, &joints, 1e-4).unwrap().joints;
+    }
+    let (dp, dr) = pose_errors(&kin.forward(&joints), &target);
+    assert!(
+        dr < near.rotation_error / 2.0 && dp < 1e-3,
+        "repeated calls left {dp} m, {dr} rad (first {})",
+        near.rotation_error
+    );
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 512, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// Away from the singularity the continuous IK is nearly the exact one: from a seed within
+    /// 0.02 rad of q, one call reaches FK(q) within 0.1 mm and 3 mrad (what is left is the pull
+    /// toward the seed, which the next call, starting there, takes up again).
+    #[test]
+    fn continuous_ik_of_fk_reaches_the_pose_away_from_the_singularity(
+        side in 0usize..2,
+        q in joints_within(arm(0).lower_limits(), arm(0).upper_limits()),
+        noise in proptest::array::uniform6(-0.02f64..0.02),
+    ) {
+        prop_assume!(q[4].abs() > 0.3 && q[4].abs() < 1.5 && q[2] > -1.2);
+        let kin = arm(side);
+        let target = kin.forward(&q);
+        let seed = kin.wrap_into_limits(&(q + Joints::from(noise)));
+        let s = kin.inverse_near(&target, &seed, 1e-4).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let (dp, dr) = pose_errors(&kin.forward(&s.joints), &target);
+        prop_assert!(dp <= 1e-4 && dr <= 3e-3, "position error {dp}, rotation error {dr} at {q:?}");
+    }
 
     /// IK(FK(q)) from a seed near q reaches FK(q) within 1 mm and 0.01 rad, inside the limits.
     #[test]

@@ -102,6 +102,10 @@ enum Command {
         /// 0.4, open above 0.6, with hysteresis).
         #[arg(long, default_value = "continuous")]
         gripper: GripperSpec,
+        /// The controller's IK continuity (the weight of the joint distance from the warm start
+        /// against the pose error; 0: the exact solution).
+        #[arg(long, default_value_t = 0.0)]
+        ik_continuity: f64,
     },
     /// Open an artifact with tract, run it on random inputs, and optionally compare with Burn.
     Check {
@@ -174,6 +178,7 @@ fn run(cli: Cli) -> Result<()> {
             blend_ms,
             ensemble,
             gripper,
+            ik_continuity,
         } => {
             let cfg: PolicyConfig = load(&config)?;
             let bank = match &instructions {
@@ -190,7 +195,7 @@ fn run(cli: Cli) -> Result<()> {
                 },
                 (None, None) => flowactor_export::language::FALLBACK_TOKENS,
             };
-            let execution = ExecutionSpec { chunk_step_ms, blend_ms, ensemble, gripper };
+            let execution = ExecutionSpec { chunk_step_ms, blend_ms, ensemble, gripper, ik_continuity };
             execution.validate().map_err(|(key, reason)| anyhow::anyhow!("--{}: {reason}", key.replace('_', "-")))?;
             // A training checkpoint folder holds its weights as model.bpk.
             let record = if checkpoint.is_dir() { checkpoint.join("model.bpk") } else { checkpoint.clone() };

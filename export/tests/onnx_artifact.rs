@@ -222,4 +222,10 @@ fn the_manifest_carries_its_execution_and_refuses_one_out_of_range() {
         std::fs::write(d.join("manifest.toml"), bad).unwrap();
     });
     assert!(msg.contains("execution.gripper"), "{msg}");
+    let msg = broken("artifact-ik-continuity", |d| {
+        let m = std::fs::read_to_string(d.join("manifest.toml")).unwrap();
+        assert!(m.contains("ik_continuity = 0.0"), "{m}");
+        std::fs::write(d.join("manifest.toml"), m.replace("ik_continuity = 0.0", "ik_continuity = -1.0")).unwrap();
+    });
+    assert!(msg.contains("execution.ik_continuity"), "{msg}");
 }

@@ -138,6 +138,9 @@ pub struct ControlSettings {
     /// How long a new chunk takes to blend in.
     pub blend: Nanos,
     pub ik_seed: IkSeed,
+    /// Weight of the joint distance from the warm start in the IK (see
+    /// [`crate::kinematics::ArmKinematics::inverse_near`]); 0: the exact solution.
+    pub ik_continuity: f64,
     /// How the safety layer shortens a step too fast for some joint.
     pub velocity_limit: VelocityLimit,
     /// How successive chunks make one plan.
@@ -173,6 +176,8 @@ pub struct ExecutionChoices {
     /// How long a new chunk takes to blend in.
     pub blend: Nanos,
     pub ik_seed: IkSeed,
+    /// As [`ControlSettings::ik_continuity`].
+    pub ik_continuity: f64,
     pub velocity_limit: VelocityLimit,
     pub execution: Execution,
     pub gripper: GripperRule,
@@ -185,6 +190,7 @@ impl ExecutionChoices {
         Self {
             blend,
             ik_seed: IkSeed::PreviousCommand,
+            ik_continuity: 0.0,
             velocity_limit: VelocityLimit::Uniform,
             execution: Execution::Blend,
             gripper: GripperRule::Continuous,
@@ -195,7 +201,7 @@ impl ExecutionChoices {
 impl ControlSettings {
     /// The robot file's rates and limits with these execution choices.
     pub fn from_robot(robot: &RobotConfig, choices: ExecutionChoices) -> Self {
-        let ExecutionChoices { blend, ik_seed, velocity_limit, execution, gripper } = choices;
+        let ExecutionChoices { blend, ik_seed, ik_continuity, velocity_limit, execution, gripper } = choices;
         Self {
             period: ms_to_nanos(1000.0 / robot.rates.control_hz),
             stale_camera: ms_to_nanos(robot.safety.stale_camera_ms),
@@ -203,6 +209,7 @@ impl ControlSettings {
             chunk_timeout: ms_to_nanos(robot.safety.heartbeat_timeout_ms),
             blend,
             ik_seed,
+            ik_continuity,
             velocity_limit,
             execution,
             gripper,
@@ -518,7 +525,7 @@ impl Controller {
                 };
                 let seed =
                     warm.or(inputs.arms.get(i).copied().flatten().map(|s| s.joints)).unwrap_or_else(Joints::zeros);
-                match a.safety.kinematics().inverse(&pose.matrix(), &seed) {
+                match a.safety.kinematics().inverse_near(&pose.matrix(), &seed, self.settings.ik_continuity) {
                     Ok(sol) => {
                         ik_seeds[i] = u8::try_from(sol.seed).unwrap_or(u8::MAX - 1);
                         ik_jumps[i] = (sol.joints - seed).amax();

@@ -153,6 +153,10 @@ pub struct ExecutionSpec {
     /// Chunks averaged per scheduled pose (temporal ensembling); 1: the newest chunk alone.
     pub ensemble: usize,
     pub gripper: GripperSpec,
+    /// The controller's IK continuity: the weight of the joint distance from the warm start
+    /// against the pose error (0: the exact solution; manifests without it read 0).
+    #[serde(default)]
+    pub ik_continuity: f64,
 }
 
 /// What the gripper is commanded from the predicted openness.
@@ -189,7 +193,13 @@ impl Default for ExecutionSpec {
     /// step, and the gripper commanded as predicted (the demonstrations' openness is continuous;
     /// a threshold cost the nearest-frame oracle 14 of 50 transfer-cube episodes).
     fn default() -> Self {
-        Self { chunk_step_ms: 100.0, blend_ms: 100.0, ensemble: 4, gripper: GripperSpec::Continuous }
+        Self {
+            chunk_step_ms: 100.0,
+            blend_ms: 100.0,
+            ensemble: 4,
+            gripper: GripperSpec::Continuous,
+            ik_continuity: 0.0,
+        }
     }
 }
 
@@ -201,6 +211,9 @@ impl ExecutionSpec {
         }
         if !(self.blend_ms.is_finite() && self.blend_ms >= 0.0) {
             return Err(("blend_ms", format!("{} is not a time of zero or more", self.blend_ms)));
+        }
+        if !(self.ik_continuity.is_finite() && self.ik_continuity >= 0.0) {
+            return Err(("ik_continuity", format!("{} is not a weight of zero or more", self.ik_continuity)));
         }
         if !(1..=MAX_ENSEMBLE).contains(&self.ensemble) {
             return Err(("ensemble", format!("{} is not 1..={MAX_ENSEMBLE}", self.ensemble)));
