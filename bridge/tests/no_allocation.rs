@@ -24,12 +24,18 @@ fn kinematics_and_safety_allocate_nothing() {
     let (r, n) = count(|| kin.inverse(&target, &q));
     assert!(r.is_ok());
     assert_eq!(n, 0, "IK allocated");
+    let (r, n) = count(|| kin.inverse_near(&target, &q, 1e-3));
+    assert!(r.is_ok());
+    assert_eq!(n, 0, "continuous IK allocated");
     // The error path too (all seeds, then Unreachable naming the arm).
     let mut far = target;
     far[(0, 3)] += 2.0;
     let (r, n) = count(|| kin.inverse(&far, &q));
     assert!(r.is_err());
     assert_eq!(n, 0, "unreachable IK allocated");
+    let (r, n) = count(|| kin.inverse_near(&far, &q, 1e-3));
+    assert!(r.is_err());
+    assert_eq!(n, 0, "unreachable continuous IK allocated");
     let state = ArmState { joints: q, gripper: 0.0 };
     let wild = Target { joints: Joints::from_element(1e6), gripper_openness: 3.0 };
     let (r, n) = count(|| layer.limit(Some(&state), &state, &wild, 0.02));

@@ -95,16 +95,19 @@ enum Command {
         /// How long a new chunk takes to blend in.
         #[arg(long, default_value_t = 100.0)]
         blend_ms: f64,
-        /// Chunks averaged per scheduled pose (temporal ensembling; 1: the newest alone).
-        #[arg(long, default_value_t = 4)]
+        /// Chunks averaged per scheduled pose (temporal ensembling; 1: the newest alone). 8, every
+        /// chunk of 8 poses at the 10 Hz replan that still plans for the instant, measured best
+        /// for the learned compact policy (docs/BENCHMARKS.md).
+        #[arg(long, default_value_t = 8)]
         ensemble: usize,
         /// Gripper command: `continuous` (the openness as predicted) or `threshold` (closed below
         /// 0.4, open above 0.6, with hysteresis).
         #[arg(long, default_value = "continuous")]
         gripper: GripperSpec,
         /// The controller's IK continuity (the weight of the joint distance from the warm start
-        /// against the pose error; 0: the exact solution).
-        #[arg(long, default_value_t = 0.0)]
+        /// against the pose error; 0: the exact solution). 1e-3 measured best for the learned
+        /// compact policy (docs/BENCHMARKS.md).
+        #[arg(long, default_value_t = 1e-3)]
         ik_continuity: f64,
     },
     /// Open an artifact with tract, run it on random inputs, and optionally compare with Burn.

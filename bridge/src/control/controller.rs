@@ -2,7 +2,8 @@
 //!
 //! What it is for: given the time and the newest inputs, decide each arm's command for this tick
 //! and the status to publish. Running: the schedule's pose at `now` -> IK (warm-started from the
-//! last command) -> [`SafetyLayer::limit`] -> command. Holding: the safety layer is asked to go to
+//! last command; with `ik_continuity`, the joints nearest it that nearly reach the pose, see
+//! [`crate::kinematics::ArmKinematics::inverse_near`]) -> [`SafetyLayer::limit`] -> command. Holding: the safety layer is asked to go to
 //! the *measured* position, so no target lies beyond where the arm is, and every step still obeys
 //! the joint and velocity limits.
 //!
