@@ -131,6 +131,10 @@ enum Command {
         /// Threads the plan runs on (per-thread scratch is sized by it).
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Print the plans as drafted, before arena placement: each step's values (ids and
+        /// shapes) instead of where they live.
+        #[arg(long)]
+        draft: bool,
     },
     /// Print a policy's parameter count and FLOPs per observation.
     Info {
@@ -278,11 +282,12 @@ fn run(cli: Cli) -> Result<()> {
                 println!("native trunk: {:.2}x the samples/s of Burn's", r.samples_per_s() / burn.samples_per_s());
             }
         }
-        Command::Plan { artifact, kernel, threads } => {
+        Command::Plan { artifact, kernel, threads, draft } => {
             let options = flowactor_runtime::RuntimeOptions { threads, kernel, ..Default::default() };
             let policy = flowactor_runtime::Policy::load(&artifact, options)
                 .with_context(|| format!("opening the artifact {}", artifact.display()))?;
-            let [encoder, denoiser] = policy.describe().context("the artifact did not plan on the native engine")?;
+            let plans = if draft { policy.describe_draft() } else { policy.describe() };
+            let [encoder, denoiser] = plans.context("the artifact did not plan on the native engine")?;
             let kind = policy.kernel().map_or("none".to_owned(), |k| k.name().to_owned());
             println!("encoder ({kind} kernels, {threads} thread(s)):\n{encoder}");
             println!(

@@ -495,6 +495,16 @@ impl Policy {
         }
     }
 
+    /// The native plans of (encoder, denoiser) as drafted, before arena placement: each step in
+    /// run order with its kernel, multiply-adds and the values (ids and shapes) it writes, reads
+    /// and uses while it runs; native engine only.
+    pub fn describe_draft(&self) -> Option<[String; 2]> {
+        match (&self.encoder, &self.denoiser) {
+            (Graph::Native(e), Graph::Native(d)) => Some([e.describe_draft(), d.describe_draft()]),
+            _ => None,
+        }
+    }
+
     /// Arena bytes and planned steps of (encoder, denoiser), native engine only.
     pub fn plan_sizes(&self) -> Option<[(usize, usize); 2]> {
         match (&self.encoder, &self.denoiser) {

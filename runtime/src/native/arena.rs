@@ -14,6 +14,9 @@ pub(crate) enum Loc {
     Const(usize),
     /// Offset into the i64 arena.
     Index(usize),
+    /// A value of the draft plan, by id, not placed yet: only in a draft, never in a plan
+    /// (placement replaces every one).
+    Value(usize),
 }
 
 /// A 64-byte aligned f32 buffer (aligned loads of packed panels), allocated once.

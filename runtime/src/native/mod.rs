@@ -152,6 +152,11 @@ impl NativeGraph {
         self.plan.describe()
     }
 
+    /// The plan as drafted, over value ids ([`plan::Plan::describe_draft`]).
+    pub(crate) fn describe_draft(&self) -> String {
+        self.plan.describe_draft()
+    }
+
     /// The arena slice of input `i`, to be filled before [`Self::run`].
     pub(crate) fn input_mut(&mut self, i: usize) -> &mut [f32] {
         let (_, loc, len) = self.plan.inputs[i];
@@ -171,7 +176,7 @@ impl NativeGraph {
         match loc {
             Loc::Arena(off) => &self.arena.as_slice()[off..off + len],
             Loc::Const(c) => &self.plan.consts[c][..len],
-            Loc::Index(_) => &[],
+            Loc::Index(_) | Loc::Value(_) => &[],
         }
     }
 

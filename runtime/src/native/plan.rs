@@ -14,7 +14,7 @@ use super::arena::{FreeList, Loc};
 use super::chains::GraphIndex;
 use super::isa::KernelKind;
 use super::kernels::{MAX_RANK, contiguous};
-use super::ops::{self, Step, attention, matmul, nearest, rotary, view};
+use super::ops::{self, Folded, Step, attention, matmul, nearest, rotary, view};
 
 /// Why a graph could not be planned.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -59,9 +59,24 @@ pub(crate) struct Plan {
     pub(crate) arena_len: usize,
     pub(crate) index_len: usize,
     pub(crate) consts: Vec<Vec<f32>>,
+    /// The draft it was placed from: every value, and each step's operands by value id.
+    values: Vec<Value>,
+    operands: Vec<Operands>,
+    input_ids: Vec<usize>,
+    output_ids: Vec<(String, usize)>,
 }
 
 impl Plan {
+    /// The plan as it was drafted, before placement: its size, its inputs and outputs as values,
+    /// then one line per step in run order (index, kernel, multiply-adds, what it writes and
+    /// reads, what its epilogue runs, the temporaries it uses, the ONNX node), each value as `v<id>[shape]`
+    /// (`v<id>=v<root>` for a view).
+    pub(crate) fn describe_draft(&self) -> String {
+        let steps: Vec<(&str, &Step, &Operands)> =
+            self.steps.iter().zip(&self.operands).map(|((n, s), o)| (&**n, s, o)).collect();
+        draft_text(&self.values, &self.input_ids, &self.output_ids, &steps)
+    }
+
     /// Multiply-adds of one run in the model's count, for GFLOP/s.
     pub(crate) fn macs(&self) -> u64 {
         self.steps.iter().map(|(_, s)| s.macs()).sum()
@@ -76,6 +91,7 @@ impl Plan {
             Loc::Arena(o) => format!("arena[{o}..{}]", o + len),
             Loc::Const(c) => format!("constant {c} ({len} values)"),
             Loc::Index(o) => format!("index[{o}..{}]", o + len),
+            Loc::Value(v) => format!("unplaced value {v}"),
         };
         let mut out = String::new();
         let skipped = self.invariant.iter().filter(|&&i| i).count();
@@ -165,23 +181,96 @@ pub(crate) fn axis(a: i64, rank: usize) -> Option<usize> {
     (0..rank as i64).contains(&a).then_some(a as usize)
 }
 
-pub(crate) type Build = Box<dyn FnOnce(&dyn Fn(usize) -> Loc) -> Step>;
+/// One step of a draft: the step with its operands as values (`Loc::Value`), and the values it
+/// reads, writes and uses while it runs, by id, for placement.
+#[derive(Debug)]
+pub(crate) struct DraftStep {
+    pub(crate) name: String,
+    pub(crate) step: Step,
+    pub(crate) ins: Vec<usize>,
+    pub(crate) outs: Vec<usize>,
+    pub(crate) temps: Vec<usize>,
+}
 
-/// A step before locations are known: it is built from value ids once they are placed.
+/// The values a step reads, writes and uses while it runs, by id (kept in the plan to print it
+/// as drafted).
+#[derive(Debug, Clone)]
+pub(crate) struct Operands {
+    pub(crate) ins: Vec<usize>,
+    pub(crate) outs: Vec<usize>,
+    pub(crate) temps: Vec<usize>,
+}
+
+/// A graph lowered into steps over value ids, before placement: what lowering and fusion
+/// decided, which [`Draft::allocate`] turns into a [`Plan`].
+#[derive(Debug)]
 pub(crate) struct Draft {
-    name: String,
-    build: Build,
-    ins: Vec<usize>,
-    outs: Vec<usize>,
-    temps: Vec<usize>,
+    b: Builder,
+    inputs: Vec<usize>,
+    /// The inputs that change between runs (see [`compile`]).
+    varying: Vec<usize>,
+    outputs: Vec<(String, usize)>,
+}
+
+impl Draft {
+    /// Places every value: see [`allocate`].
+    pub(crate) fn allocate(self) -> Result<Plan, PlanError> {
+        allocate(self.b, &self.inputs, &self.varying, &self.outputs)
+    }
+}
+
+/// The text of a draft (see [`Plan::describe_draft`]).
+fn draft_text(
+    values: &[Value],
+    inputs: &[usize],
+    outputs: &[(String, usize)],
+    steps: &[(&str, &Step, &Operands)],
+) -> String {
+    use std::fmt::Write as _;
+    let value = |v: usize| {
+        let r = root(values, v);
+        let dims: Vec<String> = values[v].shape.iter().map(usize::to_string).collect();
+        let kind = if values[v].int { " i64" } else { "" };
+        if r == v { format!("v{v}[{}{kind}]", dims.join("x")) } else { format!("v{v}=v{r}[{}{kind}]", dims.join("x")) }
+    };
+    let list = |vs: &[usize]| vs.iter().map(|&v| value(v)).collect::<Vec<_>>().join(", ");
+    let macs: u64 = steps.iter().map(|(_, s, _)| s.macs()).sum();
+    let mut out = String::new();
+    // Writing to a String cannot fail.
+    let _ = writeln!(out, "{} steps, {macs} multiply-adds, {} values", steps.len(), values.len());
+    let ins: Vec<usize> = inputs.to_vec();
+    let _ = writeln!(out, "inputs  {}", list(&ins));
+    let outs: Vec<usize> = outputs.iter().map(|(_, v)| *v).collect();
+    let _ = writeln!(out, "outputs {}", list(&outs));
+    for (i, (name, step, ops)) in steps.iter().enumerate() {
+        let temps = if ops.temps.is_empty() { String::new() } else { format!(" temps {}", list(&ops.temps)) };
+        // What the epilogue runs, in its order (its bias and residual are among the inputs).
+        let fold = step.folded().map_or(String::new(), |f| {
+            let parts: Vec<&str> = [(f.bias.is_some(), "bias"), (f.residual.is_some(), "residual"), (f.relu, "relu")]
+                .into_iter()
+                .filter_map(|(on, what)| on.then_some(what))
+                .collect();
+            if parts.is_empty() { String::new() } else { format!(" + {}", parts.join(" + ")) }
+        });
+        let _ = writeln!(
+            out,
+            "{i:>4} {:<16} {:>12} {} <- {}{fold}{temps}  {name}",
+            step.kind(),
+            step.macs(),
+            list(&ops.outs),
+            list(&ops.ins)
+        );
+    }
+    out
 }
 
 /// The plan while nodes are lowered: every value so far (by id), the constants, the drafted steps.
+#[derive(Debug)]
 pub(crate) struct Builder {
     pub(crate) values: Vec<Value>,
     pub(crate) names: HashMap<String, usize>,
     pub(crate) consts: Vec<Vec<f32>>,
-    pub(crate) steps: Vec<Draft>,
+    pub(crate) steps: Vec<DraftStep>,
     pub(crate) kind: KernelKind,
     /// Pool threads the plan runs on (per-thread scratch is sized by it).
     pub(crate) threads: usize,
@@ -229,6 +318,19 @@ pub(crate) fn compile(
     kind: KernelKind,
     threads: usize,
 ) -> Result<Plan, PlanError> {
+    draft(model, input_shapes, varying, kind, threads)?.allocate()
+}
+
+/// Lowers `model` into a [`Draft`]: every node into steps by its op, fused chains and
+/// projection groups as one step, later nodes folded into products and convolutions. Arguments
+/// as [`compile`].
+pub(crate) fn draft(
+    model: &ModelProto,
+    input_shapes: &[(String, Vec<usize>)],
+    varying: &[&str],
+    kind: KernelKind,
+    threads: usize,
+) -> Result<Draft, PlanError> {
     let graph = model.graph.as_ref().ok_or_else(|| PlanError::Graph("ONNX model has no graph".into()))?;
     let mut b = Builder {
         values: Vec::new(),
@@ -353,7 +455,7 @@ pub(crate) fn compile(
         .filter(|((n, _), _)| varying.contains(&n.as_str()))
         .map(|(_, &id)| id)
         .collect();
-    allocate(b, &inputs, &varying, &outputs)
+    Ok(Draft { b, inputs, varying, outputs })
 }
 
 /// The value `id` is a view of (itself when it is none).
@@ -476,20 +578,28 @@ fn allocate(
         let r = root(values, v);
         values[r].loc.unwrap_or(Loc::Arena(0))
     };
-    let values = b.values.clone();
-    let resolve = |v: usize| loc_of(&values, v);
-    let steps: Vec<(std::sync::Arc<str>, Step)> =
-        b.steps.into_iter().map(|d| (std::sync::Arc::from(d.name), (d.build)(&resolve))).collect();
-    let io = |v: usize| (loc_of(&values, v), values[v].len());
+    let mut steps = Vec::with_capacity(b.steps.len());
+    let mut operands = Vec::with_capacity(b.steps.len());
+    for d in b.steps {
+        let DraftStep { name, mut step, ins, outs, temps } = d;
+        step.locs(&mut |l| {
+            if let Loc::Value(v) = *l {
+                *l = loc_of(&b.values, v);
+            }
+        });
+        steps.push((std::sync::Arc::from(name), step));
+        operands.push(Operands { ins, outs, temps });
+    }
+    let io = |v: usize| (loc_of(&b.values, v), b.values[v].len());
+    let name_of = |v: usize| b.names.iter().find(|&(_, &id)| id == v).map(|(n, _)| n.clone()).unwrap_or_default();
     Ok(Plan {
         invariant,
         steps,
         inputs: inputs
             .iter()
             .map(|&v| {
-                let name = b.names.iter().find(|&(_, &id)| id == v).map(|(n, _)| n.clone()).unwrap_or_default();
                 let (l, len) = io(v);
-                (name, l, len)
+                (name_of(v), l, len)
             })
             .collect(),
         outputs: outputs
@@ -502,32 +612,31 @@ fn allocate(
         arena_len: arena.end(),
         index_len: index_top.max(1),
         consts: b.consts,
+        values: b.values,
+        operands,
+        input_ids: inputs.to_vec(),
+        output_ids: outputs.to_vec(),
     })
 }
 
-/// What a later node may fold into a convolution or product that was just planned.
-#[derive(Debug, Default)]
-pub(crate) struct Fuse {
-    pub(crate) relu: bool,
-    /// A constant per output column (matmul) or row (conv).
-    pub(crate) bias: Option<usize>,
-    /// A value added element-wise: a ResNet shortcut, a transformer layer's residual.
-    pub(crate) residual: Option<usize>,
-    /// Whether the step can take `residual` (a batched product of strided operands cannot).
+/// A product or convolution a later node may still fold into: its step, and what it can take
+/// (its epilogue, [`Folded`], is in the step itself).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Open {
+    pub(crate) step: usize,
+    /// A convolution (a later Add folds in as a residual only), else a product.
+    pub(crate) conv: bool,
+    /// Whether the step can take a residual (a batched product of strided operands cannot).
     pub(crate) takes_residual: bool,
 }
-
-/// A drafted step's fusion flags, shared with the closure that builds the step once locations
-/// are known (later nodes set them after the step was drafted).
-pub(crate) type FuseCell = std::rc::Rc<std::cell::RefCell<Fuse>>;
 
 /// Per-builder bookkeeping for fusion: which step produced a value, who reads each value of the
 /// graph, and the products and convolutions a later node may still fold into.
 pub(crate) struct Fusion<'g> {
     produced_at: HashMap<usize, usize>,
     readers: GraphIndex<'g>,
-    /// Output value of a fusable conv/matmul -> (step, flags, is_conv).
-    pub(crate) open: HashMap<usize, (usize, FuseCell, bool)>,
+    /// Output value of a fusable product or convolution -> its step.
+    pub(crate) open: HashMap<usize, Open>,
 }
 
 impl<'g> Fusion<'g> {
@@ -547,8 +656,8 @@ impl Builder {
         id
     }
 
-    /// Drafts a step reading `ins`, writing `outs`, using `temps` while it runs; `build` makes it
-    /// once the values have locations. Returns the step's index.
+    /// Drafts `step`, which reads `ins`, writes `outs` and uses `temps` while it runs, its
+    /// operands named as values (`Loc::Value`). Returns the step's index.
     pub(crate) fn push(
         &mut self,
         fusion: &mut Fusion<'_>,
@@ -556,14 +665,19 @@ impl Builder {
         ins: Vec<usize>,
         outs: Vec<usize>,
         temps: Vec<usize>,
-        build: Build,
+        step: Step,
     ) -> usize {
         let s = self.steps.len();
         for &o in &outs {
             fusion.produced_at.insert(o, s);
         }
-        self.steps.push(Draft { name: name.to_string(), build, ins, outs, temps });
+        self.steps.push(DraftStep { name: name.to_string(), step, ins, outs, temps });
         s
+    }
+
+    /// The epilogue of drafted step `s` (products and convolutions have one).
+    fn folded(&mut self, s: usize) -> Option<&mut Folded> {
+        self.steps[s].step.folded_mut()
     }
 }
 
@@ -662,17 +776,24 @@ enum Chain {
 }
 
 /// The open fusable product whose output `v` is, when `node` is its only reader.
-pub(crate) fn single_reader_open(
-    b: &Builder,
-    fusion: &Fusion<'_>,
-    node: &NodeProto,
-    v: usize,
-) -> Option<(usize, FuseCell, bool)> {
+pub(crate) fn single_reader_open(b: &Builder, fusion: &Fusion<'_>, node: &NodeProto, v: usize) -> Option<Open> {
     let input = node.input.iter().find(|n| b.names.get(*n) == Some(&v))?;
     if fusion.readers.reads(input) != 1 {
         return None;
     }
-    fusion.open.get(&v).map(|(s, c, conv)| (*s, c.clone(), *conv))
+    fusion.open.get(&v).copied()
+}
+
+/// Folds a ReLU of `v`, the output of open step `open`, into that step: its output then
+/// becomes `name`, a view of `v`.
+pub(crate) fn fold_relu(b: &mut Builder, fusion: &mut Fusion<'_>, open: Open, v: usize, name: &str) {
+    if let Some(f) = b.folded(open.step) {
+        f.relu = true;
+    }
+    let sh = b.values[v].shape.clone();
+    b.alias(v, name, sh);
+    // A later Add must not fold into a product whose ReLU ran before it.
+    fusion.open.remove(&v);
 }
 
 /// Folds `Add(product, bias)` or `Add(conv, residual)` into the product's epilogue.
@@ -684,76 +805,55 @@ pub(crate) fn try_fuse_add(
     out0: &str,
 ) -> Result<bool, PlanError> {
     for (p, other) in [(ins[0], ins[1]), (ins[1], ins[0])] {
-        let Some((step, cell, conv)) = fusion.open.get(&p).map(|(s, c, k)| (*s, c.clone(), *k)) else { continue };
+        let Some(open) = fusion.open.get(&p).copied() else { continue };
         let name = b.names.iter().find(|(_, id)| **id == p).map(|(n, _)| n.clone());
         if name.map(|n| fusion.readers.reads(&n)) != Some(1) {
             continue;
         }
-        if b.values[p].shape != out || cell.borrow().relu {
+        let Some(folded) = b.folded(open.step).copied() else { continue };
+        if b.values[p].shape != out || folded.relu {
             continue;
         }
         let oshape = &b.values[other].shape;
-        let fused = if conv {
-            // Residual: same shape, already computed when the convolution runs.
-            let ready = fusion.produced_at.get(&root(&b.values, other)).is_none_or(|&s| s < step);
-            if oshape == out && ready && cell.borrow().residual.is_none() {
-                cell.borrow_mut().residual = Some(other);
-                b.steps[step].ins.push(other);
-                true
-            } else {
-                false
-            }
+        // A residual must be computed when the step runs.
+        let ready = fusion.produced_at.get(&root(&b.values, other)).is_none_or(|&s| s < open.step);
+        let fold = if open.conv {
+            // Residual: same shape.
+            (oshape == out && ready && folded.residual.is_none()).then_some(Fold::Residual)
         } else {
-            // Bias: a constant over the last axis; then a residual of the output's shape, already
-            // computed when the product runs (added after the bias, as the graph does).
+            // Bias: a constant over the last axis; then a residual of the output's shape (added
+            // after the bias, as the graph does).
             let n = *out.last().unwrap_or(&0);
             let is_bias = b.const_f32(other).is_some_and(|c| c.len() == n) && oshape.last() == Some(&n);
-            let ready = fusion.produced_at.get(&root(&b.values, other)).is_none_or(|&s| s < step);
-            let takes = {
-                let f = cell.borrow();
-                f.takes_residual && f.residual.is_none() && !b.values[other].int
-            };
-            if is_bias && cell.borrow().bias.is_none() && cell.borrow().residual.is_none() {
-                cell.borrow_mut().bias = Some(other);
-                b.steps[step].ins.push(other);
-                true
+            let takes = open.takes_residual && folded.residual.is_none() && !b.values[other].int;
+            if is_bias && folded.bias.is_none() && folded.residual.is_none() {
+                Some(Fold::Bias)
             } else if !is_bias && oshape == out && ready && takes {
-                cell.borrow_mut().residual = Some(other);
-                b.steps[step].ins.push(other);
-                true
+                Some(Fold::Residual)
             } else {
-                false
+                None
             }
         };
-        if fused {
-            let id = b.alias(p, out0, out.to_vec());
-            fusion.open.remove(&p);
-            fusion.open.insert(id, (step, cell, conv));
-            return Ok(true);
+        let Some(fold) = fold else { continue };
+        if let Some(f) = b.folded(open.step) {
+            match fold {
+                Fold::Bias => f.bias = Some(Loc::Value(other)),
+                Fold::Residual => f.residual = Some(Loc::Value(other)),
+            }
         }
+        b.steps[open.step].ins.push(other);
+        let id = b.alias(p, out0, out.to_vec());
+        fusion.open.remove(&p);
+        fusion.open.insert(id, open);
+        return Ok(true);
     }
     Ok(false)
 }
 
-/// Pushes a convolution step (input `x`, optional `bias`, output `out`) that a later ReLU or
-/// shortcut Add may fold into: `make` builds it with what was folded.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn push_conv(
-    b: &mut Builder,
-    fusion: &mut Fusion<'_>,
-    name: &str,
-    x: usize,
-    bias: Option<usize>,
-    out: usize,
-    temps: Vec<usize>,
-    make: impl FnOnce(&Fuse, &dyn Fn(usize) -> Loc) -> Step + 'static,
-) {
-    let cell = FuseCell::default();
-    let flags = cell.clone();
-    let mut step_ins = vec![x];
-    step_ins.extend(bias);
-    let step = b.push(fusion, name, step_ins, vec![out], temps, Box::new(move |l| make(&flags.borrow(), l)));
-    fusion.open.insert(out, (step, cell, true));
+/// What an Add folds into a product or convolution.
+enum Fold {
+    Bias,
+    Residual,
 }
 
 #[cfg(test)]
@@ -845,6 +945,64 @@ mod tests {
             if round == 0 { g.run() } else { g.run_again() }.unwrap();
             assert_eq!(g.output(0), &want(&x)[..], "round {round}");
         }
+    }
+
+    #[test]
+    fn a_draft_shows_the_fused_product_over_value_ids_and_placement_keeps_it() {
+        // y = relu(x W + c): the Add and the ReLU fold into the product's epilogue, one step.
+        let init = |name: &str, dims: Vec<i64>, v: Vec<f32>| TensorProto {
+            name: name.into(),
+            dims,
+            data_type: 1,
+            float_data: v,
+            ..Default::default()
+        };
+        let n = |name: &str, op: &str, i: [&str; 2], o: &str| NodeProto {
+            name: name.into(),
+            op_type: op.into(),
+            input: i.iter().filter(|s| !s.is_empty()).map(|s| s.to_string()).collect(),
+            output: vec![o.into()],
+            ..Default::default()
+        };
+        let graph = GraphProto {
+            initializer: vec![
+                init("w", vec![4, 3], (0..12).map(|i| i as f32).collect()),
+                init("c", vec![3], vec![1.0; 3]),
+            ],
+            node: vec![
+                n("mm", "MatMul", ["x", "w"], "p"),
+                n("bias", "Add", ["p", "c"], "q"),
+                n("act", "Relu", ["q", ""], "y"),
+            ],
+            output: vec![ValueInfoProto { name: "y".into(), ..Default::default() }],
+            ..Default::default()
+        };
+        let m = ModelProto { graph: Some(graph), ..Default::default() };
+        let inputs = [("x".to_string(), vec![2, 4])];
+        let d = draft(&m, &inputs, &[], KernelKind::Portable, 1).unwrap();
+        assert_eq!(d.b.steps.len(), 1, "{:?}", d.b.steps);
+        let folded = *d.b.steps[0].step.folded().unwrap();
+        assert_eq!(folded, Folded { relu: true, bias: Some(Loc::Value(1)), residual: None });
+        let mut plan = d.allocate().unwrap();
+        // Values: w 0, c 1, x 2, p 3, q 4 (a view of p), y 5 (a view of q).
+        assert_eq!(
+            plan.describe_draft(),
+            "1 steps, 24 multiply-adds, 6 values\n\
+             inputs  v2[2x4]\n\
+             outputs v5=v3[2x3]\n   \
+             0 matmul                     24 v3[2x3] <- v2[2x4], v1[3] + bias + relu  mm\n"
+        );
+        let (_, step) = &mut plan.steps[0];
+        assert_eq!(*step.folded().unwrap(), Folded { relu: true, bias: Some(Loc::Const(1)), residual: None });
+        let mut placed = Vec::new();
+        step.locs(&mut |l| placed.push(*l));
+        assert!(placed.iter().all(|l| !matches!(l, Loc::Value(_))), "{placed:?}");
+        let threads = crate::native::Threads::new(1, false, KernelKind::Portable).unwrap();
+        let mut g = crate::native::NativeGraph::new(&m, &inputs, &[], threads).unwrap();
+        g.input_mut(0).copy_from_slice(&[1.0, -1.0, 0.5, -2.0, 0.0, 0.0, 0.0, 0.0]);
+        g.run().unwrap();
+        // Row 0: x W = [1*0-1*3+0.5*6-2*9, ..] = [-18, -19.5, -21] + 1 -> 0 after the ReLU.
+        assert_eq!(g.output(0), &[0.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
     }
 
     #[test]

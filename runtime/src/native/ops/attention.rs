@@ -218,7 +218,6 @@ trait Tiles {
     /// # Safety
     /// `k` readable at those offsets, `kt` writable over `hd` rows of `ks >= lk`.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     unsafe fn pack_keys(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
         // SAFETY: forwarded.
         unsafe { pack_keys_scalar(k, token, dim, lk, hd, kt, ks) }
@@ -230,7 +229,6 @@ trait Tiles {
     /// # Safety
     /// `v` readable at those offsets, `vp` writable over `lk` rows of `dvp >= hd`.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     unsafe fn pack_values(v: *const f32, token: isize, dim: isize, lk: usize, hd: usize, vp: *mut f32, dvp: usize) {
         // SAFETY: forwarded.
         unsafe { pack_values_scalar(v, token, dim, lk, hd, vp, dvp) }
@@ -352,7 +350,6 @@ impl Tiles for Portable {
 /// # Safety
 /// As [`Tiles::pack_keys`].
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 unsafe fn pack_keys_scalar(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
     for j0 in (0..lk).step_by(16) {
         for j in j0..(j0 + 16).min(lk) {
@@ -369,7 +366,6 @@ unsafe fn pack_keys_scalar(k: *const f32, token: isize, dim: isize, lk: usize, h
 /// # Safety
 /// As [`Tiles::pack_values`].
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 unsafe fn pack_values_scalar(v: *const f32, token: isize, dim: isize, lk: usize, hd: usize, vp: *mut f32, dvp: usize) {
     for j in 0..lk {
         // SAFETY: the caller's ranges.
@@ -402,7 +398,6 @@ mod x86 {
     /// to the scalar loop when the strides do not fit the gather's 32-bit indices.
     #[target_feature(enable = "avx512f,fma")]
     #[inline]
-    #[allow(clippy::too_many_arguments)]
     unsafe fn pack_keys_512(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
         let fits = |x: isize| i32::try_from(x).is_ok();
         if !fits(token * 16) || !fits(dim * hd as isize) {
@@ -593,14 +588,12 @@ mod x86 {
         const DIRECT: bool = true;
 
         #[inline(always)]
-        #[allow(clippy::too_many_arguments)]
         unsafe fn pack_keys(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
             // SAFETY: forwarded; only reached from `run_head`'s AVX-512 copy, after detection.
             unsafe { pack_keys_512(k, token, dim, lk, hd, kt, ks) }
         }
 
         #[inline(always)]
-        #[allow(clippy::too_many_arguments)]
         unsafe fn pack_values(v: *const f32, token: isize, dim: isize, lk: usize, hd: usize, vp: *mut f32, dvp: usize) {
             // SAFETY: forwarded; only reached from `run_head`'s AVX-512 copy, after detection.
             unsafe {
@@ -1007,8 +1000,13 @@ pub(crate) fn lower_chain(
         vec![q, k, v],
         vec![out],
         vec![scratch],
-        Box::new(move |l| {
-            Step::Attention(Attention { shape, q: l(q), k: l(k), v: l(v), out: l(out), scratch: l(scratch) })
+        Step::Attention(Attention {
+            shape,
+            q: Loc::Value(q),
+            k: Loc::Value(k),
+            v: Loc::Value(v),
+            out: Loc::Value(out),
+            scratch: Loc::Value(scratch),
         }),
     );
     Ok(true)
@@ -1016,6 +1014,11 @@ pub(crate) fn lower_chain(
 
 impl Op for Attention {
     const KIND: &'static str = "attention";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { shape: _, q, k, v, out, scratch } = self;
+        [q, k, v, out, scratch].into_iter().for_each(f);
+    }
 
     fn macs(&self) -> u64 {
         self.shape.macs()

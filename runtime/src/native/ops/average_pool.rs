@@ -51,13 +51,18 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
         vec![x],
         vec![id],
         vec![],
-        Box::new(move |l| Step::AveragePool(AveragePool { x: l(x), out: l(id), planes, h, w, k, s: st, ho, wo })),
+        Step::AveragePool(AveragePool { x: Loc::Value(x), out: Loc::Value(id), planes, h, w, k, s: st, ho, wo }),
     );
     Ok(())
 }
 
 impl Op for AveragePool {
     const KIND: &'static str = "average_pool";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { x, out, planes: _, h: _, w: _, k: _, s: _, ho: _, wo: _ } = self;
+        [x, out].into_iter().for_each(f);
+    }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
         let Self { x, out, planes, h, w, k, s, ho, wo } = self;

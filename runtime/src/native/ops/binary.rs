@@ -72,13 +72,18 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
         vec![x, y],
         vec![id],
         vec![],
-        Box::new(move |l| Step::Binary(Binary { k, a: l(x), b: l(y), out: l(id) })),
+        Step::Binary(Binary { k, a: Loc::Value(x), b: Loc::Value(y), out: Loc::Value(id) }),
     );
     Ok(())
 }
 
 impl Op for Binary {
     const KIND: &'static str = "binary";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { k: _, a, b, out } = self;
+        [a, b, out].into_iter().for_each(f);
+    }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
         let Self { k, a, b, out } = self;

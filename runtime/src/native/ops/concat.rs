@@ -50,8 +50,9 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
         srcs,
         vec![id],
         vec![],
-        Box::new(move |l| {
-            Step::Concat(Concat { parts: parts.into_iter().map(|(c, v, o)| (c, l(v), o)).collect(), dst: l(id) })
+        Step::Concat(Concat {
+            parts: parts.into_iter().map(|(c, v, o)| (c, Loc::Value(v), o)).collect(),
+            dst: Loc::Value(id),
         }),
     );
     Ok(())
@@ -59,6 +60,12 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
 
 impl Op for Concat {
     const KIND: &'static str = "concat";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { parts, dst } = self;
+        parts.iter_mut().for_each(|(_, src, _)| f(src));
+        f(dst);
+    }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
         for (k, src, off) in &self.parts {

@@ -7,12 +7,11 @@
 //! It must never allocate; grouped, dilated and auto-padded convolutions are refused at load.
 
 use super::winograd::{Winograd, WinogradConv};
-use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::Threads;
+use super::{Ctx, Folded, Op, OutOfRange, Step};
 use crate::native::arena::Loc;
 use crate::native::gemm::{Epilogue, Operand, gemm};
 use crate::native::panel::{ConvShape, Packed};
-use crate::native::plan::{Builder, Fusion, Node, PlanError, push_conv};
+use crate::native::plan::{Builder, Fusion, Node, Open, PlanError};
 
 /// A convolution by packed weights over `batch` images.
 #[derive(Debug)]
@@ -21,14 +20,13 @@ pub(crate) struct Conv {
     batch: usize,
     cout: usize,
     weights: Packed,
-    bias: Option<Loc>,
-    relu: bool,
+    /// Its bias, and what later nodes folded in: the ResNet block's shortcut (a same-shape value
+    /// added before the ReLU), the ReLU.
+    fold: Folded,
     x: Loc,
     out: Loc,
     /// A 1x1 stride-1 unpadded convolution: the image is the product's right operand as is.
     direct: bool,
-    /// A same-shape value added before the ReLU (the ResNet block's shortcut).
-    residual: Option<Loc>,
 }
 
 pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> Result<(), PlanError> {
@@ -101,39 +99,37 @@ fn lower_conv(b: &mut Builder, fusion: &mut Fusion<'_>, node: &Node<'_>) -> Resu
         let transformed = b.temp(copies * conv.transformed_len(conv.nr));
         let products = b.temp(copies * conv.products_len());
         let x = ins[0];
-        push_conv(b, fusion, node.name(), x, bias, id, vec![transformed, products], move |f, l| {
-            Step::Winograd(WinogradConv {
-                conv,
-                batch,
-                bias: bias.map(l),
-                relu: f.relu,
-                x: l(x),
-                out: l(id),
-                transformed: l(transformed),
-                products: l(products),
-                residual: f.residual.map(l),
-            })
+        let step = Step::Winograd(WinogradConv {
+            conv,
+            batch,
+            fold: Folded { bias: bias.map(Loc::Value), ..Folded::default() },
+            x: Loc::Value(x),
+            out: Loc::Value(id),
+            transformed: Loc::Value(transformed),
+            products: Loc::Value(products),
         });
+        let ins = [x].into_iter().chain(bias).collect();
+        let s = b.push(fusion, node.name(), ins, vec![id], vec![transformed, products], step);
+        fusion.open.insert(id, Open { step: s, conv: true, takes_residual: true });
         return Ok(());
     }
     let packed = Packed::lhs(b.kind, &weights, cout, cin * kh * kw);
     let direct = kh == 1 && kw == 1 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 0);
     let id = b.add(out0, vec![batch, cout, ho, wo], false);
     let x = ins[0];
-    push_conv(b, fusion, node.name(), x, bias, id, vec![], move |f, l| {
-        Step::Conv(Conv {
-            shape,
-            batch,
-            cout,
-            weights: packed,
-            bias: bias.map(l),
-            relu: f.relu,
-            x: l(x),
-            out: l(id),
-            direct,
-            residual: f.residual.map(l),
-        })
+    let step = Step::Conv(Conv {
+        shape,
+        batch,
+        cout,
+        weights: packed,
+        fold: Folded { bias: bias.map(Loc::Value), ..Folded::default() },
+        x: Loc::Value(x),
+        out: Loc::Value(id),
+        direct,
     });
+    let ins = [x].into_iter().chain(bias).collect();
+    let s = b.push(fusion, node.name(), ins, vec![id], vec![], step);
+    fusion.open.insert(id, Open { step: s, conv: true, takes_residual: true });
     Ok(())
 }
 
@@ -146,77 +142,58 @@ impl Op for Conv {
     }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
-        let Self { shape, batch, cout, weights, bias, relu, x, out, direct, residual } = self;
-        // SAFETY: the locations as planned for this step (the caller's).
-        unsafe {
-            run_images(
-                cx.th,
-                shape,
-                *batch,
-                *cout,
-                weights,
-                bias.map(|l| cx.r(l)),
-                residual.map(|l| cx.r(l)),
-                *relu,
-                cx.r(*x),
-                cx.w(*out),
-                *direct,
-            )
-        };
+        let Self { shape, batch, cout, weights, fold: Folded { bias, relu, residual }, x, out, direct } = self;
+        let (th, batch, cout, relu, direct) = (cx.th, *batch, *cout, *relu, *direct);
+        let (bias, residual) = (bias.map(|l| cx.r(l)), residual.map(|l| cx.r(l)));
+        let (x, out) = (cx.r(*x), cx.w(*out));
+        let hw = shape.h * shape.w;
+        let howo = shape.ho * shape.wo;
+        let k = shape.cin * shape.k[0] * shape.k[1];
+        for i in 0..batch {
+            // SAFETY: image i of the planned batch.
+            unsafe {
+                let xi = x.add(i * shape.cin * hw);
+                let ep = Epilogue {
+                    row_bias: bias,
+                    residual: residual.map(|p| (p.add(i * cout * howo), howo)),
+                    relu,
+                    ..Default::default()
+                };
+                gemm(
+                    th.kind,
+                    cout,
+                    howo,
+                    k,
+                    Operand::Packed(weights),
+                    if direct {
+                        Operand::Strided { ptr: xi, outer: 1, depth: howo as isize }
+                    } else {
+                        Operand::Im2col { x: xi, shape }
+                    },
+                    out.add(i * cout * howo),
+                    howo,
+                    &ep,
+                    &th.pool,
+                    &th.scratch,
+                    None,
+                );
+            }
+        }
         Ok(())
     }
-}
 
-/// One convolution per image: the packed-weights product over the image itself (1x1) or over
-/// its im2col columns, unfolded block by block inside the product.
-///
-/// # Safety
-/// Pointers as planned for this step.
-#[allow(clippy::too_many_arguments)]
-unsafe fn run_images(
-    th: &Threads,
-    shape: &ConvShape,
-    batch: usize,
-    cout: usize,
-    weights: &Packed,
-    bias: Option<*const f32>,
-    residual: Option<*const f32>,
-    relu: bool,
-    x: *const f32,
-    out: *mut f32,
-    direct: bool,
-) {
-    let hw = shape.h * shape.w;
-    let howo = shape.ho * shape.wo;
-    let k = shape.cin * shape.k[0] * shape.k[1];
-    for i in 0..batch {
-        // SAFETY: image i of the planned batch.
-        unsafe {
-            let xi = x.add(i * shape.cin * hw);
-            let ep = Epilogue {
-                row_bias: bias,
-                residual: residual.map(|p| (p.add(i * cout * howo), howo)),
-                relu,
-                ..Default::default()
-            };
-            gemm(
-                th.kind,
-                cout,
-                howo,
-                k,
-                Operand::Packed(weights),
-                if direct {
-                    Operand::Strided { ptr: xi, outer: 1, depth: howo as isize }
-                } else {
-                    Operand::Im2col { x: xi, shape }
-                },
-                out.add(i * cout * howo),
-                howo,
-                &ep,
-                &th.pool,
-                &th.scratch,
-                None,
-            );
-        }
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { shape: _, batch: _, cout: _, weights: _, fold, x, out, direct: _ } = self;
+        f(x);
+        f(out);
+        fold.locs(f);
+    }
+
+    fn folded(&self) -> Option<&Folded> {
+        Some(&self.fold)
+    }
+
+    fn folded_mut(&mut self) -> Option<&mut Folded> {
+        Some(&mut self.fold)
     }
 }

@@ -121,13 +121,18 @@ fn copy_step(
         vec![src],
         vec![id],
         vec![],
-        Box::new(move |l| Step::Copy(CopyStep { k, src: l(src), src_offset: offset, dst: l(id) })),
+        Step::Copy(CopyStep { k, src: Loc::Value(src), src_offset: offset, dst: Loc::Value(id) }),
     );
     Ok(())
 }
 
 impl Op for CopyStep {
     const KIND: &'static str = "copy";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { k: _, src, src_offset: _, dst } = self;
+        [src, dst].into_iter().for_each(f);
+    }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
         let Self { k, src, src_offset, dst } = self;

@@ -44,8 +44,14 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
         vec![d, i],
         vec![id],
         vec![],
-        Box::new(move |l| {
-            Step::Gather(Gather { data: l(d), indices: l(i), out: l(id), outer, axis: len, count, inner })
+        Step::Gather(Gather {
+            data: Loc::Value(d),
+            indices: Loc::Value(i),
+            out: Loc::Value(id),
+            outer,
+            axis: len,
+            count,
+            inner,
         }),
     );
     Ok(())
@@ -53,6 +59,11 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
 
 impl Op for Gather {
     const KIND: &'static str = "gather";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { data, indices, out, outer: _, axis: _, count: _, inner: _ } = self;
+        [data, indices, out].into_iter().for_each(f);
+    }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
         let Self { data, indices, out, outer, axis, count, inner } = self;

@@ -57,8 +57,14 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
         vec![x, scale, bias],
         vec![id],
         vec![],
-        Box::new(move |l| {
-            Step::LayerNorm(LayerNorm { x: l(x), out: l(id), rows, cols, scale: l(scale), bias: l(bias), eps })
+        Step::LayerNorm(LayerNorm {
+            x: Loc::Value(x),
+            out: Loc::Value(id),
+            rows,
+            cols,
+            scale: Loc::Value(scale),
+            bias: Loc::Value(bias),
+            eps,
         }),
     );
     Ok(())
@@ -66,6 +72,11 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
 
 impl Op for LayerNorm {
     const KIND: &'static str = "layer_norm";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { x, out, rows: _, cols: _, scale, bias, eps: _ } = self;
+        [x, out, scale, bias].into_iter().for_each(f);
+    }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
         let Self { x, out, rows, cols, scale, bias, eps } = self;

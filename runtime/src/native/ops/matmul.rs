@@ -8,13 +8,13 @@
 
 use tract_onnx::pb::{GraphProto, NodeProto};
 
-use super::{Ctx, Op, OutOfRange, Step};
+use super::{Ctx, Folded, Op, OutOfRange, Step};
 use crate::native::arena::Loc;
 use crate::native::chains::GraphIndex;
 use crate::native::gemm::{Epilogue, Groups, MAX_GROUPS, Operand, gemm};
 use crate::native::kernels::contiguous;
 use crate::native::panel::Packed;
-use crate::native::plan::{Builder, FuseCell, Fusion, Node, PlanError, broadcast_shape};
+use crate::native::plan::{Builder, Fusion, Node, Open, PlanError, broadcast_shape};
 use crate::native::pool::SharedPtrs;
 
 /// One operand of a matrix product in a step.
@@ -57,10 +57,9 @@ pub(crate) struct MatMul {
     /// Batch extents and element offsets per batch step of A, B and C.
     batch: [usize; 4],
     strides: [[isize; 4]; 3],
-    col_bias: Option<Loc>,
-    /// A value of C's shape added after the bias (only when the batch is one product).
-    residual: Option<Loc>,
-    relu: bool,
+    /// A bias per column, a value of C's shape added after it (only when the batch is one
+    /// product), a ReLU.
+    fold: Folded,
     /// C's columns as groups (width, real columns, one output each): see
     /// `gemm::Epilogue::groups`; `c` is then unused.
     groups: Option<(usize, usize, Vec<Loc>)>,
@@ -100,11 +99,8 @@ fn lower_product(
     let b_const_2d = bb.iter().all(|&d| d == 1) && b.const_f32(ins[1]).is_some();
     let (x, y) = (ins[0], ins[1]);
     let id = b.add(out0, out.clone(), false);
-    let cell = FuseCell::default();
-    let flags = cell.clone();
     let kind = b.kind;
     let folded = b_const_2d && ba.iter().product::<usize>() == batches;
-    cell.borrow_mut().takes_residual = folded;
     let step = if folded {
         // Weights on the right: fold the batch into the rows, pack once.
         let packed = Packed::rhs(kind, b.const_f32(y).ok_or("weights vanished")?, k, n);
@@ -115,22 +111,17 @@ fn lower_product(
             vec![x],
             vec![id],
             vec![],
-            Box::new(move |l| {
-                let f = flags.borrow();
-                Step::MatMul(MatMul {
-                    m: rows,
-                    n,
-                    k,
-                    a: MatOperand::Strided { loc: l(x), outer: k as isize, depth: 1 },
-                    b: MatOperand::Packed(packed),
-                    c: l(id),
-                    batch: [1; 4],
-                    strides: [[0; 4]; 3],
-                    col_bias: f.bias.map(l),
-                    residual: f.residual.map(l),
-                    relu: f.relu,
-                    groups: None,
-                })
+            Step::MatMul(MatMul {
+                m: rows,
+                n,
+                k,
+                a: MatOperand::Strided { loc: Loc::Value(x), outer: k as isize, depth: 1 },
+                b: MatOperand::Packed(packed),
+                c: Loc::Value(id),
+                batch: [1; 4],
+                strides: [[0; 4]; 3],
+                fold: Folded::default(),
+                groups: None,
             }),
         )
     } else {
@@ -156,26 +147,21 @@ fn lower_product(
             vec![x, y],
             vec![id],
             vec![],
-            Box::new(move |l| {
-                let f = flags.borrow();
-                Step::MatMul(MatMul {
-                    m,
-                    n,
-                    k,
-                    a: MatOperand::Strided { loc: l(x), outer: k as isize, depth: 1 },
-                    b: MatOperand::Strided { loc: l(y), outer: 1, depth: n as isize },
-                    c: l(id),
-                    batch: dims,
-                    strides,
-                    col_bias: f.bias.map(l),
-                    residual: None,
-                    relu: f.relu,
-                    groups: None,
-                })
+            Step::MatMul(MatMul {
+                m,
+                n,
+                k,
+                a: MatOperand::Strided { loc: Loc::Value(x), outer: k as isize, depth: 1 },
+                b: MatOperand::Strided { loc: Loc::Value(y), outer: 1, depth: n as isize },
+                c: Loc::Value(id),
+                batch: dims,
+                strides,
+                fold: Folded::default(),
+                groups: None,
             }),
         )
     };
-    fusion.open.insert(id, (step, cell, false));
+    fusion.open.insert(id, Open { step, conv: false, takes_residual: folded });
     Ok(())
 }
 
@@ -258,30 +244,19 @@ pub(crate) fn lower_projections(
     let mut out_shape = sa[..sa.len() - 1].to_vec();
     out_shape.push(n);
     let outs: Vec<usize> = parts.iter().map(|(_, _, name)| b.add(name, out_shape.clone(), false)).collect();
-    let outs_c = outs.clone();
-    b.push(
-        fusion,
-        &node(group[0].0).name,
-        vec![x, bias_id],
-        outs,
-        vec![],
-        Box::new(move |l| {
-            Step::MatMul(MatMul {
-                m: rows,
-                n: all,
-                k,
-                a: MatOperand::Strided { loc: l(x), outer: k as isize, depth: 1 },
-                b: MatOperand::Packed(packed),
-                c: l(outs_c[0]),
-                batch: [1; 4],
-                strides: [[0; 4]; 3],
-                col_bias: Some(l(bias_id)),
-                residual: None,
-                relu: false,
-                groups: Some((width, n, outs_c.iter().map(|&o| l(o)).collect())),
-            })
-        }),
-    );
+    let step = Step::MatMul(MatMul {
+        m: rows,
+        n: all,
+        k,
+        a: MatOperand::Strided { loc: Loc::Value(x), outer: k as isize, depth: 1 },
+        b: MatOperand::Packed(packed),
+        c: Loc::Value(outs[0]),
+        batch: [1; 4],
+        strides: [[0; 4]; 3],
+        fold: Folded { bias: Some(Loc::Value(bias_id)), ..Folded::default() },
+        groups: Some((width, n, outs.iter().map(|&o| Loc::Value(o)).collect())),
+    });
+    b.push(fusion, &node(group[0].0).name, vec![x, bias_id], outs, vec![], step);
     Ok(true)
 }
 
@@ -297,7 +272,7 @@ impl Op for MatMul {
     }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
-        let Self { m, n, k, a, b, c, batch, strides, col_bias, residual, relu, groups } = self;
+        let Self { m, n, k, a, b, c, batch, strides, fold: Folded { bias: col_bias, residual, relu }, groups } = self;
         let th = cx.th;
         let ep = Epilogue {
             col_bias: col_bias.map(|l| cx.r(l)),
@@ -354,5 +329,28 @@ impl Op for MatMul {
             (0..count).for_each(|bi| one(bi, None));
         }
         Ok(())
+    }
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { m: _, n: _, k: _, a, b, c, batch: _, strides: _, fold, groups } = self;
+        for op in [a, b] {
+            match op {
+                MatOperand::Strided { loc, outer: _, depth: _ } => f(loc),
+                MatOperand::Packed(_) => {}
+            }
+        }
+        f(c);
+        fold.locs(f);
+        if let Some((_, _, outs)) = groups {
+            outs.iter_mut().for_each(f);
+        }
+    }
+
+    fn folded(&self) -> Option<&Folded> {
+        Some(&self.fold)
+    }
+
+    fn folded_mut(&mut self) -> Option<&mut Folded> {
+        Some(&mut self.fold)
     }
 }

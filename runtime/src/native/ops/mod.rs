@@ -48,6 +48,40 @@ pub(crate) trait Op {
     /// `cx` holds the arena, index arena and constants of the plan the step belongs to, sized as
     /// that plan says; no other step runs at the same time.
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange>;
+
+    /// Calls `f` on every location the step reads or writes, each once: in a draft they name
+    /// values (`Loc::Value`), which the arena pass replaces by places. A payload destructures
+    /// itself without `..` here, so an operand added to it cannot be left unplaced.
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc));
+
+    /// What later nodes folded into this step (products and convolutions have an epilogue).
+    fn folded(&self) -> Option<&Folded> {
+        None
+    }
+
+    /// The epilogue, for fusion to fold a later node into.
+    fn folded_mut(&mut self) -> Option<&mut Folded> {
+        None
+    }
+}
+
+/// What later nodes folded into a product or convolution, run in its epilogue: a bias, a
+/// residual (a ResNet shortcut, a transformer layer's residual), then a ReLU.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Folded {
+    pub(crate) relu: bool,
+    /// A constant per output column (product) or row (convolution).
+    pub(crate) bias: Option<Loc>,
+    /// A value of the output's shape added element-wise.
+    pub(crate) residual: Option<Loc>,
+}
+
+impl Folded {
+    /// Calls `f` on the bias and residual locations there are.
+    pub(crate) fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { relu: _, bias, residual } = self;
+        bias.iter_mut().chain(residual.iter_mut()).for_each(f);
+    }
 }
 
 /// An index read from the data outside the axis it indexes (only Gather reads indices so).
@@ -84,6 +118,27 @@ macro_rules! ops {
             pub(crate) fn macs(&self) -> u64 {
                 match self {
                     $(Self::$variant(s) => s.macs(),)*
+                }
+            }
+
+            /// Calls `f` on every location of the step (see [`Op::locs`]).
+            pub(crate) fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+                match self {
+                    $(Self::$variant(s) => s.locs(f),)*
+                }
+            }
+
+            /// What later nodes folded into the step, when it has an epilogue.
+            pub(crate) fn folded(&self) -> Option<&Folded> {
+                match self {
+                    $(Self::$variant(s) => s.folded(),)*
+                }
+            }
+
+            /// The step's epilogue, for fusion to fold a later node into.
+            pub(crate) fn folded_mut(&mut self) -> Option<&mut Folded> {
+                match self {
+                    $(Self::$variant(s) => s.folded_mut(),)*
                 }
             }
 
@@ -157,7 +212,8 @@ impl<'a> Ctx<'a> {
             // SAFETY: offsets were planned inside the arena.
             Loc::Arena(o) => unsafe { self.arena.add(o) as *const f32 },
             Loc::Const(c) => self.consts[c].as_ptr(),
-            Loc::Index(_) => std::ptr::null(),
+            // Placement replaced every value (`plan::allocate` checks it).
+            Loc::Index(_) | Loc::Value(_) => std::ptr::null(),
         }
     }
 

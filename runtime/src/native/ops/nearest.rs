@@ -248,16 +248,14 @@ pub(crate) fn lower_chain(
         vec![f, norms],
         vec![out],
         vec![panels, rows, index],
-        Box::new(move |l| {
-            Step::Nearest(Nearest {
-                shape,
-                feats: l(f),
-                norms: l(norms),
-                out: l(out),
-                panels: l(panels),
-                rows: l(rows),
-                index: l(index),
-            })
+        Step::Nearest(Nearest {
+            shape,
+            feats: Loc::Value(f),
+            norms: Loc::Value(norms),
+            out: Loc::Value(out),
+            panels: Loc::Value(panels),
+            rows: Loc::Value(rows),
+            index: Loc::Value(index),
         }),
     );
     Ok(true)
@@ -265,6 +263,11 @@ pub(crate) fn lower_chain(
 
 impl Op for Nearest {
     const KIND: &'static str = "nearest";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { shape: _, feats, norms, out, panels, rows, index } = self;
+        [feats, norms, out, panels, rows, index].into_iter().for_each(f);
+    }
 
     fn macs(&self) -> u64 {
         let Self { shape, .. } = self;

@@ -42,13 +42,18 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
         vec![x],
         vec![id],
         vec![],
-        Box::new(move |l| Step::ReduceSum(ReduceSum { x: l(x), out: l(id), outer, axis: len, inner })),
+        Step::ReduceSum(ReduceSum { x: Loc::Value(x), out: Loc::Value(id), outer, axis: len, inner }),
     );
     Ok(())
 }
 
 impl Op for ReduceSum {
     const KIND: &'static str = "reduce_sum";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { x, out, outer: _, axis: _, inner: _ } = self;
+        [x, out].into_iter().for_each(f);
+    }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
         let Self { x, out, outer, axis, inner } = self;

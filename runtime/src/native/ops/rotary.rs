@@ -163,13 +163,24 @@ pub(crate) fn lower_chain(
         vec![x, cos, sin],
         vec![out],
         vec![],
-        Box::new(move |l| Step::Rotary(Rotary { x: l(x), cos: l(cos), sin: l(sin), out: l(out), pairs })),
+        Step::Rotary(Rotary {
+            x: Loc::Value(x),
+            cos: Loc::Value(cos),
+            sin: Loc::Value(sin),
+            out: Loc::Value(out),
+            pairs,
+        }),
     );
     Ok(true)
 }
 
 impl Op for Rotary {
     const KIND: &'static str = "rotary";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { x, cos, sin, out, pairs: _ } = self;
+        [x, cos, sin, out].into_iter().for_each(f);
+    }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
         let Self { x, cos, sin, out, pairs } = self;

@@ -37,13 +37,18 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
         vec![x],
         vec![id],
         vec![],
-        Box::new(move |l| Step::Softmax(Softmax { x: l(x), out: l(id), rows, cols })),
+        Step::Softmax(Softmax { x: Loc::Value(x), out: Loc::Value(id), rows, cols }),
     );
     Ok(())
 }
 
 impl Op for Softmax {
     const KIND: &'static str = "softmax";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { x, out, rows: _, cols: _ } = self;
+        [x, out].into_iter().for_each(f);
+    }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
         let Self { x, out, rows, cols } = self;

@@ -49,13 +49,18 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
         vec![x],
         vec![v, i],
         vec![],
-        Box::new(move |l| Step::TopK(TopK { x: l(x), values: l(v), indices: l(i), rows, len, k, largest })),
+        Step::TopK(TopK { x: Loc::Value(x), values: Loc::Value(v), indices: Loc::Value(i), rows, len, k, largest }),
     );
     Ok(())
 }
 
 impl Op for TopK {
     const KIND: &'static str = "top_k";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { x, values, indices, rows: _, len: _, k: _, largest: _ } = self;
+        [x, values, indices].into_iter().for_each(f);
+    }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
         let Self { x, values, indices, rows, len, k, largest } = self;
@@ -75,7 +80,6 @@ impl Op for TopK {
 ///
 /// # Safety
 /// `x` holds `rows * len`, `values` and `indices` `rows * k` elements; `k <= len`.
-#[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn top_k(
     x: *const f32,
     values: *mut f32,

@@ -7,7 +7,7 @@
 use super::{Ctx, Op, OutOfRange, Step};
 use crate::native::arena::Loc;
 use crate::native::kernels::{exp, outer_part};
-use crate::native::plan::{Builder, Fusion, Node, PlanError, single_reader_open};
+use crate::native::plan::{Builder, Fusion, Node, PlanError, fold_relu, single_reader_open};
 use crate::native::pool::SharedPtrs;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -33,13 +33,9 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
     n.need(1)?;
     n.f32_in(b, 0)?;
     if n.op() == "Relu"
-        && let Some((_, cell, _)) = single_reader_open(b, fusion, n.node, n.ins[0])
+        && let Some(open) = single_reader_open(b, fusion, n.node, n.ins[0])
     {
-        cell.borrow_mut().relu = true;
-        let sh = n.shape(b, 0);
-        b.alias(n.ins[0], &n.out0, sh);
-        // A later Add must not fold into a product whose ReLU ran before it.
-        fusion.open.remove(&n.ins[0]);
+        fold_relu(b, fusion, open, n.ins[0], &n.out0);
         return Ok(());
     }
     let uop = match n.op() {
@@ -60,13 +56,18 @@ pub(crate) fn lower(b: &mut Builder, fusion: &mut Fusion<'_>, n: &Node<'_>) -> R
         vec![x],
         vec![id],
         vec![],
-        Box::new(move |l| Step::Unary(Unary { op: uop, x: l(x), out: l(id), len })),
+        Step::Unary(Unary { op: uop, x: Loc::Value(x), out: Loc::Value(id), len }),
     );
     Ok(())
 }
 
 impl Op for Unary {
     const KIND: &'static str = "unary";
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { op: _, x, out, len: _ } = self;
+        [x, out].into_iter().for_each(f);
+    }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
         let Self { op, x, out, len } = self;

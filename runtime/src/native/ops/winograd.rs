@@ -14,8 +14,7 @@
 // the 4x4 structure of B^T d B.
 #![allow(clippy::needless_range_loop)]
 
-use super::{Ctx, Op, OutOfRange};
-use crate::native::Threads;
+use super::{Ctx, Folded, Op, OutOfRange};
 use crate::native::arena::Loc;
 use crate::native::gemm::{Epilogue, Operand, gemm};
 use crate::native::isa::{KernelKind, multiversion};
@@ -549,14 +548,13 @@ unsafe fn gather_avx512(
 pub(crate) struct WinogradConv {
     pub(crate) conv: Winograd,
     pub(crate) batch: usize,
-    pub(crate) bias: Option<Loc>,
-    pub(crate) relu: bool,
+    /// Its bias, and the shortcut and ReLU later nodes folded in.
+    pub(crate) fold: Folded,
     pub(crate) x: Loc,
     pub(crate) out: Loc,
     /// The transformed input and the 16 products.
     pub(crate) transformed: Loc,
     pub(crate) products: Loc,
-    pub(crate) residual: Option<Loc>,
 }
 
 impl Op for WinogradConv {
@@ -569,134 +567,116 @@ impl Op for WinogradConv {
     }
 
     unsafe fn run(&self, cx: &Ctx<'_>) -> Result<(), OutOfRange> {
-        let Self { conv, batch, bias, relu, x, out, transformed, products, residual } = self;
-        // SAFETY: the locations as planned for this step (the caller's).
-        unsafe {
-            run_images(
-                cx.th,
-                conv,
-                *batch,
-                bias.map(|l| cx.r(l)),
-                residual.map(|l| cx.r(l)),
-                *relu,
-                cx.r(*x),
-                cx.w(*out),
-                cx.w(*transformed),
-                cx.w(*products),
-            )
+        let Self { conv, batch, fold: Folded { bias, relu, residual }, x, out, transformed, products } = self;
+        let (th, batch, relu) = (cx.th, *batch, *relu);
+        let (bias, residual) = (bias.map(|l| cx.r(l)), residual.map(|l| cx.r(l)));
+        let (x, out, transformed, products) = (cx.r(*x), cx.w(*out), cx.w(*transformed), cx.w(*products));
+        let nr = conv.nr;
+        let (plane_in, plane_out) = (conv.cin * conv.h * conv.w, conv.cout * conv.h * conv.w);
+        let (stride, pstride) = (conv.transformed_stride(nr), conv.products_stride());
+        let parts = th.pool.threads();
+        // Position p's product of one block (tiles `n` wide), on thread `t`.
+        let product = |v: *const f32, m: *mut f32, n: usize, p: usize, t: usize| {
+            // SAFETY: position p's matrices inside the block's buffers (the caller's SAFETY).
+            unsafe {
+                gemm(
+                    th.kind,
+                    conv.cout,
+                    n,
+                    conv.cin,
+                    Operand::Packed(&conv.weights[p]),
+                    Operand::Panels { ptr: v.add(p * stride), rows: n, k: conv.cin, nr },
+                    m.add(p * pstride),
+                    n,
+                    &Epilogue::default(),
+                    &th.pool,
+                    &th.scratch,
+                    Some(t),
+                )
+            }
         };
-        Ok(())
-    }
-}
-
-/// One Winograd convolution per image. Blocked (a large image): each block of tiles goes
-/// through the input transform, its 16 products and the output transform on one thread, in that
-/// thread's part of the buffers. Otherwise three passes on the whole pool: the input transform
-/// by input channel, the 16 products one per task, the output transform by output channel.
-///
-/// # Safety
-/// Pointers as planned for this step (the buffers hold one block per pool thread when blocked).
-#[allow(clippy::too_many_arguments)]
-unsafe fn run_images(
-    th: &Threads,
-    conv: &Winograd,
-    batch: usize,
-    bias: Option<*const f32>,
-    residual: Option<*const f32>,
-    relu: bool,
-    x: *const f32,
-    out: *mut f32,
-    transformed: *mut f32,
-    products: *mut f32,
-) {
-    let nr = conv.nr;
-    let (plane_in, plane_out) = (conv.cin * conv.h * conv.w, conv.cout * conv.h * conv.w);
-    let (stride, pstride) = (conv.transformed_stride(nr), conv.products_stride());
-    let parts = th.pool.threads();
-    // Position p's product of one block (tiles `n` wide), on thread `t`.
-    let product = |v: *const f32, m: *mut f32, n: usize, p: usize, t: usize| {
-        // SAFETY: position p's matrices inside the block's buffers (the caller's SAFETY).
-        unsafe {
-            gemm(
-                th.kind,
-                conv.cout,
-                n,
-                conv.cin,
-                Operand::Packed(&conv.weights[p]),
-                Operand::Panels { ptr: v.add(p * stride), rows: n, k: conv.cin, nr },
-                m.add(p * pstride),
-                n,
-                &Epilogue::default(),
-                &th.pool,
-                &th.scratch,
-                Some(t),
-            )
-        }
-    };
-    for i in 0..batch {
-        // SAFETY: image i of the planned batch; tasks write disjoint rows, products, planes or
-        // per-thread buffers (the comments at each pool run).
-        unsafe {
-            let xi = x.add(i * plane_in);
-            let bases = SharedPtrs([xi, transformed as *const f32, products as *const f32]);
-            let outs = SharedPtrs([
-                out.add(i * plane_out) as *const f32,
-                residual.map_or(std::ptr::null(), |r| r.add(i * plane_out)),
-                bias.unwrap_or(std::ptr::null()),
-            ]);
-            if conv.blocked() {
-                // Block b on thread t, in thread t's buffers.
-                th.pool.run(conv.blocks(), &|b, t| {
-                    let [x, v, m] = bases.get();
+        for i in 0..batch {
+            // SAFETY: image i of the planned batch; tasks write disjoint rows, products, planes or
+            // per-thread buffers (the comments at each pool run).
+            unsafe {
+                let xi = x.add(i * plane_in);
+                let bases = SharedPtrs([xi, transformed as *const f32, products as *const f32]);
+                let outs = SharedPtrs([
+                    out.add(i * plane_out) as *const f32,
+                    residual.map_or(std::ptr::null(), |r| r.add(i * plane_out)),
+                    bias.unwrap_or(std::ptr::null()),
+                ]);
+                if conv.blocked() {
+                    // Block b on thread t, in thread t's buffers.
+                    th.pool.run(conv.blocks(), &|b, t| {
+                        let [x, v, m] = bases.get();
+                        let [o, res, bias] = outs.get();
+                        let (v, m) = (
+                            (v as *mut f32).add(t * conv.transformed_len(nr)),
+                            (m as *mut f32).add(t * conv.products_len()),
+                        );
+                        let tiles = conv.block_tiles(b);
+                        conv.transform_input(x, v, 0..conv.cin, tiles.clone(), nr);
+                        (0..POSITIONS).for_each(|p| product(v, m, tiles.len(), p, t));
+                        conv.transform_output(
+                            m,
+                            o as *mut f32,
+                            0..conv.cout,
+                            tiles,
+                            (!bias.is_null()).then_some(bias),
+                            (!res.is_null()).then_some(res),
+                            relu,
+                        );
+                    });
+                    continue;
+                }
+                let tiles = conv.block_tiles(0);
+                let per = conv.cin.div_ceil(parts);
+                // Disjoint input channels per task.
+                th.pool.run(parts, &|p, _| {
+                    let [x, v, _] = bases.get();
+                    conv.transform_input(x, v as *mut f32, p * per..((p + 1) * per).min(conv.cin), tiles.clone(), nr);
+                });
+                // One product per task, on the task's own thread and packing slot; the products write
+                // disjoint position matrices.
+                th.pool.run(POSITIONS, &|p, t| {
+                    let [_, v, m] = bases.get();
+                    product(v, m as *mut f32, tiles.len(), p, t);
+                });
+                let per = conv.cout.div_ceil(parts);
+                // Disjoint output planes per task.
+                th.pool.run(parts, &|p, _| {
                     let [o, res, bias] = outs.get();
-                    let (v, m) = (
-                        (v as *mut f32).add(t * conv.transformed_len(nr)),
-                        (m as *mut f32).add(t * conv.products_len()),
-                    );
-                    let tiles = conv.block_tiles(b);
-                    conv.transform_input(x, v, 0..conv.cin, tiles.clone(), nr);
-                    (0..POSITIONS).for_each(|p| product(v, m, tiles.len(), p, t));
+                    let [_, _, m] = bases.get();
                     conv.transform_output(
                         m,
                         o as *mut f32,
-                        0..conv.cout,
-                        tiles,
+                        p * per..((p + 1) * per).min(conv.cout),
+                        tiles.clone(),
                         (!bias.is_null()).then_some(bias),
                         (!res.is_null()).then_some(res),
                         relu,
                     );
                 });
-                continue;
             }
-            let tiles = conv.block_tiles(0);
-            let per = conv.cin.div_ceil(parts);
-            // Disjoint input channels per task.
-            th.pool.run(parts, &|p, _| {
-                let [x, v, _] = bases.get();
-                conv.transform_input(x, v as *mut f32, p * per..((p + 1) * per).min(conv.cin), tiles.clone(), nr);
-            });
-            // One product per task, on the task's own thread and packing slot; the products write
-            // disjoint position matrices.
-            th.pool.run(POSITIONS, &|p, t| {
-                let [_, v, m] = bases.get();
-                product(v, m as *mut f32, tiles.len(), p, t);
-            });
-            let per = conv.cout.div_ceil(parts);
-            // Disjoint output planes per task.
-            th.pool.run(parts, &|p, _| {
-                let [o, res, bias] = outs.get();
-                let [_, _, m] = bases.get();
-                conv.transform_output(
-                    m,
-                    o as *mut f32,
-                    p * per..((p + 1) * per).min(conv.cout),
-                    tiles.clone(),
-                    (!bias.is_null()).then_some(bias),
-                    (!res.is_null()).then_some(res),
-                    relu,
-                );
-            });
         }
+        Ok(())
+    }
+
+    fn locs(&mut self, f: &mut dyn FnMut(&mut Loc)) {
+        let Self { conv: _, batch: _, fold, x, out, transformed, products } = self;
+        for l in [x, out, transformed, products] {
+            f(l);
+        }
+        fold.locs(f);
+    }
+
+    fn folded(&self) -> Option<&Folded> {
+        Some(&self.fold)
+    }
+
+    fn folded_mut(&mut self) -> Option<&mut Folded> {
+        Some(&mut self.fold)
     }
 }
 
