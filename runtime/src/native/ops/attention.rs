@@ -240,8 +240,14 @@ trait Tiles {
     /// Every row holds `n` values; no two overlap.
     #[inline(always)]
     unsafe fn softmax_rows<const N: usize>(rows: [*mut f32; N], n: usize, max: [&[f32; 16]; N]) -> [f32; N] {
-        // SAFETY: the caller's rows.
-        std::array::from_fn(|r| unsafe { Self::softmax(std::slice::from_raw_parts_mut(rows[r], n), max[r]) })
+        // A loop, not `array::from_fn`: a closure is compiled apart, without the target features
+        // of the kernel copy it is written in, and this is the softmax's whole loop.
+        let mut sums = [0.0f32; N];
+        for r in 0..N {
+            // SAFETY: the caller's rows.
+            sums[r] = unsafe { Self::softmax(std::slice::from_raw_parts_mut(rows[r], n), max[r]) };
+        }
+        sums
     }
 
     /// Whether the tiles read keys and values where they lie (masked loads keep them inside

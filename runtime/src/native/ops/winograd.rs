@@ -283,8 +283,10 @@ impl Winograd {
                     {
                         let g = |p: usize| *src.add(p * per + i);
                         // A^T m, then (.) A.
-                        let s0: [f32; 4] = std::array::from_fn(|c| g(c) + g(4 + c) + g(8 + c));
-                        let s1: [f32; 4] = std::array::from_fn(|c| g(4 + c) - g(8 + c) - g(12 + c));
+                        // Written out, not `array::from_fn`: its closure is compiled apart, without
+                        // this kernel copy's target features.
+                        let s0 = [g(0) + g(4) + g(8), g(1) + g(5) + g(9), g(2) + g(6) + g(10), g(3) + g(7) + g(11)];
+                        let s1 = [g(4) - g(8) - g(12), g(5) - g(9) - g(13), g(6) - g(10) - g(14), g(7) - g(11) - g(15)];
                         let y = [
                             [s0[0] + s0[1] + s0[2], s0[1] - s0[2] - s0[3]],
                             [s1[0] + s1[1] + s1[2], s1[1] - s1[2] - s1[3]],
