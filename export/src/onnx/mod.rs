@@ -18,6 +18,7 @@
 pub mod check;
 pub(crate) mod emit;
 pub(crate) mod graph;
+pub mod weights;
 
 use std::path::{Path, PathBuf};
 
@@ -43,6 +44,8 @@ use graph::Graph;
 pub enum ExportError {
     #[error(transparent)]
     Model(#[from] ModelError),
+    #[error(transparent)]
+    Import(#[from] crate::import::ImportError),
     #[error("{}: {source}", .path.display())]
     Io {
         path: PathBuf,

@@ -228,14 +228,30 @@ pub fn train(config_path: &Path, opts: &TrainOptions) -> Result<TrainReport, Tra
                 // normalised coordinates.
                 Some(init) => {
                     let dir = resolve(config_path, init);
-                    let named = |e: TrainError| TrainError::Checkpoint {
+                    let named = |e: &dyn std::fmt::Display| TrainError::Checkpoint {
                         path: dir.clone(),
-                        reason: format!("the checkpoint `init` names: {e}"),
+                        reason: format!("the checkpoint or artifact `init` names: {e}"),
                     };
-                    let state = read_state(&dir).map_err(named)?;
-                    let model =
-                        FlowMatchActor::load(cfg, dir.join("model.bpk"), &device).map_err(|e| named(e.into()))?;
-                    (model, state.workspace)
+                    if dir.join(flowactor_runtime::artifact::MANIFEST).is_file() {
+                        // A model artifact: its weights read back from the graphs, its workspace
+                        // from the manifest.
+                        let artifact = flowactor_runtime::artifact::Artifact::open(&dir).map_err(|e| named(&e))?;
+                        let differ = crate::onnx::weights::policy_differences(&artifact.manifest.policy, cfg);
+                        if !differ.is_empty() {
+                            return Err(named(&format!(
+                                "its policy differs from the training file's in {}",
+                                differ.join(", ")
+                            )));
+                        }
+                        let model = crate::onnx::weights::model_from_artifact(&artifact, cfg, &device)
+                            .map_err(|e| named(&e))?;
+                        let w = &artifact.manifest.workspace;
+                        (model, (w.min, w.max))
+                    } else {
+                        let state = read_state(&dir).map_err(|e| named(&e))?;
+                        let model = FlowMatchActor::load(cfg, dir.join("model.bpk"), &device).map_err(|e| named(&e))?;
+                        (model, state.workspace)
+                    }
                 }
                 None => {
                     let workspace = dataset.workspace(tc.workspace_buffer);

@@ -109,8 +109,9 @@ pub struct TrainConfig {
     pub validate_every: usize,
     /// Checkpoints, logs and curves go here, relative to the training file.
     pub output_dir: PathBuf,
-    /// Fine-tune: start from this checkpoint folder's weights and workspace bounds (relative to
-    /// the training file), with a fresh optimiser, schedule and step count. A resumed run ignores
+    /// Fine-tune: start from the weights and workspace bounds of this checkpoint folder or model
+    /// artifact (a folder with `manifest.toml`; relative to the training file), with a fresh
+    /// optimiser, schedule and step count. A resumed run ignores
     /// it: the run's own checkpoint already holds what it started from.
     #[serde(default)]
     pub init: Option<PathBuf>,
