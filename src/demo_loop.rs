@@ -173,6 +173,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
         r.chunks_refused,
         r.policy_errors
     );
+    println!("   control ticks started late by {}", r.tick_lateness);
     if r.policy_steps == 0 || r.commands == 0 {
         bail!("the loop did not run: {} policy steps, {} commands", r.policy_steps, r.commands);
     }

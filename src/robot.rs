@@ -341,6 +341,8 @@ pub fn run(a: &RunArgs) -> Result<()> {
         report.images,
         report.images_in_shared_memory
     );
+    println!("policy step: {}", report.policy_step);
+    println!("control tick lateness: {}", report.tick_lateness);
     if let Some(e) = &report.last_policy_error {
         println!("last policy error ({} in all): {}", report.policy_errors, e.message());
     }

@@ -53,6 +53,10 @@ fn demo_library_report_is_consistent() {
     assert!(l.run.policy_steps >= 20 && l.run.policy_errors == 0, "{:?}", l.run);
     assert!(l.run.commands >= 2 * 300, "{:?}", l.run);
     assert_eq!(l.step_ms.len() as u64, l.run.policy_steps);
+    // The run's own histograms saw every step and every tick.
+    assert_eq!(l.run.policy_step.count, l.run.policy_steps, "{:?}", l.run);
+    assert_eq!(l.run.tick_lateness.count, l.run.ticks, "{:?}", l.run);
+    assert!(l.run.policy_step.p50_ms > 0.0 && l.run.policy_step.p99_ms <= l.run.policy_step.max_ms, "{:?}", l.run);
     let sim = l.closed_loop.expect("CI has the simulator");
     assert_eq!(sim.len(), 2);
     for t in &sim {

@@ -85,6 +85,11 @@ pub struct RunReport {
     /// shared memory (a driver on this host with it on).
     pub images: u64,
     pub images_in_shared_memory: u64,
+    /// How long the policy's steps took (inputs taken to chunk handed over).
+    pub policy_step: crate::control::LatencySummary,
+    /// How late each control tick started against its schedule (the servo period's jitter: what
+    /// other work on the computer costs the control thread).
+    pub tick_lateness: crate::control::LatencySummary,
 }
 
 /// The loop could not start.
@@ -291,7 +296,9 @@ pub fn run(
     let start = Instant::now();
     let mut next = start;
     let mut last_round = false;
+    let lateness = crate::control::LatencyHistogram::default();
     loop {
+        lateness.record(Instant::now().saturating_duration_since(next));
         if !last_round && (stop.load(Ordering::Acquire) || settings.duration.is_some_and(|d| start.elapsed() >= d)) {
             // One more tick, holding: the drivers' last goal is where the arms are.
             ctl.shut_down();
@@ -367,6 +374,8 @@ pub fn run(
     report.chunks_accepted = s.chunks_accepted;
     report.chunks_refused = s.chunks_refused;
     report.policy_steps = worker.stats().steps.load(Ordering::Relaxed);
+    report.policy_step = worker.stats().step_time.summary();
+    report.tick_lateness = lateness.summary();
     report.policy_errors = worker.stats().errors.load(Ordering::Relaxed);
     report.last_policy_error =
         worker.stats().last_error.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();

@@ -11,6 +11,7 @@
 
 pub mod chunk;
 pub mod controller;
+pub mod latency;
 pub mod worker;
 
 pub use chunk::{ChunkError, Execution, HandAction, MAX_ENSEMBLE, MAX_HORIZON, Pose, Schedule, TimedChunk};
@@ -18,4 +19,5 @@ pub use controller::{
     ArmCommand, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, GripperRule, HoldReason,
     HoldReasons, IkSeed, Status, gripper_openness, status_text,
 };
+pub use latency::{LatencyHistogram, LatencySummary};
 pub use worker::{ChunkSource, Feed, FeedFactory, LocalFeed, PolicyError, PolicyWorker, WorkerSettings, WorkerStats};

@@ -87,6 +87,8 @@ pub struct WorkerStats {
     pub last_error: std::sync::Mutex<Option<PolicyError>>,
     /// Duration of the last step (nanoseconds).
     pub last_step_ns: AtomicU64,
+    /// Durations of the successful steps, from taking the inputs to the chunk.
+    pub step_time: super::LatencyHistogram,
 }
 
 /// Timing of the worker.
@@ -162,7 +164,9 @@ impl PolicyWorker {
                 match outcome {
                     Some(Ok(chunk)) => {
                         stats2.steps.fetch_add(1, Ordering::Relaxed);
-                        stats2.last_step_ns.store(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+                        let took = started.elapsed();
+                        stats2.last_step_ns.store(took.as_nanos() as u64, Ordering::Relaxed);
+                        stats2.step_time.record(took);
                         chunks.put(Box::new(chunk));
                         let rest = settings.min_period.saturating_sub(started.elapsed());
                         std::thread::sleep(rest);
