@@ -27,8 +27,7 @@ fn reexports_the_same_graphs(dir: &Path, name: &str) {
     let model = model_from_artifact(&artifact, &m.policy, &Device::flex()).unwrap();
     let out = temp(&format!("{name}-again"));
     let again =
-        export_with(&model, &m.policy, m.text_tokens, m.execution.clone(), artifact.instructions.as_ref(), &out)
-            .unwrap();
+        export_with(&model, &m.policy, m.text_tokens, m.execution, artifact.instructions.as_ref(), &out).unwrap();
     std::fs::remove_dir_all(&out).ok();
     assert_eq!(again.graphs.encoder.sha256, m.graphs.encoder.sha256, "{name}: encoder.onnx");
     assert_eq!(again.graphs.denoiser.sha256, m.graphs.denoiser.sha256, "{name}: denoiser.onnx");

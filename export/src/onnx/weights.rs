@@ -22,6 +22,9 @@ use prost::Message;
 use tract_onnx::pb;
 
 use super::ExportError;
+
+/// A tensor read from a graph: its shape and f32 values.
+type Tensor = (Vec<usize>, Vec<f32>);
 use crate::import::Checkpoint;
 use crate::model::FlowMatchActor;
 
@@ -85,7 +88,7 @@ pub fn policy_differences(trained: &PolicyConfig, wanted: &PolicyConfig) -> Vec<
 /// The parameters of `artifact` under the model's checkpoint keys (the workspace bounds, which
 /// the manifest holds, excepted).
 pub fn checkpoint_from_artifact(artifact: &Artifact) -> Result<Checkpoint, ExportError> {
-    let mut tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)> = BTreeMap::new();
+    let mut tensors: BTreeMap<String, Tensor> = BTreeMap::new();
     for (file, bytes, scope) in
         [("encoder.onnx", &artifact.encoder, ""), ("denoiser.onnx", &artifact.denoiser, DENOISER_SCOPE)]
     {
@@ -169,11 +172,8 @@ fn batch_norm_of(key: &str) -> Option<String> {
 
 /// Packs `<a>.in_proj_{q,k,v}_{weight,bias}` into `<a>.in_proj_weight` ([3C, C], rows q, k, v)
 /// and `<a>.in_proj_bias` ([3C]).
-fn pack_in_projections(
-    artifact: &Artifact,
-    tensors: &mut BTreeMap<String, (Vec<usize>, Vec<f32>)>,
-) -> Result<(), ExportError> {
-    let mut parts: HashMap<String, [Option<(Vec<usize>, Vec<f32>)>; 6]> = HashMap::new();
+fn pack_in_projections(artifact: &Artifact, tensors: &mut BTreeMap<String, Tensor>) -> Result<(), ExportError> {
+    let mut parts: HashMap<String, [Option<Tensor>; 6]> = HashMap::new();
     let keys: Vec<String> = tensors.keys().filter(|k| k.contains(".in_proj_")).cloned().collect();
     for key in keys {
         let Some((base, leaf)) = key.rsplit_once(".in_proj_") else { continue };
