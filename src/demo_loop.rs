@@ -15,15 +15,14 @@
 //! multicast scouting off) or leave a thread running when it returns.
 
 use std::path::Path;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow, bail};
 use flowactor_bridge::clock::ms_to_nanos;
 use flowactor_bridge::codecs::{BoolMsg, TypeHashMode};
-use flowactor_bridge::control::{ChunkSource, ControlSettings, PolicyError, TimedChunk};
-use flowactor_bridge::observation::Observation;
+use flowactor_bridge::control::ControlSettings;
 use flowactor_bridge::replay::ReplaySettings;
 use flowactor_bridge::run::{RunReport, RunSettings};
 use flowactor_bridge::transport::robot_io::ENABLE_TOPIC;
@@ -34,7 +33,7 @@ use flowactor_runtime::policy::Engine;
 
 use crate::policy::{AdapterOptions, ArtifactPolicy};
 use crate::sim::eval::{Driver, EvalSettings, TaskEval, evaluate};
-use crate::sim::{quantile, sim_python, with_camera_size};
+use crate::sim::{sim_python, with_camera_size};
 
 /// The committed artifact and episode, relative to the repository root.
 pub const ARTIFACT: &str = "assets/sim/compact-128";
@@ -45,30 +44,8 @@ pub const EPISODE: &str = "assets/sim/episode.zarr";
 pub struct LoopReport {
     pub frames_replayed: u64,
     pub run: RunReport,
-    /// Policy step times (ms), observation to chunk.
-    pub step_ms: Vec<f64>,
     /// One result per task, when the simulator was there.
     pub closed_loop: Option<Vec<TaskEval>>,
-}
-
-/// The artifact behind the bridge's `ChunkSource`, timing each step.
-struct Timed {
-    inner: ArtifactPolicy,
-    times: Arc<Mutex<Vec<f64>>>,
-}
-
-impl ChunkSource for Timed {
-    fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
-        let t = Instant::now();
-        let out = self.inner.step(obs);
-        if let Ok(mut v) = self.times.lock() {
-            // Capacity is reserved up front: no allocation in the policy thread's loop.
-            if v.len() < v.capacity() {
-                v.push(t.elapsed().as_secs_f64() * 1e3);
-            }
-        }
-        out
-    }
 }
 
 /// Runs both parts from the repository `root`, printing as it goes.
@@ -102,10 +79,8 @@ pub fn run(root: &Path) -> Result<LoopReport> {
     let text = crate::sim::instruction("transfer_cube")?;
     let options =
         AdapterOptions { engine: Engine::Native, threads: 0, seed: 0, chunk_step, pin_workers: false, kernel: None };
-    let inner = ArtifactPolicy::open(&artifact, &bridge_robot, text, options)?;
-    let history_len = inner.nhist();
-    let times = Arc::new(Mutex::new(Vec::with_capacity(4096)));
-    let policy = Timed { inner, times: times.clone() };
+    let policy = ArtifactPolicy::open(&artifact, &bridge_robot, text, options)?;
+    let history_len = policy.nhist();
 
     let done = Arc::new(AtomicBool::new(false));
     let hash = TypeHashMode::Humble;
@@ -157,7 +132,6 @@ pub fn run(root: &Path) -> Result<LoopReport> {
     operator.join().map_err(|_| anyhow!("the operator thread panicked"))??;
     report.run = run?;
     report.frames_replayed = replayed?.frames;
-    report.step_ms = times.lock().map_err(|_| anyhow!("timing lock poisoned"))?.clone();
     let r = &report.run;
     println!(
         "   replayed {} frames ({seconds:.1} s at {fps} fps) of {}; the bridge ran {} ticks at 50 Hz, sent {} arm commands \
@@ -167,8 +141,8 @@ pub fn run(root: &Path) -> Result<LoopReport> {
     println!(
         "   policy `{ARTIFACT}` on the native plan: {} steps, median {:.1} ms, p99 {:.1} ms; {} chunks accepted, {} refused, {} policy errors",
         r.policy_steps,
-        quantile(&report.step_ms, 0.5),
-        quantile(&report.step_ms, 0.99),
+        r.policy_step.p50_ms,
+        r.policy_step.p99_ms,
         r.chunks_accepted,
         r.chunks_refused,
         r.policy_errors

@@ -52,7 +52,6 @@ fn demo_library_report_is_consistent() {
     assert_eq!(l.frames_replayed, 401);
     assert!(l.run.policy_steps >= 20 && l.run.policy_errors == 0, "{:?}", l.run);
     assert!(l.run.commands >= 2 * 300, "{:?}", l.run);
-    assert_eq!(l.step_ms.len() as u64, l.run.policy_steps);
     // The run's own histograms saw every step and every tick.
     assert_eq!(l.run.policy_step.count, l.run.policy_steps, "{:?}", l.run);
     assert_eq!(l.run.tick_lateness.count, l.run.ticks, "{:?}", l.run);

@@ -85,8 +85,6 @@ pub struct WorkerStats {
     /// Why the latest failed step failed (the policy thread only tries the lock: a reader
     /// holding it costs one update, never a wait).
     pub last_error: std::sync::Mutex<Option<PolicyError>>,
-    /// Duration of the last step (nanoseconds).
-    pub last_step_ns: AtomicU64,
     /// Durations of the successful steps, from taking the inputs to the chunk.
     pub step_time: super::LatencyHistogram,
 }
@@ -165,7 +163,6 @@ impl PolicyWorker {
                     Some(Ok(chunk)) => {
                         stats2.steps.fetch_add(1, Ordering::Relaxed);
                         let took = started.elapsed();
-                        stats2.last_step_ns.store(took.as_nanos() as u64, Ordering::Relaxed);
                         stats2.step_time.record(took);
                         chunks.put(Box::new(chunk));
                         let rest = settings.min_period.saturating_sub(started.elapsed());
