@@ -19,7 +19,7 @@ use burn::tensor::ops::{AvgPoolOptions, ConvOptions};
 use super::vars::{Init, Vars};
 use crate::import::ImportError;
 
-const BN_EPS: f64 = 1e-5;
+pub(crate) const BN_EPS: f64 = 1e-5;
 
 /// A bias-free convolution with frozen weights.
 #[derive(Module, Debug)]

@@ -8,7 +8,7 @@ use burn::tensor::Tensor;
 
 use super::ExportError;
 use super::graph::{Graph, attr_float, attr_int, attr_ints};
-use crate::model::clip_rn50::{Bottleneck, FrozenBatchNorm, FrozenConv, ModifiedResNet};
+use crate::model::clip_rn50::{BN_EPS, Bottleneck, FrozenBatchNorm, FrozenConv, ModifiedResNet};
 use crate::model::compact::CompactBackbone;
 use crate::model::fpn::{Conv, FeaturePyramid};
 use crate::model::head::Mlp;
@@ -276,7 +276,7 @@ fn conv_bn(g: &mut Graph, name: &str, conv: &FrozenConv, bn: &FrozenBatchNorm, x
     let mut wf = vec![0.0f32; w.len()];
     let mut bf = vec![0.0f32; c_out];
     for o in 0..c_out {
-        let s = f64::from(gamma[o]) / (f64::from(var[o]) + 1e-5).sqrt();
+        let s = f64::from(gamma[o]) / (f64::from(var[o]) + BN_EPS).sqrt();
         for i in 0..per {
             wf[o * per + i] = (f64::from(w[o * per + i]) * s) as f32;
         }

@@ -13,7 +13,7 @@ use tract_onnx::pb::{
 pub const OPSET: i64 = 17;
 const IR_VERSION: i64 = 8;
 
-const FLOAT: i32 = pb::tensor_proto::DataType::Float as i32;
+pub(crate) const FLOAT: i32 = pb::tensor_proto::DataType::Float as i32;
 const INT64: i32 = pb::tensor_proto::DataType::Int64 as i32;
 
 /// A graph under construction.

@@ -38,6 +38,9 @@ use crate::model::{FlowMatchActor, ModelError, read};
 use emit::{Ctx, Rope, attention_module, keys_values, linear, mlp, values};
 use graph::Graph;
 
+/// The denoiser graph's outer scope: it prefixes every name there and is no module of the model.
+pub(crate) const DENOISER_SCOPE: &str = "denoiser";
+
 /// Why an export failed.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -291,7 +294,7 @@ fn trace_denoiser(model: &FlowMatchActor, cfg: &PolicyConfig, text_tokens: usize
     let index_embedding = read(head.time_index_embedding(&device))?;
     let g = &mut t.graph;
 
-    let (velocity, open) = g.scoped("denoiser", |g| -> Result<_, ExportError> {
+    let (velocity, open) = g.scoped(DENOISER_SCOPE, |g| -> Result<_, ExportError> {
         // World positions of the trajectory, for the rotary encoding.
         let xyz = g.slice(&x_t, 3, 0, 3);
         let one = g.scalar(1.0);

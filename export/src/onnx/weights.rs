@@ -21,19 +21,17 @@ use flowactor_runtime::config::PolicyConfig;
 use prost::Message;
 use tract_onnx::pb;
 
-use super::ExportError;
+use super::graph::FLOAT;
+use super::{DENOISER_SCOPE, ExportError};
+use crate::model::clip_rn50::BN_EPS;
 
 /// A tensor read from a graph: its shape and f32 values.
 type Tensor = (Vec<usize>, Vec<f32>);
 use crate::import::Checkpoint;
 use crate::model::FlowMatchActor;
 
-/// The denoiser graph's outer scope, which is not a module of the model.
-const DENOISER_SCOPE: &str = "denoiser/";
 /// Leaves the tracer computes from the configuration, not parameters.
 const DERIVED: [&str; 4] = ["frequencies", "time_index_embedding", "workspace_min", "workspace_half_span"];
-/// `onnx.TensorProto.DataType.FLOAT`.
-const FLOAT: i32 = 1;
 
 fn bad(artifact: &Artifact, reason: String) -> ExportError {
     ExportError::Manifest(format!("{}: the artifact's weights: {reason}", artifact.dir.display()))
@@ -89,8 +87,9 @@ pub fn policy_differences(trained: &PolicyConfig, wanted: &PolicyConfig) -> Vec<
 /// the manifest holds, excepted).
 pub fn checkpoint_from_artifact(artifact: &Artifact) -> Result<Checkpoint, ExportError> {
     let mut tensors: BTreeMap<String, Tensor> = BTreeMap::new();
+    let denoiser_scope = format!("{DENOISER_SCOPE}/");
     for (file, bytes, scope) in
-        [("encoder.onnx", &artifact.encoder, ""), ("denoiser.onnx", &artifact.denoiser, DENOISER_SCOPE)]
+        [("encoder.onnx", &artifact.encoder, ""), ("denoiser.onnx", &artifact.denoiser, denoiser_scope.as_str())]
     {
         let model = pb::ModelProto::decode(bytes.as_slice()).map_err(|e| bad(artifact, format!("{file}: {e}")))?;
         let graph = model.graph.ok_or_else(|| bad(artifact, format!("{file} has no graph")))?;
@@ -146,8 +145,8 @@ pub fn checkpoint_from_artifact(artifact: &Artifact) -> Result<Checkpoint, Expor
                 checkpoint.insert_f32(format!("{bn}.weight"), vec![c], vec![1.0; c]);
                 checkpoint.insert_f32(format!("{bn}.bias"), vec![c], values);
                 checkpoint.insert_f32(format!("{bn}.running_mean"), vec![c], vec![0.0; c]);
-                // The fold computes 1 / sqrt(var + 1e-5) in f64: exactly 1 here.
-                checkpoint.insert_f32(format!("{bn}.running_var"), vec![c], vec![(1.0f64 - 1e-5) as f32; c]);
+                // The fold computes 1 / sqrt(var + eps) in f64: 1 to within f32 rounding here.
+                checkpoint.insert_f32(format!("{bn}.running_var"), vec![c], vec![(1.0 - BN_EPS) as f32; c]);
             }
             _ => checkpoint.insert_f32(key, shape, values),
         }
