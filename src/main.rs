@@ -144,6 +144,10 @@ enum Command {
         /// The drift's correlation time (seconds).
         #[arg(long, default_value_t = 1.0)]
         noise_correlation_s: f64,
+        /// Keep the drift on through grasps and releases, so the hands close off the objects'
+        /// centres and the rest of each demonstration makes up for it (default: quiet there).
+        #[arg(long)]
+        noise_through_grasps: bool,
     },
     /// Closed-loop evaluation of a model artifact (or an oracle) in the simulated ALOHA (lockstep).
     Eval {
@@ -204,6 +208,9 @@ struct ExecutionArgs {
     /// Time between the policy's trajectory steps (training's trajectory_interval / fps).
     #[arg(long)]
     chunk_step_ms: Option<f64>,
+    /// Schedule the chunk's poses this many times faster than training's step (1: as trained).
+    #[arg(long)]
+    pace: Option<f64>,
     /// How long a new chunk takes to blend in.
     #[arg(long)]
     blend_ms: Option<f64>,
@@ -235,6 +242,9 @@ impl ExecutionArgs {
         let mut spec = *spec;
         if let Some(v) = self.chunk_step_ms {
             spec.chunk_step_ms = v;
+        }
+        if let Some(v) = self.pace {
+            spec.pace = v;
         }
         if let Some(v) = self.blend_ms {
             spec.blend_ms = v;
@@ -437,6 +447,7 @@ fn main() -> ExitCode {
             noise_mm,
             noise_deg,
             noise_correlation_s,
+            noise_through_grasps,
         } => (|| {
             let noise = (noise_mm != 0.0 || noise_deg != 0.0)
                 .then(|| {
@@ -445,8 +456,12 @@ fn main() -> ExitCode {
                         noise_deg.to_radians(),
                         noise_correlation_s,
                     )
+                    .map(|n| flowactor::sim::expert::ToolNoise { through_grasps: noise_through_grasps, ..n })
                 })
                 .transpose()?;
+            if noise_through_grasps && noise.is_none() {
+                anyhow::bail!("--noise-through-grasps needs a drift to keep on: set --noise-mm or --noise-deg");
+            }
             let robot = flowactor::robot::load_robot(&sim.robot, &Endpoints::default())?;
             flowactor::sim::demos::record_demos(&flowactor::sim::demos::DemoSettings {
                 root: sim.root,

@@ -68,8 +68,9 @@ pub fn artifact_manifest(dir: &Path) -> anyhow::Result<Manifest> {
         .manifest)
 }
 
-/// The chunk step and the controller's choices that an artifact's `execution` stands for (the
-/// IK seed and the velocity limit are the controller's own defaults).
+/// The scheduled chunk step (training's, over the pace) and the controller's choices that an
+/// artifact's `execution` stands for (the IK seed and the velocity limit are the controller's own
+/// defaults).
 pub fn execution_choices(spec: &ExecutionSpec) -> (Nanos, ExecutionChoices) {
     let mut choices = ExecutionChoices::basic(ms_to_nanos(spec.blend_ms));
     choices.ik_continuity = spec.ik_continuity;
@@ -79,7 +80,7 @@ pub fn execution_choices(spec: &ExecutionSpec) -> (Nanos, ExecutionChoices) {
         GripperSpec::Continuous => GripperRule::Continuous,
         GripperSpec::Threshold { close_below, open_above } => GripperRule::Threshold { close_below, open_above },
     };
-    (ms_to_nanos(spec.chunk_step_ms), choices)
+    (ms_to_nanos(spec.chunk_step_ms / spec.pace), choices)
 }
 
 /// The (text_tokens, dim) features of `instruction`: from the `file` the user gives, else the
@@ -356,5 +357,21 @@ impl ChunkSource for ArtifactPolicy {
                 .map_err(|_| PolicyError::new(format_args!("trajectory longer than {MAX_HORIZON} steps")))?;
         }
         Ok(TimedChunk { observation_time: obs.time, step: self.chunk_step, hands: self.nhand, actions })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The pace shortens the scheduled step and nothing else: 100 ms at 1.25 is 80 ms.
+    #[test]
+    fn the_pace_divides_the_chunk_step() {
+        let trained = ExecutionSpec { chunk_step_ms: 100.0, ..ExecutionSpec::default() };
+        let (step, choices) = execution_choices(&trained);
+        assert_eq!(step, ms_to_nanos(100.0));
+        let (faster, same) = execution_choices(&ExecutionSpec { pace: 1.25, ..trained });
+        assert_eq!(faster, ms_to_nanos(80.0));
+        assert_eq!(same, choices);
     }
 }

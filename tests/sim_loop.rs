@@ -72,8 +72,9 @@ fn insertion_expert_through_the_bridge() {
 
 /// A noisy expert (DART-style demonstrations) is pushed off its plan during the moves, is back on
 /// it for the grasp, and still does the task; its intended joints are the noiseless plan's.
-#[test]
-fn a_noisy_expert_leaves_its_plan_between_grasps_and_still_transfers_the_cube() {
+/// Seed 2002's transfer-cube with a 10 mm / 3 degree drift: the right hand's largest distance from
+/// its plan while moving to the cube (ticks 1..100) and while grasping it (125..150), and success.
+fn noisy_transfer_cube(through_grasps: bool) -> (f64, f64, bool) {
     use flowactor::sim::expert::ToolNoise;
     use flowactor_bridge::kinematics::ArmKinematics;
     let robot = sim_robot();
@@ -81,7 +82,7 @@ fn a_noisy_expert_leaves_its_plan_between_grasps_and_still_transfers_the_cube() 
     let mut link = SimLink::start(&root(), &robot, "transfer_cube", 1_000_000).unwrap();
     let seed = 2002;
     let mut line = link.reset(seed).unwrap();
-    let noise = ToolNoise::new(0.010, 3f64.to_radians(), 1.0).unwrap();
+    let noise = ToolNoise { through_grasps, ..ToolNoise::new(0.010, 3f64.to_radians(), 1.0).unwrap() };
     let mut expert = ScriptedExpert::new(link.robot(), "transfer_cube", &line).unwrap().with_noise(noise, seed);
     let mut success = false;
     let mut off = Vec::new();
@@ -97,11 +98,33 @@ fn a_noisy_expert_leaves_its_plan_between_grasps_and_still_transfers_the_cube() 
     let most = |r: std::ops::Range<usize>| off[r].iter().copied().fold(0.0, f64::max);
     // Ticks 1..100: the move above the cube; 125..150: the right hand's grasp (expert.rs).
     let (moving, grasping) = (most(0..100), most(124..150));
-    println!("right hand off its plan: at most {:.1} mm moving, {:.2} mm grasping", moving * 1e3, grasping * 1e3);
+    println!(
+        "through grasps {through_grasps}: right hand off its plan by at most {:.1} mm moving, {:.2} mm grasping; \
+         highest reward {:?}",
+        moving * 1e3,
+        grasping * 1e3,
+        line.highest_reward()
+    );
+    (moving, grasping, success)
+}
+
+#[test]
+fn a_noisy_expert_leaves_its_plan_between_grasps_and_still_transfers_the_cube() {
+    let (moving, grasping, success) = noisy_transfer_cube(false);
     assert!(moving > 0.004, "the noise never moved the hand off its plan: {moving} m");
     assert!(grasping < 0.001, "the hand is off its plan while grasping: {grasping} m");
-    assert!(success, "the noisy expert failed seed {seed} (highest reward {:?})", line.highest_reward());
+    assert!(success, "the noisy expert failed seed 2002");
+    use flowactor::sim::expert::ToolNoise;
     assert!(ToolNoise::new(-1.0, 0.0, 1.0).is_err() && ToolNoise::new(0.01, 0.0, 0.0).is_err());
+}
+
+/// Through the grasps, the hand closes off the cube's centre (as a policy's does) and the expert's
+/// handover, planned from where the cube then is, still transfers it.
+#[test]
+fn a_noisy_expert_through_the_grasps_closes_off_centre_and_still_transfers_the_cube() {
+    let (_, grasping, success) = noisy_transfer_cube(true);
+    assert!(grasping > 0.002, "the hand kept to its plan while grasping: {grasping} m");
+    assert!(success, "the expert with noise through the grasps failed seed 2002");
 }
 
 #[test]

@@ -92,6 +92,11 @@ enum Command {
         /// (recorded into the manifest, which `flowactor run` and `eval` execute by).
         #[arg(long, default_value_t = 100.0)]
         chunk_step_ms: f64,
+        /// Schedule the chunk's poses this many times faster than the trajectory step (1: as
+        /// trained). 1.176 (85 ms for a 100 ms step) measured best for the compact sim policy
+        /// (docs/BENCHMARKS.md).
+        #[arg(long, default_value_t = 1.0)]
+        pace: f64,
         /// How long a new chunk takes to blend in.
         #[arg(long, default_value_t = 100.0)]
         blend_ms: f64,
@@ -186,6 +191,7 @@ fn run(cli: Cli) -> Result<()> {
             ensemble,
             gripper,
             ik_continuity,
+            pace,
         } => {
             let cfg: PolicyConfig = load(&config)?;
             let bank = match &instructions {
@@ -202,7 +208,7 @@ fn run(cli: Cli) -> Result<()> {
                 },
                 (None, None) => flowactor_export::language::FALLBACK_TOKENS,
             };
-            let execution = ExecutionSpec { chunk_step_ms, blend_ms, ensemble, gripper, ik_continuity };
+            let execution = ExecutionSpec { chunk_step_ms, blend_ms, ensemble, gripper, ik_continuity, pace };
             execution.validate().map_err(|(key, reason)| anyhow::anyhow!("--{}: {reason}", key.replace('_', "-")))?;
             // A training checkpoint folder holds its weights as model.bpk.
             let record = if checkpoint.is_dir() { checkpoint.join("model.bpk") } else { checkpoint.clone() };

@@ -228,4 +228,18 @@ fn the_manifest_carries_its_execution_and_refuses_one_out_of_range() {
         std::fs::write(d.join("manifest.toml"), m.replace("ik_continuity = 0.0", "ik_continuity = -1.0")).unwrap();
     });
     assert!(msg.contains("execution.ik_continuity"), "{msg}");
+    let msg = broken("artifact-pace", |d| {
+        let m = std::fs::read_to_string(d.join("manifest.toml")).unwrap();
+        assert!(m.contains("pace = 1.0"), "{m}");
+        std::fs::write(d.join("manifest.toml"), m.replace("pace = 1.0", "pace = 3.0")).unwrap();
+    });
+    assert!(msg.contains("execution.pace") && msg.contains("0.5..=2"), "{msg}");
+    // A manifest from before `pace` plays the chunk as trained.
+    let dir = temp("artifact-no-pace");
+    compact_artifact(&dir);
+    let m = std::fs::read_to_string(dir.join("manifest.toml")).unwrap();
+    std::fs::write(dir.join("manifest.toml"), m.replace("pace = 1.0\n", "")).unwrap();
+    let m = flowactor_runtime::artifact::Artifact::open(&dir).unwrap().manifest;
+    assert_eq!(m.execution.pace, 1.0);
+    std::fs::remove_dir_all(&dir).ok();
 }

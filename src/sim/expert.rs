@@ -128,8 +128,10 @@ trait Expert {
     }
     fn plan(&self, t: u32) -> [(Vector3<f64>, UnitQuaternion<f64>, f64); 2];
     /// How much of the tool noise `arm` takes at tick `t` (0 to 1): none where the task needs
-    /// the plan's precision, so that noisy demonstrations still succeed.
-    fn noise_envelope(&self, arm: usize, t: u32) -> f64;
+    /// the plan's precision, so that noisy demonstrations still succeed. With `grasps` false the
+    /// grasps and releases take the noise too (the hand closes off the object's centre, which
+    /// what follows must then make up for); the task's own quiet stays.
+    fn noise_envelope(&self, arm: usize, t: u32, grasps: bool) -> f64;
 }
 
 /// Ticks of full quiet on each side of a grasp or release, and of the ramp beyond them.
@@ -137,9 +139,16 @@ const NOISE_QUIET: u32 = 10;
 const NOISE_RAMP: u32 = 25;
 
 /// 0 from [`NOISE_QUIET`] ticks before each segment of `w` that opens or closes the gripper until
-/// as long after it, rising linearly to 1 over [`NOISE_RAMP`] ticks on both sides.
-fn grasp_envelope(w: &[Waypoint], t: u32) -> f64 {
-    w.windows(2).filter(|p| (p[0].open - p[1].open).abs() > 1e-9).map(|p| quiet(p[0].t, p[1].t, t)).fold(1.0, f64::min)
+/// as long after it, rising linearly to 1 over [`NOISE_RAMP`] ticks on both sides. Without
+/// `grasps` (quiet grasps) only the first segment, the move out of the start pose, stays quiet:
+/// the start pose is near the wrist singularity, where a drifted target flips the wrist's IK
+/// branch and the velocity limit then holds the arm back by centimetres.
+fn grasp_envelope(w: &[Waypoint], t: u32, grasps: bool) -> f64 {
+    w.windows(2)
+        .enumerate()
+        .filter(|(i, p)| (grasps || *i == 0) && (p[0].open - p[1].open).abs() > 1e-9)
+        .map(|(_, p)| quiet(p[0].t, p[1].t, t))
+        .fold(1.0, f64::min)
 }
 
 /// The envelope of quiet from tick `from` to tick `to`: 0 inside, ramps beside.
@@ -222,11 +231,11 @@ impl Expert for TransferCube {
 
     /// Quiet around the grasps and releases, and for the right hand from the left's plan (made
     /// from where the cube is then) until its release: the cube must stay where it was seen.
-    fn noise_envelope(&self, arm: usize, t: u32) -> f64 {
+    fn noise_envelope(&self, arm: usize, t: u32, grasps: bool) -> f64 {
         if arm == 0 {
-            grasp_envelope(&self.left, t)
+            grasp_envelope(&self.left, t, grasps)
         } else {
-            grasp_envelope(&self.right, t).min(quiet(Self::HANDOVER_PLAN, Self::RELEASE, t))
+            grasp_envelope(&self.right, t, grasps).min(quiet(Self::HANDOVER_PLAN, Self::RELEASE, t))
         }
     }
 }
@@ -316,9 +325,9 @@ impl Expert for Insertion {
     }
 
     /// Quiet around the grasps and from the servo on: the peg goes in within millimetres.
-    fn noise_envelope(&self, arm: usize, t: u32) -> f64 {
+    fn noise_envelope(&self, arm: usize, t: u32, grasps: bool) -> f64 {
         let servo = ramp(Self::SERVO_FROM.saturating_sub(t));
-        grasp_envelope(if arm == 0 { &self.left } else { &self.right }, t).min(servo)
+        grasp_envelope(if arm == 0 { &self.left } else { &self.right }, t, grasps).min(servo)
     }
 }
 
@@ -360,10 +369,15 @@ pub struct ToolNoise {
     /// Correlation time (seconds): the offset drifts (Ornstein-Uhlenbeck) instead of jittering
     /// per tick, which position control would only filter out.
     pub correlation_s: f64,
+    /// Keep the noise on through grasps and releases. Off, the hands close exactly where the
+    /// plan says; on, they close off the object's centre and the demonstration shows how the rest
+    /// of the task makes up for a grasp the policy's own errors will also put off centre.
+    pub through_grasps: bool,
 }
 
 impl ToolNoise {
-    /// Refuses what is not a finite, non-negative size or a positive correlation time.
+    /// Quiet at grasps and releases; refuses what is not a finite, non-negative size or a positive
+    /// correlation time.
     pub fn new(position_rms: f64, rotation_rms: f64, correlation_s: f64) -> Result<Self> {
         if !(position_rms.is_finite() && position_rms >= 0.0 && rotation_rms.is_finite() && rotation_rms >= 0.0) {
             bail!("tool noise must be finite and not negative (got {position_rms} m, {rotation_rms} rad)");
@@ -371,7 +385,7 @@ impl ToolNoise {
         if !(correlation_s.is_finite() && correlation_s > 0.0) {
             bail!("tool noise correlation time must be positive (got {correlation_s} s)");
         }
-        Ok(Self { position_rms, rotation_rms, correlation_s })
+        Ok(Self { position_rms, rotation_rms, correlation_s, through_grasps: false })
     }
 }
 
@@ -480,7 +494,7 @@ impl ScriptedExpert {
                     clean[arm] = sol.joints;
                 }
                 let (dp, dr) = drift.step(arm);
-                let e = self.plan.noise_envelope(arm, t);
+                let e = self.plan.noise_envelope(arm, t, !drift.config.through_grasps);
                 pos += dp * e;
                 rot = UnitQuaternion::from_scaled_axis(dr.scaled_axis() * e) * rot;
             }
@@ -516,6 +530,30 @@ mod tests {
     #![allow(clippy::unwrap_used)]
 
     use super::*;
+
+    /// Quiet grasps silence the noise from NOISE_QUIET ticks before a grasp until as long after,
+    /// ramping back beside; noise through the grasps leaves it on everywhere.
+    #[test]
+    fn grasps_are_quiet_unless_the_noise_goes_through_them() {
+        let p = Vector3::new(0.1, 0.5, 0.1);
+        let r = UnitQuaternion::identity();
+        // Open until tick 150, closed from 175: the grasp is the segment 150..175.
+        let w = [wp(0, p, r, 1.0), wp(150, p, r, 1.0), wp(175, p, r, 0.0), wp(300, p, r, 0.0)];
+        for t in [140, 150, 160, 175, 185] {
+            assert_eq!(grasp_envelope(&w, t, true), 0.0, "tick {t}");
+        }
+        assert_eq!(grasp_envelope(&w, 100, true), 1.0);
+        let ramping = grasp_envelope(&w, 200, true);
+        assert!(ramping > 0.0 && ramping < 1.0, "tick 200: {ramping}");
+        for t in [140, 160, 185, 200, 300] {
+            assert_eq!(grasp_envelope(&w, t, false), 1.0, "tick {t}");
+        }
+        // The move out of the start pose (here opening, 0..90) stays quiet either way.
+        let start = [wp(0, p, r, 0.0), wp(90, p, r, 1.0), wp(150, p, r, 1.0), wp(175, p, r, 0.0)];
+        assert_eq!(grasp_envelope(&start, 50, false), 0.0);
+        assert_eq!(grasp_envelope(&start, 160, false), 1.0);
+        assert_eq!(grasp_envelope(&start, 160, true), 0.0);
+    }
 
     /// The move out of the start pose down to a grasp keeps the wrist on its branch: forearm_roll
     /// and wrist_rotate near 0 on every tick, and no step the safety layer would slow.

@@ -157,7 +157,21 @@ pub struct ExecutionSpec {
     /// against the pose error (0: the exact solution; manifests without it read 0).
     #[serde(default)]
     pub ik_continuity: f64,
+    /// How many times faster than training's step the chunk's poses are scheduled: each step is
+    /// `chunk_step_ms / pace` apart (1: as trained; manifests without it read 1). A policy that
+    /// imitates a time-limited task with its small lags and corrections finishes later than the
+    /// expert it learned from; played a little faster it finishes in time.
+    #[serde(default = "unit_pace")]
+    pub pace: f64,
 }
+
+/// As trained.
+fn unit_pace() -> f64 {
+    1.0
+}
+
+/// The `pace` range: beyond it the schedule no longer resembles the motion the policy learned.
+pub const PACE_RANGE: std::ops::RangeInclusive<f64> = 0.5..=2.0;
 
 /// What the gripper is commanded from the predicted openness.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -199,6 +213,7 @@ impl Default for ExecutionSpec {
             ensemble: 4,
             gripper: GripperSpec::Continuous,
             ik_continuity: 0.0,
+            pace: 1.0,
         }
     }
 }
@@ -214,6 +229,12 @@ impl ExecutionSpec {
         }
         if !(self.ik_continuity.is_finite() && self.ik_continuity >= 0.0) {
             return Err(("ik_continuity", format!("{} is not a weight of zero or more", self.ik_continuity)));
+        }
+        if !(self.pace.is_finite() && PACE_RANGE.contains(&self.pace)) {
+            return Err((
+                "pace",
+                format!("{} is not a speed-up in {}..={}", self.pace, PACE_RANGE.start(), PACE_RANGE.end()),
+            ));
         }
         if !(1..=MAX_ENSEMBLE).contains(&self.ensemble) {
             return Err(("ensemble", format!("{} is not 1..={MAX_ENSEMBLE}", self.ensemble)));
