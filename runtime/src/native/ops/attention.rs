@@ -367,18 +367,25 @@ unsafe fn pack_keys_scalar(k: *const f32, token: isize, dim: isize, lk: usize, h
     }
 }
 
-/// [`Tiles::pack_values`] one value at a time.
+/// [`Tiles::pack_values`] a row at a time where a value's dims are contiguous (a copy the
+/// compiler vectorises), else one value at a time.
 ///
 /// # Safety
 /// As [`Tiles::pack_values`].
 #[inline(always)]
 unsafe fn pack_values_scalar(v: *const f32, token: isize, dim: isize, lk: usize, hd: usize, vp: *mut f32, dvp: usize) {
     for j in 0..lk {
-        // SAFETY: the caller's ranges.
+        // SAFETY: the caller's ranges; with dim == 1 a value's hd dims are hd contiguous floats,
+        // and the packed row (dvp >= hd) does not overlap the source.
         unsafe {
             let row = vp.add(j * dvp);
-            for d in 0..hd {
-                *row.add(d) = *v.offset(j as isize * token + d as isize * dim);
+            let src = v.offset(j as isize * token);
+            if dim == 1 {
+                std::ptr::copy_nonoverlapping(src, row, hd);
+            } else {
+                for d in 0..hd {
+                    *row.add(d) = *src.offset(d as isize * dim);
+                }
             }
             std::ptr::write_bytes(row.add(hd), 0, dvp - hd);
         }
@@ -667,6 +674,37 @@ mod x86 {
     /// 4 rows x 16 keys in 8 ymm accumulators; 4 rows x 16 dims in 8.
     pub(super) struct Avx2;
 
+    /// [`Tiles::pack_keys`] by AVX2 gathers: eight keys of one dimension per instruction; the
+    /// last keys short of eight one at a time. Falls back to the scalar loop when the strides do
+    /// not fit the gather's 32-bit indices.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn pack_keys_256(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
+        let fits = |x: isize| i32::try_from(x).is_ok();
+        if !fits(token * 8) || !fits(dim * hd as isize) {
+            // SAFETY: forwarded.
+            return unsafe { pack_keys_scalar(k, token, dim, lk, hd, kt, ks) };
+        }
+        let t = token as i32;
+        let idx = _mm256_setr_epi32(0, t, 2 * t, 3 * t, 4 * t, 5 * t, 6 * t, 7 * t);
+        let whole = lk / 8 * 8;
+        for j0 in (0..whole).step_by(8) {
+            for d in 0..hd {
+                // SAFETY: keys j0..j0 + 8 lie below lk and dims below hd (the caller's ranges).
+                unsafe {
+                    let base = k.offset(j0 as isize * token + d as isize * dim);
+                    _mm256_storeu_ps(kt.add(d * ks + j0), _mm256_i32gather_ps::<4>(base, idx));
+                }
+            }
+        }
+        for j in whole..lk {
+            for d in 0..hd {
+                // SAFETY: the caller's ranges.
+                unsafe { *kt.add(d * ks + j) = *k.offset(j as isize * token + d as isize * dim) };
+            }
+        }
+    }
+
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     unsafe fn scores_256<const R: usize>(
@@ -731,6 +769,12 @@ mod x86 {
 
     impl Tiles for Avx2 {
         const J: usize = 16;
+
+        #[inline(always)]
+        unsafe fn pack_keys(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
+            // SAFETY: forwarded; only reached from `run_head`'s AVX2 copy, after detection.
+            unsafe { pack_keys_256(k, token, dim, lk, hd, kt, ks) }
+        }
 
         #[inline(always)]
         #[allow(clippy::too_many_arguments)]
