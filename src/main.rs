@@ -502,11 +502,14 @@ fn main() -> ExitCode {
                     let o = OracleSettings { kind, targets: oracle_targets, horizon: oracle_horizon };
                     // An oracle does not look at the images: small frames keep rendering cheap,
                     // unless a model beside it does (whose chunk timing the oracle's then takes).
+                    // At the trained pace: the shadow compares the model's poses step by step with
+                    // the expert's at training's step, and the oracle replays the expert at its own
+                    // speed; a manifest's faster pace only schedules the model's own execution.
                     let (size, spec) = match &shadow {
                         Some(m) => {
                             let m = flowactor::policy::artifact_manifest(m)?;
                             let [h, w] = m.image_size;
-                            ([u32::try_from(w)?, u32::try_from(h)?], m.execution)
+                            ([u32::try_from(w)?, u32::try_from(h)?], ExecutionSpec { pace: 1.0, ..m.execution })
                         }
                         None => (ORACLE_CAMERA_SIZE, ExecutionSpec::default()),
                     };
