@@ -128,10 +128,10 @@ trait Expert {
     }
     fn plan(&self, t: u32) -> [(Vector3<f64>, UnitQuaternion<f64>, f64); 2];
     /// How much of the tool noise `arm` takes at tick `t` (0 to 1): none where the task needs
-    /// the plan's precision, so that noisy demonstrations still succeed. With `grasps` false the
-    /// grasps and releases take the noise too (the hand closes off the object's centre, which
+    /// the plan's precision, so that noisy demonstrations still succeed. With `quiet_grasps` false
+    /// the grasps and releases take the noise too (the hand closes off the object's centre, which
     /// what follows must then make up for); the task's own quiet stays.
-    fn noise_envelope(&self, arm: usize, t: u32, grasps: bool) -> f64;
+    fn noise_envelope(&self, arm: usize, t: u32, quiet_grasps: bool) -> f64;
 }
 
 /// Ticks of full quiet on each side of a grasp or release, and of the ramp beyond them.
@@ -140,13 +140,13 @@ const NOISE_RAMP: u32 = 25;
 
 /// 0 from [`NOISE_QUIET`] ticks before each segment of `w` that opens or closes the gripper until
 /// as long after it, rising linearly to 1 over [`NOISE_RAMP`] ticks on both sides. Without
-/// `grasps` (quiet grasps) only the first segment, the move out of the start pose, stays quiet:
+/// `quiet_grasps` only the first segment, the move out of the start pose, stays quiet:
 /// the start pose is near the wrist singularity, where a drifted target flips the wrist's IK
 /// branch and the velocity limit then holds the arm back by centimetres.
-fn grasp_envelope(w: &[Waypoint], t: u32, grasps: bool) -> f64 {
+fn grasp_envelope(w: &[Waypoint], t: u32, quiet_grasps: bool) -> f64 {
     w.windows(2)
         .enumerate()
-        .filter(|(i, p)| (grasps || *i == 0) && (p[0].open - p[1].open).abs() > 1e-9)
+        .filter(|(i, p)| (quiet_grasps || *i == 0) && (p[0].open - p[1].open).abs() > 1e-9)
         .map(|(_, p)| quiet(p[0].t, p[1].t, t))
         .fold(1.0, f64::min)
 }
@@ -231,11 +231,11 @@ impl Expert for TransferCube {
 
     /// Quiet around the grasps and releases, and for the right hand from the left's plan (made
     /// from where the cube is then) until its release: the cube must stay where it was seen.
-    fn noise_envelope(&self, arm: usize, t: u32, grasps: bool) -> f64 {
+    fn noise_envelope(&self, arm: usize, t: u32, quiet_grasps: bool) -> f64 {
         if arm == 0 {
-            grasp_envelope(&self.left, t, grasps)
+            grasp_envelope(&self.left, t, quiet_grasps)
         } else {
-            grasp_envelope(&self.right, t, grasps).min(quiet(Self::HANDOVER_PLAN, Self::RELEASE, t))
+            grasp_envelope(&self.right, t, quiet_grasps).min(quiet(Self::HANDOVER_PLAN, Self::RELEASE, t))
         }
     }
 }
@@ -325,9 +325,9 @@ impl Expert for Insertion {
     }
 
     /// Quiet around the grasps and from the servo on: the peg goes in within millimetres.
-    fn noise_envelope(&self, arm: usize, t: u32, grasps: bool) -> f64 {
+    fn noise_envelope(&self, arm: usize, t: u32, quiet_grasps: bool) -> f64 {
         let servo = ramp(Self::SERVO_FROM.saturating_sub(t));
-        grasp_envelope(if arm == 0 { &self.left } else { &self.right }, t, grasps).min(servo)
+        grasp_envelope(if arm == 0 { &self.left } else { &self.right }, t, quiet_grasps).min(servo)
     }
 }
 

@@ -675,7 +675,7 @@ mod x86 {
     pub(super) struct Avx2;
 
     /// [`Tiles::pack_keys`] by AVX2 gathers: eight keys of one dimension per instruction; the
-    /// last keys short of eight one at a time. Falls back to the scalar loop when the strides do
+    /// last keys short of eight by the scalar loop. Falls back to the scalar loop when the strides do
     /// not fit the gather's 32-bit indices.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
@@ -697,12 +697,8 @@ mod x86 {
                 }
             }
         }
-        for j in whole..lk {
-            for d in 0..hd {
-                // SAFETY: the caller's ranges.
-                unsafe { *kt.add(d * ks + j) = *k.offset(j as isize * token + d as isize * dim) };
-            }
-        }
+        // SAFETY: the keys from `whole` on, inside the caller's ranges, packed at their columns.
+        unsafe { pack_keys_scalar(k.offset(whole as isize * token), token, dim, lk - whole, hd, kt.add(whole), ks) }
     }
 
     #[target_feature(enable = "avx2,fma")]
