@@ -148,6 +148,11 @@ enum Command {
         /// centres and the rest of each demonstration makes up for it (default: quiet there).
         #[arg(long)]
         noise_through_grasps: bool,
+        /// Insertion: how far past its seated depth the expert pushes the peg (millimetres, 0 to
+        /// 50). Deeper, and a policy that aims for the demonstrations' mean hand separation still
+        /// seats a peg held off centre.
+        #[arg(long, default_value_t = 10.0)]
+        press_mm: f64,
     },
     /// Closed-loop evaluation of a model artifact (or an oracle) in the simulated ALOHA (lockstep).
     Eval {
@@ -448,7 +453,11 @@ fn main() -> ExitCode {
             noise_deg,
             noise_correlation_s,
             noise_through_grasps,
+            press_mm,
         } => (|| {
+            if !(0.0..=50.0).contains(&press_mm) {
+                anyhow::bail!("--press-mm {press_mm}: the insertion expert presses 0 to 50 mm past the seat");
+            }
             let noise = (noise_mm != 0.0 || noise_deg != 0.0)
                 .then(|| {
                     flowactor::sim::expert::ToolNoise::new(
@@ -474,6 +483,7 @@ fn main() -> ExitCode {
                 out,
                 keep_failures,
                 noise,
+                insertion_press: press_mm / 1000.0,
             })
             .map(|_| ())
         })(),

@@ -227,6 +227,13 @@ fn the_replay_oracle_does_both_tasks_through_the_policy_path() {
         assert!(execution.contains("velocity-limited on"), "{execution}");
         assert!(!stdout.contains("the expert itself failed"), "{stdout}");
     }
+    // Each insertion ends with the peg at its seat: about 100 mm along the socket's axis from the
+    // socket's centre, on the axis within millimetres (the eval's diagnostic of where it ended).
+    for line in stdout.lines().filter(|l| l.starts_with("insertion seed ")) {
+        let at = line.split("peg in the socket's frame (").nth(1).and_then(|r| r.split(')').next()).unwrap();
+        let mm: Vec<f64> = at.trim_end_matches(" mm").split(", ").map(|v| v.parse().unwrap()).collect();
+        assert!((90.0..=115.0).contains(&mm[0]) && mm[1].hypot(mm[2]) <= 5.0, "{line}");
+    }
 }
 
 /// The committed policy beside the replay oracle: on the expert's own path, through the live

@@ -106,8 +106,9 @@ enum Command {
         #[arg(long, default_value_t = 8)]
         ensemble: usize,
         /// Gripper command: `continuous` (the openness as predicted) or `threshold` (closed below
-        /// 0.4, open above 0.6, with hysteresis).
-        #[arg(long, default_value = "continuous")]
+        /// 0.4, open above 0.6, with hysteresis). The threshold measured best for the learned
+        /// compact policy (docs/BENCHMARKS.md, "The gripper open or closed").
+        #[arg(long, default_value = "threshold")]
         gripper: GripperSpec,
         /// The controller's IK continuity (the weight of the joint distance from the warm start
         /// against the pose error; 0: the exact solution). 1e-3 measured best for the learned

@@ -52,6 +52,8 @@ pub struct DemoSettings {
     pub keep_failures: bool,
     /// Perturb the executed poses (None: the plan as it is).
     pub noise: Option<ToolNoise>,
+    /// Insertion: how far past the seated depth the expert pushes the peg (m).
+    pub insertion_press: f64,
 }
 
 /// One task's tally.
@@ -100,7 +102,7 @@ pub fn record_demos(s: &DemoSettings) -> Result<Vec<TaskDemos>> {
         let bar = progress(u64::from(s.episodes), task);
         let mut seed = s.first_seed;
         while tally.written < s.episodes && tally.attempts < s.max_attempts {
-            let (success, rows, stats) = episode(&mut link, task, seed, s.camera_every, &kin, s.noise)?;
+            let (success, rows, stats) = episode(&mut link, task, seed, s.camera_every, &kin, s.noise, s.insertion_press)?;
             tally.attempts += 1;
             tally.stats.ik_failures += stats.ik_failures;
             tally.stats.interventions += stats.interventions;
@@ -220,9 +222,10 @@ fn episode(
     camera_every: u32,
     kin: &[ArmKinematics],
     noise: Option<ToolNoise>,
+    insertion_press: f64,
 ) -> Result<(bool, Vec<Row>, ExpertStats)> {
     let mut line = link.reset(seed)?;
-    let mut expert = ScriptedExpert::new(link.robot(), task, &line)?;
+    let mut expert = ScriptedExpert::new(link.robot(), task, &line)?.with_insertion_press(insertion_press);
     if let Some(n) = noise {
         // Its own stream per episode, apart from the scene's seed.
         expert = expert.with_noise(n, seed ^ 0xD1B5_4A32_D192_ED03);

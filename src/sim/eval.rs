@@ -141,6 +141,8 @@ pub struct TaskEval {
     pub expert_failures: Vec<u64>,
     /// Oracle runs with a model beside them: how far its chunks are from the oracle's.
     pub shadow: Option<ShadowStats>,
+    /// Insertion's failed episodes: where the peg ended, in the socket's frame (m).
+    pub failed_pegs: Vec<[f64; 3]>,
 }
 
 /// An IK solution this far from its warm start in some joint (radians) counts as a jump.
@@ -177,6 +179,26 @@ impl TaskEval {
             1e3 * self.tracking_m.iter().copied().fold(0.0, f64::max),
             self.joint_lag_max,
         )
+    }
+
+    /// Where the failed insertions left the peg: the medians of its offsets in the socket's
+    /// frame, off the axis and along it (`None` without such failures).
+    pub fn failed_peg_summary(&self) -> Option<String> {
+        if self.failed_pegs.is_empty() {
+            return None;
+        }
+        let axis = |i: usize| self.failed_pegs.iter().map(|p| p[i]).collect::<Vec<f64>>();
+        let off: Vec<f64> = self.failed_pegs.iter().map(|p| p[1].hypot(p[2])).collect();
+        let abs = |v: Vec<f64>| v.into_iter().map(f64::abs).collect::<Vec<f64>>();
+        Some(format!(
+            "failures' peg in the socket's frame (x along its axis), median over {}: {:.0} mm along the axis, \
+             {:.0} mm off it (|y| {:.0}, |z| {:.0})",
+            self.failed_pegs.len(),
+            1e3 * quantile(&axis(0), 0.5),
+            1e3 * quantile(&off, 0.5),
+            1e3 * quantile(&abs(axis(1)), 0.5),
+            1e3 * quantile(&abs(axis(2)), 0.5),
+        ))
     }
 
     /// One line for people.
@@ -250,8 +272,15 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
             let seed = s.first_seed + u64::from(i);
             let mut strip = (i == 0 && s.strip_dir.is_some()).then(Strip::default);
             let shadow_from = r.shadow.as_ref().map_or(0, |s| s.position_m[1].len());
-            let (success, ticks, reward) = episode(&mut link, &mut policy, s, seed, &mut r, strip.as_mut())
-                .with_context(|| format!("{task}, seed {seed}"))?;
+            let Ending { success, ticks, reward, peg } =
+                episode(&mut link, &mut policy, s, seed, &mut r, strip.as_mut())
+                    .with_context(|| format!("{task}, seed {seed}"))?;
+            let peg_line = peg.map_or(String::new(), |p| {
+                format!("; peg in the socket's frame ({:+.0}, {:+.0}, {:+.0}) mm", 1e3 * p[0], 1e3 * p[1], 1e3 * p[2])
+            });
+            if let (Some(p), false) = (peg, success) {
+                r.failed_pegs.push(p);
+            }
             let beside = r.shadow.as_ref().map_or(String::new(), |sh| {
                 let e = &sh.position_m[1][shadow_from..];
                 let within = e.iter().filter(|&&x| x <= 0.01).count() as f64 / e.len().max(1) as f64;
@@ -263,7 +292,7 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
             });
             bar.suspend(|| {
                 println!(
-                    "{task} seed {seed}: {} after {ticks} ticks (highest reward {reward}){beside}",
+                    "{task} seed {seed}: {} after {ticks} ticks (highest reward {reward}){peg_line}{beside}",
                     if success { "success" } else { "failure" }
                 )
             });
@@ -289,6 +318,9 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
         if let Some(shadow) = &r.shadow {
             println!("{task}: {}", shadow.summary());
         }
+        if let Some(line) = r.failed_peg_summary() {
+            println!("{task}: {line}");
+        }
         if !r.expert_failures.is_empty() {
             println!("{task}: the expert itself failed on seeds {:?}", r.expert_failures);
         }
@@ -307,7 +339,7 @@ fn episode(
     seed: u64,
     r: &mut TaskEval,
     mut strip: Option<&mut Strip>,
-) -> Result<(bool, u32, u32)> {
+) -> Result<Ending> {
     let robot = link.robot().clone();
     // Staleness is in sim time here; the alignment of a camera tick's inputs is exact.
     let obs_settings = ObservationSettings::from_robot(&robot, ms_to_nanos(1.0), task_policy.nhist());
@@ -332,6 +364,7 @@ fn episode(
     let n_cams = robot.cameras.len().min(MAX_CAMERAS);
     let mut cams: [Option<Nanos>; MAX_CAMERAS] = [None; MAX_CAMERAS];
     let mut reward = 0;
+    let mut peg = None;
     for t in 0..EPISODE_TICKS {
         let now = link.now();
         let arms = link.arms()?;
@@ -393,9 +426,28 @@ fn episode(
         r.joint_lag_max = status.joint_lags.iter().take(commands.len()).fold(r.joint_lag_max, |m, &l| m.max(l));
         let line = link.advance(&commands, t + 1, (t + 1) % s.camera_every == 0)?;
         reward = line.highest_reward()?;
+        peg = peg_in_socket(&line);
         if line.success() {
-            return Ok((true, t + 1, reward));
+            return Ok(Ending { success: true, ticks: t + 1, reward, peg });
         }
     }
-    Ok((false, EPISODE_TICKS, reward))
+    Ok(Ending { success: false, ticks: EPISODE_TICKS, reward, peg })
+}
+
+/// How an episode ended.
+struct Ending {
+    success: bool,
+    ticks: u32,
+    reward: u32,
+    /// Insertion: the peg's centre in the socket's frame at the last tick (m).
+    peg: Option<[f64; 3]>,
+}
+
+/// The red peg's centre in the blue socket's frame (x along the socket's axis, the way the peg
+/// goes in): `None` when the episode line has no such objects (every task but insertion).
+fn peg_in_socket(line: &super::EpisodeLine) -> Option<[f64; 3]> {
+    let (p, s) = (line.pose("red_peg").ok()?, line.pose("blue_socket").ok()?);
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(s[3], s[4], s[5], s[6]));
+    let local = q.inverse() * nalgebra::Vector3::new(p[0] - s[0], p[1] - s[1], p[2] - s[2]);
+    Some([local.x, local.y, local.z])
 }

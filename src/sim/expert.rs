@@ -132,6 +132,8 @@ trait Expert {
     /// the grasps and releases take the noise too (the hand closes off the object's centre, which
     /// what follows must then make up for); the task's own quiet stays.
     fn noise_envelope(&self, arm: usize, t: u32, quiet_grasps: bool) -> f64;
+    /// Insertion: push the peg this far past its seated depth (m). Other tasks ignore it.
+    fn set_press(&mut self, _press: f64) {}
 }
 
 /// Ticks of full quiet on each side of a grasp or release, and of the ramp beyond them.
@@ -248,6 +250,8 @@ struct Insertion {
     grip: Option<(Vector3<f64>, f64)>,
     lateral: Vector3<f64>,
     servo_target: Option<Vector3<f64>>,
+    /// The peg centre's final distance from the socket's along its axis (m).
+    final_depth: f64,
 }
 
 impl Insertion {
@@ -255,7 +259,11 @@ impl Insertion {
     const BLEND: u32 = 30;
     const PUSH: u32 = 100;
     const GAIN: f64 = 0.05;
-    const FINAL_DEPTH: f64 = 0.09;
+    /// The peg centre's distance from the socket's along its axis when the peg touches the
+    /// socket's pin, the task's success (measured on the replay oracle: about 100 mm).
+    pub(crate) const SEATED_DEPTH: f64 = 0.10;
+    /// How far past the seat the expert pushes by default (m).
+    pub(crate) const PRESS: f64 = 0.01;
 
     fn new(line: &EpisodeLine, start: [Waypoint; 2]) -> Result<Self> {
         let (p, _) = pose_of(line, "red_peg")?;
@@ -286,7 +294,14 @@ impl Insertion {
             r(240, meet + Vector3::new(0.12, 0.0, 0.02), 0.0),
             r(400, meet + Vector3::new(0.12, 0.0, 0.02), 0.0),
         ];
-        Ok(Self { left, right, grip: None, lateral: Vector3::zeros(), servo_target: None })
+        Ok(Self {
+            left,
+            right,
+            grip: None,
+            lateral: Vector3::zeros(),
+            servo_target: None,
+            final_depth: Self::SEATED_DEPTH - Self::PRESS,
+        })
     }
 }
 
@@ -302,7 +317,7 @@ impl Expert for Insertion {
         let (grip, depth0) =
             *self.grip.get_or_insert_with(|| (interpolate(&self.right, t).0 - peg, (peg - socket).dot(&axis)));
         let s = (f64::from(t - Self::SERVO_FROM) / f64::from(Self::PUSH)).min(1.0);
-        let want = socket + axis * (depth0 + s * (Self::FINAL_DEPTH - depth0));
+        let want = socket + axis * (depth0 + s * (self.final_depth - depth0));
         if t >= Self::SERVO_FROM + Self::BLEND {
             let err = want - peg;
             self.lateral += (err - axis * err.dot(&axis)) * Self::GAIN;
@@ -328,6 +343,10 @@ impl Expert for Insertion {
     fn noise_envelope(&self, arm: usize, t: u32, quiet_grasps: bool) -> f64 {
         let servo = ramp(Self::SERVO_FROM.saturating_sub(t));
         grasp_envelope(if arm == 0 { &self.left } else { &self.right }, t, quiet_grasps).min(servo)
+    }
+
+    fn set_press(&mut self, press: f64) {
+        self.final_depth = Self::SEATED_DEPTH - press;
     }
 }
 
@@ -476,6 +495,16 @@ impl ScriptedExpert {
         self
     }
 
+    /// Insertion: the expert pushes the peg `press` metres past its seated depth (default
+    /// [`Insertion::PRESS`]; other tasks ignore it). The demonstrations then show the push going
+    /// on until the peg seats: a policy that cannot tell the objects' offsets in the hands to the
+    /// millimetre stops short of the seat by the spread of those offsets (the hands' separation it
+    /// aims for is the demonstrations' mean), and a deeper press moves that aim past the seat.
+    pub fn with_insertion_press(mut self, press: f64) -> Self {
+        self.plan.set_press(press);
+        self
+    }
+
     /// With noise, the joints of the unperturbed plan at the last tick (IK of the plan's pose,
     /// before the safety layer) for `arm`; `None` without noise, where the command is the plan.
     pub fn intended(&self, arm: usize) -> Option<Joints> {
@@ -580,5 +609,30 @@ mod tests {
                 q = next;
             }
         }
+    }
+
+    /// The press moves the servo's goal along the socket's axis by exactly the difference of the
+    /// presses, and nothing else: the same peg, socket and tick give the same lateral target.
+    #[test]
+    fn a_deeper_press_moves_the_peg_goal_along_the_socket_axis_only() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let robot: RobotConfig = flowactor_runtime::config::load(root.join("configs/aloha-sim.toml")).unwrap();
+        // The socket turned 90 degrees about z: its axis is world y, not x.
+        let (c, s) = (std::f64::consts::FRAC_PI_4.cos(), std::f64::consts::FRAC_PI_4.sin());
+        let line = EpisodeLine::parse(&format!(
+            "episode=0 tick=0 red_peg=0.15,0.5,0.01,1,0,0,0 blue_socket=-0.1,0.5,0.02,{c},0,0,{s}"
+        ));
+        let goal = |press: f64| {
+            let mut e = ScriptedExpert::new(&robot, "insertion", &line).unwrap().with_insertion_press(press);
+            let end = Insertion::SERVO_FROM + Insertion::PUSH;
+            for t in [Insertion::SERVO_FROM, end] {
+                e.plan.observe(t, &line).unwrap();
+            }
+            e.plan.plan(end)[1].0
+        };
+        let (shallow, deep) = (goal(Insertion::PRESS), goal(0.04));
+        let d = deep - shallow;
+        assert!((d.y + 0.03).abs() < 1e-9, "along the axis: {d:?}");
+        assert!(d.x.abs() < 1e-9 && d.z.abs() < 1e-9, "off the axis: {d:?}");
     }
 }
