@@ -102,7 +102,8 @@ pub fn record_demos(s: &DemoSettings) -> Result<Vec<TaskDemos>> {
         let bar = progress(u64::from(s.episodes), task);
         let mut seed = s.first_seed;
         while tally.written < s.episodes && tally.attempts < s.max_attempts {
-            let (success, rows, stats) = episode(&mut link, task, seed, s.camera_every, &kin, s.noise, s.insertion_press)?;
+            let (success, rows, stats) =
+                episode(&mut link, task, seed, s.camera_every, &kin, s.noise, s.insertion_press)?;
             tally.attempts += 1;
             tally.stats.ik_failures += stats.ik_failures;
             tally.stats.interventions += stats.interventions;

@@ -14,7 +14,9 @@
 //! the task's success (gym-aloha's highest reward) or after 400 ticks. Reported per task: the
 //! success rate with a 95% Wilson interval, the policy step's latency (median, p99), safety
 //! interventions (by kind and by joint), holds and refused chunks, and the execution path's
-//! diagnostics: IK seeds and jumps, and how far the commands fell behind the schedule.
+//! diagnostics: IK seeds and jumps, and how far the commands fell behind the schedule; for
+//! insertion, where each episode left the peg in the socket's frame (short of the seat, or off
+//! its axis).
 //!
 //! What it must never do: skip the safety layer or count an episode the simulator did not report
 //! as a success.
