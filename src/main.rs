@@ -151,7 +151,7 @@ enum Command {
         /// Insertion: how far past its seated depth the expert pushes the peg (millimetres, 0 to
         /// 50). Deeper, and a policy that aims for the demonstrations' mean hand separation still
         /// seats a peg held off centre.
-        #[arg(long, default_value_t = 10.0)]
+        #[arg(long, default_value_t = 1e3 * flowactor::sim::expert::INSERTION_PRESS)]
         press_mm: f64,
     },
     /// Closed-loop evaluation of a model artifact (or an oracle) in the simulated ALOHA (lockstep).

@@ -428,7 +428,10 @@ fn episode(
         r.joint_lag_max = status.joint_lags.iter().take(commands.len()).fold(r.joint_lag_max, |m, &l| m.max(l));
         let line = link.advance(&commands, t + 1, (t + 1) % s.camera_every == 0)?;
         reward = line.highest_reward()?;
-        peg = peg_in_socket(&line);
+        // Only where the episode ends is the peg reported.
+        if line.success() || t + 1 == EPISODE_TICKS {
+            peg = peg_in_socket(&line);
+        }
         if line.success() {
             return Ok(Ending { success: true, ticks: t + 1, reward, peg });
         }

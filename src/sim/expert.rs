@@ -242,6 +242,9 @@ impl Expert for TransferCube {
     }
 }
 
+/// How far past the peg's seat the insertion expert pushes it unless told otherwise (m).
+pub const INSERTION_PRESS: f64 = 0.01;
+
 /// expert.py's InsertionExpert: both objects lifted to face each other, the peg servoed onto the
 /// socket's axis (sideways errors integrated, depth along the axis commanded).
 struct Insertion {
@@ -262,8 +265,6 @@ impl Insertion {
     /// The peg centre's distance from the socket's along its axis when the peg touches the
     /// socket's pin, the task's success (measured on the replay oracle: about 100 mm).
     pub(crate) const SEATED_DEPTH: f64 = 0.10;
-    /// How far past the seat the expert pushes by default (m).
-    pub(crate) const PRESS: f64 = 0.01;
 
     fn new(line: &EpisodeLine, start: [Waypoint; 2]) -> Result<Self> {
         let (p, _) = pose_of(line, "red_peg")?;
@@ -300,7 +301,7 @@ impl Insertion {
             grip: None,
             lateral: Vector3::zeros(),
             servo_target: None,
-            final_depth: Self::SEATED_DEPTH - Self::PRESS,
+            final_depth: Self::SEATED_DEPTH - INSERTION_PRESS,
         })
     }
 }
@@ -496,7 +497,7 @@ impl ScriptedExpert {
     }
 
     /// Insertion: the expert pushes the peg `press` metres past its seated depth (default
-    /// [`Insertion::PRESS`]; other tasks ignore it). The demonstrations then show the push going
+    /// [`INSERTION_PRESS`]; other tasks ignore it). The demonstrations then show the push going
     /// on until the peg seats: a policy that cannot tell the objects' offsets in the hands to the
     /// millimetre stops short of the seat by the spread of those offsets (the hands' separation it
     /// aims for is the demonstrations' mean), and a deeper press moves that aim past the seat.
@@ -630,7 +631,7 @@ mod tests {
             }
             e.plan.plan(end)[1].0
         };
-        let (shallow, deep) = (goal(Insertion::PRESS), goal(0.04));
+        let (shallow, deep) = (goal(INSERTION_PRESS), goal(0.04));
         let d = deep - shallow;
         assert!((d.y + 0.03).abs() < 1e-9, "along the axis: {d:?}");
         assert!(d.x.abs() < 1e-9 && d.z.abs() < 1e-9, "off the axis: {d:?}");
