@@ -51,10 +51,11 @@ struct Cli {
     /// Slowest nodes listed by `--profile`.
     #[arg(long, default_value_t = 10)]
     top: usize,
-    /// The native plan's kernels: avx512, avx2, neon or portable (default: FLOWACTOR_KERNEL, else
-    /// the best this CPU runs).
-    #[arg(long)]
-    kernel: Option<flowactor_runtime::KernelKind>,
+    /// The native plan's kernels, comma separated, each timed in turn against the same tract and
+    /// onnxruntime runs: avx512, avx2, neon or portable (default: FLOWACTOR_KERNEL, else the best
+    /// this CPU runs).
+    #[arg(long, value_delimiter = ',')]
+    kernel: Vec<flowactor_runtime::KernelKind>,
     /// Latency histogram of the native plan.
     #[arg(long, default_value = "docs/bench/runtime-latency.png")]
     plot: PathBuf,
@@ -131,11 +132,11 @@ struct Timed {
     allocations: usize,
 }
 
+/// Times `steps` steps after three warm-up steps, counting the heap allocations of all of them,
+/// from the policy's very first step on, and of one failing step (a NaN in the proprioception)
+/// after them.
 fn time_policy(policy: &mut Policy, obs: &Observation<'_>, steps: usize) -> Result<Timed> {
     let mut chunk = ActionChunk::for_policy(policy);
-    for _ in 0..3 {
-        policy.step(obs, &mut chunk)?;
-    }
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
     let mut t = Timed {
         total: Vec::with_capacity(steps),
@@ -144,7 +145,13 @@ fn time_policy(policy: &mut Policy, obs: &Observation<'_>, steps: usize) -> Resu
         pre: Vec::with_capacity(steps),
         allocations: 0,
     };
+    let mut nan = obs.proprioception.to_vec();
+    nan[0] = f32::NAN;
+    let failing = Observation { proprioception: &nan, ..*obs };
     let (res, allocations) = count(|| -> Result<()> {
+        for _ in 0..3 {
+            policy.step(obs, &mut chunk)?;
+        }
         for _ in 0..steps {
             let r = policy.step(obs, &mut chunk)?;
             // Capacity was reserved: pushing allocates nothing.
@@ -152,6 +159,9 @@ fn time_policy(policy: &mut Policy, obs: &Observation<'_>, steps: usize) -> Resu
             t.encoder.push(ms(r.encoder));
             t.denoise.push(ms(r.denoise));
             t.pre.push(ms(r.preprocess));
+        }
+        if policy.step(&failing, &mut chunk).is_ok() {
+            bail!("a step with a NaN in its proprioception succeeded");
         }
         Ok(())
     });
@@ -204,99 +214,115 @@ fn main() -> Result<()> {
         flowactor_runtime::KernelKind::detect(),
         cli.threads
     );
+    let kinds: Vec<Option<flowactor_runtime::KernelKind>> =
+        if cli.kernel.is_empty() { vec![None] } else { cli.kernel.iter().copied().map(Some).collect() };
     let mut histograms: Vec<(String, Vec<f64>)> = Vec::new();
     for name in &cli.only {
         let dir = artifact(&cli.work, name)?;
-        let opts = RuntimeOptions { threads: cli.threads, kernel: cli.kernel, ..Default::default() };
-        let mut native = Policy::load(&dir, opts.clone())?;
-        let m = native.manifest().clone();
+        let opts = RuntimeOptions { threads: cli.threads, ..Default::default() };
+        // The native p50 of each kind, for the ratios against tract and onnxruntime.
+        let mut natives: Vec<(&'static str, f64)> = Vec::new();
+        for &kernel in &kinds {
+            let mut native = Policy::load(&dir, RuntimeOptions { kernel, ..opts.clone() })?;
+            let m = native.manifest().clone();
+            let s = scene(&m);
+            let f = frames(&m, &s);
+            let obs = Observation { cameras: &f, proprioception: &s.proprio, instruction: &s.text };
+            let t = time_policy(&mut native, &obs, cli.steps)?;
+            let macs = native.macs_per_step().unwrap_or(0);
+            let p50 = quantile(&t.total, 0.5);
+            let kind_name = native.kernel().map_or("no native", |k| k.name());
+            let sizes = native.plan_sizes().unwrap_or_default();
+            println!(
+                "\n== {name}: {} cameras, {:.2} GFLOP per step, arenas {:.1} + {:.1} MB, {} + {} planned steps, {} kernels",
+                m.cameras.len(),
+                2.0 * macs as f64 / 1e9,
+                sizes[0].0 as f64 / 1e6,
+                sizes[1].0 as f64 / 1e6,
+                sizes[0].1,
+                sizes[1].1,
+                native.kernel().map_or("no native", |k| k.name())
+            );
+            println!(
+                "native {:<9} p50 {:8.2} ms  p99 {:8.2} ms  (preprocess {:.2}, encoder {:.2}, {} denoising steps {:.2})  {:.1} GFLOP/s  {} allocations in {} steps (the first and a failing one included)",
+                kind_name,
+                p50,
+                quantile(&t.total, 0.99),
+                quantile(&t.pre, 0.5),
+                quantile(&t.encoder, 0.5),
+                m.denoising_steps,
+                quantile(&t.denoise, 0.5),
+                2.0 * macs as f64 / (p50 * 1e-3) / 1e9,
+                t.allocations,
+                cli.steps + 4
+            );
+            natives.push((kind_name, p50));
+            histograms.push((format!("{name} ({kind_name})"), t.total.clone()));
+            if cli.profile {
+                native.set_profiling(true);
+                let mut chunk = ActionChunk::for_policy(&native);
+                for _ in 0..5 {
+                    native.step(&obs, &mut chunk)?;
+                }
+                let rows = native.profile();
+                let total: u64 = rows.iter().map(|r| r.nanos).sum();
+                let mut by_kind: Vec<(String, u64, u64)> = Vec::new();
+                for r in &rows {
+                    let key = format!("{} {}", r.graph, r.kernel);
+                    match by_kind.iter_mut().find(|(k, _, _)| *k == key) {
+                        Some(e) => {
+                            e.1 += r.nanos;
+                            e.2 += r.macs;
+                        }
+                        None => by_kind.push((key, r.nanos, r.macs)),
+                    }
+                }
+                by_kind.sort_by_key(|k| std::cmp::Reverse(k.1));
+                let gflops = |macs: u64, ns: u64| {
+                    if macs == 0 {
+                        String::new()
+                    } else {
+                        format!("{:6.1} GFLOP/s", 2.0 * macs as f64 / ns.max(1) as f64)
+                    }
+                };
+                println!("profile (5 steps): by kernel");
+                for (k, ns, macs) in by_kind.iter().take(14) {
+                    println!(
+                        "  {k:<26} {:7.2} ms/step  {:5.1}%  {}",
+                        *ns as f64 / 5e6,
+                        100.0 * *ns as f64 / total.max(1) as f64,
+                        gflops(*macs, *ns)
+                    );
+                }
+                println!("profile: slowest nodes");
+                for r in rows.iter().take(cli.top) {
+                    println!(
+                        "  {:<8} {:<60} {:<13} {:7.3} ms/step  {}",
+                        r.graph,
+                        r.node,
+                        r.kernel,
+                        r.nanos as f64 / 5e6,
+                        gflops(r.macs, r.nanos)
+                    );
+                }
+                native.set_profiling(false);
+            }
+        }
+        let mut tract = Policy::load(&dir, RuntimeOptions { engine: Engine::Tract, ..opts })?;
+        let m = tract.manifest().clone();
         let s = scene(&m);
         let f = frames(&m, &s);
         let obs = Observation { cameras: &f, proprioception: &s.proprio, instruction: &s.text };
-        let t = time_policy(&mut native, &obs, cli.steps)?;
-        let macs = native.macs_per_step().unwrap_or(0);
-        let p50 = quantile(&t.total, 0.5);
-        let sizes = native.plan_sizes().unwrap_or_default();
-        println!(
-            "\n== {name}: {} cameras, {:.2} GFLOP per step, arenas {:.1} + {:.1} MB, {} + {} planned steps, {} kernels",
-            m.cameras.len(),
-            2.0 * macs as f64 / 1e9,
-            sizes[0].0 as f64 / 1e6,
-            sizes[1].0 as f64 / 1e6,
-            sizes[0].1,
-            sizes[1].1,
-            native.kernel().map_or("no native", |k| k.name())
-        );
-        println!(
-            "native   p50 {:8.2} ms  p99 {:8.2} ms  (preprocess {:.2}, encoder {:.2}, {} denoising steps {:.2})  {:.1} GFLOP/s  {:.3} allocations/step over {} steps",
-            p50,
-            quantile(&t.total, 0.99),
-            quantile(&t.pre, 0.5),
-            quantile(&t.encoder, 0.5),
-            m.denoising_steps,
-            quantile(&t.denoise, 0.5),
-            2.0 * macs as f64 / (p50 * 1e-3) / 1e9,
-            t.allocations as f64 / cli.steps as f64,
-            cli.steps
-        );
-        histograms.push((name.clone(), t.total.clone()));
-        if cli.profile {
-            native.set_profiling(true);
-            let mut chunk = ActionChunk::for_policy(&native);
-            for _ in 0..5 {
-                native.step(&obs, &mut chunk)?;
-            }
-            let rows = native.profile();
-            let total: u64 = rows.iter().map(|r| r.nanos).sum();
-            let mut by_kind: Vec<(String, u64, u64)> = Vec::new();
-            for r in &rows {
-                let key = format!("{} {}", r.graph, r.kernel);
-                match by_kind.iter_mut().find(|(k, _, _)| *k == key) {
-                    Some(e) => {
-                        e.1 += r.nanos;
-                        e.2 += r.macs;
-                    }
-                    None => by_kind.push((key, r.nanos, r.macs)),
-                }
-            }
-            by_kind.sort_by_key(|k| std::cmp::Reverse(k.1));
-            let gflops = |macs: u64, ns: u64| {
-                if macs == 0 { String::new() } else { format!("{:6.1} GFLOP/s", 2.0 * macs as f64 / ns.max(1) as f64) }
-            };
-            println!("profile (5 steps): by kernel");
-            for (k, ns, macs) in by_kind.iter().take(14) {
-                println!(
-                    "  {k:<26} {:7.2} ms/step  {:5.1}%  {}",
-                    *ns as f64 / 5e6,
-                    100.0 * *ns as f64 / total.max(1) as f64,
-                    gflops(*macs, *ns)
-                );
-            }
-            println!("profile: slowest nodes");
-            for r in rows.iter().take(cli.top) {
-                println!(
-                    "  {:<8} {:<60} {:<13} {:7.3} ms/step  {}",
-                    r.graph,
-                    r.node,
-                    r.kernel,
-                    r.nanos as f64 / 5e6,
-                    gflops(r.macs, r.nanos)
-                );
-            }
-            native.set_profiling(false);
-        }
-        drop(native);
-        let mut tract = Policy::load(&dir, RuntimeOptions { engine: Engine::Tract, ..opts })?;
         let tt = time_policy(&mut tract, &obs, cli.baseline_steps)?;
         let tp50 = quantile(&tt.total, 0.5);
         println!(
-            "tract    p50 {:8.2} ms  p99 {:8.2} ms  (encoder {:.2}, denoise {:.2})  {:.1} allocations/step  -> native is {:.2}x faster",
+            "tract            p50 {:8.2} ms  p99 {:8.2} ms  (encoder {:.2}, denoise {:.2})  {:.1} allocations/step  -> native is {}",
             tp50,
             quantile(&tt.total, 0.99),
             quantile(&tt.encoder, 0.5),
             quantile(&tt.denoise, 0.5),
-            tt.allocations as f64 / cli.baseline_steps as f64,
-            tp50 / p50
+            tt.allocations as f64 / (cli.baseline_steps + 4) as f64,
+            ratios(&natives, tp50)
         );
         drop(tract);
         if !cli.no_ort {
@@ -304,13 +330,13 @@ fn main() -> Result<()> {
                 Ok(o) => {
                     let op50 = quantile(&o.total, 0.5);
                     println!(
-                        "onnxrt   p50 {:8.2} ms  p99 {:8.2} ms  (encoder {:.2}, denoise {:.2})  onnxruntime {}  -> native is {:.2}x faster",
+                        "onnxrt           p50 {:8.2} ms  p99 {:8.2} ms  (encoder {:.2}, denoise {:.2})  onnxruntime {}  -> native is {}",
                         op50,
                         quantile(&o.total, 0.99),
                         quantile(&o.encoder, 0.5),
                         quantile(&o.denoise, 0.5),
                         o.version,
-                        op50 / p50
+                        ratios(&natives, op50)
                     );
                 }
                 Err(e) => println!("onnxrt   not measured: {e:#}"),
@@ -320,6 +346,11 @@ fn main() -> Result<()> {
     plot(&cli.plot, &histograms)?;
     println!("\nlatency histogram: {}", cli.plot.display());
     Ok(())
+}
+
+/// "1.51x faster (avx2), 0.40x (portable)": how much faster each native kind is than a baseline's p50.
+fn ratios(natives: &[(&str, f64)], baseline: f64) -> String {
+    natives.iter().map(|(k, p50)| format!("{:.2}x faster ({k})", baseline / p50)).collect::<Vec<_>>().join(", ")
 }
 
 fn plot(path: &Path, series: &[(String, Vec<f64>)]) -> Result<()> {
