@@ -701,16 +701,27 @@ mod x86 {
         unsafe { pack_keys_scalar(k.offset(whole as isize * token), token, dim, lk - whole, hd, kt.add(whole), ks) }
     }
 
+    /// All bits set in the first `n` of 8 lanes.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
+    fn first_lanes_256(n: usize) -> __m256 {
+        let below = _mm256_cmpgt_epi32(_mm256_set1_epi32(n.min(8) as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+        _mm256_castsi256_ps(below)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn scores_256<const R: usize>(
         qa: *const f32,
         kt: *const f32,
         ks: usize,
         lkp: usize,
         j0: usize,
+        valid: usize,
         hd: usize,
         sc: *mut f32,
+        max: *mut f32,
     ) {
         // SAFETY: the caller's ranges (see `Tiles`).
         unsafe {
@@ -725,10 +736,114 @@ mod x86 {
                     a1[r] = _mm256_fmadd_ps(x, k1, a1[r]);
                 }
             }
+            // Padding keys (lanes past `valid`, whose packed keys are zeros) must not raise the
+            // maximum: they enter it as -inf.
+            let (m0, m1) = (first_lanes_256(valid), first_lanes_256(valid.saturating_sub(8)));
+            let low = _mm256_set1_ps(f32::NEG_INFINITY);
             for r in 0..R {
                 _mm256_storeu_ps(sc.add(r * lkp + j0), a0[r]);
                 _mm256_storeu_ps(sc.add(r * lkp + j0 + 8), a1[r]);
+                let (x0, x1) = (_mm256_blendv_ps(low, a0[r], m0), _mm256_blendv_ps(low, a1[r], m1));
+                let mx = max.add(r * 16);
+                _mm256_storeu_ps(mx, _mm256_max_ps(_mm256_loadu_ps(mx), x0));
+                _mm256_storeu_ps(mx.add(8), _mm256_max_ps(_mm256_loadu_ps(mx.add(8)), x1));
             }
+        }
+    }
+
+    /// `exp` of 8 lanes, all <= 0 (a softmax's `x - max`): 2^(x log2 e) as 2^n 2^f with f in
+    /// [-1/2, 1/2], 2^f by the AVX-512 kind's degree-6 polynomial in fused multiply-adds, 2^n put
+    /// into the exponent bits; inputs below -87.3 give the smallest normal, as the portable `exp`.
+    /// Thirteen instructions where the portable `exp`, compiled for AVX2, takes about thirty.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn exp_256(x: __m256) -> __m256 {
+        let x = _mm256_max_ps(x, _mm256_set1_ps(-87.3));
+        let t = _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E));
+        let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+        let f = _mm256_fmsub_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), n);
+        let c = [
+            1.0f32,
+            std::f32::consts::LN_2,
+            0.240_226_5,
+            0.055_504_11,
+            0.009_618_129,
+            0.001_333_355_8,
+            0.000_154_035_3,
+        ];
+        let mut p = _mm256_set1_ps(c[6]);
+        for &ck in c[..6].iter().rev() {
+            p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(ck));
+        }
+        // n >= -126 after the clamp, so n + 127 is a normal exponent.
+        let two_n = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)));
+        _mm256_mul_ps(p, _mm256_castsi256_ps(two_n))
+    }
+
+    /// The largest of 8 lanes.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn max_of_256(v: __m256) -> f32 {
+        let m = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+        _mm_cvtss_f32(_mm_max_ss(m, _mm_shuffle_ps::<1>(m, m)))
+    }
+
+    /// The sum of 8 lanes.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn sum_of_256(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
+    }
+
+    /// `row <- exp(row - max)` of `N` rows of `n` at once, returning their sums, the maximum
+    /// taken from the 16 lanes [`scores_256`] kept (no pass of its own): rows interleaved so that
+    /// their exp chains overlap. Each row gets the same operations in the same order whatever `N`.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn softmax_rows_256<const N: usize>(rows: [*mut f32; N], n: usize, max: [&[f32; 16]; N]) -> [f32; N] {
+        let full = n / 8 * 8;
+        // SAFETY: whole vectors below `full`, the masked tail inside each row (caller: n values).
+        unsafe {
+            let mut m = [_mm256_setzero_ps(); N];
+            for r in 0..N {
+                let lanes = _mm256_max_ps(_mm256_loadu_ps(max[r].as_ptr()), _mm256_loadu_ps(max[r].as_ptr().add(8)));
+                m[r] = _mm256_set1_ps(max_of_256(lanes));
+            }
+            let mut s = [_mm256_setzero_ps(); N];
+            let mut i = 0;
+            while i + 16 <= full {
+                for r in 0..N {
+                    let p = rows[r];
+                    let e0 = exp_256(_mm256_sub_ps(_mm256_loadu_ps(p.add(i)), m[r]));
+                    let e1 = exp_256(_mm256_sub_ps(_mm256_loadu_ps(p.add(i + 8)), m[r]));
+                    _mm256_storeu_ps(p.add(i), e0);
+                    _mm256_storeu_ps(p.add(i + 8), e1);
+                    s[r] = _mm256_add_ps(s[r], _mm256_add_ps(e0, e1));
+                }
+                i += 16;
+            }
+            let tail = _mm256_castps_si256(first_lanes_256(n - full));
+            for r in 0..N {
+                let p = rows[r];
+                if i < full {
+                    let e = exp_256(_mm256_sub_ps(_mm256_loadu_ps(p.add(i)), m[r]));
+                    _mm256_storeu_ps(p.add(i), e);
+                    s[r] = _mm256_add_ps(s[r], e);
+                }
+                if full < n {
+                    let e = exp_256(_mm256_sub_ps(_mm256_maskload_ps(p.add(full), tail), m[r]));
+                    _mm256_maskstore_ps(p.add(full), tail, e);
+                    s[r] = _mm256_add_ps(s[r], _mm256_and_ps(e, _mm256_castsi256_ps(tail)));
+                }
+            }
+            let mut sums = [0.0f32; N];
+            for r in 0..N {
+                sums[r] = sum_of_256(s[r]);
+            }
+            sums
         }
     }
 
@@ -773,6 +888,18 @@ mod x86 {
         }
 
         #[inline(always)]
+        unsafe fn softmax(row: &mut [f32], max: &[f32; 16]) -> f32 {
+            // SAFETY: one row of its own length; only reached from `run_head`'s AVX2 copy.
+            unsafe { softmax_rows_256::<1>([row.as_mut_ptr()], row.len(), [max])[0] }
+        }
+
+        #[inline(always)]
+        unsafe fn softmax_rows<const N: usize>(rows: [*mut f32; N], n: usize, max: [&[f32; 16]; N]) -> [f32; N] {
+            // SAFETY: forwarded; only reached from `run_head`'s AVX2 copy, after detection.
+            unsafe { softmax_rows_256::<N>(rows, n, max) }
+        }
+
+        #[inline(always)]
         #[allow(clippy::too_many_arguments)]
         unsafe fn scores<const R: usize>(
             qa: *const f32,
@@ -780,13 +907,13 @@ mod x86 {
             ks: usize,
             lkp: usize,
             j0: usize,
-            _valid: usize,
+            valid: usize,
             hd: usize,
             sc: *mut f32,
-            _max: *mut f32,
+            max: *mut f32,
         ) {
             // SAFETY: forwarded; only reached from `run_head`'s AVX2 copy, after detection.
-            unsafe { scores_256::<R>(qa, kt, ks, lkp, j0, hd, sc) }
+            unsafe { scores_256::<R>(qa, kt, ks, lkp, j0, valid, hd, sc, max) }
         }
 
         #[inline(always)]
