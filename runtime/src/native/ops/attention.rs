@@ -194,7 +194,7 @@ multiversion! {
         scratch: *mut f32,
     ) {
         avx512 => head_body::<x86::Avx512, 8>,
-        avx2 => head_body::<x86::Avx2, 4>,
+        avx2 => head_body::<x86::Avx2, 6>,
         other => head_body::<Portable, 1>,
     }
 }
@@ -671,34 +671,87 @@ mod x86 {
         }
     }
 
-    /// 4 rows x 16 keys in 8 ymm accumulators; 4 rows x 16 dims in 8.
+    /// 6 rows x 16 keys in 12 ymm accumulators; 6 rows x 16 dims in 12.
     pub(super) struct Avx2;
 
-    /// [`Tiles::pack_keys`] by AVX2 gathers: eight keys of one dimension per instruction; the
-    /// last keys short of eight by the scalar loop. Falls back to the scalar loop when the strides do
-    /// not fit the gather's 32-bit indices.
+    /// [`Tiles::pack_keys`] for AVX2. Keys whose dims are contiguous (a projection's rows, the
+    /// usual layout) go eight keys by eight dims at a time through an in-register transpose: on
+    /// the EPYC, a gather of eight floats cost about as much as the 24 shuffles of a whole 8x8
+    /// block. Other layouts are gathered, eight keys of one dimension per instruction. The last
+    /// keys short of eight go through the scalar loop, and so does everything when the strides
+    /// do not fit the gather's 32-bit indices.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     unsafe fn pack_keys_256(k: *const f32, token: isize, dim: isize, lk: usize, hd: usize, kt: *mut f32, ks: usize) {
-        let fits = |x: isize| i32::try_from(x).is_ok();
-        if !fits(token * 8) || !fits(dim * hd as isize) {
-            // SAFETY: forwarded.
-            return unsafe { pack_keys_scalar(k, token, dim, lk, hd, kt, ks) };
-        }
-        let t = token as i32;
-        let idx = _mm256_setr_epi32(0, t, 2 * t, 3 * t, 4 * t, 5 * t, 6 * t, 7 * t);
         let whole = lk / 8 * 8;
-        for j0 in (0..whole).step_by(8) {
-            for d in 0..hd {
-                // SAFETY: keys j0..j0 + 8 lie below lk and dims below hd (the caller's ranges).
-                unsafe {
-                    let base = k.offset(j0 as isize * token + d as isize * dim);
-                    _mm256_storeu_ps(kt.add(d * ks + j0), _mm256_i32gather_ps::<4>(base, idx));
+        if dim == 1 {
+            for j0 in (0..whole).step_by(8) {
+                for d0 in (0..hd).step_by(8) {
+                    let dims = (hd - d0).min(8);
+                    let m = _mm256_castps_si256(first_lanes_256(dims));
+                    // SAFETY: keys j0..j0 + 8 lie below lk, the masked loads stay below hd dims
+                    // and the stores write rows d0..d0 + dims of kt (the caller's ranges).
+                    unsafe {
+                        let row = |j: usize| _mm256_maskload_ps(k.offset((j0 + j) as isize * token + d0 as isize), m);
+                        let t = transpose_8x8([row(0), row(1), row(2), row(3), row(4), row(5), row(6), row(7)]);
+                        for (d, v) in t.iter().enumerate().take(dims) {
+                            _mm256_storeu_ps(kt.add((d0 + d) * ks + j0), *v);
+                        }
+                    }
+                }
+            }
+        } else {
+            let fits = |x: isize| i32::try_from(x).is_ok();
+            if !fits(token * 8) || !fits(dim * hd as isize) {
+                // SAFETY: forwarded.
+                return unsafe { pack_keys_scalar(k, token, dim, lk, hd, kt, ks) };
+            }
+            let t = token as i32;
+            let idx = _mm256_setr_epi32(0, t, 2 * t, 3 * t, 4 * t, 5 * t, 6 * t, 7 * t);
+            for j0 in (0..whole).step_by(8) {
+                for d in 0..hd {
+                    // SAFETY: keys j0..j0 + 8 lie below lk and dims below hd (the caller's ranges).
+                    unsafe {
+                        let base = k.offset(j0 as isize * token + d as isize * dim);
+                        _mm256_storeu_ps(kt.add(d * ks + j0), _mm256_i32gather_ps::<4>(base, idx));
+                    }
                 }
             }
         }
         // SAFETY: the keys from `whole` on, inside the caller's ranges, packed at their columns.
         unsafe { pack_keys_scalar(k.offset(whole as isize * token), token, dim, lk - whole, hd, kt.add(whole), ks) }
+    }
+
+    /// Rows of an 8x8 block as its columns.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn transpose_8x8(r: [__m256; 8]) -> [__m256; 8] {
+        let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+        let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+        let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+        let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+        let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+        let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+        let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+        let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+        let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        [
+            _mm256_permute2f128_ps::<0x20>(u0, u4),
+            _mm256_permute2f128_ps::<0x20>(u1, u5),
+            _mm256_permute2f128_ps::<0x20>(u2, u6),
+            _mm256_permute2f128_ps::<0x20>(u3, u7),
+            _mm256_permute2f128_ps::<0x31>(u0, u4),
+            _mm256_permute2f128_ps::<0x31>(u1, u5),
+            _mm256_permute2f128_ps::<0x31>(u2, u6),
+            _mm256_permute2f128_ps::<0x31>(u3, u7),
+        ]
     }
 
     /// All bits set in the first `n` of 8 lanes.
