@@ -77,8 +77,15 @@ pub fn run(root: &Path) -> Result<LoopReport> {
     let driver_session = open_session(&driver_robot.transport.zenoh)?;
 
     let text = crate::sim::instruction("transfer_cube")?;
-    let options =
-        AdapterOptions { engine: Engine::Native, threads: 0, seed: 0, chunk_step, pin_workers: false, kernel: None };
+    let options = AdapterOptions {
+        engine: Engine::Native,
+        threads: 0,
+        seed: 0,
+        chunk_step,
+        pin_workers: false,
+        kernel: None,
+        weights: flowactor_runtime::WeightPrecision::F32,
+    };
     let policy = ArtifactPolicy::open(&artifact, &bridge_robot, text, options)?;
     let history_len = policy.nhist();
 
@@ -173,6 +180,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
         chunk_step,
         control,
         kernel: None,
+        weights: flowactor_runtime::WeightPrecision::F32,
         strip_dir: None,
     })?;
     report.closed_loop = Some(results);

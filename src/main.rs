@@ -315,6 +315,10 @@ struct PolicyArgs {
     /// cannot run is refused at load.
     #[arg(long)]
     kernel: Option<flowactor_runtime::KernelKind>,
+    /// How the native plan stores its weights: `f32` (default) or `f16` (half the memory;
+    /// docs/BENCHMARKS.md gives its speed and trajectory error).
+    #[arg(long, default_value = "f32")]
+    weights: flowactor_runtime::WeightPrecision,
 }
 
 #[derive(Debug, Args)]
@@ -439,6 +443,7 @@ fn main() -> ExitCode {
                 threads: p.threads,
                 pin_workers: p.pin_workers,
                 kernel: p.kernel,
+                weights: p.weights,
                 record,
             })
         })(),
@@ -543,6 +548,7 @@ fn main() -> ExitCode {
                 threads: p.threads,
                 pin_workers: p.pin_workers,
                 kernel: p.kernel,
+                weights: p.weights,
                 seed: p.seed,
                 chunk_step,
                 control,

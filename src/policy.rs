@@ -22,7 +22,6 @@ use flowactor_bridge::control::{
     ChunkSource, Execution, ExecutionChoices, GripperRule, HandAction, MAX_HORIZON, PolicyError, TimedChunk,
 };
 use flowactor_bridge::observation::{MAX_ARMS, MAX_CAMERAS, Observation};
-use flowactor_runtime::KernelKind;
 use flowactor_runtime::artifact::{ExecutionSpec, GripperSpec, Manifest};
 use flowactor_runtime::config::robot::{DepthEncoding, RobotConfig};
 use flowactor_runtime::geometry::{DepthRange, InvalidDepth};
@@ -30,6 +29,7 @@ use flowactor_runtime::language::{FALLBACK_TOKENS, InstructionBank, fallback_fea
 use flowactor_runtime::policy::{
     ActionChunk, CameraFrame, Depth, Engine, Observation as RuntimeObservation, Policy, RuntimeOptions,
 };
+use flowactor_runtime::{KernelKind, WeightPrecision};
 use nalgebra::Matrix4;
 
 /// Why an artifact cannot drive this robot.
@@ -127,6 +127,8 @@ pub struct AdapterOptions {
     pub pin_workers: bool,
     /// The native plan's kernels (`None`: `FLOWACTOR_KERNEL` when set, else the best this CPU runs).
     pub kernel: Option<KernelKind>,
+    /// How the native plan stores its weights (`RuntimeOptions::weights`).
+    pub weights: WeightPrecision,
 }
 
 /// A model artifact behind the bridge's [`ChunkSource`] trait.
@@ -221,6 +223,7 @@ impl ArtifactPolicy {
             invalid_depth: InvalidDepth::FarPlane,
             pin_workers: o.pin_workers,
             kernel: o.kernel,
+            weights: o.weights,
         };
         let policy =
             Policy::load(dir, options).map_err(|source| AdapterError::Load { artifact: dir.to_path_buf(), source })?;

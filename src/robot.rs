@@ -263,6 +263,8 @@ pub struct RunArgs {
     pub pin_workers: bool,
     /// The native plan's kernels (`None`: `FLOWACTOR_KERNEL`, else the best this CPU runs).
     pub kernel: Option<flowactor_runtime::KernelKind>,
+    /// How the native plan stores its weights.
+    pub weights: flowactor_runtime::WeightPrecision,
     /// Also record the run's inputs into this store.
     pub record: Option<PathBuf>,
 }
@@ -278,6 +280,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         chunk_step: a.chunk_step,
         pin_workers: a.pin_workers,
         kernel: a.kernel,
+        weights: a.weights,
     };
     let policy = ArtifactPolicy::open_with_features(
         &a.model,

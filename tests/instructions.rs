@@ -36,6 +36,7 @@ fn options() -> AdapterOptions {
         chunk_step: 100_000_000,
         pin_workers: false,
         kernel: None,
+        weights: flowactor_runtime::WeightPrecision::F32,
     }
 }
 

@@ -10,20 +10,20 @@ mod onnx_support;
 use burn::tensor::Device;
 use flowactor_export::onnx::export;
 use flowactor_runtime::alloc_counter::{CountingAllocator, count};
-use flowactor_runtime::{ActionChunk, CameraFrame, Observation, Policy, RuntimeOptions, StepError};
+use flowactor_runtime::{ActionChunk, CameraFrame, Observation, Policy, RuntimeOptions, StepError, WeightPrecision};
 use onnx_support::{Scene, config, seeded_model};
 
 #[global_allocator]
 static ALLOC: CountingAllocator = CountingAllocator;
 
-fn steps_without_allocation(name: &str, cameras: usize, steps: usize) {
-    let dir = std::env::temp_dir().join(format!("flowactor-noalloc-{name}-{}", std::process::id()));
+fn steps_without_allocation(name: &str, cameras: usize, steps: usize, weights: WeightPrecision) {
+    let dir = std::env::temp_dir().join(format!("flowactor-noalloc-{name}-{weights}-{}", std::process::id()));
     std::fs::remove_dir_all(&dir).ok();
     let mut cfg = config(name);
     cfg.cameras.truncate(cameras);
     let model = seeded_model(&cfg, 2, &Device::flex());
     export(&model, &cfg, 8, &dir).unwrap();
-    let mut policy = Policy::load(&dir, RuntimeOptions { threads: 2, ..Default::default() }).unwrap();
+    let mut policy = Policy::load(&dir, RuntimeOptions { threads: 2, weights, ..Default::default() }).unwrap();
     std::fs::remove_dir_all(&dir).ok();
     let m = policy.manifest().clone();
     let mut scene = Scene::new(&m);
@@ -100,6 +100,12 @@ fn steps_without_allocation(name: &str, cameras: usize, steps: usize) {
 fn control_steps_allocate_nothing_on_the_native_plan() {
     // Every step runs the same plan, so a few hundred steps show a per-step allocation as well
     // as thousands would; CI runs this once per kernel kind.
-    steps_without_allocation("compact", 1, 200);
-    steps_without_allocation("peract2", 1, 20);
+    steps_without_allocation("compact", 1, 200, WeightPrecision::F32);
+    steps_without_allocation("peract2", 1, 20, WeightPrecision::F32);
+}
+
+#[test]
+fn control_steps_allocate_nothing_with_f16_weights() {
+    // The widening buffers were made at load too.
+    steps_without_allocation("compact", 1, 100, WeightPrecision::F16);
 }

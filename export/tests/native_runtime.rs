@@ -16,6 +16,7 @@ use flowactor_runtime::artifact::Artifact;
 use flowactor_runtime::artifact::tract::TractPolicy;
 use flowactor_runtime::{
     ActionChunk, CameraFrame, Depth, Engine, KERNEL_ENV, KernelKind, Observation, Policy, RuntimeOptions, StepError,
+    WeightPrecision,
 };
 use onnx_support::{ReferenceCase, Scene, config, seeded_model};
 
@@ -169,6 +170,10 @@ fn reference_case_on_the_native_plan(name: &str) {
     let inputs = case.inputs();
     let mut policy = native(&dir, 2);
     let out = policy.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
+    // The same artifact with its weights stored in f16.
+    let mut half =
+        Policy::load(&dir, RuntimeOptions { threads: 2, weights: WeightPrecision::F16, ..Default::default() }).unwrap();
+    let out16 = half.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
     std::fs::remove_dir_all(&dir).ok();
     let scene = &out.cache.iter().find(|(n, _)| n == "scene_feats").unwrap().1;
     let e_scene = rel_l2(scene, &case.get("encoder.scene_feats"));
@@ -178,6 +183,30 @@ fn reference_case_on_the_native_plan(name: &str) {
     assert!(e_scene < 1e-4, "scene_feats {e_scene:.3e}");
     let bound = case.trajectory_bound();
     assert!(e_traj < bound, "output.trajectory {e_traj:.3e} (bound {bound:e})");
+    let [f32_bytes, f16_bytes] = [&policy, &half].map(|p| p.weight_bytes().unwrap().iter().sum::<usize>());
+    let (mm, deg) = pose_error(&out16.trajectory, &out.trajectory);
+    let (mm_official, deg_official) = pose_error(&out16.trajectory, &case.get("output.trajectory"));
+    println!(
+        "{name}: f16 weights ({:.1} MB, f32 {:.1} MB): largest error against f32 {mm:.3} mm, {deg:.3} deg; \
+         against the official trajectory {mm_official:.3} mm, {deg_official:.3} deg",
+        f16_bytes as f64 / 1e6,
+        f32_bytes as f64 / 1e6
+    );
+    assert_eq!(2 * f16_bytes, f32_bytes, "f16 weights take half the bytes");
+    assert!(mm < 1.0 && deg < 0.2, "f16 weights moved the trajectory {mm:.3} mm, {deg:.3} deg");
+}
+
+/// The largest position error (mm) and rotation error (degrees) between two trajectories of
+/// (xyz, quaternion xyzw, openness) waypoints.
+fn pose_error(got: &[f32], want: &[f32]) -> (f64, f64) {
+    assert_eq!(got.len(), want.len());
+    got.chunks(8).zip(want.chunks(8)).fold((0.0f64, 0.0f64), |(mm, deg), (g, w)| {
+        let d = (0..3).map(|i| f64::from(g[i] - w[i]).powi(2)).sum::<f64>().sqrt() * 1e3;
+        let norm = |q: &[f32]| q.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+        let dot = (3..7).map(|i| f64::from(g[i]) * f64::from(w[i])).sum::<f64>() / (norm(&g[3..7]) * norm(&w[3..7]));
+        let angle = 2.0 * dot.abs().min(1.0).acos().to_degrees();
+        (mm.max(d), deg.max(angle))
+    })
 }
 
 #[test]

@@ -35,7 +35,9 @@ pub mod policy;
 pub mod report;
 pub mod stats;
 
-pub use native::{KERNEL_ENV, KernelError, KernelKind, PlanError, RunError, StaticGraph};
+pub use native::{
+    KERNEL_ENV, KernelError, KernelKind, PlanError, RunError, StaticGraph, UnknownPrecision, WeightPrecision,
+};
 pub use policy::{
     ActionChunk, CameraFrame, CameraName, Depth, Engine, EngineFailure, FOREIGN_NAME_BYTES, ForeignName, LoadError,
     NodeTime, Observation, Policy, RuntimeOptions, StepError, StepReport,

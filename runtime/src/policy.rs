@@ -23,7 +23,7 @@ use crate::config::policy::TOKEN_STRIDE;
 use crate::geometry::{
     DepthImage, DepthRange, GeometryError, InvalidDepth, PinholeCamera, Resample, lift_point_map, unproject,
 };
-use crate::native::{KernelError, KernelKind, NativeGraph, PlanError, Threads};
+use crate::native::{KernelError, KernelKind, NativeGraph, PlanError, Threads, WeightPrecision};
 use crate::noise::Noise;
 
 /// Which executor runs the graphs.
@@ -73,6 +73,9 @@ pub struct RuntimeOptions {
     /// `FLOWACTOR_KERNEL` environment variable when set, else the best this CPU runs). Loading
     /// refuses a kind this CPU cannot run.
     pub kernel: Option<KernelKind>,
+    /// How the native plan stores its packed weights: f32 (the default, the 1e-4 parity) or f16
+    /// (half their memory; docs/BENCHMARKS.md gives what it costs in trajectory error).
+    pub weights: WeightPrecision,
 }
 
 impl Default for RuntimeOptions {
@@ -86,6 +89,7 @@ impl Default for RuntimeOptions {
             invalid_depth: InvalidDepth::FarPlane,
             pin_workers: false,
             kernel: None,
+            weights: WeightPrecision::F32,
         }
     }
 }
@@ -392,7 +396,7 @@ impl Policy {
         let threads = match options.engine {
             Engine::Native => {
                 let kind = KernelKind::resolve(options.kernel)?;
-                Some(Threads::new(options.threads, options.pin_workers, kind)?)
+                Some(Threads::new(options.threads, options.pin_workers, kind, options.weights)?)
             }
             Engine::Tract => None,
             Engine::Cuda if cfg!(feature = "cuda") => None,
@@ -509,6 +513,15 @@ impl Policy {
     pub fn plan_sizes(&self) -> Option<[(usize, usize); 2]> {
         match (&self.encoder, &self.denoiser) {
             (Graph::Native(e), Graph::Native(d)) => Some([(e.arena_bytes(), e.steps()), (d.arena_bytes(), d.steps())]),
+            _ => None,
+        }
+    }
+
+    /// Bytes of the native plan's packed weights (encoder, denoiser), as stored: f32, or f16 with
+    /// [`RuntimeOptions::weights`].
+    pub fn weight_bytes(&self) -> Option<[usize; 2]> {
+        match (&self.encoder, &self.denoiser) {
+            (Graph::Native(e), Graph::Native(d)) => Some([e.weight_bytes(), d.weight_bytes()]),
             _ => None,
         }
     }

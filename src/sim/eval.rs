@@ -98,6 +98,8 @@ pub struct EvalSettings {
     pub pin_workers: bool,
     /// The native plan's kernels (`None`: `FLOWACTOR_KERNEL`, else the best this CPU runs).
     pub kernel: Option<flowactor_runtime::KernelKind>,
+    /// How the native plan stores its weights.
+    pub weights: flowactor_runtime::WeightPrecision,
     pub seed: u64,
     /// Time between the policy's trajectory steps (training's `trajectory_interval / fps`).
     pub chunk_step: Nanos,
@@ -244,6 +246,7 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
             chunk_step: s.chunk_step,
             pin_workers: s.pin_workers,
             kernel: s.kernel,
+            weights: s.weights,
         };
         let mut policy = match &s.driver {
             Driver::Model(model) => TaskPolicy::Model(Box::new(ArtifactPolicy::open(model, &s.robot, text, options)?)),

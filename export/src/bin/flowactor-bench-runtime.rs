@@ -56,6 +56,10 @@ struct Cli {
     /// this CPU runs).
     #[arg(long, value_delimiter = ',')]
     kernel: Vec<flowactor_runtime::KernelKind>,
+    /// How the native plan stores its weights, comma separated, each timed in turn with every
+    /// kernel kind: f32, f16.
+    #[arg(long, value_delimiter = ',', default_value = "f32")]
+    weights: Vec<flowactor_runtime::WeightPrecision>,
     /// Latency histogram of the native plan.
     #[arg(long, default_value = "docs/bench/runtime-latency.png")]
     plot: PathBuf,
@@ -221,9 +225,9 @@ fn main() -> Result<()> {
         let dir = artifact(&cli.work, name)?;
         let opts = RuntimeOptions { threads: cli.threads, ..Default::default() };
         // The native p50 of each kind, for the ratios against tract and onnxruntime.
-        let mut natives: Vec<(&'static str, f64)> = Vec::new();
-        for &kernel in &kinds {
-            let mut native = Policy::load(&dir, RuntimeOptions { kernel, ..opts.clone() })?;
+        let mut natives: Vec<(String, f64)> = Vec::new();
+        for (&kernel, &weights) in kinds.iter().flat_map(|k| cli.weights.iter().map(move |w| (k, w))) {
+            let mut native = Policy::load(&dir, RuntimeOptions { kernel, weights, ..opts.clone() })?;
             let m = native.manifest().clone();
             let s = scene(&m);
             let f = frames(&m, &s);
@@ -231,20 +235,22 @@ fn main() -> Result<()> {
             let t = time_policy(&mut native, &obs, cli.steps)?;
             let macs = native.macs_per_step().unwrap_or(0);
             let p50 = quantile(&t.total, 0.5);
-            let kind_name = native.kernel().map_or("no native", |k| k.name());
+            let kind_name = format!("{} {weights}", native.kernel().map_or("no native", |k| k.name()));
             let sizes = native.plan_sizes().unwrap_or_default();
+            let wb = native.weight_bytes().unwrap_or_default();
             println!(
-                "\n== {name}: {} cameras, {:.2} GFLOP per step, arenas {:.1} + {:.1} MB, {} + {} planned steps, {} kernels",
+                "\n== {name}: {} cameras, {:.2} GFLOP per step, arenas {:.1} + {:.1} MB, weights {:.1} + {:.1} MB, {} + {} planned steps, {kind_name}",
                 m.cameras.len(),
                 2.0 * macs as f64 / 1e9,
                 sizes[0].0 as f64 / 1e6,
                 sizes[1].0 as f64 / 1e6,
+                wb[0] as f64 / 1e6,
+                wb[1] as f64 / 1e6,
                 sizes[0].1,
                 sizes[1].1,
-                native.kernel().map_or("no native", |k| k.name())
             );
             println!(
-                "native {:<9} p50 {:8.2} ms  p99 {:8.2} ms  (preprocess {:.2}, encoder {:.2}, {} denoising steps {:.2})  {:.1} GFLOP/s  {} allocations in {} steps (the first and a failing one included)",
+                "native {:<13} p50 {:8.2} ms  p99 {:8.2} ms  (preprocess {:.2}, encoder {:.2}, {} denoising steps {:.2})  {:.1} GFLOP/s  {} allocations in {} steps (the first and a failing one included)",
                 kind_name,
                 p50,
                 quantile(&t.total, 0.99),
@@ -256,8 +262,8 @@ fn main() -> Result<()> {
                 t.allocations,
                 cli.steps + 4
             );
-            natives.push((kind_name, p50));
             histograms.push((format!("{name} ({kind_name})"), t.total.clone()));
+            natives.push((kind_name, p50));
             if cli.profile {
                 native.set_profiling(true);
                 let mut chunk = ActionChunk::for_policy(&native);
@@ -316,7 +322,7 @@ fn main() -> Result<()> {
         let tt = time_policy(&mut tract, &obs, cli.baseline_steps)?;
         let tp50 = quantile(&tt.total, 0.5);
         println!(
-            "tract            p50 {:8.2} ms  p99 {:8.2} ms  (encoder {:.2}, denoise {:.2})  {:.1} allocations/step  -> native is {}",
+            "tract                p50 {:8.2} ms  p99 {:8.2} ms  (encoder {:.2}, denoise {:.2})  {:.1} allocations/step  -> native is {}",
             tp50,
             quantile(&tt.total, 0.99),
             quantile(&tt.encoder, 0.5),
@@ -330,7 +336,7 @@ fn main() -> Result<()> {
                 Ok(o) => {
                     let op50 = quantile(&o.total, 0.5);
                     println!(
-                        "onnxrt           p50 {:8.2} ms  p99 {:8.2} ms  (encoder {:.2}, denoise {:.2})  onnxruntime {}  -> native is {}",
+                        "onnxrt               p50 {:8.2} ms  p99 {:8.2} ms  (encoder {:.2}, denoise {:.2})  onnxruntime {}  -> native is {}",
                         op50,
                         quantile(&o.total, 0.99),
                         quantile(&o.encoder, 0.5),
@@ -349,7 +355,7 @@ fn main() -> Result<()> {
 }
 
 /// "1.51x faster (avx2), 0.40x (portable)": how much faster each native kind is than a baseline's p50.
-fn ratios(natives: &[(&str, f64)], baseline: f64) -> String {
+fn ratios(natives: &[(String, f64)], baseline: f64) -> String {
     natives.iter().map(|(k, p50)| format!("{:.2}x faster ({k})", baseline / p50)).collect::<Vec<_>>().join(", ")
 }
 

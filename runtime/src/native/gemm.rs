@@ -105,7 +105,9 @@ impl KernelKind {
     }
 }
 
-const MAX_TILE: usize = 12 * 32;
+const MAX_TILE: usize = MAX_MR * 32;
+/// The tallest panel of any kind (AVX-512's 12 rows).
+const MAX_MR: usize = 12;
 
 /// The micro-kernel, written once: the compiler keeps `c` in vector registers when MR and NR fit
 /// the register file of the target features it is compiled for.
@@ -295,7 +297,9 @@ unsafe impl Send for Epilogue {}
 /// Per-thread packing buffers, sized at load for the largest product of a plan.
 #[derive(Debug)]
 pub(crate) struct Scratch {
-    slots: Vec<std::cell::UnsafeCell<(Aligned, Aligned)>>,
+    /// Per thread: A packed per task, B packed per task (or f16 weights on the right widened),
+    /// one A panel of f16 weights widened.
+    slots: Vec<std::cell::UnsafeCell<(Aligned, Aligned, Aligned)>>,
 }
 
 // SAFETY: slot `t` is only touched by the pool task running with thread index `t`, and the pool
@@ -305,7 +309,13 @@ unsafe impl Sync for Scratch {}
 impl Scratch {
     pub(crate) fn new(threads: usize) -> Self {
         let slots = (0..threads.max(1))
-            .map(|_| std::cell::UnsafeCell::new((Aligned::zeroed(4 * MC * KC_ONE), Aligned::zeroed(KC_ONE * NC))))
+            .map(|_| {
+                std::cell::UnsafeCell::new((
+                    Aligned::zeroed(4 * MC * KC_ONE),
+                    Aligned::zeroed(KC_ONE * NC),
+                    Aligned::zeroed(MAX_MR * KC_ONE),
+                ))
+            })
             .collect();
         Self { slots }
     }
@@ -439,9 +449,14 @@ unsafe fn task_body(job: &Job<'_>, t: usize, th: usize) {
         _ => None,
     };
     let direct_a = lda.is_some();
+    // Weights stored in f16 are widened into f32 where the tiles read them: on the left one
+    // panel at a time (into the slot's third buffer, which stays in L1), on the right the task's
+    // whole block (into the B packing buffer a packed operand does not otherwise use).
+    let a16 = matches!(a, Operand::Packed(p) if p.is_f16());
     for kb in 0..kbs {
         let (k0, kc) = depth_block(k, kb * KC);
         let ap = match a {
+            Operand::Packed(_) if a16 => slot.2.as_mut_ptr() as *const f32,
             Operand::Packed(p) => p.block(kb, i0),
             // Only B comes as arena panels or image columns (the planner never passes A so).
             Operand::Panels { ptr, .. } | Operand::Im2col { x: ptr, .. } => ptr,
@@ -455,6 +470,13 @@ unsafe fn task_body(job: &Job<'_>, t: usize, th: usize) {
             }
         };
         let bp = match b {
+            Operand::Packed(p) if p.is_f16() => {
+                let dst = slot.1.as_mut_ptr();
+                // SAFETY: the task's panels of block kb, nl <= NC columns of depth kc <= KC_ONE:
+                // inside the slot's KC_ONE * NC.
+                unsafe { p.widen(kind, kb, j0, nl.div_ceil(nr) * nr * kc, dst) };
+                dst as *const f32
+            }
             Operand::Packed(p) => p.block(kb, j0),
             Operand::Panels { ptr, rows, k: depth, .. } => {
                 let pad = rows.div_ceil(nr) * nr;
@@ -481,8 +503,10 @@ unsafe fn task_body(job: &Job<'_>, t: usize, th: usize) {
         // then sweep B's block (which stays in L2) under each A panel; otherwise go down each
         // column of tiles. One loop rather than a closure called from two: a closure would be
         // compiled apart from this target-feature copy, for SSE2.
-        let sweep = ml > 4 * MC || ldc >= SWEEP_MIN_ROW;
+        // f16 weights on the left are swept too, so that each panel is widened once.
+        let sweep = a16 || ml > 4 * MC || ldc >= SWEEP_MIN_ROW;
         let (tile_rows, tile_cols) = (ml.div_ceil(mr), nl.div_ceil(nr));
+        let mut widened = usize::MAX;
         for at in 0..tile_rows * tile_cols {
             let (ir, jr) = if sweep {
                 (at / tile_cols * mr, at % tile_cols * nr)
@@ -490,9 +514,18 @@ unsafe fn task_body(job: &Job<'_>, t: usize, th: usize) {
                 (at % tile_rows * mr, at / tile_rows * nr)
             };
             let rows = mr.min(ml - ir);
+            if let Operand::Packed(p) = a
+                && a16
+                && ir != widened
+            {
+                // SAFETY: one panel (mr <= MAX_MR rows of depth kc <= KC_ONE) into the slot's
+                // third buffer.
+                unsafe { p.widen(kind, kb, i0 + ir, mr * kc, slot.2.as_mut_ptr()) };
+                widened = ir;
+            }
             // SAFETY: panel offsets stay inside the packed blocks of ml x kc and kc x nl, or
-            // rows ir.. of the block's A (read in place).
-            let (pa, pb) = unsafe { (ap.add(ir * lda.unwrap_or(kc)), bp.add(jr * kc)) };
+            // rows ir.. of the block's A (read in place), or the one widened panel.
+            let (pa, pb) = unsafe { (if a16 { ap } else { ap.add(ir * lda.unwrap_or(kc)) }, bp.add(jr * kc)) };
             match (kc, lda) {
                 (0, _) => acc.fill(0.0),
                 (_, Some(lda)) => kind.tile_rows(mr, kc, pa, lda, rows, pb, &mut acc),
@@ -645,7 +678,11 @@ mod tests {
     use crate::native::isa::{KERNEL_ENV, kernel_tests};
     use crate::native::test_values::values;
 
-    kernel_tests!(grouped_columns_land_in_their_own_outputs, every_kernel_and_operand_form_matches_the_reference);
+    kernel_tests!(
+        grouped_columns_land_in_their_own_outputs,
+        every_kernel_and_operand_form_matches_the_reference,
+        f16_weights_give_the_bits_of_their_rounded_values_in_f32
+    );
 
     /// What CI prints as the machine's kernel kinds (`.ci/run` runs this test with --nocapture).
     #[test]
@@ -810,6 +847,49 @@ mod tests {
                         "{kind:?} {m}x{n}x{k}: operand form {form} differs from form 0"
                     ),
                 }
+            }
+        }
+    }
+
+    fn f16_weights_give_the_bits_of_their_rounded_values_in_f32(kind: KernelKind) {
+        // Weights stored in f16 are widened exactly, so a product with them must give the bits
+        // of the same product with their f16-rounded values stored in f32: on either side, one
+        // depth block or several, tiles swept either way, one thread or split over the pool.
+        let pool = Pool::new(2, false).unwrap();
+        let scratch = Scratch::new(2);
+        let round = |v: &[f32]| v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect::<Vec<f32>>();
+        for &(m, n, k) in &[(5, 7, 3), (13, 33, 257), (37, 70, 700), (500, 96, 300), (64, 16, 512), (1, 240, 120)] {
+            let (a, b) = (values(m * k, 1), values(k * n, 2));
+            let (ar, br) = (round(&a), round(&b));
+            let pair = |x: &[f32], y: &[f32], half: bool| {
+                let (mut pa, mut pb) = (Packed::lhs(kind, x, m, k), Packed::rhs(kind, y, k, n));
+                if half {
+                    pa.store_f16();
+                    pb.store_f16();
+                    assert!(pa.is_f16() && pb.is_f16() && pa.bytes() * 2 == Packed::lhs(kind, x, m, k).bytes());
+                }
+                (pa, pb)
+            };
+            let (pa32, pb32) = pair(&ar, &br, false);
+            let (pa16, pb16) = pair(&a, &b, true);
+            let run = |fa: Operand<'_>, fb: Operand<'_>| {
+                let mut c = vec![f32::NAN; m * n];
+                let ep = Epilogue { relu: true, ..Default::default() };
+                // SAFETY: operands sized m x k and k x n, c is m x n.
+                unsafe { gemm(kind, m, n, k, fa, fb, c.as_mut_ptr(), n, &ep, &pool, &scratch, None) };
+                c
+            };
+            let a_strided = Operand::Strided { ptr: ar.as_ptr(), outer: k as isize, depth: 1 };
+            let b_strided = Operand::Strided { ptr: br.as_ptr(), outer: 1, depth: n as isize };
+            for (side, want, got) in [
+                ("left", run(Operand::Packed(&pa32), b_strided), run(Operand::Packed(&pa16), b_strided)),
+                ("right", run(a_strided, Operand::Packed(&pb32)), run(a_strided, Operand::Packed(&pb16))),
+            ] {
+                assert!(got.iter().all(|v| v.is_finite()), "{kind:?} {m}x{n}x{k} {side}: an output left unwritten");
+                assert!(
+                    want.iter().zip(&got).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "{kind:?} {m}x{n}x{k}: f16 weights on the {side} differ from their rounded values in f32"
+                );
             }
         }
     }

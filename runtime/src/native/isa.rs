@@ -68,7 +68,7 @@ impl KernelKind {
             // rustc's `avx512f` implies avx2, fma and f16c: a CPU (or a VM) without one of them
             // would run instructions it does not have.
             Self::Avx512 => "x86_64 avx512f avx2 fma f16c",
-            Self::Avx2 => "x86_64 avx2 fma",
+            Self::Avx2 => "x86_64 avx2 fma f16c",
             Self::Neon => "aarch64 neon",
             Self::Portable => "none",
         }
@@ -85,7 +85,11 @@ impl KernelKind {
                     && std::arch::is_x86_feature_detected!("f16c")
             }
             #[cfg(target_arch = "x86_64")]
-            Self::Avx2 => std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
+            Self::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                    && std::arch::is_x86_feature_detected!("f16c")
+            }
             #[cfg(target_arch = "aarch64")]
             Self::Neon => true,
             Self::Portable => true,
@@ -129,7 +133,7 @@ impl KernelKind {
 }
 
 /// Defines `$name(kind, args..)`, which runs a body compiled for `kind`'s instruction set: the
-/// `avx512` body with `avx512f,fma` enabled, the `avx2` body with `avx2,fma`, and the `other`
+/// `avx512` body with `avx512f,fma` enabled, the `avx2` body with `avx2,fma,f16c`, and the `other`
 /// body as the crate is built (SSE2 on x86-64, NEON on aarch64) for every other kind.
 ///
 /// Why a copy per kind: the code around the micro-kernels (tile stores, epilogues, packing, the
@@ -158,7 +162,7 @@ macro_rules! multiversion {
                 unsafe { ($avx512)($($arg),*) }
             }
             #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx2,fma")]
+            #[target_feature(enable = "avx2,fma,f16c")]
             #[allow(clippy::too_many_arguments)]
             unsafe fn avx2($($arg: $ty),*) {
                 // SAFETY: forwarded from the caller of the function this copy belongs to.

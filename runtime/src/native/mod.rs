@@ -25,6 +25,7 @@ pub(crate) mod test_values;
 use std::sync::Arc;
 
 pub use isa::{KERNEL_ENV, KernelError, KernelKind};
+pub use panel::{UnknownPrecision, WeightPrecision};
 pub use plan::PlanError;
 
 use arena::{Aligned, Loc};
@@ -50,7 +51,8 @@ impl StaticGraph {
         threads: usize,
     ) -> Result<Self, PlanError> {
         let kind = KernelKind::resolve(None).map_err(|e| PlanError::Graph(e.to_string()))?;
-        let threads = Threads::new(threads, false, kind).map_err(|e| PlanError::Graph(format!("thread pool: {e}")))?;
+        let threads = Threads::new(threads, false, kind, WeightPrecision::F32)
+            .map_err(|e| PlanError::Graph(format!("thread pool: {e}")))?;
         Ok(Self { graph: NativeGraph::new(model, inputs, &[], threads)? })
     }
 
@@ -76,16 +78,23 @@ pub(crate) struct Threads {
     pool: Pool,
     scratch: Scratch,
     kind: KernelKind,
+    /// How the plans on these threads store their packed weights.
+    weights: WeightPrecision,
 }
 
 impl Threads {
     /// `kind` must be one this CPU runs ([`KernelKind::resolve`] checks it): its code is compiled
     /// for instructions the CPU may not have.
-    pub(crate) fn new(threads: usize, pin_workers: bool, kind: KernelKind) -> std::io::Result<Arc<Self>> {
+    pub(crate) fn new(
+        threads: usize,
+        pin_workers: bool,
+        kind: KernelKind,
+        weights: WeightPrecision,
+    ) -> std::io::Result<Arc<Self>> {
         debug_assert!(kind.supported(), "kernel kind {kind} on a CPU without its features");
         let pool = Pool::new(threads, pin_workers)?;
         let scratch = Scratch::new(pool.threads());
-        Ok(Arc::new(Self { pool, scratch, kind }))
+        Ok(Arc::new(Self { pool, scratch, kind, weights }))
     }
 
     pub(crate) fn kind(&self) -> KernelKind {
@@ -117,6 +126,8 @@ pub(crate) struct NativeGraph {
     /// Accumulated nanoseconds and runs per step, when profiling (allocated when switched on,
     /// never in `run`).
     profile: Option<(Vec<u64>, Vec<u64>)>,
+    /// See [`Self::weight_bytes`].
+    weight_bytes: usize,
 }
 
 impl NativeGraph {
@@ -128,10 +139,24 @@ impl NativeGraph {
         varying: &[&str],
         threads: Arc<Threads>,
     ) -> Result<Self, PlanError> {
-        let plan = plan::compile(model, inputs, varying, threads.kind(), threads.count())?;
+        let mut plan = plan::compile(model, inputs, varying, threads.kind(), threads.count())?;
+        let mut weight_bytes = 0;
+        for (_, step) in &mut plan.steps {
+            step.weights(&mut |w| {
+                if threads.weights == WeightPrecision::F16 {
+                    w.store_f16();
+                }
+                weight_bytes += w.bytes();
+            });
+        }
         let arena = Aligned::zeroed(plan.arena_len);
         let index = vec![0i64; plan.index_len];
-        Ok(Self { plan, arena, index, threads, profile: None })
+        Ok(Self { plan, arena, index, threads, profile: None, weight_bytes })
+    }
+
+    /// Bytes of the packed weights (as stored: f32 or f16).
+    pub(crate) fn weight_bytes(&self) -> usize {
+        self.weight_bytes
     }
 
     /// Bytes of the arena (activations and temporaries).

@@ -8,8 +8,52 @@
 //! What it must never do: allocate outside [`Packed`]'s construction at load, or write past the
 //! panels its caller sized.
 
+use half::f16;
+use half::slice::HalfFloatSliceExt;
+
 use super::arena::Aligned;
-use super::isa::KernelKind;
+use super::isa::{KernelKind, multiversion};
+
+/// How the plan stores its packed weights (the constant operands of products and
+/// convolutions). Activations, accumulation and every other constant stay f32 either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum WeightPrecision {
+    /// Full precision: the plan's parity with tract and the training framework (1e-4).
+    #[default]
+    F32,
+    /// Half the bytes: each weight rounded to the nearest f16 at load and widened back to f32,
+    /// one panel at a time, as a product reads it. It pays where weights stream from memory
+    /// (small images, one-row products), and costs a conversion where they stay in cache.
+    F16,
+}
+
+impl WeightPrecision {
+    /// The name `FromStr` reads.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::F16 => "f16",
+        }
+    }
+}
+
+impl std::fmt::Display for WeightPrecision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A weight precision that is none of `f32`, `f16`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown weight precision `{0}` (expected f32 or f16)")]
+pub struct UnknownPrecision(String);
+
+impl std::str::FromStr for WeightPrecision {
+    type Err = UnknownPrecision;
+    fn from_str(s: &str) -> Result<Self, UnknownPrecision> {
+        [Self::F32, Self::F16].into_iter().find(|p| p.name() == s).ok_or_else(|| UnknownPrecision(s.to_owned()))
+    }
+}
 
 /// Depth of one packed block: a `KC x NR` panel of B and an `MR x KC` panel of A stay in L1.
 pub(crate) const KC: usize = 256;
@@ -127,10 +171,12 @@ pub(crate) unsafe fn pack(
 }
 
 /// A constant operand packed once for one kernel: A as `MR` panels or B as `NR` panels, per
-/// `KC` block.
+/// `KC` block; in f32, or in f16 after [`Self::store_f16`] (same layout, half the bytes).
 #[derive(Debug)]
 pub(crate) struct Packed {
     data: Aligned,
+    /// The panels in f16 instead of `data` (then empty).
+    half: Vec<f16>,
     rows: usize,
     k: usize,
     /// Rows per panel (the product's MR when on the left, NR on the right).
@@ -158,7 +204,27 @@ impl Packed {
             // SAFETY: block kb starts at k0 * pad and holds pad * kc values; src is rows x k.
             unsafe { pack(base.add(k0 * pad), src.as_ptr(), outer, depth, rows, r, k0, kc) };
         }
-        Self { data, rows, k, r }
+        Self { data, half: Vec::new(), rows, k, r }
+    }
+
+    /// Stores the panels in f16 (each value rounded to nearest), freeing the f32 copy. At load.
+    pub(crate) fn store_f16(&mut self) {
+        if self.is_f16() {
+            return;
+        }
+        let mut half = vec![f16::ZERO; self.data.as_slice().len()];
+        half.convert_from_f32_slice(self.data.as_slice());
+        self.half = half;
+        self.data = Aligned::zeroed(0);
+    }
+
+    pub(crate) fn is_f16(&self) -> bool {
+        !self.half.is_empty()
+    }
+
+    /// Bytes the panels take.
+    pub(crate) fn bytes(&self) -> usize {
+        if self.is_f16() { 2 * self.half.len() } else { 4 * self.data.as_slice().len() }
     }
 
     #[cfg(test)]
@@ -166,12 +232,68 @@ impl Packed {
         self.data.as_slice()
     }
 
-    /// The panels of block `kb` starting at row `row` (a multiple of `r`).
-    pub(crate) fn block(&self, kb: usize, row: usize) -> *const f32 {
+    fn offset(&self, kb: usize, row: usize) -> usize {
         let pad = self.rows.div_ceil(self.r) * self.r;
         let (k0, kc) = depth_block(self.k, kb * KC);
-        self.data.as_slice()[k0 * pad + row * kc..].as_ptr()
+        k0 * pad + row * kc
     }
+
+    /// The f32 panels of block `kb` starting at row `row` (a multiple of `r`).
+    pub(crate) fn block(&self, kb: usize, row: usize) -> *const f32 {
+        debug_assert!(!self.is_f16(), "f32 panels of f16 weights");
+        self.data.as_slice()[self.offset(kb, row)..].as_ptr()
+    }
+
+    /// Widens `len` values of block `kb` from row `row` on (whole panels of it) into `dst`: the
+    /// f16 form's [`Self::block`], with `kind`'s instructions.
+    ///
+    /// # Safety
+    /// `dst` writable over `len` floats; the panels lie inside the block; `kind` runs here.
+    #[inline]
+    pub(crate) unsafe fn widen(&self, kind: KernelKind, kb: usize, row: usize, len: usize, dst: *mut f32) {
+        let src = &self.half[self.offset(kb, row)..][..len];
+        // SAFETY: the caller's.
+        unsafe { widen_f16(kind, src.as_ptr(), dst, len) }
+    }
+}
+
+multiversion! {
+    /// `dst[i] = src[i]` as f32 for i < len: on x86 eight values per F16C instruction, inline
+    /// (half's slice conversion calls a function per eight values, which cost more than the
+    /// products it fed), elsewhere by half's conversion.
+    ///
+    /// # Safety
+    /// `src` readable and `dst` writable over `len` values.
+    unsafe fn widen_f16(src: *const f16, dst: *mut f32, len: usize) {
+        avx512 => widen_x86,
+        avx2 => widen_x86,
+        other => widen_portable,
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn widen_x86(src: *const f16, dst: *mut f32, len: usize) {
+    use std::arch::x86_64::*;
+    let whole = len / 8 * 8;
+    // SAFETY: inside the caller's `len`; only compiled into the copies with F16C enabled
+    // (AVX2's explicitly, AVX-512's by implication).
+    unsafe {
+        for i in (0..whole).step_by(8) {
+            let h = _mm_loadu_si128(src.add(i) as *const __m128i);
+            _mm256_storeu_ps(dst.add(i), _mm256_cvtph_ps(h));
+        }
+        for i in whole..len {
+            *dst.add(i) = (*src.add(i)).to_f32();
+        }
+    }
+}
+
+#[inline(always)]
+unsafe fn widen_portable(src: *const f16, dst: *mut f32, len: usize) {
+    // SAFETY: the caller's.
+    let (src, dst) = unsafe { (std::slice::from_raw_parts(src, len), std::slice::from_raw_parts_mut(dst, len)) };
+    src.convert_to_f32_slice(dst);
 }
 
 /// Convolution geometry (2-D, one group, no dilation).

@@ -933,7 +933,8 @@ mod tests {
         let skipped: Vec<&str> = text.lines().filter(|l| l.split_whitespace().nth(3) == Some("skip")).collect();
         assert!(skipped.len() == 1 && skipped[0].ends_with(" s2"), "the Cos step, by its node: {text}");
         assert!(compile(&m, &inputs, &[], KernelKind::Portable, 1).unwrap().invariant.iter().all(|&i| !i));
-        let threads = crate::native::Threads::new(1, false, KernelKind::Portable).unwrap();
+        let threads =
+            crate::native::Threads::new(1, false, KernelKind::Portable, crate::native::WeightPrecision::F32).unwrap();
         let mut g = crate::native::NativeGraph::new(&m, &inputs, &["x"], threads).unwrap();
         let c: Vec<f32> = (0..500).map(|i| i as f32 * 0.01).collect();
         let want =
@@ -997,7 +998,8 @@ mod tests {
         let mut placed = Vec::new();
         step.locs(&mut |l| placed.push(*l));
         assert!(placed.iter().all(|l| !matches!(l, Loc::Value(_))), "{placed:?}");
-        let threads = crate::native::Threads::new(1, false, KernelKind::Portable).unwrap();
+        let threads =
+            crate::native::Threads::new(1, false, KernelKind::Portable, crate::native::WeightPrecision::F32).unwrap();
         let mut g = crate::native::NativeGraph::new(&m, &inputs, &[], threads).unwrap();
         g.input_mut(0).copy_from_slice(&[1.0, -1.0, 0.5, -2.0, 0.0, 0.0, 0.0, 0.0]);
         g.run().unwrap();

@@ -196,4 +196,8 @@ impl Op for Conv {
     fn folded_mut(&mut self) -> Option<&mut Folded> {
         Some(&mut self.fold)
     }
+
+    fn weights(&mut self, f: &mut dyn FnMut(&mut Packed)) {
+        f(&mut self.weights);
+    }
 }

@@ -353,4 +353,12 @@ impl Op for MatMul {
     fn folded_mut(&mut self) -> Option<&mut Folded> {
         Some(&mut self.fold)
     }
+
+    fn weights(&mut self, f: &mut dyn FnMut(&mut Packed)) {
+        for op in [&mut self.a, &mut self.b] {
+            if let MatOperand::Packed(p) = op {
+                f(p);
+            }
+        }
+    }
 }

@@ -29,6 +29,7 @@ pub(crate) mod winograd;
 use super::Threads;
 use super::arena::Loc;
 use super::isa::KernelKind;
+use super::panel::Packed;
 use super::plan::{Builder, Fusion, Node, PlanError};
 
 /// What a step is: its name in profiles, its multiply-adds, how it runs.
@@ -63,6 +64,10 @@ pub(crate) trait Op {
     fn folded_mut(&mut self) -> Option<&mut Folded> {
         None
     }
+
+    /// Calls `f` on each packed weight operand of the step, for the plan to change how weights
+    /// are stored at load.
+    fn weights(&mut self, _f: &mut dyn FnMut(&mut Packed)) {}
 }
 
 /// What later nodes folded into a product or convolution, run in its epilogue: a bias, a
@@ -139,6 +144,13 @@ macro_rules! ops {
             pub(crate) fn folded_mut(&mut self) -> Option<&mut Folded> {
                 match self {
                     $(Self::$variant(s) => s.folded_mut(),)*
+                }
+            }
+
+            /// The step's packed weights (see [`Op::weights`]).
+            pub(crate) fn weights(&mut self, f: &mut dyn FnMut(&mut Packed)) {
+                match self {
+                    $(Self::$variant(s) => s.weights(f),)*
                 }
             }
 

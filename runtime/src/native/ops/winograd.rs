@@ -680,6 +680,10 @@ impl Op for WinogradConv {
     fn folded_mut(&mut self) -> Option<&mut Folded> {
         Some(&mut self.fold)
     }
+
+    fn weights(&mut self, f: &mut dyn FnMut(&mut Packed)) {
+        self.conv.weights.iter_mut().for_each(f);
+    }
 }
 
 #[cfg(test)]
