@@ -397,6 +397,11 @@ mod x86 {
     use super::{MAX_ROWS, Tiles, pack_keys_scalar, pack_values_scalar};
     use std::arch::x86_64::*;
 
+    /// 2^f = e^(f ln 2) for f in [-1/2, 1/2]: Taylor coefficients ln2^k / k!, k = 0..6 (error
+    /// below 2e-7), the polynomial of both vector exps.
+    const EXP2_TAYLOR: [f32; 7] =
+        [1.0, std::f32::consts::LN_2, 0.240_226_5, 0.055_504_11, 0.009_618_129, 0.001_333_355_8, 0.000_154_035_3];
+
     /// 8 rows x 32 keys in 16 zmm accumulators; 8 rows x 16 dims in 8.
     pub(super) struct Avx512;
 
@@ -527,16 +532,7 @@ mod x86 {
         let t = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E));
         let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
         let f = _mm512_fmsub_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E), n);
-        // 2^f = e^(f ln 2): Taylor coefficients ln2^k / k!.
-        let c = [
-            1.0f32,
-            std::f32::consts::LN_2,
-            0.240_226_5,
-            0.055_504_11,
-            0.009_618_129,
-            0.001_333_355_8,
-            0.000_154_035_3,
-        ];
+        let c = EXP2_TAYLOR;
         let mut p = _mm512_set1_ps(c[6]);
         for &ck in c[..6].iter().rev() {
             p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(ck));
@@ -815,15 +811,7 @@ mod x86 {
         let t = _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E));
         let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
         let f = _mm256_fmsub_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), n);
-        let c = [
-            1.0f32,
-            std::f32::consts::LN_2,
-            0.240_226_5,
-            0.055_504_11,
-            0.009_618_129,
-            0.001_333_355_8,
-            0.000_154_035_3,
-        ];
+        let c = EXP2_TAYLOR;
         let mut p = _mm256_set1_ps(c[6]);
         for &ck in c[..6].iter().rev() {
             p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(ck));
