@@ -60,6 +60,11 @@ struct Cli {
     /// kernel kind: f32, f16.
     #[arg(long, value_delimiter = ',', default_value = "f32")]
     weights: Vec<flowactor_runtime::WeightPrecision>,
+    /// Then this many rounds of `--baseline-steps` steps on each native policy followed by as many
+    /// on onnxruntime, with the ratio of each round: this VM's speed drifts by 20% and more
+    /// between phases, and alternating puts both engines in the same phases.
+    #[arg(long, default_value_t = 0)]
+    alternate: usize,
     /// Latency histogram of the native plan.
     #[arg(long, default_value = "docs/bench/runtime-latency.png")]
     plot: PathBuf,
@@ -331,6 +336,10 @@ fn main() -> Result<()> {
             ratios(&natives, tp50)
         );
         drop(tract);
+        if !cli.no_ort && cli.alternate > 0 {
+            let variants: Vec<_> = kinds.iter().flat_map(|k| cli.weights.iter().map(move |w| (*k, *w))).collect();
+            alternate(&dir, &opts, &variants, cli.alternate, cli.baseline_steps)?;
+        }
         if !cli.no_ort {
             match ort(&dir, cli.threads, cli.baseline_steps) {
                 Ok(o) => {
@@ -351,6 +360,51 @@ fn main() -> Result<()> {
     }
     plot(&cli.plot, &histograms)?;
     println!("\nlatency histogram: {}", cli.plot.display());
+    Ok(())
+}
+
+/// `rounds` rounds of `steps` steps on each native variant, then `steps` on onnxruntime: each
+/// round's ratios and their median.
+fn alternate(
+    dir: &Path,
+    opts: &RuntimeOptions,
+    variants: &[(Option<flowactor_runtime::KernelKind>, flowactor_runtime::WeightPrecision)],
+    rounds: usize,
+    steps: usize,
+) -> Result<()> {
+    let mut natives = Vec::new();
+    for &(kernel, weights) in variants {
+        let p = Policy::load(dir, RuntimeOptions { kernel, weights, ..opts.clone() })?;
+        natives.push((format!("{} {weights}", p.kernel().map_or("no native", |k| k.name())), p));
+    }
+    let m = natives[0].1.manifest().clone();
+    let s = scene(&m);
+    let f = frames(&m, &s);
+    let obs = Observation { cameras: &f, proprioception: &s.proprio, instruction: &s.text };
+    let mut ratios: Vec<Vec<f64>> = vec![Vec::new(); natives.len()];
+    for round in 0..rounds {
+        let mut line = String::new();
+        let mut p50s = Vec::new();
+        for (label, p) in &mut natives {
+            let p50 = quantile(&time_policy(p, &obs, steps)?.total, 0.5);
+            line += &format!("native {label} {p50:.2} ms, ");
+            p50s.push(p50);
+        }
+        let op50 = quantile(&ort(dir, opts.threads, steps)?.total, 0.5);
+        for (r, p50) in ratios.iter_mut().zip(&p50s) {
+            r.push(op50 / p50);
+        }
+        let each: Vec<String> = p50s.iter().map(|p| format!("{:.2}x", op50 / p)).collect();
+        println!("alternated round {}: {line}onnxruntime {op50:.2} ms -> {}", round + 1, each.join(", "));
+    }
+    for ((label, _), r) in natives.iter().zip(&ratios) {
+        println!(
+            "alternated: native {label} is {:.2}x faster than onnxruntime (median of {rounds} rounds, {:.2}x to {:.2}x)",
+            quantile(r, 0.5),
+            quantile(r, 0.0),
+            quantile(r, 1.0)
+        );
+    }
     Ok(())
 }
 
