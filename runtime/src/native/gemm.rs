@@ -452,12 +452,14 @@ unsafe fn task_body(job: &Job<'_>, t: usize, th: usize) {
     // Weights stored in f16 are widened into f32 where the tiles read them: on the left one
     // panel at a time (into the slot's third buffer, which stays in L1), on the right the task's
     // whole block (into the B packing buffer a packed operand does not otherwise use).
-    let a16 = matches!(a, Operand::Packed(p) if p.is_f16());
+    let a16 = match a {
+        Operand::Packed(p) if p.is_f16() => Some(p),
+        _ => None,
+    };
     for kb in 0..kbs {
         let (k0, kc) = depth_block(k, kb * KC);
         let ap = match a {
-            Operand::Packed(_) if a16 => slot.2.as_mut_ptr() as *const f32,
-            Operand::Packed(p) => p.block(kb, i0),
+            Operand::Packed(p) => p.block(kb, i0).unwrap_or(slot.2.as_mut_ptr() as *const f32),
             // Only B comes as arena panels or image columns (the planner never passes A so).
             Operand::Panels { ptr, .. } | Operand::Im2col { x: ptr, .. } => ptr,
             // SAFETY: row i0, depth k0 of A (caller).
@@ -470,14 +472,16 @@ unsafe fn task_body(job: &Job<'_>, t: usize, th: usize) {
             }
         };
         let bp = match b {
-            Operand::Packed(p) if p.is_f16() => {
-                let dst = slot.1.as_mut_ptr();
-                // SAFETY: the task's panels of block kb, nl <= NC columns of depth kc <= KC_ONE:
-                // inside the slot's KC_ONE * NC.
-                unsafe { p.widen(kind, kb, j0, nl.div_ceil(nr) * nr * kc, dst) };
-                dst as *const f32
-            }
-            Operand::Packed(p) => p.block(kb, j0),
+            Operand::Packed(p) => match p.block(kb, j0) {
+                Some(panels) => panels,
+                None => {
+                    let dst = slot.1.as_mut_ptr();
+                    // SAFETY: the task's panels of block kb, nl <= NC columns of depth kc <=
+                    // KC_ONE: inside the slot's KC_ONE * NC.
+                    unsafe { p.widen(kind, kb, j0, nl.div_ceil(nr) * nr * kc, dst) };
+                    dst as *const f32
+                }
+            },
             Operand::Panels { ptr, rows, k: depth, .. } => {
                 let pad = rows.div_ceil(nr) * nr;
                 let kcl = depth_block(depth, k0).1;
@@ -504,7 +508,7 @@ unsafe fn task_body(job: &Job<'_>, t: usize, th: usize) {
         // column of tiles. One loop rather than a closure called from two: a closure would be
         // compiled apart from this target-feature copy, for SSE2.
         // f16 weights on the left are swept too, so that each panel is widened once.
-        let sweep = a16 || ml > 4 * MC || ldc >= SWEEP_MIN_ROW;
+        let sweep = a16.is_some() || ml > 4 * MC || ldc >= SWEEP_MIN_ROW;
         let (tile_rows, tile_cols) = (ml.div_ceil(mr), nl.div_ceil(nr));
         let mut widened = usize::MAX;
         for at in 0..tile_rows * tile_cols {
@@ -514,8 +518,7 @@ unsafe fn task_body(job: &Job<'_>, t: usize, th: usize) {
                 (at % tile_rows * mr, at / tile_rows * nr)
             };
             let rows = mr.min(ml - ir);
-            if let Operand::Packed(p) = a
-                && a16
+            if let Some(p) = a16
                 && ir != widened
             {
                 // SAFETY: one panel (mr <= MAX_MR rows of depth kc <= KC_ONE) into the slot's
@@ -525,7 +528,8 @@ unsafe fn task_body(job: &Job<'_>, t: usize, th: usize) {
             }
             // SAFETY: panel offsets stay inside the packed blocks of ml x kc and kc x nl, or
             // rows ir.. of the block's A (read in place), or the one widened panel.
-            let (pa, pb) = unsafe { (if a16 { ap } else { ap.add(ir * lda.unwrap_or(kc)) }, bp.add(jr * kc)) };
+            let (pa, pb) =
+                unsafe { (if a16.is_some() { ap } else { ap.add(ir * lda.unwrap_or(kc)) }, bp.add(jr * kc)) };
             match (kc, lda) {
                 (0, _) => acc.fill(0.0),
                 (_, Some(lda)) => kind.tile_rows(mr, kc, pa, lda, rows, pb, &mut acc),

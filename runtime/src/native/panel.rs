@@ -22,8 +22,9 @@ pub enum WeightPrecision {
     #[default]
     F32,
     /// Half the bytes: each weight rounded to the nearest f16 at load and widened back to f32,
-    /// one panel at a time, as a product reads it. It pays where weights stream from memory
-    /// (small images, one-row products), and costs a conversion where they stay in cache.
+    /// one panel at a time, as a product reads it. Less memory traffic where weights stream from
+    /// memory, one conversion per panel read; on the AVX2 EPYC of docs/BENCHMARKS.md the step
+    /// time did not move consistently either way.
     F16,
 }
 
@@ -170,13 +171,18 @@ pub(crate) unsafe fn pack(
     }
 }
 
+/// How a [`Packed`] operand holds its panels (the same layout either way).
+#[derive(Debug)]
+enum Panels {
+    F32(Aligned),
+    F16(Vec<f16>),
+}
+
 /// A constant operand packed once for one kernel: A as `MR` panels or B as `NR` panels, per
-/// `KC` block; in f32, or in f16 after [`Self::store_f16`] (same layout, half the bytes).
+/// `KC` block; in f32, or in f16 after [`Self::store_f16`] (half the bytes).
 #[derive(Debug)]
 pub(crate) struct Packed {
-    data: Aligned,
-    /// The panels in f16 instead of `data` (then empty).
-    half: Vec<f16>,
+    panels: Panels,
     rows: usize,
     k: usize,
     /// Rows per panel (the product's MR when on the left, NR on the right).
@@ -204,32 +210,36 @@ impl Packed {
             // SAFETY: block kb starts at k0 * pad and holds pad * kc values; src is rows x k.
             unsafe { pack(base.add(k0 * pad), src.as_ptr(), outer, depth, rows, r, k0, kc) };
         }
-        Self { data, half: Vec::new(), rows, k, r }
+        Self { panels: Panels::F32(data), rows, k, r }
     }
 
     /// Stores the panels in f16 (each value rounded to nearest), freeing the f32 copy. At load.
     pub(crate) fn store_f16(&mut self) {
-        if self.is_f16() {
-            return;
+        if let Panels::F32(data) = &self.panels {
+            let mut half = vec![f16::ZERO; data.as_slice().len()];
+            half.convert_from_f32_slice(data.as_slice());
+            self.panels = Panels::F16(half);
         }
-        let mut half = vec![f16::ZERO; self.data.as_slice().len()];
-        half.convert_from_f32_slice(self.data.as_slice());
-        self.half = half;
-        self.data = Aligned::zeroed(0);
     }
 
     pub(crate) fn is_f16(&self) -> bool {
-        !self.half.is_empty()
+        matches!(self.panels, Panels::F16(_))
     }
 
     /// Bytes the panels take.
     pub(crate) fn bytes(&self) -> usize {
-        if self.is_f16() { 2 * self.half.len() } else { 4 * self.data.as_slice().len() }
+        match &self.panels {
+            Panels::F32(d) => 4 * d.as_slice().len(),
+            Panels::F16(h) => 2 * h.len(),
+        }
     }
 
     #[cfg(test)]
     pub(crate) fn data_for_test(&self) -> &[f32] {
-        self.data.as_slice()
+        match &self.panels {
+            Panels::F32(d) => d.as_slice(),
+            Panels::F16(_) => &[],
+        }
     }
 
     fn offset(&self, kb: usize, row: usize) -> usize {
@@ -238,22 +248,27 @@ impl Packed {
         k0 * pad + row * kc
     }
 
-    /// The f32 panels of block `kb` starting at row `row` (a multiple of `r`).
-    pub(crate) fn block(&self, kb: usize, row: usize) -> *const f32 {
-        debug_assert!(!self.is_f16(), "f32 panels of f16 weights");
-        self.data.as_slice()[self.offset(kb, row)..].as_ptr()
+    /// The panels of block `kb` starting at row `row` (a multiple of `r`), where they lie in
+    /// f32; `None` for f16 panels, which [`Self::widen`] gives.
+    pub(crate) fn block(&self, kb: usize, row: usize) -> Option<*const f32> {
+        match &self.panels {
+            Panels::F32(d) => Some(d.as_slice()[self.offset(kb, row)..].as_ptr()),
+            Panels::F16(_) => None,
+        }
     }
 
-    /// Widens `len` values of block `kb` from row `row` on (whole panels of it) into `dst`: the
-    /// f16 form's [`Self::block`], with `kind`'s instructions.
+    /// Widens `len` values of block `kb` from row `row` on (whole panels of it) into `dst`, with
+    /// `kind`'s instructions: the f16 form's [`Self::block`]. Nothing for f32 panels.
     ///
     /// # Safety
     /// `dst` writable over `len` floats; the panels lie inside the block; `kind` runs here.
     #[inline]
     pub(crate) unsafe fn widen(&self, kind: KernelKind, kb: usize, row: usize, len: usize, dst: *mut f32) {
-        let src = &self.half[self.offset(kb, row)..][..len];
-        // SAFETY: the caller's.
-        unsafe { widen_f16(kind, src.as_ptr(), dst, len) }
+        if let Panels::F16(h) = &self.panels {
+            let src = &h[self.offset(kb, row)..][..len];
+            // SAFETY: the caller's.
+            unsafe { widen_f16(kind, src.as_ptr(), dst, len) }
+        }
     }
 }
 
