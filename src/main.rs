@@ -315,8 +315,9 @@ struct PolicyArgs {
     /// cannot run is refused at load.
     #[arg(long)]
     kernel: Option<flowactor_runtime::KernelKind>,
-    /// How the native plan stores its weights: `f32` (default) or `f16` (half the memory;
-    /// docs/BENCHMARKS.md gives its speed and trajectory error).
+    /// How the native plan stores its weights: `f32` (default), `f16` (half the memory) or
+    /// `int8` (the 1x1 convolutions in 8-bit integers: a ResNet trunk's bulk, about twice as
+    /// fast on AVX2); docs/BENCHMARKS.md gives their speed and trajectory error.
     #[arg(long, default_value = "f32")]
     weights: flowactor_runtime::WeightPrecision,
 }

@@ -109,3 +109,10 @@ fn control_steps_allocate_nothing_with_f16_weights() {
     // The widening buffers were made at load too.
     steps_without_allocation("compact", 1, 100, WeightPrecision::F16);
 }
+
+#[test]
+fn control_steps_allocate_nothing_with_int8_convolutions() {
+    // The PerAct2-size trunk has the 1x1 convolutions (the compact backbone has none); their
+    // quantized image lives in the threads' packing buffers, made at load.
+    steps_without_allocation("peract2", 1, 10, WeightPrecision::Int8);
+}

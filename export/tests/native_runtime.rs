@@ -174,6 +174,16 @@ fn reference_case_on_the_native_plan(name: &str) {
     let mut half =
         Policy::load(&dir, RuntimeOptions { threads: 2, weights: WeightPrecision::F16, ..Default::default() }).unwrap();
     let out16 = half.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
+    // And with its 1x1 convolutions in int8.
+    let mut int8 =
+        Policy::load(&dir, RuntimeOptions { threads: 2, weights: WeightPrecision::Int8, ..Default::default() })
+            .unwrap();
+    let out8 = int8.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
+    let kernels: std::collections::HashSet<&str> = {
+        int8.set_profiling(true);
+        int8.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
+        int8.profile().iter().map(|n| n.kernel).collect()
+    };
     std::fs::remove_dir_all(&dir).ok();
     let scene = &out.cache.iter().find(|(n, _)| n == "scene_feats").unwrap().1;
     let e_scene = rel_l2(scene, &case.get("encoder.scene_feats"));
@@ -194,7 +204,23 @@ fn reference_case_on_the_native_plan(name: &str) {
     );
     assert_eq!(2 * f16_bytes, f32_bytes, "f16 weights take half the bytes");
     assert!(mm < 1.0 && deg < 0.2, "f16 weights moved the trajectory {mm:.3} mm, {deg:.3} deg");
+    assert!(kernels.contains("conv-int8"), "no int8 convolution in the int8 plan: {kernels:?}");
+    let int8_bytes = int8.weight_bytes().unwrap().iter().sum::<usize>();
+    let (mm, deg) = pose_error(&out8.trajectory, &out.trajectory);
+    let (mm_official, deg_official) = pose_error(&out8.trajectory, &case.get("output.trajectory"));
+    println!(
+        "{name}: int8 1x1 convolutions ({:.1} MB): largest error against f32 {mm:.3} mm, {deg:.3} deg; \
+         against the official trajectory {mm_official:.3} mm, {deg_official:.3} deg",
+        int8_bytes as f64 / 1e6
+    );
+    assert!(int8_bytes < f32_bytes, "int8 weights take fewer bytes");
+    assert!(mm < INT8_MM && deg < INT8_DEG, "int8 convolutions moved the trajectory {mm:.3} mm, {deg:.3} deg");
 }
+
+/// What int8 1x1 convolutions may move the official cases' trajectories (docs/BENCHMARKS.md has
+/// the measured values).
+const INT8_MM: f64 = 5.0;
+const INT8_DEG: f64 = 0.5;
 
 /// The largest position error (mm) and rotation error (degrees) between two trajectories of
 /// (xyz, quaternion xyzw, openness) waypoints.

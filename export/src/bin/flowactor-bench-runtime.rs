@@ -57,7 +57,7 @@ struct Cli {
     #[arg(long, value_delimiter = ',')]
     kernel: Vec<flowactor_runtime::KernelKind>,
     /// How the native plan stores its weights, comma separated, each timed in turn with every
-    /// kernel kind: f32, f16.
+    /// kernel kind: f32, f16, int8 (the 1x1 convolutions in 8-bit integers).
     #[arg(long, value_delimiter = ',', default_value = "f32")]
     weights: Vec<flowactor_runtime::WeightPrecision>,
     /// Then this many rounds of `--baseline-steps` steps on each native policy followed by as many

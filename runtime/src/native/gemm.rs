@@ -319,6 +319,21 @@ impl Scratch {
             .collect();
         Self { slots }
     }
+
+    /// Values in each thread's buffer for an int8 product's quantized block
+    /// ([`super::int8::conv1x1`]): its right-operand packing buffer, which that product does not
+    /// otherwise use.
+    pub(crate) const INT8_LEN: usize = KC_ONE * NC;
+
+    /// Thread `t`'s buffer of [`Self::INT8_LEN`] values for an int8 product.
+    ///
+    /// # Safety
+    /// Only the pool task running with thread index `t` may call it and use the buffer, and not
+    /// while a [`gemm`] runs on that thread.
+    pub(crate) unsafe fn int8_block(&self, t: usize) -> *mut f32 {
+        // SAFETY: slot `t` belongs to the calling task's thread (the caller's contract).
+        unsafe { (*self.slots[t].get()).1.as_mut_ptr() }
+    }
 }
 
 /// `C (m x n, row stride ldc) = A (m x k) B (k x n)`, then `ep`. With `on_thread = Some(t)` it

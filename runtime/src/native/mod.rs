@@ -13,6 +13,7 @@
 pub(crate) mod arena;
 pub(crate) mod chains;
 pub(crate) mod gemm;
+pub(crate) mod int8;
 pub(crate) mod isa;
 pub(crate) mod kernels;
 pub(crate) mod ops;
@@ -139,7 +140,7 @@ impl NativeGraph {
         varying: &[&str],
         threads: Arc<Threads>,
     ) -> Result<Self, PlanError> {
-        let mut plan = plan::compile(model, inputs, varying, threads.kind(), threads.count())?;
+        let mut plan = plan::compile(model, inputs, varying, threads.kind(), threads.count(), threads.weights)?;
         let mut weight_bytes = 0;
         for (_, step) in &mut plan.steps {
             step.weights(&mut |w| {
@@ -148,13 +149,14 @@ impl NativeGraph {
                 }
                 weight_bytes += w.bytes();
             });
+            weight_bytes += step.int8_bytes();
         }
         let arena = Aligned::zeroed(plan.arena_len);
         let index = vec![0i64; plan.index_len];
         Ok(Self { plan, arena, index, threads, profile: None, weight_bytes })
     }
 
-    /// Bytes of the packed weights (as stored: f32 or f16).
+    /// Bytes of the weights as stored (f32, f16, or int8 for the 1x1 convolutions of an int8 plan).
     pub(crate) fn weight_bytes(&self) -> usize {
         self.weight_bytes
     }

@@ -26,6 +26,12 @@ pub enum WeightPrecision {
     /// memory, one conversion per panel read; on the AVX2 EPYC of docs/BENCHMARKS.md the step
     /// time did not move consistently either way.
     F16,
+    /// The 1x1 convolutions in 8-bit integers (the bulk of a ResNet trunk's products): weights
+    /// quantized per output channel at load, the image per pixel at every step, summed exactly
+    /// ([`super::int8`]); every other product keeps f32 weights. A quarter of those weights'
+    /// bytes and about twice the multiply-adds per instruction on AVX2, for an error
+    /// docs/BENCHMARKS.md measures on the official cases.
+    Int8,
 }
 
 impl WeightPrecision {
@@ -34,6 +40,7 @@ impl WeightPrecision {
         match self {
             Self::F32 => "f32",
             Self::F16 => "f16",
+            Self::Int8 => "int8",
         }
     }
 }
@@ -44,15 +51,18 @@ impl std::fmt::Display for WeightPrecision {
     }
 }
 
-/// A weight precision that is none of `f32`, `f16`.
+/// A weight precision that is none of `f32`, `f16`, `int8`.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown weight precision `{0}` (expected f32 or f16)")]
+#[error("unknown weight precision `{0}` (expected f32, f16 or int8)")]
 pub struct UnknownPrecision(String);
 
 impl std::str::FromStr for WeightPrecision {
     type Err = UnknownPrecision;
     fn from_str(s: &str) -> Result<Self, UnknownPrecision> {
-        [Self::F32, Self::F16].into_iter().find(|p| p.name() == s).ok_or_else(|| UnknownPrecision(s.to_owned()))
+        [Self::F32, Self::F16, Self::Int8]
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| UnknownPrecision(s.to_owned()))
     }
 }
 

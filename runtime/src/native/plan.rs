@@ -15,6 +15,7 @@ use super::chains::GraphIndex;
 use super::isa::KernelKind;
 use super::kernels::{MAX_RANK, contiguous};
 use super::ops::{self, Folded, Step, attention, matmul, nearest, rotary, view};
+use super::panel::WeightPrecision;
 
 /// Why a graph could not be planned.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -274,6 +275,8 @@ pub(crate) struct Builder {
     pub(crate) kind: KernelKind,
     /// Pool threads the plan runs on (per-thread scratch is sized by it).
     pub(crate) threads: usize,
+    /// How products store their weights: int8 plans 1x1 convolutions as [`ConvInt8`](super::ops::conv_int8::ConvInt8).
+    pub(crate) weights: WeightPrecision,
 }
 
 impl Builder {
@@ -317,8 +320,9 @@ pub(crate) fn compile(
     varying: &[&str],
     kind: KernelKind,
     threads: usize,
+    weights: WeightPrecision,
 ) -> Result<Plan, PlanError> {
-    draft(model, input_shapes, varying, kind, threads)?.allocate()
+    draft(model, input_shapes, varying, kind, threads, weights)?.allocate()
 }
 
 /// Lowers `model` into a [`Draft`]: every node into steps by its op, fused chains and
@@ -330,6 +334,7 @@ pub(crate) fn draft(
     varying: &[&str],
     kind: KernelKind,
     threads: usize,
+    weights: WeightPrecision,
 ) -> Result<Draft, PlanError> {
     let graph = model.graph.as_ref().ok_or_else(|| PlanError::Graph("ONNX model has no graph".into()))?;
     let mut b = Builder {
@@ -339,6 +344,7 @@ pub(crate) fn draft(
         steps: Vec::new(),
         kind,
         threads: threads.max(1),
+        weights,
     };
     for t in &graph.initializer {
         let shape: Vec<usize> = t.dims.iter().map(|&d| d as usize).collect();
@@ -880,8 +886,15 @@ mod tests {
 
     #[test]
     fn an_operator_without_kernel_is_a_load_error_naming_node_and_op() {
-        let err =
-            compile(&model("Erf", vec![]), &[("x".into(), vec![1, 4])], &[], KernelKind::Portable, 1).unwrap_err();
+        let err = compile(
+            &model("Erf", vec![]),
+            &[("x".into(), vec![1, 4])],
+            &[],
+            KernelKind::Portable,
+            1,
+            WeightPrecision::F32,
+        )
+        .unwrap_err();
         assert_eq!(err, PlanError::Unsupported { node: "block/odd_node".into(), op: "Erf".into() });
         let msg = err.to_string();
         assert!(msg.contains("block/odd_node") && msg.contains("Erf"), "{msg}");
@@ -890,8 +903,15 @@ mod tests {
     #[test]
     fn an_attribute_without_kernel_is_a_load_error_naming_it() {
         let axis = pb::AttributeProto { name: "axis".into(), i: 0, ..Default::default() };
-        let err = compile(&model("Softmax", vec![axis]), &[("x".into(), vec![2, 4])], &[], KernelKind::Portable, 1)
-            .unwrap_err();
+        let err = compile(
+            &model("Softmax", vec![axis]),
+            &[("x".into(), vec![2, 4])],
+            &[],
+            KernelKind::Portable,
+            1,
+            WeightPrecision::F32,
+        )
+        .unwrap_err();
         assert!(
             matches!(&err, PlanError::Node { node, reason, .. } if node == "block/odd_node" && reason.contains("last axis")),
             "{err}"
@@ -926,13 +946,19 @@ mod tests {
         };
         let m = ModelProto { graph: Some(graph), ..Default::default() };
         let inputs = [("x".to_string(), vec![500]), ("c".to_string(), vec![500])];
-        let plan = compile(&m, &inputs, &["x"], KernelKind::Portable, 1).unwrap();
+        let plan = compile(&m, &inputs, &["x"], KernelKind::Portable, 1, WeightPrecision::F32).unwrap();
         assert_eq!(plan.invariant, [false, false, true, false, false, false, false]);
         let text = plan.describe();
         assert!(text.starts_with("7 steps (1 skipped on a run again)"), "{text}");
         let skipped: Vec<&str> = text.lines().filter(|l| l.split_whitespace().nth(3) == Some("skip")).collect();
         assert!(skipped.len() == 1 && skipped[0].ends_with(" s2"), "the Cos step, by its node: {text}");
-        assert!(compile(&m, &inputs, &[], KernelKind::Portable, 1).unwrap().invariant.iter().all(|&i| !i));
+        assert!(
+            compile(&m, &inputs, &[], KernelKind::Portable, 1, WeightPrecision::F32)
+                .unwrap()
+                .invariant
+                .iter()
+                .all(|&i| !i)
+        );
         let threads =
             crate::native::Threads::new(1, false, KernelKind::Portable, crate::native::WeightPrecision::F32).unwrap();
         let mut g = crate::native::NativeGraph::new(&m, &inputs, &["x"], threads).unwrap();
@@ -980,7 +1006,7 @@ mod tests {
         };
         let m = ModelProto { graph: Some(graph), ..Default::default() };
         let inputs = [("x".to_string(), vec![2, 4])];
-        let d = draft(&m, &inputs, &[], KernelKind::Portable, 1).unwrap();
+        let d = draft(&m, &inputs, &[], KernelKind::Portable, 1, WeightPrecision::F32).unwrap();
         assert_eq!(d.b.steps.len(), 1, "{:?}", d.b.steps);
         let folded = *d.b.steps[0].step.folded().unwrap();
         assert_eq!(folded, Folded { relu: true, bias: Some(Loc::Value(1)), residual: None });
@@ -1029,7 +1055,8 @@ mod tests {
             ..Default::default()
         };
         let m = ModelProto { graph: Some(graph), ..Default::default() };
-        let plan = compile(&m, &[("x".into(), vec![1000])], &[], KernelKind::Portable, 1).unwrap();
+        let plan =
+            compile(&m, &[("x".into(), vec![1000])], &[], KernelKind::Portable, 1, WeightPrecision::F32).unwrap();
         assert_eq!(plan.steps.len(), 4);
         // input + output + two temporaries alternating, 16-float aligned
         assert!(plan.arena_len <= 4 * 1008, "arena {} floats", plan.arena_len);

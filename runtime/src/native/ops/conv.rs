@@ -1,16 +1,19 @@
 //! Convolutions (2-D, one group, no dilation): as a product of the weights packed at load by the
 //! image's im2col columns, each task unfolding its own block into its packing buffer (implicit
 //! GEMM; no im2col matrix exists); 1x1 stride-1 convolutions straight from the image; 3x3
-//! stride-1 convolutions of enough channels by Winograd (`super::winograd`). A bias, the ResNet
+//! stride-1 convolutions of enough channels by Winograd (`super::winograd`); 1x1 ones in int8 when
+//! the plan's weights are (`super::conv_int8`). A bias, the ResNet
 //! shortcut Add and a ReLU that follow are folded into the step.
 //!
 //! It must never allocate; grouped, dilated and auto-padded convolutions are refused at load.
 
+use super::conv_int8::ConvInt8;
 use super::winograd::{Winograd, WinogradConv};
 use super::{Ctx, Folded, Op, OutOfRange, Step};
 use crate::native::arena::Loc;
-use crate::native::gemm::{Epilogue, Operand, gemm};
-use crate::native::panel::{ConvShape, Packed};
+use crate::native::gemm::{Epilogue, Operand, Scratch, gemm};
+use crate::native::int8::QuantizedWeights;
+use crate::native::panel::{ConvShape, Packed, WeightPrecision};
 use crate::native::plan::{Builder, Fusion, Node, Open, PlanError};
 
 /// A convolution by packed weights over `batch` images.
@@ -113,10 +116,24 @@ fn lower_conv(b: &mut Builder, fusion: &mut Fusion<'_>, node: &Node<'_>) -> Resu
         fusion.open.insert(id, Open { step: s, conv: true, takes_residual: true });
         return Ok(());
     }
-    let packed = Packed::lhs(b.kind, &weights, cout, cin * kh * kw);
     let direct = kh == 1 && kw == 1 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 0);
     let id = b.add(out0, vec![batch, cout, ho, wo], false);
     let x = ins[0];
+    if direct && b.weights == WeightPrecision::Int8 && QuantizedWeights::scratch_len(cin) <= Scratch::INT8_LEN {
+        let step = Step::ConvInt8(ConvInt8 {
+            batch,
+            hw: h * w,
+            weights: QuantizedWeights::new(&weights, cout, cin),
+            fold: Folded { bias: bias.map(Loc::Value), ..Folded::default() },
+            x: Loc::Value(x),
+            out: Loc::Value(id),
+        });
+        let ins = [x].into_iter().chain(bias).collect();
+        let s = b.push(fusion, node.name(), ins, vec![id], vec![], step);
+        fusion.open.insert(id, Open { step: s, conv: true, takes_residual: true });
+        return Ok(());
+    }
+    let packed = Packed::lhs(b.kind, &weights, cout, cin * kh * kw);
     let step = Step::Conv(Conv {
         shape,
         batch,

@@ -13,6 +13,7 @@ pub(crate) mod average_pool;
 pub(crate) mod binary;
 pub(crate) mod concat;
 pub(crate) mod conv;
+pub(crate) mod conv_int8;
 pub(crate) mod copy;
 pub(crate) mod gather;
 pub(crate) mod layer_norm;
@@ -68,6 +69,11 @@ pub(crate) trait Op {
     /// Calls `f` on each packed weight operand of the step, for the plan to change how weights
     /// are stored at load.
     fn weights(&mut self, _f: &mut dyn FnMut(&mut Packed)) {}
+
+    /// Bytes of the step's int8 weights (those are not [`Packed`]).
+    fn int8_bytes(&self) -> usize {
+        0
+    }
 }
 
 /// What later nodes folded into a product or convolution, run in its epilogue: a bias, a
@@ -154,6 +160,13 @@ macro_rules! ops {
                 }
             }
 
+            /// Bytes of the step's int8 weights (see [`Op::int8_bytes`]).
+            pub(crate) fn int8_bytes(&self) -> usize {
+                match self {
+                    $(Self::$variant(s) => s.int8_bytes(),)*
+                }
+            }
+
             /// Runs the step.
             ///
             /// # Safety
@@ -179,6 +192,7 @@ macro_rules! ops {
 ops! {
     MatMul(matmul::MatMul) <- "MatMul";
     Conv(conv::Conv) <- "Conv";
+    ConvInt8(conv_int8::ConvInt8);
     Winograd(winograd::WinogradConv);
     Binary(binary::Binary) <- "Add" | "Sub" | "Mul" | "Div" | "Max";
     Unary(unary::Unary) <- "Relu" | "Neg" | "Sqrt" | "Sin" | "Cos" | "Sigmoid";
