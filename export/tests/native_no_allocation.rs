@@ -10,7 +10,9 @@ mod onnx_support;
 use burn::tensor::Device;
 use flowactor_export::onnx::export;
 use flowactor_runtime::alloc_counter::{CountingAllocator, count};
-use flowactor_runtime::{ActionChunk, CameraFrame, Observation, Policy, RuntimeOptions, StepError, WeightPrecision};
+use flowactor_runtime::{
+    ActionChunk, CameraFrame, KernelKind, Observation, Policy, RuntimeOptions, StepError, WeightPrecision,
+};
 use onnx_support::{Scene, config, seeded_model};
 
 #[global_allocator]
@@ -113,6 +115,12 @@ fn control_steps_allocate_nothing_with_f16_weights() {
 #[test]
 fn control_steps_allocate_nothing_with_int8_convolutions() {
     // The PerAct2-size trunk has the 1x1 convolutions (the compact backbone has none); their
-    // quantized image lives in the threads' packing buffers, made at load.
+    // quantized image lives in the threads' packing buffers, made at load. Kinds without integer
+    // kernels refuse int8 (`native_runtime` checks the refusal).
+    let kind = KernelKind::resolve(None).unwrap();
+    if !kind.has_int8() {
+        eprintln!("int8 not run: {kind} has no integer kernels");
+        return;
+    }
     steps_without_allocation("peract2", 1, 10, WeightPrecision::Int8);
 }

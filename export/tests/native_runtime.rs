@@ -174,15 +174,23 @@ fn reference_case_on_the_native_plan(name: &str) {
     let mut half =
         Policy::load(&dir, RuntimeOptions { threads: 2, weights: WeightPrecision::F16, ..Default::default() }).unwrap();
     let out16 = half.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
-    // And with its 1x1 convolutions in int8.
-    let mut int8 =
-        Policy::load(&dir, RuntimeOptions { threads: 2, weights: WeightPrecision::Int8, ..Default::default() })
-            .unwrap();
-    let out8 = int8.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
-    let kernels: std::collections::HashSet<&str> = {
+    // And with its 1x1 convolutions in int8, on a kind with integer kernels (the others refuse).
+    let int8_options = RuntimeOptions { threads: 2, weights: WeightPrecision::Int8, ..Default::default() };
+    let kind = KernelKind::resolve(None).unwrap();
+    let int8 = if kind.has_int8() {
+        let mut int8 = Policy::load(&dir, int8_options).unwrap();
+        let out8 =
+            int8.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
         int8.set_profiling(true);
         int8.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
-        int8.profile().iter().map(|n| n.kernel).collect()
+        let kernels: std::collections::HashSet<&str> = int8.profile().iter().map(|n| n.kernel).collect();
+        assert!(kernels.contains("conv-int8"), "no int8 convolution in the int8 plan: {kernels:?}");
+        Some((int8.weight_bytes().unwrap().iter().sum::<usize>(), out8))
+    } else {
+        let err = Policy::load(&dir, int8_options).map(|_| ()).unwrap_err().to_string();
+        assert!(err.contains("int8") && err.contains(kind.name()), "{kind}: int8 refused with `{err}`");
+        eprintln!("{name}: int8 not run, {kind} has no integer kernels (refused: {err})");
+        None
     };
     std::fs::remove_dir_all(&dir).ok();
     let scene = &out.cache.iter().find(|(n, _)| n == "scene_feats").unwrap().1;
@@ -204,8 +212,7 @@ fn reference_case_on_the_native_plan(name: &str) {
     );
     assert_eq!(2 * f16_bytes, f32_bytes, "f16 weights take half the bytes");
     assert!(mm < 1.0 && deg < 0.2, "f16 weights moved the trajectory {mm:.3} mm, {deg:.3} deg");
-    assert!(kernels.contains("conv-int8"), "no int8 convolution in the int8 plan: {kernels:?}");
-    let int8_bytes = int8.weight_bytes().unwrap().iter().sum::<usize>();
+    let Some((int8_bytes, out8)) = int8 else { return };
     let (mm, deg) = pose_error(&out8.trajectory, &out.trajectory);
     let (mm_official, deg_official) = pose_error(&out8.trajectory, &case.get("output.trajectory"));
     println!(

@@ -73,8 +73,10 @@ pub struct RuntimeOptions {
     /// `FLOWACTOR_KERNEL` environment variable when set, else the best this CPU runs). Loading
     /// refuses a kind this CPU cannot run.
     pub kernel: Option<KernelKind>,
-    /// How the native plan stores its packed weights: f32 (the default, the 1e-4 parity) or f16
-    /// (half their memory; docs/BENCHMARKS.md gives what it costs in trajectory error).
+    /// How the native plan stores its packed weights: f32 (the default, the 1e-4 parity), f16
+    /// (half their memory) or int8 (the 1x1 convolutions in 8-bit integers; refused on kinds
+    /// without integer kernels, [`KernelKind::has_int8`]). docs/BENCHMARKS.md gives what each
+    /// costs in trajectory error.
     pub weights: WeightPrecision,
 }
 
@@ -396,6 +398,9 @@ impl Policy {
         let threads = match options.engine {
             Engine::Native => {
                 let kind = KernelKind::resolve(options.kernel)?;
+                if options.weights == WeightPrecision::Int8 && !kind.has_int8() {
+                    return Err(KernelError::NoInt8(kind).into());
+                }
                 Some(Threads::new(options.threads, options.pin_workers, kind, options.weights)?)
             }
             Engine::Tract => None,
@@ -517,8 +522,8 @@ impl Policy {
         }
     }
 
-    /// Bytes of the native plan's packed weights (encoder, denoiser), as stored: f32, or f16 with
-    /// [`RuntimeOptions::weights`].
+    /// Bytes of the native plan's weights (encoder, denoiser), as stored: f32, or f16 or int8
+    /// with [`RuntimeOptions::weights`].
     pub fn weight_bytes(&self) -> Option<[usize; 2]> {
         match (&self.encoder, &self.denoiser) {
             (Graph::Native(e), Graph::Native(d)) => Some([e.weight_bytes(), d.weight_bytes()]),

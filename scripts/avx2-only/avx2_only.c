@@ -8,6 +8,8 @@
  *
  * It must never change anything but CPUID's answer. If the kernel or the CPU cannot fault on
  * CPUID, it says so on stderr and the process runs unmasked; scripts/avx2-only/run checks that.
+ * A program that replaces the SIGSEGV handler (perf does; Rust's runtime and CPython do not)
+ * dies at its next CPUID: run such a tool outside, `perf record -- scripts/avx2-only/run CMD`.
  */
 #define _GNU_SOURCE
 #include <cpuid.h>

@@ -231,7 +231,22 @@ fn main() -> Result<()> {
         let opts = RuntimeOptions { threads: cli.threads, ..Default::default() };
         // The native p50 of each kind, for the ratios against tract and onnxruntime.
         let mut natives: Vec<(String, f64)> = Vec::new();
-        for (&kernel, &weights) in kinds.iter().flat_map(|k| cli.weights.iter().map(move |w| (k, w))) {
+        // Each kind with each precision it takes (int8 needs integer kernels).
+        let variants: Vec<_> = kinds
+            .iter()
+            .flat_map(|k| cli.weights.iter().map(move |w| (*k, *w)))
+            .filter(|&(k, w)| {
+                // A kind this CPU cannot run is left for loading to refuse by name.
+                match flowactor_runtime::KernelKind::resolve(k) {
+                    Ok(kind) if w == flowactor_runtime::WeightPrecision::Int8 && !kind.has_int8() => {
+                        println!("({kind} {w}: not timed, {kind} has no integer kernels)");
+                        false
+                    }
+                    _ => true,
+                }
+            })
+            .collect();
+        for &(kernel, weights) in &variants {
             let mut native = Policy::load(&dir, RuntimeOptions { kernel, weights, ..opts.clone() })?;
             let m = native.manifest().clone();
             let s = scene(&m);
@@ -337,7 +352,6 @@ fn main() -> Result<()> {
         );
         drop(tract);
         if !cli.no_ort && cli.alternate > 0 {
-            let variants: Vec<_> = kinds.iter().flat_map(|k| cli.weights.iter().map(move |w| (*k, *w))).collect();
             alternate(&dir, &opts, &variants, cli.alternate, cli.baseline_steps)?;
         }
         if !cli.no_ort {

@@ -180,6 +180,9 @@ enum Tile {
     Avx2,
     /// AVX-VNNI's `vpdpbusd` on 8 lanes (Alder Lake, Zen 4 and later).
     AvxVnni,
+    /// AVX-512BW's `vpmaddubsw`, `vpmaddwd`, `vpaddd` on 16 lanes, a whole block at once
+    /// (Skylake-SP and other AVX-512 CPUs without VNNI).
+    Avx512Bw,
     /// AVX-512 VNNI's `vpdpbusd` on 16 lanes, a whole block of pixels at once.
     Avx512Vnni,
 }
@@ -191,6 +194,7 @@ impl Tile {
             use std::arch::is_x86_feature_detected as has;
             match kind {
                 KernelKind::Avx512 if has!("avx512vnni") => return Self::Avx512Vnni,
+                KernelKind::Avx512 if has!("avx512bw") => return Self::Avx512Bw,
                 KernelKind::Avx512 | KernelKind::Avx2 if has!("avxvnni") => return Self::AvxVnni,
                 KernelKind::Avx512 | KernelKind::Avx2 => return Self::Avx2,
                 _ => {}
@@ -210,6 +214,7 @@ impl Tile {
                 Self::Portable => true,
                 Self::Avx2 => simd,
                 Self::AvxVnni => simd && has!("avxvnni"),
+                Self::Avx512Bw => kind == KernelKind::Avx512 && has!("avx512bw"),
                 Self::Avx512Vnni => kind == KernelKind::Avx512 && has!("avx512vnni"),
             }
         }
@@ -253,6 +258,8 @@ unsafe fn block_body<const SIMD: bool>(
             match tile {
                 #[cfg(target_arch = "x86_64")]
                 Tile::Avx512Vnni => tiles_avx512_vnni(quads, a, bytes as *const u8, c),
+                #[cfg(target_arch = "x86_64")]
+                Tile::Avx512Bw => tiles_avx512_bw(quads, a, bytes as *const u8, c),
                 _ => {
                     for t in 0..nb.div_ceil(NR) {
                         let b = bytes.add(t * quads * NR) as *const u8;
@@ -510,6 +517,36 @@ unsafe fn tiles_avx512_vnni(quads: usize, a: *const i8, b: *const u8, c: *mut i3
     }
 }
 
+/// [`tiles_avx512_vnni`] in AVX-512BW: `vpmaddubsw`, `vpmaddwd` by ones and `vpaddd` for each
+/// `vpdpbusd`, with the same sums (the 7-bit activations never saturate the i16 pairs).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn tiles_avx512_bw(quads: usize, a: *const i8, b: *const u8, c: *mut i32) {
+    use std::arch::x86_64::*;
+    const TILES: usize = NB / NR;
+    let ones = _mm512_set1_epi16(1);
+    let mut acc = [[_mm512_setzero_si512(); TILES]; MR];
+    for q in 0..quads {
+        // SAFETY: as `tiles_avx512_vnni`.
+        unsafe {
+            let bt: [__m512i; TILES] =
+                std::array::from_fn(|t| _mm512_load_si512(b.add((t * quads + q) * NR * 4) as *const __m512i));
+            for (r, cr) in acc.iter_mut().enumerate() {
+                let ar = _mm512_set1_epi32((a.add((q * MR + r) * 4) as *const i32).read_unaligned());
+                for t in 0..TILES {
+                    cr[t] = _mm512_add_epi32(cr[t], _mm512_madd_epi16(_mm512_maddubs_epi16(bt[t], ar), ones));
+                }
+            }
+        }
+    }
+    for (r, cr) in acc.iter().enumerate() {
+        for (t, v) in cr.iter().enumerate() {
+            // SAFETY: row r of the caller's MR x NB accumulators.
+            unsafe { _mm512_storeu_si512(c.add(r * NB + t * NR) as *mut __m512i, *v) };
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -540,7 +577,7 @@ mod tests {
         out
     }
 
-    const TILES: [Tile; 4] = [Tile::Portable, Tile::Avx2, Tile::AvxVnni, Tile::Avx512Vnni];
+    const TILES: [Tile; 5] = [Tile::Portable, Tile::Avx2, Tile::AvxVnni, Tile::Avx512Bw, Tile::Avx512Vnni];
 
     /// The outputs of every tile `kind` runs here, with the tile's name; the portable tile on a
     /// SIMD kind only when it is all the kind runs.

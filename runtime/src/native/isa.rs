@@ -33,6 +33,10 @@ pub enum KernelError {
     Unknown(String),
     #[error("{env}: {0}", env = KERNEL_ENV)]
     Environment(Box<KernelError>),
+    #[error(
+        "int8 convolutions run on the avx512 and avx2 kernel kinds; `{0}` has no integer kernels (load it with f32 or f16 weights)"
+    )]
+    NoInt8(KernelKind),
 }
 
 impl std::fmt::Display for KernelKind {
@@ -96,6 +100,13 @@ impl KernelKind {
             #[allow(unreachable_patterns)]
             _ => false,
         }
+    }
+
+    /// Whether this kind has integer tiles for int8 convolutions
+    /// ([`WeightPrecision::Int8`](super::WeightPrecision::Int8)): the portable tile would be
+    /// slower than the f32 product it replaces, so the other kinds refuse int8 at load.
+    pub fn has_int8(self) -> bool {
+        matches!(self, Self::Avx512 | Self::Avx2)
     }
 
     /// The kinds this CPU runs, fastest first.
