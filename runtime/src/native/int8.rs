@@ -17,6 +17,8 @@
 
 use super::isa::{KernelKind, multiversion};
 use super::pool::{Pool, SharedPtrs};
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
 
 /// Pixels per register tile: two 8-lane AVX2 vectors of i32.
 pub(crate) const NR: usize = 16;
@@ -431,121 +433,106 @@ unsafe fn tile_portable(quads: usize, a: *const i8, b: *const u8, c: *mut i32) {
     }
 }
 
-/// The AVX2 tile: per group of 4 channels, `vpmaddubsw` (u8 x i8 pairs to i16) then `vpmaddwd`
-/// by ones (pairs to i32), 8 pixels per register, MR broadcast weight groups. Arguments as
-/// [`tile_portable`]; the activations 64-byte aligned.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn tile_avx2(quads: usize, a: *const i8, b: *const u8, c: *mut i32) {
-    use std::arch::x86_64::*;
-    let ones = _mm256_set1_epi16(1);
-    let mut acc = [[_mm256_setzero_si256(); 2]; MR];
-    for q in 0..quads {
-        // SAFETY: as `tile_portable`; each group of activations is 64 aligned bytes.
-        unsafe {
-            let b0 = _mm256_load_si256(b.add(q * NR * 4) as *const __m256i);
-            let b1 = _mm256_load_si256(b.add(q * NR * 4 + 32) as *const __m256i);
-            for (r, cr) in acc.iter_mut().enumerate() {
-                let ar = _mm256_set1_epi32((a.add((q * MR + r) * 4) as *const i32).read_unaligned());
-                cr[0] = _mm256_add_epi32(cr[0], _mm256_madd_epi16(_mm256_maddubs_epi16(b0, ar), ones));
-                cr[1] = _mm256_add_epi32(cr[1], _mm256_madd_epi16(_mm256_maddubs_epi16(b1, ar), ones));
+/// Defines a tile kernel of [`MR`] rows by one tile of [`NR`] pixels in two 8-lane registers,
+/// arguments as [`tile_portable`] (the activations 64-byte aligned), with `$dot(acc, b, a)`
+/// adding the 4-channel dot products of `b`'s u8 lanes and `a`'s i8 lanes to `acc`'s i32 lanes.
+macro_rules! tile_256 {
+    ($(#[$meta:meta])* $name:ident, $features:literal, |$acc:ident, $b:ident, $a:ident| $dot:expr) => {
+        $(#[$meta])*
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $name(quads: usize, a: *const i8, b: *const u8, c: *mut i32) {
+            let mut acc = [[_mm256_setzero_si256(); 2]; MR];
+            for q in 0..quads {
+                // SAFETY: panels of `quads` groups of MR x 4 weights and NR x 4 activations, each
+                // group of activations 64 aligned bytes.
+                unsafe {
+                    let g = b.add(q * NR * 4);
+                    let bq = [_mm256_load_si256(g as *const __m256i), _mm256_load_si256(g.add(32) as *const __m256i)];
+                    for (r, cr) in acc.iter_mut().enumerate() {
+                        let $a = _mm256_set1_epi32((a.add((q * MR + r) * 4) as *const i32).read_unaligned());
+                        for (h, $b) in bq.into_iter().enumerate() {
+                            let $acc = cr[h];
+                            cr[h] = $dot;
+                        }
+                    }
+                }
             }
-        }
-    }
-    for (r, cr) in acc.iter().enumerate() {
-        // SAFETY: row r of the caller's accumulators.
-        unsafe {
-            _mm256_storeu_si256(c.add(r * NB) as *mut __m256i, cr[0]);
-            _mm256_storeu_si256(c.add(r * NB + 8) as *mut __m256i, cr[1]);
-        }
-    }
-}
-
-/// [`tile_avx2`] with AVX-VNNI: one `vpdpbusd` per 8 pixels and weight group.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,avxvnni")]
-unsafe fn tile_avx_vnni(quads: usize, a: *const i8, b: *const u8, c: *mut i32) {
-    use std::arch::x86_64::*;
-    let mut acc = [[_mm256_setzero_si256(); 2]; MR];
-    for q in 0..quads {
-        // SAFETY: as `tile_avx2`.
-        unsafe {
-            let b0 = _mm256_load_si256(b.add(q * NR * 4) as *const __m256i);
-            let b1 = _mm256_load_si256(b.add(q * NR * 4 + 32) as *const __m256i);
-            for (r, cr) in acc.iter_mut().enumerate() {
-                let ar = _mm256_set1_epi32((a.add((q * MR + r) * 4) as *const i32).read_unaligned());
-                cr[0] = _mm256_dpbusd_avx_epi32(cr[0], b0, ar);
-                cr[1] = _mm256_dpbusd_avx_epi32(cr[1], b1, ar);
-            }
-        }
-    }
-    for (r, cr) in acc.iter().enumerate() {
-        // SAFETY: row r of the caller's accumulators.
-        unsafe {
-            _mm256_storeu_si256(c.add(r * NB) as *mut __m256i, cr[0]);
-            _mm256_storeu_si256(c.add(r * NB + 8) as *mut __m256i, cr[1]);
-        }
-    }
-}
-
-/// AVX-512 VNNI: the whole block's [`NB`] pixels (4 tiles of 16, one register each) by MR
-/// weight groups, 16 accumulators. `b` is the block's first tile.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vnni")]
-unsafe fn tiles_avx512_vnni(quads: usize, a: *const i8, b: *const u8, c: *mut i32) {
-    use std::arch::x86_64::*;
-    const TILES: usize = NB / NR;
-    let mut acc = [[_mm512_setzero_si512(); TILES]; MR];
-    for q in 0..quads {
-        // SAFETY: as `tile_avx2`, for the block's TILES tiles of `quads` groups each.
-        unsafe {
-            let bt: [__m512i; TILES] =
-                std::array::from_fn(|t| _mm512_load_si512(b.add((t * quads + q) * NR * 4) as *const __m512i));
-            for (r, cr) in acc.iter_mut().enumerate() {
-                let ar = _mm512_set1_epi32((a.add((q * MR + r) * 4) as *const i32).read_unaligned());
-                for t in 0..TILES {
-                    cr[t] = _mm512_dpbusd_epi32(cr[t], bt[t], ar);
+            for (r, cr) in acc.iter().enumerate() {
+                for (h, v) in cr.iter().enumerate() {
+                    // SAFETY: row r of the caller's MR x NB accumulators, NR columns from `c`.
+                    unsafe { _mm256_storeu_si256(c.add(r * NB + 8 * h) as *mut __m256i, *v) };
                 }
             }
         }
-    }
-    for (r, cr) in acc.iter().enumerate() {
-        for (t, v) in cr.iter().enumerate() {
-            // SAFETY: row r of the caller's MR x NB accumulators.
-            unsafe { _mm512_storeu_si512(c.add(r * NB + t * NR) as *mut __m512i, *v) };
-        }
-    }
+    };
 }
 
-/// [`tiles_avx512_vnni`] in AVX-512BW: `vpmaddubsw`, `vpmaddwd` by ones and `vpaddd` for each
-/// `vpdpbusd`, with the same sums (the 7-bit activations never saturate the i16 pairs).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn tiles_avx512_bw(quads: usize, a: *const i8, b: *const u8, c: *mut i32) {
-    use std::arch::x86_64::*;
-    const TILES: usize = NB / NR;
-    let ones = _mm512_set1_epi16(1);
-    let mut acc = [[_mm512_setzero_si512(); TILES]; MR];
-    for q in 0..quads {
-        // SAFETY: as `tiles_avx512_vnni`.
-        unsafe {
-            let bt: [__m512i; TILES] =
-                std::array::from_fn(|t| _mm512_load_si512(b.add((t * quads + q) * NR * 4) as *const __m512i));
-            for (r, cr) in acc.iter_mut().enumerate() {
-                let ar = _mm512_set1_epi32((a.add((q * MR + r) * 4) as *const i32).read_unaligned());
-                for t in 0..TILES {
-                    cr[t] = _mm512_add_epi32(cr[t], _mm512_madd_epi16(_mm512_maddubs_epi16(bt[t], ar), ones));
+/// [`tile_256`] over the whole block: [`NB`] pixels, 4 tiles of 16 in one 16-lane register each,
+/// 16 accumulators; `b` is the block's first tile.
+macro_rules! tiles_512 {
+    ($(#[$meta:meta])* $name:ident, $features:literal, |$acc:ident, $b:ident, $a:ident| $dot:expr) => {
+        $(#[$meta])*
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $name(quads: usize, a: *const i8, b: *const u8, c: *mut i32) {
+            const TILES: usize = NB / NR;
+            const _: () = assert!(TILES == 4, "the loads below are written for 4 tiles");
+            let mut acc = [[_mm512_setzero_si512(); TILES]; MR];
+            let tile = quads * NR * 4;
+            for q in 0..quads {
+                // SAFETY: as in `tile_256`, for the block's TILES tiles of `quads` groups each.
+                unsafe {
+                    let g = b.add(q * NR * 4);
+                    let bt: [__m512i; TILES] = [
+                        _mm512_load_si512(g as *const __m512i),
+                        _mm512_load_si512(g.add(tile) as *const __m512i),
+                        _mm512_load_si512(g.add(2 * tile) as *const __m512i),
+                        _mm512_load_si512(g.add(3 * tile) as *const __m512i),
+                    ];
+                    for (r, cr) in acc.iter_mut().enumerate() {
+                        let $a = _mm512_set1_epi32((a.add((q * MR + r) * 4) as *const i32).read_unaligned());
+                        for (t, &$b) in bt.iter().enumerate() {
+                            let $acc = cr[t];
+                            cr[t] = $dot;
+                        }
+                    }
+                }
+            }
+            for (r, cr) in acc.iter().enumerate() {
+                for (t, v) in cr.iter().enumerate() {
+                    // SAFETY: row r of the caller's MR x NB accumulators.
+                    unsafe { _mm512_storeu_si512(c.add(r * NB + t * NR) as *mut __m512i, *v) };
                 }
             }
         }
-    }
-    for (r, cr) in acc.iter().enumerate() {
-        for (t, v) in cr.iter().enumerate() {
-            // SAFETY: row r of the caller's MR x NB accumulators.
-            unsafe { _mm512_storeu_si512(c.add(r * NB + t * NR) as *mut __m512i, *v) };
-        }
-    }
+    };
 }
+
+tile_256!(
+    /// AVX2: `vpmaddubsw` (u8 x i8 pairs to i16, never saturating here), `vpmaddwd` by ones
+    /// (pairs to i32), `vpaddd`.
+    tile_avx2, "avx2",
+    |acc, b, a| _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(b, a), _mm256_set1_epi16(1)))
+);
+
+tile_256!(
+    /// AVX-VNNI: one `vpdpbusd`.
+    tile_avx_vnni, "avx2,avxvnni",
+    |acc, b, a| _mm256_dpbusd_avx_epi32(acc, b, a)
+);
+
+tiles_512!(
+    /// AVX-512BW: the AVX2 tile's three instructions on 16 lanes (AVX-512 CPUs without VNNI).
+    tiles_avx512_bw, "avx512f,avx512bw",
+    |acc, b, a| _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_maddubs_epi16(b, a), _mm512_set1_epi16(1)))
+);
+
+tiles_512!(
+    /// AVX-512 VNNI: one `vpdpbusd` on 16 lanes.
+    tiles_avx512_vnni, "avx512f,avx512vnni",
+    |acc, b, a| _mm512_dpbusd_epi32(acc, b, a)
+);
 
 #[cfg(test)]
 mod tests {
