@@ -165,7 +165,11 @@ struct ZenohCamera {
     /// Sequence numbers of the colour and depth slots last read.
     seen: (u64, u64),
     color_newest: Arrived,
+    /// The colour and depth images before the newest: one stream's image of a capture can
+    /// arrive before the other's, and then the other's newest pairs with this one's previous.
+    color_previous: Arrived,
     depth_newest: Arrived,
+    depth_previous: Arrived,
 }
 
 /// Where each camera's frames come from.
@@ -225,7 +229,9 @@ pub fn record(
                 depth: LatestSubscriber::declare(session, &keys, &c.topics.depth, clock.clone())?,
                 seen: (0, 0),
                 color_newest: None,
+                color_previous: None,
                 depth_newest: None,
+                depth_previous: None,
             }))
         };
         let mount_arm = if c.mount == "world" {
@@ -334,15 +340,28 @@ fn update_camera(i: usize, cam: &mut CameraInput, robot: &RobotConfig, now: Nano
             let mut fresh = false;
             if let Some((s, c)) = z.color.latest().read_if_newer(z.seen.0, |r| (r.message.clone(), r.received)) {
                 z.seen.0 = s;
-                z.color_newest = Some(c);
+                z.color_previous = z.color_newest.replace(c);
                 fresh = true;
             }
             if let Some((s, d)) = z.depth.latest().read_if_newer(z.seen.1, |r| (r.message.clone(), r.received)) {
                 z.seen.1 = s;
-                z.depth_newest = Some(d);
+                z.depth_previous = z.depth_newest.replace(d);
                 fresh = true;
             }
-            if fresh && let (Some((c, rc)), Some((d, rd))) = (&z.color_newest, &z.depth_newest) {
+            // Of the two newest colour and the two newest depth images, the pair captured
+            // closest together (the newer on a tie): colour and depth of one capture, not of two.
+            let stamp =
+                |i: &Image| (i64::from(i.header.stamp.sec) * 1_000_000_000 + i64::from(i.header.stamp.nanosec)).max(0);
+            let mut pair = None;
+            for c in [&z.color_newest, &z.color_previous].into_iter().flatten() {
+                for d in [&z.depth_newest, &z.depth_previous].into_iter().flatten() {
+                    let gap = stamp(&c.0).abs_diff(stamp(&d.0));
+                    if pair.is_none_or(|(g, _, _)| gap < g) {
+                        pair = Some((gap, c, d));
+                    }
+                }
+            }
+            if fresh && let Some((_, (c, rc), (d, rd))) = pair {
                 match frame_from_images(index, cfg, c, d, (*rc).min(*rd)) {
                     // The store keeps frames at the robot file's size, which its intrinsics are for.
                     Ok(f) if (f.width, f.height) != (cfg.width, cfg.height) => {
