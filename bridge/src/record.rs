@@ -43,7 +43,7 @@ use crate::codecs::{CameraInfo, Image, JointState, TypeHashMode};
 use crate::kinematics::{ArmKinematics, JOINT_COUNT, KinematicsError};
 use crate::observation::{ArmSample, Frame, arm_sample_from_joint_state};
 use crate::transport::frames::{FrameError, FrameSubscriber};
-use crate::transport::robot_io::{ImageError, frame_from_images};
+use crate::transport::robot_io::{ImageError, frame_from_images, stamp_ns};
 use crate::transport::zenoh_io::{Keys, LatestSubscriber, ZenohError};
 
 /// Joint values stored per arm: the six arm joints and the gripper motor angle.
@@ -350,12 +350,10 @@ fn update_camera(i: usize, cam: &mut CameraInput, robot: &RobotConfig, now: Nano
             }
             // Of the two newest colour and the two newest depth images, the pair captured
             // closest together (the newer on a tie): colour and depth of one capture, not of two.
-            let stamp =
-                |i: &Image| (i64::from(i.header.stamp.sec) * 1_000_000_000 + i64::from(i.header.stamp.nanosec)).max(0);
             let mut pair = None;
             for c in [&z.color_newest, &z.color_previous].into_iter().flatten() {
                 for d in [&z.depth_newest, &z.depth_previous].into_iter().flatten() {
-                    let gap = stamp(&c.0).abs_diff(stamp(&d.0));
+                    let gap = stamp_ns(&c.0.header).abs_diff(stamp_ns(&d.0.header));
                     if pair.is_none_or(|(g, _, _)| gap < g) {
                         pair = Some((gap, c, d));
                     }

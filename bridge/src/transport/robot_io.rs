@@ -233,7 +233,7 @@ pub struct ImageError {
 }
 
 /// Seconds and nanoseconds of a ROS stamp as nanoseconds (negative stamps read as 0).
-fn stamp_ns(h: &crate::codecs::Header) -> Nanos {
+pub(crate) fn stamp_ns(h: &crate::codecs::Header) -> Nanos {
     (i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec)).max(0) as Nanos
 }
 
