@@ -114,13 +114,14 @@ fn control_steps_allocate_nothing_with_f16_weights() {
 
 #[test]
 fn control_steps_allocate_nothing_with_int8_convolutions() {
-    // The PerAct2-size trunk has the 1x1 convolutions (the compact backbone has none); their
-    // quantized image lives in the threads' packing buffers, made at load. Kinds without integer
+    // The PerAct2-size trunk has the 1x1 convolutions (the compact backbone has none) and the
+    // Winograd ones; their quantized images live in the threads' packing buffers, made at load
+    // (int8-winograd runs both int8 kernels; int8 runs a subset of them). Kinds without integer
     // kernels refuse int8 (`native_runtime` checks the refusal).
     let kind = KernelKind::resolve(None).unwrap();
     if !kind.has_int8() {
         eprintln!("int8 not run: {kind} has no integer kernels");
         return;
     }
-    steps_without_allocation("peract2", 1, 10, WeightPrecision::Int8);
+    steps_without_allocation("peract2", 1, 10, WeightPrecision::Int8Winograd);
 }

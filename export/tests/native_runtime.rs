@@ -174,24 +174,31 @@ fn reference_case_on_the_native_plan(name: &str) {
     let mut half =
         Policy::load(&dir, RuntimeOptions { threads: 2, weights: WeightPrecision::F16, ..Default::default() }).unwrap();
     let out16 = half.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
-    // And with its 1x1 convolutions in int8, on a kind with integer kernels (the others refuse).
-    let int8_options = RuntimeOptions { threads: 2, weights: WeightPrecision::Int8, ..Default::default() };
+    // And with its 1x1 convolutions in int8, then its Winograd products too, on a kind with
+    // integer kernels (the others refuse).
     let kind = KernelKind::resolve(None).unwrap();
-    let int8 = if kind.has_int8() {
-        let mut int8 = Policy::load(&dir, int8_options).unwrap();
-        let out8 =
+    let int8: Vec<_> = INT8_BOUNDS
+        .iter()
+        .filter_map(|&(precision, kernels, bound)| {
+            let options = RuntimeOptions { threads: 2, weights: precision, ..Default::default() };
+            if !kind.has_int8() {
+                let err = Policy::load(&dir, options).map(|_| ()).unwrap_err().to_string();
+                assert!(err.contains("int8") && err.contains(kind.name()), "{kind}: {precision} refused with `{err}`");
+                eprintln!("{name}: {precision} not run, {kind} has no integer kernels (refused: {err})");
+                return None;
+            }
+            let mut int8 = Policy::load(&dir, options).unwrap();
+            let out8 =
+                int8.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
+            int8.set_profiling(true);
             int8.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
-        int8.set_profiling(true);
-        int8.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
-        let kernels: std::collections::HashSet<&str> = int8.profile().iter().map(|n| n.kernel).collect();
-        assert!(kernels.contains("conv-int8"), "no int8 convolution in the int8 plan: {kernels:?}");
-        Some((int8.weight_bytes().unwrap().iter().sum::<usize>(), out8))
-    } else {
-        let err = Policy::load(&dir, int8_options).map(|_| ()).unwrap_err().to_string();
-        assert!(err.contains("int8") && err.contains(kind.name()), "{kind}: int8 refused with `{err}`");
-        eprintln!("{name}: int8 not run, {kind} has no integer kernels (refused: {err})");
-        None
-    };
+            let planned: std::collections::HashSet<&str> = int8.profile().iter().map(|n| n.kernel).collect();
+            for kernel in kernels {
+                assert!(planned.contains(kernel), "no {kernel} step in the {precision} plan: {planned:?}");
+            }
+            Some((precision, bound, int8.weight_bytes().unwrap().iter().sum::<usize>(), out8))
+        })
+        .collect();
     std::fs::remove_dir_all(&dir).ok();
     let scene = &out.cache.iter().find(|(n, _)| n == "scene_feats").unwrap().1;
     let e_scene = rel_l2(scene, &case.get("encoder.scene_feats"));
@@ -212,22 +219,25 @@ fn reference_case_on_the_native_plan(name: &str) {
     );
     assert_eq!(2 * f16_bytes, f32_bytes, "f16 weights take half the bytes");
     assert!(mm < 1.0 && deg < 0.2, "f16 weights moved the trajectory {mm:.3} mm, {deg:.3} deg");
-    let Some((int8_bytes, out8)) = int8 else { return };
-    let (mm, deg) = pose_error(&out8.trajectory, &out.trajectory);
-    let (mm_official, deg_official) = pose_error(&out8.trajectory, &case.get("output.trajectory"));
-    println!(
-        "{name}: int8 1x1 convolutions ({:.1} MB): largest error against f32 {mm:.3} mm, {deg:.3} deg; \
-         against the official trajectory {mm_official:.3} mm, {deg_official:.3} deg",
-        int8_bytes as f64 / 1e6
-    );
-    assert!(int8_bytes < f32_bytes, "int8 weights take fewer bytes");
-    assert!(mm < INT8_MM && deg < INT8_DEG, "int8 convolutions moved the trajectory {mm:.3} mm, {deg:.3} deg");
+    for (precision, (max_mm, max_deg), int8_bytes, out8) in int8 {
+        let (mm, deg) = pose_error(&out8.trajectory, &out.trajectory);
+        let (mm_official, deg_official) = pose_error(&out8.trajectory, &case.get("output.trajectory"));
+        println!(
+            "{name}: {precision} ({:.1} MB): largest error against f32 {mm:.3} mm, {deg:.3} deg; \
+             against the official trajectory {mm_official:.3} mm, {deg_official:.3} deg",
+            int8_bytes as f64 / 1e6
+        );
+        assert!(int8_bytes < f32_bytes, "{precision} weights take fewer bytes");
+        assert!(mm < max_mm && deg < max_deg, "{precision} moved the trajectory {mm:.3} mm, {deg:.3} deg");
+    }
 }
 
-/// What int8 1x1 convolutions may move the official cases' trajectories (docs/BENCHMARKS.md has
-/// the measured values).
-const INT8_MM: f64 = 5.0;
-const INT8_DEG: f64 = 0.5;
+/// Each int8 precision, the steps its plan must hold, and what it may move the official cases'
+/// trajectories in mm and degrees (docs/BENCHMARKS.md has the measured values).
+const INT8_BOUNDS: [(WeightPrecision, &[&str], (f64, f64)); 2] = [
+    (WeightPrecision::Int8, &["conv-int8", "conv_winograd"], (5.0, 0.5)),
+    (WeightPrecision::Int8Winograd, &["conv-int8", "conv_winograd-int8"], (7.5, 1.5)),
+];
 
 /// The largest position error (mm) and rotation error (degrees) between two trajectories of
 /// (xyz, quaternion xyzw, openness) waypoints.

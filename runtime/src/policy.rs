@@ -398,7 +398,7 @@ impl Policy {
         let threads = match options.engine {
             Engine::Native => {
                 let kind = KernelKind::resolve(options.kernel)?;
-                if options.weights == WeightPrecision::Int8 && !kind.has_int8() {
+                if options.weights.is_int8() && !kind.has_int8() {
                     return Err(KernelError::NoInt8(kind).into());
                 }
                 Some(Threads::new(options.threads, options.pin_workers, kind, options.weights)?)

@@ -57,7 +57,8 @@ struct Cli {
     #[arg(long, value_delimiter = ',')]
     kernel: Vec<flowactor_runtime::KernelKind>,
     /// How the native plan stores its weights, comma separated, each timed in turn with every
-    /// kernel kind: f32, f16, int8 (the 1x1 convolutions in 8-bit integers).
+    /// kernel kind: f32, f16, int8 (the 1x1 convolutions in 8-bit integers), int8-winograd (the
+    /// Winograd 3x3 products too).
     #[arg(long, value_delimiter = ',', default_value = "f32")]
     weights: Vec<flowactor_runtime::WeightPrecision>,
     /// Then this many rounds of `--baseline-steps` steps on each native policy followed by as many
@@ -238,7 +239,7 @@ fn main() -> Result<()> {
             .filter(|&(k, w)| {
                 // A kind this CPU cannot run is left for loading to refuse by name.
                 match flowactor_runtime::KernelKind::resolve(k) {
-                    Ok(kind) if w == flowactor_runtime::WeightPrecision::Int8 && !kind.has_int8() => {
+                    Ok(kind) if w.is_int8() && !kind.has_int8() => {
                         println!("({kind} {w}: not timed, {kind} has no integer kernels)");
                         false
                     }

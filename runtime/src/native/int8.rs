@@ -102,6 +102,32 @@ pub(crate) struct Epilogue {
     pub(crate) relu: bool,
 }
 
+impl Epilogue {
+    /// The products alone.
+    pub(crate) const NONE: Self = Self { bias: None, residual: None, relu: false };
+}
+
+/// [`conv1x1`] entirely on the calling thread, in its buffer `scratch` (a small product inside
+/// an outer pool task: one of a Winograd convolution's 16).
+///
+/// # Safety
+/// As [`conv1x1`], with `scratch` this thread's buffer.
+pub(crate) unsafe fn conv1x1_on_thread(
+    kind: KernelKind,
+    w: &QuantizedWeights,
+    x: *const f32,
+    hw: usize,
+    out: *mut f32,
+    ep: &Epilogue,
+    scratch: *mut f32,
+) {
+    let tile = Tile::of(kind);
+    for blk in 0..hw.div_ceil(NB) {
+        // SAFETY: block `blk` of the image and output, in the caller's buffer.
+        unsafe { block(kind, w, x, hw, out, ep, blk * NB, scratch, tile) };
+    }
+}
+
 /// `out (rows x hw) = W x (depth x hw)`, then `ep`, spread over `pool` by blocks of [`NB`]
 /// pixels; `scratch(t)` is thread t's buffer of [`QuantizedWeights::scratch_len`] values.
 ///

@@ -156,7 +156,8 @@ impl NativeGraph {
         Ok(Self { plan, arena, index, threads, profile: None, weight_bytes })
     }
 
-    /// Bytes of the weights as stored (f32, f16, or int8 for the 1x1 convolutions of an int8 plan).
+    /// Bytes of the weights as stored (f32, f16, or int8 for the convolutions an int8 plan runs in
+    /// integers).
     pub(crate) fn weight_bytes(&self) -> usize {
         self.weight_bytes
     }

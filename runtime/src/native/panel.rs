@@ -32,6 +32,11 @@ pub enum WeightPrecision {
     /// bytes and about twice the multiply-adds per instruction on AVX2, for an error
     /// docs/BENCHMARKS.md measures on the official cases.
     Int8,
+    /// [`Self::Int8`], and the 16 products of each Winograd 3x3 convolution in int8 too (each
+    /// tile position's weights quantized per output channel, its transformed input per tile):
+    /// the trunk's two largest kinds of product both in integers, for about twice the
+    /// trajectory error of [`Self::Int8`] (docs/BENCHMARKS.md).
+    Int8Winograd,
 }
 
 impl WeightPrecision {
@@ -41,7 +46,13 @@ impl WeightPrecision {
             Self::F32 => "f32",
             Self::F16 => "f16",
             Self::Int8 => "int8",
+            Self::Int8Winograd => "int8-winograd",
         }
+    }
+
+    /// Whether some products run in 8-bit integers (which only some kernel kinds have).
+    pub fn is_int8(self) -> bool {
+        matches!(self, Self::Int8 | Self::Int8Winograd)
     }
 }
 
@@ -51,15 +62,15 @@ impl std::fmt::Display for WeightPrecision {
     }
 }
 
-/// A weight precision that is none of `f32`, `f16`, `int8`.
+/// A weight precision that is none of `f32`, `f16`, `int8`, `int8-winograd`.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown weight precision `{0}` (expected f32, f16 or int8)")]
+#[error("unknown weight precision `{0}` (expected f32, f16, int8 or int8-winograd)")]
 pub struct UnknownPrecision(String);
 
 impl std::str::FromStr for WeightPrecision {
     type Err = UnknownPrecision;
     fn from_str(s: &str) -> Result<Self, UnknownPrecision> {
-        [Self::F32, Self::F16, Self::Int8]
+        [Self::F32, Self::F16, Self::Int8, Self::Int8Winograd]
             .into_iter()
             .find(|p| p.name() == s)
             .ok_or_else(|| UnknownPrecision(s.to_owned()))

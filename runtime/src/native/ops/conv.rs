@@ -1,9 +1,10 @@
 //! Convolutions (2-D, one group, no dilation): as a product of the weights packed at load by the
 //! image's im2col columns, each task unfolding its own block into its packing buffer (implicit
 //! GEMM; no im2col matrix exists); 1x1 stride-1 convolutions straight from the image; 3x3
-//! stride-1 convolutions of enough channels by Winograd (`super::winograd`); 1x1 ones in int8 when
-//! the plan's weights are (`super::conv_int8`). A bias, the ResNet
-//! shortcut Add and a ReLU that follow are folded into the step.
+//! stride-1 convolutions of enough channels by Winograd (`super::winograd`, its products in int8
+//! when the plan's weights are int8-winograd); 1x1 ones in int8 when the plan's weights are either
+//! int8 precision (`super::conv_int8`). A bias, the ResNet shortcut Add and a ReLU that follow are
+//! folded into the step.
 //!
 //! It must never allocate; grouped, dilated and auto-padded convolutions are refused at load.
 
@@ -93,7 +94,14 @@ fn lower_conv(b: &mut Builder, fusion: &mut Fusion<'_>, node: &Node<'_>) -> Resu
     };
     let batch = xs[0];
     if kh == 3 && kw == 3 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 1) && cin >= WINOGRAD_MIN_CHANNELS {
-        let mut conv = Winograd::new(b.kind, &weights, cout, cin, h, w);
+        // Int8 products quantize a block of the transformed input into the threads' int8 buffers.
+        let precision = match b.weights {
+            WeightPrecision::Int8Winograd if QuantizedWeights::scratch_len(cin) > Scratch::INT8_LEN => {
+                WeightPrecision::F32
+            }
+            p => p,
+        };
+        let mut conv = Winograd::new(b.kind, precision, &weights, cout, cin, h, w);
         conv.narrow_for(b.kind);
         conv.plan_blocks(b.threads, conv.nr);
         // Blocked, every pool thread works in its own block of the buffers.
@@ -119,7 +127,7 @@ fn lower_conv(b: &mut Builder, fusion: &mut Fusion<'_>, node: &Node<'_>) -> Resu
     let direct = kh == 1 && kw == 1 && shape.stride == [1, 1] && pads.iter().all(|&p| p == 0);
     let id = b.add(out0, vec![batch, cout, ho, wo], false);
     let x = ins[0];
-    if direct && b.weights == WeightPrecision::Int8 && QuantizedWeights::scratch_len(cin) <= Scratch::INT8_LEN {
+    if direct && b.weights.is_int8() && QuantizedWeights::scratch_len(cin) <= Scratch::INT8_LEN {
         let step = Step::ConvInt8(ConvInt8 {
             batch,
             hw: h * w,

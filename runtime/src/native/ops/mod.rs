@@ -38,6 +38,12 @@ pub(crate) trait Op {
     /// The kernel's short name, for profiles.
     const KIND: &'static str;
 
+    /// This step's name in profiles: [`Self::KIND`], or a variant of it where one op runs at
+    /// another precision.
+    fn kind(&self) -> &'static str {
+        Self::KIND
+    }
+
     /// Multiply-adds of one run in the model's count, for GFLOP/s in profiles (0 for the ops
     /// that are not products).
     fn macs(&self) -> u64 {
@@ -121,7 +127,7 @@ macro_rules! ops {
             /// A short name of the kernel, for profiles.
             pub(crate) fn kind(&self) -> &'static str {
                 match self {
-                    $(Self::$variant(_) => <$module::$payload as Op>::KIND,)*
+                    $(Self::$variant(s) => s.kind(),)*
                 }
             }
 

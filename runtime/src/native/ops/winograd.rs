@@ -2,7 +2,9 @@
 //! input tile with 16 products per (output, input) channel pair instead of 36, i.e. 2.25x fewer
 //! multiply-adds than im2col. The image is transformed into 16 matrices (one per tile position,
 //! channels x tiles, written in the product's panel layout), multiplied by the 16 transformed
-//! weight matrices packed at load, and transformed back with bias, shortcut and ReLU.
+//! weight matrices packed at load, and transformed back with bias, shortcut and ReLU. In a plan
+//! loaded with [`WeightPrecision::Int8Winograd`] the 16 products are int8 ones ([`crate::native::int8`]):
+//! each position's weights quantized per output channel, its transformed input per tile.
 //!
 //! Why F(2x2) and not F(4x4): the larger tile saves more (4x) but its transforms lose about two
 //! more digits in f32, and the plan promises 1e-4 against tract through a 50-layer trunk.
@@ -17,8 +19,9 @@
 use super::{Ctx, Folded, Op, OutOfRange};
 use crate::native::arena::Loc;
 use crate::native::gemm::{Epilogue, Operand, gemm};
+use crate::native::int8::{self, QuantizedWeights};
 use crate::native::isa::{KernelKind, multiversion};
-use crate::native::panel::{Packed, PanelRow};
+use crate::native::panel::{Packed, PanelRow, WeightPrecision};
 use crate::native::pool::SharedPtrs;
 
 /// Tile positions: a 4x4 input tile.
@@ -35,8 +38,8 @@ pub(crate) struct Winograd {
     pub(crate) cout: usize,
     pub(crate) h: usize,
     pub(crate) w: usize,
-    /// `G g G^T` for each tile position, (cout x cin), packed as the left operand.
-    pub(crate) weights: Vec<Packed>,
+    /// `G g G^T` for each tile position, (cout x cin).
+    pub(crate) weights: PositionWeights,
     /// Tiles per block: every tile at once (three passes over the image, each on the whole
     /// pool), or blocks small enough that one block's transformed input and products stay in L2,
     /// each block done start to end by one thread (see [`Self::plan_blocks`]).
@@ -48,10 +51,38 @@ pub(crate) struct Winograd {
     kind: KernelKind,
 }
 
+/// The 16 transformed weight matrices, as the products read them.
+#[derive(Debug)]
+pub(crate) enum PositionWeights {
+    /// Packed as the f32 product's left operand.
+    F32(Vec<Packed>),
+    /// Quantized per output channel; the transformed input is then written as rows
+    /// ([`Layout::Rows`]) and quantized per tile by each product.
+    Int8(Vec<QuantizedWeights>),
+}
+
+/// How the input transform lays out each position's matrix of channels x tiles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Layout {
+    /// The f32 product's panels of this many tiles.
+    Panels(usize),
+    /// One row of the block's tiles per input channel (what an int8 product quantizes).
+    Rows,
+}
+
 impl Winograd {
     /// Transforms `weights` (cout, cin, 3, 3) for inputs of `h x w`; f64 inside, so the
-    /// transformed weights carry no more than f32 rounding.
-    pub(crate) fn new(kind: KernelKind, weights: &[f32], cout: usize, cin: usize, h: usize, w: usize) -> Self {
+    /// transformed weights carry no more than f32 rounding. `precision` Int8Winograd quantizes
+    /// them (F16 is applied later, to every packed weight of the plan alike).
+    pub(crate) fn new(
+        kind: KernelKind,
+        precision: WeightPrecision,
+        weights: &[f32],
+        cout: usize,
+        cin: usize,
+        h: usize,
+        w: usize,
+    ) -> Self {
         let mut u = vec![vec![0.0f32; cout * cin]; POSITIONS];
         for o in 0..cout {
             for i in 0..cin {
@@ -73,7 +104,14 @@ impl Winograd {
                 }
             }
         }
-        let weights = u.iter().map(|m| Packed::lhs(kind, m, cout, cin)).collect();
+        let weights = match precision {
+            WeightPrecision::Int8Winograd => {
+                PositionWeights::Int8(u.iter().map(|m| QuantizedWeights::new(m, cout, cin)).collect())
+            }
+            WeightPrecision::F32 | WeightPrecision::F16 | WeightPrecision::Int8 => {
+                PositionWeights::F32(u.iter().map(|m| Packed::lhs(kind, m, cout, cin)).collect())
+            }
+        };
         let mut conv = Self { cin, cout, h, w, weights, block: 0, nr: kind.nr(), kind };
         conv.block = conv.tiles();
         conv
@@ -143,23 +181,31 @@ impl Winograd {
         t0..(t0 + self.block).min(self.tiles())
     }
 
+    /// The layout the products read: panels of [`Self::nr`] tiles, or rows for int8 products.
+    pub(crate) fn layout(&self) -> Layout {
+        match self.weights {
+            PositionWeights::F32(_) => Layout::Panels(self.nr),
+            PositionWeights::Int8(_) => Layout::Rows,
+        }
+    }
+
     /// `B^T d B` of tiles `tiles` (within one block) of input channels `channels` of one image
-    /// `x (cin, h, w)`, into `v`: position p's matrix at `p * transformed_stride`, in the
-    /// product's panel layout with the block's tiles as columns.
+    /// `x (cin, h, w)`, into `v`: position p's matrix at `p * transformed_stride(nr)`, with the
+    /// block's tiles as columns, laid out as `layout` says (rows at the stride of [`Self::nr`]).
     ///
     /// # Safety
-    /// `x` holds `cin * h * w` values, `v` [`Self::transformed_len`]; tasks on disjoint channel
-    /// ranges write disjoint rows.
+    /// `x` holds `cin * h * w` values, `v` [`Self::transformed_len`] (of `layout`'s `nr`, or of
+    /// [`Self::nr`] for rows); tasks on disjoint channel ranges write disjoint rows.
     pub(crate) unsafe fn transform_input(
         &self,
         x: *const f32,
         v: *mut f32,
         channels: std::ops::Range<usize>,
         tiles: std::ops::Range<usize>,
-        nr: usize,
+        layout: Layout,
     ) {
         // SAFETY: forwarded.
-        unsafe { input_transform(self.kind, self, x, v, channels, tiles, nr) }
+        unsafe { input_transform(self.kind, self, x, v, channels, tiles, layout) }
     }
 
     /// See [`Self::transform_input`].
@@ -170,22 +216,29 @@ impl Winograd {
         v: *mut f32,
         channels: std::ops::Range<usize>,
         tiles: std::ops::Range<usize>,
-        nr: usize,
+        layout: Layout,
     ) {
         let (h, w) = (self.h, self.w);
         let tw = w.div_ceil(2);
         let first = tiles.start;
         let tiles = tiles.len();
-        let stride = self.transformed_stride(nr);
-        let panels = tiles.div_ceil(nr);
-        let lanes = nr.min(MAX_LANES);
+        // Panels are written whole (their padding lanes are zero); rows in runs of MAX_LANES.
+        let (lanes, stride) = match layout {
+            Layout::Panels(nr) => (nr.min(MAX_LANES), self.transformed_stride(nr)),
+            Layout::Rows => (MAX_LANES, self.transformed_stride(self.nr)),
+        };
+        let panels = tiles.div_ceil(lanes);
         for ci in channels {
             // SAFETY: plane ci of the image (caller).
             let plane = unsafe { std::slice::from_raw_parts(x.add(ci * h * w), h * w) };
             // SAFETY: row ci of each position's panels lies inside `v` (caller); each cursor
             // writes `panels * nr` lanes.
-            let mut rows: [PanelRow; POSITIONS] =
-                std::array::from_fn(|p| unsafe { PanelRow::new(v.add(p * stride), ci, self.cin, tiles, nr) });
+            let mut rows: Option<[PanelRow; POSITIONS]> = match layout {
+                Layout::Panels(nr) => {
+                    Some(std::array::from_fn(|p| unsafe { PanelRow::new(v.add(p * stride), ci, self.cin, tiles, nr) }))
+                }
+                Layout::Rows => None,
+            };
             let (mut ty, mut tx) = (first / tw, first % tw);
             // One panel of tiles at a time: gather the 4x4 inputs lane by lane, transform all lanes
             // at once (the compiler vectorises over them), then write each position's lanes.
@@ -222,8 +275,21 @@ impl Winograd {
                         o[r * 4 + 3][l] = t[1][l] - t[3][l];
                     }
                 }
-                for (row, o) in rows.iter_mut().zip(&o) {
-                    row.copy(&o[..lanes]);
+                match &mut rows {
+                    Some(rows) => rows.iter_mut().zip(&o).for_each(|(row, o)| row.copy(&o[..lanes])),
+                    None => {
+                        for (p, o) in o.iter().enumerate() {
+                            // SAFETY: lanes pi * lanes .. + count of row ci of position p lie
+                            // inside `v` (cin rows of `tiles` fit in a stride; the caller).
+                            unsafe {
+                                std::ptr::copy_nonoverlapping(
+                                    o.as_ptr(),
+                                    v.add(p * stride + ci * tiles + pi * lanes),
+                                    count,
+                                )
+                            };
+                        }
+                    }
                 }
             }
         }
@@ -327,7 +393,7 @@ multiversion! {
         v: *mut f32,
         channels: std::ops::Range<usize>,
         tiles: std::ops::Range<usize>,
-        nr: usize,
+        layout: Layout,
     ) {
         avx512 => Winograd::transform_input_body,
         avx2 => Winograd::transform_input_body,
@@ -562,6 +628,13 @@ pub(crate) struct WinogradConv {
 impl Op for WinogradConv {
     const KIND: &'static str = "conv_winograd";
 
+    fn kind(&self) -> &'static str {
+        match self.conv.weights {
+            PositionWeights::F32(_) => Self::KIND,
+            PositionWeights::Int8(_) => "conv_winograd-int8",
+        }
+    }
+
     /// The convolution's multiply-adds, not the fewer it does.
     fn macs(&self) -> u64 {
         let Self { conv, batch, .. } = self;
@@ -577,24 +650,38 @@ impl Op for WinogradConv {
         let (plane_in, plane_out) = (conv.cin * conv.h * conv.w, conv.cout * conv.h * conv.w);
         let (stride, pstride) = (conv.transformed_stride(nr), conv.products_stride());
         let parts = th.pool.threads();
+        let layout = conv.layout();
         // Position p's product of one block (tiles `n` wide), on thread `t`.
         let product = |v: *const f32, m: *mut f32, n: usize, p: usize, t: usize| {
-            // SAFETY: position p's matrices inside the block's buffers (the caller's SAFETY).
+            // SAFETY: position p's matrices inside the block's buffers (the caller's SAFETY); an
+            // int8 product runs on thread t's int8 buffer, which no f32 product of this step uses
+            // (the lowering checked that it holds `cin` channels).
             unsafe {
-                gemm(
-                    th.kind,
-                    conv.cout,
-                    n,
-                    conv.cin,
-                    Operand::Packed(&conv.weights[p]),
-                    Operand::Panels { ptr: v.add(p * stride), rows: n, k: conv.cin, nr },
-                    m.add(p * pstride),
-                    n,
-                    &Epilogue::default(),
-                    &th.pool,
-                    &th.scratch,
-                    Some(t),
-                )
+                match &conv.weights {
+                    PositionWeights::F32(w) => gemm(
+                        th.kind,
+                        conv.cout,
+                        n,
+                        conv.cin,
+                        Operand::Packed(&w[p]),
+                        Operand::Panels { ptr: v.add(p * stride), rows: n, k: conv.cin, nr },
+                        m.add(p * pstride),
+                        n,
+                        &Epilogue::default(),
+                        &th.pool,
+                        &th.scratch,
+                        Some(t),
+                    ),
+                    PositionWeights::Int8(w) => int8::conv1x1_on_thread(
+                        th.kind,
+                        &w[p],
+                        v.add(p * stride),
+                        n,
+                        m.add(p * pstride),
+                        &int8::Epilogue::NONE,
+                        th.scratch.int8_block(t),
+                    ),
+                }
             }
         };
         for i in 0..batch {
@@ -618,7 +705,7 @@ impl Op for WinogradConv {
                             (m as *mut f32).add(t * conv.products_len()),
                         );
                         let tiles = conv.block_tiles(b);
-                        conv.transform_input(x, v, 0..conv.cin, tiles.clone(), nr);
+                        conv.transform_input(x, v, 0..conv.cin, tiles.clone(), layout);
                         (0..POSITIONS).for_each(|p| product(v, m, tiles.len(), p, t));
                         conv.transform_output(
                             m,
@@ -637,7 +724,13 @@ impl Op for WinogradConv {
                 // Disjoint input channels per task.
                 th.pool.run(parts, &|p, _| {
                     let [x, v, _] = bases.get();
-                    conv.transform_input(x, v as *mut f32, p * per..((p + 1) * per).min(conv.cin), tiles.clone(), nr);
+                    conv.transform_input(
+                        x,
+                        v as *mut f32,
+                        p * per..((p + 1) * per).min(conv.cin),
+                        tiles.clone(),
+                        layout,
+                    );
                 });
                 // One product per task, on the task's own thread and packing slot; the products write
                 // disjoint position matrices.
@@ -682,7 +775,16 @@ impl Op for WinogradConv {
     }
 
     fn weights(&mut self, f: &mut dyn FnMut(&mut Packed)) {
-        self.conv.weights.iter_mut().for_each(f);
+        if let PositionWeights::F32(w) = &mut self.conv.weights {
+            w.iter_mut().for_each(f);
+        }
+    }
+
+    fn int8_bytes(&self) -> usize {
+        match &self.conv.weights {
+            PositionWeights::F32(_) => 0,
+            PositionWeights::Int8(w) => w.iter().map(QuantizedWeights::bytes).sum(),
+        }
     }
 }
 
@@ -708,7 +810,7 @@ mod tests {
             for blocked in [false, true] {
                 let (x, wt, bias, res) =
                     (values(cin * h * w, 1), values(cout * cin * 9, 2), values(cout, 3), values(cout * h * w, 4));
-                let mut conv = Winograd::new(kind, &wt, cout, cin, h, w);
+                let mut conv = Winograd::new(kind, WeightPrecision::F32, &wt, cout, cin, h, w);
                 conv.narrow_for(kind);
                 let nr = conv.nr;
                 if blocked {
@@ -721,15 +823,22 @@ mod tests {
                     let tiles = conv.block_tiles(b);
                     // SAFETY: buffers sized by the methods above.
                     unsafe {
-                        conv.transform_input(x.as_ptr(), v.as_mut_ptr(), 0..cin / 2, tiles.clone(), nr);
-                        conv.transform_input(x.as_ptr(), v.as_mut_ptr(), cin / 2..cin, tiles.clone(), nr);
+                        conv.transform_input(x.as_ptr(), v.as_mut_ptr(), 0..cin / 2, tiles.clone(), Layout::Panels(nr));
+                        conv.transform_input(
+                            x.as_ptr(),
+                            v.as_mut_ptr(),
+                            cin / 2..cin,
+                            tiles.clone(),
+                            Layout::Panels(nr),
+                        );
+                        let PositionWeights::F32(weights) = &conv.weights else { unreachable!("f32 weights") };
                         for p in 0..POSITIONS {
                             gemm(
                                 kind,
                                 cout,
                                 tiles.len(),
                                 cin,
-                                Operand::Packed(&conv.weights[p]),
+                                Operand::Packed(&weights[p]),
                                 Operand::Panels {
                                     ptr: v.as_ptr().add(p * conv.transformed_stride(nr)),
                                     rows: tiles.len(),
@@ -755,33 +864,125 @@ mod tests {
                         );
                     }
                 }
-                for o in 0..cout {
-                    for y in 0..h {
-                        for xx in 0..w {
-                            let mut want = f64::from(bias[o]) + f64::from(res[(o * h + y) * w + xx]);
-                            for i in 0..cin {
-                                for ky in 0..3 {
-                                    for kx in 0..3 {
-                                        let (sy, sx) = (y as isize + ky as isize - 1, xx as isize + kx as isize - 1);
-                                        if sy < 0 || sx < 0 || sy >= h as isize || sx >= w as isize {
-                                            continue;
-                                        }
-                                        want += f64::from(wt[((o * cin + i) * 3 + ky) * 3 + kx])
-                                            * f64::from(x[(i * h + sy as usize) * w + sx as usize]);
-                                    }
-                                }
-                            }
-                            let want = want.max(0.0);
-                            let got = f64::from(out[(o * h + y) * w + xx]);
-                            assert!(
-                                (got - want).abs() <= 2e-5 * (1.0 + want.abs()) * (cin as f64).sqrt(),
-                                "{kind:?} blocked {blocked} cin {cin} cout {cout} {h}x{w}: ({o}, {y}, {xx}) {got} vs {want}"
-                            );
-                        }
-                    }
+                let want = direct(&x, &wt, &bias, &res, cin, cout, h, w);
+                for (i, (&got, &want)) in out.iter().zip(&want).enumerate() {
+                    let (want, got) = (want.max(0.0), f64::from(got));
+                    assert!(
+                        (got - want).abs() <= 2e-5 * (1.0 + want.abs()) * (cin as f64).sqrt(),
+                        "{kind:?} blocked {blocked} cin {cin} cout {cout} {h}x{w}: output {i} {got} vs {want}"
+                    );
                 }
             }
         }
+    }
+
+    kernel_tests!(int8_products_stay_within_the_quantization_error_and_agree_across_kinds);
+
+    /// The int8 plan's Winograd convolution: the transformed input quantized per tile and
+    /// position, the transformed weights per output channel and position. Its error against the
+    /// exact convolution is the quantization's (a few per cent of the outputs' spread for these
+    /// uniform values, whose transformed range is wide against their spread), and since the
+    /// transforms and the integer sums are the same on every kind, so are its bits.
+    fn int8_products_stay_within_the_quantization_error_and_agree_across_kinds(kind: KernelKind) {
+        let scratch = Scratch::new(1);
+        for &(cin, cout, h, w) in &[(8, 5, 7, 9), (300, 13, 4, 4), (16, 40, 11, 6), (64, 6, 23, 30)] {
+            for blocked in [false, true] {
+                let (x, wt, bias, res) =
+                    (values(cin * h * w, 1), values(cout * cin * 9, 2), values(cout, 3), values(cout * h * w, 4));
+                let run = |kind: KernelKind| {
+                    let mut conv = Winograd::new(kind, WeightPrecision::Int8Winograd, &wt, cout, cin, h, w);
+                    assert_eq!(conv.layout(), Layout::Rows);
+                    if blocked {
+                        conv.block = 32;
+                    }
+                    let PositionWeights::Int8(weights) = &conv.weights else { unreachable!("int8 weights") };
+                    let mut v = vec![f32::NAN; conv.transformed_len(conv.nr)];
+                    let mut m = vec![f32::NAN; conv.products_len()];
+                    let mut out = vec![f32::NAN; cout * h * w];
+                    for b in 0..conv.blocks() {
+                        let tiles = conv.block_tiles(b);
+                        // SAFETY: buffers sized by the methods above; the scratch holds an int8
+                        // block of `cin` channels.
+                        unsafe {
+                            conv.transform_input(x.as_ptr(), v.as_mut_ptr(), 0..cin / 2, tiles.clone(), Layout::Rows);
+                            conv.transform_input(x.as_ptr(), v.as_mut_ptr(), cin / 2..cin, tiles.clone(), Layout::Rows);
+                            for (p, wp) in weights.iter().enumerate() {
+                                int8::conv1x1_on_thread(
+                                    kind,
+                                    wp,
+                                    v.as_ptr().add(p * conv.transformed_stride(conv.nr)),
+                                    tiles.len(),
+                                    m.as_mut_ptr().add(p * conv.products_stride()),
+                                    &int8::Epilogue::NONE,
+                                    scratch.int8_block(0),
+                                );
+                            }
+                            conv.transform_output(
+                                m.as_ptr(),
+                                out.as_mut_ptr(),
+                                0..cout,
+                                tiles,
+                                Some(bias.as_ptr()),
+                                Some(res.as_ptr()),
+                                false,
+                            );
+                        }
+                    }
+                    out
+                };
+                let got = run(kind);
+                let want = direct(&x, &wt, &bias, &res, cin, cout, h, w);
+                let rms = |v: &mut dyn Iterator<Item = f64>| {
+                    let (s, n) = v.fold((0.0, 0.0), |(s, n), e| (s + e * e, n + 1.0));
+                    (s / n).sqrt()
+                };
+                let spread = rms(&mut want.iter().copied());
+                let err = rms(&mut got.iter().zip(&want).map(|(&g, &w)| f64::from(g) - w));
+                let worst = got.iter().zip(&want).map(|(&g, &w)| (f64::from(g) - w).abs()).fold(0.0, f64::max);
+                let what = format!("{kind:?} blocked {blocked} cin {cin} cout {cout} {h}x{w}");
+                assert!(err <= 0.04 * spread, "{what}: rms error {err} against rms {spread}");
+                assert!(worst <= 0.15 * spread, "{what}: worst error {worst} against rms {spread}");
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&run(KernelKind::Portable)), "{what}: bits differ from portable");
+            }
+        }
+    }
+
+    /// The convolution of `x (cin, h, w)` by `wt (cout, cin, 3, 3)`, padding 1, plus `bias` and
+    /// the shortcut `res`, in f64.
+    #[allow(clippy::too_many_arguments)]
+    fn direct(
+        x: &[f32],
+        wt: &[f32],
+        bias: &[f32],
+        res: &[f32],
+        cin: usize,
+        cout: usize,
+        h: usize,
+        w: usize,
+    ) -> Vec<f64> {
+        let mut out = vec![0.0; cout * h * w];
+        for o in 0..cout {
+            for y in 0..h {
+                for xx in 0..w {
+                    let mut want = f64::from(bias[o]) + f64::from(res[(o * h + y) * w + xx]);
+                    for i in 0..cin {
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (sy, sx) = (y as isize + ky as isize - 1, xx as isize + kx as isize - 1);
+                                if sy < 0 || sx < 0 || sy >= h as isize || sx >= w as isize {
+                                    continue;
+                                }
+                                want += f64::from(wt[((o * cin + i) * 3 + ky) * 3 + kx])
+                                    * f64::from(x[(i * h + sy as usize) * w + sx as usize]);
+                            }
+                        }
+                    }
+                    out[(o * h + y) * w + xx] = want;
+                }
+            }
+        }
+        out
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -820,8 +1021,9 @@ mod tests {
     fn the_avx512_output_transform_gives_the_same_bits_as_the_lane_by_lane_one() {
         run_or_report(KernelKind::Avx512, |_| {
             for &(cout, h, w) in &[(3, 1, 1), (2, 7, 9), (4, 8, 8), (2, 23, 30), (1, 64, 64), (2, 5, 70)] {
-                let fast = Winograd::new(KernelKind::Avx512, &values(cout * 9, 1), cout, 1, h, w);
-                let mut slow = Winograd::new(KernelKind::Avx512, &values(cout * 9, 1), cout, 1, h, w);
+                let fast = Winograd::new(KernelKind::Avx512, WeightPrecision::F32, &values(cout * 9, 1), cout, 1, h, w);
+                let mut slow =
+                    Winograd::new(KernelKind::Avx512, WeightPrecision::F32, &values(cout * 9, 1), cout, 1, h, w);
                 slow.kind = KernelKind::Portable;
                 let (bias, res) = (values(cout, 2), values(cout * h * w, 3));
                 let tiles = fast.tiles();
