@@ -5,8 +5,8 @@
 //! under rmw_zenoh) publish colour and aligned depth images on Zenoh. With
 //! `transport.shared_memory_frames = true` in the robot file, `run` and `record` read their frames
 //! from iceoryx2 instead, and this gateway is what writes them there: it subscribes to each
-//! camera's two image topics once, pairs each colour image with the newest depth image captured
-//! within the alignment tolerance, converts the pair with the same [`frame_from_images`](crate::transport::robot_io::frame_from_images) the Zenoh
+//! camera's two image topics once, pairs each colour image with the depth image of the same
+//! capture (within the alignment tolerance and half the depth stream's period), converts the pair with the same [`frame_from_images`](crate::transport::robot_io::frame_from_images) the Zenoh
 //! path uses (every encoding and resolution the bridge takes) and publishes it into that camera's
 //! frame service, sized from the robot file's camera, with the intrinsics of the driver's newest
 //! camera info of the frame's size (so a reader takes a stream of any size). Each further local reader then costs one
@@ -24,7 +24,7 @@ use flowactor_runtime::config::robot::CameraConfig;
 use crate::clock::{Clock, MonotonicClock, Nanos};
 use crate::codecs::{CameraInfo, Image};
 use crate::transport::frames::{FrameData, FrameError, FramePublisher};
-use crate::transport::robot_io::pair_newest;
+use crate::transport::robot_io::{DepthTiming, pair_newest};
 use crate::transport::zenoh_io::{Keys, LatestSubscriber, ZenohError};
 
 /// How the gateway runs.
@@ -43,8 +43,8 @@ pub struct GatewaySettings {
 pub struct GatewayProgress {
     /// Frames published into shared memory.
     pub published: Vec<u64>,
-    /// Colour images superseded by a newer one before a depth image within the alignment
-    /// tolerance arrived: never served.
+    /// Colour images superseded by a newer one before the depth image of their capture arrived:
+    /// never served.
     pub unpaired: Vec<u64>,
     /// Image pairs refused (encoding, size, padding), and the newest reason.
     pub refused: Vec<u64>,
@@ -76,6 +76,8 @@ struct Camera {
     info: LatestSubscriber<CameraInfo>,
     publisher: FramePublisher,
     seen_color: u64,
+    /// What pairing learnt of the depth stream (its newest stamp, its period).
+    depth_timing: DepthTiming,
     /// The colour image waiting for its depth image (0: none).
     waiting: u64,
 }
@@ -105,6 +107,7 @@ pub fn run(
             info: LatestSubscriber::declare(session, keys, &c.topics.info, clock.clone())?,
             publisher: FramePublisher::create(&c.name, u32::try_from(i).unwrap_or(u32::MAX), c.width, c.height)?,
             seen_color: 0,
+            depth_timing: DepthTiming::default(),
             waiting: 0,
         });
     }
@@ -125,8 +128,15 @@ pub fn run(
         for (i, cam) in cameras.iter_mut().enumerate() {
             let cfg = &configs[i];
             let index = u16::try_from(i).unwrap_or(u16::MAX);
-            let paired =
-                pair_newest(cam.color.latest(), cam.depth.latest(), cam.seen_color, settings.alignment, index, cfg);
+            let paired = pair_newest(
+                cam.color.latest(),
+                cam.depth.latest(),
+                cam.seen_color,
+                &mut cam.depth_timing,
+                settings.alignment,
+                index,
+                cfg,
+            );
             let Some((seq, frame)) = paired else { continue };
             if cam.waiting != 0 && cam.waiting != seq {
                 // A newer colour image came before the waiting one found its depth image.

@@ -41,7 +41,7 @@ use crate::observation::{
 use crate::safety::SafetyError;
 use crate::transport::command_link::CommandLink;
 use crate::transport::frames::FrameSubscriber;
-use crate::transport::robot_io::{RobotIo, pair_newest};
+use crate::transport::robot_io::{DepthTiming, RobotIo, pair_newest};
 use crate::transport::zenoh_io::{Keys, ZenohError};
 
 /// Settings the robot file has no keys for yet.
@@ -173,11 +173,12 @@ fn zenoh_feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
         .collect();
     let mut seen_joints = vec![0u64; joints.len()];
     let mut seen_color = vec![0u64; cams.len()];
+    let mut depth_timing = vec![DepthTiming::default(); cams.len()];
     Box::new(move |asm: &mut ObservationAssembler| {
         feed_joints(asm, &joints, &arms_cfg, &mut seen_joints);
         for (i, (color, depth, info)) in cams.iter().enumerate() {
             let index = u16::try_from(i).unwrap_or(u16::MAX);
-            let paired = pair_newest(color, depth, seen_color[i], alignment, index, &cams_cfg[i]);
+            let paired = pair_newest(color, depth, seen_color[i], &mut depth_timing[i], alignment, index, &cams_cfg[i]);
             let Some((s, Some(frame))) = paired else { continue };
             seen_color[i] = s;
             if let Ok(mut frame) = frame {

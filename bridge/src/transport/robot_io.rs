@@ -237,27 +237,71 @@ pub(crate) fn stamp_ns(h: &crate::codecs::Header) -> Nanos {
     (i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec)).max(0) as Nanos
 }
 
-/// The newest colour image newer than `seen_color`, paired with the newest depth image captured
-/// within `alignment` of it and converted by [`frame_from_images`], straight from the
-/// subscribers' slots (one copy). `None`: no new colour image. `Some((seq, None))`: a new colour
-/// image (sequence `seq`) without a depth image close enough yet; the caller keeps `seen_color`
-/// so the next depth image may still pair with it. What the run's Zenoh feed and the frames
-/// gateway share.
-pub fn pair_newest(
+/// A camera's depth stream as pairing sees it: the newest depth image read (its sequence in the
+/// subscriber's slot and its capture stamp) and the stream's period, learnt as the shortest
+/// interval per message between two depth images read (the slot's sequence counts the messages
+/// a poll missed).
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct DepthTiming {
+    newest: Option<(u64, Nanos)>,
+    period: Option<Nanos>,
+}
+
+impl DepthTiming {
+    /// Takes note of the depth image `seq` stamped `stamp`.
+    fn observe(&mut self, seq: u64, stamp: Nanos) {
+        if let Some((s0, t0)) = self.newest {
+            if seq <= s0 {
+                return;
+            }
+            if stamp > t0 {
+                let interval = (stamp - t0) / (seq - s0);
+                self.period = Some(self.period.map_or(interval, |p| p.min(interval)));
+            }
+        }
+        self.newest = Some((seq, stamp));
+    }
+
+    /// Whether the depth image stamped `depth` is the one of the capture of the colour image
+    /// stamped `color`: within `alignment`, and no farther than half the depth stream's period,
+    /// so that neither the depth image before it nor the one after it can be closer. Until the
+    /// period is known (two depth images), only the same stamp pairs.
+    fn same_capture(&self, color: Nanos, depth: Nanos, alignment: Nanos) -> bool {
+        let gap = color.abs_diff(depth);
+        gap <= alignment && self.period.map_or(gap == 0, |t| 2 * gap <= t)
+    }
+}
+
+/// The newest colour image newer than `seen_color`, paired with the newest depth image if that
+/// is the same capture's ([`DepthTiming::same_capture`]: a colour image that arrives before its
+/// depth image is not paired with the previous capture's, whose stamp is a frame period away but
+/// may be within `alignment`), converted by [`frame_from_images`] straight from the subscribers'
+/// slots (one copy). `timing` is this camera's, updated with the depth image read. `None`: no
+/// new colour image. `Some((seq, None))`: a new colour image (sequence `seq`) whose depth image
+/// has not come yet (or was already replaced by a newer one); the caller keeps `seen_color` so
+/// the next depth image may still pair with it. What the run's Zenoh feed and the frames gateway
+/// share.
+pub(crate) fn pair_newest(
     color: &Latest<Received<Image>>,
     depth: &Latest<Received<Image>>,
     seen_color: u64,
+    timing: &mut DepthTiming,
     alignment: Nanos,
     index: u16,
     cfg: &CameraConfig,
 ) -> Option<(u64, Option<Result<Frame, ImageError>>)> {
     color.read_if_newer(seen_color, |c| {
-        depth
-            .read_if_newer(0, |d| {
-                (stamp_ns(&c.message.header).abs_diff(stamp_ns(&d.message.header)) <= alignment)
-                    .then(|| frame_from_images(index, cfg, &c.message, &d.message, c.received.max(d.received)))
-            })
-            .and_then(|(_, frame)| frame)
+        let color_stamp = stamp_ns(&c.message.header);
+        let pairing = *timing;
+        let (seq, (depth_stamp, frame)) = depth.read_if_newer(0, |d| {
+            let depth_stamp = stamp_ns(&d.message.header);
+            let frame = pairing
+                .same_capture(color_stamp, depth_stamp, alignment)
+                .then(|| frame_from_images(index, cfg, &c.message, &d.message, c.received.max(d.received)));
+            (depth_stamp, frame)
+        })?;
+        timing.observe(seq, depth_stamp);
+        frame
     })
 }
 
@@ -362,4 +406,109 @@ pub fn frame_from_images(
         depth_encoding: encoding,
         intrinsics: None,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::codecs::{Header, Time};
+
+    const MS: Nanos = 1_000_000;
+
+    /// An image of camera 0 of the sim robot (256x256) stamped `at`: colour all `fill`, or depth
+    /// (32FC1) all `fill` metres.
+    fn image(colour: bool, at: Nanos, fill: u8) -> Received<Image> {
+        let header = Header {
+            stamp: Time { sec: (at / 1_000_000_000) as i32, nanosec: (at % 1_000_000_000) as u32 },
+            ..Header::default()
+        };
+        let message = if colour {
+            Image {
+                header,
+                width: 256,
+                height: 256,
+                encoding: "rgb8".into(),
+                step: 768,
+                data: vec![fill; 256 * 768],
+                ..Image::default()
+            }
+        } else {
+            let metres = f32::from(fill).to_le_bytes();
+            let data = metres.iter().copied().cycle().take(256 * 1024).collect();
+            Image { header, width: 256, height: 256, encoding: "32FC1".into(), step: 1024, data, ..Image::default() }
+        };
+        Received { message, received: at, attachment: None }
+    }
+
+    fn camera() -> CameraConfig {
+        let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/aloha-sim.toml");
+        let robot: RobotConfig = flowactor_runtime::config::load(&path).unwrap();
+        robot.cameras[0].clone()
+    }
+
+    /// The depth (metres) of the frame paired now, if any; the colour image is consumed when paired.
+    fn poll(
+        color: &Latest<Received<Image>>,
+        depth: &Latest<Received<Image>>,
+        seen: &mut u64,
+        timing: &mut DepthTiming,
+        cfg: &CameraConfig,
+    ) -> Option<f32> {
+        let (seq, frame) = pair_newest(color, depth, *seen, timing, 60 * MS, 0, cfg)?;
+        let frame = frame?.unwrap();
+        *seen = seq;
+        Some(f32::from_le_bytes(frame.depth[..4].try_into().unwrap()))
+    }
+
+    #[test]
+    fn a_colour_image_pairs_with_its_own_captures_depth_not_the_previous_one() {
+        let cfg = camera();
+        let (color, depth) = (Latest::new(), Latest::new());
+        let (mut seen, mut timing) = (0, DepthTiming::default());
+        // 30 Hz, depth image i filled with i metres. Capture 1: colour and depth together.
+        depth.write(image(false, 0, 1));
+        color.write(image(true, 0, 1));
+        assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), Some(1.0), "the same stamp pairs at once");
+        // Capture 2 arrives depth first; the period is learnt from it.
+        depth.write(image(false, 33 * MS, 2));
+        color.write(image(true, 33 * MS, 2));
+        assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), Some(2.0));
+        assert_eq!(timing.period, Some(33 * MS));
+        // Capture 3's colour image comes before its depth image: capture 2's depth (33 ms away,
+        // within the 60 ms tolerance) must not pair with it.
+        color.write(image(true, 66 * MS, 3));
+        assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), None, "paired with the previous capture");
+        depth.write(image(false, 66 * MS + 2 * MS, 3)); // stamped 2 ms after its colour image
+        assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), Some(3.0), "its own depth image pairs");
+        // A poll that comes late: capture 4's depth replaced by capture 5's before capture 4's
+        // colour image is read: no pair (capture 4's depth is gone), then capture 5 pairs.
+        color.write(image(true, 99 * MS, 4));
+        depth.write(image(false, 99 * MS, 4));
+        depth.write(image(false, 132 * MS, 5));
+        assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), None, "paired with the next capture");
+        color.write(image(true, 132 * MS, 5));
+        assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), Some(5.0));
+        // Two depth images since the last read count as two periods: (132 - 68) / 2 ms.
+        assert_eq!(timing.period, Some(32 * MS));
+    }
+
+    #[test]
+    fn until_the_depth_period_is_known_only_the_same_stamp_pairs() {
+        let cfg = camera();
+        let (color, depth) = (Latest::new(), Latest::new());
+        let (mut seen, mut timing) = (0, DepthTiming::default());
+        depth.write(image(false, 0, 1));
+        color.write(image(true, 5 * MS, 1));
+        assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), None);
+        depth.write(image(false, 33 * MS, 2));
+        color.write(image(true, 38 * MS, 2));
+        // The period (33 ms) is learnt with this poll's depth image, for the next ones.
+        assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), None);
+        depth.write(image(false, 66 * MS, 3));
+        color.write(image(true, 71 * MS, 3));
+        assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), Some(3.0), "5 ms apart, under half a period");
+        // Beyond the alignment tolerance nothing pairs, whatever the period.
+        let wide = DepthTiming { newest: None, period: Some(1_000 * MS) };
+        assert!(!wide.same_capture(0, 61 * MS, 60 * MS) && wide.same_capture(0, 60 * MS, 60 * MS));
+    }
 }
