@@ -170,6 +170,14 @@ fn reference_case_on_the_native_plan(name: &str) {
     let inputs = case.inputs();
     let mut policy = native(&dir, 2);
     let out = policy.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
+    // The 256x256 images' large stages take F(4x4), the small ones F(2x2), and the parity below
+    // holds for both.
+    policy.set_profiling(true);
+    policy.rollout_raw(&inputs.rgb, &inputs.scene_xyz, &inputs.text, &inputs.proprio, &inputs.noise).unwrap();
+    let planned: std::collections::HashSet<&str> = policy.profile().iter().map(|n| n.kernel).collect();
+    for kernel in ["conv_winograd-f4", "conv_winograd"] {
+        assert!(planned.contains(kernel), "no {kernel} step in the f32 plan: {planned:?}");
+    }
     // The same artifact with its weights stored in f16.
     let mut half =
         Policy::load(&dir, RuntimeOptions { threads: 2, weights: WeightPrecision::F16, ..Default::default() }).unwrap();
@@ -235,7 +243,7 @@ fn reference_case_on_the_native_plan(name: &str) {
 /// Each int8 precision, the steps its plan must hold, and what it may move the official cases'
 /// trajectories in mm and degrees (docs/BENCHMARKS.md has the measured values).
 const INT8_BOUNDS: [(WeightPrecision, &[&str], (f64, f64)); 2] = [
-    (WeightPrecision::Int8, &["conv-int8", "conv_winograd"], (5.0, 0.5)),
+    (WeightPrecision::Int8, &["conv-int8", "conv_winograd-f4"], (5.0, 0.5)),
     (WeightPrecision::Int8Winograd, &["conv-int8", "conv_winograd-int8"], (7.5, 1.5)),
 ];
 

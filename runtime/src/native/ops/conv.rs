@@ -101,7 +101,8 @@ fn lower_conv(b: &mut Builder, fusion: &mut Fusion<'_>, node: &Node<'_>) -> Resu
             }
             p => p,
         };
-        let mut conv = Winograd::new(b.kind, precision, &weights, cout, cin, h, w);
+        let out_tile = Winograd::out_tile_for(precision, h, w);
+        let mut conv = Winograd::new(b.kind, precision, out_tile, &weights, cout, cin, h, w);
         conv.narrow_for(b.kind);
         conv.plan_blocks(b.threads, conv.nr);
         // Blocked, every pool thread works in its own block of the buffers.

@@ -26,6 +26,7 @@ pub(crate) mod top_k;
 pub(crate) mod unary;
 pub(crate) mod view;
 pub(crate) mod winograd;
+pub(crate) mod winograd_f4;
 
 use super::Threads;
 use super::arena::Loc;

@@ -1,13 +1,17 @@
 //! 3x3 stride-1 convolutions by Winograd's F(2x2, 3x3): each 2x2 block of outputs from a 4x4
 //! input tile with 16 products per (output, input) channel pair instead of 36, i.e. 2.25x fewer
-//! multiply-adds than im2col. The image is transformed into 16 matrices (one per tile position,
-//! channels x tiles, written in the product's panel layout), multiplied by the 16 transformed
-//! weight matrices packed at load, and transformed back with bias, shortcut and ReLU. In a plan
-//! loaded with [`WeightPrecision::Int8Winograd`] the 16 products are int8 ones ([`crate::native::int8`]):
+//! multiply-adds than im2col; or, for images of at least 64 tiles of 4x4 in a plan whose products
+//! here are f32, by F(4x4, 3x3) (`super::winograd_f4`: 36 products for 16 outputs, 4x fewer).
+//! The image is transformed into one matrix per tile position (channels x tiles, written in the
+//! product's panel layout), multiplied by the transformed weight matrices packed at load, and
+//! transformed back with bias, shortcut and ReLU. In a plan loaded with
+//! [`WeightPrecision::Int8Winograd`] the 16 products are int8 ones ([`crate::native::int8`]):
 //! each position's weights quantized per output channel, its transformed input per tile.
 //!
-//! Why F(2x2) and not F(4x4): the larger tile saves more (4x) but its transforms lose about two
-//! more digits in f32, and the plan promises 1e-4 against tract through a 50-layer trunk.
+//! Why not F(4x4) everywhere: its 36 transformed weight matrices are 2.25x F(2x2)'s 16, which on
+//! a small image (ResNet's 16x16 and 8x8 stages, 512 channels) are streamed for a few tiles each
+//! and cost more than the products they save; its transforms round about six times more (still
+//! within the plan's 1e-4); and its range is too wide for int8 products.
 //!
 //! It must never allocate or read outside the buffers the planner sized
 //! ([`Winograd::transformed_len`], [`Winograd::products_len`]).
@@ -16,6 +20,7 @@
 // the 4x4 structure of B^T d B.
 #![allow(clippy::needless_range_loop)]
 
+use super::winograd_f4;
 use super::{Ctx, Folded, Op, OutOfRange};
 use crate::native::arena::Loc;
 use crate::native::gemm::{Epilogue, Operand, gemm};
@@ -24,8 +29,10 @@ use crate::native::isa::{KernelKind, multiversion};
 use crate::native::panel::{Packed, PanelRow, WeightPrecision};
 use crate::native::pool::SharedPtrs;
 
-/// Tile positions: a 4x4 input tile.
+/// Tile positions of F(2x2): a 4x4 input tile.
 pub(crate) const POSITIONS: usize = 16;
+/// F(4x4) pays off from this many 4x4 tiles (a 32x32 image) on: below, its weights outweigh it.
+const F4_MIN_TILES: usize = 64;
 /// The widest panel of any kernel (AVX-512's 32 columns).
 const MAX_LANES: usize = 32;
 /// One cache line, in floats.
@@ -38,6 +45,8 @@ pub(crate) struct Winograd {
     pub(crate) cout: usize,
     pub(crate) h: usize,
     pub(crate) w: usize,
+    /// Outputs per tile side: 2 for F(2x2, 3x3), 4 for F(4x4, 3x3).
+    pub(crate) out_tile: usize,
     /// `G g G^T` for each tile position, (cout x cin).
     pub(crate) weights: PositionWeights,
     /// Tiles per block: every tile at once (three passes over the image, each on the whole
@@ -51,7 +60,7 @@ pub(crate) struct Winograd {
     kind: KernelKind,
 }
 
-/// The 16 transformed weight matrices, as the products read them.
+/// The transformed weight matrices (one per tile position), as the products read them.
 #[derive(Debug)]
 pub(crate) enum PositionWeights {
     /// Packed as the f32 product's left operand.
@@ -71,22 +80,43 @@ pub(crate) enum Layout {
 }
 
 impl Winograd {
-    /// Transforms `weights` (cout, cin, 3, 3) for inputs of `h x w`; f64 inside, so the
-    /// transformed weights carry no more than f32 rounding. `precision` Int8Winograd quantizes
-    /// them (F16 is applied later, to every packed weight of the plan alike).
+    /// The output tile for an `h x w` image at `precision`: 4 where F(4x4) pays off and its
+    /// products are f32, else 2.
+    pub(crate) fn out_tile_for(precision: WeightPrecision, h: usize, w: usize) -> usize {
+        let f32_products = matches!(precision, WeightPrecision::F32 | WeightPrecision::F16 | WeightPrecision::Int8);
+        if f32_products && h.div_ceil(4) * w.div_ceil(4) >= F4_MIN_TILES { 4 } else { 2 }
+    }
+
+    /// Transforms `weights` (cout, cin, 3, 3) for inputs of `h x w` by F(`out_tile` x
+    /// `out_tile`, 3x3); f64 inside, so the transformed weights carry no more than f32 rounding.
+    /// `precision` Int8Winograd quantizes them (F(2x2) only; F16 is applied later, to every
+    /// packed weight of the plan alike).
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn new(
         kind: KernelKind,
         precision: WeightPrecision,
+        out_tile: usize,
         weights: &[f32],
         cout: usize,
         cin: usize,
         h: usize,
         w: usize,
     ) -> Self {
-        let mut u = vec![vec![0.0f32; cout * cin]; POSITIONS];
+        assert!(
+            out_tile == 2 || (out_tile == 4 && precision != WeightPrecision::Int8Winograd),
+            "F({out_tile}) at {precision}"
+        );
+        let positions = (out_tile + 2) * (out_tile + 2);
+        let mut u = vec![vec![0.0f32; cout * cin]; positions];
         for o in 0..cout {
             for i in 0..cin {
                 let g = &weights[(o * cin + i) * 9..(o * cin + i) * 9 + 9];
+                if out_tile == 4 {
+                    for (p, v) in winograd_f4::transform_weights(g).into_iter().enumerate() {
+                        u[p][o * cin + i] = v as f32;
+                    }
+                    continue;
+                }
                 let g = |r: usize, c: usize| f64::from(g[r * 3 + c]);
                 // G g: 4 x 3.
                 let mut gg = [[0.0f64; 3]; 4];
@@ -112,7 +142,7 @@ impl Winograd {
                 PositionWeights::F32(u.iter().map(|m| Packed::lhs(kind, m, cout, cin)).collect())
             }
         };
-        let mut conv = Self { cin, cout, h, w, weights, block: 0, nr: kind.nr(), kind };
+        let mut conv = Self { cin, cout, h, w, out_tile, weights, block: 0, nr: kind.nr(), kind };
         conv.block = conv.tiles();
         conv
     }
@@ -125,7 +155,7 @@ impl Winograd {
     /// by position instead).
     pub(crate) fn plan_blocks(&mut self, threads: usize, nr: usize) {
         let tiles = self.tiles();
-        let budget = (1 << 17) / (POSITIONS * self.cin.max(self.cout));
+        let budget = (1 << 17) / (self.positions() * self.cin.max(self.cout));
         let block = (budget / nr).max(1) * nr;
         self.block = if threads > 1 && tiles >= 2 * threads * block { block } else { tiles };
     }
@@ -139,7 +169,12 @@ impl Winograd {
     }
 
     pub(crate) fn tiles(&self) -> usize {
-        self.h.div_ceil(2) * self.w.div_ceil(2)
+        self.h.div_ceil(self.out_tile) * self.w.div_ceil(self.out_tile)
+    }
+
+    /// Tile positions: 16 for F(2x2), 36 for F(4x4).
+    pub(crate) fn positions(&self) -> usize {
+        (self.out_tile + 2) * (self.out_tile + 2)
     }
 
     /// Blocks of [`Self::block`] tiles.
@@ -153,7 +188,7 @@ impl Winograd {
     }
 
     /// Floats from one position's transformed input to the next (panels of `nr` tiles of one
-    /// block). The 16 positions are read and written side by side; one cache line of skew keeps
+    /// block). The positions are read and written side by side; one cache line of skew keeps
     /// them out of the same cache sets when a matrix's size is a power of two (128 x 1024 here,
     /// which cost layer2.0's convolution 2x).
     pub(crate) fn transformed_stride(&self, nr: usize) -> usize {
@@ -167,12 +202,12 @@ impl Winograd {
 
     /// Floats of one block's transformed input (16 panel matrices of channels x tiles).
     pub(crate) fn transformed_len(&self, nr: usize) -> usize {
-        POSITIONS * self.transformed_stride(nr)
+        self.positions() * self.transformed_stride(nr)
     }
 
-    /// Floats of one block's 16 products (cout x tiles each).
+    /// Floats of one block's products (cout x tiles each, one per position).
     pub(crate) fn products_len(&self) -> usize {
-        POSITIONS * self.products_stride()
+        self.positions() * self.products_stride()
     }
 
     /// The tiles of block `b`.
@@ -218,6 +253,14 @@ impl Winograd {
         tiles: std::ops::Range<usize>,
         layout: Layout,
     ) {
+        if self.out_tile == 4 {
+            // Only f32 products take F(4x4) (`new`), and they read panels.
+            if let Layout::Panels(nr) = layout {
+                // SAFETY: forwarded.
+                unsafe { winograd_f4::transform_input(self, x, v, channels, tiles, nr) };
+            }
+            return;
+        }
         let (h, w) = (self.h, self.w);
         let tw = w.div_ceil(2);
         let first = tiles.start;
@@ -329,6 +372,11 @@ impl Winograd {
         residual: Option<*const f32>,
         relu: bool,
     ) {
+        if self.out_tile == 4 {
+            // SAFETY: forwarded.
+            unsafe { winograd_f4::transform_output(self, m, out, channels, tiles, bias, residual, relu) };
+            return;
+        }
         let (h, w) = (self.h, self.w);
         let tw = w.div_ceil(2);
         let per = self.products_stride();
@@ -620,7 +668,7 @@ pub(crate) struct WinogradConv {
     pub(crate) fold: Folded,
     pub(crate) x: Loc,
     pub(crate) out: Loc,
-    /// The transformed input and the 16 products.
+    /// The transformed input and the products (one per tile position).
     pub(crate) transformed: Loc,
     pub(crate) products: Loc,
 }
@@ -629,9 +677,10 @@ impl Op for WinogradConv {
     const KIND: &'static str = "conv_winograd";
 
     fn kind(&self) -> &'static str {
-        match self.conv.weights {
-            PositionWeights::F32(_) => Self::KIND,
-            PositionWeights::Int8(_) => "conv_winograd-int8",
+        match (&self.conv.weights, self.conv.out_tile) {
+            (PositionWeights::F32(_), 4) => "conv_winograd-f4",
+            (PositionWeights::F32(_), _) => Self::KIND,
+            (PositionWeights::Int8(_), _) => "conv_winograd-int8",
         }
     }
 
@@ -706,7 +755,7 @@ impl Op for WinogradConv {
                         );
                         let tiles = conv.block_tiles(b);
                         conv.transform_input(x, v, 0..conv.cin, tiles.clone(), layout);
-                        (0..POSITIONS).for_each(|p| product(v, m, tiles.len(), p, t));
+                        (0..conv.positions()).for_each(|p| product(v, m, tiles.len(), p, t));
                         conv.transform_output(
                             m,
                             o as *mut f32,
@@ -734,7 +783,7 @@ impl Op for WinogradConv {
                 });
                 // One product per task, on the task's own thread and packing slot; the products write
                 // disjoint position matrices.
-                th.pool.run(POSITIONS, &|p, t| {
+                th.pool.run(conv.positions(), &|p, t| {
                     let [_, v, m] = bases.get();
                     product(v, m as *mut f32, tiles.len(), p, t);
                 });
@@ -803,14 +852,13 @@ mod tests {
         let scratch = Scratch::new(1);
         // Odd and even sizes (partial tiles), depth in one block and over two (`panel::KC_ONE`),
         // channels not a panel multiple; each as one block and in blocks of one panel of tiles
-        // (the last partial).
-        for &(cin, cout, h, w) in
-            &[(8, 5, 7, 9), (300, 13, 4, 4), (420, 7, 3, 5), (16, 40, 11, 6), (9, 3, 1, 1), (4, 6, 23, 30)]
-        {
+        // (the last partial); by F(2x2) and F(4x4).
+        let sizes = [(8, 5, 7, 9), (300, 13, 4, 4), (420, 7, 3, 5), (16, 40, 11, 6), (9, 3, 1, 1), (4, 6, 23, 30)];
+        for (&(cin, cout, h, w), out_tile) in sizes.iter().flat_map(|s| [(s, 2), (s, 4)]) {
             for blocked in [false, true] {
                 let (x, wt, bias, res) =
                     (values(cin * h * w, 1), values(cout * cin * 9, 2), values(cout, 3), values(cout * h * w, 4));
-                let mut conv = Winograd::new(kind, WeightPrecision::F32, &wt, cout, cin, h, w);
+                let mut conv = Winograd::new(kind, WeightPrecision::F32, out_tile, &wt, cout, cin, h, w);
                 conv.narrow_for(kind);
                 let nr = conv.nr;
                 if blocked {
@@ -832,7 +880,7 @@ mod tests {
                             Layout::Panels(nr),
                         );
                         let PositionWeights::F32(weights) = &conv.weights else { unreachable!("f32 weights") };
-                        for p in 0..POSITIONS {
+                        for p in 0..conv.positions() {
                             gemm(
                                 kind,
                                 cout,
@@ -869,7 +917,7 @@ mod tests {
                     let (want, got) = (want.max(0.0), f64::from(got));
                     assert!(
                         (got - want).abs() <= 2e-5 * (1.0 + want.abs()) * (cin as f64).sqrt(),
-                        "{kind:?} blocked {blocked} cin {cin} cout {cout} {h}x{w}: output {i} {got} vs {want}"
+                        "{kind:?} F({out_tile}) blocked {blocked} cin {cin} cout {cout} {h}x{w}: output {i} {got} vs {want}"
                     );
                 }
             }
@@ -890,7 +938,7 @@ mod tests {
                 let (x, wt, bias, res) =
                     (values(cin * h * w, 1), values(cout * cin * 9, 2), values(cout, 3), values(cout * h * w, 4));
                 let run = |kind: KernelKind| {
-                    let mut conv = Winograd::new(kind, WeightPrecision::Int8Winograd, &wt, cout, cin, h, w);
+                    let mut conv = Winograd::new(kind, WeightPrecision::Int8Winograd, 2, &wt, cout, cin, h, w);
                     assert_eq!(conv.layout(), Layout::Rows);
                     if blocked {
                         conv.block = 32;
@@ -1021,9 +1069,10 @@ mod tests {
     fn the_avx512_output_transform_gives_the_same_bits_as_the_lane_by_lane_one() {
         run_or_report(KernelKind::Avx512, |_| {
             for &(cout, h, w) in &[(3, 1, 1), (2, 7, 9), (4, 8, 8), (2, 23, 30), (1, 64, 64), (2, 5, 70)] {
-                let fast = Winograd::new(KernelKind::Avx512, WeightPrecision::F32, &values(cout * 9, 1), cout, 1, h, w);
+                let fast =
+                    Winograd::new(KernelKind::Avx512, WeightPrecision::F32, 2, &values(cout * 9, 1), cout, 1, h, w);
                 let mut slow =
-                    Winograd::new(KernelKind::Avx512, WeightPrecision::F32, &values(cout * 9, 1), cout, 1, h, w);
+                    Winograd::new(KernelKind::Avx512, WeightPrecision::F32, 2, &values(cout * 9, 1), cout, 1, h, w);
                 slow.kind = KernelKind::Portable;
                 let (bias, res) = (values(cout, 2), values(cout * h * w, 3));
                 let tiles = fast.tiles();
