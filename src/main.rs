@@ -317,8 +317,8 @@ struct PolicyArgs {
     kernel: Option<flowactor_runtime::KernelKind>,
     /// How the native plan stores its weights: `f32` (default), `f16` (half the memory), `int8`
     /// (the 1x1 convolutions in 8-bit integers: a ResNet trunk's bulk, about twice as fast on
-    /// AVX2) or `int8-winograd` (the Winograd 3x3 products too: faster again, for about twice
-    /// int8's trajectory error); docs/BENCHMARKS.md gives their speed and trajectory error.
+    /// AVX2) or `int8-winograd` (the Winograd 3x3 products too: faster again, for more
+    /// trajectory error); docs/BENCHMARKS.md gives their speed and trajectory error.
     #[arg(long, default_value = "f32")]
     weights: flowactor_runtime::WeightPrecision,
 }

@@ -34,8 +34,8 @@ pub enum WeightPrecision {
     Int8,
     /// [`Self::Int8`], and the 16 products of each Winograd 3x3 convolution in int8 too (each
     /// tile position's weights quantized per output channel, its transformed input per tile):
-    /// the trunk's two largest kinds of product both in integers, for about twice the
-    /// trajectory error of [`Self::Int8`] (docs/BENCHMARKS.md).
+    /// the trunk's two largest kinds of product both in integers, for more trajectory error
+    /// than [`Self::Int8`] (docs/BENCHMARKS.md measures both).
     Int8Winograd,
 }
 
