@@ -96,20 +96,23 @@ fn scenario(engine: &str) {
     subs.push(collect(&observer, &keys, STATUS_TOPIC, &statuses, |m: StringMsg| m.data));
     let mut operator = Operator::start(&observer, keys);
 
-    // The drivers' stand-in: 50 frames at 50 Hz, played 4 times (4 s).
+    // The drivers' stand-in: 50 frames at 50 Hz, played 8 times (8 s): long enough that in a
+    // slow phase of a loaded machine, when the portable kernels' policy step takes three times
+    // its usual 200 ms, the loop still runs several chunks (4 s once left it 2 status lines in
+    // `run`).
     let replay = Command::new(env!("CARGO_BIN_EXE_flowactor"))
         .args(["replay", "--robot"])
         .arg(&config)
         .args(["--connect", &ep, "--store"])
         .arg(&store)
-        .args(["--repeat", "4", "--wait-for-subscribers", "30"])
+        .args(["--repeat", "8", "--wait-for-subscribers", "30"])
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .output()
         .unwrap();
     let replay_out = String::from_utf8_lossy(&replay.stdout);
     assert!(replay.status.success(), "replay failed: {replay_out}");
-    assert!(replay_out.contains("200 frames"), "{replay_out}");
+    assert!(replay_out.contains("400 frames"), "{replay_out}");
     assert!(!replay_out.contains("not every topic"), "the bridge was subscribed before the first frame: {replay_out}");
 
     // Ctrl-C: the loop holds, publishes its last status and exits.
@@ -190,9 +193,10 @@ fn scenario(engine: &str) {
     let recorded = flowactor_runtime::episode::EpisodeStore::open(&recording).unwrap();
     let frames = recorded.episodes().first().map_or(0, |r| r.len());
     eprintln!("the run recorded {frames} frames");
-    // The recorder samples the newest inputs at the control rate while the 50-frame episode plays
-    // for a second: about 50 frames, fewer when the machine is loaded (46 seen under a parallel
-    // build). What matters here is that the episode was closed with what was sampled.
+    // The recorder samples the newest inputs at the control rate while the replay plays (8 s at
+    // 50 Hz): about 400 frames, fewer when the machine is loaded (about 240 seen with the portable
+    // kernels' policy beside it). What matters here is that the episode was closed with what was
+    // sampled.
     assert!(
         recorded.episodes().len() == 1 && frames >= 25,
         "the run's recording was closed on Ctrl-C: {frames} frames"
