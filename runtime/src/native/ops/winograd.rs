@@ -34,7 +34,7 @@ pub(crate) const POSITIONS: usize = 16;
 /// F(4x4) pays off from this many 4x4 tiles (a 32x32 image) on: below, its weights outweigh it.
 const F4_MIN_TILES: usize = 64;
 /// The widest panel of any kernel (AVX-512's 32 columns).
-const MAX_LANES: usize = 32;
+pub(crate) const MAX_LANES: usize = 32;
 /// One cache line, in floats.
 const SKEW: usize = 16;
 
@@ -543,29 +543,31 @@ unsafe fn output_avx512(
     }
 }
 
-/// The 4x4 input tiles of `count` consecutive tiles from tile `(ty, tx)` on, lane by lane into
-/// `d[row][column][lane]` (zero outside the image), advancing `(ty, tx)` past them.
+/// The `T x T` input tiles of `count` consecutive tiles from tile `(ty, tx)` on (tiles `T - 2`
+/// apart: F(2x2)'s 4x4, F(4x4)'s 6x6), lane by lane into `d[row][column][lane]` (zero outside the
+/// image), advancing `(ty, tx)` past them.
 #[inline(always)]
-fn gather(
+pub(crate) fn gather<const T: usize>(
     plane: &[f32],
     h: usize,
     w: usize,
     tw: usize,
     (ty, tx): (&mut usize, &mut usize),
     count: usize,
-    d: &mut [[[f32; MAX_LANES]; 4]; 4],
+    d: &mut [[[f32; MAX_LANES]; T]; T],
 ) {
+    let step = (T - 2) as isize;
     for l in 0..count {
-        let (y0, x0) = (2 * *ty as isize - 1, 2 * *tx as isize - 1);
+        let (y0, x0) = (step * *ty as isize - 1, step * *tx as isize - 1);
         for (r, dr) in d.iter_mut().enumerate() {
             let y = y0 + r as isize;
             if y < 0 || y >= h as isize {
                 continue;
             }
             let line = &plane[y as usize * w..(y as usize + 1) * w];
-            if x0 >= 0 && x0 + 4 <= w as isize {
-                let s = &line[x0 as usize..x0 as usize + 4];
-                for c in 0..4 {
+            if x0 >= 0 && x0 + T as isize <= w as isize {
+                let s = &line[x0 as usize..x0 as usize + T];
+                for c in 0..T {
                     dr[c][l] = s[c];
                 }
             } else {

@@ -22,13 +22,11 @@
 // The transforms index tile rows, columns and lanes by the same counters, as in F(2x2).
 #![allow(clippy::needless_range_loop)]
 
-use super::winograd::Winograd;
+use super::winograd::{MAX_LANES, Winograd, gather};
 use crate::native::panel::PanelRow;
 
 /// Tile positions: a 6x6 input tile.
 pub(crate) const POSITIONS: usize = 36;
-/// Lanes transformed at once: the widest panel (AVX-512's 32 columns).
-const MAX_LANES: usize = 32;
 
 /// `G g G^T` of one 3x3 kernel `g` (row-major), in f64: position `r * 6 + c` of the 6x6 result.
 pub(crate) fn transform_weights(g: &[f32]) -> [f64; POSITIONS] {
@@ -190,47 +188,6 @@ pub(crate) unsafe fn transform_output(
                     }
                 }
             }
-        }
-    }
-}
-
-/// The 6x6 input tiles of `count` consecutive tiles from tile `(ty, tx)` on (tiles 4 apart,
-/// overlapping by 2), lane by lane into `d[row][column][lane]` (zero outside the image),
-/// advancing `(ty, tx)` past them.
-#[inline(always)]
-fn gather(
-    plane: &[f32],
-    h: usize,
-    w: usize,
-    tw: usize,
-    (ty, tx): (&mut usize, &mut usize),
-    count: usize,
-    d: &mut [[[f32; MAX_LANES]; 6]; 6],
-) {
-    for l in 0..count {
-        let (y0, x0) = (4 * *ty as isize - 1, 4 * *tx as isize - 1);
-        for (r, dr) in d.iter_mut().enumerate() {
-            let y = y0 + r as isize;
-            if y < 0 || y >= h as isize {
-                continue;
-            }
-            let line = &plane[y as usize * w..(y as usize + 1) * w];
-            if x0 >= 0 && x0 + 6 <= w as isize {
-                let s = &line[x0 as usize..x0 as usize + 6];
-                for c in 0..6 {
-                    dr[c][l] = s[c];
-                }
-            } else {
-                for (c, e) in dr.iter_mut().enumerate() {
-                    let xx = x0 + c as isize;
-                    e[l] = if xx < 0 || xx >= w as isize { 0.0 } else { line[xx as usize] };
-                }
-            }
-        }
-        *tx += 1;
-        if *tx == tw {
-            *tx = 0;
-            *ty += 1;
         }
     }
 }
