@@ -98,8 +98,7 @@ fn scenario(engine: &str) {
 
     // The drivers' stand-in: 50 frames at 50 Hz, played 8 times (8 s): long enough that in a
     // slow phase of a loaded machine, when the portable kernels' policy step takes three times
-    // its usual 200 ms, the loop still runs several chunks (4 s once left it 2 status lines in
-    // `run`).
+    // its usual 200 ms, the loop still runs several chunks.
     let replay = Command::new(env!("CARGO_BIN_EXE_flowactor"))
         .args(["replay", "--robot"])
         .arg(&config)
