@@ -64,6 +64,8 @@ r = mujoco.Renderer(m, 32, 32)
 r.update_scene(d, camera="top")
 img = r.render()
 assert img.shape == (32, 32, 3), img.shape
+# Closed here, not at interpreter exit, when OSMesa's bindings are already torn down.
+r.close()
 import zenoh  # noqa: F401  (importable is the check)
 print(f"sim/setup.sh: ok (mujoco {mujoco.__version__}, eclipse-zenoh {importlib.metadata.version('eclipse-zenoh')}, "
       f"gym-aloha {importlib.metadata.version('gym-aloha')})")

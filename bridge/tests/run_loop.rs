@@ -6,6 +6,11 @@
 //! times: camera frames over Zenoh; over iceoryx2 (`transport.shared_memory_frames = true`) from
 //! a frame publisher; and over iceoryx2 from the frames gateway, which takes the driver's Zenoh
 //! images (what a robot with real drivers runs).
+//!
+//! These tests check the path, not its timing: each phase (the arms run, the joint states stop,
+//! the loop holds) ends when its outcome is seen, not after a fixed time, and the staleness limits
+//! are a second, so a loaded machine delays them without failing them. The limits themselves are
+//! tested against a manual clock (watchdog.rs).
 
 mod support;
 
@@ -86,6 +91,8 @@ enum Frames {
 fn scenario(source: Frames) {
     let shm = source != Frames::Zenoh;
     let mut robot = support::sim_robot();
+    robot.safety.stale_joint_state_ms = 1000.0;
+    robot.safety.stale_camera_ms = 1000.0;
     if shm {
         robot.transport.shared_memory_frames = true;
         // iceoryx2 services are host-wide: a name of this process's own.
@@ -266,19 +273,32 @@ fn scenario(source: Frames) {
         execution: ExecutionChoices::basic(100 * MS),
         alignment_tolerance: 60 * MS,
         history_len: 2,
-        duration: Some(Duration::from_millis(2500)),
+        // A bound on a test that went wrong; the phases below stop it.
+        duration: Some(Duration::from_secs(90)),
     };
-    let stopper = {
-        let s = stop_joints.clone();
+    let stop = Arc::new(AtomicBool::new(false));
+    // The phases: the arms run (30 commands received and a `state=run` status), then the joint
+    // states stop, then the loop reports the hold; each waits for its outcome, at most 30 s.
+    let phases = {
+        let (stop_joints, stop, commands, statuses) =
+            (stop_joints.clone(), stop.clone(), commands.clone(), statuses.clone());
         std::thread::spawn(move || {
-            std::thread::sleep(Duration::from_millis(1800));
-            s.store(true, Ordering::Release);
+            let wait_for = |what: &dyn Fn() -> bool| {
+                let start = Instant::now();
+                while !what() && start.elapsed() < Duration::from_secs(30) {
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+            };
+            wait_for(&|| {
+                commands.lock().unwrap().len() >= 30 && statuses.lock().unwrap().iter().any(|s| s.contains("state=run"))
+            });
+            stop_joints.store(true, Ordering::Release);
+            wait_for(&|| statuses.lock().unwrap().last().is_some_and(|s| s.contains("joint_state_stale")));
+            stop.store(true, Ordering::Release);
         })
     };
-    let started = Instant::now();
-    let report = run(&robot, &bridge, Box::new(Lift), &settings, &AtomicBool::new(false)).unwrap();
-    assert!(started.elapsed() >= Duration::from_millis(2500));
-    stopper.join().unwrap();
+    let report = run(&robot, &bridge, Box::new(Lift), &settings, &stop).unwrap();
+    phases.join().unwrap();
     done.store(true, Ordering::Release);
     driver_thread.join().unwrap();
     gateway_stop.store(true, Ordering::Release);

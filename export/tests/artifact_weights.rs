@@ -60,6 +60,7 @@ fn the_committed_simulation_policy_reads_back_exactly() {
 
 #[test]
 fn the_official_reference_case_with_its_folded_clip_trunk_reads_back_exactly() {
+    flowactor_runtime::needs_reference_cases!();
     // The CLIP trunk's BatchNorms are folded into its convolutions in the graph; reading back
     // gives identity BatchNorms that fold to the same weights.
     let case = ReferenceCase::load("cam1-keypose", &Device::flex());

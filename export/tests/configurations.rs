@@ -24,10 +24,8 @@ fn config(name: &str) -> PolicyConfig {
 }
 
 fn checkpoint() -> Checkpoint {
-    let shared = std::env::var_os("FLOWACTOR_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-    Checkpoint::from_pth(shared.join("fixtures/3dfa-reference/cam1-keypose/checkpoint.pth")).unwrap()
+    let cases = flowactor_runtime::reference_cases::dir(&flowactor_runtime::reference_cases::workspace_of(std::path::Path::new(env!("CARGO_MANIFEST_DIR"))));
+    Checkpoint::from_pth(cases.join("cam1-keypose/checkpoint.pth")).unwrap()
 }
 
 /// A random observation for `cfg`, scene positions inside a 1 m box.
@@ -65,6 +63,7 @@ fn run(model: &FlowMatchActor, cfg: &PolicyConfig, device: &Device) -> Vec<f32> 
 
 #[test]
 fn official_weights_run_with_three_cameras_and_a_trajectory_horizon() {
+    flowactor_runtime::needs_reference_cases!();
     let _one = one_at_a_time();
     let device = Device::flex();
     let mut cfg = config("peract2");
@@ -76,6 +75,7 @@ fn official_weights_run_with_three_cameras_and_a_trajectory_horizon() {
 
 #[test]
 fn one_hand_configuration_builds_and_runs() {
+    flowactor_runtime::needs_reference_cases!();
     let _one = one_at_a_time();
     let device = Device::flex();
     let mut cfg = config("peract2");

@@ -11,10 +11,7 @@ use flowactor_export::model::FlowMatchActor;
 use flowactor_runtime::config::{PolicyConfig, load};
 
 fn fixture() -> PathBuf {
-    let shared = std::env::var_os("FLOWACTOR_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-    shared.join("fixtures/3dfa-reference/cam1-keypose/checkpoint.pth")
+    flowactor_runtime::reference_cases::dir(&flowactor_runtime::reference_cases::workspace_of(std::path::Path::new(env!("CARGO_MANIFEST_DIR")))).join("cam1-keypose/checkpoint.pth")
 }
 
 fn cfg() -> PolicyConfig {
@@ -30,6 +27,7 @@ fn import(ckpt: Checkpoint) -> ImportError {
 
 #[test]
 fn truncated_file_is_a_read_error_naming_the_file() {
+    flowactor_runtime::needs_reference_cases!();
     let bytes = std::fs::read(fixture()).unwrap();
     let path = std::env::temp_dir().join(format!("flowactor-truncated-{}.pth", std::process::id()));
     std::fs::write(&path, &bytes[..bytes.len() * 3 / 5]).unwrap();
@@ -41,6 +39,7 @@ fn truncated_file_is_a_read_error_naming_the_file() {
 
 #[test]
 fn the_official_checkpoint_reads_as_630_tensors_with_the_prefix_stripped() {
+    flowactor_runtime::needs_reference_cases!();
     let ckpt = Checkpoint::from_pth(fixture()).unwrap();
     assert_eq!(ckpt.len(), 630);
     assert_eq!(ckpt.shape("traj_encoder.weight"), Some(&[120, 9][..]));
@@ -49,6 +48,7 @@ fn the_official_checkpoint_reads_as_630_tensors_with_the_prefix_stripped() {
 
 #[test]
 fn wrong_key_is_a_missing_key_error_naming_it() {
+    flowactor_runtime::needs_reference_cases!();
     let mut ckpt = Checkpoint::from_pth(fixture()).unwrap();
     assert!(ckpt.rename(
         "prediction_head.cross_attn.attn_layers.1.norm_q.weight",
@@ -62,6 +62,7 @@ fn wrong_key_is_a_missing_key_error_naming_it() {
 
 #[test]
 fn wrong_shape_names_the_key_and_both_shapes() {
+    flowactor_runtime::needs_reference_cases!();
     let mut ckpt = Checkpoint::from_pth(fixture()).unwrap();
     ckpt.insert_f32("traj_encoder.weight", vec![120, 10], vec![0.0; 1200]);
     let msg = import(ckpt).to_string();
@@ -70,6 +71,7 @@ fn wrong_shape_names_the_key_and_both_shapes() {
 
 #[test]
 fn wrong_dtype_names_the_key_and_the_dtype() {
+    flowactor_runtime::needs_reference_cases!();
     let mut ckpt = Checkpoint::from_pth(fixture()).unwrap();
     ckpt.insert_i64("encoder.instruction_encoder.bias", vec![120]);
     let msg = import(ckpt).to_string();
@@ -78,6 +80,7 @@ fn wrong_dtype_names_the_key_and_the_dtype() {
 
 #[test]
 fn non_finite_weight_is_rejected() {
+    flowactor_runtime::needs_reference_cases!();
     let mut ckpt = Checkpoint::from_pth(fixture()).unwrap();
     let mut w = ckpt.values("traj_encoder.bias").unwrap().to_vec();
     w[3] = f32::NAN;
@@ -87,6 +90,7 @@ fn non_finite_weight_is_rejected() {
 
 #[test]
 fn unknown_key_is_rejected_but_never_run_official_keys_are_ignored() {
+    flowactor_runtime::needs_reference_cases!();
     let mut ckpt = Checkpoint::from_pth(fixture()).unwrap();
     // A released checkpoint carries the attention pool; it is accepted and ignored.
     ckpt.insert_f32("encoder.backbone.attnpool.c_proj.weight", vec![2], vec![0.0; 2]);
@@ -99,6 +103,7 @@ fn unknown_key_is_rejected_but_never_run_official_keys_are_ignored() {
 
 #[test]
 fn import_command_writes_a_record_that_loads() {
+    flowactor_runtime::needs_reference_cases!();
     let out = std::env::temp_dir().join(format!("flowactor-import-{}.bpk", std::process::id()));
     let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/policy/peract2.toml");
     let status = std::process::Command::new(env!("CARGO_BIN_EXE_flowactor-export"))
@@ -123,6 +128,7 @@ fn import_command_writes_a_record_that_loads() {
 
 #[test]
 fn import_command_reports_a_mismatched_config() {
+    flowactor_runtime::needs_reference_cases!();
     let dir = std::env::temp_dir().join(format!("flowactor-import-bad-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let text =

@@ -154,11 +154,13 @@ fn matches_tract_and_burn_on_every_stage(dir: &Path, model: &FlowMatchActor, see
 
 #[test]
 fn reference_case_survives_import_export_and_the_native_plan() {
+    flowactor_runtime::needs_reference_cases!();
     reference_case_on_the_native_plan("cam1-keypose");
 }
 
 #[test]
 fn single_arm_reference_case_survives_import_export_and_the_native_plan() {
+    flowactor_runtime::needs_reference_cases!();
     reference_case_on_the_native_plan("uni1-keypose");
 }
 

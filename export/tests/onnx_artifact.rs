@@ -96,11 +96,13 @@ fn a_policy_with_positions_in_its_features_matches_burn_on_tract() {
 
 #[test]
 fn reference_case_survives_import_export_and_tract() {
+    flowactor_runtime::needs_reference_cases!();
     reference_case_on_tract("cam1-keypose");
 }
 
 #[test]
 fn single_arm_reference_case_survives_import_export_and_tract() {
+    flowactor_runtime::needs_reference_cases!();
     reference_case_on_tract("uni1-keypose");
 }
 

@@ -86,6 +86,7 @@ fn onnxruntime_matches_burn_on_a_random_compact_model() {
 
 #[test]
 fn onnxruntime_reproduces_the_official_reference_case() {
+    flowactor_runtime::needs_reference_cases!();
     let case = ReferenceCase::load("cam1-keypose", &Device::flex());
     let dir = temp("ort-reference");
     export(&case.model, &case.cfg, 12, &dir).unwrap();

@@ -17,10 +17,7 @@ use flowactor_runtime::config::{PolicyConfig, load};
 use flowactor_runtime::geometry::lift_point_map;
 
 fn cases_dir() -> PathBuf {
-    let shared = std::env::var_os("FLOWACTOR_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-    let dir = shared.join("fixtures/3dfa-reference");
+    let dir = flowactor_runtime::reference_cases::dir(&flowactor_runtime::reference_cases::workspace_of(std::path::Path::new(env!("CARGO_MANIFEST_DIR"))));
     assert!(dir.exists(), "{} is missing: set FLOWACTOR_SHARED to the shared/ folder", dir.display());
     dir
 }
@@ -265,6 +262,7 @@ fn aligned(traj: &[f32], reference: &[f32]) -> Vec<f32> {
 
 #[test]
 fn imported_checkpoints_reproduce_the_official_outputs() {
+    flowactor_runtime::needs_reference_cases!();
     let mut failures = Vec::new();
     for dir in case_dirs() {
         let case = dir.file_name().unwrap().to_string_lossy().to_string();
@@ -386,6 +384,7 @@ fn write_pth(checkpoint: &Checkpoint, dtype: Stored, path: &Path) {
 /// the official one in millimetres and degrees.
 #[test]
 fn float32_and_bfloat16_copies_of_a_checkpoint_import_and_agree() {
+    flowactor_runtime::needs_reference_cases!();
     let dir = case_dirs().into_iter().find(|d| d.ends_with("cam1-keypose")).unwrap();
     let original = Checkpoint::from_pth(dir.join("checkpoint.pth")).unwrap();
     let (_, traj16) = run_case(&dir, original.clone());

@@ -13,6 +13,7 @@
 //! - [`config`]: the typed robot, policy and training configurations read from `configs/`;
 //! - [`language`]: the fallback instruction features (training and the robot compute the same);
 //! - `episode` (cargo feature `episodes`): the recorded-episode store the bridge writes and training reads;
+//! - [`reference_cases`]: where the official 3DFA reference cases are (tests and diagnostics);
 //! - [`report`]: an error and its causes as one line, each cause once (what the tools print).
 //!
 //! It must never depend on a training framework (Burn) or a transport (Zenoh, iceoryx2): the
@@ -32,6 +33,7 @@ pub mod language;
 pub(crate) mod native;
 pub mod noise;
 pub mod policy;
+pub mod reference_cases;
 pub mod report;
 pub mod stats;
 

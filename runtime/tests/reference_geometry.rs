@@ -34,6 +34,7 @@ fn load() -> Case {
 
 #[test]
 fn unprojecting_the_reference_depth_reproduces_its_point_cloud() {
+    flowactor_runtime::needs_reference_cases!();
     let c = load();
     let cam = PinholeCamera::new(c.w, c.h, &c.k, &c.e).unwrap();
     let mut out = vec![0.0f32; 3 * c.h * c.w];
@@ -46,6 +47,7 @@ fn unprojecting_the_reference_depth_reproduces_its_point_cloud() {
 
 #[test]
 fn f16_and_millimetre_depth_agree_with_f32_to_their_quantisation() {
+    flowactor_runtime::needs_reference_cases!();
     let c = load();
     let cam = PinholeCamera::new(c.w, c.h, &c.k, &c.e).unwrap();
     let range = DepthRange::new(0.0, 60.0).unwrap();
@@ -65,6 +67,7 @@ fn f16_and_millimetre_depth_agree_with_f32_to_their_quantisation() {
 
 #[test]
 fn lifting_the_reference_point_cloud_reproduces_the_token_positions() {
+    flowactor_runtime::needs_reference_cases!();
     let c = load();
     let mut tokens = vec![0.0f32; c.scene_xyz.len()];
     lift_point_map(&c.pcd, c.h, c.w, 8, &mut tokens).unwrap();

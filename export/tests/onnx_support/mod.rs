@@ -46,9 +46,7 @@ pub struct ReferenceCase {
 impl ReferenceCase {
     /// `name`: `cam1-keypose` (two arms) or `uni1-keypose` (one arm).
     pub fn load(name: &str, device: &Device) -> Self {
-        let shared =
-            std::env::var_os("FLOWACTOR_SHARED").map(PathBuf::from).unwrap_or_else(|| root().join("../shared"));
-        let dir = shared.join("fixtures/3dfa-reference").join(name);
+        let dir = flowactor_runtime::reference_cases::dir(&root()).join(name);
         let mut cfg = config("peract2");
         cfg.cameras = vec!["front".into()];
         let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("meta.json")).unwrap()).unwrap();

@@ -4,17 +4,10 @@
 
 use std::path::PathBuf;
 
-/// `../shared` beside the checkout (CI lays it there), or `$FLOWACTOR_SHARED`.
-pub fn shared_dir() -> PathBuf {
-    match std::env::var_os("FLOWACTOR_SHARED") {
-        Some(p) => PathBuf::from(p),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"),
-    }
-}
-
 /// The official reference case `name` (a folder of shared/fixtures/3dfa-reference).
 pub fn reference_case(name: &str) -> PathBuf {
-    let p = shared_dir().join("fixtures/3dfa-reference").join(name).join("case.safetensors");
+    let workspace = flowactor_runtime::reference_cases::workspace_of(std::path::Path::new(env!("CARGO_MANIFEST_DIR")));
+    let p = flowactor_runtime::reference_cases::dir(&workspace).join(name).join("case.safetensors");
     assert!(p.exists(), "reference fixture {} is missing: set FLOWACTOR_SHARED to the shared/ folder", p.display());
     p
 }
