@@ -24,7 +24,7 @@ fn config(name: &str) -> PolicyConfig {
 }
 
 fn checkpoint() -> Checkpoint {
-    let cases = flowactor_runtime::reference_cases::dir(&flowactor_runtime::reference_cases::workspace_of(std::path::Path::new(env!("CARGO_MANIFEST_DIR"))));
+    let cases = flowactor_runtime::reference_cases::dir_of_crate(env!("CARGO_MANIFEST_DIR"));
     Checkpoint::from_pth(cases.join("cam1-keypose/checkpoint.pth")).unwrap()
 }
 

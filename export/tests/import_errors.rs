@@ -11,7 +11,7 @@ use flowactor_export::model::FlowMatchActor;
 use flowactor_runtime::config::{PolicyConfig, load};
 
 fn fixture() -> PathBuf {
-    flowactor_runtime::reference_cases::dir(&flowactor_runtime::reference_cases::workspace_of(std::path::Path::new(env!("CARGO_MANIFEST_DIR")))).join("cam1-keypose/checkpoint.pth")
+    flowactor_runtime::reference_cases::dir_of_crate(env!("CARGO_MANIFEST_DIR")).join("cam1-keypose/checkpoint.pth")
 }
 
 fn cfg() -> PolicyConfig {

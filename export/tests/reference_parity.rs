@@ -17,7 +17,7 @@ use flowactor_runtime::config::{PolicyConfig, load};
 use flowactor_runtime::geometry::lift_point_map;
 
 fn cases_dir() -> PathBuf {
-    let dir = flowactor_runtime::reference_cases::dir(&flowactor_runtime::reference_cases::workspace_of(std::path::Path::new(env!("CARGO_MANIFEST_DIR"))));
+    let dir = flowactor_runtime::reference_cases::dir_of_crate(env!("CARGO_MANIFEST_DIR"));
     assert!(dir.exists(), "{} is missing: set FLOWACTOR_SHARED to the shared/ folder", dir.display());
     dir
 }

@@ -20,6 +20,11 @@ pub fn dir(workspace: &Path) -> PathBuf {
     shared.join("fixtures/3dfa-reference")
 }
 
+/// [`dir`] for the workspace that holds the crate at `manifest_dir` (its `CARGO_MANIFEST_DIR`).
+pub fn dir_of_crate(manifest_dir: &str) -> PathBuf {
+    dir(&workspace_of(Path::new(manifest_dir)))
+}
+
 /// The folder of case `name` (for example `cam1-keypose`) when its `case.safetensors` is there.
 pub fn case(workspace: &Path, name: &str) -> Option<PathBuf> {
     let d = dir(workspace).join(name);

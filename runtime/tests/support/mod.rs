@@ -6,8 +6,9 @@ use std::path::PathBuf;
 
 /// The official reference case `name` (a folder of shared/fixtures/3dfa-reference).
 pub fn reference_case(name: &str) -> PathBuf {
-    let workspace = flowactor_runtime::reference_cases::workspace_of(std::path::Path::new(env!("CARGO_MANIFEST_DIR")));
-    let p = flowactor_runtime::reference_cases::dir(&workspace).join(name).join("case.safetensors");
+    let p = flowactor_runtime::reference_cases::dir_of_crate(env!("CARGO_MANIFEST_DIR"))
+        .join(name)
+        .join("case.safetensors");
     assert!(p.exists(), "reference fixture {} is missing: set FLOWACTOR_SHARED to the shared/ folder", p.display());
     p
 }
