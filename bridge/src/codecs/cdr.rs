@@ -306,6 +306,67 @@ impl<'a> CdrReader<'a> {
     }
 }
 
+/// A value in a CDR message, written and read by one description so the two cannot disagree:
+/// the primitives, strings, sequences and fixed arrays here, and the structs and messages that
+/// `messages.rs` declares field by field. `field` is the name errors report, a path from the
+/// message (`header.frame_id`); a struct names its own fields and ignores it.
+pub(crate) trait CdrField {
+    fn write(&self, w: &mut CdrWriter<'_>, field: &'static str);
+    fn read(&mut self, r: &mut CdrReader<'_>, field: &'static str) -> Result<(), CodecError>;
+}
+
+/// [`CdrField`] for primitives: the writer's and the reader's method of the same name.
+macro_rules! primitive_field {
+    ($($ty:ident),*) => {$(
+        impl CdrField for $ty {
+            fn write(&self, w: &mut CdrWriter<'_>, _field: &'static str) {
+                w.$ty(*self);
+            }
+
+            fn read(&mut self, r: &mut CdrReader<'_>, field: &'static str) -> Result<(), CodecError> {
+                *self = r.$ty(field)?;
+                Ok(())
+            }
+        }
+    )*};
+}
+
+primitive_field!(u8, bool, u32, i32, f32, f64);
+
+/// [`CdrField`] for a buffer the reader fills in place (reusing its capacity).
+macro_rules! buffer_field {
+    ($($ty:ty => $write:ident, $read:ident;)*) => {$(
+        impl CdrField for $ty {
+            fn write(&self, w: &mut CdrWriter<'_>, field: &'static str) {
+                w.$write(field, self);
+            }
+
+            fn read(&mut self, r: &mut CdrReader<'_>, field: &'static str) -> Result<(), CodecError> {
+                r.$read(field, self)
+            }
+        }
+    )*};
+}
+
+buffer_field! {
+    String => string, string_into;
+    Vec<String> => string_seq, string_seq_into;
+    Vec<f64> => f64_seq, f64_seq_into;
+    Vec<f32> => f32_seq, f32_seq_into;
+    Vec<u8> => bytes, bytes_into;
+}
+
+/// A fixed-size array: its elements, no count.
+impl<const N: usize> CdrField for [f64; N] {
+    fn write(&self, w: &mut CdrWriter<'_>, _field: &'static str) {
+        w.f64_array(self);
+    }
+
+    fn read(&mut self, r: &mut CdrReader<'_>, field: &'static str) -> Result<(), CodecError> {
+        r.f64_array(field, self)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
