@@ -36,7 +36,7 @@ pub mod report;
 pub mod stats;
 
 pub use native::{
-    KERNEL_ENV, KernelError, KernelKind, PlanError, RunError, StaticGraph, UnknownPrecision, WeightPrecision,
+    GraphRunError, KERNEL_ENV, KernelError, KernelKind, PlanError, StaticGraph, UnknownPrecision, WeightPrecision,
 };
 pub use policy::{
     ActionChunk, CameraFrame, CameraName, Depth, Engine, EngineFailure, FOREIGN_NAME_BYTES, ForeignName, LoadError,

@@ -211,7 +211,7 @@ pub const FOREIGN_NAME_BYTES: usize = 48;
 pub enum EngineFailure {
     /// The native plan read an index outside its axis (holds no heap data).
     #[error(transparent)]
-    Native(#[from] crate::native::RunError),
+    Native(#[from] crate::native::GraphRunError),
     /// tract's error, as text (the tract engine allocates on every run anyway).
     #[error("{0}")]
     Tract(String),

@@ -5,35 +5,30 @@
 //! What it must never do: allocate, lock or panic in [`NativeGraph::run`]; every shape, offset
 //! and operator was checked when the plan was built.
 //!
-//! Inside: [`plan`] lowers the graph's nodes into steps ([`ops`], one file per op) and assigns
-//! arena locations ([`arena`]); the steps run the products of [`gemm`] on operands in
-//! [`panel`]'s layout, the shared loops of [`kernels`], each compiled per instruction set
-//! ([`isa`]), on the threads of [`pool`].
+//! Inside, three rooms whose imports point one way, `plan` -> `ops` -> `linalg`:
+//! - [`plan`] drafts the graph (each node lowered by its op, the fused chains the ops declare)
+//!   and places its values in one arena;
+//! - [`ops`], one file per op: its step, its lowering, how it runs; beside them what lowerings
+//!   share with the planner (the values drafted so far, fusion, who reads each graph value);
+//! - [`linalg`], the numerical kernels the steps run, knowing nothing of graphs: the products,
+//!   their panels and int8 tiles, the attention heads and Winograd transforms, the loops several
+//!   ops share, each compiled per instruction set, and the thread pool.
 
-pub(crate) mod arena;
-pub(crate) mod chains;
-pub(crate) mod gemm;
-pub(crate) mod int8;
-pub(crate) mod isa;
-pub(crate) mod kernels;
+pub(crate) mod linalg;
 pub(crate) mod ops;
-pub(crate) mod panel;
 pub(crate) mod plan;
-pub(crate) mod pool;
-#[cfg(test)]
-pub(crate) mod test_values;
 
 use std::sync::Arc;
 
-pub use isa::{KERNEL_ENV, KernelError, KernelKind};
-pub use panel::{UnknownPrecision, WeightPrecision};
+pub use linalg::isa::{KERNEL_ENV, KernelError, KernelKind};
+pub use linalg::panel::{UnknownPrecision, WeightPrecision};
 pub use plan::PlanError;
 
-use arena::{Aligned, Loc};
-use gemm::Scratch;
-use ops::Ctx;
+use linalg::aligned::Aligned;
+use linalg::gemm::Scratch;
+use linalg::pool::Pool;
+use ops::{Ctx, Loc};
 use plan::Plan;
-use pool::Pool;
 
 /// One ONNX graph compiled into the native plan on its own, outside a policy artifact: what
 /// training uses to run the frozen CLIP trunk (a pure function of the image) at the plan's speed
@@ -63,7 +58,7 @@ impl StaticGraph {
     }
 
     /// Runs the graph; allocates nothing.
-    pub fn run(&mut self) -> Result<(), RunError> {
+    pub fn run(&mut self) -> Result<(), GraphRunError> {
         self.graph.run()
     }
 
@@ -110,7 +105,7 @@ impl Threads {
 /// A value read outside its range at run time (only Gather can, with indices from the data).
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("node `{node}`: index {index} outside an axis of {len}")]
-pub struct RunError {
+pub struct GraphRunError {
     /// The node's name, shared with the plan: building the error allocates nothing.
     pub node: std::sync::Arc<str>,
     pub index: i64,
@@ -225,18 +220,18 @@ impl NativeGraph {
     }
 
     /// Runs every step. Allocates nothing.
-    pub(crate) fn run(&mut self) -> Result<(), RunError> {
+    pub(crate) fn run(&mut self) -> Result<(), GraphRunError> {
         self.run_steps(false)
     }
 
     /// Runs again after only the `varying` inputs changed: the steps that read none of them
     /// kept their outputs from the last [`Self::run`] and are skipped (the denoiser's rotary
     /// encoding of the sampled scene tokens across the Euler loop). Allocates nothing.
-    pub(crate) fn run_again(&mut self) -> Result<(), RunError> {
+    pub(crate) fn run_again(&mut self) -> Result<(), GraphRunError> {
         self.run_steps(true)
     }
 
-    fn run_steps(&mut self, skip_invariant: bool) -> Result<(), RunError> {
+    fn run_steps(&mut self, skip_invariant: bool) -> Result<(), GraphRunError> {
         let cx = Ctx::new(self.arena.as_mut_ptr(), self.index.as_mut_ptr(), &self.plan.consts, &self.threads);
         let mut clock = self.profile.as_ref().map(|_| std::time::Instant::now());
         for (i, (name, step)) in self.plan.steps.iter().enumerate() {
@@ -246,7 +241,7 @@ impl NativeGraph {
             // SAFETY: every location, extent and stride of the step was computed by the planner
             // from the graph's checked shapes for this arena, and no step's output overlaps its
             // inputs; the steps run one after the other.
-            unsafe { step.run(&cx) }.map_err(|e| RunError { node: name.clone(), index: e.index, len: e.len })?;
+            unsafe { step.run(&cx) }.map_err(|e| GraphRunError { node: name.clone(), index: e.index, len: e.len })?;
             if let (Some(t), Some((p, runs))) = (clock.as_mut(), self.profile.as_mut()) {
                 let now = std::time::Instant::now();
                 p[i] += (now - *t).as_nanos() as u64;
@@ -255,5 +250,54 @@ impl NativeGraph {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    /// Lines of the `.rs` files under `dir` (comments aside) that name a module `forbidden` lists
+    /// as a path (`name::`), other than `std::ops` and `core::ops`.
+    fn naming(dir: &Path, forbidden: &[&str], found: &mut Vec<String>) {
+        let mut entries: Vec<_> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+        entries.sort();
+        for path in entries {
+            if path.is_dir() {
+                naming(&path, forbidden, found);
+                continue;
+            }
+            if path.extension().is_none_or(|e| e != "rs") {
+                continue;
+            }
+            let text = std::fs::read_to_string(&path).unwrap();
+            for (i, line) in text.lines().enumerate() {
+                if line.trim_start().starts_with("//") {
+                    continue;
+                }
+                for name in forbidden {
+                    let pattern = format!("{name}::");
+                    let named = line.match_indices(&pattern).any(|(at, _)| {
+                        let before = &line[..at];
+                        let word = before.chars().next_back().is_some_and(|c| c.is_alphanumeric() || c == '_');
+                        !word && !before.ends_with("std::") && !before.ends_with("core::")
+                    });
+                    if named {
+                        found.push(format!("{}:{}: {}", path.display(), i + 1, line.trim()));
+                    }
+                }
+            }
+        }
+    }
+
+    /// The engine's rooms import one way, plan -> ops -> linalg: the kernels know nothing of ops
+    /// or plans, and no op reaches into the planner.
+    #[test]
+    fn imports_point_from_plan_to_ops_to_linalg_only() {
+        let native = Path::new(env!("CARGO_MANIFEST_DIR")).join("src/native");
+        let mut found = Vec::new();
+        naming(&native.join("linalg"), &["ops", "plan"], &mut found);
+        naming(&native.join("ops"), &["plan"], &mut found);
+        assert!(found.is_empty(), "imports against the rooms' direction:\n{}", found.join("\n"));
     }
 }

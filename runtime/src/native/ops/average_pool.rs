@@ -3,11 +3,12 @@
 //!
 //! It must never allocate; padding and ceil mode are refused at load.
 
+use super::Loc;
+use super::fuse::Fusion;
+use super::lowering::{Builder, Node, PlanError};
 use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::kernels::outer_part;
-use crate::native::plan::{Builder, Fusion, Node, PlanError};
-use crate::native::pool::SharedPtrs;
+use crate::native::linalg::kernels::outer_part;
+use crate::native::linalg::pool::SharedPtrs;
 
 /// Pooling `planes` planes of `h x w` by windows `k` at strides `s` into `ho x wo`.
 #[derive(Debug)]
@@ -142,7 +143,7 @@ mod tests {
         // Odd sizes: the last row and column of the input are not covered.
         let (planes, h, w) = (3, 9, 11);
         let (ho, wo) = (4, 5);
-        let x = crate::native::test_values::values(planes * h * w, 5);
+        let x = crate::native::linalg::test_values::values(planes * h * w, 5);
         let mut want = vec![0.0f32; planes * ho * wo];
         for p in 0..planes {
             for oy in 0..ho {

@@ -5,11 +5,12 @@
 //!
 //! It must never allocate; the outermost dimension is split across the pool.
 
+use super::Loc;
+use super::fuse::{Fusion, try_fuse_add};
+use super::lowering::{Builder, Node, PlanError, broadcast_shape, broadcast_strides};
 use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::kernels::{MAX_RANK, coalesce, contiguous, for_outer, outer_part};
-use crate::native::plan::{Builder, Fusion, Node, PlanError, broadcast_shape, broadcast_strides, try_fuse_add};
-use crate::native::pool::SharedPtrs;
+use crate::native::linalg::kernels::{MAX_RANK, coalesce, contiguous, for_outer, outer_part};
+use crate::native::linalg::pool::SharedPtrs;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum BinaryOp {

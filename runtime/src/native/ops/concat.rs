@@ -3,12 +3,13 @@
 //!
 //! It must never allocate; each input's copy is split across the pool.
 
+use super::Loc;
 use super::copy::StridedCopy;
+use super::fuse::Fusion;
+use super::lowering::{Builder, Node, PlanError, axis};
 use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::kernels::{MAX_RANK, coalesce, contiguous};
-use crate::native::plan::{Builder, Fusion, Node, PlanError, axis};
-use crate::native::pool::SharedPtrs;
+use crate::native::linalg::kernels::{MAX_RANK, coalesce, contiguous};
+use crate::native::linalg::pool::SharedPtrs;
 
 /// The inputs' copies (loop nest, source, element offset of its slice in `dst`).
 #[derive(Debug)]

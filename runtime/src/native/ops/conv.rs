@@ -8,14 +8,16 @@
 //!
 //! It must never allocate; grouped, dilated and auto-padded convolutions are refused at load.
 
+use super::Loc;
 use super::conv_int8::ConvInt8;
-use super::winograd::{Winograd, WinogradConv};
+use super::fuse::{Fusion, Open};
+use super::lowering::{Builder, Node, PlanError};
+use super::winograd::WinogradConv;
 use super::{Ctx, Folded, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::gemm::{Epilogue, Operand, Scratch, gemm};
-use crate::native::int8::QuantizedWeights;
-use crate::native::panel::{ConvShape, Packed, WeightPrecision};
-use crate::native::plan::{Builder, Fusion, Node, Open, PlanError};
+use crate::native::linalg::gemm::{Epilogue, Operand, Scratch, gemm};
+use crate::native::linalg::int8::QuantizedWeights;
+use crate::native::linalg::panel::{ConvShape, Packed, WeightPrecision};
+use crate::native::linalg::winograd::Winograd;
 
 /// A convolution by packed weights over `batch` images.
 #[derive(Debug)]

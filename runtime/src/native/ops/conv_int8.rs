@@ -1,13 +1,13 @@
-//! 1x1 stride-1 convolutions in 8-bit integers ([`crate::native::int8`]): what Conv's lowering
+//! 1x1 stride-1 convolutions in 8-bit integers ([`crate::native::linalg::int8`]): what Conv's lowering
 //! plans instead of a float product when the plan is loaded with
 //! [`WeightPrecision::Int8`](crate::native::WeightPrecision::Int8). A bias, the ResNet shortcut
 //! Add and a ReLU that follow are folded into the step, as in f32.
 //!
 //! It must never allocate: the quantized image lives in the pool threads' packing buffers.
 
+use super::Loc;
 use super::{Ctx, Folded, Op, OutOfRange};
-use crate::native::arena::Loc;
-use crate::native::int8::{Epilogue, QuantizedWeights, conv1x1};
+use crate::native::linalg::int8::{Epilogue, QuantizedWeights, conv1x1};
 
 /// A 1x1 convolution by int8 weights over `batch` images of `hw` pixels.
 #[derive(Debug)]

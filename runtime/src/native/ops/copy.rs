@@ -3,11 +3,12 @@
 //!
 //! It must never allocate; the outermost dimension is split across the pool.
 
+use super::Loc;
+use super::fuse::Fusion;
+use super::lowering::{Builder, Node, PlanError, axis, broadcast_shape, broadcast_strides};
 use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::kernels::{MAX_RANK, coalesce, contiguous, for_outer, outer_part};
-use crate::native::plan::{Builder, Fusion, Node, PlanError, axis, broadcast_shape, broadcast_strides};
-use crate::native::pool::SharedPtrs;
+use crate::native::linalg::kernels::{MAX_RANK, coalesce, contiguous, for_outer, outer_part};
+use crate::native::linalg::pool::SharedPtrs;
 
 /// A strided copy: transpose, slice, expand and each part of a concatenation are all this.
 #[derive(Debug, Clone, Copy)]

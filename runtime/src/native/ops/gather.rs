@@ -4,9 +4,10 @@
 //!
 //! It must never allocate; constant indices are refused at load.
 
+use super::Loc;
+use super::fuse::Fusion;
+use super::lowering::{Builder, Node, PlanError, axis, root};
 use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::plan::{Builder, Fusion, Node, PlanError, axis, root};
 
 /// `out[o, j, i] = data[o, indices[j], i]` over `(outer, axis, inner)` with `count` indices.
 #[derive(Debug)]

@@ -4,11 +4,12 @@
 //!
 //! It must never allocate; a normalisation over any other axis is refused at load.
 
+use super::Loc;
+use super::fuse::Fusion;
+use super::lowering::{Builder, Node, PlanError, axis};
 use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::kernels::{lane_sum, outer_part};
-use crate::native::plan::{Builder, Fusion, Node, PlanError, axis};
-use crate::native::pool::SharedPtrs;
+use crate::native::linalg::kernels::{lane_sum, outer_part};
+use crate::native::linalg::pool::SharedPtrs;
 
 /// A layer normalisation over contiguous rows of `cols`.
 #[derive(Debug)]

@@ -8,14 +8,15 @@
 
 use tract_onnx::pb::{GraphProto, NodeProto};
 
+use super::Loc;
+use super::fuse::{Fusion, Open};
+use super::graph_index::GraphIndex;
+use super::lowering::{Builder, Node, PlanError, broadcast_shape};
 use super::{Ctx, Folded, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::chains::GraphIndex;
-use crate::native::gemm::{Epilogue, Groups, MAX_GROUPS, Operand, gemm};
-use crate::native::kernels::contiguous;
-use crate::native::panel::Packed;
-use crate::native::plan::{Builder, Fusion, Node, Open, PlanError, broadcast_shape};
-use crate::native::pool::SharedPtrs;
+use crate::native::linalg::gemm::{Epilogue, Groups, MAX_GROUPS, Operand, gemm};
+use crate::native::linalg::kernels::contiguous;
+use crate::native::linalg::panel::Packed;
+use crate::native::linalg::pool::SharedPtrs;
 
 /// One operand of a matrix product in a step.
 #[derive(Debug)]

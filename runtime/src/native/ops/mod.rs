@@ -4,9 +4,15 @@
 //!
 //! What it is for: the one place an op is read or changed. [`ops!`] below lists every op once;
 //! that line makes it a variant of [`Step`], runs it from [`Step::run`], counts it in
-//! [`Step::macs`], names it in profiles, and routes the ONNX operator types it names to its
-//! `lower`. What it must never do: allocate, lock or panic in a step's run; everything a run
-//! relies on was checked by its lowering.
+//! [`Step::macs`], names it in profiles, routes the ONNX operator types it names to its `lower`,
+//! and, marked `fused`, registers the chains its `find` finds ([`Chain`], [`chains`]). What it
+//! must never do: allocate, lock or panic in a step's run; everything a run relies on was checked
+//! by its lowering.
+//!
+//! Beside the ops, what their lowerings share with the planner: the values and the node being
+//! lowered ([`lowering`]), fusion into the step before ([`fuse`]), and who reads each value of the
+//! graph ([`graph_index`]). The ops build on the kernels of `linalg`; they never use the planner,
+//! which builds on them.
 
 pub(crate) mod attention;
 pub(crate) mod average_pool;
@@ -26,13 +32,45 @@ pub(crate) mod top_k;
 pub(crate) mod unary;
 pub(crate) mod view;
 pub(crate) mod winograd;
-pub(crate) mod winograd_f4;
+
+pub(crate) mod fuse;
+pub(crate) mod graph_index;
+pub(crate) mod lowering;
+
+use tract_onnx::pb::{GraphProto, NodeProto};
 
 use super::Threads;
-use super::arena::Loc;
-use super::isa::KernelKind;
-use super::panel::Packed;
-use super::plan::{Builder, Fusion, Node, PlanError};
+use super::linalg::isa::KernelKind;
+use super::linalg::panel::Packed;
+use fuse::Fusion;
+use lowering::{Builder, Node, PlanError};
+
+/// Where a value lives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Loc {
+    /// Offset into the f32 arena.
+    Arena(usize),
+    /// Index into the constants.
+    Const(usize),
+    /// Offset into the i64 arena.
+    Index(usize),
+    /// A value of the draft plan, by id, not placed yet: only in a draft, never in a plan
+    /// (placement replaces every one).
+    Value(usize),
+}
+
+/// A chain of graph nodes one op runs as a single fused step: what its `find` returns for each
+/// chain in the graph. The planner holds the chain's nodes back and lowers it where its last node
+/// stands.
+pub(crate) trait Chain {
+    /// The chain's nodes, by index in the graph.
+    fn nodes(&self) -> &[usize];
+
+    /// Lowers the chain as one step at `last`, its last node; `Ok(false)`, with nothing drafted,
+    /// when its shapes are not the ones the fused kernel takes (its nodes are then lowered one by
+    /// one).
+    fn lower(&self, b: &mut Builder, fusion: &mut Fusion<'_>, last: &NodeProto) -> Result<bool, PlanError>;
+}
 
 /// What a step is: its name in profiles, its multiply-adds, how it runs.
 pub(crate) trait Op {
@@ -114,10 +152,11 @@ pub(crate) type Lower = fn(&mut Builder, &mut Fusion<'_>, &Node<'_>) -> Result<(
 
 /// Every op, once: `Variant(module::Payload) <- "OnnxType" | ..;`. The ONNX operator types are
 /// lowered by `module::lower`; an op without them is only planned by another op's lowering (a
-/// Winograd convolution by Conv's) or by the fused-chain finders (attention, neighbour
-/// distances, rotary encoding).
+/// Winograd convolution by Conv's) or, marked `fused`, as the chains `module::find` finds
+/// (attention, neighbour distances, rotary encoding), in the order listed.
 macro_rules! ops {
-    ($($variant:ident($module:ident::$payload:ident) $(<- $($onnx:literal)|+)?;)*) => {
+    (@fused fused) => {};
+    ($($variant:ident($module:ident::$payload:ident) $(<- $($onnx:literal)|+)? $($fused:ident)?;)*) => {
         /// One step of the plan.
         #[derive(Debug)]
         pub(crate) enum Step {
@@ -193,6 +232,16 @@ macro_rules! ops {
                 _ => None,
             }
         }
+
+        /// Every chain of `graph` a fused op runs as one step, op by op in the order listed.
+        pub(crate) fn chains(graph: &GraphProto) -> Vec<Box<dyn Chain>> {
+            let mut all: Vec<Box<dyn Chain>> = Vec::new();
+            $($(
+                ops!(@fused $fused);
+                all.extend($module::find(graph).into_iter().map(|p| Box::new(p) as Box<dyn Chain>));
+            )?)*
+            all
+        }
     };
 }
 
@@ -211,9 +260,9 @@ ops! {
     TopK(top_k::TopK) <- "TopK";
     Gather(gather::Gather) <- "Gather";
     AveragePool(average_pool::AveragePool) <- "AveragePool";
-    Nearest(nearest::Nearest);
-    Attention(attention::Attention);
-    Rotary(rotary::Rotary);
+    Attention(attention::Attention) fused;
+    Nearest(nearest::Nearest) fused;
+    Rotary(rotary::Rotary) fused;
 }
 
 /// What a step runs on: the arena, the index arena and the constants of its plan, and the pool.
@@ -245,7 +294,7 @@ impl<'a> Ctx<'a> {
             // SAFETY: offsets were planned inside the arena.
             Loc::Arena(o) => unsafe { self.arena.add(o) as *const f32 },
             Loc::Const(c) => self.consts[c].as_ptr(),
-            // Placement replaced every value (`plan::allocate` checks it).
+            // Placement replaced every value (the planner checks it).
             Loc::Index(_) | Loc::Value(_) => std::ptr::null(),
         }
     }

@@ -11,15 +11,16 @@
 //! It must never allocate; a chain of any other shape is planned node by node.
 use tract_onnx::pb::{GraphProto, NodeProto};
 
-use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::chains::GraphIndex;
-use crate::native::gemm::{Epilogue, Operand, gemm};
-use crate::native::isa::{KernelKind, multiversion};
-use crate::native::kernels::outer_part;
-use crate::native::panel::PanelRow;
-use crate::native::plan::{Builder, Fusion, PlanError};
-use crate::native::pool::SharedPtrs;
+use super::Loc;
+use super::fuse::Fusion;
+use super::graph_index::GraphIndex;
+use super::lowering::{Builder, PlanError};
+use super::{Chain, Ctx, Op, OutOfRange, Step};
+use crate::native::linalg::gemm::{Epilogue, Operand, gemm};
+use crate::native::linalg::isa::{KernelKind, multiversion};
+use crate::native::linalg::kernels::outer_part;
+use crate::native::linalg::panel::PanelRow;
+use crate::native::linalg::pool::SharedPtrs;
 
 /// Rows of the distance matrix per task.
 pub(crate) const ROWS: usize = 24;
@@ -318,13 +319,23 @@ impl Op for Nearest {
     }
 }
 
+impl Chain for Pattern {
+    fn nodes(&self) -> &[usize] {
+        &self.nodes
+    }
+
+    fn lower(&self, b: &mut Builder, fusion: &mut Fusion<'_>, last: &NodeProto) -> Result<bool, PlanError> {
+        lower_chain(b, fusion, self, last)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::native::gemm::Scratch;
-    use crate::native::isa::kernel_tests;
-    use crate::native::pool::Pool;
-    use crate::native::test_values::values;
+    use crate::native::linalg::gemm::Scratch;
+    use crate::native::linalg::isa::kernel_tests;
+    use crate::native::linalg::pool::Pool;
+    use crate::native::linalg::test_values::values;
 
     kernel_tests!(fused_rows_match_the_unfused_chain);
 

@@ -3,10 +3,11 @@
 //!
 //! It must never allocate; more than one reduction axis is refused at load.
 
+use super::Loc;
+use super::fuse::Fusion;
+use super::lowering::{Builder, Node, PlanError, axis};
 use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::kernels::lane_sum;
-use crate::native::plan::{Builder, Fusion, Node, PlanError, axis};
+use crate::native::linalg::kernels::lane_sum;
 
 /// A sum over the middle axis of `(outer, axis, inner)`.
 #[derive(Debug)]

@@ -11,12 +11,13 @@
 
 use tract_onnx::pb::{GraphProto, NodeProto};
 
-use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::chains::GraphIndex;
-use crate::native::kernels::outer_part;
-use crate::native::plan::{Builder, Fusion, PlanError};
-use crate::native::pool::SharedPtrs;
+use super::Loc;
+use super::fuse::Fusion;
+use super::graph_index::GraphIndex;
+use super::lowering::{Builder, PlanError};
+use super::{Chain, Ctx, Op, OutOfRange, Step};
+use crate::native::linalg::kernels::outer_part;
+use crate::native::linalg::pool::SharedPtrs;
 
 /// One found chain.
 #[derive(Debug, Clone)]
@@ -196,10 +197,20 @@ impl Op for Rotary {
     }
 }
 
+impl Chain for Pattern {
+    fn nodes(&self) -> &[usize] {
+        &self.nodes
+    }
+
+    fn lower(&self, b: &mut Builder, fusion: &mut Fusion<'_>, last: &NodeProto) -> Result<bool, PlanError> {
+        lower_chain(b, fusion, self, last)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::native::test_values::values;
+    use crate::native::linalg::test_values::values;
 
     #[test]
     fn equals_the_unfused_chain_to_the_bit() {

@@ -3,12 +3,13 @@
 //!
 //! It must never allocate; a softmax over any other axis is refused at load.
 
+use super::Loc;
+use super::fuse::Fusion;
+use super::lowering::{Builder, Node, PlanError, axis};
 use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::isa::multiversion;
-use crate::native::kernels::{exp, outer_part};
-use crate::native::plan::{Builder, Fusion, Node, PlanError, axis};
-use crate::native::pool::SharedPtrs;
+use crate::native::linalg::isa::multiversion;
+use crate::native::linalg::kernels::{exp, outer_part};
+use crate::native::linalg::pool::SharedPtrs;
 
 /// A softmax over contiguous rows of `cols`.
 #[derive(Debug)]

@@ -4,11 +4,12 @@
 //!
 //! It must never allocate; the rows are split across the pool.
 
+use super::Loc;
+use super::fuse::Fusion;
+use super::lowering::{Builder, Node, PlanError, axis};
 use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::kernels::outer_part;
-use crate::native::plan::{Builder, Fusion, Node, PlanError, axis};
-use crate::native::pool::SharedPtrs;
+use crate::native::linalg::kernels::outer_part;
+use crate::native::linalg::pool::SharedPtrs;
 
 /// The `k` best of each of `rows` contiguous rows of `len`.
 #[derive(Debug)]

@@ -4,11 +4,12 @@
 //!
 //! It must never allocate; the element ranges are split across the pool.
 
+use super::Loc;
+use super::fuse::{Fusion, fold_relu, single_reader_open};
+use super::lowering::{Builder, Node, PlanError};
 use super::{Ctx, Op, OutOfRange, Step};
-use crate::native::arena::Loc;
-use crate::native::kernels::{exp, outer_part};
-use crate::native::plan::{Builder, Fusion, Node, PlanError, fold_relu, single_reader_open};
-use crate::native::pool::SharedPtrs;
+use crate::native::linalg::kernels::{exp, outer_part};
+use crate::native::linalg::pool::SharedPtrs;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum UnaryOp {

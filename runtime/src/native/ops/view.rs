@@ -3,7 +3,8 @@
 //!
 //! It must never copy; a reshape that changes the number of values is refused at load.
 
-use crate::native::plan::{Builder, Fusion, Node, PlanError};
+use super::fuse::Fusion;
+use super::lowering::{Builder, Node, PlanError};
 
 /// Lowers an Identity or a Reshape into an alias of its input.
 pub(crate) fn lower(b: &mut Builder, _fusion: &mut Fusion<'_>, n: &Node<'_>) -> Result<(), PlanError> {

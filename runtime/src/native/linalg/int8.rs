@@ -1,5 +1,5 @@
 //! Products in 8-bit integers, for the 1x1 convolutions of a plan loaded with
-//! [`WeightPrecision::Int8`](super::WeightPrecision::Int8): `out = W x` with the weights
+//! [`WeightPrecision::Int8`](super::panel::WeightPrecision::Int8): `out = W x` with the weights
 //! quantized once at load (per output channel, to -127..=127) and the image quantized at every
 //! step, per pixel (all of a pixel's channels share one scale and one offset, 0..=127), summed
 //! exactly in i32 and scaled back to f32 in the epilogue (bias, residual, ReLU as in f32).
@@ -563,9 +563,9 @@ tiles_512!(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::native::arena::Aligned;
-    use crate::native::isa::kernel_tests;
-    use crate::native::test_values::values;
+    use crate::native::linalg::aligned::Aligned;
+    use crate::native::linalg::isa::kernel_tests;
+    use crate::native::linalg::test_values::values;
 
     /// The product by the quantized values in f64: what the integer path must give exactly (up to
     /// the f32 epilogue's rounding).

@@ -11,7 +11,7 @@
 use half::f16;
 use half::slice::HalfFloatSliceExt;
 
-use super::arena::Aligned;
+use super::aligned::Aligned;
 use super::isa::{KernelKind, multiversion};
 
 /// How the plan stores its packed weights (the constant operands of products and
@@ -509,7 +509,7 @@ impl PanelRow {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::native::isa::kernel_tests;
+    use crate::native::linalg::isa::kernel_tests;
 
     kernel_tests!(im2col_blocks_equal_blocks_of_the_packed_im2col_matrix);
 

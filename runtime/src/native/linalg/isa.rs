@@ -103,7 +103,7 @@ impl KernelKind {
     }
 
     /// Whether this kind has integer tiles for int8 convolutions
-    /// ([`WeightPrecision::Int8`](super::WeightPrecision::Int8)): the portable tile would be
+    /// ([`WeightPrecision::Int8`](super::panel::WeightPrecision::Int8)): the portable tile would be
     /// slower than the f32 product it replaces, so the other kinds refuse int8 at load.
     pub fn has_int8(self) -> bool {
         matches!(self, Self::Avx512 | Self::Avx2)
@@ -164,7 +164,7 @@ macro_rules! multiversion {
     ) => {
         $(#[$meta])*
         #[allow(clippy::too_many_arguments)]
-        $vis unsafe fn $name(kind: $crate::native::isa::KernelKind, $($arg: $ty),*) {
+        $vis unsafe fn $name(kind: $crate::native::linalg::isa::KernelKind, $($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx512f,fma")]
             #[allow(clippy::too_many_arguments)]
@@ -184,9 +184,9 @@ macro_rules! multiversion {
             unsafe {
                 match kind {
                     #[cfg(target_arch = "x86_64")]
-                    $crate::native::isa::KernelKind::Avx512 => avx512($($arg),*),
+                    $crate::native::linalg::isa::KernelKind::Avx512 => avx512($($arg),*),
                     #[cfg(target_arch = "x86_64")]
-                    $crate::native::isa::KernelKind::Avx2 => avx2($($arg),*),
+                    $crate::native::linalg::isa::KernelKind::Avx2 => avx2($($arg),*),
                     _ => ($other)($($arg),*),
                 }
             }
@@ -204,7 +204,7 @@ pub(crate) use multiversion;
 macro_rules! kernel_tests {
     ($($name:ident),+ $(,)?) => {$(
         mod $name {
-            use $crate::native::isa::{KernelKind, run_or_report};
+            use $crate::native::linalg::isa::{KernelKind, run_or_report};
 
             #[test]
             fn avx512() {

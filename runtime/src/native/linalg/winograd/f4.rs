@@ -1,4 +1,4 @@
-//! The transforms of Winograd's F(4x4, 3x3), for the convolutions of [`super::winograd`] whose
+//! The transforms of Winograd's F(4x4, 3x3), for the convolutions of [`super`] whose
 //! images are large enough: each 4x4 block of outputs from a 6x6 input tile, 36 products per
 //! (output, input) channel pair instead of 144, 4x fewer multiply-adds than im2col (F(2x2): 2.25x).
 //! The interpolation points are 0, 1, -1, 2, -2 and infinity (Lavin and Gray's matrices):
@@ -16,14 +16,14 @@
 //! ReLU inputs), which the plan's 1e-4 parity through the CLIP trunk still holds; its wider range
 //! rules it out for int8 products, which stay on F(2x2).
 //!
-//! It must never allocate or read outside the image and buffers [`super::winograd::Winograd`]
+//! It must never allocate or read outside the image and buffers [`Winograd`]
 //! sized.
 
 // The transforms index tile rows, columns and lanes by the same counters, as in F(2x2).
 #![allow(clippy::needless_range_loop)]
 
-use super::winograd::{MAX_LANES, Winograd, gather};
-use crate::native::panel::PanelRow;
+use super::layout::{MAX_LANES, Winograd, gather};
+use crate::native::linalg::panel::PanelRow;
 
 /// Tile positions: a 6x6 input tile.
 pub(crate) const POSITIONS: usize = 36;
