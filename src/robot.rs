@@ -1,32 +1,33 @@
 //! The robot commands: `record`, `replay`, `run`, `frames-gateway`, `bench-transport`.
 //!
-//! What it is for: turning command-line options into calls of the bridge's library functions
-//! (`flowactor_bridge::{record, replay, run, gateway, bench}`), with a Zenoh session from the robot file
-//! (endpoints optionally overridden on the command line), Ctrl-C / SIGTERM as a stop flag, and
-//! progress bars on stderr. It computes nothing the bridge computes.
+//! What it is for: turning the command line's flags ([`crate::cli::robot`]) into calls of the
+//! bridge's jobs (`flowactor_bridge::jobs::{record, replay, run, gateway, bench}`), with a Zenoh
+//! session from the robot file (endpoints optionally overridden on the command line), Ctrl-C /
+//! SIGTERM as a stop flag, progress bars on stderr and the report on stdout. It computes nothing
+//! the bridge computes.
 //!
 //! What it must never do: stop without letting the bridge finish (a signal only sets the flag the
 //! loops poll: the arms hold, the status is published, the recording is flushed and closed).
 
 use std::ffi::OsString;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
-use flowactor_bridge::bench::FrameSize;
-use flowactor_bridge::clock::{Nanos, ms_to_nanos};
+use flowactor_bridge::clock::ms_to_nanos;
 use flowactor_bridge::codecs::TypeHashMode;
-use flowactor_bridge::control::ExecutionChoices;
-use flowactor_bridge::record::{RecordProgress, RecordSettings};
-use flowactor_bridge::replay::{ReplayProgress, ReplaySettings};
-use flowactor_bridge::run::RunSettings;
+use flowactor_bridge::control::{ArtifactPolicy, artifact_manifest};
+use flowactor_bridge::jobs::record::{RecordProgress, RecordSettings};
+use flowactor_bridge::jobs::replay::{ReplayProgress, ReplaySettings};
+use flowactor_bridge::jobs::run::RunSettings;
+use flowactor_bridge::transport::gateway::GatewaySettings;
 use flowactor_bridge::transport::zenoh_io::open_session;
 use flowactor_runtime::config::{RobotConfig, load};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use crate::policy::{AdapterOptions, ArtifactPolicy};
+use crate::cli::robot::{BenchArgs, GatewayArgs, RecordArgs, ReplayArgs, RunArgs};
 
 /// Zenoh endpoints that replace the robot file's when given.
 #[derive(Debug, Clone, Default)]
@@ -67,38 +68,12 @@ pub fn stop_on_signals() -> Result<Arc<AtomicBool>> {
     Ok(stop)
 }
 
-/// The ROS 2 distribution's type-hash mode from its name.
-pub fn hash_mode(ros: &str) -> Result<TypeHashMode> {
-    Ok(match ros {
-        "humble" => TypeHashMode::Humble,
-        "jazzy" => TypeHashMode::Jazzy,
-        other => bail!("--ros `{other}`: expected `humble` or `jazzy`"),
-    })
-}
-
 fn bar(len: Option<u64>, template: &str) -> ProgressBar {
     let pb = ProgressBar::with_draw_target(len, ProgressDrawTarget::stderr());
     if let Ok(style) = ProgressStyle::with_template(template) {
         pb.set_style(style);
     }
     pb
-}
-
-/// `flowactor record`.
-#[derive(Debug, Clone)]
-pub struct RecordArgs {
-    pub robot: PathBuf,
-    pub endpoints: Endpoints,
-    pub out: PathBuf,
-    pub instruction: String,
-    pub frames: Option<u64>,
-    pub seconds: Option<f64>,
-    /// Frames per second; default the robot's control rate.
-    pub rate: Option<f64>,
-    pub ros: String,
-    pub queue: usize,
-    /// Print `flushed N` on stdout each time frame N is on disk (for scripts and tests).
-    pub print_flushed: bool,
 }
 
 fn duration(seconds: Option<f64>, flag: &str) -> Result<Option<Duration>> {
@@ -108,7 +83,7 @@ fn duration(seconds: Option<f64>, flag: &str) -> Result<Option<Duration>> {
 }
 
 pub fn record(a: &RecordArgs) -> Result<()> {
-    let robot = load_robot(&a.robot, &a.endpoints)?;
+    let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
     let stop = stop_on_signals()?;
     let session = open_session(&robot.transport.zenoh)?;
     let settings = RecordSettings {
@@ -117,19 +92,20 @@ pub fn record(a: &RecordArgs) -> Result<()> {
         rate_hz: a.rate.unwrap_or(robot.rates.control_hz),
         max_frames: a.frames,
         max_duration: duration(a.seconds, "--seconds")?,
-        hash: hash_mode(&a.ros)?,
+        hash: TypeHashMode::from(a.robot.ros),
         queue: a.queue,
     };
     let pb = bar(a.frames, "{spinner} recording {pos} frames on disk [{elapsed_precise}] {msg}");
     let mut last = 0;
-    let report = flowactor_bridge::record::record(&robot, &session, &settings, &stop, &mut |p: &RecordProgress| {
-        pb.set_position(p.flushed);
-        pb.set_message(format!("sampled {} dropped {} waiting {}", p.sampled, p.dropped, p.waiting));
-        if a.print_flushed && p.flushed > last {
-            last = p.flushed;
-            println!("flushed {last}");
-        }
-    })?;
+    let report =
+        flowactor_bridge::jobs::record::record(&robot, &session, &settings, &stop, &mut |p: &RecordProgress| {
+            pb.set_position(p.flushed);
+            pb.set_message(format!("sampled {} dropped {} waiting {}", p.sampled, p.dropped, p.waiting));
+            if a.print_flushed && p.flushed > last {
+                last = p.flushed;
+                println!("flushed {last}");
+            }
+        })?;
     pb.finish_and_clear();
     let p = report.progress;
     println!(
@@ -146,26 +122,14 @@ pub fn record(a: &RecordArgs) -> Result<()> {
 }
 
 /// `flowactor frames-gateway`.
-#[derive(Debug, Clone)]
-pub struct GatewayArgs {
-    pub robot: PathBuf,
-    pub endpoints: Endpoints,
-    pub ros: String,
-    pub alignment_ms: f64,
-    pub frames: Option<u64>,
-    pub seconds: Option<f64>,
-}
-
-/// `flowactor frames-gateway`.
 pub fn frames_gateway(a: &GatewayArgs) -> Result<()> {
-    let robot = load_robot(&a.robot, &a.endpoints)?;
+    let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
     if !(a.alignment_ms.is_finite() && a.alignment_ms >= 0.0) {
         bail!("--alignment-ms must be a non-negative number of milliseconds, got {}", a.alignment_ms);
     }
     let stop = stop_on_signals()?;
     let session = open_session(&robot.transport.zenoh)?;
-    let keys = flowactor_bridge::transport::zenoh_io::Keys::new(&robot.transport, hash_mode(&a.ros)?);
-    let settings = flowactor_bridge::gateway::GatewaySettings {
+    let settings = GatewaySettings {
         alignment: ms_to_nanos(a.alignment_ms),
         max_frames: a.frames,
         max_duration: duration(a.seconds, "--seconds")?,
@@ -173,7 +137,7 @@ pub fn frames_gateway(a: &GatewayArgs) -> Result<()> {
     let names: Vec<&str> = robot.cameras.iter().map(|c| c.name.as_str()).collect();
     eprintln!("serving {} over iceoryx2 shared memory (Ctrl-C stops)", names.join(", "));
     let pb = bar(a.frames, "{spinner} {pos} frames served [{elapsed_precise}] {msg}");
-    let p = flowactor_bridge::gateway::run(&robot.cameras, &keys, &session, &settings, &stop, &mut |p| {
+    let p = flowactor_bridge::jobs::gateway::run(&robot, &session, a.robot.ros.into(), &settings, &stop, &mut |p| {
         pb.set_position(p.published.iter().sum());
         pb.set_message(format!(
             "unpaired {} refused {}",
@@ -195,21 +159,8 @@ pub fn frames_gateway(a: &GatewayArgs) -> Result<()> {
     Ok(())
 }
 
-/// `flowactor replay`.
-#[derive(Debug, Clone)]
-pub struct ReplayArgs {
-    pub robot: PathBuf,
-    pub endpoints: Endpoints,
-    pub store: PathBuf,
-    pub episode: Option<usize>,
-    pub as_fast_as_possible: bool,
-    pub repeat: u32,
-    pub ros: String,
-    pub wait_for_subscribers: f64,
-}
-
 pub fn replay(a: &ReplayArgs) -> Result<()> {
-    let robot = load_robot(&a.robot, &a.endpoints)?;
+    let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
     let stop = stop_on_signals()?;
     let session = open_session(&robot.transport.zenoh)?;
     let settings = ReplaySettings {
@@ -217,14 +168,15 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
         episode: a.episode,
         as_fast_as_possible: a.as_fast_as_possible,
         repeat: a.repeat,
-        hash: hash_mode(&a.ros)?,
+        hash: TypeHashMode::from(a.robot.ros),
         wait_for_subscribers: duration(Some(a.wait_for_subscribers), "--wait-for-subscribers")?.unwrap_or_default(),
     };
     let pb = bar(None, "{spinner} replaying {pos}/{len} frames [{elapsed_precise}]");
-    let report = flowactor_bridge::replay::replay(&robot, &session, &settings, &stop, &mut |p: &ReplayProgress| {
-        pb.set_length(p.total);
-        pb.set_position(p.frames);
-    })?;
+    let report =
+        flowactor_bridge::jobs::replay::replay(&robot, &session, &settings, &stop, &mut |p: &ReplayProgress| {
+            pb.set_length(p.total);
+            pb.set_position(p.frames);
+        })?;
     pb.finish_and_clear();
     println!(
         "{}: episode {}, {} frames in {:.1} s{}",
@@ -237,51 +189,12 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
     Ok(())
 }
 
-/// `flowactor run`.
-#[derive(Debug, Clone)]
-pub struct RunArgs {
-    pub robot: PathBuf,
-    pub model: PathBuf,
-    pub endpoints: Endpoints,
-    pub instruction: String,
-    /// An instruction feature table to take the instruction's features from (instead of the
-    /// artifact's).
-    pub instruction_features: Option<PathBuf>,
-    pub ros: String,
-    /// Time between the policy's trajectory steps (training's `trajectory_interval / fps`).
-    pub chunk_step: Nanos,
-    /// How the controller executes the chunks.
-    pub execution: ExecutionChoices,
-    pub alignment_ms: f64,
-    pub seconds: Option<f64>,
-    pub seed: u64,
-    /// `native` (the runtime's static plan) or `tract` (the reference executor).
-    pub engine: String,
-    /// Native plan threads (0: all cores).
-    pub threads: usize,
-    /// Pin the native plan's workers to their own cores.
-    pub pin_workers: bool,
-    /// The native plan's kernels (`None`: `FLOWACTOR_KERNEL`, else the best this CPU runs).
-    pub kernel: Option<flowactor_runtime::KernelKind>,
-    /// How the native plan stores its weights.
-    pub weights: flowactor_runtime::WeightPrecision,
-    /// Also record the run's inputs into this store.
-    pub record: Option<PathBuf>,
-}
-
 pub fn run(a: &RunArgs) -> Result<()> {
-    let robot = load_robot(&a.robot, &a.endpoints)?;
-    let hash = hash_mode(&a.ros)?;
-    let engine = a.engine.parse().map_err(|e: String| anyhow::anyhow!("--engine: {e}"))?;
-    let options = AdapterOptions {
-        engine,
-        threads: a.threads,
-        seed: a.seed,
-        chunk_step: a.chunk_step,
-        pin_workers: a.pin_workers,
-        kernel: a.kernel,
-        weights: a.weights,
-    };
+    let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
+    let hash = TypeHashMode::from(a.robot.ros);
+    let spec = artifact_manifest(&a.model)?.execution;
+    let (chunk_step, execution) = a.policy.execution.resolve(&spec)?;
+    let options = a.policy.adapter_options(chunk_step);
     let policy = ArtifactPolicy::open_with_features(
         &a.model,
         &robot,
@@ -292,7 +205,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let [encoder, denoiser] = policy.engines();
     let settings = RunSettings {
         hash,
-        execution: a.execution,
+        execution,
         alignment_tolerance: ms_to_nanos(a.alignment_ms),
         history_len: policy.nhist(),
         duration: duration(a.seconds, "--seconds")?,
@@ -317,7 +230,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
             };
             std::thread::Builder::new()
                 .name("flowactor-record".into())
-                .spawn(move || flowactor_bridge::record::record(&robot, &session, &settings, &stop, &mut |_| {}))
+                .spawn(move || flowactor_bridge::jobs::record::record(&robot, &session, &settings, &stop, &mut |_| {}))
         })
         .transpose()
         .context("cannot start the recorder thread")?;
@@ -326,7 +239,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         a.model.display(),
         robot.name
     );
-    let result = flowactor_bridge::run::run(&robot, &session, Box::new(policy), &settings, &stop);
+    let result = flowactor_bridge::jobs::run::run(&robot, &session, Box::new(policy), &settings, &stop);
     recording_stop.store(true, Ordering::Release);
     let recorded = recorder.map(|t| t.join());
     let report = result?;
@@ -362,16 +275,22 @@ pub fn run(a: &RunArgs) -> Result<()> {
 }
 
 /// `flowactor bench-transport`: the bridge's benchmark, children started as
-/// `flowactor bench-transport --child ...`.
-pub fn bench_transport(frames: u64, rate: f64, size: FrameSize) -> Result<()> {
+/// `flowactor bench-transport --child ...`, which publish.
+pub fn bench_transport(a: &BenchArgs) -> Result<()> {
+    if let Some(c) = &a.child {
+        return bench_child(c);
+    }
     let exe = std::env::current_exe().context("cannot find the flowactor executable to start the publisher")?;
     let child: Vec<OsString> = vec![exe.into_os_string(), "bench-transport".into()];
-    print!("{}", flowactor_bridge::bench::run(&child, frames, rate, size));
+    print!("{}", flowactor_bridge::jobs::bench::run(&child, a.frames, a.rate, a.size));
     Ok(())
 }
 
-/// The publishing side of a benchmark path.
-pub fn bench_child(mode: &str, arg: &str, frames: u64, rate: f64, size: FrameSize) -> Result<()> {
-    flowactor_bridge::bench::child(mode, arg, frames, rate, size)
+/// The publishing side of a benchmark path: `--child MODE ARG FRAMES RATE WxH`.
+fn bench_child(c: &[String]) -> Result<()> {
+    let [mode, arg, frames, rate, size] = c else { bail!("bench child: expected 5 values, got {}", c.len()) };
+    let (frames, rate) = (frames.parse().unwrap_or(0), rate.parse().unwrap_or(1.0));
+    let size = size.parse().map_err(|e| anyhow::anyhow!("bench child: {e}"))?;
+    flowactor_bridge::jobs::bench::child(mode, arg, frames, rate, size)
         .map_err(|e| anyhow::anyhow!("bench child {mode}: {e}"))
 }

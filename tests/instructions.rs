@@ -10,7 +10,7 @@ use std::path::Path;
 use std::process::Command;
 
 use burn::tensor::Device;
-use flowactor::policy::{AdapterOptions, ArtifactPolicy};
+use flowactor_bridge::control::{AdapterOptions, ArtifactPolicy};
 use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::{export, export_with};
 use flowactor_runtime::artifact::{Artifact, ExecutionSpec};

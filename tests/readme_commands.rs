@@ -29,7 +29,7 @@ fn demo_runs_every_check_and_reports_parity() {
 
 #[test]
 fn demo_library_report_is_consistent() {
-    let report = flowactor::demo::run(Path::new(env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let report = flowactor_sim::demo::run(Path::new(env!("CARGO_MANIFEST_DIR"))).unwrap();
     // Every configuration file in configs/ (robot, policy and training files) was validated.
     fn tomls(dir: &Path) -> usize {
         std::fs::read_dir(dir)

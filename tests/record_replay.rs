@@ -17,9 +17,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use flowactor_bridge::codecs::{CameraInfo, Header, Image, JointState, RosMessage, Time, TypeHashMode};
+use flowactor_bridge::jobs::replay::{ReplaySettings, replay};
 use flowactor_bridge::kinematics::START_ARM_POSE;
-use flowactor_bridge::record::JOINTS_PER_ARM;
-use flowactor_bridge::replay::{ReplaySettings, replay};
+use flowactor_bridge::store_layout::JOINTS_PER_ARM;
 use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher};
 use flowactor_runtime::config::RobotConfig;
 use flowactor_runtime::episode::EpisodeStore;
@@ -372,7 +372,7 @@ fn ctrl_c_during_recording_closes_the_episode() {
 /// with one of the source joint vectors and its openness.
 #[test]
 fn replay_over_iceoryx2_records_back_to_the_source_frames() {
-    use flowactor_bridge::record::{RecordSettings, record};
+    use flowactor_bridge::jobs::record::{RecordSettings, record};
     let mut robot = sim_robot();
     robot.transport.shared_memory_frames = true;
     // iceoryx2 services are host-wide: a camera name of this process's own.

@@ -15,9 +15,9 @@ mod support;
 use std::process::Command;
 use std::time::Instant;
 
-use flowactor::sim::expert::ScriptedExpert;
-use flowactor::sim::{EPISODE_TICKS, SimLink, with_camera_size};
 use flowactor_runtime::episode::EpisodeStore;
+use flowactor_sim::expert::ScriptedExpert;
+use flowactor_sim::{EPISODE_TICKS, SimLink, with_camera_size};
 use support::{root, sim_robot, temp};
 
 fn env_u64(name: &str, default: u64) -> u64 {
@@ -75,8 +75,8 @@ fn insertion_expert_through_the_bridge() {
 /// Seed 2002's transfer-cube with a 10 mm / 3 degree drift: the right hand's largest distance from
 /// its plan while moving to the cube (ticks 1..100) and while grasping it (125..150), and success.
 fn noisy_transfer_cube(through_grasps: bool) -> (f64, f64, bool) {
-    use flowactor::sim::expert::ToolNoise;
     use flowactor_bridge::kinematics::ArmKinematics;
+    use flowactor_sim::expert::ToolNoise;
     let robot = sim_robot();
     let right = ArmKinematics::new(&robot.arms[1], &robot.safety).unwrap();
     let mut link = SimLink::start(&root(), &robot, "transfer_cube", 1_000_000).unwrap();
@@ -114,7 +114,7 @@ fn a_noisy_expert_leaves_its_plan_between_grasps_and_still_transfers_the_cube() 
     assert!(moving > 0.004, "the noise never moved the hand off its plan: {moving} m");
     assert!(grasping < 0.001, "the hand is off its plan while grasping: {grasping} m");
     assert!(success, "the noisy expert failed seed 2002");
-    use flowactor::sim::expert::ToolNoise;
+    use flowactor_sim::expert::ToolNoise;
     assert!(ToolNoise::new(-1.0, 0.0, 1.0).is_err() && ToolNoise::new(0.01, 0.0, 0.0).is_err());
 }
 
@@ -147,7 +147,7 @@ fn recorded_demonstrations_open_as_a_training_store() {
     // The reset's frame and one per camera tick (every 5 of 400 ticks).
     assert_eq!(store.episodes().len(), 1);
     assert_eq!(store.episodes()[0], 0..81);
-    assert_eq!(store.instruction(0), flowactor::sim::instruction("transfer_cube").unwrap());
+    assert_eq!(store.instruction(0), flowactor_sim::instruction("transfer_cube").unwrap());
     // The calibration is the resized camera's: f scales with the image, the centre stays put.
     let robot = with_camera_size(&sim_robot(), Some([64, 64]));
     let k = robot.cameras[0].k();

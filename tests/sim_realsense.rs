@@ -151,7 +151,7 @@ fn scenario(frames: Frames) {
                 .unwrap(),
         )
     });
-    let instruction = flowactor::sim::instruction("transfer_cube").unwrap();
+    let instruction = flowactor_sim::instruction("transfer_cube").unwrap();
     let mut run = Killed(
         Command::new(env!("CARGO_BIN_EXE_flowactor"))
             .args(["run", "--robot"])

@@ -18,33 +18,34 @@
 //!   subscribers for every configured topic, our status and enable topics, rmw_zenoh graph
 //!   (liveliness) tokens so ROS tools see the bridge; iceoryx2 RGB-D frames, sized from the
 //!   robot file, for same-host cameras (and the `flowactor-frames` publisher);
-//! - [`gateway`]: the drivers' Zenoh camera images taken once per host and served over iceoryx2
-//!   to every local reader (`flowactor frames-gateway`);
+//!   [`transport::gateway`] relays the drivers' Zenoh camera images, taken once per host, into
+//!   iceoryx2 for every local reader;
 //! - [`observation`]: newest frame per camera, joint states, FK poses, proprioception history,
 //!   alignment and staleness;
 //! - [`control`]: the policy thread, chunk scheduling and blending, the control tick with its
-//!   watchdogs; [`handoff`]: the lock-free mailbox and newest-sample slots between threads;
+//!   watchdogs, and the adapter that puts a model artifact behind the policy thread
+//!   ([`control::ArtifactPolicy`]); [`handoff`]: the lock-free mailbox and newest-sample slots between threads;
 //!   commands leave through a publisher thread ([`transport::command_link`]);
 //!   [`clock`]: the injectable time base;
-//! - [`run`]: the robot loop `flowactor run` calls: Zenoh topics, policy thread, control ticks;
-//! - [`record`]: episodes from the robot's topics into the zarr episode store, on a writer
-//!   thread; [`replay`]: a recorded episode published as the drivers would (Zenoh or iceoryx2);
-//! - [`bench`]: the transport latency benchmark behind `flowactor bench-transport`.
+//! - [`store_layout`]: the episode store's layout for a robot file and the rows a timestep is
+//!   stored as;
+//! - [`jobs`]: what each robot subcommand runs, one module each: [`jobs::run`] (the robot loop),
+//!   [`jobs::record`] (episodes into the zarr store, on a writer thread), [`jobs::replay`] (a
+//!   recorded episode published as the drivers would), [`jobs::gateway`]
+//!   (`flowactor frames-gateway`), [`jobs::bench`] (transport latency), [`jobs::check`]
+//!   (configuration files).
 //!
-//! The policy behind [`control::ChunkSource`] is plugged in by the `flowactor` command: the runtime's
-//! engine the artifact was loaded on (native plan, tract reference or tract-cuda), through an
-//! adapter in the root crate.
+//! The policy behind [`control::ChunkSource`] is a model artifact on the runtime's engine it was
+//! loaded on (native plan, tract reference or tract-cuda), through [`control::ArtifactPolicy`];
+//! tests and the simulator's oracles plug in their own.
 
-pub mod bench;
 pub mod clock;
 pub mod codecs;
 pub mod control;
-pub mod gateway;
 pub mod handoff;
+pub mod jobs;
 pub mod kinematics;
 pub mod observation;
-pub mod record;
-pub mod replay;
-pub mod run;
 pub mod safety;
+pub mod store_layout;
 pub mod transport;

@@ -1,10 +1,14 @@
-//! Observation assembly: what the policy sees at one step.
+//! RobotObservation assembly: what the policy sees at one step.
 //!
 //! What it is for: collecting, on the policy thread, the newest frame of every camera and the
 //! newest joint state of every arm, adding the end-effector poses from forward kinematics and a
 //! fixed-capacity proprioception history, and deciding whether they may be used together: every
 //! input present, none stale (bridge time, see [`crate::clock`]), all captured within the
-//! alignment tolerance of each other (source stamps), every joint finite.
+//! alignment tolerance of each other (source stamps), every joint finite. Each camera's frame is
+//! handed out once as the runtime's [`CameraFrame`]: its pixels borrowed as they arrived (depth
+//! decoded once, on arrival, into [`DepthPixels`]), its intrinsics (the driver's for the frame's
+//! size, else the robot file's) and its pose in the world (the configured one, composed with the
+//! carrying arm's forward kinematics of this observation for a wrist camera).
 //!
 //! Timing rules:
 //! - staleness: `now - received` against the robot file's `stale_camera_ms` and
@@ -22,6 +26,8 @@
 //! panic on a malformed joint state from the network.
 
 use flowactor_runtime::config::robot::{DepthEncoding, GripperConfig, RobotConfig};
+use flowactor_runtime::policy::{CameraFrame, Depth};
+use half::f16;
 use heapless::HistoryBuf;
 use nalgebra::Matrix4;
 
@@ -52,7 +58,7 @@ pub struct ArmSample {
 
 /// One RGB-D frame, whatever transport brought it.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Frame {
+pub struct ReceivedFrame {
     /// Index into the robot file's camera list.
     pub camera: u16,
     pub sequence: u64,
@@ -64,13 +70,127 @@ pub struct Frame {
     pub height: u32,
     /// `width * height * 3` bytes, rgb8.
     pub rgb: Vec<u8>,
-    /// `width * height` pixels in `depth_encoding`, little-endian bytes.
-    pub depth: Vec<u8>,
-    pub depth_encoding: DepthEncoding,
+    /// `width * height` pixels, as the camera measures them.
+    pub depth: DepthPixels,
     /// The camera matrix for this frame's size, row-major, from the driver's camera info when
     /// one of the same size arrived; `None`: the robot file's intrinsics (then the frame must be
     /// the robot file's size).
     pub intrinsics: Option<[[f64; 3]; 3]>,
+}
+
+/// Depth pixels as the camera measures them, decoded once from the wire's little-endian bytes.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DepthPixels {
+    U16Millimetres(Vec<u16>),
+    F32Metres(Vec<f32>),
+}
+
+impl Default for DepthPixels {
+    fn default() -> Self {
+        Self::U16Millimetres(Vec::new())
+    }
+}
+
+impl DepthPixels {
+    pub fn encoding(&self) -> DepthEncoding {
+        match self {
+            Self::U16Millimetres(_) => DepthEncoding::U16Millimetres,
+            Self::F32Metres(_) => DepthEncoding::F32Metres,
+        }
+    }
+
+    /// Pixels held.
+    pub fn pixels(&self) -> usize {
+        match self {
+            Self::U16Millimetres(v) => v.len(),
+            Self::F32Metres(v) => v.len(),
+        }
+    }
+
+    /// Bytes the pixels take on the wire.
+    pub fn byte_len(&self) -> usize {
+        self.pixels() * self.bytes_per_pixel()
+    }
+
+    /// Bytes per pixel on the wire.
+    pub fn bytes_per_pixel(&self) -> usize {
+        match self {
+            Self::U16Millimetres(_) => 2,
+            Self::F32Metres(_) => 4,
+        }
+    }
+
+    /// The runtime's borrowed view of these pixels.
+    pub fn as_depth(&self) -> Depth<'_> {
+        match self {
+            Self::U16Millimetres(v) => Depth::U16Millimetres(v),
+            Self::F32Metres(v) => Depth::F32Metres(v),
+        }
+    }
+
+    /// Replaces the pixels with little-endian `rows` in `encoding` (each row whole pixels),
+    /// reusing the buffer when the encoding stays.
+    pub fn set_from_le_rows<'b>(&mut self, encoding: DepthEncoding, rows: impl Iterator<Item = &'b [u8]>) {
+        if self.encoding() != encoding {
+            *self = match encoding {
+                DepthEncoding::U16Millimetres => Self::U16Millimetres(Vec::new()),
+                DepthEncoding::F32Metres => Self::F32Metres(Vec::new()),
+            };
+        }
+        match self {
+            Self::U16Millimetres(v) => {
+                v.clear();
+                for row in rows {
+                    v.extend(row.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])));
+                }
+            }
+            Self::F32Metres(v) => {
+                v.clear();
+                for row in rows {
+                    v.extend(row.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
+                }
+            }
+        }
+    }
+
+    /// The pixels from little-endian `bytes` in `encoding`.
+    pub fn from_le_bytes(encoding: DepthEncoding, bytes: &[u8]) -> Self {
+        let mut d = Self::default();
+        d.set_from_le_rows(encoding, std::iter::once(bytes));
+        d
+    }
+
+    /// Writes the pixels as little-endian bytes into `out` ([`Self::byte_len`] of them).
+    pub fn write_le(&self, out: &mut [std::mem::MaybeUninit<u8>]) {
+        match self {
+            Self::U16Millimetres(v) => {
+                for (o, d) in out.chunks_exact_mut(2).zip(v) {
+                    o.write_copy_of_slice(&d.to_le_bytes());
+                }
+            }
+            Self::F32Metres(v) => {
+                for (o, d) in out.chunks_exact_mut(4).zip(v) {
+                    o.write_copy_of_slice(&d.to_le_bytes());
+                }
+            }
+        }
+    }
+
+    /// Metres as f16 (the episode store's depth), into `out` (one per pixel).
+    pub fn to_f16_metres(&self, out: &mut [f16]) {
+        match self {
+            Self::U16Millimetres(v) => {
+                for (o, d) in out.iter_mut().zip(v) {
+                    *o = f16::from_f32(f32::from(*d) * 1e-3);
+                }
+            }
+            Self::F32Metres(v) => {
+                for (o, d) in out.iter_mut().zip(v) {
+                    *o = f16::from_f32(*d);
+                }
+            }
+        }
+    }
 }
 
 /// A tool pose in the world frame and the gripper's openness.
@@ -138,6 +258,8 @@ pub enum ObservationError {
     Kinematics(#[from] KinematicsError),
     #[error("arm `{arm}`: joint state has no position for `{joint}` ({reason})")]
     MissingJoint { arm: String, joint: String, reason: &'static str },
+    #[error("camera `{camera}` is mounted on `{mount}`, which is not an arm")]
+    UnknownMount { camera: String, mount: String },
 }
 
 /// Why no observation can be assembled now.
@@ -162,13 +284,16 @@ pub enum NotReady {
     NoCameraInfo { camera: String, width: u32, height: u32, expected_width: u32, expected_height: u32 },
 }
 
-/// What the policy sees at one step.
+/// The robot's inputs at one step, checked present, fresh, aligned and finite: what a
+/// [`ChunkSource`](crate::control::ChunkSource) steps on (the runtime's `Observation` is what the
+/// policy's graphs take).
 #[derive(Debug)]
-pub struct Observation<'a> {
+pub struct RobotObservation<'a> {
     /// The oldest `received` of the inputs (bridge time): chunks are scheduled against it.
     pub time: Nanos,
-    /// Newest frame per camera, robot-file order.
-    pub frames: heapless::Vec<&'a Frame, MAX_CAMERAS>,
+    /// Newest frame per camera, robot-file order, as the runtime's policy takes it: calibrated
+    /// (intrinsics for the frame's size, the camera's pose in the world at this observation).
+    pub frames: heapless::Vec<CameraFrame<'a>, MAX_CAMERAS>,
     /// Newest joint state per arm, robot-file order.
     pub arms: heapless::Vec<ArmSample, MAX_ARMS>,
     /// Tool pose per arm from FK of `arms`.
@@ -188,9 +313,13 @@ pub struct ObservationAssembler {
     camera_names: Vec<String>,
     /// Each camera's size in the robot file, the size its intrinsics are for.
     camera_sizes: Vec<(u32, u32)>,
+    /// Each camera's intrinsics in the robot file (for its size there), row-major.
+    camera_intrinsics: Vec<[[f32; 3]; 3]>,
+    /// Each camera's mount: the arm carrying it (`None`: the world) and its pose on the mount.
+    camera_mounts: Vec<(Option<usize>, Matrix4<f64>)>,
     arm_names: Vec<String>,
     kinematics: Vec<ArmKinematics>,
-    frames: Vec<Option<Frame>>,
+    frames: Vec<Option<ReceivedFrame>>,
     arms: Vec<Option<ArmSample>>,
     history: HistoryBuf<HistoryEntry, MAX_HISTORY>,
     last_history: Option<Nanos>,
@@ -209,10 +338,31 @@ impl ObservationAssembler {
         }
         let kinematics =
             robot.arms.iter().map(|a| ArmKinematics::new(a, &robot.safety)).collect::<Result<Vec<_>, _>>()?;
+        let mut camera_mounts = Vec::with_capacity(robot.cameras.len());
+        for c in &robot.cameras {
+            let arm =
+                if c.mount == "world" {
+                    None
+                } else {
+                    Some(robot.arms.iter().position(|a| a.name == c.mount).ok_or_else(|| {
+                        ObservationError::UnknownMount { camera: c.name.clone(), mount: c.mount.clone() }
+                    })?)
+                };
+            camera_mounts.push((arm, c.camera_to_mount.matrix()));
+        }
         Ok(Self {
             settings,
             camera_names: robot.cameras.iter().map(|c| c.name.clone()).collect(),
             camera_sizes: robot.cameras.iter().map(|c| (c.width, c.height)).collect(),
+            camera_intrinsics: robot
+                .cameras
+                .iter()
+                .map(|c| {
+                    let k = c.k();
+                    std::array::from_fn(|r| std::array::from_fn(|col| k[(r, col)]))
+                })
+                .collect(),
+            camera_mounts,
             arm_names: robot.arms.iter().map(|a| a.name.clone()).collect(),
             kinematics,
             frames: vec![None; robot.cameras.len()],
@@ -223,7 +373,7 @@ impl ObservationAssembler {
     }
 
     /// Replaces camera `frame.camera`'s newest frame; returns the old one so its buffers can be reused.
-    pub fn push_frame(&mut self, frame: Frame) -> Result<Option<Frame>, ObservationError> {
+    pub fn push_frame(&mut self, frame: ReceivedFrame) -> Result<Option<ReceivedFrame>, ObservationError> {
         let slot =
             self.frames.get_mut(usize::from(frame.camera)).ok_or(ObservationError::NoSuchCamera(frame.camera))?;
         Ok(slot.replace(frame))
@@ -254,9 +404,9 @@ impl ObservationAssembler {
     }
 
     /// The observation at `now`, or why there is none.
-    pub fn assemble(&self, now: Nanos) -> Result<Observation<'_>, NotReady> {
+    pub fn assemble(&self, now: Nanos) -> Result<RobotObservation<'_>, NotReady> {
         let st = &self.settings;
-        let mut obs = Observation {
+        let mut obs = RobotObservation {
             time: now,
             frames: heapless::Vec::new(),
             arms: heapless::Vec::new(),
@@ -264,6 +414,7 @@ impl ObservationAssembler {
             history: heapless::Vec::new(),
         };
         let (mut lo, mut hi) = (Nanos::MAX, Nanos::MIN);
+        let mut frames: heapless::Vec<&ReceivedFrame, MAX_CAMERAS> = heapless::Vec::new();
         for ((f, name), size) in self.frames.iter().zip(&self.camera_names).zip(&self.camera_sizes) {
             let f = f.as_ref().ok_or_else(|| NotReady::MissingCamera { camera: name.clone() })?;
             // A frame of another size is usable only with the driver's camera info of that size,
@@ -288,7 +439,7 @@ impl ObservationAssembler {
             (lo, hi) = (lo.min(f.stamp), hi.max(f.stamp));
             obs.time = obs.time.min(f.received);
             // Capacity was checked in `new`.
-            let _ = obs.frames.push(f);
+            let _ = frames.push(f);
         }
         for ((s, name), k) in self.arms.iter().zip(&self.arm_names).zip(&self.kinematics) {
             let s = s.as_ref().ok_or_else(|| NotReady::MissingJointState { arm: name.clone() })?;
@@ -311,6 +462,23 @@ impl ObservationAssembler {
             return Err(NotReady::Misaligned {
                 spread_ms: (hi - lo) as f64 / MS as f64,
                 tolerance_ms: st.alignment_tolerance as f64 / MS as f64,
+            });
+        }
+        for (i, f) in frames.iter().enumerate() {
+            let (mount, camera_to_mount) = &self.camera_mounts[i];
+            // A wrist camera moves with its arm: its pose from this observation's kinematics.
+            let pose = match mount.and_then(|a| obs.hands.get(a)) {
+                Some(hand) => hand.pose * camera_to_mount,
+                None => *camera_to_mount,
+            };
+            let _ = obs.frames.push(CameraFrame {
+                name: &self.camera_names[i],
+                width: f.width as usize,
+                height: f.height as usize,
+                rgb: &f.rgb,
+                depth: f.depth.as_depth(),
+                intrinsics: f.intrinsics.map_or(self.camera_intrinsics[i], |k| k.map(|row| row.map(|v| v as f32))),
+                camera_to_world: std::array::from_fn(|r| std::array::from_fn(|c| pose[(r, c)] as f32)),
             });
         }
         // The newest entry comes from the current joint states, so history never lags them.

@@ -1,6 +1,6 @@
 #![allow(clippy::unwrap_used)]
 //! The frames gateway at a RealSense's size: a driver stand-in (its own Zenoh session) publishes
-//! 640x480 bgr8 colour with padded rows and 16UC1 aligned depth; `gateway::run` serves them over
+//! 640x480 bgr8 colour with padded rows and 16UC1 aligned depth; `gateway::serve` serves them over
 //! iceoryx2, sized from the robot file; a local reader gets every pixel in rgb8 with packed rows
 //! and the capture stamp, and, once the driver's camera info of that size has arrived, its
 //! intrinsics in the frame header. A second camera whose depth is not aligned to its colour is refused,
@@ -13,8 +13,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use flowactor_bridge::codecs::{CameraInfo, Header, Image, Time, TypeHashMode};
-use flowactor_bridge::gateway::{GatewaySettings, run};
 use flowactor_bridge::transport::frames::{DEPTH_U16_MM, FrameSubscriber};
+use flowactor_bridge::transport::gateway::{GatewaySettings, serve};
 use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher, open_session};
 use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
 use flowactor_runtime::stats::quantile;
@@ -80,7 +80,7 @@ fn the_gateway_serves_a_realsense_sized_camera_over_shared_memory() {
         std::thread::spawn(move || {
             let settings =
                 GatewaySettings { alignment: 5_000_000, max_frames: None, max_duration: Some(Duration::from_secs(30)) };
-            run(&robot.cameras, &keys, &gateway_session, &settings, &stop, &mut |_| {}).unwrap()
+            serve(&robot.cameras, &keys, &gateway_session, &settings, &stop, &mut |_| {}).unwrap()
         })
     };
 

@@ -1,5 +1,5 @@
 #![allow(clippy::unwrap_used)]
-//! Observation assembly: newest inputs, FK poses, history, alignment and staleness.
+//! RobotObservation assembly: newest inputs, FK poses, history, alignment and staleness.
 
 mod support;
 
@@ -7,18 +7,17 @@ use flowactor_bridge::clock::MS;
 use flowactor_bridge::codecs::{Header, JointState, Time};
 use flowactor_bridge::kinematics::{ArmKinematics, Joints, START_ARM_POSE};
 use flowactor_bridge::observation::{
-    ArmSample, Frame, NotReady, ObservationAssembler, ObservationError, ObservationSettings,
+    ArmSample, DepthPixels, NotReady, ObservationAssembler, ObservationError, ObservationSettings, ReceivedFrame,
     arm_sample_from_joint_state,
 };
-use flowactor_runtime::config::robot::DepthEncoding;
 
 fn settings() -> ObservationSettings {
     let robot = support::sim_robot();
     ObservationSettings::from_robot(&robot, 30 * MS, 3)
 }
 
-fn frame(t: u64) -> Frame {
-    Frame {
+fn frame(t: u64) -> ReceivedFrame {
+    ReceivedFrame {
         camera: 0,
         sequence: 1,
         stamp: t,
@@ -26,8 +25,7 @@ fn frame(t: u64) -> Frame {
         width: 2,
         height: 1,
         rgb: vec![0; 6],
-        depth: vec![0; 8],
-        depth_encoding: DepthEncoding::F32Metres,
+        depth: DepthPixels::F32Metres(vec![0.0; 2]),
         // Not the robot file's size: the frame carries its camera info.
         intrinsics: Some(K),
     }
@@ -57,7 +55,7 @@ fn refuses_until_every_input_is_there_and_names_it() {
     let k = ArmKinematics::new(&robot.arms[1], &robot.safety).unwrap();
     assert!((obs.hands[1].pose - k.forward(&Joints::from(START_ARM_POSE))).abs().max() < 1e-12);
     drop(obs);
-    assert!(matches!(a.push_frame(Frame { camera: 5, ..frame(0) }), Err(ObservationError::NoSuchCamera(5))));
+    assert!(matches!(a.push_frame(ReceivedFrame { camera: 5, ..frame(0) }), Err(ObservationError::NoSuchCamera(5))));
 }
 
 #[test]
@@ -67,7 +65,7 @@ fn a_frame_of_another_size_waits_for_its_camera_info() {
     let mut a = ObservationAssembler::new(&robot, settings()).unwrap();
     a.push_arm(0, arm(1000 * MS, 0.0)).unwrap();
     a.push_arm(1, arm(1000 * MS, 0.0)).unwrap();
-    a.push_frame(Frame { intrinsics: None, ..frame(1000 * MS) }).unwrap();
+    a.push_frame(ReceivedFrame { intrinsics: None, ..frame(1000 * MS) }).unwrap();
     let err = a.assemble(1002 * MS).unwrap_err();
     assert_eq!(
         err,
@@ -75,11 +73,11 @@ fn a_frame_of_another_size_waits_for_its_camera_info() {
     );
     assert!(err.to_string().contains("2x1 frames and no camera info"), "{err}");
     // The robot file's own size needs none; another size with its info is ready.
-    let own = Frame {
+    let own = ReceivedFrame {
         width: w,
         height: h,
         rgb: vec![0; (w * h * 3) as usize],
-        depth: vec![0; (w * h * 4) as usize],
+        depth: DepthPixels::F32Metres(vec![0.0; (w * h) as usize]),
         intrinsics: None,
         ..frame(1000 * MS)
     };

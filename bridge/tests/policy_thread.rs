@@ -17,8 +17,9 @@ use flowactor_bridge::control::{
 };
 use flowactor_bridge::handoff::{Latest, Mailbox};
 use flowactor_bridge::kinematics::{Joints, START_ARM_POSE};
-use flowactor_bridge::observation::{ArmSample, Frame, Observation, ObservationAssembler, ObservationSettings};
-use flowactor_runtime::config::robot::DepthEncoding;
+use flowactor_bridge::observation::{
+    ArmSample, DepthPixels, ObservationAssembler, ObservationSettings, ReceivedFrame, RobotObservation,
+};
 
 /// Holds the current poses for 30 steps, after `delay`; panics on step `panic_at` if set.
 struct SlowPolicy {
@@ -28,7 +29,7 @@ struct SlowPolicy {
 }
 
 impl ChunkSource for SlowPolicy {
-    fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
+    fn step(&mut self, obs: &RobotObservation<'_>) -> Result<TimedChunk, PolicyError> {
         self.steps += 1;
         if Some(self.steps) == self.panic_at {
             panic!("test double: policy crashed");
@@ -88,7 +89,7 @@ fn run(policy: SlowPolicy, seconds: f64) -> Outcome {
             }
             if let Some((s, t)) = cam.read_if_newer(seen[2], |v| *v) {
                 seen[2] = s;
-                let f = Frame {
+                let f = ReceivedFrame {
                     camera: 0,
                     sequence: s,
                     stamp: t,
@@ -96,8 +97,7 @@ fn run(policy: SlowPolicy, seconds: f64) -> Outcome {
                     width: 1,
                     height: 1,
                     rgb: vec![0; 3],
-                    depth: vec![0; 4],
-                    depth_encoding: DepthEncoding::F32Metres,
+                    depth: DepthPixels::F32Metres(vec![0.0; 1]),
                     // A 1x1 frame is not the robot file's size: it carries a camera info.
                     intrinsics: Some([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]),
                 };

@@ -122,11 +122,11 @@ fn images_that_cannot_make_a_frame_are_refused_by_name() {
         ..Image::default()
     };
     let f = frame_from_images(0, cam, &color, &depth, 99).unwrap();
-    assert_eq!((f.width, f.received, f.rgb.len(), f.depth.len()), (256, 99, 196_608, 262_144));
+    assert_eq!((f.width, f.received, f.rgb.len(), f.depth.byte_len()), (256, 99, 196_608, 262_144));
     // Millimetre depth is taken whatever the robot file says: the frame carries its encoding.
     let mm = Image { encoding: "16UC1".into(), step: 512, data: vec![0; 256 * 512], ..depth.clone() };
     let f = frame_from_images(0, cam, &color, &mm, 0).unwrap();
-    assert_eq!(f.depth_encoding, flowactor_runtime::config::robot::DepthEncoding::U16Millimetres);
+    assert_eq!(f.depth.encoding(), flowactor_runtime::config::robot::DepthEncoding::U16Millimetres);
     let e =
         frame_from_images(0, cam, &color, &Image { encoding: "8UC1".into(), ..mm.clone() }, 0).unwrap_err().to_string();
     assert!(e.contains("depth") && e.contains("8UC1") && e.contains("16UC1"), "{e}");
@@ -166,8 +166,8 @@ fn driver_images_of_any_size_encoding_and_row_padding_become_packed_rgb8_frames(
     assert_eq!((f.width, f.height), (3, 2));
     let want: Vec<u8> = (0..6u8).flat_map(|i| [10 * i, 10 * i + 1, 10 * i + 2]).collect();
     assert_eq!(f.rgb, want, "bgra8 with padding to packed rgb8");
-    let d: Vec<u16> = f.depth.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect();
-    assert_eq!(d, [1000, 1010, 1020, 1030, 1040, 1050]);
+    let flowactor_bridge::observation::DepthPixels::U16Millimetres(d) = &f.depth else { panic!("millimetre depth") };
+    assert_eq!(*d, [1000, 1010, 1020, 1030, 1040, 1050]);
     // The same pixels as bgr8 and rgb8 give the same frame.
     let bgr: Vec<u8> = want.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
     let as_bgr = Image { encoding: "bgr8".into(), step: 9, data: bgr, ..color.clone() };

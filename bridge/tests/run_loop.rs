@@ -18,12 +18,12 @@ use flowactor_bridge::codecs::{
     BoolMsg, Header, Image, JointGroupCommand, JointState, RosMessage, StringMsg, Time, TypeHashMode,
 };
 use flowactor_bridge::control::{ChunkSource, ExecutionChoices, HandAction, PolicyError, TimedChunk};
-use flowactor_bridge::gateway::{self, GatewaySettings};
+use flowactor_bridge::jobs::run::{RunSettings, run};
 use flowactor_bridge::kinematics::{ArmKinematics, START_ARM_POSE};
-use flowactor_bridge::observation::Observation;
-use flowactor_bridge::run::{RunSettings, run};
+use flowactor_bridge::observation::RobotObservation;
 use flowactor_bridge::safety::MAX_DT;
 use flowactor_bridge::transport::frames::{FrameData, FramePublisher};
+use flowactor_bridge::transport::gateway::{self, GatewaySettings};
 use flowactor_bridge::transport::robot_io::{ENABLE_TOPIC, STATUS_TOPIC};
 use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher, open_session};
 use flowactor_runtime::config::robot::{DepthEncoding, ZenohConfig, ZenohMode};
@@ -36,7 +36,7 @@ type Command = (usize, Vec<f32>);
 struct Lift;
 
 impl ChunkSource for Lift {
-    fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
+    fn step(&mut self, obs: &RobotObservation<'_>) -> Result<TimedChunk, PolicyError> {
         let mut actions = heapless::Vec::new();
         for i in 0..20 {
             let mut step =
@@ -79,7 +79,7 @@ enum Frames {
     Zenoh,
     /// iceoryx2 (`flowactor_bridge::transport::frames`), written by the driver.
     Iceoryx2,
-    /// iceoryx2, written by `flowactor_bridge::gateway` from the driver's Zenoh images.
+    /// iceoryx2, written by `flowactor_bridge::transport::gateway` from the driver's Zenoh images.
     Gateway,
 }
 
@@ -128,7 +128,7 @@ fn scenario(source: Frames) {
             let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
             let settings =
                 GatewaySettings { alignment: 5 * MS, max_frames: None, max_duration: Some(Duration::from_secs(30)) };
-            gateway::run(&robot.cameras, &keys, &session, &settings, &stop, &mut |_| {}).unwrap()
+            gateway::serve(&robot.cameras, &keys, &session, &settings, &stop, &mut |_| {}).unwrap()
         })
     });
     let keys = Keys::new(&robot.transport, TypeHashMode::Humble);

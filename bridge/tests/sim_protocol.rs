@@ -69,7 +69,7 @@ fn the_bridge_reads_and_drives_the_simulator() {
     let (color, depth) = pair.unwrap();
     let info = io.cameras[0].info.latest().try_read(0, |r| r.clone()).unwrap().1;
     let frame = frame_from_images(0, &robot.cameras[0], &color.message, &depth.message, depth.received).unwrap();
-    assert_eq!((frame.width, frame.height, frame.rgb.len(), frame.depth.len()), (256, 256, 196_608, 262_144));
+    assert_eq!((frame.width, frame.height, frame.rgb.len(), frame.depth.byte_len()), (256, 256, 196_608, 262_144));
     let k = robot.cameras[0].intrinsics;
     assert!((info.message.k[0] - k.fx).abs() < 1e-6 && (info.message.k[4] - k.fy).abs() < 1e-6, "{:?}", info.message.k);
     assert_eq!((info.message.k[2], info.message.k[5]), (k.cx, k.cy));

@@ -3,7 +3,7 @@
 
 #![allow(clippy::unwrap_used)] // tests unwrap: a failure is the report
 
-use flowactor_runtime::episode::{EpisodeError, EpisodeLayout, EpisodeStore, EpisodeWriter, Frame};
+use flowactor_runtime::episode::{EpisodeError, EpisodeFrame, EpisodeLayout, EpisodeStore, EpisodeWriter};
 use half::f16;
 
 const H: usize = 8;
@@ -46,7 +46,7 @@ fn frame(t: usize) -> Owned {
 
 fn push(w: &mut EpisodeWriter, t: usize) {
     let f = frame(t);
-    w.push(&Frame {
+    w.push(&EpisodeFrame {
         rgb: &f.rgb,
         depth: &f.depth,
         intrinsics: &f.intrinsics,
@@ -133,7 +133,7 @@ fn misuse_and_bad_stores_are_errors_naming_the_problem() {
     w.begin_episode("x").unwrap();
     let f = frame(0);
     let e = w
-        .push(&Frame {
+        .push(&EpisodeFrame {
             rgb: &f.rgb[1..],
             depth: &f.depth,
             intrinsics: &f.intrinsics,

@@ -8,7 +8,7 @@ use flowactor_bridge::kinematics::START_ARM_POSE;
 use flowactor_bridge::transport::zenoh_io::open_session;
 use flowactor_runtime::config::RobotConfig;
 use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
-use flowactor_runtime::episode::{EpisodeWriter, Frame};
+use flowactor_runtime::episode::{EpisodeFrame, EpisodeWriter};
 use half::f16;
 
 pub fn root() -> PathBuf {
@@ -45,7 +45,7 @@ pub fn session(listen: Option<u16>, connect: Option<u16>) -> zenoh::Session {
 
 /// A short episode for the sim robot: colour and depth patterns of `t`, joints moving.
 pub fn write_episode(path: &Path, robot: &RobotConfig, frames: usize, fps: f64) {
-    let layout = flowactor_bridge::record::layout(robot, fps).unwrap();
+    let layout = flowactor_bridge::store_layout::layout(robot, fps).unwrap();
     let (h, w) = (layout.image_size[0], layout.image_size[1]);
     let mut writer = EpisodeWriter::create(path, layout).unwrap();
     writer.begin_episode("replay me").unwrap();
@@ -64,7 +64,7 @@ pub fn write_episode(path: &Path, robot: &RobotConfig, frames: usize, fps: f64) 
             joints.push(0.2 + a as f32 * 0.1);
             ee.extend([0.0, 0.5, 0.3, 0.0, 0.0, 0.0, 1.0, 0.25 + 0.01 * t as f32]);
         }
-        let frame = Frame {
+        let frame = EpisodeFrame {
             rgb: &rgb,
             depth: &depth,
             intrinsics: &intrinsics,

@@ -83,7 +83,7 @@ impl HandAction {
 /// `ActionChunk`) with the time of the observation it answers and the time between its steps.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TimedChunk {
-    /// The observation's time (bridge time, [`crate::observation::Observation::time`]).
+    /// The observation's time (bridge time, [`crate::observation::RobotObservation::time`]).
     pub observation_time: Nanos,
     /// Time between steps.
     pub step: Nanos,

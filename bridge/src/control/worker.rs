@@ -15,7 +15,7 @@ use std::time::Duration;
 use super::chunk::TimedChunk;
 use crate::clock::{Clock, Nanos};
 use crate::handoff::Mailbox;
-use crate::observation::{Observation, ObservationAssembler};
+use crate::observation::{ObservationAssembler, RobotObservation};
 
 /// A policy failed to produce a chunk. The message is held inline, cut at
 /// [`POLICY_ERROR_BYTES`] bytes on a character boundary, so a failing step allocates nothing.
@@ -57,7 +57,7 @@ impl PolicyError {
 /// What the bridge needs from a policy (the runtime's artifact implements it; tests use doubles).
 pub trait ChunkSource: Send {
     /// One inference on `observation`. The chunk's `observation_time` must be `observation.time`.
-    fn step(&mut self, observation: &Observation<'_>) -> Result<TimedChunk, PolicyError>;
+    fn step(&mut self, observation: &RobotObservation<'_>) -> Result<TimedChunk, PolicyError>;
 }
 
 /// Moves new inputs (from the transports) into the assembler; called before each attempt.

@@ -39,7 +39,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
 use crate::clock::Nanos;
-use crate::observation::Frame;
+use crate::observation::{DepthPixels, ReceivedFrame};
 
 /// The widest or tallest frame a header may claim (8K); anything larger is refused unread.
 pub const FRAME_MAX_SIDE: u32 = 8192;
@@ -223,19 +223,16 @@ pub struct FrameData<'a> {
     pub intrinsics: Option<[[f64; 3]; 3]>,
 }
 
-impl<'a> FrameData<'a> {
-    /// The pixels of a frame the observation assembler keeps (what the gateway forwards).
-    pub fn of_frame(frame: &'a Frame, capture_time_ns: u64) -> Self {
-        Self {
-            width: frame.width,
-            height: frame.height,
-            rgb: &frame.rgb,
-            depth: &frame.depth,
-            depth_encoding: frame.depth_encoding,
-            capture_time_ns,
-            intrinsics: frame.intrinsics,
-        }
-    }
+/// What [`FramePublisher::send`] checks and writes, whatever holds the depth.
+struct Sending<'a> {
+    width: u32,
+    height: u32,
+    rgb: &'a [u8],
+    depth_encoding: DepthEncoding,
+    /// Bytes of depth `write_depth` writes.
+    depth_len: usize,
+    capture_time_ns: u64,
+    intrinsics: Option<[[f64; 3]; 3]>,
 }
 
 fn encoding_code(e: DepthEncoding) -> (u32, usize) {
@@ -287,6 +284,42 @@ impl FramePublisher {
     /// Copies `data` into shared memory once, sends it and wakes the readers; returns the
     /// sequence number used.
     pub fn publish(&mut self, data: &FrameData<'_>) -> Result<u64, FrameError> {
+        let sent = Sending {
+            width: data.width,
+            height: data.height,
+            rgb: data.rgb,
+            depth_encoding: data.depth_encoding,
+            depth_len: data.depth.len(),
+            capture_time_ns: data.capture_time_ns,
+            intrinsics: data.intrinsics,
+        };
+        self.send(&sent, |out| {
+            out.write_copy_of_slice(data.depth);
+        })
+    }
+
+    /// Publishes a frame the bridge holds (what the gateway forwards), its depth written once,
+    /// as little-endian bytes, straight into shared memory.
+    pub fn publish_frame(&mut self, frame: &ReceivedFrame, capture_time_ns: u64) -> Result<u64, FrameError> {
+        let sent = Sending {
+            width: frame.width,
+            height: frame.height,
+            rgb: &frame.rgb,
+            depth_encoding: frame.depth.encoding(),
+            depth_len: frame.depth.byte_len(),
+            capture_time_ns,
+            intrinsics: frame.intrinsics,
+        };
+        self.send(&sent, |out| frame.depth.write_le(out))
+    }
+
+    /// Checks `data` against this publisher, loans a sample, writes the header, the rgb and (with
+    /// `write_depth`, into exactly `depth_len` bytes) the depth, sends it and wakes the readers.
+    fn send(
+        &mut self,
+        data: &Sending<'_>,
+        write_depth: impl FnOnce(&mut [MaybeUninit<u8>]),
+    ) -> Result<u64, FrameError> {
         let bad = |reason: String| FrameError::BadFrame { camera: self.camera.clone(), reason };
         let (w, h) = (data.width as usize, data.height as usize);
         let (code, depth_bytes) = encoding_code(data.depth_encoding);
@@ -307,13 +340,13 @@ impl FramePublisher {
                 v
             }
         };
-        if data.rgb.len() != w * h * 3 || data.depth.len() != w * h * depth_bytes {
+        if data.rgb.len() != w * h * 3 || data.depth_len != w * h * depth_bytes {
             return Err(bad(format!(
                 "{w}x{h} needs {} rgb and {} depth bytes, got {} and {}",
                 w * h * 3,
                 w * h * depth_bytes,
                 data.rgb.len(),
-                data.depth.len()
+                data.depth_len
             )));
         }
         self.sequence += 1;
@@ -328,15 +361,17 @@ impl FramePublisher {
             height: data.height,
             intrinsics,
         };
-        let len = data.rgb.len() + data.depth.len();
+        let len = data.rgb.len() + data.depth_len;
         let mut sample =
             self.publisher.loan_slice_uninit(len).map_err(|e| ipc(&self.camera, "loan")(format!("{e:?}")))?;
         *sample.user_header_mut() = header;
         let payload: &mut [MaybeUninit<u8>] = sample.payload_mut();
         let (rgb, depth) = payload.split_at_mut(data.rgb.len());
         rgb.write_copy_of_slice(data.rgb);
-        depth.write_copy_of_slice(data.depth);
-        // SAFETY: the payload is exactly `len` bytes and both halves were written just above.
+        write_depth(depth);
+        // SAFETY: the payload is exactly `len` bytes; the rgb half was written just above and
+        // `write_depth` writes the whole depth half (`depth_len` bytes, checked against the
+        // frame's pixels above).
         let sample = unsafe { sample.assume_init() };
         sample.send().map_err(|e| ipc(&self.camera, "send")(format!("{e:?}")))?;
         self.notifier.notify().map_err(|e| ipc(&self.camera, "notify")(format!("{e:?}")))?;
@@ -470,11 +505,11 @@ fn check_header(camera: &str, h: &FrameHeader, payload: usize) -> Result<usize, 
 impl FrameView<'_> {
     /// The frame as the observation assembler keeps it (copies the pixels into `reuse`'s
     /// buffers when given).
-    pub fn to_frame(&self, received: Nanos, reuse: Option<Frame>) -> Frame {
+    pub fn to_frame(&self, received: Nanos, reuse: Option<ReceivedFrame>) -> ReceivedFrame {
         let h = &self.header;
         let encoding =
             if h.depth_encoding == DEPTH_F32_M { DepthEncoding::F32Metres } else { DepthEncoding::U16Millimetres };
-        let mut f = reuse.unwrap_or_else(|| Frame {
+        let mut f = reuse.unwrap_or_else(|| ReceivedFrame {
             camera: 0,
             sequence: 0,
             stamp: 0,
@@ -482,8 +517,7 @@ impl FrameView<'_> {
             width: 0,
             height: 0,
             rgb: Vec::new(),
-            depth: Vec::new(),
-            depth_encoding: encoding,
+            depth: DepthPixels::default(),
             intrinsics: None,
         });
         f.camera = u16::try_from(h.camera_id).unwrap_or(u16::MAX);
@@ -492,13 +526,11 @@ impl FrameView<'_> {
         f.received = received;
         f.width = h.width;
         f.height = h.height;
-        f.depth_encoding = encoding;
         let [fx, fy, cx, cy] = h.intrinsics;
         f.intrinsics = (fx > 0.0).then_some([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]);
         f.rgb.clear();
         f.rgb.extend_from_slice(self.rgb);
-        f.depth.clear();
-        f.depth.extend_from_slice(self.depth);
+        f.depth.set_from_le_rows(encoding, std::iter::once(self.depth));
         f
     }
 }

@@ -5,7 +5,7 @@
 //! congestion control, so `flowactor run` publishes them from a
 //! [`CommandLink`](super::command_link::CommandLink)'s thread), our status line and reading the operator enable input
 //! ([`STATUS_TOPIC`], [`ENABLE_TOPIC`], see docs/PROTOCOL.md). Also the conversions between
-//! these messages and the bridge's types: ROS images to a [`Frame`], an [`ArmCommand`] to the two
+//! these messages and the bridge's types: ROS images to a [`ReceivedFrame`], an [`ArmCommand`] to the two
 //! Interbotix commands.
 //!
 //! What it must never do: publish a command that is not an [`ArmCommand`] from the controller
@@ -23,7 +23,7 @@ use crate::clock::{Clock, Nanos};
 use crate::codecs::{BoolMsg, CameraInfo, Image, JointGroupCommand, JointSingleCommand, JointState, StringMsg};
 use crate::control::{ArmCommand, Enable, Status, status_text};
 use crate::handoff::Latest;
-use crate::observation::Frame;
+use crate::observation::{DepthPixels, ReceivedFrame};
 
 /// Our status/heartbeat topic: one `std_msgs/String` line per control tick.
 pub const STATUS_TOPIC: &str = "/flowactor/status";
@@ -289,7 +289,7 @@ pub(crate) fn pair_newest(
     alignment: Nanos,
     index: u16,
     cfg: &CameraConfig,
-) -> Option<(u64, Option<Result<Frame, ImageError>>)> {
+) -> Option<(u64, Option<Result<ReceivedFrame, ImageError>>)> {
     color.read_if_newer(seen_color, |c| {
         let color_stamp = stamp_ns(&c.message.header);
         let pairing = *timing;
@@ -326,19 +326,19 @@ fn depth_layout(encoding: &str) -> Option<(DepthEncoding, usize)> {
     }
 }
 
-/// Pairs a colour and a depth image of camera `index` into a [`Frame`] as real drivers publish
+/// Pairs a colour and a depth image of camera `index` into a [`ReceivedFrame`] as real drivers publish
 /// them: colour in rgb8, bgr8, rgba8 or bgra8; depth in `16UC1`/`mono16` millimetres or `32FC1`
 /// metres, aligned to the colour image (the same size); little endian; rows may be padded
 /// (`step` past the row). Any size: the policy and the recorder take frames to their own size
 /// with [`flowactor_runtime::geometry::Resample`]. The pixels are copied once, into the frame's
-/// packed rgb8 and depth rows. The stamp is the colour image's, `received` the later arrival.
+/// packed rgb8 and its depth pixels (decoded from the message's little-endian bytes). The stamp is the colour image's, `received` the later arrival.
 pub fn frame_from_images(
     index: u16,
     cfg: &CameraConfig,
     color: &Image,
     depth: &Image,
     received: Nanos,
-) -> Result<Frame, ImageError> {
+) -> Result<ReceivedFrame, ImageError> {
     let bad = |what, reason: String| ImageError { camera: cfg.name.clone(), what, reason };
     let (bpp, red, blue) = colour_layout(&color.encoding)
         .ok_or_else(|| bad("colour", format!("encoding `{}`, expected rgb8, bgr8, rgba8 or bgra8", color.encoding)))?;
@@ -390,11 +390,9 @@ pub fn frame_from_images(
             }
         }
     }
-    let mut packed = Vec::with_capacity(dbpp * wu * hu);
-    for row in depth.data.chunks(dstep).take(hu) {
-        packed.extend_from_slice(&row[..wu * dbpp]);
-    }
-    Ok(Frame {
+    let mut depth_pixels = DepthPixels::default();
+    depth_pixels.set_from_le_rows(encoding, depth.data.chunks(dstep).take(hu).map(|row| &row[..wu * dbpp]));
+    Ok(ReceivedFrame {
         camera: index,
         sequence: 0,
         stamp: stamp_ns(&color.header),
@@ -402,10 +400,26 @@ pub fn frame_from_images(
         width: w,
         height: h,
         rgb,
-        depth: packed,
-        depth_encoding: encoding,
+        depth: depth_pixels,
         intrinsics: None,
     })
+}
+
+/// The camera matrix of `info` if it describes a `width x height` image and is a pinhole matrix
+/// with positive, finite focal lengths (a driver's info for another stream size, or an
+/// uncalibrated all-zero one, is not used).
+pub(crate) fn camera_matrix(info: &CameraInfo, width: u32, height: u32) -> Option<[[f64; 3]; 3]> {
+    let k = info.k;
+    let pinhole = k.iter().all(|v| v.is_finite())
+        && k[0] > 0.0
+        && k[4] > 0.0
+        && k[1] == 0.0
+        && k[3] == 0.0
+        && k[6] == 0.0
+        && k[7] == 0.0
+        && k[8] == 1.0;
+    ((info.width, info.height) == (width, height) && pinhole)
+        .then(|| [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]])
 }
 
 #[cfg(test)]
@@ -457,7 +471,10 @@ mod tests {
         let (seq, frame) = pair_newest(color, depth, *seen, timing, 60 * MS, 0, cfg)?;
         let frame = frame?.unwrap();
         *seen = seq;
-        Some(f32::from_le_bytes(frame.depth[..4].try_into().unwrap()))
+        match &frame.depth {
+            DepthPixels::F32Metres(v) => v.first().copied(),
+            DepthPixels::U16Millimetres(_) => None,
+        }
     }
 
     #[test]
@@ -510,5 +527,28 @@ mod tests {
         // Beyond the alignment tolerance nothing pairs, whatever the period.
         let wide = DepthTiming { newest: None, period: Some(1_000 * MS) };
         assert!(!wide.same_capture(0, 61 * MS, 60 * MS) && wide.same_capture(0, 60 * MS, 60 * MS));
+    }
+
+    fn info(width: u32, height: u32, k: [f64; 9]) -> CameraInfo {
+        CameraInfo { width, height, k, ..CameraInfo::default() }
+    }
+
+    #[test]
+    fn a_camera_info_gives_its_matrix_only_for_its_own_size_and_only_if_it_is_a_pinhole() {
+        let k = [615.0, 0.0, 320.5, 0.0, 614.0, 240.5, 0.0, 0.0, 1.0];
+        assert_eq!(
+            camera_matrix(&info(640, 480, k), 640, 480),
+            Some([[615.0, 0.0, 320.5], [0.0, 614.0, 240.5], [0.0, 0.0, 1.0]])
+        );
+        // The info of another stream size (a driver's colour info beside a resized image).
+        assert_eq!(camera_matrix(&info(1280, 720, k), 640, 480), None);
+        // An uncalibrated driver publishes zeros; a skewed or NaN matrix is not a pinhole one.
+        assert_eq!(camera_matrix(&info(640, 480, [0.0; 9]), 640, 480), None);
+        let mut skew = k;
+        skew[1] = 0.5;
+        assert_eq!(camera_matrix(&info(640, 480, skew), 640, 480), None);
+        let mut nan = k;
+        nan[2] = f64::NAN;
+        assert_eq!(camera_matrix(&info(640, 480, nan), 640, 480), None);
     }
 }

@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use flowactor_runtime::episode::{EpisodeLayout, EpisodeWriter, Frame};
+use flowactor_runtime::episode::{EpisodeFrame, EpisodeLayout, EpisodeWriter};
 use half::f16;
 
 pub const H: usize = 64;
@@ -189,7 +189,7 @@ pub fn write_episodes_with(path: &Path, episodes: usize, scale: usize, command_o
                 }
             }
             let joints: Vec<f32> = (0..14).map(|j| (j as f32 * 0.1) + t as f32 * 0.05).collect();
-            w.push(&Frame {
+            w.push(&EpisodeFrame {
                 rgb: &rgb,
                 depth: &depth,
                 intrinsics: &intrinsics,

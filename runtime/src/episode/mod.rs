@@ -52,7 +52,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 pub use reader::EpisodeStore;
-pub use writer::{EpisodeWriter, Frame};
+pub use writer::{EpisodeFrame, EpisodeWriter};
 
 /// Version written to the root attributes; readers refuse others.
 pub const FORMAT_VERSION: u64 = 1;

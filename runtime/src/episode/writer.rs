@@ -13,7 +13,7 @@ use super::{EpisodeError, EpisodeLayout, FORMAT_VERSION};
 
 /// One recorded timestep, borrowed from the recorder's buffers.
 #[derive(Debug, Clone, Copy)]
-pub struct Frame<'a> {
+pub struct EpisodeFrame<'a> {
     /// (ncam, 3, H, W) uint8.
     pub rgb: &'a [u8],
     /// (ncam, H, W) metres.
@@ -131,7 +131,7 @@ impl EpisodeWriter {
     }
 
     /// Appends one frame to the open episode: one chunk per array, then that array's new length.
-    pub fn push(&mut self, frame: &Frame<'_>) -> Result<(), EpisodeError> {
+    pub fn push(&mut self, frame: &EpisodeFrame<'_>) -> Result<(), EpisodeError> {
         if self.open.is_none() {
             return Err(EpisodeError::State { what: "push", reason: "no episode is open (call begin_episode)".into() });
         }

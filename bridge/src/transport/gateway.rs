@@ -1,7 +1,8 @@
 //! The frames gateway: the drivers' Zenoh camera images, taken once on the robot computer and
 //! served over iceoryx2 shared memory to every local reader.
 //!
-//! What it is for: `flowactor frames-gateway`. Real drivers (realsense2_camera, zed-ros2-wrapper
+//! What it is for: `flowactor frames-gateway` ([`crate::jobs::gateway`]) and the transport
+//! benchmark's gateway path. Real drivers (realsense2_camera, zed-ros2-wrapper
 //! under rmw_zenoh) publish colour and aligned depth images on Zenoh. With
 //! `transport.shared_memory_frames = true` in the robot file, `run` and `record` read their frames
 //! from iceoryx2 instead, and this gateway is what writes them there: it subscribes to each
@@ -23,8 +24,8 @@ use flowactor_runtime::config::robot::CameraConfig;
 
 use crate::clock::{Clock, MonotonicClock, Nanos};
 use crate::codecs::{CameraInfo, Image};
-use crate::transport::frames::{FrameData, FrameError, FramePublisher};
-use crate::transport::robot_io::{DepthTiming, pair_newest};
+use crate::transport::frames::{FrameError, FramePublisher};
+use crate::transport::robot_io::{DepthTiming, camera_matrix, pair_newest};
 use crate::transport::zenoh_io::{Keys, LatestSubscriber, ZenohError};
 
 /// How the gateway runs.
@@ -86,7 +87,7 @@ struct Camera {
 /// `stop` is set or a limit is reached, with the drivers' topics under `keys` (the robot file's
 /// key style and the drivers' type-hash mode); `progress` is called about ten times a second and
 /// once at the end.
-pub fn run(
+pub fn serve(
     cameras: &[CameraConfig],
     keys: &Keys,
     session: &zenoh::Session,
@@ -158,9 +159,9 @@ pub fn run(
                     frame.intrinsics = cam
                         .info
                         .latest()
-                        .read_if_newer(0, |r| crate::run::camera_matrix(&r.message, frame.width, frame.height))
+                        .read_if_newer(0, |r| camera_matrix(&r.message, frame.width, frame.height))
                         .and_then(|(_, k)| k);
-                    cam.publisher.publish(&FrameData::of_frame(&frame, frame.stamp))?;
+                    cam.publisher.publish_frame(&frame, frame.stamp)?;
                     p.published[i] += 1;
                 }
             }

@@ -38,7 +38,7 @@ use super::oracle::{Oracle, OracleKind, Targets, record_expert};
 use super::shadow::ShadowStats;
 use super::strip::Strip;
 use super::{EPISODE_TICKS, SimLink, instruction, quantile, wilson_interval};
-use crate::policy::{AdapterOptions, ArtifactPolicy};
+use flowactor_bridge::control::{AdapterOptions, ArtifactPolicy};
 
 /// An oracle instead of a model artifact.
 #[derive(Debug, Clone, Copy)]

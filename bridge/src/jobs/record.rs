@@ -32,22 +32,19 @@ use std::sync::mpsc::{Receiver, TrySendError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use flowactor_runtime::config::robot::{DepthEncoding, RobotConfig};
-use flowactor_runtime::episode::{EpisodeError, EpisodeLayout, EpisodeWriter, Frame as EpisodeFrame};
-use flowactor_runtime::geometry::matrix_to_quat_xyzw;
+use flowactor_runtime::config::robot::RobotConfig;
+use flowactor_runtime::episode::{EpisodeError, EpisodeFrame, EpisodeWriter};
 use half::f16;
-use nalgebra::{Matrix3, Matrix4};
+use nalgebra::Matrix4;
 
 use crate::clock::{Clock, MonotonicClock, Nanos, ms_to_nanos};
 use crate::codecs::{CameraInfo, Image, JointState, TypeHashMode};
-use crate::kinematics::{ArmKinematics, JOINT_COUNT, KinematicsError};
-use crate::observation::{ArmSample, Frame, arm_sample_from_joint_state};
+use crate::kinematics::{ArmKinematics, KinematicsError};
+use crate::observation::{ArmSample, ReceivedFrame, arm_sample_from_joint_state};
+use crate::store_layout::{JOINTS_PER_ARM, LayoutError, ee_row, hwc_to_chw, layout};
 use crate::transport::frames::{FrameError, FrameSubscriber};
 use crate::transport::robot_io::{ImageError, frame_from_images, stamp_ns};
 use crate::transport::zenoh_io::{Keys, LatestSubscriber, ZenohError};
-
-/// Joint values stored per arm: the six arm joints and the gripper motor angle.
-pub const JOINTS_PER_ARM: usize = JOINT_COUNT + 1;
 
 /// What to record and for how long.
 #[derive(Debug, Clone, PartialEq)]
@@ -108,6 +105,8 @@ pub enum RecordError {
     Kinematics(#[from] KinematicsError),
     #[error("robot file: {field}: {reason}")]
     Robot { field: String, reason: String },
+    #[error(transparent)]
+    Layout(#[from] LayoutError),
     #[error("record settings: `{field}`: {reason}")]
     Settings { field: &'static str, reason: String },
     #[error("the writer thread could not be started: {0}")]
@@ -118,41 +117,11 @@ pub enum RecordError {
 
 /// One timestep as the sampler took it; the writer converts it.
 struct Timestep {
-    frames: Vec<Frame>,
+    frames: Vec<ReceivedFrame>,
     intrinsics: Vec<f32>,
     extrinsics: Vec<f32>,
     joints: Vec<f32>,
     ee_pose: Vec<f32>,
-}
-
-/// The store layout for `robot` recorded at `fps`.
-pub fn layout(robot: &RobotConfig, fps: f64) -> Result<EpisodeLayout, RecordError> {
-    let first = robot.cameras.first().ok_or_else(|| RecordError::Robot {
-        field: "cameras".into(),
-        reason: "at least one camera is needed to record".into(),
-    })?;
-    for c in &robot.cameras {
-        if (c.width, c.height) != (first.width, first.height) {
-            return Err(RecordError::Robot {
-                field: format!("cameras.{}", c.name),
-                reason: format!(
-                    "{}x{} differs from `{}`'s {}x{}: the store holds one image size",
-                    c.width, c.height, first.name, first.width, first.height
-                ),
-            });
-        }
-    }
-    // The store holds one accepted depth range: the widest of the cameras'.
-    let near = robot.cameras.iter().map(|c| c.depth.near).fold(f64::INFINITY, f64::min);
-    let far = robot.cameras.iter().map(|c| c.depth.far).fold(0.0, f64::max);
-    Ok(EpisodeLayout {
-        cameras: robot.cameras.iter().map(|c| c.name.clone()).collect(),
-        image_size: [first.height as usize, first.width as usize],
-        nhand: robot.arms.len(),
-        joints_per_arm: JOINTS_PER_ARM,
-        fps,
-        depth_range: [near as f32, far as f32],
-    })
 }
 
 /// A received image and when it arrived.
@@ -184,7 +153,7 @@ struct CameraInput {
     info: LatestSubscriber<CameraInfo>,
     info_seen: u64,
     k: [f32; 9],
-    newest: Option<Frame>,
+    newest: Option<ReceivedFrame>,
     /// Arm index for a wrist camera.
     mount_arm: Option<usize>,
     camera_to_mount: Matrix4<f64>,
@@ -412,19 +381,6 @@ fn update_camera(i: usize, cam: &mut CameraInput, robot: &RobotConfig, now: Nano
     Ok(())
 }
 
-/// One arm's tool pose as stored: xyz, quaternion xyzw, openness.
-pub fn ee_row(pose: &Matrix4<f64>, openness: f64, out: &mut Vec<f32>) -> Result<(), RecordError> {
-    let r: Matrix3<f32> = pose.fixed_view::<3, 3>(0, 0).into_owned().cast::<f32>();
-    let q = matrix_to_quat_xyzw(&r).map_err(|e| RecordError::Robot {
-        field: "arms".into(),
-        reason: format!("forward kinematics gave a non-rotation: {e}"),
-    })?;
-    out.extend([pose[(0, 3)] as f32, pose[(1, 3)] as f32, pose[(2, 3)] as f32]);
-    out.extend(q);
-    out.push(openness as f32);
-    Ok(())
-}
-
 fn timestep(
     cameras: &[CameraInput],
     samples: &[Option<ArmSample>],
@@ -478,7 +434,7 @@ fn spawn_writer(
         for step in rx {
             for (c, f) in step.frames.iter().enumerate() {
                 hwc_to_chw(&f.rgb, &mut rgb[c * 3 * pixels..(c + 1) * 3 * pixels]);
-                depth_to_f16(&f.depth, f.depth_encoding, &mut depth[c * pixels..(c + 1) * pixels]);
+                f.depth.to_f16_metres(&mut depth[c * pixels..(c + 1) * pixels]);
             }
             let frame = EpisodeFrame {
                 rgb: &rgb,
@@ -500,30 +456,4 @@ fn spawn_writer(
         writer.end_episode().map_err(&err)?;
         Ok(true)
     })?)
-}
-
-/// rgb8 rows (H, W, 3) to planes (3, H, W); `out` has the plane size.
-pub fn hwc_to_chw(hwc: &[u8], out: &mut [u8]) {
-    let pixels = out.len() / 3;
-    for (p, px) in hwc.chunks_exact(3).take(pixels).enumerate() {
-        out[p] = px[0];
-        out[pixels + p] = px[1];
-        out[2 * pixels + p] = px[2];
-    }
-}
-
-/// Little-endian depth bytes in `encoding` to metres as f16.
-pub fn depth_to_f16(bytes: &[u8], encoding: DepthEncoding, out: &mut [f16]) {
-    match encoding {
-        DepthEncoding::U16Millimetres => {
-            for (o, b) in out.iter_mut().zip(bytes.chunks_exact(2)) {
-                *o = f16::from_f32(f32::from(u16::from_le_bytes([b[0], b[1]])) * 1e-3);
-            }
-        }
-        DepthEncoding::F32Metres => {
-            for (o, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
-                *o = f16::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
-            }
-        }
-    }
 }

@@ -8,10 +8,12 @@
 //! 3. If the official reference case is present (`shared/` beside the checkout, or
 //!    `$FLOWACTOR_SHARED`), check unprojection and lifting against it.
 //!
-//! 4. and 5. ([`crate::demo_loop`]): the committed policy on recorded frames through the bridge,
+//! 4. and 5. ([`policy_loop`]): the committed policy on recorded frames through the bridge,
 //!    and in closed loop in the simulated ALOHA when its Python environment exists.
 //!
 //! It prints what happened and fails if any check does.
+
+pub mod policy_loop;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -39,7 +41,7 @@ pub struct Report {
     /// Relative L2 errors against the reference case (unprojection, lifting), when present.
     pub reference: Option<(f64, f64)>,
     /// The committed policy on recorded frames and, with the simulator, in closed loop.
-    pub closed_loop: Option<crate::demo_loop::LoopReport>,
+    pub closed_loop: Option<policy_loop::LoopReport>,
 }
 
 /// Runs the demo from the repository root `root`, printing as it goes.
@@ -60,7 +62,7 @@ pub fn run(root: &Path) -> Result<Report> {
         files.extend(entries);
     }
     for f in &files {
-        let summary = crate::check_config(f)?;
+        let summary = flowactor_bridge::jobs::check::check_config(f)?;
         println!("   ok  {:<32} {summary}", f.strip_prefix(root).unwrap_or(f).display());
     }
     report.configs_checked = files.len();
@@ -153,7 +155,7 @@ pub fn run(root: &Path) -> Result<Report> {
         }
         None => println!("   reference case not found (set FLOWACTOR_SHARED to the shared/ folder): skipped"),
     }
-    report.closed_loop = Some(crate::demo_loop::run(root)?);
+    report.closed_loop = Some(policy_loop::run(root)?);
     println!("\nall checks passed");
     Ok(report)
 }

@@ -24,10 +24,10 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use flowactor_bridge::control::gripper_openness;
 use flowactor_bridge::kinematics::ArmKinematics;
-use flowactor_bridge::observation::{ArmSample, Frame};
-use flowactor_bridge::record::{self, JOINTS_PER_ARM, depth_to_f16, hwc_to_chw};
+use flowactor_bridge::observation::{ArmSample, ReceivedFrame};
+use flowactor_bridge::store_layout::{self, JOINTS_PER_ARM, hwc_to_chw};
 use flowactor_runtime::config::RobotConfig;
-use flowactor_runtime::episode::{EpisodeWriter, Frame as EpisodeFrame};
+use flowactor_runtime::episode::{EpisodeFrame, EpisodeWriter};
 use half::f16;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
@@ -89,7 +89,7 @@ pub fn record_demos(s: &DemoSettings) -> Result<Vec<TaskDemos>> {
         instruction(t)?;
     }
     let fps = 50.0 / f64::from(s.camera_every);
-    let layout = record::layout(&s.robot, fps)?;
+    let layout = store_layout::layout(&s.robot, fps)?;
     let mut writer = EpisodeWriter::create(&s.out, layout).with_context(|| format!("creating {}", s.out.display()))?;
     let calib = Calibration::of(&s.robot)?;
     let kin: Vec<ArmKinematics> =
@@ -191,7 +191,7 @@ impl Calibration {
 }
 
 fn row(
-    frames: &[Frame],
+    frames: &[ReceivedFrame],
     arms: &[ArmSample],
     kin: &[ArmKinematics],
     gripper_command: Vec<f32>,
@@ -203,14 +203,14 @@ fn row(
     let mut depth = vec![f16::ZERO; frames.len() * pixels];
     for (c, f) in frames.iter().enumerate() {
         hwc_to_chw(&f.rgb, &mut rgb[c * 3 * pixels..(c + 1) * 3 * pixels]);
-        depth_to_f16(&f.depth, f.depth_encoding, &mut depth[c * pixels..(c + 1) * pixels]);
+        f.depth.to_f16_metres(&mut depth[c * pixels..(c + 1) * pixels]);
     }
     let mut joints = Vec::with_capacity(arms.len() * JOINTS_PER_ARM);
     let mut ee_pose = Vec::with_capacity(arms.len() * 8);
     for (s, k) in arms.iter().zip(kin) {
         joints.extend(s.joints.iter().map(|&x| x as f32));
         joints.push(s.gripper_joint as f32);
-        record::ee_row(&k.forward(&s.joints), s.gripper_openness, &mut ee_pose)?;
+        store_layout::ee_row(&k.forward(&s.joints), s.gripper_openness, &mut ee_pose)?;
     }
     Ok(Row { rgb, depth, joints, ee_pose, gripper_command, ee_command })
 }
@@ -251,7 +251,7 @@ fn episode(
                 *o = gripper_openness(&link.robot().arms[c.arm].gripper, c.command.gripper) as f32;
                 let mut p = Vec::with_capacity(8);
                 let joints = expert.intended(c.arm).unwrap_or(c.command.joints);
-                record::ee_row(&k.forward(&joints), f64::from(*o), &mut p)?;
+                store_layout::ee_row(&k.forward(&joints), f64::from(*o), &mut p)?;
                 pose[c.arm * 8..c.arm * 8 + 8].copy_from_slice(&p);
             }
             rows.push(row(&link.frames()?, &link.arms()?, kin, openness, pose)?);

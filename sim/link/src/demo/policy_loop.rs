@@ -23,17 +23,17 @@ use anyhow::{Context, Result, anyhow, bail};
 use flowactor_bridge::clock::ms_to_nanos;
 use flowactor_bridge::codecs::{BoolMsg, TypeHashMode};
 use flowactor_bridge::control::ControlSettings;
-use flowactor_bridge::replay::ReplaySettings;
-use flowactor_bridge::run::{RunReport, RunSettings};
+use flowactor_bridge::jobs::replay::ReplaySettings;
+use flowactor_bridge::jobs::run::{RunReport, RunSettings};
 use flowactor_bridge::transport::robot_io::ENABLE_TOPIC;
 use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher, open_session};
 use flowactor_runtime::config::{RobotConfig, load};
 use flowactor_runtime::episode::EpisodeStore;
 use flowactor_runtime::policy::Engine;
 
-use crate::policy::{AdapterOptions, ArtifactPolicy};
-use crate::sim::eval::{Driver, EvalSettings, TaskEval, evaluate};
-use crate::sim::{sim_python, with_camera_size};
+use crate::eval::{Driver, EvalSettings, TaskEval, evaluate};
+use crate::{sim_python, with_camera_size};
+use flowactor_bridge::control::{AdapterOptions, ArtifactPolicy};
 
 /// The committed artifact and episode, relative to the repository root.
 pub const ARTIFACT: &str = "assets/sim/compact-128";
@@ -52,11 +52,11 @@ pub struct LoopReport {
 pub fn run(root: &Path) -> Result<LoopReport> {
     let artifact = root.join(ARTIFACT);
     let episode = root.join(EPISODE);
-    let manifest = crate::policy::artifact_manifest(&artifact)?;
+    let manifest = flowactor_bridge::control::artifact_manifest(&artifact)?;
     let [h, w] = manifest.image_size;
     let size = [u32::try_from(w)?, u32::try_from(h)?];
     // The artifact says how its chunks are executed, as `flowactor run` and `eval` read it.
-    let (chunk_step, choices) = crate::policy::execution_choices(&manifest.execution);
+    let (chunk_step, choices) = flowactor_bridge::control::execution_choices(&manifest.execution);
     let robot = with_camera_size(&load::<RobotConfig>(root.join("configs/aloha-sim.toml"))?, Some(size));
     let mut report = LoopReport::default();
 
@@ -76,7 +76,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
     let bridge_session = open_session(&bridge_robot.transport.zenoh)?;
     let driver_session = open_session(&driver_robot.transport.zenoh)?;
 
-    let text = crate::sim::instruction("transfer_cube")?;
+    let text = crate::instruction("transfer_cube")?;
     let options = AdapterOptions {
         engine: Engine::Native,
         threads: 0,
@@ -114,7 +114,13 @@ pub fn run(root: &Path) -> Result<LoopReport> {
             wait_for_subscribers: Duration::from_secs(5),
         };
         std::thread::Builder::new().name("demo-replay".into()).spawn(move || {
-            let r = flowactor_bridge::replay::replay(&robot, &session, &settings, &AtomicBool::new(false), &mut |_| {});
+            let r = flowactor_bridge::jobs::replay::replay(
+                &robot,
+                &session,
+                &settings,
+                &AtomicBool::new(false),
+                &mut |_| {},
+            );
             done.store(true, Ordering::Release);
             r
         })?
@@ -127,7 +133,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
         // The replay waits for the bridge's subscriptions, then plays; a second more shows the hold.
         duration: Some(Duration::from_secs_f64(seconds + 2.0)),
     };
-    let run = flowactor_bridge::run::run(
+    let run = flowactor_bridge::jobs::run::run(
         &bridge_robot,
         &bridge_session,
         Box::new(policy),
@@ -169,7 +175,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
         root: root.to_path_buf(),
         robot,
         driver: Driver::Model(artifact),
-        tasks: crate::sim::TASKS.iter().map(|(t, _)| (*t).to_owned()).collect(),
+        tasks: crate::TASKS.iter().map(|(t, _)| (*t).to_owned()).collect(),
         episodes: 1,
         first_seed: 1000,
         camera_every: 5,

@@ -1,36 +1,31 @@
 //! The adapter that plugs a model artifact into the bridge's [`ChunkSource`] trait.
 //!
-//! What it is for: `flowactor run`. The artifact runs on the runtime's [`Policy`] (the
+//! What it is for: `flowactor run`, `eval` and `demo`. The artifact runs on the runtime's [`Policy`] (the
 //! native static plan by default, tract on request), which does the preprocessing training did
-//! (RGB to planar floats, depth to world points, lifting to the token grid). The adapter only
-//! turns the bridge's [`Observation`] into the runtime's: per policy camera the newest frame's
-//! rgb8 and depth (decoded from its little-endian bytes), its intrinsics (the driver's camera
-//! info for the frame's size when one arrived, else the robot file's, for the robot file's size
-//! only; the runtime takes a frame of any size to the policy's) and the camera pose (the configured one, composed with the arm's forward kinematics for a wrist
-//! camera); proprioception from the observation's history (xyz, quaternion xyzw, openness,
-//! oldest first); the instruction's features (from a file the user gives, else the artifact's
-//! table, else the fallback features). The trajectory becomes an
-//! [`TimedChunk`] whose step `i` is due `(i + 1) * chunk_step` after the observation.
+//! (RGB to planar floats, depth to world points, lifting to the token grid). The bridge's
+//! [`RobotObservation`] already holds each camera as the runtime's calibrated [`CameraFrame`];
+//! the adapter picks the artifact's cameras from it in the artifact's order and adds
+//! proprioception from the observation's history (xyz, quaternion xyzw, openness, oldest first)
+//! and the instruction's features (from a file the user gives, else the artifact's table, else
+//! the fallback features). The trajectory becomes a [`TimedChunk`] whose step `i` is due
+//! `(i + 1) * chunk_step` after the observation.
 //!
 //! What it must never do: panic on an observation (a mismatch is a [`PolicyError`], which the
 //! control loop counts and holds on), or hand out a chunk with a different arm count.
 
 use std::path::Path;
 
-use flowactor_bridge::clock::{Nanos, ms_to_nanos};
-use flowactor_bridge::control::{
+use crate::clock::{Nanos, ms_to_nanos};
+use crate::control::{
     ChunkSource, Execution, ExecutionChoices, GripperRule, HandAction, MAX_HORIZON, PolicyError, TimedChunk,
 };
-use flowactor_bridge::observation::{MAX_ARMS, MAX_CAMERAS, Observation};
+use crate::observation::{MAX_ARMS, MAX_CAMERAS, RobotObservation};
 use flowactor_runtime::artifact::{ExecutionSpec, GripperSpec, Manifest};
-use flowactor_runtime::config::robot::{DepthEncoding, RobotConfig};
+use flowactor_runtime::config::robot::RobotConfig;
 use flowactor_runtime::geometry::{DepthRange, InvalidDepth};
 use flowactor_runtime::language::{FALLBACK_TOKENS, InstructionBank, fallback_features};
-use flowactor_runtime::policy::{
-    ActionChunk, CameraFrame, Depth, Engine, Observation as RuntimeObservation, Policy, RuntimeOptions,
-};
+use flowactor_runtime::policy::{ActionChunk, CameraFrame, Engine, Observation, Policy, RuntimeOptions};
 use flowactor_runtime::{KernelKind, WeightPrecision};
-use nalgebra::Matrix4;
 
 /// Why an artifact cannot drive this robot.
 #[derive(Debug, thiserror::Error)]
@@ -52,20 +47,13 @@ struct Camera {
     name: String,
     /// Index in the robot file (and in the observation's frames).
     robot_index: usize,
-    /// Arm index for a wrist camera.
-    mount_arm: Option<usize>,
-    camera_to_mount: Matrix4<f64>,
-    /// The robot file's image size: what the camera publishes, what `intrinsics` are for.
-    size: (u32, u32),
-    intrinsics: [[f32; 3]; 3],
 }
 
 /// The manifest of the artifact at `dir`, verified as the runtime opens it.
-pub fn artifact_manifest(dir: &Path) -> anyhow::Result<Manifest> {
-    use anyhow::Context;
-    Ok(flowactor_runtime::artifact::Artifact::open(dir)
-        .with_context(|| format!("opening the artifact {}", dir.display()))?
-        .manifest)
+pub fn artifact_manifest(dir: &Path) -> Result<Manifest, AdapterError> {
+    flowactor_runtime::artifact::Artifact::open(dir)
+        .map(|a| a.manifest)
+        .map_err(|e| AdapterError::Load { artifact: dir.to_path_buf(), source: e.into() })
 }
 
 /// The scheduled chunk step (training's, over the pace) and the controller's choices that an
@@ -141,9 +129,6 @@ pub struct ArtifactPolicy {
     chunk_step: Nanos,
     nhist: usize,
     nhand: usize,
-    // Decoded depth per camera, reused between steps.
-    depth_f32: Vec<Vec<f32>>,
-    depth_u16: Vec<Vec<u16>>,
     proprio: Vec<f32>,
 }
 
@@ -177,23 +162,11 @@ impl ArtifactPolicy {
                 mismatch(format!("camera `{name}` of the policy is not in the robot file `{}`", robot.name))
             })?;
             let cfg = &robot.cameras[robot_index];
-            let mount_arm = if cfg.mount == "world" {
-                None
-            } else {
-                Some(robot.arms.iter().position(|a| a.name == cfg.mount).ok_or_else(|| {
-                    mismatch(format!("camera `{name}` is mounted on `{}`, which is not an arm", cfg.mount))
-                })?)
-            };
-            let k = cfg.k();
+            if cfg.mount != "world" && !robot.arms.iter().any(|a| a.name == cfg.mount) {
+                return Err(mismatch(format!("camera `{name}` is mounted on `{}`, which is not an arm", cfg.mount)));
+            }
             (near, far) = (near.min(cfg.depth.near), far.max(cfg.depth.far));
-            cameras.push(Camera {
-                name: name.clone(),
-                robot_index,
-                mount_arm,
-                camera_to_mount: cfg.camera_to_mount.matrix(),
-                size: (cfg.width, cfg.height),
-                intrinsics: std::array::from_fn(|r| std::array::from_fn(|c| k[(r, c)])),
-            });
+            cameras.push(Camera { name: name.clone(), robot_index });
         }
         if manifest.nhand != robot.arms.len() || manifest.nhand > MAX_ARMS {
             return Err(mismatch(format!(
@@ -230,17 +203,12 @@ impl ArtifactPolicy {
         let m = policy.manifest();
         let text = instruction_features(policy.instructions(), features, instruction, m.text_tokens, m.policy.text_dim)
             .map_err(mismatch)?;
-        // The depth buffers hold a frame as the camera publishes it; the runtime takes it to the
-        // policy's size.
-        let pixels = |c: &Camera| c.size.0 as usize * c.size.1 as usize;
         Ok(Self {
             chunk: ActionChunk::for_policy(&policy),
             text,
             nhist: m.nhist,
             nhand: m.nhand,
             proprio: vec![0.0; m.nhist * m.nhand * 8],
-            depth_f32: cameras.iter().map(|c| vec![0.0; pixels(c)]).collect(),
-            depth_u16: cameras.iter().map(|c| vec![0; pixels(c)]).collect(),
             policy,
             cameras,
             chunk_step: o.chunk_step,
@@ -259,7 +227,7 @@ impl ArtifactPolicy {
 }
 
 impl ChunkSource for ArtifactPolicy {
-    fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
+    fn step(&mut self, obs: &RobotObservation<'_>) -> Result<TimedChunk, PolicyError> {
         if obs.history.len() != self.nhist {
             return Err(PolicyError::new(format_args!(
                 "observation has {} history entries, the policy takes {}",
@@ -280,70 +248,15 @@ impl ChunkSource for ArtifactPolicy {
                 }
             }
         }
-        // Depth bytes to typed pixels first; the frames below borrow them.
-        for (ci, cam) in self.cameras.iter().enumerate() {
-            let f = obs
-                .frames
-                .get(cam.robot_index)
-                .ok_or_else(|| PolicyError::new(format_args!("no frame of `{}`", cam.name)))?;
-            // A frame of another size needs the driver's camera info of that size: the robot
-            // file's intrinsics are for its own size only.
-            if (f.width, f.height) != cam.size && f.intrinsics.is_none() {
-                return Err(PolicyError::new(format_args!(
-                    "camera `{}`: a {}x{} frame without a camera info of that size, and the robot file's camera is {}x{} (its intrinsics are for that size)",
-                    cam.name, f.width, f.height, cam.size.0, cam.size.1
-                )));
-            }
-            // The buffers are made at load for the robot file's size; another size grows them
-            // once (a driver changes its stream size rarely, never per step).
-            let pixels = f.width as usize * f.height as usize;
-            match f.depth_encoding {
-                DepthEncoding::U16Millimetres => {
-                    self.depth_u16[ci].resize(pixels, 0);
-                    for (d, b) in self.depth_u16[ci].iter_mut().zip(f.depth.chunks_exact(2)) {
-                        *d = u16::from_le_bytes([b[0], b[1]]);
-                    }
-                }
-                DepthEncoding::F32Metres => {
-                    self.depth_f32[ci].resize(pixels, 0.0);
-                    for (d, b) in self.depth_f32[ci].iter_mut().zip(f.depth.chunks_exact(4)) {
-                        *d = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-                    }
-                }
-            }
-        }
         let mut frames: heapless::Vec<CameraFrame<'_>, MAX_CAMERAS> = heapless::Vec::new();
-        for (ci, cam) in self.cameras.iter().enumerate() {
+        for cam in &self.cameras {
             let f = obs
                 .frames
                 .get(cam.robot_index)
                 .ok_or_else(|| PolicyError::new(format_args!("no frame of `{}`", cam.name)))?;
-            let pose = match cam.mount_arm {
-                Some(a) => {
-                    let hand = obs
-                        .hands
-                        .get(a)
-                        .ok_or_else(|| PolicyError::new(format_args!("no pose of the arm carrying `{}`", cam.name)))?;
-                    hand.pose * cam.camera_to_mount
-                }
-                None => cam.camera_to_mount,
-            };
-            let depth = match f.depth_encoding {
-                DepthEncoding::U16Millimetres => Depth::U16Millimetres(&self.depth_u16[ci]),
-                DepthEncoding::F32Metres => Depth::F32Metres(&self.depth_f32[ci]),
-            };
-            let frame = CameraFrame {
-                name: &cam.name,
-                width: f.width as usize,
-                height: f.height as usize,
-                rgb: &f.rgb,
-                depth,
-                intrinsics: f.intrinsics.map_or(cam.intrinsics, |k| k.map(|row| row.map(|v| v as f32))),
-                camera_to_world: std::array::from_fn(|r| std::array::from_fn(|c| pose[(r, c)] as f32)),
-            };
-            frames.push(frame).map_err(|_| PolicyError::new(format_args!("more than {MAX_CAMERAS} cameras")))?;
+            frames.push(*f).map_err(|_| PolicyError::new(format_args!("more than {MAX_CAMERAS} cameras")))?;
         }
-        let robs = RuntimeObservation { cameras: &frames, proprioception: &self.proprio, instruction: &self.text };
+        let robs = Observation { cameras: &frames, proprioception: &self.proprio, instruction: &self.text };
         self.policy.step(&robs, &mut self.chunk).map_err(PolicyError::new)?;
         let mut actions = heapless::Vec::new();
         for t in 0..self.chunk.horizon() {

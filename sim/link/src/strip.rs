@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use flowactor_bridge::observation::Frame;
+use flowactor_bridge::observation::ReceivedFrame;
 
 /// Frames shown per strip.
 const PANELS: usize = 8;
@@ -16,7 +16,7 @@ pub(crate) struct Strip {
 
 impl Strip {
     /// Keeps camera 0's frame of tick `t`.
-    pub(crate) fn offer(&mut self, t: u32, f: &Frame) {
+    pub(crate) fn offer(&mut self, t: u32, f: &ReceivedFrame) {
         if f.camera == 0 {
             self.frames.push((t, f.width, f.height, f.rgb.clone()));
         }

@@ -41,8 +41,9 @@ use crate::observation::{
 use crate::safety::SafetyError;
 use crate::transport::command_link::CommandLink;
 use crate::transport::frames::FrameSubscriber;
-use crate::transport::robot_io::{DepthTiming, RobotIo, pair_newest};
+use crate::transport::robot_io::{DepthTiming, RobotIo, camera_matrix, pair_newest};
 use crate::transport::zenoh_io::{Keys, ZenohError};
+use crate::transport::{Unrunnable, check_runnable};
 
 /// Settings the robot file has no keys for yet.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -95,39 +96,17 @@ pub struct RunReport {
 /// The loop could not start.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
-pub enum RunError {
+pub enum RobotLoopError {
     #[error(transparent)]
     Zenoh(#[from] ZenohError),
     #[error(transparent)]
     Safety(#[from] SafetyError),
     #[error(transparent)]
-    Observation(#[from] ObservationError),
+    RobotObservation(#[from] ObservationError),
     #[error("the policy thread could not be started: {0}")]
     Spawn(#[from] std::io::Error),
-    #[error("robot `{robot}`: `{key}`: {reason}")]
-    Unrunnable { robot: String, key: String, reason: String },
-}
-
-/// Refuses a robot file the loop cannot run, naming the key: what the file's own validation
-/// cannot know because it depends on the bridge (the shared-memory frames' largest size).
-pub fn check_runnable(robot: &RobotConfig) -> Result<(), RunError> {
-    use crate::transport::frames::FRAME_MAX_SIDE;
-    if robot.transport.shared_memory_frames {
-        for c in &robot.cameras {
-            if c.width > FRAME_MAX_SIDE || c.height > FRAME_MAX_SIDE {
-                return Err(RunError::Unrunnable {
-                    robot: robot.name.clone(),
-                    key: "transport.shared_memory_frames".into(),
-                    reason: format!(
-                        "camera `{}` publishes {}x{}, beyond the iceoryx2 frames' {FRAME_MAX_SIDE} pixels a side: \
-                         every frame would be refused (set it to false to take the drivers' Zenoh image topics)",
-                        c.name, c.width, c.height
-                    ),
-                });
-            }
-        }
-    }
-    Ok(())
+    #[error(transparent)]
+    Unrunnable(#[from] Unrunnable),
 }
 
 fn unix_ns() -> i64 {
@@ -191,23 +170,6 @@ fn zenoh_feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
     })
 }
 
-/// The camera matrix of `info` if it describes a `width x height` image and is a pinhole matrix
-/// with positive, finite focal lengths (a driver's info for another stream size, or an
-/// uncalibrated all-zero one, is not used).
-pub(crate) fn camera_matrix(info: &crate::codecs::CameraInfo, width: u32, height: u32) -> Option<[[f64; 3]; 3]> {
-    let k = info.k;
-    let pinhole = k.iter().all(|v| v.is_finite())
-        && k[0] > 0.0
-        && k[4] > 0.0
-        && k[1] == 0.0
-        && k[3] == 0.0
-        && k[6] == 0.0
-        && k[7] == 0.0
-        && k[8] == 1.0;
-    ((info.width, info.height) == (width, height) && pinhole)
-        .then(|| [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]])
-}
-
 /// When each camera's newest frame arrived (bridge time, 0 = none yet), written by the policy
 /// thread's iceoryx2 feed, read by the control thread.
 type CameraArrivals = Arc<[AtomicU64; MAX_CAMERAS]>;
@@ -229,7 +191,7 @@ fn iceoryx2_feed(
             subs.push(FrameSubscriber::create(&c.name, "bridge").map_err(|e| e.to_string())?);
         }
         let mut seen_joints = vec![0u64; joints.len()];
-        let mut spare: Vec<Option<crate::observation::Frame>> = vec![None; subs.len()];
+        let mut spare: Vec<Option<crate::observation::ReceivedFrame>> = vec![None; subs.len()];
         let feed: LocalFeed = Box::new(move |asm: &mut ObservationAssembler| {
             feed_joints(asm, &joints, &arms_cfg, &mut seen_joints);
             for (i, sub) in subs.iter_mut().enumerate() {
@@ -256,7 +218,7 @@ pub fn run(
     policy: Box<dyn ChunkSource>,
     settings: &RunSettings,
     stop: &AtomicBool,
-) -> Result<RunReport, RunError> {
+) -> Result<RunReport, RobotLoopError> {
     check_runnable(robot)?;
     let clock = Arc::new(MonotonicClock::new());
     let keys = Keys::new(&robot.transport, settings.hash);
@@ -264,7 +226,7 @@ pub fn run(
     // Commands go out from their own thread: a stalled link must not stop the control thread.
     let publishers = io
         .take_command_publishers()
-        .ok_or_else(|| RunError::Spawn(std::io::Error::other("the command publishers were already taken")))?;
+        .ok_or_else(|| RobotLoopError::Spawn(std::io::Error::other("the command publishers were already taken")))?;
     let link = CommandLink::spawn(publishers, clock.clone())?;
     let obs_settings = ObservationSettings::from_robot(robot, settings.alignment_tolerance, settings.history_len);
     let assembler = ObservationAssembler::new(robot, obs_settings)?;
@@ -389,33 +351,4 @@ pub fn run(
         worker.stats().last_not_ready.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
     // The last tick held: the arms keep their measured position as the goal.
     Ok(report)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::camera_matrix;
-    use crate::codecs::CameraInfo;
-
-    fn info(width: u32, height: u32, k: [f64; 9]) -> CameraInfo {
-        CameraInfo { width, height, k, ..CameraInfo::default() }
-    }
-
-    #[test]
-    fn a_camera_info_gives_its_matrix_only_for_its_own_size_and_only_if_it_is_a_pinhole() {
-        let k = [615.0, 0.0, 320.5, 0.0, 614.0, 240.5, 0.0, 0.0, 1.0];
-        assert_eq!(
-            camera_matrix(&info(640, 480, k), 640, 480),
-            Some([[615.0, 0.0, 320.5], [0.0, 614.0, 240.5], [0.0, 0.0, 1.0]])
-        );
-        // The info of another stream size (a driver's colour info beside a resized image).
-        assert_eq!(camera_matrix(&info(1280, 720, k), 640, 480), None);
-        // An uncalibrated driver publishes zeros; a skewed or NaN matrix is not a pinhole one.
-        assert_eq!(camera_matrix(&info(640, 480, [0.0; 9]), 640, 480), None);
-        let mut skew = k;
-        skew[1] = 0.5;
-        assert_eq!(camera_matrix(&info(640, 480, skew), 640, 480), None);
-        let mut nan = k;
-        nan[2] = f64::NAN;
-        assert_eq!(camera_matrix(&info(640, 480, nan), 640, 480), None);
-    }
 }

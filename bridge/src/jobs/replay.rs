@@ -28,7 +28,7 @@ use flowactor_runtime::config::robot::{DepthEncoding, RobotConfig};
 use flowactor_runtime::episode::{EpisodeError, EpisodeStore};
 
 use crate::codecs::{CameraInfo, Header, Image, JointState, Time, TypeHashMode};
-use crate::record::JOINTS_PER_ARM;
+use crate::store_layout::JOINTS_PER_ARM;
 use crate::transport::frames::{FrameData, FrameError, FramePublisher};
 use crate::transport::zenoh_io::{Delivery, Keys, RosPublisher, ZenohError};
 
@@ -281,7 +281,7 @@ pub fn replay(
                         depth: &c.depth_msg.data,
                         depth_encoding: c.encoding,
                         capture_time_ns: now,
-                        intrinsics: crate::run::camera_matrix(&c.info_msg, w as u32, h as u32),
+                        intrinsics: crate::transport::robot_io::camera_matrix(&c.info_msg, w as u32, h as u32),
                     })?;
                 } else {
                     c.color.publish(&c.color_msg, source_time)?;

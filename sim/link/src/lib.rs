@@ -1,5 +1,8 @@
-//! The simulated ALOHA (`sim/`) driven in lockstep through the bridge: scripted demonstrations
-//! (`flowactor demos`) and closed-loop evaluation of a model artifact (`flowactor eval`).
+//! flowactor-sim: the simulated ALOHA's Rust side. The MuJoCo driver (Python, `sim/flowactor_sim`)
+//! is driven in lockstep through the bridge: scripted demonstrations (`flowactor demos`,
+//! [`demos`], with the waypoint experts of [`expert`]), closed-loop evaluation of a model artifact
+//! or an oracle (`flowactor eval`, [`eval`], [`oracle`], [`shadow`]) and `flowactor demo`
+//! ([`demo`]). It depends on the runtime and the bridge; neither depends on it.
 //!
 //! What it is for: the whole loop (demonstrations, training data, closed-loop evaluation) on a
 //! machine without a robot. [`SimLink`] starts
@@ -18,6 +21,7 @@
 //! [`SafetyLayer`]: flowactor_bridge::safety::SafetyLayer
 //! [`Controller`]: flowactor_bridge::control::Controller
 
+pub mod demo;
 pub mod demos;
 pub mod eval;
 pub mod expert;
@@ -36,7 +40,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use flowactor_bridge::clock::{Clock, Nanos};
 use flowactor_bridge::codecs::{StringMsg, TypeHashMode};
 use flowactor_bridge::control::ArmCommand;
-use flowactor_bridge::observation::{ArmSample, Frame, arm_sample_from_joint_state};
+use flowactor_bridge::observation::{ArmSample, ReceivedFrame, arm_sample_from_joint_state};
 use flowactor_bridge::transport::robot_io::{RobotIo, frame_from_images};
 use flowactor_bridge::transport::zenoh_io::{Keys, LatestSubscriber, open_session};
 use flowactor_runtime::config::RobotConfig;
@@ -363,7 +367,7 @@ impl SimLink {
     }
 
     /// The newest frame of each camera, received now (checked against the robot file).
-    pub fn frames(&self) -> Result<Vec<Frame>> {
+    pub fn frames(&self) -> Result<Vec<ReceivedFrame>> {
         let now = self.now();
         let mut out = Vec::new();
         for (i, (c, cfg)) in self.io.cameras.iter().zip(&self.robot.cameras).enumerate() {

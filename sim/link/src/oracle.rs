@@ -2,7 +2,7 @@
 //! evaluated seed, served to the bridge as action chunks in place of a network.
 //!
 //! What it is for: separating the execution path (observation, chunk schedule, IK, safety layer)
-//! from learning. An oracle sees the same [`Observation`] a model artifact sees and answers with
+//! from learning. An oracle sees the same [`RobotObservation`] a model artifact sees and answers with
 //! an [`TimedChunk`] of the same shape (`horizon` steps `chunk_step` apart), which goes through
 //! the same [`Controller`]; if the task fails under an oracle, no policy trained on the expert's
 //! demonstrations can do better through this path. The rungs:
@@ -28,14 +28,14 @@
 //! the episode and the observation), or send anything itself: its chunks go through the
 //! controller's IK and safety layer like a network's.
 //!
-//! [`Observation`]: flowactor_bridge::observation::Observation
+//! [`RobotObservation`]: flowactor_bridge::observation::RobotObservation
 //! [`Controller`]: flowactor_bridge::control::Controller
 
 use anyhow::{Result, bail};
 use flowactor_bridge::clock::Nanos;
 use flowactor_bridge::control::{ChunkSource, HandAction, MAX_HORIZON, PolicyError, TimedChunk, gripper_openness};
 use flowactor_bridge::kinematics::ArmKinematics;
-use flowactor_bridge::observation::{HandPose, MAX_ARMS, Observation};
+use flowactor_bridge::observation::{HandPose, MAX_ARMS, RobotObservation};
 use flowactor_runtime::config::RobotConfig;
 use flowactor_runtime::noise::Noise;
 use nalgebra::{UnitQuaternion, Vector3};
@@ -290,7 +290,7 @@ fn rotation(a: &HandAction) -> UnitQuaternion<f64> {
 }
 
 impl ChunkSource for Oracle {
-    fn step(&mut self, obs: &Observation<'_>) -> Result<TimedChunk, PolicyError> {
+    fn step(&mut self, obs: &RobotObservation<'_>) -> Result<TimedChunk, PolicyError> {
         let rec =
             self.recording.take().ok_or_else(|| PolicyError::new("the oracle has no recording: begin() first"))?;
         if obs.hands.len() != rec.arms {

@@ -10,7 +10,7 @@
 //! - `iceoryx2-raw`: the library floor: a byte slice of the same size with the stamp as its user
 //!   header, loan, copy, send, notify; the reader wakes on the event and reads the stamp in place;
 //! - `iceoryx2-bridge`: `FramePublisher` -> `FrameSubscriber::take_newest` with header checks and
-//!   the copy into the observation's `Frame` (what the policy thread pays);
+//!   the copy into the observation's `ReceivedFrame` (what the policy thread pays);
 //! - `zenoh-raw`: the library floor: one `put` of the same number of bytes (TCP loopback,
 //!   blocking congestion control), read in the subscriber callback;
 //! - `zenoh-bridge`: the ROS path: colour and depth as two CDR `sensor_msgs/Image` samples with
@@ -20,9 +20,9 @@
 //!   report says how many arrived that way;
 //! - `zenoh-gateway-iceoryx2`: what a robot with real drivers and `shared_memory_frames` runs:
 //!   the child publishes as in `zenoh-bridge`, this process runs the frames gateway
-//!   ([`crate::gateway`]: decode, pair, convert, publish into shared memory) on a thread and reads
+//!   ([`crate::transport::gateway`]: decode, pair, convert, publish into shared memory) on a thread and reads
 //!   the frame as `iceoryx2-bridge` does; latency is taken when the frame is in the observation's
-//!   `Frame`.
+//!   `ReceivedFrame`.
 //!
 //! What it must never do: leave loopback, turn multicast scouting on, or report a path that
 //! failed as measured (a failed path is a table row saying so).
@@ -34,8 +34,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crate::codecs::{Header, Image, RosMessage, Time, TypeHashMode};
-use crate::gateway::GatewaySettings;
 use crate::transport::frames::{FrameData, FramePublisher, FrameSubscriber};
+use crate::transport::gateway::{GatewaySettings, serve};
 use crate::transport::zenoh_io::{Delivery, Keys, RosPublisher, open_session};
 use flowactor_runtime::config::robot::{
     CameraConfig, CameraTopics, DepthConfig, DepthEncoding, Intrinsics, KeyStyle, Pose, ZenohConfig, ZenohMode,
@@ -342,7 +342,7 @@ fn measure(
                     max_duration: Some(Duration::from_secs_f64(frames as f64 / rate + 30.0)),
                 };
                 std::thread::spawn(move || {
-                    crate::gateway::run(&[camera], &keys(), &session, &settings, &stop, &mut |_| {}).map(|_| ())
+                    serve(&[camera], &keys(), &session, &settings, &stop, &mut |_| {}).map(|_| ())
                 })
             };
             let mut child = spawn(child_cmd, mode, &port.to_string(), frames, rate, size)?;
