@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use burn::tensor::{Device, Distribution, Tensor};
 use flowactor_export::import::Checkpoint;
-use flowactor_export::model::{FlowMatchActor, Observation, flops};
+use flowactor_export::model::{FlowMatchActor, ObservationBatch, flops};
 use flowactor_runtime::config::{PolicyConfig, load};
 
 /// Burn's random stream is one per process, and every test here draws from it (weights, inputs):
@@ -31,10 +31,10 @@ fn checkpoint() -> Checkpoint {
 }
 
 /// A random observation for `cfg`, scene positions inside a 1 m box.
-fn observation(cfg: &PolicyConfig, device: &Device) -> Observation {
+fn observation(cfg: &PolicyConfig, device: &Device) -> ObservationBatch {
     let [h, w] = cfg.image_size;
     let ncam = cfg.cameras.len();
-    Observation {
+    ObservationBatch {
         rgb: Tensor::random([1, ncam, 3, h, w], Distribution::Uniform(0.0, 1.0), device),
         scene_xyz: Tensor::random([1, cfg.scene_tokens(), 3], Distribution::Uniform(-0.5, 0.5), device),
         text: Tensor::random([1, 7, cfg.text_dim], Distribution::Normal(0.0, 1.0), device),

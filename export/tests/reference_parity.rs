@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::{Device, Tensor, TensorData};
 use flowactor_export::import::Checkpoint;
-use flowactor_export::model::{FlowMatchActor, Observation};
+use flowactor_export::model::{FlowMatchActor, ObservationBatch};
 use flowactor_runtime::config::{PolicyConfig, load};
 use flowactor_runtime::geometry::lift_point_map;
 
@@ -143,7 +143,7 @@ fn run_case(dir: &Path, checkpoint: Checkpoint) -> (Vec<(String, f64)>, Vec<f32>
     for (points, out) in pcd.chunks_exact(3 * h * w).zip(xyz.chunks_exact_mut(per_camera * 3)) {
         lift_point_map(points, h, w, 8, out).unwrap();
     }
-    let obs = Observation {
+    let obs = ObservationBatch {
         rgb: case.tensor("input.rgb", &device),
         scene_xyz: Tensor::from_data(TensorData::new(xyz, [1, ncam * per_camera, 3]), &device),
         text: case.tensor("input.text_features", &device),

@@ -14,7 +14,7 @@ use nalgebra::{Matrix3, Matrix4};
 use super::augment::zoom;
 use super::{DataError, Dataset, RawSample};
 use crate::language::{InstructionBank, fallback_features};
-use crate::model::{ACTION_DIM, Observation};
+use crate::model::{ACTION_DIM, ObservationBatch};
 use crate::train::rng::Rng;
 
 /// A batch on the host, in the model's layouts.
@@ -161,12 +161,12 @@ impl Batcher {
 
 impl Batch {
     /// The model's inputs on `device`.
-    pub fn observation(&self, cfg: &PolicyConfig, device: &Device) -> Observation {
+    pub fn observation(&self, cfg: &PolicyConfig, device: &Device) -> ObservationBatch {
         let b = self.size;
         let [h, w] = cfg.image_size;
         let ncam = cfg.cameras.len();
         let t = |v: &[f32], shape: Vec<usize>| TensorData::new(v.to_vec(), shape);
-        Observation {
+        ObservationBatch {
             rgb: Tensor::from_data(t(&self.rgb, vec![b, ncam, 3, h, w]), device),
             scene_xyz: Tensor::from_data(t(&self.xyz, vec![b, cfg.scene_tokens(), 3]), device),
             text: Tensor::from_data(t(&self.text, vec![b, self.text_len, cfg.text_dim]), device),

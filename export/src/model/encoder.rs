@@ -41,7 +41,7 @@ pub(crate) const GRIPPER_STATE: usize = 5;
 
 /// One observation batch as the network takes it.
 #[derive(Debug, Clone)]
-pub struct Observation {
+pub struct ObservationBatch {
     /// (B, ncam, 3, H, W), values in [0, 1].
     pub rgb: Tensor<5>,
     /// (B, N, 3) token positions in world metres (lifted point maps).
@@ -182,7 +182,7 @@ impl Encoder {
         feats.reshape([b, ncam, c, fh * fw]).swap_dims(2, 3).reshape([b, ncam * fh * fw, c])
     }
 
-    pub(crate) fn forward(&self, obs: &Observation) -> EncoderOutput {
+    pub(crate) fn forward(&self, obs: &ObservationBatch) -> EncoderOutput {
         let scene = self.scene_tokens(obs.rgb.clone(), obs.trunk.clone());
         let [b, n, _] = scene.dims();
         let scene = match &self.position_encoder {

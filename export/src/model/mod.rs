@@ -36,7 +36,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use flowactor_runtime::config::PolicyConfig;
 use flowactor_runtime::geometry::rot6d_to_quat_xyzw;
 
-pub use encoder::{EncoderOutput, Observation};
+pub use encoder::{EncoderOutput, ObservationBatch};
 use vars::{Init, Vars};
 
 use crate::import::{Checkpoint, ImportError, check_unused};
@@ -153,7 +153,7 @@ impl FlowMatchActor {
     }
 
     /// Runs the encoder once for an observation.
-    pub fn encode(&self, obs: &Observation) -> Result<EncoderOutput, ModelError> {
+    pub fn encode(&self, obs: &ObservationBatch) -> Result<EncoderOutput, ModelError> {
         let [b, _, _, _, _] = obs.rgb.dims();
         let got = obs.scene_xyz.dims().to_vec();
         if got != [b, self.scene_tokens, 3] {
@@ -179,7 +179,7 @@ impl FlowMatchActor {
     }
 
     /// Samples a trajectory from `noise` (B, T, nhand, 9), the sample at t = 1.
-    pub fn sample(&self, obs: &Observation, noise: Tensor<4>) -> Result<Trajectory, ModelError> {
+    pub fn sample(&self, obs: &ObservationBatch, noise: Tensor<4>) -> Result<Trajectory, ModelError> {
         let [b, t, h, d] = noise.dims();
         if [t, h, d] != [self.horizon, self.nhand, ACTION_DIM] {
             return Err(ModelError::Shape {

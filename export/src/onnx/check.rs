@@ -8,7 +8,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use flowactor_runtime::artifact::tract::{Rollout, TractPolicy};
 use flowactor_runtime::artifact::{Artifact, ArtifactError, Manifest};
 
-use crate::model::{EncoderOutput, FlowMatchActor, ModelError, Observation, read};
+use crate::model::{EncoderOutput, FlowMatchActor, ModelError, ObservationBatch, read};
 
 /// Inputs of one observation, host side.
 #[derive(Debug, Clone)]
@@ -62,10 +62,10 @@ impl Inputs {
         }
     }
 
-    fn observation(&self, m: &Manifest, device: &Device) -> Observation {
+    fn observation(&self, m: &Manifest, device: &Device) -> ObservationBatch {
         let [h, w] = m.image_size;
         let t = |v: &Vec<f32>, shape: Vec<usize>| TensorData::new(v.clone(), shape);
-        Observation {
+        ObservationBatch {
             rgb: Tensor::from_data(t(&self.rgb, vec![1, m.cameras.len(), 3, h, w]), device),
             scene_xyz: Tensor::from_data(t(&self.scene_xyz, vec![1, m.policy.scene_tokens(), 3]), device),
             text: Tensor::from_data(t(&self.text, vec![1, m.text_tokens, m.policy.text_dim]), device),

@@ -15,7 +15,7 @@ use super::optim::AdamW;
 use super::rng::Rng;
 use crate::language::FALLBACK_TOKENS;
 use crate::model::layers::Dropout;
-use crate::model::{ACTION_DIM, FlowMatchActor, Observation};
+use crate::model::{ACTION_DIM, FlowMatchActor, ObservationBatch};
 
 /// Step times of one benchmark, seconds.
 #[derive(Debug, Clone)]
@@ -69,7 +69,7 @@ pub fn bench(
     let mut model = FlowMatchActor::random(cfg, ([-1.0; 3], [1.0; 3]), device).train();
     let ad = device.clone().autodiff();
     let [h, w] = cfg.image_size;
-    let obs = Observation {
+    let obs = ObservationBatch {
         rgb: Tensor::random([batch, cfg.cameras.len(), 3, h, w], Distribution::Uniform(0.0, 1.0), &ad),
         scene_xyz: Tensor::random([batch, cfg.scene_tokens(), 3], Distribution::Uniform(-1.0, 1.0), &ad),
         text: Tensor::random([batch, FALLBACK_TOKENS, cfg.text_dim], Distribution::Normal(0.0, 1.0), &ad),

@@ -3,7 +3,7 @@
 //! Why: the trunk has no trainable parameter and its BatchNorm uses running statistics, so its
 //! output is a pure function of the image. Burn's CPU backend spent about 0.8 s per 256x256 image
 //! on it (most of a PerAct2-size training step); the native plan, the one the robot runs, takes
-//! about 65 ms. The features enter the model as constants (`Observation::trunk`), so gradients
+//! about 65 ms. The features enter the model as constants (`ObservationBatch::trunk`), so gradients
 //! are the same; the result agrees with Burn's trunk to f32 rounding (tested below).
 //!
 //! It must never be used for a trunk that trains (the compact backbone), and is built once per
