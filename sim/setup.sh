@@ -49,9 +49,12 @@ if [ ! -x "$venv/bin/python" ]; then
     exit 1
   fi
 fi
+echo "sim/setup.sh: installing gym-aloha (MuJoCo, dm_control), eclipse-zenoh, rosbags, pytest into $venv" \
+  "(a few hundred MB the first time)"
 "$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
   gym-aloha==0.1.5 eclipse-zenoh==1.10.2 numpy rosbags==0.11.9 pytest
 
+echo "sim/setup.sh: checking that the scene loads and renders offscreen"
 # 3. A smoke check: the scene loads and renders one small frame, so a broken OSMesa shows here and
 #    not in the middle of a test.
 MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa "$venv/bin/python" - <<'PY'

@@ -21,6 +21,10 @@ use std::path::{Path, PathBuf};
 pub const FALLBACK_TOKENS: usize = 8;
 
 /// The instruction as features are keyed: whitespace collapsed, lower case.
+///
+/// ```
+/// assert_eq!(flowactor_runtime::language::normalize("  Transfer   the CUBE "), "transfer the cube");
+/// ```
 pub fn normalize(instruction: &str) -> String {
     instruction.split_whitespace().collect::<Vec<_>>().join(" ").to_lowercase()
 }

@@ -70,6 +70,18 @@ pub fn matrix_to_rot6d(m: &Matrix3<f32>) -> [f32; 6] {
 }
 
 /// The 6D representation of quaternion `q` (xyzw).
+///
+/// ```
+/// use flowactor_runtime::geometry::rotation::{quat_xyzw_to_rot6d, rot6d_to_quat_xyzw};
+/// // A quarter turn about z: the first column is y, the second -x.
+/// let q = [0.0, 0.0, std::f32::consts::FRAC_1_SQRT_2, std::f32::consts::FRAC_1_SQRT_2];
+/// let r = quat_xyzw_to_rot6d(q)?;
+/// assert!(r.iter().zip([0.0, 1.0, 0.0, -1.0, 0.0, 0.0]).all(|(a, b)| (a - b).abs() < 1e-6));
+/// // And back through the official Gram-Schmidt map, with the canonical sign (w > 0).
+/// let back = rot6d_to_quat_xyzw(r)?;
+/// assert!(back.iter().zip(q).all(|(a, b)| (a - b).abs() < 1e-6));
+/// # Ok::<(), flowactor_runtime::geometry::GeometryError>(())
+/// ```
 pub fn quat_xyzw_to_rot6d(q: [f32; 4]) -> Result<[f32; 6], GeometryError> {
     Ok(matrix_to_rot6d(&quat_xyzw_to_matrix(q)?))
 }

@@ -18,6 +18,19 @@ pub struct Workspace {
 
 impl Workspace {
     /// Bounds, checked: finite and `min < max` on every axis.
+    ///
+    /// ```
+    /// use flowactor_runtime::geometry::Workspace;
+    /// use nalgebra::Point3;
+    /// let w = Workspace::new([-0.5, 0.0, 0.0], [0.5, 1.0, 0.5])?;
+    /// // The workspace maps onto [-1, 1] on every axis, and back.
+    /// let n = w.normalize(&Point3::new(0.0, 1.0, 0.125));
+    /// assert_eq!(n, Point3::new(0.0, 1.0, -0.5));
+    /// assert_eq!(w.denormalize(&n), Point3::new(0.0, 1.0, 0.125));
+    /// // Impossible bounds are an error, not a division by zero later.
+    /// assert!(Workspace::new([0.0; 3], [0.0, 1.0, 1.0]).is_err());
+    /// # Ok::<(), flowactor_runtime::geometry::GeometryError>(())
+    /// ```
     pub fn new(min: [f32; 3], max: [f32; 3]) -> Result<Self, GeometryError> {
         if min.iter().chain(max.iter()).any(|x| !x.is_finite()) {
             return Err(GeometryError::Workspace { reason: "bounds must be finite" });

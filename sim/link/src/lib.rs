@@ -161,6 +161,25 @@ pub fn sim_python(root: &Path) -> Result<PathBuf> {
     Ok(std::path::absolute(&python)?)
 }
 
+/// [`sim_python`], after making the environment with `sim/setup.sh` when it is missing (once: it
+/// installs MuJoCo, gym-aloha and eclipse-zenoh into the venv, a few minutes, printing each step).
+/// A venv named by `$FLOWACTOR_SIM_VENV` is made there too.
+pub fn sim_python_or_setup(root: &Path) -> Result<PathBuf> {
+    if let Ok(python) = sim_python(root) {
+        return Ok(python);
+    }
+    let script = root.join("sim/setup.sh");
+    println!("   the simulator's Python environment is missing: making it once with {}", script.display());
+    let status = Command::new("bash")
+        .arg(&script)
+        .status()
+        .with_context(|| format!("cannot run {}", script.display()))?;
+    if !status.success() {
+        bail!("{} failed ({status}); its last lines above say why", script.display());
+    }
+    sim_python(root)
+}
+
 /// The simulator process, killed when dropped.
 #[derive(Debug)]
 struct Process(Child);

@@ -205,9 +205,7 @@ fn render(
 }
 
 fn reference_case(root: &Path) -> Option<PathBuf> {
-    let shared = std::env::var_os("FLOWACTOR_SHARED").map(PathBuf::from).unwrap_or_else(|| root.join("../shared"));
-    let p = shared.join("fixtures/3dfa-reference/cam1-keypose/case.safetensors");
-    p.exists().then_some(p)
+    flowactor_runtime::reference_cases::case(root, "cam1-keypose").map(|d| d.join("case.safetensors"))
 }
 
 fn reference_parity(path: &Path) -> Result<(f64, f64)> {

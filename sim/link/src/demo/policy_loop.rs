@@ -8,7 +8,7 @@
 //!    docs/BENCHMARKS.md) on the runtime's native plan, and an operator enables motion. The
 //!    replay does not react to the commands (open loop): this shows the whole data path and its
 //!    latency.
-//! 2. Closed loop, when the simulator's Python environment exists (`sim/setup.sh`): one lockstep
+//! 2. Closed loop (the simulator's Python environment is made first when missing, `sim/setup.sh`): one lockstep
 //!    episode per task through `flowactor eval`'s loop, with the outcome the simulator reports.
 //!
 //! What it must never do: reach beyond 127.0.0.1 (both peers listen or connect on loopback with
@@ -32,7 +32,7 @@ use flowactor_runtime::episode::EpisodeStore;
 use flowactor_runtime::policy::Engine;
 
 use crate::eval::{Driver, EvalSettings, TaskEval, evaluate};
-use crate::{sim_python, with_camera_size};
+use crate::{sim_python_or_setup, with_camera_size};
 use flowactor_bridge::control::{AdapterOptions, ArtifactPolicy};
 
 /// The committed artifact and episode, relative to the repository root.
@@ -166,8 +166,8 @@ pub fn run(root: &Path) -> Result<LoopReport> {
     }
 
     println!("\n5. closed loop in the simulated ALOHA (lockstep, one unseen episode per task)");
-    if sim_python(root).is_err() {
-        println!("   the simulator's Python environment is missing: run sim/setup.sh to add this part; skipped");
+    if let Err(e) = sim_python_or_setup(root) {
+        println!("   {e:#}: skipped");
         return Ok(report);
     }
     let control = ControlSettings::from_robot(&robot, choices);
