@@ -1,6 +1,7 @@
 //! flowactor-export: the 3D FlowMatch Actor model in Burn, the import of official PyTorch
 //! checkpoints, its training, and its tracing to ONNX model artifacts.
 //!
+//! - [`cli`]: the command-line spellings of the binaries' enumerated options;
 //! - [`model`]: every 3DFA component in Burn, one file each, driven by the policy config;
 //! - [`import`]: official `.pth` checkpoints read without Python into the Burn model;
 //! - [`language`]: instruction features (precomputed CLIP features, or a deterministic fallback);
@@ -11,6 +12,7 @@
 //! core the robot runs and its configuration types are the ones the runtime reads. It must never
 //! be a dependency of the runtime or the bridge. Runs on Burn's `flex` CPU backend by default.
 
+pub mod cli;
 pub mod data;
 pub mod import;
 pub mod language;

@@ -1,4 +1,5 @@
-//! `flowactor-export`: import official checkpoints (and, next, train and export models).
+//! `flowactor-export`: import, train, export, check and inspect 3D FlowMatch Actor policies
+//! (`--help` lists the commands and their flags).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -6,18 +7,19 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use burn::tensor::Device;
 use clap::{Parser, Subcommand};
+use flowactor_export::cli;
 use flowactor_export::import::Checkpoint;
 use flowactor_export::model::{FlowMatchActor, flops};
 use flowactor_export::train::{self, TrainOptions};
-use flowactor_runtime::artifact::{ExecutionSpec, GripperSpec};
+use flowactor_runtime::artifact::ExecutionSpec;
 use flowactor_runtime::config::{PolicyConfig, load};
 
 #[derive(Debug, Parser)]
 #[command(name = "flowactor-export", version, about = "Train, import and export 3D FlowMatch Actor policies")]
 struct Cli {
-    /// Compute device: cpu, or cuda / wgpu in builds with that feature.
-    #[arg(long, global = true, default_value = "cpu")]
-    device: String,
+    /// Compute device (cuda and wgpu only in builds with that feature).
+    #[arg(long, global = true, value_enum, default_value_t = cli::Device::Cpu)]
+    device: cli::Device,
     #[command(subcommand)]
     command: Command,
 }
@@ -105,11 +107,10 @@ enum Command {
         /// for the learned compact policy (docs/BENCHMARKS.md).
         #[arg(long, default_value_t = 8)]
         ensemble: usize,
-        /// Gripper command: `continuous` (the openness as predicted) or `threshold` (closed below
-        /// 0.4, open above 0.6, with hysteresis). The threshold measured best for the learned
-        /// compact policy (docs/BENCHMARKS.md, "The gripper open or closed").
-        #[arg(long, default_value = "threshold")]
-        gripper: GripperSpec,
+        /// Gripper command. The threshold measured best for the learned compact policy
+        /// (docs/BENCHMARKS.md, "The gripper open or closed").
+        #[arg(long, value_enum, default_value_t = cli::Gripper::Threshold)]
+        gripper: cli::Gripper,
         /// The controller's IK continuity (the weight of the joint distance from the warm start
         /// against the pose error; 0: the exact solution). 1e-3 measured best for the learned
         /// compact policy (docs/BENCHMARKS.md).
@@ -130,10 +131,9 @@ enum Command {
     Plan {
         /// The artifact directory.
         artifact: PathBuf,
-        /// The kernels to plan for: avx512, avx2, neon or portable (default: FLOWACTOR_KERNEL,
-        /// else the best this CPU runs).
-        #[arg(long)]
-        kernel: Option<flowactor_runtime::KernelKind>,
+        /// The kernels to plan for (default: FLOWACTOR_KERNEL, else the best this CPU runs).
+        #[arg(long, value_enum)]
+        kernel: Option<cli::Kernel>,
         /// Threads the plan runs on (per-thread scratch is sized by it).
         #[arg(long, default_value_t = 1)]
         threads: usize,
@@ -163,7 +163,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> Result<()> {
-    let device: Device = flowactor_export::device(&cli.device).map_err(anyhow::Error::msg)?;
+    let device: Device = cli.device.open().map_err(anyhow::Error::msg)?;
     match cli.command {
         Command::Import { checkpoint, config, out } => {
             let cfg: PolicyConfig = load(&config)?;
@@ -209,6 +209,7 @@ fn run(cli: Cli) -> Result<()> {
                 },
                 (None, None) => flowactor_export::language::FALLBACK_TOKENS,
             };
+            let gripper = gripper.into();
             let execution = ExecutionSpec { chunk_step_ms, blend_ms, ensemble, gripper, ik_continuity, pace };
             execution.validate().map_err(|(key, reason)| anyhow::anyhow!("--{}: {reason}", key.replace('_', "-")))?;
             // A training checkpoint folder holds its weights as model.bpk.
@@ -290,6 +291,7 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Plan { artifact, kernel, threads, draft } => {
+            let kernel = kernel.map(flowactor_runtime::KernelKind::from);
             let options = flowactor_runtime::RuntimeOptions { threads, kernel, ..Default::default() };
             let policy = flowactor_runtime::Policy::load(&artifact, options)
                 .with_context(|| format!("opening the artifact {}", artifact.display()))?;

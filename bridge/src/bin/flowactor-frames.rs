@@ -7,69 +7,81 @@
 //! ```text
 //! flowactor-frames --camera cam_high [--id 0] [--count 100] [--rate 30] [--depth u16|f32] [--size 256|640x480]
 //! ```
-//! It exits after `--count` frames (0 = until killed).
+//! It exits after `--count` frames (0 = until killed); `--help` says the rest.
 
 use std::process::ExitCode;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use clap::{Parser, ValueEnum};
 use flowactor_bridge::transport::frames::{FrameData, FramePublisher};
 use flowactor_runtime::config::robot::DepthEncoding;
 
+/// Feeds synthetic RGB-D frames into the bridge's iceoryx2 frame service of one camera.
+#[derive(Debug, Parser)]
+#[command(name = "flowactor-frames", version)]
 struct Args {
+    /// The camera whose frame service is fed (docs/PROTOCOL.md names the services).
+    #[arg(long, value_parser = clap::builder::NonEmptyStringValueParser::new())]
     camera: String,
+    /// The camera's index in the robot file, written into every frame's header.
+    #[arg(long, default_value_t = 0)]
     id: u32,
+    /// Frames to send, then exit (0: until killed).
+    #[arg(long, default_value_t = 100)]
     count: u64,
+    /// Frames per second.
+    #[arg(long, default_value_t = 30.0, value_parser = rate)]
     rate: f64,
-    depth: DepthEncoding,
+    /// How depth is encoded.
+    #[arg(long, value_enum, default_value_t = Depth::U16)]
+    depth: Depth,
+    /// Frame size: `N` (square) or `WxH`.
+    #[arg(long, default_value = "256", value_parser = size)]
+    size: Size,
+}
+
+/// `--depth`: the spellings of [`DepthEncoding`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Depth {
+    /// 16-bit millimetres.
+    #[value(name = "u16")]
+    U16,
+    /// 32-bit float metres.
+    #[value(name = "f32")]
+    F32,
+}
+
+impl From<Depth> for DepthEncoding {
+    fn from(d: Depth) -> Self {
+        match d {
+            Depth::U16 => Self::U16Millimetres,
+            Depth::F32 => Self::F32Metres,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Size {
     width: u32,
     height: u32,
 }
 
 /// `N` (square) or `WxH`.
-fn size(v: &str) -> Result<(u32, u32), String> {
-    let bad = |e: std::num::ParseIntError| format!("--size `{v}`: {e} (expected N or WxH)");
-    match v.split_once('x') {
-        Some((w, h)) => Ok((w.parse().map_err(bad)?, h.parse().map_err(bad)?)),
-        None => v.parse().map(|n| (n, n)).map_err(bad),
-    }
+fn size(v: &str) -> Result<Size, String> {
+    let bad = |e: std::num::ParseIntError| format!("`{v}`: {e} (expected N or WxH)");
+    let (width, height) = match v.split_once('x') {
+        Some((w, h)) => (w.parse().map_err(bad)?, h.parse().map_err(bad)?),
+        None => v.parse().map(|n| (n, n)).map_err(bad)?,
+    };
+    Ok(Size { width, height })
 }
 
-fn parse() -> Result<Args, String> {
-    let mut a = Args {
-        camera: String::new(),
-        id: 0,
-        count: 100,
-        rate: 30.0,
-        depth: DepthEncoding::U16Millimetres,
-        width: 256,
-        height: 256,
-    };
-    let mut it = std::env::args().skip(1);
-    while let Some(flag) = it.next() {
-        let mut value = || it.next().ok_or_else(|| format!("{flag} needs a value"));
-        match flag.as_str() {
-            "--camera" => a.camera = value()?,
-            "--id" => a.id = value()?.parse().map_err(|e| format!("--id: {e}"))?,
-            "--count" => a.count = value()?.parse().map_err(|e| format!("--count: {e}"))?,
-            "--rate" => a.rate = value()?.parse().map_err(|e| format!("--rate: {e}"))?,
-            "--size" => (a.width, a.height) = size(&value()?)?,
-            "--depth" => {
-                a.depth = match value()?.as_str() {
-                    "u16" => DepthEncoding::U16Millimetres,
-                    "f32" => DepthEncoding::F32Metres,
-                    other => return Err(format!("--depth: `{other}` is neither u16 nor f32")),
-                }
-            }
-            other => return Err(format!("unknown argument `{other}`")),
-        }
+fn rate(v: &str) -> Result<f64, String> {
+    match v.parse::<f64>() {
+        Ok(r) if r.is_finite() && r > 0.0 => Ok(r),
+        Ok(_) => Err("must be positive".into()),
+        Err(e) => Err(e.to_string()),
     }
-    if a.camera.is_empty() {
-        return Err("--camera is required".into());
-    }
-    if !(a.rate.is_finite() && a.rate > 0.0) {
-        return Err("--rate must be positive".into());
-    }
-    Ok(a)
 }
 
 /// The pattern a reader can check: every byte is `(sequence + index) mod 251`.
@@ -80,22 +92,18 @@ pub fn pattern(sequence: u64, buf: &mut [u8]) {
 }
 
 fn main() -> ExitCode {
-    let args = match parse() {
-        Ok(a) => a,
-        Err(e) => {
-            eprintln!("flowactor-frames: {e}");
-            return ExitCode::from(2);
-        }
-    };
-    let mut publisher = match FramePublisher::create(&args.camera, args.id, args.width, args.height) {
+    let args = Args::parse();
+    let Size { width, height } = args.size;
+    let depth_encoding = DepthEncoding::from(args.depth);
+    let mut publisher = match FramePublisher::create(&args.camera, args.id, width, height) {
         Ok(p) => p,
         Err(e) => {
             eprintln!("flowactor-frames: {e}");
             return ExitCode::FAILURE;
         }
     };
-    let pixels = (args.width * args.height) as usize;
-    let depth_bytes = if args.depth == DepthEncoding::F32Metres { 4 } else { 2 };
+    let pixels = (width * height) as usize;
+    let depth_bytes = if depth_encoding == DepthEncoding::F32Metres { 4 } else { 2 };
     let (mut rgb, mut depth) = (vec![0u8; pixels * 3], vec![0u8; pixels * depth_bytes]);
     let period = Duration::from_secs_f64(1.0 / args.rate);
     let start = Instant::now();
@@ -105,15 +113,8 @@ fn main() -> ExitCode {
         pattern(n, &mut rgb);
         pattern(n + 7, &mut depth);
         let capture_time_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
-        let data = FrameData {
-            width: args.width,
-            height: args.height,
-            rgb: &rgb,
-            depth: &depth,
-            depth_encoding: args.depth,
-            capture_time_ns,
-            intrinsics: None,
-        };
+        let data =
+            FrameData { width, height, rgb: &rgb, depth: &depth, depth_encoding, capture_time_ns, intrinsics: None };
         if let Err(e) = publisher.publish(&data) {
             eprintln!("flowactor-frames: {e}");
             return ExitCode::FAILURE;

@@ -12,7 +12,8 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
-use clap::Parser;
+use clap::{Parser, ValueEnum};
+use flowactor_export::cli;
 use flowactor_export::model::FlowMatchActor;
 use flowactor_export::onnx::export;
 use flowactor_export::train::bench::quantile;
@@ -36,9 +37,9 @@ struct Cli {
     baseline_steps: usize,
     #[arg(long, default_value_t = 2)]
     threads: usize,
-    /// Which artifacts: peract2-1cam, peract2-3cam, compact (comma separated).
-    #[arg(long, default_value = "peract2-1cam,peract2-3cam,compact", value_delimiter = ',')]
-    only: Vec<String>,
+    /// Which artifacts (comma separated).
+    #[arg(long, value_enum, default_value = "peract2-1cam,peract2-3cam,compact", value_delimiter = ',')]
+    only: Vec<Bench>,
     /// Skip onnxruntime (no Python).
     #[arg(long)]
     no_ort: bool,
@@ -52,15 +53,13 @@ struct Cli {
     #[arg(long, default_value_t = 10)]
     top: usize,
     /// The native plan's kernels, comma separated, each timed in turn against the same tract and
-    /// onnxruntime runs: avx512, avx2, neon or portable (default: FLOWACTOR_KERNEL, else the best
-    /// this CPU runs).
-    #[arg(long, value_delimiter = ',')]
-    kernel: Vec<flowactor_runtime::KernelKind>,
+    /// onnxruntime runs (default: FLOWACTOR_KERNEL, else the best this CPU runs).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    kernel: Vec<cli::Kernel>,
     /// How the native plan stores its weights, comma separated, each timed in turn with every
-    /// kernel kind: f32, f16, int8 (the 1x1 convolutions in 8-bit integers), int8-winograd (the
-    /// Winograd 3x3 products too).
-    #[arg(long, value_delimiter = ',', default_value = "f32")]
-    weights: Vec<flowactor_runtime::WeightPrecision>,
+    /// kernel kind.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "f32")]
+    weights: Vec<cli::Weights>,
     /// Then this many rounds of `--baseline-steps` steps on each native policy followed by as many
     /// on onnxruntime, with the ratio of each round: this VM's speed drifts by 20% and more
     /// between phases, and alternating puts both engines in the same phases.
@@ -71,21 +70,50 @@ struct Cli {
     plot: PathBuf,
 }
 
+/// The artifacts timed, each exported with random weights from a policy file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Bench {
+    /// PerAct2 size (configs/policy/peract2.toml), its first camera.
+    #[value(name = "peract2-1cam")]
+    Peract2OneCamera,
+    /// PerAct2 size, three cameras.
+    #[value(name = "peract2-3cam")]
+    Peract2ThreeCameras,
+    /// configs/policy/compact.toml, one camera.
+    Compact,
+}
+
+impl Bench {
+    /// The name `--only` reads, which also names the export folder and the report's sections.
+    fn name(self) -> &'static str {
+        match self {
+            Self::Peract2OneCamera => "peract2-1cam",
+            Self::Peract2ThreeCameras => "peract2-3cam",
+            Self::Compact => "compact",
+        }
+    }
+
+    /// The policy file under configs/policy/ and the cameras kept.
+    fn policy(self) -> (&'static str, usize) {
+        match self {
+            Self::Peract2OneCamera => ("peract2", 1),
+            Self::Peract2ThreeCameras => ("peract2", 3),
+            Self::Compact => ("compact", 1),
+        }
+    }
+}
+
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-fn artifact(work: &Path, name: &str) -> Result<PathBuf> {
+fn artifact(work: &Path, bench: Bench) -> Result<PathBuf> {
+    let name = bench.name();
     let dir = work.join(name);
     if dir.join("manifest.toml").exists() {
         return Ok(dir);
     }
-    let (file, cams) = match name {
-        "peract2-1cam" => ("peract2", 1),
-        "peract2-3cam" => ("peract2", 3),
-        "compact" => ("compact", 1),
-        other => bail!("unknown artifact `{other}` (peract2-1cam, peract2-3cam, compact)"),
-    };
+    let (file, cams) = bench.policy();
     let mut cfg: PolicyConfig = load(root().join(format!("configs/policy/{file}.toml")))?;
     if cfg.cameras.len() < cams {
         bail!("{file} has {} cameras, {cams} asked", cfg.cameras.len());
@@ -225,17 +253,19 @@ fn main() -> Result<()> {
         cli.threads
     );
     let kinds: Vec<Option<flowactor_runtime::KernelKind>> =
-        if cli.kernel.is_empty() { vec![None] } else { cli.kernel.iter().copied().map(Some).collect() };
+        if cli.kernel.is_empty() { vec![None] } else { cli.kernel.iter().map(|&k| Some(k.into())).collect() };
+    let weights: Vec<flowactor_runtime::WeightPrecision> = cli.weights.iter().map(|&w| w.into()).collect();
     let mut histograms: Vec<(String, Vec<f64>)> = Vec::new();
-    for name in &cli.only {
-        let dir = artifact(&cli.work, name)?;
+    for &bench in &cli.only {
+        let name = bench.name();
+        let dir = artifact(&cli.work, bench)?;
         let opts = RuntimeOptions { threads: cli.threads, ..Default::default() };
         // The native p50 of each kind, for the ratios against tract and onnxruntime.
         let mut natives: Vec<(String, f64)> = Vec::new();
         // Each kind with each precision it takes (int8 needs integer kernels).
         let variants: Vec<_> = kinds
             .iter()
-            .flat_map(|k| cli.weights.iter().map(move |w| (*k, *w)))
+            .flat_map(|k| weights.iter().map(move |w| (*k, *w)))
             .filter(|&(k, w)| {
                 // A kind this CPU cannot run is left for loading to refuse by name.
                 match flowactor_runtime::KernelKind::resolve(k) {
