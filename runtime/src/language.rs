@@ -27,17 +27,12 @@ pub fn normalize(instruction: &str) -> String {
 
 /// The deterministic fallback features (FALLBACK_TOKENS, dim) of `instruction`.
 pub fn fallback_features(instruction: &str, dim: usize) -> Vec<f32> {
-    // FNV-1a of the normalised text seeds a SplitMix64 stream; Box-Muller makes it Gaussian.
-    let mut state = normalize(instruction)
+    // FNV-1a of the normalised text seeds the stream; Box-Muller makes it Gaussian.
+    let seed = normalize(instruction)
         .bytes()
         .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
-    let mut next = move || {
-        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut rng = crate::rng::Rng::new(seed);
+    let mut next = move || rng.unit();
     let mut out = Vec::with_capacity(FALLBACK_TOKENS * dim);
     for _ in 0..FALLBACK_TOKENS {
         let token: Vec<f64> = (0..dim)

@@ -30,9 +30,9 @@ pub mod episode;
 pub mod geometry;
 pub mod language;
 pub(crate) mod native;
-pub mod noise;
 pub mod policy;
 pub mod report;
+pub mod rng;
 pub mod stats;
 
 pub use native::{

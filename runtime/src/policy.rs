@@ -24,7 +24,7 @@ use crate::geometry::{
     DepthImage, DepthRange, GeometryError, InvalidDepth, PinholeCamera, Resample, lift_point_map, unproject,
 };
 use crate::native::{KernelError, KernelKind, NativeGraph, PlanError, Threads, WeightPrecision};
-use crate::noise::Noise;
+use crate::rng::Rng;
 
 /// Which executor runs the graphs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -381,7 +381,7 @@ pub struct Policy {
     velocity: usize,
     open_logit: usize,
     enc_inputs: [usize; 4],
-    noise: Noise,
+    noise: Rng,
     x: Vec<f32>,
     points: Vec<f32>,
     /// Per camera, the frame taken to the policy's image size (rgb8, depth in metres) when it
@@ -440,7 +440,7 @@ impl Policy {
             open_logit: find(dout, "open_logit")?,
             enc_inputs,
             cache,
-            noise: Noise::new(options.seed),
+            noise: Rng::new(options.seed),
             x: vec![0.0; m.horizon * m.nhand * 9],
             points: vec![0.0; 3 * h * w],
             resampled: vec![(vec![0; 3 * h * w], vec![0.0; h * w]); m.cameras.len()],
@@ -465,7 +465,7 @@ impl Policy {
 
     /// Restarts the noise stream: the same seed and observation give a bit-identical chunk.
     pub fn reseed(&mut self, seed: u64) {
-        self.noise = Noise::new(seed);
+        self.noise = Rng::new(seed);
         self.options.seed = seed;
     }
 

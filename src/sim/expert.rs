@@ -16,7 +16,7 @@ use flowactor_bridge::control::ArmCommand;
 use flowactor_bridge::kinematics::{ArmKinematics, Joints, START_ARM_POSE};
 use flowactor_bridge::safety::{ArmState, SafetyLayer, Target};
 use flowactor_runtime::config::RobotConfig;
-use flowactor_runtime::noise::Noise;
+use flowactor_runtime::rng::Rng;
 use nalgebra::{Matrix4, Quaternion, Rotation3, UnitQuaternion, Vector3};
 
 use super::EpisodeLine;
@@ -413,13 +413,13 @@ impl ToolNoise {
 /// with the configured root mean square norm.
 struct Drift {
     config: ToolNoise,
-    noise: Noise,
+    noise: Rng,
     offsets: [[Vector3<f64>; 2]; 2],
 }
 
 impl Drift {
     fn new(config: ToolNoise, seed: u64) -> Self {
-        let mut d = Self { config, noise: Noise::new(seed), offsets: [[Vector3::zeros(); 2]; 2] };
+        let mut d = Self { config, noise: Rng::new(seed), offsets: [[Vector3::zeros(); 2]; 2] };
         // Start from the stationary distribution, not from zero.
         for arm in 0..2 {
             d.offsets[arm] = [d.draw(config.position_rms), d.draw(config.rotation_rms)];

@@ -37,7 +37,7 @@ use flowactor_bridge::control::{ChunkSource, HandAction, MAX_HORIZON, PolicyErro
 use flowactor_bridge::kinematics::ArmKinematics;
 use flowactor_bridge::observation::{HandPose, MAX_ARMS, Observation};
 use flowactor_runtime::config::RobotConfig;
-use flowactor_runtime::noise::Noise;
+use flowactor_runtime::rng::Rng;
 use nalgebra::{UnitQuaternion, Vector3};
 
 use super::expert::ScriptedExpert;
@@ -191,7 +191,7 @@ pub fn record_expert(link: &mut SimLink, task: &str, seed: u64) -> Result<Record
 }
 
 /// A random vector whose root mean square norm is `rms` (per-axis sigma rms / sqrt(3)).
-fn random_vector(noise: &mut Noise, rms: f64) -> Vector3<f64> {
+fn random_vector(noise: &mut Rng, rms: f64) -> Vector3<f64> {
     Vector3::new(noise.normal(), noise.normal(), noise.normal()) * (rms / 3f64.sqrt())
 }
 
@@ -208,7 +208,7 @@ pub struct Oracle {
     recording: Option<Recording>,
     reset_stamp: Nanos,
     last_match: usize,
-    noise: Noise,
+    noise: Rng,
     seed: u64,
 }
 
@@ -240,7 +240,7 @@ impl Oracle {
             recording: None,
             reset_stamp: 0,
             last_match: 0,
-            noise: Noise::new(seed),
+            noise: Rng::new(seed),
             seed,
         })
     }
@@ -251,7 +251,7 @@ impl Oracle {
         self.reset_stamp = reset_stamp;
         self.last_match = 0;
         // Each episode's noise depends on its seed only, not on the episodes before it.
-        self.noise = Noise::new(self.seed ^ episode_seed.wrapping_mul(0x2545_f491_4f6c_dd1d));
+        self.noise = Rng::new(self.seed ^ episode_seed.wrapping_mul(0x2545_f491_4f6c_dd1d));
     }
 
     fn tick_of(&self, t: Nanos) -> usize {
@@ -335,7 +335,7 @@ mod tests {
 
     #[test]
     fn noise_has_the_asked_root_mean_square() {
-        let mut n = Noise::new(7);
+        let mut n = Rng::new(7);
         let count = 20_000;
         let ms: f64 = (0..count).map(|_| random_vector(&mut n, 0.005).norm_squared()).sum::<f64>() / f64::from(count);
         assert!((ms.sqrt() - 0.005).abs() < 1e-4, "{}", ms.sqrt());

@@ -7,6 +7,7 @@ use std::time::Instant;
 use burn::tensor::{Device, Tensor, TensorData};
 use flowactor_runtime::artifact::tract::{Rollout, TractPolicy};
 use flowactor_runtime::artifact::{Artifact, ArtifactError, Manifest};
+use flowactor_runtime::rng::Rng;
 
 use crate::model::{EncoderOutput, FlowMatchActor, ModelError, Observation, read};
 
@@ -20,16 +21,12 @@ pub struct Inputs {
     pub noise: Vec<f32>,
 }
 
-/// SplitMix64 in [0, 1): reproducible inputs without a dependency.
-struct Uniform(u64);
+/// The workspace's generator as reproducible inputs: uniform in [0, 1) and normal, in f32.
+struct Uniform(Rng);
 
 impl Uniform {
     fn next(&mut self) -> f32 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
+        self.0.unit_f32()
     }
 
     fn normal(&mut self) -> f32 {
@@ -41,7 +38,7 @@ impl Uniform {
 impl Inputs {
     /// Deterministic random inputs for `m`: images in [0, 1], positions inside the workspace.
     pub fn random(m: &Manifest, seed: u64) -> Self {
-        let mut u = Uniform(seed);
+        let mut u = Uniform(Rng::new(seed));
         let [h, w] = m.image_size;
         let ws = m.workspace;
         let inside = |u: &mut Uniform, count: usize, stride: usize| -> Vec<f32> {

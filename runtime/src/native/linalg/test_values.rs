@@ -1,14 +1,8 @@
-//! Deterministic test inputs for the kernels' tests: values in [-1, 1] from a xorshift stream.
+//! Deterministic test inputs for the kernels' tests: values in [-1, 1] from the workspace's
+//! generator ([`crate::rng::Rng`]).
 
 /// `len` values in [-1, 1] (steps of 0.001), the same for the same `seed`.
 pub(crate) fn values(len: usize, seed: u32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(2_654_435_761).max(1);
-    (0..len)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            (s % 2001) as f32 / 1000.0 - 1.0
-        })
-        .collect()
+    let mut rng = crate::rng::Rng::new(u64::from(seed));
+    (0..len).map(|_| (rng.next_u64() % 2001) as f32 / 1000.0 - 1.0).collect()
 }
