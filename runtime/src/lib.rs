@@ -31,10 +31,10 @@ pub mod episode;
 pub mod geometry;
 pub mod language;
 pub(crate) mod native;
-pub mod noise;
 pub mod policy;
 pub mod reference_cases;
 pub mod report;
+pub mod rng;
 pub mod stats;
 
 pub use native::{
