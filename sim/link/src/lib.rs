@@ -170,10 +170,8 @@ pub fn sim_python_or_setup(root: &Path) -> Result<PathBuf> {
     }
     let script = root.join("sim/setup.sh");
     println!("   the simulator's Python environment is missing: making it once with {}", script.display());
-    let status = Command::new("bash")
-        .arg(&script)
-        .status()
-        .with_context(|| format!("cannot run {}", script.display()))?;
+    let status =
+        Command::new("bash").arg(&script).status().with_context(|| format!("cannot run {}", script.display()))?;
     if !status.success() {
         bail!("{} failed ({status}); its last lines above say why", script.display());
     }
