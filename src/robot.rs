@@ -13,7 +13,6 @@ use std::ffi::OsString;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use flowactor_bridge::clock::ms_to_nanos;
@@ -76,12 +75,6 @@ fn bar(len: Option<u64>, template: &str) -> ProgressBar {
     pb
 }
 
-fn duration(seconds: Option<f64>, flag: &str) -> Result<Option<Duration>> {
-    seconds
-        .map(|s| Duration::try_from_secs_f64(s).with_context(|| format!("{flag} {s}: not a duration in seconds")))
-        .transpose()
-}
-
 pub fn record(a: &RecordArgs) -> Result<()> {
     let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
     let stop = stop_on_signals()?;
@@ -91,7 +84,7 @@ pub fn record(a: &RecordArgs) -> Result<()> {
         instruction: a.instruction.clone(),
         rate_hz: a.rate.unwrap_or(robot.rates.control_hz),
         max_frames: a.frames,
-        max_duration: duration(a.seconds, "--seconds")?,
+        max_duration: a.seconds,
         hash: TypeHashMode::from(a.robot.ros),
         queue: a.queue,
     };
@@ -124,16 +117,10 @@ pub fn record(a: &RecordArgs) -> Result<()> {
 /// `flowactor frames-gateway`.
 pub fn frames_gateway(a: &GatewayArgs) -> Result<()> {
     let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
-    if !(a.alignment_ms.is_finite() && a.alignment_ms >= 0.0) {
-        bail!("--alignment-ms must be a non-negative number of milliseconds, got {}", a.alignment_ms);
-    }
     let stop = stop_on_signals()?;
     let session = open_session(&robot.transport.zenoh)?;
-    let settings = GatewaySettings {
-        alignment: ms_to_nanos(a.alignment_ms),
-        max_frames: a.frames,
-        max_duration: duration(a.seconds, "--seconds")?,
-    };
+    let settings =
+        GatewaySettings { alignment: ms_to_nanos(a.alignment_ms), max_frames: a.frames, max_duration: a.seconds };
     let names: Vec<&str> = robot.cameras.iter().map(|c| c.name.as_str()).collect();
     eprintln!("serving {} over iceoryx2 shared memory (Ctrl-C stops)", names.join(", "));
     let pb = bar(a.frames, "{spinner} {pos} frames served [{elapsed_precise}] {msg}");
@@ -169,7 +156,7 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
         as_fast_as_possible: a.as_fast_as_possible,
         repeat: a.repeat,
         hash: TypeHashMode::from(a.robot.ros),
-        wait_for_subscribers: duration(Some(a.wait_for_subscribers), "--wait-for-subscribers")?.unwrap_or_default(),
+        wait_for_subscribers: a.wait_for_subscribers,
     };
     let pb = bar(None, "{spinner} replaying {pos}/{len} frames [{elapsed_precise}]");
     let report =
@@ -208,7 +195,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         execution,
         alignment_tolerance: ms_to_nanos(a.alignment_ms),
         history_len: policy.nhist(),
-        duration: duration(a.seconds, "--seconds")?,
+        duration: a.seconds,
     };
     let stop = stop_on_signals()?;
     let session = open_session(&robot.transport.zenoh)?;

@@ -4,6 +4,7 @@
 //! never do: run anything.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use clap::Args;
 use flowactor_bridge::jobs::bench::FrameSize;
@@ -11,6 +12,20 @@ use flowactor_bridge::jobs::bench::FrameSize;
 use super::policy::PolicyArgs;
 use super::values::RosFlag;
 use crate::robot::Endpoints;
+
+/// A number of seconds as a duration.
+fn seconds(v: &str) -> Result<Duration, String> {
+    let s: f64 = v.parse().map_err(|_| format!("`{v}`: not a number of seconds"))?;
+    Duration::try_from_secs_f64(s).map_err(|_| format!("{s}: not a duration in seconds"))
+}
+
+/// A non-negative, finite number of milliseconds.
+fn milliseconds(v: &str) -> Result<f64, String> {
+    match v.parse::<f64>() {
+        Ok(ms) if ms.is_finite() && ms >= 0.0 => Ok(ms),
+        _ => Err(format!("`{v}`: expected a non-negative number of milliseconds")),
+    }
+}
 
 /// The robot file and how to reach its drivers.
 #[derive(Debug, Args)]
@@ -50,8 +65,8 @@ pub struct RecordArgs {
     #[arg(long)]
     pub frames: Option<u64>,
     /// Stop after this many seconds.
-    #[arg(long)]
-    pub seconds: Option<f64>,
+    #[arg(long, value_parser = seconds)]
+    pub seconds: Option<Duration>,
     /// Frames per second (default: the robot's control rate).
     #[arg(long)]
     pub rate: Option<f64>,
@@ -68,14 +83,14 @@ pub struct GatewayArgs {
     #[command(flatten)]
     pub robot: RobotArgs,
     /// Largest capture-time gap between a colour image and the depth image it is paired with.
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = 60.0, value_parser = milliseconds)]
     pub alignment_ms: f64,
     /// Stop after this many frames, all cameras together (default: until Ctrl-C).
     #[arg(long)]
     pub frames: Option<u64>,
     /// Stop after this many seconds (default: until Ctrl-C).
-    #[arg(long)]
-    pub seconds: Option<f64>,
+    #[arg(long, value_parser = seconds)]
+    pub seconds: Option<Duration>,
 }
 
 #[derive(Debug, Args)]
@@ -95,8 +110,8 @@ pub struct ReplayArgs {
     #[arg(long, default_value_t = 1)]
     pub repeat: u32,
     /// Wait at most this many seconds for subscribers before the first frame.
-    #[arg(long, default_value_t = 3.0)]
-    pub wait_for_subscribers: f64,
+    #[arg(long, default_value = "3", value_parser = seconds)]
+    pub wait_for_subscribers: Duration,
 }
 
 #[derive(Debug, Args)]
@@ -117,11 +132,11 @@ pub struct RunArgs {
     #[command(flatten)]
     pub policy: PolicyArgs,
     /// Largest spread of capture stamps in one observation.
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = 60.0, value_parser = milliseconds)]
     pub alignment_ms: f64,
     /// Stop after this many seconds (default: until Ctrl-C).
-    #[arg(long)]
-    pub seconds: Option<f64>,
+    #[arg(long, value_parser = seconds)]
+    pub seconds: Option<Duration>,
     /// Also record the run's inputs into this new store.
     #[arg(long)]
     pub record: Option<PathBuf>,
