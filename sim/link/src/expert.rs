@@ -589,7 +589,7 @@ mod tests {
     /// and wrist_rotate near 0 on every tick, and no step the safety layer would slow.
     #[test]
     fn moves_out_of_the_start_pose_keep_the_wrist_unflipped() {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let root = &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
         let robot: RobotConfig = flowactor_runtime::config::load(root.join("configs/aloha-sim.toml")).unwrap();
         let pitch = 60f64.to_radians();
         // Seed 1's socket and peg (the left and right arm), 12 cm above their grasps.
@@ -616,7 +616,7 @@ mod tests {
     /// presses, and nothing else: the same peg, socket and tick give the same lateral target.
     #[test]
     fn a_deeper_press_moves_the_peg_goal_along_the_socket_axis_only() {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let root = &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
         let robot: RobotConfig = flowactor_runtime::config::load(root.join("configs/aloha-sim.toml")).unwrap();
         // The socket turned 90 degrees about z: its axis is world y, not x.
         let (c, s) = (std::f64::consts::FRAC_PI_4.cos(), std::f64::consts::FRAC_PI_4.sin());

@@ -509,9 +509,13 @@ mod tests {
     /// What CI prints as the machine's kernel kinds (`.ci/run` runs this test with --nocapture).
     #[test]
     fn kernel_kinds_this_cpu_runs() {
+        use std::io::Write as _;
         let runnable: Vec<KernelKind> = KernelKind::runnable().collect();
         let env = std::env::var(KERNEL_ENV).unwrap_or_default();
-        println!(
+        // Written past the harness's output capture: .ci/run reads this line from the suite's log
+        // to rerun the native-plan tests with each other kind.
+        let _ = writeln!(
+            std::io::stderr(),
             "kernel kinds this CPU runs: {}; detected: {}; {KERNEL_ENV}={env:?}; policies load: {}",
             KernelKind::runnable_names(),
             KernelKind::detect(),
