@@ -56,6 +56,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         alignment_tolerance: 60 * MS,
         history_len: 1,
         duration: Some(Duration::from_secs_f64(seconds)),
+        insecure: false,
     };
     let report = run(&robot, &session, Box::new(Lift), &settings, &AtomicBool::new(false))?;
     println!(

@@ -22,7 +22,7 @@ use flowactor_bridge::jobs::record::{RecordProgress, RecordSettings};
 use flowactor_bridge::jobs::replay::{ReplayProgress, ReplaySettings};
 use flowactor_bridge::jobs::run::RunSettings;
 use flowactor_bridge::transport::gateway::GatewaySettings;
-use flowactor_bridge::transport::zenoh_io::open_session;
+use flowactor_bridge::transport::zenoh_io::{Security, open_session, require_secure};
 use flowactor_runtime::config::{RobotConfig, load};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
@@ -53,6 +53,19 @@ pub fn load_robot(path: &Path, endpoints: &Endpoints) -> Result<RobotConfig> {
     Ok(robot)
 }
 
+/// Refuses `job` before any session opens when the robot's Zenoh session can be reached from the
+/// network without access control and `insecure` is not given ([`require_secure`]); with
+/// `insecure`, warns (at every start). Returns whether the session is insecure.
+fn require_secure_start(robot: &RobotConfig, insecure: bool, job: &str) -> Result<bool> {
+    let security = require_secure(&robot.transport.zenoh, insecure).with_context(|| format!("{job}: not starting"))?;
+    if let Security::Insecure(why) = &security {
+        eprintln!(
+            "warning: {job}: security is off (--insecure): {why}. Anyone who reaches this network can publish joint states, images and the enable to this bridge"
+        );
+    }
+    Ok(matches!(security, Security::Insecure(_)))
+}
+
 /// A flag set by the first SIGINT (Ctrl-C) or SIGTERM; a second one kills the process (for a
 /// loop that does not stop).
 pub fn stop_on_signals() -> Result<Arc<AtomicBool>> {
@@ -77,6 +90,7 @@ fn bar(len: Option<u64>, template: &str) -> ProgressBar {
 
 pub fn record(a: &RecordArgs) -> Result<()> {
     let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
+    require_secure_start(&robot, a.robot.insecure, "record")?;
     let stop = stop_on_signals()?;
     let session = open_session(&robot.transport.zenoh)?;
     let settings = RecordSettings {
@@ -93,7 +107,10 @@ pub fn record(a: &RecordArgs) -> Result<()> {
     let report =
         flowactor_bridge::jobs::record::record(&robot, &session, &settings, &stop, &mut |p: &RecordProgress| {
             pb.set_position(p.flushed);
-            pb.set_message(format!("sampled {} dropped {} waiting {}", p.sampled, p.dropped, p.waiting));
+            pb.set_message(format!(
+                "sampled {} dropped {} waiting {} bad frames {}",
+                p.sampled, p.dropped, p.waiting, p.bad_frames
+            ));
             if a.print_flushed && p.flushed > last {
                 last = p.flushed;
                 println!("flushed {last}");
@@ -111,12 +128,16 @@ pub fn record(a: &RecordArgs) -> Result<()> {
         p.waiting,
         if report.episode_closed { "closed" } else { "empty, not closed" }
     );
+    if let Some(why) = &report.last_bad_frame {
+        println!("{} camera frames skipped as not matching the robot file; the last: {why}", p.bad_frames);
+    }
     Ok(())
 }
 
 /// `flowactor frames-gateway`.
 pub fn frames_gateway(a: &GatewayArgs) -> Result<()> {
     let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
+    require_secure_start(&robot, a.robot.insecure, "frames-gateway")?;
     let stop = stop_on_signals()?;
     let session = open_session(&robot.transport.zenoh)?;
     let settings =
@@ -148,6 +169,7 @@ pub fn frames_gateway(a: &GatewayArgs) -> Result<()> {
 
 pub fn replay(a: &ReplayArgs) -> Result<()> {
     let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
+    flowactor_bridge::jobs::replay::check_target(&robot, a.to_real_robot)?;
     let stop = stop_on_signals()?;
     let session = open_session(&robot.transport.zenoh)?;
     let settings = ReplaySettings {
@@ -157,6 +179,7 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
         repeat: a.repeat,
         hash: TypeHashMode::from(a.robot.ros),
         wait_for_subscribers: a.wait_for_subscribers,
+        to_real_robot: a.to_real_robot,
     };
     let pb = bar(None, "{spinner} replaying {pos}/{len} frames [{elapsed_precise}]");
     let report =
@@ -178,6 +201,8 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
 
 pub fn run(a: &RunArgs) -> Result<()> {
     let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
+    // Refused before the model loads, so the fix comes first.
+    let insecure = require_secure_start(&robot, a.robot.insecure, "run")?;
     let hash = TypeHashMode::from(a.robot.ros);
     let spec = artifact_manifest(&a.model)?.execution;
     let (chunk_step, execution) = a.policy.execution.resolve(&spec)?;
@@ -196,6 +221,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         alignment_tolerance: ms_to_nanos(a.alignment_ms),
         history_len: policy.nhist(),
         duration: a.seconds,
+        insecure,
     };
     let stop = stop_on_signals()?;
     let session = open_session(&robot.transport.zenoh)?;
@@ -251,6 +277,14 @@ pub fn run(a: &RunArgs) -> Result<()> {
     }
     if let Some(why) = &report.last_not_ready {
         println!("last wait for inputs (the policy waited on {} attempts in all): {why}", report.not_ready);
+    }
+    if let Some(why) = &report.policy_crash {
+        println!("the policy thread panicked (the arms held, policy_crashed): {why}");
+    }
+    for (key, n, gid) in &report.second_publishers {
+        println!(
+            "second publisher on `{key}`: {n} samples from GID {gid}.. dropped, the arms held (second_publisher); find and stop it (`flowactor replay` pointed at this robot is one)"
+        );
     }
     match recorded {
         None => {}

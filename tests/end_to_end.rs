@@ -139,26 +139,35 @@ fn scenario(engine: &str) {
 
     let commands = commands.lock().unwrap();
     let statuses = statuses.lock().unwrap();
-    let mut last: [Option<&Vec<f32>>; 2] = [None, None];
     let mut checked = [0usize; 2];
-    for (arm, cmd) in commands.iter() {
-        let k = ArmKinematics::new(&robot.arms[*arm], &robot.safety).unwrap();
-        assert_eq!(cmd.len(), 6);
-        for j in 0..6 {
-            let (lo, hi) = (k.lower_limits()[j] as f32, k.upper_limits()[j] as f32);
-            assert!(
-                cmd[j].is_finite() && cmd[j] >= lo - 1e-6 && cmd[j] <= hi + 1e-6,
-                "arm {arm} joint {j} = {}",
-                cmd[j]
-            );
-            if let Some(prev) = last[*arm] {
-                let v = robot.safety.velocity_scale * robot.arms[*arm].joints[j].max_velocity;
-                let step = f64::from((cmd[j] - prev[j]).abs());
-                assert!(step <= v * MAX_DT + 1e-5, "arm {arm} joint {j} moved {step} rad in one command");
+    // The replay's joint states do not follow the commands, so a joint can trail its command past
+    // the tracking limit: that hold stops at the measured joints at once (a step beyond the
+    // velocity limit, to where the arm is measured) and then holds there, latched.
+    let tracking_stop = statuses.iter().any(|s| s.contains("tracking_error"));
+    for (arm, checked) in checked.iter_mut().enumerate() {
+        let seq: Vec<&Vec<f32>> = commands.iter().filter(|(a, _)| *a == arm).map(|(_, c)| c).collect();
+        let k = ArmKinematics::new(&robot.arms[arm], &robot.safety).unwrap();
+        for (n, cmd) in seq.iter().enumerate() {
+            assert_eq!(cmd.len(), 6);
+            let held_after = seq.get(n + 1).is_none_or(|next| next == cmd);
+            for j in 0..6 {
+                let (lo, hi) = (k.lower_limits()[j] as f32, k.upper_limits()[j] as f32);
+                assert!(
+                    cmd[j].is_finite() && cmd[j] >= lo - 1e-6 && cmd[j] <= hi + 1e-6,
+                    "arm {arm} joint {j} = {}",
+                    cmd[j]
+                );
+                if let Some(prev) = n.checked_sub(1).map(|p| seq[p]) {
+                    let v = robot.safety.velocity_scale * robot.arms[arm].joints[j].max_velocity;
+                    let step = f64::from((cmd[j] - prev[j]).abs());
+                    assert!(
+                        step <= v * MAX_DT + 1e-5 || (tracking_stop && held_after),
+                        "arm {arm} joint {j} moved {step} rad in one command"
+                    );
+                }
             }
+            *checked += 1;
         }
-        last[*arm] = Some(cmd);
-        checked[*arm] += 1;
     }
     let g = &robot.arms[0].gripper;
     let (gmin, gmax) = (g.joint_close.min(g.joint_open) as f32, g.joint_close.max(g.joint_open) as f32);

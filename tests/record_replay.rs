@@ -276,6 +276,7 @@ fn replay_publishes_every_frame_with_the_recorded_bytes() {
         repeat: 1,
         hash: TypeHashMode::Humble,
         wait_for_subscribers: Duration::from_secs(10),
+        to_real_robot: false,
     };
     let report = replay(&robot, &publisher, &settings, &AtomicBool::new(false), &mut |_| {}).unwrap();
     assert!(report.subscribers_matched);
@@ -410,6 +411,7 @@ fn replay_over_iceoryx2_records_back_to_the_source_frames() {
                 repeat: 20,
                 hash: TypeHashMode::Humble,
                 wait_for_subscribers: Duration::from_secs(10),
+                to_real_robot: false,
             };
             replay(&robot, &rep_session, &settings, &stop, &mut |_| {})
         })

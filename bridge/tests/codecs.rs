@@ -94,6 +94,38 @@ proptest! {
         let _ = JointGroupCommand::decode(&bytes);
         let _ = JointSingleCommand::decode(&bytes);
     }
+
+    /// Messages of random bytes and lengths past 4 KiB, any encapsulation header included: an
+    /// error or a message, never a panic, and a decoded string is valid UTF-8.
+    #[test]
+    fn long_garbage_of_any_header_never_panics(
+        bytes in proptest::collection::vec(any::<u8>(), 0..8192),
+        prefix in proptest::collection::vec(any::<u8>(), 4..5),
+    ) {
+        let mut with_header = vec![0x00, 0x01, 0x00, 0x00];
+        with_header.extend_from_slice(&bytes);
+        for b in [&bytes, &with_header] {
+            if let Ok(j) = JointState::decode(b) {
+                prop_assert!(j.name.iter().all(|n| std::str::from_utf8(n.as_bytes()).is_ok()));
+            }
+            let _ = Image::decode(b);
+            let _ = CameraInfo::decode(b);
+            let _ = JointGroupCommand::decode(b);
+        }
+        let mut other = prefix.clone();
+        other.extend_from_slice(&bytes);
+        let _ = JointState::decode(&other);
+    }
+}
+
+#[test]
+fn a_string_that_is_not_utf8_is_an_error_naming_the_field() {
+    let mut m = Vec::new();
+    JointGroupCommand { name: "arm".into(), cmd: vec![1.0] }.encode(&mut m).unwrap();
+    // The name's bytes follow the 4-byte header and its 4-byte length: make one invalid UTF-8.
+    m[8] = 0xff;
+    let err = JointGroupCommand::decode(&m).unwrap_err();
+    assert!(err.to_string().contains("UTF-8"), "{err}");
 }
 
 #[test]

@@ -134,8 +134,15 @@ fn run(policy: SlowPolicy, seconds: f64) -> Outcome {
             seen[2] = s;
             cams[0] = Some(v);
         }
-        let inputs =
-            ControlInputs { arms: &arms, cameras_received: &cams, enable: Enable::at(now), publish_busy_since: None };
+        let inputs = ControlInputs {
+            arms: &arms,
+            cameras_received: &cams,
+            enable: Enable::at(now),
+            publish_busy_since: None,
+            second_publishers: Default::default(),
+            policy_crashed: false,
+            cameras_unpaired: 0,
+        };
         let (_, status) = ctl.tick(now, &inputs);
         ran |= !status.holding;
         max_tick = max_tick.max(t0.elapsed());

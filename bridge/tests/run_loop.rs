@@ -275,6 +275,7 @@ fn scenario(source: Frames) {
         history_len: 2,
         // A bound on a test that went wrong; the phases below stop it.
         duration: Some(Duration::from_secs(90)),
+        insecure: false,
     };
     let stop = Arc::new(AtomicBool::new(false));
     // The phases: the arms run (30 commands received and a `state=run` status), then the joint

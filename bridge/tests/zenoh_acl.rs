@@ -1,21 +1,25 @@
 #![allow(clippy::unwrap_used)]
-//! Access control on the robot's Zenoh network, configured the way a user configures it: the robot
-//! file's `[transport.zenoh] config` names a Zenoh configuration file with user-password
-//! authentication and a default-deny access-control list. An authenticated operator may enable
-//! motion and command the arms; an authenticated observer may only watch the status; a peer
-//! without credentials gets nothing through. Everything on 127.0.0.1, multicast scouting off.
+//! Access control on the robot's Zenoh network, configured the way a user configures it: the node
+//! that guards it (a listening bridge, or rmw_zenohd as a router) starts from
+//! `configs/zenoh/robot-session.json5`: user-password authentication (or mutual TLS) and a
+//! default-deny, least-privilege access-control list. Each role may publish only its own keys:
+//! the operator the enable, the bridge the commands and status, a driver joint states and
+//! images; an observer nothing. Every refused peer is first shown to be connected (it receives,
+//! or its allowed keys arrive), so the refusal is the list's; a peer without credentials gets
+//! nothing through. Everything on 127.0.0.1, multicast scouting off.
 
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use flowactor_bridge::codecs::{BoolMsg, JointGroupCommand, RosMessage, StringMsg, TypeHashMode};
+use flowactor_bridge::codecs::{BoolMsg, JointGroupCommand, JointState, RosMessage, StringMsg, TypeHashMode};
 use flowactor_bridge::transport::robot_io::{ENABLE_TOPIC, STATUS_TOPIC};
 use flowactor_bridge::transport::zenoh_io::{Keys, open_session};
 use flowactor_runtime::config::robot::{KeyStyle, TransportConfig, ZenohConfig, ZenohMode};
 use zenoh::Wait;
 
 const COMMANDS: &str = "/follower_left/commands/joint_group";
+const JOINT_STATES: &str = "/follower_left/joint_states";
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
@@ -42,12 +46,14 @@ fn zenoh_cfg(listen: Vec<String>, connect: Vec<String>, config: Option<&Path>) -
     }
 }
 
-/// The robot side: the bridge's enable subscription and a driver's command subscription, behind
-/// the access-control list of `configs/zenoh/robot-session.json5` (its dictionary swapped for
-/// this test's).
+/// `configs/zenoh/robot-session.json5` with its dictionary swapped for this test's.
 fn robot_config(dir: &Path) -> std::path::PathBuf {
     let users = dir.join("users.txt");
-    std::fs::write(&users, "operator:operator-secret\nobserver:observer-secret\n").unwrap();
+    std::fs::write(
+        &users,
+        "operator:operator-secret\nbridge:bridge-secret\ndriver:driver-secret\nobserver:observer-secret\n",
+    )
+    .unwrap();
     let example =
         std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/zenoh/robot-session.json5"))
             .unwrap();
@@ -59,7 +65,7 @@ fn robot_config(dir: &Path) -> std::path::PathBuf {
 }
 
 fn peer_config(dir: &Path, user: &str, password: &str) -> std::path::PathBuf {
-    let path = dir.join(format!("{user}.json5"));
+    let path = dir.join(format!("{user}-{password}.json5"));
     std::fs::write(
         &path,
         format!("{{ transport: {{ auth: {{ usrpwd: {{ user: {user:?}, password: {password:?} }} }} }} }}"),
@@ -81,80 +87,123 @@ fn subscribe(session: &zenoh::Session, key: &str, into: &Received) -> zenoh::pub
         .unwrap()
 }
 
-/// The operator's puts on every key arrive (retried until its session is up, at most 10 s), and
-/// nothing else had arrived before or with them.
-fn only_the_operator_gets_through(operator: &zenoh::Session, keys: &[&str], received: &Received) {
+/// `session` puts `label` on `denied` then `allowed`, over and over, until each allowed key has
+/// arrived (at most 10 s: it is connected and let through); none of the denied did, though each
+/// was sent before an allowed one on the same link.
+fn allowed_only(session: &zenoh::Session, label: &str, allowed: &[&str], denied: &[&str], received: &Received) {
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
         let got = received.lock().unwrap().clone();
-        if keys.iter().all(|k| got.iter().any(|(key, p)| key == k && p == b"operator")) {
+        if allowed.iter().all(|k| got.iter().any(|(key, p)| key == k && p == label.as_bytes())) {
             break;
         }
-        assert!(Instant::now() < deadline, "the operator's puts never arrived: {got:?}");
+        assert!(Instant::now() < deadline, "{label}'s allowed puts never arrived: {got:?}");
+        for k in denied.iter().chain(allowed) {
+            session.put(*k, label).wait().unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    let got = received.lock().unwrap().clone();
+    let through: Vec<_> = got.iter().filter(|(k, p)| p == label.as_bytes() && denied.contains(&k.as_str())).collect();
+    assert!(through.is_empty(), "{label} got through where it has no right: {through:?}");
+}
+
+/// Puts `label` on every key for a second; nothing of it may arrive.
+fn nothing_through(session: &zenoh::Session, label: &str, keys: &[&str], received: &Received) {
+    for _ in 0..50 {
         for k in keys {
-            operator.put(*k, "operator").wait().unwrap();
+            session.put(*k, label).wait().unwrap();
         }
         std::thread::sleep(Duration::from_millis(20));
     }
     let got = received.lock().unwrap().clone();
-    let others: Vec<_> = got.iter().filter(|(_, p)| p != b"operator").collect();
-    assert!(others.is_empty(), "a peer without rights got through: {others:?}");
+    assert!(got.iter().all(|(_, p)| p != label.as_bytes()), "{label} got through: {got:?}");
 }
 
 #[test]
-fn only_the_operator_can_enable_motion_or_command_the_arms() {
+fn each_role_publishes_only_its_own_keys_on_a_listening_bridge() {
     let dir = std::env::temp_dir().join(format!("flowactor-acl-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let port = free_port();
     let ep = format!("tcp/127.0.0.1:{port}");
-    let (enable, commands, status) =
-        (key::<BoolMsg>(ENABLE_TOPIC), key::<JointGroupCommand>(COMMANDS), key::<StringMsg>(STATUS_TOPIC));
+    let (enable, commands, status, states) = (
+        key::<BoolMsg>(ENABLE_TOPIC),
+        key::<JointGroupCommand>(COMMANDS),
+        key::<StringMsg>(STATUS_TOPIC),
+        key::<JointState>(JOINT_STATES),
+    );
+    let all = [enable.as_str(), commands.as_str(), states.as_str()];
 
     let robot = open_session(&zenoh_cfg(vec![ep.clone()], vec![], Some(&robot_config(&dir)))).unwrap();
     let received: Received = Arc::default();
-    let _e = subscribe(&robot, &enable, &received);
-    let _c = subscribe(&robot, &commands, &received);
+    let _subs: Vec<_> = all.iter().map(|k| subscribe(&robot, k, &received)).collect();
     let robot_status = robot.declare_publisher(status.clone()).wait().unwrap();
 
     let connect = |user: Option<(&str, &str)>| {
         let file = user.map(|(u, p)| peer_config(&dir, u, p));
         open_session(&zenoh_cfg(vec![], vec![ep.clone()], file.as_deref()))
     };
+    // The observer is connected: the status reaches it. Then every put it makes is dropped.
     let observer = connect(Some(("observer", "observer-secret"))).unwrap();
     let observed: Received = Arc::default();
     let _s = subscribe(&observer, &status, &observed);
-    // The observer's link is up once the status reaches it (its subscription was let in).
     let deadline = Instant::now() + Duration::from_secs(10);
     while observed.lock().unwrap().is_empty() {
         assert!(Instant::now() < deadline, "the observer never received the status: it may watch");
         robot_status.put("state=hold").wait().unwrap();
         std::thread::sleep(Duration::from_millis(20));
     }
-    // Then it tries to enable motion and to command an arm, for a second.
-    for _ in 0..50 {
-        observer.put(&enable, "observer").wait().unwrap();
-        observer.put(&commands, "observer").wait().unwrap();
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    // A peer without credentials does not get a session with the robot at all, or nothing through.
+    nothing_through(&observer, "observer", &all, &received);
+    // Without credentials, or with a wrong password: no session, or nothing through.
     if let Ok(intruder) = connect(None) {
-        for _ in 0..25 {
-            intruder.put(&enable, "intruder").wait().unwrap();
-            intruder.put(&commands, "intruder").wait().unwrap();
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        nothing_through(&intruder, "intruder", &all, &received);
     }
-    // A peer whose password is wrong, likewise.
     if let Ok(impostor) = connect(Some(("operator", "guess"))) {
-        for _ in 0..25 {
-            impostor.put(&enable, "impostor").wait().unwrap();
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        nothing_through(&impostor, "impostor", &all, &received);
     }
-
-    // The operator gets through, on both keys.
+    // Each role: its own key arrives, the others' do not.
     let operator = connect(Some(("operator", "operator-secret"))).unwrap();
-    only_the_operator_gets_through(&operator, &[&enable, &commands], &received);
+    allowed_only(&operator, "operator", &[&enable], &[&commands, &states], &received);
+    let bridge = connect(Some(("bridge", "bridge-secret"))).unwrap();
+    allowed_only(&bridge, "bridge", &[&commands], &[&enable, &states], &received);
+    let driver = connect(Some(("driver", "driver-secret"))).unwrap();
+    allowed_only(&driver, "driver", &[&states], &[&enable, &commands], &received);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn the_bridge_as_a_client_of_a_locked_router_commands_the_arms_and_the_operator_cannot() {
+    let dir = std::env::temp_dir().join(format!("flowactor-acl-router-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let port = free_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let (enable, commands) = (key::<BoolMsg>(ENABLE_TOPIC), key::<JointGroupCommand>(COMMANDS));
+    // rmw_zenohd's part, as the example says: the file with `mode: "router"` and a listener.
+    let mut c = zenoh::Config::from_file(robot_config(&dir)).unwrap();
+    c.insert_json5("mode", "\"router\"").unwrap();
+    c.insert_json5("listen/endpoints", &format!("[{ep:?}]")).unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    let _router = zenoh::open(c).wait().unwrap();
+    let client = |user: &str, password: &str| {
+        let file = peer_config(&dir, user, password);
+        let mut z = zenoh_cfg(vec![], vec![ep.clone()], Some(&file));
+        z.mode = ZenohMode::Client;
+        open_session(&z).unwrap()
+    };
+    // A driver (client) takes the commands; the bridge (client) takes the enable.
+    let driver = client("driver", "driver-secret");
+    let at_driver: Received = Arc::default();
+    let _d = subscribe(&driver, &commands, &at_driver);
+    let bridge = client("bridge", "bridge-secret");
+    let at_bridge: Received = Arc::default();
+    let _b = subscribe(&bridge, &enable, &at_bridge);
+    let operator = client("operator", "operator-secret");
+    // The operator's enable reaches the bridge (connected, allowed); its commands never reach the
+    // driver, while the bridge's do.
+    allowed_only(&operator, "operator", &[&enable], &[], &at_bridge);
+    nothing_through(&operator, "operator", &[&commands], &at_driver);
+    allowed_only(&bridge, "bridge", &[&commands], &[], &at_driver);
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -204,10 +253,10 @@ fn certificates(dir: &Path, ca: &str, names: &[&str]) {
 }
 
 #[test]
-fn with_tls_only_certificates_of_the_robots_ca_and_the_operators_name_move_the_arms() {
+fn with_mutual_tls_each_certificate_name_publishes_only_its_roles_keys() {
     let dir = std::env::temp_dir().join(format!("flowactor-acl-tls-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    certificates(&dir, "robot-ca", &["robot", "operator", "observer"]);
+    certificates(&dir, "robot-ca", &["robot", "operator", "observer", "bridge"]);
     let rogue = dir.join("rogue");
     std::fs::create_dir_all(&rogue).unwrap();
     certificates(&rogue, "rogue-ca", &["operator"]);
@@ -267,6 +316,10 @@ fn with_tls_only_certificates_of_the_robots_ca_and_the_operators_name_move_the_a
         tries(&s, "rogue");
     }
     let operator = connect(d("robot-ca.pem"), d("operator-key.pem"), d("operator-cert.pem"), "operator").unwrap();
-    only_the_operator_gets_through(&operator, &[&enable, &commands], &received);
+    allowed_only(&operator, "operator", &[&enable], &[&commands], &received);
+    let bridge = connect(d("robot-ca.pem"), d("bridge-key.pem"), d("bridge-cert.pem"), "bridge").unwrap();
+    allowed_only(&bridge, "bridge", &[&commands], &[&enable], &received);
+    let got = received.lock().unwrap().clone();
+    assert!(got.iter().all(|(_, p)| p != b"observer" && p != b"rogue"), "a peer without rights got through: {got:?}");
     std::fs::remove_dir_all(&dir).ok();
 }

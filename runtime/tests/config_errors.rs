@@ -232,3 +232,33 @@ fn a_heartbeat_shorter_than_a_policy_step_is_refused() {
     let msg = broken::<RobotConfig>("aloha-sim.toml", "heartbeat_timeout_ms = 500.0", "heartbeat_timeout_ms = 80.0");
     assert!(msg.contains("safety.heartbeat_timeout_ms") && msg.contains("policy step"), "{msg}");
 }
+
+#[test]
+fn safety_values_past_their_bounds_are_named_with_file_key_and_reason() {
+    // A dead-man switch that never lets go, a tracking hold that never comes, a rate that would
+    // overflow the loop's period: each refused at load, naming the key and why.
+    for (from, to, key, why) in [
+        ("stale_joint_state_ms = 100.0", "stale_joint_state_ms = 1e9", "safety.stale_joint_state_ms", "a second old"),
+        ("policy_hz = 10.0", "policy_hz = 1e-300", "rates.policy_hz", "below 0.1"),
+        ("control_hz = 50.0", "control_hz = 1e-300", "rates.control_hz", "below 1 Hz"),
+        (
+            "heartbeat_timeout_ms = 500.0",
+            "heartbeat_timeout_ms = 1e12",
+            "safety.heartbeat_timeout_ms",
+            "stalled policy",
+        ),
+        ("max_tool_speed = 0.5", "max_tool_speed = 50.0", "safety.max_tool_speed", "metres per second"),
+    ] {
+        let msg = broken::<RobotConfig>("aloha-sim.toml", from, to);
+        assert!(msg.contains(key) && msg.contains(why) && msg.contains("aloha-sim.toml"), "{msg}");
+    }
+    // Keys with defaults, added to the file.
+    for (line, key) in [
+        ("enable_timeout_ms = 1e9", "safety.enable_timeout_ms"),
+        ("max_tracking_error = 100.0", "safety.max_tracking_error"),
+        ("max_publish_stall_ms = 1e9", "safety.max_publish_stall_ms"),
+    ] {
+        let msg = broken::<RobotConfig>("aloha-sim.toml", "[safety]\n", &format!("[safety]\n{line}\n"));
+        assert!(msg.contains(key) && msg.contains("is above"), "{msg}");
+    }
+}

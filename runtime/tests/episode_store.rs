@@ -152,3 +152,52 @@ fn misuse_and_bad_stores_are_errors_naming_the_problem() {
     let e = EpisodeStore::open(&missing).unwrap_err();
     assert!(e.to_string().contains("episode_store_missing"), "{e}");
 }
+
+#[test]
+fn a_deleted_or_corrupt_chunk_is_an_error_naming_the_array_and_chunk_never_zeros() {
+    let path = scratch("episode_store_damaged");
+    let mut w = EpisodeWriter::create(&path, layout()).unwrap();
+    w.begin_episode("pick").unwrap();
+    for t in 0..4 {
+        push(&mut w, t);
+    }
+    // A frame of zeros is still written as a chunk: only damage leaves one out.
+    w.push(&EpisodeFrame {
+        rgb: &[0; 2 * 3 * H * W],
+        depth: &[f16::ZERO; 2 * H * W],
+        intrinsics: &[0.0; 18],
+        extrinsics: &[0.0; 32],
+        joints: &[0.0; 14],
+        ee_pose: &[0.0; 16],
+        gripper_command: &[0.0; 2],
+        ee_command: &[0.0; 16],
+    })
+    .unwrap();
+    w.end_episode().unwrap();
+    drop(w);
+    let s = EpisodeStore::open(&path).unwrap();
+    assert!(s.rgb(4).unwrap().iter().all(|&x| x == 0), "a frame of zeros reads back");
+
+    // An image chunk deleted: the frame's read names the array and the chunk.
+    std::fs::remove_file(path.join("data/rgb/2.0.0.0.0")).unwrap();
+    let s = EpisodeStore::open(&path).unwrap();
+    let e = s.rgb(2).unwrap_err();
+    assert!(
+        matches!(&e, EpisodeError::MissingChunk { array, chunk, .. } if array == "data/rgb" && chunk.contains("2.0.0.0.0")),
+        "{e}"
+    );
+    assert!(e.to_string().contains("data/rgb") && e.to_string().contains("2.0.0.0.0"), "{e}");
+    assert!(s.rgb(1).is_ok(), "the other frames still read");
+    // A joints chunk deleted: the store does not open (joints are read whole).
+    std::fs::remove_file(path.join("data/joints/3.0.0")).unwrap();
+    let e = EpisodeStore::open(&path).unwrap_err();
+    assert!(e.to_string().contains("data/joints") && e.to_string().contains("3.0.0"), "{e}");
+    std::fs::write(path.join("data/joints/3.0.0"), vec![0u8; 14 * 4]).unwrap();
+    // A corrupt (truncated, compressed) depth chunk: an error naming the array.
+    let chunk = path.join("data/depth/1.0.0.0");
+    let bytes = std::fs::read(&chunk).unwrap();
+    std::fs::write(&chunk, &bytes[..bytes.len() / 2]).unwrap();
+    let s = EpisodeStore::open(&path).unwrap();
+    let e = s.depth(1).unwrap_err();
+    assert!(e.to_string().contains("data/depth"), "{e}");
+}

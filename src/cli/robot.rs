@@ -42,6 +42,11 @@ pub struct RobotArgs {
     /// ROS 2 distribution of the drivers (type hashes in keys).
     #[arg(long, value_enum, default_value_t = RosFlag::Humble)]
     pub ros: RosFlag,
+    /// Go on when the robot file's Zenoh session can be reached from the network (client mode,
+    /// an endpoint beyond loopback) without an access-control `config`: a warning at every
+    /// start, `security=off` on the status (docs/PROTOCOL.md, threat model).
+    #[arg(long)]
+    pub insecure: bool,
 }
 
 impl RobotArgs {
@@ -112,6 +117,10 @@ pub struct ReplayArgs {
     /// Wait at most this many seconds for subscribers before the first frame.
     #[arg(long, default_value = "3", value_parser = seconds)]
     pub wait_for_subscribers: Duration,
+    /// Replay into a robot file that is not a simulator's (no bridge or driver may listen there:
+    /// a bridge would take the replay for its drivers).
+    #[arg(long)]
+    pub to_real_robot: bool,
 }
 
 #[derive(Debug, Args)]

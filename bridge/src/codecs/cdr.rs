@@ -254,13 +254,23 @@ impl<'a> CdrReader<'a> {
         let Some((&0, text)) = bytes.split_last() else {
             return Err(CodecError::BadString { message: self.message, field, reason: "is not NUL-terminated" });
         };
-        let text = std::str::from_utf8(text).map_err(|_| CodecError::BadString {
-            message: self.message,
-            field,
-            reason: "is not valid UTF-8",
-        })?;
-        out.push_str(text);
-        Ok(())
+        // Copied first, then validated in the copy: the bytes may lie in Zenoh shared memory,
+        // which the producer can still write between a check and a second read. The buffer is
+        // `out`'s own, so a warm decode allocates nothing.
+        let mut buf = std::mem::take(out).into_bytes();
+        buf.extend_from_slice(text);
+        match String::from_utf8(buf) {
+            Ok(s) => {
+                *out = s;
+                Ok(())
+            }
+            Err(e) => {
+                let mut buf = e.into_bytes();
+                buf.clear();
+                *out = String::from_utf8(buf).unwrap_or_default();
+                Err(CodecError::BadString { message: self.message, field, reason: "is not valid UTF-8" })
+            }
+        }
     }
 
     pub(crate) fn string_seq_into(&mut self, field: &'static str, out: &mut Vec<String>) -> Result<(), CodecError> {

@@ -3,9 +3,22 @@
 //! What it is for: given the time and the newest inputs, decide each arm's command for this tick
 //! and the status to publish. Running: the schedule's pose at `now` -> IK (warm-started from the
 //! last command; with `ik_continuity`, the joints nearest it that nearly reach the pose, see
-//! [`crate::kinematics::ArmKinematics::inverse_near`]) -> [`SafetyLayer::limit`] -> command. Holding: the safety layer is asked to go to
-//! the *measured* position, so no target lies beyond where the arm is, and every step still obeys
-//! the joint and velocity limits.
+//! [`crate::kinematics::ArmKinematics::inverse_near`]) -> [`SafetyLayer::limit`] -> command.
+//!
+//! Holding: each arm's goal is frozen on the tick the hold starts and repeated until it ends; no
+//! topic moves it (a second publisher on joint_states, a replay, a drifting measurement). The goal
+//! is the last command sent, gripper included, so a hold during a grasp keeps the grasp and a
+//! servo under gravity is not re-commanded to its own sag tick after tick. Two exceptions: a hold
+//! that starts because a joint trails its command ([`HoldReason::TrackingError`]: an obstacle or a
+//! stalled servo) stops at the *measured* joints at once, so the goal does not keep pushing the
+//! arm (unless the lag is more than twice the limit or a second publisher speaks: then the
+//! measurement is not trusted and the last command stays); and an arm that has never been
+//! commanded freezes at its first finite measurement.
+//! Every hold command still passes the safety layer.
+//!
+//! Latched reasons ([`HoldReason::TrackingError`], [`HoldReason::SecondPublisher`]) do not clear
+//! when their cause does: the arms hold until the operator enables again, a new rising edge (the
+//! enable seen off or expired after the latch, then on), so no new chunk releases them alone.
 //!
 //! Watchdogs (any one holds both arms; all are re-checked every tick, so a hold starts at the
 //! first tick after the threshold is crossed, one control period at most):
@@ -29,7 +42,7 @@ use crate::safety::{ArmState, Interventions, SafetyError, SafetyLayer, Target, V
 
 /// Why the arms hold. A bitset: several can be true at once.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u16)]
+#[repr(u32)]
 pub enum HoldReason {
     OperatorDisabled = 1 << 0,
     JointStateMissing = 1 << 1,
@@ -51,10 +64,17 @@ pub enum HoldReason {
     /// A command publish has not returned for longer than the stall limit (the link to the
     /// drivers is stuck; the hold goes out as soon as it moves).
     CommandLinkStalled = 1 << 14,
+    /// A second publisher appeared on a driver topic (joint states, images or the enable), or the
+    /// enable's sequence went backwards (a replay): latched until the operator enables again.
+    SecondPublisher = 1 << 15,
+    /// The policy thread panicked; its message is in the run's report and log.
+    PolicyCrashed = 1 << 16,
+    /// A camera's colour images arrive but none pairs with a depth image of its capture.
+    CameraUnpaired = 1 << 17,
 }
 
 impl HoldReason {
-    pub const ALL: [HoldReason; 15] = [
+    pub const ALL: [HoldReason; 18] = [
         HoldReason::OperatorDisabled,
         HoldReason::JointStateMissing,
         HoldReason::JointStateStale,
@@ -70,6 +90,9 @@ impl HoldReason {
         HoldReason::EnableExpired,
         HoldReason::TrackingError,
         HoldReason::CommandLinkStalled,
+        HoldReason::SecondPublisher,
+        HoldReason::PolicyCrashed,
+        HoldReason::CameraUnpaired,
     ];
 
     /// The name on the status topic.
@@ -90,20 +113,26 @@ impl HoldReason {
             HoldReason::EnableExpired => "enable_expired",
             HoldReason::TrackingError => "tracking_error",
             HoldReason::CommandLinkStalled => "command_link_stalled",
+            HoldReason::SecondPublisher => "second_publisher",
+            HoldReason::PolicyCrashed => "policy_crashed",
+            HoldReason::CameraUnpaired => "camera_unpaired",
         }
     }
 }
 
 /// A set of [`HoldReason`]s.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct HoldReasons(u16);
+pub struct HoldReasons(u32);
 
 impl HoldReasons {
-    pub fn bits(self) -> u16 {
+    /// The reasons that stay after their cause is gone, until the operator enables again.
+    const LATCHING: u32 = HoldReason::TrackingError as u32 | HoldReason::SecondPublisher as u32;
+
+    pub fn bits(self) -> u32 {
         self.0
     }
     pub fn contains(self, r: HoldReason) -> bool {
-        self.0 & r as u16 != 0
+        self.0 & r as u32 != 0
     }
     pub fn is_empty(self) -> bool {
         self.0 == 0
@@ -112,7 +141,13 @@ impl HoldReasons {
         HoldReason::ALL.into_iter().filter(move |&r| self.contains(r))
     }
     fn insert(&mut self, r: HoldReason) {
-        self.0 |= r as u16;
+        self.0 |= r as u32;
+    }
+    fn latching(self) -> Self {
+        Self(self.0 & Self::LATCHING)
+    }
+    fn union(self, other: Self) -> Self {
+        Self(self.0 | other.0)
     }
 }
 
@@ -233,6 +268,30 @@ pub struct ControlInputs<'a> {
     /// When the command publish in progress began (`None`: none in progress, or commands are
     /// published on the calling thread).
     pub publish_busy_since: Option<Nanos>,
+    /// Driver topics on which a second publisher (or a replayed enable) was seen lately.
+    pub second_publishers: SecondPublishers,
+    /// The policy thread panicked (it runs no more).
+    pub policy_crashed: bool,
+    /// Bit i: camera i's colour images arrive, but none has paired with its depth image for
+    /// longer than the camera staleness limit.
+    pub cameras_unpaired: u8,
+}
+
+/// Which driver topics heard a publisher other than the one pinned first (see
+/// `transport::zenoh_io::Pinning`): bit i of `arms` is arm i's joint states, bit i of `cameras`
+/// camera i's images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SecondPublishers {
+    pub arms: u8,
+    pub cameras: u8,
+    /// The enable topic, or an enable whose sequence number did not increase.
+    pub enable: bool,
+}
+
+impl SecondPublishers {
+    pub fn any(&self) -> bool {
+        self.arms != 0 || self.cameras != 0 || self.enable
+    }
 }
 
 /// An operator enable input: its value and when it was received (bridge time).
@@ -298,6 +357,9 @@ struct ArmControl {
     solution: Option<Joints>,
     /// The thresholded gripper's state ([`GripperRule::Threshold`]); `None` until first decided.
     gripper_open: Option<bool>,
+    /// The goal of the current hold, frozen when it began (`None` while running, or while
+    /// holding an arm that has never been commanded nor measured finite).
+    hold_goal: Option<ArmState>,
 }
 
 impl std::fmt::Debug for ArmControl {
@@ -323,6 +385,11 @@ pub struct Controller {
     status: Status,
     /// Set by [`Controller::shut_down`]: every later tick holds.
     shutting_down: bool,
+    /// Latched reasons ([`HoldReasons::LATCHING`]) still in force.
+    latched: HoldReasons,
+    /// Whether the enable was seen off or expired since the latch was set: the first half of the
+    /// rising edge that clears it.
+    latch_saw_disable: bool,
 }
 
 impl Controller {
@@ -340,6 +407,7 @@ impl Controller {
                     velocity: None,
                     solution: None,
                     gripper_open: None,
+                    hold_goal: None,
                 })
             })
             .collect::<Result<Vec<_>, SafetyError>>()?;
@@ -354,6 +422,8 @@ impl Controller {
             last_tick: None,
             status: Status { holding: true, ik_seeds: [u8::MAX; MAX_ARMS], ..Status::default() },
             shutting_down: false,
+            latched: HoldReasons::default(),
+            latch_saw_disable: false,
         })
     }
 
@@ -477,6 +547,19 @@ impl Controller {
         if self.policy_fault {
             r.insert(HoldReason::PolicyNonFinite);
         }
+        if inputs.policy_crashed {
+            r.insert(HoldReason::PolicyCrashed);
+        }
+        if inputs.cameras_unpaired != 0 {
+            r.insert(HoldReason::CameraUnpaired);
+            cams_bad |= inputs.cameras_unpaired;
+        }
+        let second = inputs.second_publishers;
+        if second.any() {
+            r.insert(HoldReason::SecondPublisher);
+            arms_bad |= second.arms;
+            cams_bad |= second.cameras;
+        }
         if self.shutting_down {
             r.insert(HoldReason::Shutdown);
         }
@@ -494,6 +577,26 @@ impl Controller {
         (r, arms_bad, cams_bad)
     }
 
+    /// Adds the latched reasons to this tick's `reasons`, and clears the latch on the operator's
+    /// new rising edge once the cause is gone.
+    fn latch(&mut self, reasons: HoldReasons) -> HoldReasons {
+        if self.latched.is_empty() {
+            self.latched = reasons.latching();
+            self.latch_saw_disable = false;
+            return reasons;
+        }
+        let enabled = !(reasons.contains(HoldReason::OperatorDisabled) || reasons.contains(HoldReason::EnableExpired));
+        if !enabled {
+            self.latch_saw_disable = true;
+        } else if self.latch_saw_disable && reasons.latching().is_empty() {
+            self.latched = HoldReasons::default();
+            self.latch_saw_disable = false;
+            return reasons;
+        }
+        self.latched = self.latched.union(reasons.latching());
+        reasons.union(self.latched)
+    }
+
     /// Runs one tick at `now`; returns the commands to publish (possibly none for an arm that has
     /// never reported a finite state) and the status.
     pub fn tick(&mut self, now: Nanos, inputs: &ControlInputs<'_>) -> (heapless::Vec<ArmCommand, MAX_ARMS>, Status) {
@@ -507,6 +610,7 @@ impl Controller {
             }
         }
         let (mut reasons, arms_bad, cams_bad) = self.watchdogs(now, inputs, &joint_lags);
+        reasons = self.latch(reasons);
 
         let mut targets = [None::<Target>; MAX_ARMS];
         let mut scheduled = [None::<Pose>; MAX_ARMS];
@@ -558,8 +662,9 @@ impl Controller {
         }
 
         let holding = !reasons.is_empty();
+        let hold_starts = holding && self.hold_since.is_none();
         if holding {
-            if self.hold_since.is_none() {
+            if hold_starts {
                 self.hold_since = Some(now);
             }
             // A hold ends only with a plan made after it began.
@@ -577,21 +682,36 @@ impl Controller {
         let mut tracking_errors = [0.0; MAX_ARMS];
         for (i, a) in self.arms.iter_mut().enumerate() {
             let measured = inputs.arms.get(i).copied().flatten();
-            let measured_state = measured.map(|m| ArmState { joints: m.joints, gripper: m.gripper_joint });
-            let target = match (holding, targets[i], measured) {
-                (false, Some(t), _) => t,
-                // Hold: go (within the limits) to where the arm is measured to be.
-                (_, _, Some(m)) => {
-                    Target { joints: m.joints, gripper_openness: gripper_openness(&a.gripper, m.gripper_joint) }
+            let measured_state = measured
+                .map(|m| ArmState { joints: m.joints, gripper: m.gripper_joint })
+                .filter(|m| m.joints.iter().all(|x| x.is_finite()) && m.gripper.is_finite());
+            let target = if holding {
+                if hold_starts || a.hold_goal.is_none() {
+                    // Only a lag that grew as a blocked arm's does (past the limit by at most
+                    // the limit again), and never with a second publisher on the topics: a
+                    // measurement far off in one tick is more likely a false one than the arm.
+                    let limit = self.settings.max_tracking_error;
+                    let trailing = hold_starts
+                        && joint_lags[i] > limit
+                        && joint_lags[i] <= 2.0 * limit
+                        && !reasons.contains(HoldReason::SecondPublisher);
+                    a.hold_goal = hold_goal(a.previous, measured_state, trailing);
+                    // Stopping at the measured joints means stopping there now: the step back to
+                    // where the arm is must not ramp at joint speed while the goal pushes on.
+                    if trailing && a.previous.is_some() && measured_state.is_some() {
+                        a.previous = a.hold_goal;
+                    }
                 }
-                // Nothing measured: the previous command is the only safe thing to repeat.
-                (_, _, None) => match a.previous {
-                    Some(p) => Target { joints: p.joints, gripper_openness: gripper_openness(&a.gripper, p.gripper) },
+                let Some(g) = a.hold_goal else { continue };
+                Target { joints: g.joints, gripper_openness: gripper_openness(&a.gripper, g.gripper) }
+            } else {
+                a.hold_goal = None;
+                match targets[i] {
+                    Some(t) => t,
                     None => continue,
-                },
+                }
             };
-            let reference = measured_state.or(a.previous);
-            let Some(reference) = reference else { continue };
+            let Some(reference) = a.previous.or(measured_state) else { continue };
             // In motion the acceleration limits apply from the last command's velocity (from rest
             // after a hold); a hold itself stops at once.
             let velocity = if holding { None } else { Some(a.velocity.unwrap_or_else(Joints::zeros)) };
@@ -633,6 +753,17 @@ impl Controller {
             joint_lags,
         };
         (commands, self.status)
+    }
+}
+
+/// The goal a hold freezes for one arm: the last command, gripper included; the measured joints
+/// (with the last gripper command) when the hold starts for a joint trailing its command; the
+/// first finite measurement for an arm never commanded; `None` when there is neither.
+fn hold_goal(previous: Option<ArmState>, measured: Option<ArmState>, tracking: bool) -> Option<ArmState> {
+    match (previous, measured) {
+        (Some(p), Some(m)) if tracking => Some(ArmState { joints: m.joints, gripper: p.gripper }),
+        (Some(p), _) => Some(p),
+        (None, m) => m,
     }
 }
 

@@ -20,7 +20,7 @@ pub use artifact_source::{AdapterError, AdapterOptions, ArtifactPolicy, artifact
 pub use chunk::{ChunkError, Execution, HandAction, MAX_ENSEMBLE, MAX_HORIZON, Pose, Schedule, TimedChunk};
 pub use controller::{
     ArmCommand, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, GripperRule, HoldReason,
-    HoldReasons, IkSeed, Status, gripper_openness, status_text,
+    HoldReasons, IkSeed, SecondPublishers, Status, gripper_openness, status_text,
 };
 pub use latency::{LatencyHistogram, LatencySummary};
 pub use worker::{ChunkSource, Feed, FeedFactory, LocalFeed, PolicyError, PolicyWorker, WorkerSettings, WorkerStats};

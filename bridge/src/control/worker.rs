@@ -4,6 +4,10 @@
 //! thread, paced to at most `policy_hz`, each time on an observation newer than the last one, and
 //! leaving each chunk in a [`Mailbox`] that the control thread empties without waiting.
 //!
+//! A panic in the policy or the feed ends the thread, is caught, and is kept: [`WorkerStats::crashed`]
+//! is set (the control loop then holds with `policy_crashed`) and [`WorkerStats::crash`] holds
+//! the panic's message.
+//!
 //! What it must never do: share a lock with the control thread, spin (it sleeps while inputs are
 //! not ready), or outlive its [`PolicyWorker`] handle (dropping it stops and joins the thread).
 
@@ -87,6 +91,19 @@ pub struct WorkerStats {
     pub last_error: std::sync::Mutex<Option<PolicyError>>,
     /// Durations of the successful steps, from taking the inputs to the chunk.
     pub step_time: super::LatencyHistogram,
+    /// The policy thread panicked and runs no more.
+    pub crashed: AtomicBool,
+    /// The panic's message.
+    pub crash: std::sync::Mutex<Option<String>>,
+}
+
+/// The message a caught panic carries (`panic!` with a literal or a formatted string).
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    match (payload.downcast_ref::<&str>(), payload.downcast_ref::<String>()) {
+        (Some(s), _) => (*s).to_owned(),
+        (_, Some(s)) => s.clone(),
+        _ => "a panic without a message".to_owned(),
+    }
 }
 
 /// Timing of the worker.
@@ -141,42 +158,50 @@ impl PolicyWorker {
                 }
             };
             let mut last_obs: Option<Nanos> = None;
-            while !stop2.load(Ordering::Acquire) {
-                let started = std::time::Instant::now();
-                feed(&mut assembler);
-                let now = clock.now();
-                let outcome = match assembler.assemble(now) {
-                    Ok(obs) if last_obs.is_none_or(|t| obs.time > t) => {
-                        last_obs = Some(obs.time);
-                        Some(policy.step(&obs))
-                    }
-                    Ok(_) => None,
-                    Err(why) => {
-                        stats2.not_ready.fetch_add(1, Ordering::Relaxed);
-                        if let Ok(mut last) = stats2.last_not_ready.try_lock() {
-                            *last = Some(why);
+            // The policy and the feed are not ours to trust: a panic in them becomes a hold.
+            let run = std::panic::AssertUnwindSafe(|| {
+                while !stop2.load(Ordering::Acquire) {
+                    let started = std::time::Instant::now();
+                    feed(&mut assembler);
+                    let now = clock.now();
+                    let outcome = match assembler.assemble(now) {
+                        Ok(obs) if last_obs.is_none_or(|t| obs.time > t) => {
+                            last_obs = Some(obs.time);
+                            Some(policy.step(&obs))
                         }
-                        None
-                    }
-                };
-                match outcome {
-                    Some(Ok(chunk)) => {
-                        stats2.steps.fetch_add(1, Ordering::Relaxed);
-                        let took = started.elapsed();
-                        stats2.step_time.record(took);
-                        chunks.put(Box::new(chunk));
-                        let rest = settings.min_period.saturating_sub(started.elapsed());
-                        std::thread::sleep(rest);
-                    }
-                    Some(Err(e)) => {
-                        stats2.errors.fetch_add(1, Ordering::Relaxed);
-                        if let Ok(mut last) = stats2.last_error.try_lock() {
-                            *last = Some(e);
+                        Ok(_) => None,
+                        Err(why) => {
+                            stats2.not_ready.fetch_add(1, Ordering::Relaxed);
+                            if let Ok(mut last) = stats2.last_not_ready.try_lock() {
+                                *last = Some(why);
+                            }
+                            None
                         }
-                        std::thread::sleep(settings.poll);
+                    };
+                    match outcome {
+                        Some(Ok(chunk)) => {
+                            stats2.steps.fetch_add(1, Ordering::Relaxed);
+                            let took = started.elapsed();
+                            stats2.step_time.record(took);
+                            chunks.put(Box::new(chunk));
+                            let rest = settings.min_period.saturating_sub(started.elapsed());
+                            std::thread::sleep(rest);
+                        }
+                        Some(Err(e)) => {
+                            stats2.errors.fetch_add(1, Ordering::Relaxed);
+                            if let Ok(mut last) = stats2.last_error.try_lock() {
+                                *last = Some(e);
+                            }
+                            std::thread::sleep(settings.poll);
+                        }
+                        None => std::thread::sleep(settings.poll),
                     }
-                    None => std::thread::sleep(settings.poll),
                 }
+            });
+            if let Err(payload) = std::panic::catch_unwind(run) {
+                *stats2.crash.lock().unwrap_or_else(std::sync::PoisonError::into_inner) =
+                    Some(panic_message(&*payload));
+                stats2.crashed.store(true, Ordering::Release);
             }
         })?;
         Ok(Self { stop, stats, thread: Some(thread) })
@@ -190,7 +215,7 @@ impl PolicyWorker {
     pub fn stop(&mut self) {
         self.stop.store(true, Ordering::Release);
         if let Some(t) = self.thread.take() {
-            // A panicking policy has already stopped producing chunks; the watchdog holds the arms.
+            // The thread catches its own panics (`crashed`), so joining cannot fail on one.
             let _ = t.join();
         }
     }

@@ -75,6 +75,9 @@ pub struct RecordProgress {
     pub dropped: u64,
     /// Ticks skipped because an input was missing or stale.
     pub waiting: u64,
+    /// Camera frames skipped because they did not match the robot file (size, encoding):
+    /// the camera then ages like a missing one.
+    pub bad_frames: u64,
 }
 
 /// What a recording did.
@@ -85,6 +88,8 @@ pub struct RecordReport {
     /// Whether the episode was closed (false when no frame was recorded).
     pub episode_closed: bool,
     pub elapsed: Duration,
+    /// Why the newest skipped camera frame was skipped.
+    pub last_bad_frame: Option<String>,
 }
 
 /// A recording that could not start or could not continue.
@@ -157,6 +162,9 @@ struct CameraInput {
     /// Arm index for a wrist camera.
     mount_arm: Option<usize>,
     camera_to_mount: Matrix4<f64>,
+    /// Frames skipped as not matching the robot file, and why the newest was.
+    bad: u64,
+    last_bad: Option<String>,
 }
 
 /// Records one episode until `stop` is set or a limit is reached. The calling thread samples;
@@ -220,6 +228,8 @@ pub fn record(
             newest: None,
             mount_arm,
             camera_to_mount: c.camera_to_mount.matrix(),
+            bad: 0,
+            last_bad: None,
         });
     }
 
@@ -263,6 +273,7 @@ pub fn record(
         for (i, cam) in cameras.iter_mut().enumerate() {
             update_camera(i, cam, robot, now)?;
         }
+        p.bad_frames = cameras.iter().map(|c| c.bad).sum();
         let arms_ready = samples.iter().all(|s| s.is_some_and(|s| now.saturating_sub(s.received) <= stale_joints));
         let cams_ready =
             cameras.iter().all(|c| c.newest.as_ref().is_some_and(|f| now.saturating_sub(f.received) <= stale_camera));
@@ -297,7 +308,22 @@ pub fn record(
     if writer_gone {
         return Err(RecordError::Writer("it closed its queue without an error".into()));
     }
-    Ok(RecordReport { out: settings.out.clone(), progress: p, episode_closed: closed, elapsed: start.elapsed() })
+    let last_bad_frame = cameras.iter().rev().find_map(|c| c.last_bad.clone());
+    Ok(RecordReport {
+        out: settings.out.clone(),
+        progress: p,
+        episode_closed: closed,
+        elapsed: start.elapsed(),
+        last_bad_frame,
+    })
+}
+
+impl CameraInput {
+    /// Counts a frame that does not match the robot file, keeping why.
+    fn skip(&mut self, why: String) {
+        self.bad += 1;
+        self.last_bad = Some(why);
+    }
 }
 
 /// Takes camera `i`'s newest colour/depth pair (or iceoryx2 frame) and camera info.
@@ -328,26 +354,30 @@ fn update_camera(i: usize, cam: &mut CameraInput, robot: &RobotConfig, now: Nano
                     }
                 }
             }
-            if fresh && let Some((_, (c, rc), (d, rd))) = pair {
+            // Only a pair of one capture: the same stamp, or closer than half the colour stream's
+            // period (then no other depth image can be closer). A colour image whose depth image
+            // has not come yet waits for it rather than pair with the previous capture's.
+            let colour_period = match (&z.color_newest, &z.color_previous) {
+                (Some(n), Some(p)) => Some(stamp_ns(&n.0.header).abs_diff(stamp_ns(&p.0.header))),
+                _ => None,
+            };
+            let same_capture = |gap: u64| gap == 0 || colour_period.is_some_and(|t| 2 * gap <= t);
+            if fresh
+                && let Some((gap, (c, rc), (d, rd))) = pair
+                && same_capture(gap)
+            {
                 match frame_from_images(index, cfg, c, d, (*rc).min(*rd)) {
                     // The store keeps frames at the robot file's size, which its intrinsics are for.
-                    Ok(f) if (f.width, f.height) != (cfg.width, cfg.height) => {
-                        return Err(RecordError::Robot {
-                            field: format!("cameras.{}", cfg.name),
-                            reason: format!(
-                                "the driver publishes {}x{} images, the robot file says {}x{} (set width, height \
-                                 and intrinsics to what the camera publishes)",
-                                f.width, f.height, cfg.width, cfg.height
-                            ),
-                        });
-                    }
+                    Ok(f) if (f.width, f.height) != (cfg.width, cfg.height) => cam.skip(format!(
+                        "cameras.{}: the driver publishes {}x{} images, the robot file says {}x{} (set width, \
+                         height and intrinsics to what the camera publishes)",
+                        cfg.name, f.width, f.height, cfg.width, cfg.height
+                    )),
                     Ok(f) => cam.newest = Some(f),
-                    // A mismatching image is the driver's misconfiguration: stop and say so.
+                    // One mismatching image is skipped (and counted): the camera ages, the
+                    // episode goes on and keeps every frame it has.
                     Err(ImageError { camera, what, reason }) => {
-                        return Err(RecordError::Robot {
-                            field: format!("cameras.{camera}"),
-                            reason: format!("{what} image does not match the robot file: {reason}"),
-                        });
+                        cam.skip(format!("cameras.{camera}: {what} image does not match the robot file: {reason}"))
                     }
                 }
             }
@@ -356,16 +386,14 @@ fn update_camera(i: usize, cam: &mut CameraInput, robot: &RobotConfig, now: Nano
             if let Some(mut f) = sub.take_newest(|f| f.to_frame(now, None))? {
                 // The writer converts either depth encoding; the size must be the robot file's.
                 if (f.width, f.height) != (cfg.width, cfg.height) {
-                    return Err(RecordError::Robot {
-                        field: format!("cameras.{}", cfg.name),
-                        reason: format!(
-                            "iceoryx2 frame {}x{} does not match the robot file's {}x{}",
-                            f.width, f.height, cfg.width, cfg.height
-                        ),
-                    });
+                    cam.skip(format!(
+                        "cameras.{}: iceoryx2 frame {}x{} does not match the robot file's {}x{}",
+                        cfg.name, f.width, f.height, cfg.width, cfg.height
+                    ));
+                } else {
+                    f.camera = index;
+                    cam.newest = Some(f);
                 }
-                f.camera = index;
-                cam.newest = Some(f);
             }
         }
     }
@@ -447,7 +475,17 @@ fn spawn_writer(
                 gripper_command: &unknown_command,
                 ee_command: &unknown_pose,
             };
-            writer.push(&frame).map_err(&err)?;
+            if let Err(e) = writer.push(&frame) {
+                // Disk full, a read-only folder: the frames already on disk are kept as a
+                // finished episode when the close can still be written.
+                let kept = writer.frames();
+                let closed = kept > 0 && writer.end_episode().is_ok();
+                return Err(RecordError::Writer(format!(
+                    "{}; {kept} frames were on disk before it, {}",
+                    err(e),
+                    if closed { "kept as a finished episode" } else { "and the episode could not be closed" }
+                )));
+            }
             flushed.store(writer.frames(), Ordering::Release);
         }
         if writer.frames() == 0 {

@@ -46,6 +46,9 @@ pub struct ReplaySettings {
     pub hash: TypeHashMode,
     /// Wait at most this long for every topic to have a subscriber before the first frame.
     pub wait_for_subscribers: Duration,
+    /// Replay into a robot file that is not a simulator's (`simulated = true`): its joint
+    /// states and images would reach whatever listens on the real robot's topics.
+    pub to_real_robot: bool,
 }
 
 /// Counters, reported after every frame.
@@ -78,6 +81,16 @@ pub enum ReplayError {
     Frames(#[from] FrameError),
     #[error("{}: {reason}", .store.display())]
     Mismatch { store: PathBuf, reason: String },
+    #[error(
+        "robot `{robot}` is not a simulator (its file does not say `simulated = true`): a replay publishes its joint states and images, and a bridge on that robot would take them for the drivers' (it holds with `second_publisher` when it hears two). Replay into a simulator's file, or pass --to-real-robot if no bridge or driver is on that network"
+    )]
+    RealRobot { robot: String },
+}
+
+/// A replay publishes joint states and images as the drivers do: refused into a robot file that is
+/// not a simulator's unless `to_real_robot` (a bridge there would take it for its drivers).
+pub fn check_target(robot: &RobotConfig, to_real_robot: bool) -> Result<(), ReplayError> {
+    if robot.simulated || to_real_robot { Ok(()) } else { Err(ReplayError::RealRobot { robot: robot.name.clone() }) }
 }
 
 fn unix_ns() -> u64 {
@@ -109,6 +122,7 @@ pub fn replay(
     stop: &AtomicBool,
     progress: &mut dyn FnMut(&ReplayProgress),
 ) -> Result<ReplayReport, ReplayError> {
+    check_target(robot, settings.to_real_robot)?;
     let store = EpisodeStore::open(&settings.store)?;
     let mismatch = |reason: String| ReplayError::Mismatch { store: settings.store.clone(), reason };
     let l = store.layout().clone();

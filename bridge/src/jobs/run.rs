@@ -58,6 +58,9 @@ pub struct RunSettings {
     pub history_len: usize,
     /// Stop after this long (`None`: until `stop` is set).
     pub duration: Option<Duration>,
+    /// The session is reachable from the network without access control (`--insecure`): the
+    /// status line says `security=off`.
+    pub insecure: bool,
 }
 
 /// What a run did.
@@ -91,7 +94,15 @@ pub struct RunReport {
     /// How late each control tick started against its schedule (the servo period's jitter: what
     /// other work on the computer costs the control thread).
     pub tick_lateness: crate::control::LatencySummary,
+    /// The policy thread's panic message, when it panicked (the arms then held, `policy_crashed`).
+    pub policy_crash: Option<String>,
+    /// Driver topics that heard a second publisher: key, samples dropped, the foreign GID's first
+    /// 8 bytes (hex).
+    pub second_publishers: Vec<(String, u64, String)>,
 }
+
+/// How long a second publisher stays on the status after its last sample.
+const SECOND_PUBLISHER_SHOWN: Nanos = 1_000_000_000;
 
 /// The loop could not start.
 #[derive(Debug, thiserror::Error)]
@@ -137,7 +148,7 @@ fn feed_joints(
 
 /// The policy thread's feed over Zenoh: newest joint states and colour+depth pairs, each frame
 /// with the camera matrix of the newest camera info of its size.
-fn zenoh_feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
+fn zenoh_feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos, paired: CameraArrivals) -> Feed {
     let arms_cfg = robot.arms.clone();
     let cams_cfg = robot.cameras.clone();
     let joints: JointSlots = io.arms.iter().map(|a| a.joint_states.latest().clone()).collect();
@@ -157,10 +168,13 @@ fn zenoh_feed(robot: &RobotConfig, io: &RobotIo, alignment: Nanos) -> Feed {
         feed_joints(asm, &joints, &arms_cfg, &mut seen_joints);
         for (i, (color, depth, info)) in cams.iter().enumerate() {
             let index = u16::try_from(i).unwrap_or(u16::MAX);
-            let paired = pair_newest(color, depth, seen_color[i], &mut depth_timing[i], alignment, index, &cams_cfg[i]);
-            let Some((s, Some(frame))) = paired else { continue };
+            let pair = pair_newest(color, depth, seen_color[i], &mut depth_timing[i], alignment, index, &cams_cfg[i]);
+            let Some((s, Some(frame))) = pair else { continue };
             seen_color[i] = s;
             if let Ok(mut frame) = frame {
+                if let Some(a) = paired.get(i) {
+                    a.store(frame.received.max(1), Ordering::Release);
+                }
                 frame.intrinsics = info
                     .read_if_newer(0, |r| camera_matrix(&r.message, frame.width, frame.height))
                     .and_then(|(_, k)| k);
@@ -223,6 +237,7 @@ pub fn run(
     let clock = Arc::new(MonotonicClock::new());
     let keys = Keys::new(&robot.transport, settings.hash);
     let mut io = RobotIo::declare(session, robot, &keys, clock.clone())?;
+    io.mark_insecure(settings.insecure);
     // Commands go out from their own thread: a stalled link must not stop the control thread.
     let publishers = io
         .take_command_publishers()
@@ -241,7 +256,7 @@ pub fn run(
     let factory: FeedFactory = if shm {
         iceoryx2_feed(robot, &io, clock.clone(), arrivals.clone())
     } else {
-        let feed = zenoh_feed(robot, &io, settings.alignment_tolerance);
+        let feed = zenoh_feed(robot, &io, settings.alignment_tolerance, arrivals.clone());
         Box::new(move || Ok(feed as LocalFeed))
     };
     let mut worker =
@@ -254,6 +269,8 @@ pub fn run(
     let mut cams: [Option<Nanos>; MAX_CAMERAS] = [None; MAX_CAMERAS];
     let mut enable = None;
     let (mut seen_arms, mut seen_cams) = ([0u64; MAX_ARMS], [0u64; MAX_CAMERAS]);
+    let mut first_color: [Option<Nanos>; MAX_CAMERAS] = [None; MAX_CAMERAS];
+    let stale_camera = crate::clock::ms_to_nanos(robot.safety.stale_camera_ms);
     let mut report = RunReport::default();
     let mut status_errors = 0u64;
     let start = Instant::now();
@@ -298,11 +315,29 @@ pub fn run(
         if let Some(e) = io.enable_input() {
             enable = Some(e);
         }
+        // Over Zenoh, colour images may keep coming while none pairs with its depth image: that
+        // is its own reason, not a stale camera.
+        let mut unpaired = 0u8;
+        if !shm {
+            for (i, c) in cams.iter().enumerate().take(n_cams) {
+                let Some(color) = *c else { continue };
+                let first = *first_color[i].get_or_insert(color);
+                let last_pair = arrivals[i].load(Ordering::Acquire);
+                let since = if last_pair == 0 { first } else { last_pair };
+                if now.saturating_sub(color) <= stale_camera && now.saturating_sub(since) > stale_camera {
+                    unpaired |= 1 << i;
+                }
+            }
+        }
         let inputs = ControlInputs {
             arms: &arms[..n_arms],
             cameras_received: &cams[..n_cams],
             enable,
             publish_busy_since: link.busy_since(),
+            // Shown on the status for a second; the controller latches it until a new enable.
+            second_publishers: io.second_publishers(now.saturating_sub(SECOND_PUBLISHER_SHOWN)),
+            policy_crashed: worker.stats().crashed.load(Ordering::Acquire),
+            cameras_unpaired: unpaired,
         };
         let (commands, status) = ctl.tick(now, &inputs);
         let unix = unix_ns();
@@ -349,6 +384,8 @@ pub fn run(
     }
     report.last_not_ready =
         worker.stats().last_not_ready.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
+    report.policy_crash = worker.stats().crash.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
+    report.second_publishers = io.foreign_publishers();
     // The last tick held: the arms keep their measured position as the goal.
     Ok(report)
 }

@@ -161,8 +161,16 @@ pub fn serve(
                         .latest()
                         .read_if_newer(0, |r| camera_matrix(&r.message, frame.width, frame.height))
                         .and_then(|(_, k)| k);
-                    cam.publisher.publish_frame(&frame, frame.stamp)?;
-                    p.published[i] += 1;
+                    match cam.publisher.publish_frame(&frame, frame.stamp) {
+                        Ok(_) => p.published[i] += 1,
+                        // One frame the service cannot take (too large for the robot file's
+                        // camera, a wrong depth size): counted and skipped, the next may fit.
+                        Err(e @ FrameError::BadFrame { .. }) => {
+                            p.refused[i] += 1;
+                            p.last_refusal[i] = Some(e.to_string());
+                        }
+                        Err(e) => return Err(e.into()),
+                    }
                 }
             }
         }

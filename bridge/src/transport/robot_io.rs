@@ -18,10 +18,10 @@ use flowactor_runtime::config::robot::{CameraConfig, DepthEncoding, KeyStyle, Ro
 
 use super::command_link::CommandSink;
 use super::graph::{Endpoint, EndpointKind, GraphTokens};
-use super::zenoh_io::{Delivery, Keys, LatestSubscriber, Received, RosPublisher, ZenohError};
+use super::zenoh_io::{Delivery, Keys, LatestSubscriber, Pinning, Received, RosPublisher, ZenohError};
 use crate::clock::{Clock, Nanos};
 use crate::codecs::{BoolMsg, CameraInfo, Image, JointGroupCommand, JointSingleCommand, JointState, StringMsg};
-use crate::control::{ArmCommand, Enable, Status, status_text};
+use crate::control::{ArmCommand, Enable, SecondPublishers, Status, status_text};
 use crate::handoff::Latest;
 use crate::observation::{DepthPixels, ReceivedFrame};
 
@@ -95,6 +95,8 @@ pub struct RobotIo {
     status_msg: StringMsg,
     /// rmw_zenoh graph tokens (rmw_zenoh key style only).
     graph: Option<GraphTokens>,
+    /// The status line ends in `security=off` (a session reachable without access control).
+    insecure: bool,
 }
 
 impl RobotIo {
@@ -117,8 +119,20 @@ impl RobotIo {
                 let images = (!robot.transport.shared_memory_frames)
                     .then(|| {
                         Ok::<_, ZenohError>(ImageSubscribers {
-                            color: LatestSubscriber::declare(session, keys, &c.topics.color, clock.clone())?,
-                            depth: LatestSubscriber::declare(session, keys, &c.topics.depth, clock.clone())?,
+                            color: LatestSubscriber::declare_pinned(
+                                session,
+                                keys,
+                                &c.topics.color,
+                                clock.clone(),
+                                Pinning::First,
+                            )?,
+                            depth: LatestSubscriber::declare_pinned(
+                                session,
+                                keys,
+                                &c.topics.depth,
+                                clock.clone(),
+                                Pinning::First,
+                            )?,
                         })
                     })
                     .transpose()?;
@@ -130,7 +144,13 @@ impl RobotIo {
             .iter()
             .map(|a| {
                 Ok(ArmIo {
-                    joint_states: LatestSubscriber::declare(session, keys, &a.topics.joint_states, clock.clone())?,
+                    joint_states: LatestSubscriber::declare_pinned(
+                        session,
+                        keys,
+                        &a.topics.joint_states,
+                        clock.clone(),
+                        Pinning::First,
+                    )?,
                 })
             })
             .collect::<Result<Vec<_>, ZenohError>>()?;
@@ -161,10 +181,11 @@ impl RobotIo {
             cameras,
             arms,
             commands: Some(CommandPublishers { arms: publishers }),
-            enable: LatestSubscriber::declare(session, keys, ENABLE_TOPIC, clock)?,
+            enable: LatestSubscriber::declare_pinned(session, keys, ENABLE_TOPIC, clock, Pinning::First)?,
             status: RosPublisher::declare(session, keys, STATUS_TOPIC, next(), Delivery::Drop)?,
             status_msg: StringMsg::default(),
             graph,
+            insecure: false,
         })
     }
 
@@ -193,7 +214,56 @@ impl RobotIo {
     /// Publishes the status line.
     pub fn publish_status(&mut self, status: &Status, unix_ns: i64) -> Result<(), ZenohError> {
         status_text(status, &mut self.status_msg.data);
+        if self.insecure {
+            self.status_msg.data.push_str(" security=off");
+        }
         self.status.publish(&self.status_msg, unix_ns)
+    }
+
+    /// Marks the session as reachable from the network without access control: every status
+    /// line then says `security=off`.
+    pub fn mark_insecure(&mut self, insecure: bool) {
+        self.insecure = insecure;
+    }
+
+    /// The driver topics that heard a second publisher (or an enable out of sequence) after
+    /// `since` (bridge time).
+    pub fn second_publishers(&self, since: Nanos) -> SecondPublishers {
+        let mut out = SecondPublishers::default();
+        for (i, a) in self.arms.iter().enumerate().take(8) {
+            if a.joint_states.stats().foreign_since(since) {
+                out.arms |= 1 << i;
+            }
+        }
+        for (i, c) in self.cameras.iter().enumerate().take(8) {
+            if let Some(im) = &c.images
+                && (im.color.stats().foreign_since(since) || im.depth.stats().foreign_since(since))
+            {
+                out.cameras |= 1 << i;
+            }
+        }
+        out.enable = self.enable.stats().foreign_since(since);
+        out
+    }
+
+    /// Each driver topic that heard a second publisher: its key, the samples dropped, and the
+    /// first 8 bytes of the last foreign GID (hex), for the run's report.
+    pub fn foreign_publishers(&self) -> Vec<(String, u64, String)> {
+        let images = self.cameras.iter().filter_map(|c| c.images.as_ref()).flat_map(|im| [&im.color, &im.depth]);
+        let mut out: Vec<(String, u64, String)> = self
+            .arms
+            .iter()
+            .map(|a| (a.joint_states.key().to_owned(), a.joint_states.stats()))
+            .chain(images.map(|s| (s.key().to_owned(), s.stats())))
+            .chain(std::iter::once((self.enable.key().to_owned(), self.enable.stats())))
+            .filter_map(|(key, st)| {
+                let n = st.foreign.load(std::sync::atomic::Ordering::Relaxed);
+                let gid = st.foreign_gid.load(std::sync::atomic::Ordering::Relaxed).to_le_bytes();
+                (n > 0).then(|| (key, n, gid.iter().map(|b| format!("{b:02x}")).collect()))
+            })
+            .collect();
+        out.sort();
+        out
     }
 
     /// The operator's newest enable input, without waiting: `None` when none has arrived or
@@ -237,13 +307,20 @@ pub(crate) fn stamp_ns(h: &crate::codecs::Header) -> Nanos {
     (i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec)).max(0) as Nanos
 }
 
+/// Intervals the depth period is the median of.
+const DEPTH_INTERVALS: usize = 9;
+
 /// A camera's depth stream as pairing sees it: the newest depth image read (its sequence in the
-/// subscriber's slot and its capture stamp) and the stream's period, learnt as the shortest
-/// interval per message between two depth images read (the slot's sequence counts the messages
-/// a poll missed).
+/// subscriber's slot and its capture stamp) and the stream's period, the median of the last
+/// [`DEPTH_INTERVALS`] intervals per message between two depth images read (the slot's sequence
+/// counts the messages a poll missed). A median: one pair of stamps close together (a driver
+/// hiccup, a restamped frame) must not shrink the period for good and stop all pairing.
 #[derive(Debug, Clone, Copy, Default)]
 pub(crate) struct DepthTiming {
     newest: Option<(u64, Nanos)>,
+    intervals: [Nanos; DEPTH_INTERVALS],
+    /// Intervals recorded so far (the ring holds the last `DEPTH_INTERVALS`).
+    count: usize,
     period: Option<Nanos>,
 }
 
@@ -256,7 +333,12 @@ impl DepthTiming {
             }
             if stamp > t0 {
                 let interval = (stamp - t0) / (seq - s0);
-                self.period = Some(self.period.map_or(interval, |p| p.min(interval)));
+                self.intervals[self.count % DEPTH_INTERVALS] = interval;
+                self.count += 1;
+                let n = self.count.min(DEPTH_INTERVALS);
+                let mut sorted = self.intervals;
+                sorted[..n].sort_unstable();
+                self.period = Some(sorted[n / 2]);
             }
         }
         self.newest = Some((seq, stamp));
@@ -505,8 +587,26 @@ mod tests {
         assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), None, "paired with the next capture");
         color.write(image(true, 132 * MS, 5));
         assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), Some(5.0));
-        // Two depth images since the last read count as two periods: (132 - 68) / 2 ms.
-        assert_eq!(timing.period, Some(32 * MS));
+        // Two depth images since the last read count as two periods: (132 - 68) / 2 = 32 ms; the
+        // period is the median of the intervals so far (33, 35, 32 ms).
+        assert_eq!(timing.period, Some(33 * MS));
+    }
+
+    #[test]
+    fn one_close_pair_of_depth_stamps_does_not_stop_pairing() {
+        let mut t = DepthTiming::default();
+        let period = 33 * MS;
+        let mut stamp = 1_000 * MS;
+        for seq in 1..=5 {
+            t.observe(seq, stamp);
+            stamp += period;
+        }
+        // A restamped frame 1 ms after the last one.
+        t.observe(6, stamp - period + MS);
+        t.observe(7, stamp + MS);
+        assert_eq!(t.period, Some(period), "the median keeps the stream's period");
+        // A colour image 10 ms off its depth image still pairs; with a 1 ms period it would not.
+        assert!(t.same_capture(stamp + 11 * MS, stamp + MS, 60 * MS));
     }
 
     #[test]
@@ -525,7 +625,7 @@ mod tests {
         color.write(image(true, 71 * MS, 3));
         assert_eq!(poll(&color, &depth, &mut seen, &mut timing, &cfg), Some(3.0), "5 ms apart, under half a period");
         // Beyond the alignment tolerance nothing pairs, whatever the period.
-        let wide = DepthTiming { newest: None, period: Some(1_000 * MS) };
+        let wide = DepthTiming { period: Some(1_000 * MS), ..DepthTiming::default() };
         assert!(!wide.same_capture(0, 61 * MS, 60 * MS) && wide.same_capture(0, 60 * MS, 60 * MS));
     }
 

@@ -12,6 +12,19 @@
 //! newest-only subscribers ([`LatestSubscriber`]) that decode on Zenoh's thread into a
 //! [`Latest`] slot and count what they overwrite unread and what they cannot decode.
 //!
+//! A driver topic has one publisher. With [`Pinning::First`] (rmw_zenoh keys, which carry the
+//! publisher's GID in the attachment) a subscription believes the first publisher it hears and
+//! drops every sample from another GID, without an attachment, or whose sequence number does not
+//! increase (a replay), counting them and the time of the last one ([`SubscriberStats::foreign`],
+//! `foreign_at`) so the control loop holds with `second_publisher`. When the pinned publisher has
+//! been silent for [`REPIN_AFTER`] (a driver restarted with a new GID), the next one is pinned,
+//! and that too counts as foreign once: the operator enables again to accept it.
+//!
+//! Secure by default ([`require_secure`]): a session the network can reach (client mode, whose
+//! router is what the network reaches; or any endpoint beyond loopback) is refused unless the
+//! robot file names a Zenoh `config` that turns on access control, authentication or TLS, or the
+//! caller says `--insecure` (and then says so at every start and on the status line).
+//!
 //! What it must never do: open a session with Zenoh's defaults (multicast on, listening on
 //! `[::]`), drop a command silently (command publishers use blocking congestion control), or
 //! panic in a Zenoh callback on bytes from the network.
@@ -42,6 +55,12 @@ pub enum ZenohError {
         "zenoh shared memory is on (`transport.zenoh.shared_memory`), but this process may lock only {locked_mib} MiB of memory (RLIMIT_MEMLOCK) and Zenoh locks every segment it maps ({needed_mib} MiB for its own pool and three peers'): a peer's images would be dropped unseen. Raise the limit (`ulimit -l unlimited`, systemd `LimitMEMLOCK=infinity`, docker `--ulimit memlock=-1`) or turn shared_memory off"
     )]
     MemoryLock { locked_mib: u64, needed_mib: u64 },
+    #[error(
+        "the robot file's Zenoh session can be reached from the network ({why}) and names no access-control config. Give `[transport.zenoh] config` a Zenoh file with access control, user/password or TLS (configs/zenoh/bridge-session.json5; docs/PROTOCOL.md has the router's matching file), or pass --insecure to go on without (a warning at every start, `security=off` on the status)"
+    )]
+    Insecure { why: String },
+    #[error("{}: names no access control, authentication or TLS (`access_control.enabled`, `transport.auth.usrpwd.user`, `transport.link.tls`), so it does not secure a session the network can reach ({why})", .path.display())]
+    ConfigNotSecure { path: std::path::PathBuf, why: String },
     #[error("zenoh: declaring `{key}` failed: {reason}")]
     Declare { key: String, reason: String },
     #[error("zenoh: publishing on `{key}` failed: {reason}")]
@@ -85,6 +104,74 @@ pub fn session_config(z: &ZenohConfig) -> Result<zenoh::Config, ZenohError> {
         c.insert_json5(key, &value).map_err(|e| ZenohError::Config { key, value, reason: e.to_string() })?;
     }
     Ok(c)
+}
+
+/// Whether an endpoint (`tcp/127.0.0.1:7447`, `udp/[::1]:7447`, `unixsock-stream/...`) stays on
+/// this computer.
+fn is_local_endpoint(endpoint: &str) -> bool {
+    let Some((proto, rest)) = endpoint.split_once('/') else { return false };
+    if proto == "unixsock-stream" {
+        return true;
+    }
+    // Drop `#` metadata and `?` options, then the port.
+    let addr = rest.split(['#', '?']).next().unwrap_or(rest);
+    let host = match addr.rsplit_once(':') {
+        Some((h, _)) => h,
+        None => addr,
+    };
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+/// Why a session for `z` can be reached from beyond this computer (`None`: it cannot).
+pub fn network_exposure(z: &ZenohConfig) -> Option<String> {
+    if z.mode == ZenohMode::Client {
+        return Some(
+            "`mode = \"client\"` joins a router, and the router is what the network reaches (rmw_zenohd listens on every interface unless its own config says otherwise)"
+                .to_owned(),
+        );
+    }
+    if z.multicast_scouting {
+        return Some("multicast scouting is on".to_owned());
+    }
+    z.connect
+        .iter()
+        .chain(&z.listen)
+        .find(|e| !is_local_endpoint(e))
+        .map(|e| format!("endpoint `{e}` is not on loopback"))
+}
+
+/// How a session is protected, from [`require_secure`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Security {
+    /// Nothing beyond this computer can reach it.
+    LocalOnly,
+    /// Reachable, with the access control, authentication or TLS of the named Zenoh file.
+    Secured,
+    /// Reachable and unprotected, as `--insecure` asked: the reason, for the warning.
+    Insecure(String),
+}
+
+/// Refuses a session the network can reach without protection, unless `insecure`.
+pub fn require_secure(z: &ZenohConfig, insecure: bool) -> Result<Security, ZenohError> {
+    let Some(why) = network_exposure(z) else { return Ok(Security::LocalOnly) };
+    match &z.config {
+        Some(path) => {
+            let c = zenoh::Config::from_file(path)
+                .map_err(|e| ZenohError::ConfigFile { path: path.clone(), reason: e.to_string() })?;
+            let set = |key: &str| c.get_json(key).ok().is_some_and(|v| v != "null" && v != "false" && v != "\"\"");
+            let secured = c.get_json("access_control/enabled").ok().as_deref() == Some("true")
+                || set("transport/auth/usrpwd/user")
+                || set("transport/link/tls/root_ca_certificate");
+            match (secured, insecure) {
+                (true, _) => Ok(Security::Secured),
+                (false, true) => Ok(Security::Insecure(why)),
+                (false, false) => Err(ZenohError::ConfigNotSecure { path: path.clone(), why }),
+            }
+        }
+        None if insecure => Ok(Security::Insecure(why)),
+        None => Err(ZenohError::Insecure { why }),
+    }
 }
 
 /// Opens a session for the robot file's `[transport.zenoh]`; with shared memory on, only if this
@@ -274,6 +361,53 @@ pub struct Received<M> {
     pub attachment: Option<Attachment>,
 }
 
+/// Which publishers a subscription believes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pinning {
+    /// Every sample (keys without attachments, data no one acts on).
+    Any,
+    /// Only the first publisher's samples, in increasing sequence (driver topics and the enable).
+    First,
+}
+
+/// How long a pinned publisher must be silent before another may take its place (nanoseconds).
+pub const REPIN_AFTER: Nanos = 1_000_000_000;
+
+/// The pinned publisher of one subscription (on Zenoh's callback thread only).
+#[derive(Debug, Clone, Copy)]
+struct Pin {
+    gid: [u8; 16],
+    sequence: i64,
+    source_time: i64,
+    heard: Nanos,
+}
+
+/// Whether a sample from `a` at `now` is the pinned publisher's next one, pinning it when there
+/// is none yet (or the pinned one fell silent). `Err(true)`: drop it as foreign; a re-pin is
+/// accepted but reported as foreign too (`Ok(true)`).
+fn admit(pin: &mut Option<Pin>, a: Option<&Attachment>, now: Nanos) -> Result<bool, ()> {
+    let Some(a) = a else { return Err(()) };
+    let next = Pin { gid: a.gid, sequence: a.sequence_number, source_time: a.source_timestamp_ns, heard: now };
+    match pin {
+        Some(p) if p.gid == a.gid => {
+            if a.sequence_number <= p.sequence || a.source_timestamp_ns < p.source_time {
+                return Err(());
+            }
+            *p = next;
+            Ok(false)
+        }
+        Some(p) if now.saturating_sub(p.heard) > REPIN_AFTER => {
+            *p = next;
+            Ok(true)
+        }
+        Some(_) => Err(()),
+        None => {
+            *pin = Some(next);
+            Ok(false)
+        }
+    }
+}
+
 /// Counters of one subscription.
 #[derive(Debug, Default)]
 pub struct SubscriberStats {
@@ -284,6 +418,21 @@ pub struct SubscriberStats {
     /// Of those, samples whose payload arrived in Zenoh's shared memory (a peer on this host
     /// with shared memory on): read in place, never copied off the socket.
     pub shared_memory: AtomicU64,
+    /// With [`Pinning::First`]: samples from a publisher other than the pinned one, without an
+    /// attachment, or out of sequence (dropped), and re-pins.
+    pub foreign: AtomicU64,
+    /// Bridge time of the last of them (0: none).
+    pub foreign_at: AtomicU64,
+    /// The GID of the last foreign publisher (its first 8 bytes, little endian), for reports.
+    pub foreign_gid: AtomicU64,
+}
+
+impl SubscriberStats {
+    /// Whether a foreign sample arrived after `since` (bridge time).
+    pub fn foreign_since(&self, since: Nanos) -> bool {
+        let at = self.foreign_at.load(Ordering::Acquire);
+        at != 0 && at > since
+    }
 }
 
 /// A subscription that keeps only the newest decoded sample.
@@ -308,7 +457,21 @@ impl<M: RosMessage + Send + Sync + 'static> LatestSubscriber<M> {
         topic: &str,
         clock: Arc<dyn Clock>,
     ) -> Result<Self, ZenohError> {
+        Self::declare_pinned(session, keys, topic, clock, Pinning::Any)
+    }
+
+    /// As [`declare`](Self::declare), believing only the publishers `pinning` says. Pinning needs
+    /// the rmw_zenoh attachment: with ros2dds keys every sample is believed.
+    pub fn declare_pinned(
+        session: &zenoh::Session,
+        keys: &Keys,
+        topic: &str,
+        clock: Arc<dyn Clock>,
+        pinning: Pinning,
+    ) -> Result<Self, ZenohError> {
         let key = keys.subscribe::<M>(topic)?;
+        let pinning = if keys.style == KeyStyle::RmwZenoh { pinning } else { Pinning::Any };
+        let mut pin: Option<Pin> = None;
         let latest = Arc::new(Latest::<Received<M>>::new());
         let stats = Arc::new(SubscriberStats::default());
         let (slot, counters) = (latest.clone(), stats.clone());
@@ -322,6 +485,24 @@ impl<M: RosMessage + Send + Sync + 'static> LatestSubscriber<M> {
                 if sample.payload().as_shm().is_some() {
                     counters.shared_memory.fetch_add(1, Ordering::Relaxed);
                 }
+                let attachment = sample.attachment().and_then(|a| Attachment::decode(&a.to_bytes()).ok());
+                if pinning == Pinning::First {
+                    let foreign = |gid: Option<[u8; 16]>| {
+                        counters.foreign.fetch_add(1, Ordering::Relaxed);
+                        let mut g = [0u8; 8];
+                        g.copy_from_slice(&gid.unwrap_or_default()[..8]);
+                        counters.foreign_gid.store(u64::from_le_bytes(g), Ordering::Relaxed);
+                        counters.foreign_at.store(received.max(1), Ordering::Release);
+                    };
+                    match admit(&mut pin, attachment.as_ref(), received) {
+                        Ok(false) => {}
+                        Ok(true) => foreign(attachment.map(|a| a.gid)),
+                        Err(()) => {
+                            foreign(attachment.map(|a| a.gid));
+                            return;
+                        }
+                    }
+                }
                 let mut r = spare.take().unwrap_or_default();
                 let payload = sample.payload().to_bytes();
                 if r.message.decode_into(&payload).is_err() {
@@ -330,7 +511,7 @@ impl<M: RosMessage + Send + Sync + 'static> LatestSubscriber<M> {
                     return;
                 }
                 r.received = received;
-                r.attachment = sample.attachment().and_then(|a| Attachment::decode(&a.to_bytes()).ok());
+                r.attachment = attachment;
                 spare = slot.write(r);
             })
             .wait()
@@ -362,7 +543,71 @@ impl<M> LatestSubscriber<M> {
 
 #[cfg(test)]
 mod tests {
-    use super::{ZenohError, shared_memory_lock_check};
+    use super::{Attachment, REPIN_AFTER, Security, ZenohError, admit, require_secure, shared_memory_lock_check};
+    use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
+
+    fn zenoh(mode: ZenohMode, connect: &[&str], listen: &[&str]) -> ZenohConfig {
+        ZenohConfig {
+            mode,
+            connect: connect.iter().map(|s| s.to_string()).collect(),
+            listen: listen.iter().map(|s| s.to_string()).collect(),
+            multicast_scouting: false,
+            shared_memory: false,
+            config: None,
+        }
+    }
+
+    #[test]
+    fn a_session_the_network_can_reach_needs_access_control_or_insecure() {
+        let sim = zenoh(ZenohMode::Peer, &[], &["tcp/127.0.0.1:0"]);
+        assert_eq!(require_secure(&sim, false).unwrap(), Security::LocalOnly);
+        let v6 = zenoh(ZenohMode::Peer, &["tcp/[::1]:7447", "unixsock-stream//tmp/z.sock"], &["udp/localhost:7000"]);
+        assert_eq!(require_secure(&v6, false).unwrap(), Security::LocalOnly);
+        for (z, what) in [
+            (zenoh(ZenohMode::Client, &["tcp/127.0.0.1:7447"], &[]), "joins a router"),
+            (zenoh(ZenohMode::Peer, &[], &["tcp/0.0.0.0:7447"]), "`tcp/0.0.0.0:7447` is not on loopback"),
+            (zenoh(ZenohMode::Peer, &["tcp/192.168.1.20:7447"], &[]), "`tcp/192.168.1.20:7447`"),
+        ] {
+            let msg = require_secure(&z, false).unwrap_err().to_string();
+            assert!(msg.contains(what) && msg.contains("--insecure") && msg.contains("config"), "{msg}");
+            assert!(matches!(require_secure(&z, true).unwrap(), Security::Insecure(w) if w.contains(what)));
+        }
+    }
+
+    #[test]
+    fn a_named_config_must_secure_the_session() {
+        let dir = std::env::temp_dir().join(format!("flowactor-zenoh-secure-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let open = dir.join("open.json5");
+        std::fs::write(&open, "{ scouting: { multicast: { enabled: false } } }").unwrap();
+        let locked = dir.join("locked.json5");
+        std::fs::write(&locked, "{ transport: { auth: { usrpwd: { user: \"robot\", password: \"x\" } } } }").unwrap();
+        let mut z = zenoh(ZenohMode::Client, &["tcp/127.0.0.1:7447"], &[]);
+        z.config = Some(open.clone());
+        let msg = require_secure(&z, false).unwrap_err().to_string();
+        assert!(msg.contains("open.json5") && msg.contains("access control"), "{msg}");
+        z.config = Some(locked);
+        assert_eq!(require_secure(&z, false).unwrap(), Security::Secured);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_pinned_subscription_believes_only_its_first_publisher_in_increasing_sequence() {
+        let a = |gid: u8, seq: i64, t: i64| Attachment { sequence_number: seq, source_timestamp_ns: t, gid: [gid; 16] };
+        let mut pin = None;
+        assert_eq!(admit(&mut pin, Some(&a(1, 1, 10)), 100), Ok(false), "the first is pinned");
+        assert_eq!(admit(&mut pin, Some(&a(1, 2, 20)), 200), Ok(false));
+        assert_eq!(admit(&mut pin, Some(&a(2, 9, 30)), 300), Err(()), "another GID");
+        assert_eq!(admit(&mut pin, None, 300), Err(()), "no attachment");
+        assert_eq!(admit(&mut pin, Some(&a(1, 2, 20)), 400), Err(()), "a replay of the last sample");
+        assert_eq!(admit(&mut pin, Some(&a(1, 3, 19)), 400), Err(()), "source time going back");
+        assert_eq!(admit(&mut pin, Some(&a(1, 3, 40)), 500), Ok(false), "the pinned one goes on");
+        // The pinned publisher falls silent (a driver restarted): the next is pinned, reported.
+        let later = 500 + REPIN_AFTER + 1;
+        assert_eq!(admit(&mut pin, Some(&a(3, 1, 50)), later), Ok(true));
+        assert_eq!(admit(&mut pin, Some(&a(3, 2, 60)), later + 1), Ok(false));
+        assert_eq!(admit(&mut pin, Some(&a(1, 4, 70)), later + 2), Err(()), "the old one is foreign now");
+    }
 
     #[test]
     fn shared_memory_needs_room_to_lock_the_segments_or_the_right_to() {

@@ -4,7 +4,8 @@
 
 use flowactor_bridge::clock::{MS, Nanos};
 use flowactor_bridge::control::{
-    ArmCommand, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, HandAction, Status, TimedChunk,
+    ArmCommand, ControlInputs, ControlSettings, Controller, Enable, ExecutionChoices, HandAction, SecondPublishers,
+    Status, TimedChunk,
 };
 use flowactor_bridge::kinematics::{Joints, START_ARM_POSE};
 use flowactor_bridge::observation::{ArmSample, MAX_ARMS};
@@ -29,6 +30,10 @@ pub struct Rig {
     pub last_offer: Nanos,
     /// A command publish in progress since this time (a stuck link), as the command link reports it.
     pub publish_busy_since: Option<Nanos>,
+    /// What the transports report of second publishers on this tick.
+    pub second_publishers: SecondPublishers,
+    /// The policy thread panicked.
+    pub policy_crashed: bool,
 }
 
 pub const PERIOD: Nanos = 20 * MS;
@@ -58,6 +63,8 @@ impl Rig {
             history: Vec::new(),
             last_offer: 0,
             publish_busy_since: None,
+            second_publishers: SecondPublishers::default(),
+            policy_crashed: false,
         }
     }
 
@@ -102,8 +109,15 @@ impl Rig {
             self.enable_received = self.now - MS;
         }
         let enable = Some(Enable { on: self.operator_enabled, received: self.enable_received });
-        let inputs =
-            ControlInputs { arms: &arms, cameras_received: &cams, enable, publish_busy_since: self.publish_busy_since };
+        let inputs = ControlInputs {
+            arms: &arms,
+            cameras_received: &cams,
+            enable,
+            publish_busy_since: self.publish_busy_since,
+            second_publishers: self.second_publishers,
+            policy_crashed: self.policy_crashed,
+            cameras_unpaired: 0,
+        };
         let (cmds, status) = self.ctl.tick(self.now, &inputs);
         let cmds: Vec<ArmCommand> = cmds.into_iter().collect();
         if self.joints_live {

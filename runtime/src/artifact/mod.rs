@@ -363,6 +363,25 @@ impl Manifest {
                 format!("{} is not the format this runtime reads ({FORMAT_VERSION})", self.format_version),
             ));
         }
+        // Each file the manifest names lies in the artifact's own folder: a name with a folder in
+        // it (`../x.onnx`, `/etc/x`) would read, and verify, a file from anywhere.
+        let mut files = vec![
+            ("graphs.encoder.file", &self.graphs.encoder.file),
+            ("graphs.denoiser.file", &self.graphs.denoiser.file),
+        ];
+        if let Some(i) = &self.instructions {
+            files.push(("instructions.file", &i.file));
+        }
+        for (key, name) in files {
+            let mut parts = Path::new(name).components();
+            let single = matches!((parts.next(), parts.next()), (Some(std::path::Component::Normal(_)), None));
+            if !single {
+                return Err(field(
+                    key,
+                    format!("`{name}` is not a file name in the artifact's folder (no folders, no `..`)"),
+                ));
+            }
+        }
         self.policy.validate().map_err(|e| field(&format!("policy.{}", e.key), e.reason))?;
         let p = &self.policy;
         let agree = [

@@ -105,6 +105,12 @@ pub(crate) fn positive(key: &str, v: f64) -> Result<(), Invalid> {
     }
 }
 
+/// `v` must be positive and at most `max`: a safety limit past `max` stops being one (`why`).
+pub(crate) fn bounded(key: &str, v: f64, max: f64, why: &str) -> Result<(), Invalid> {
+    positive(key, v)?;
+    if v <= max { Ok(()) } else { Err(Invalid::new(key, format!("{v} is above {max}: {why}"))) }
+}
+
 pub(crate) fn non_negative(key: &str, v: f64) -> Result<(), Invalid> {
     if v.is_finite() && v >= 0.0 {
         Ok(())

@@ -9,7 +9,7 @@
 use nalgebra::{Matrix3, Matrix4};
 use serde::Deserialize;
 
-use super::{Invalid, Validate, at_least, fraction, non_negative, ordered, positive, unique_names};
+use super::{Invalid, Validate, at_least, bounded, fraction, non_negative, ordered, positive, unique_names};
 use crate::geometry::{GeometryError, PinholeCamera};
 
 /// A whole robot: what the bridge connects to and what the safety layer enforces.
@@ -18,6 +18,9 @@ use crate::geometry::{GeometryError, PinholeCamera};
 pub struct RobotConfig {
     /// A name for logs and recordings.
     pub name: String,
+    /// The robot is a simulator (sim/): `replay` may publish into it.
+    #[serde(default)]
+    pub simulated: bool,
     pub rates: Rates,
     pub cameras: Vec<CameraConfig>,
     pub arms: Vec<ArmConfig>,
@@ -366,8 +369,25 @@ fn topic(key: &str, t: &str) -> Result<(), Invalid> {
 
 impl Validate for RobotConfig {
     fn validate(&self) -> Result<(), Invalid> {
-        positive("rates.control_hz", self.rates.control_hz)?;
+        bounded(
+            "rates.control_hz",
+            self.rates.control_hz,
+            1000.0,
+            "the servos take commands at a few hundred Hz at most",
+        )?;
+        if self.rates.control_hz < 1.0 {
+            return Err(Invalid::new(
+                "rates.control_hz",
+                format!("{} is below 1 Hz: that is not a servo loop", self.rates.control_hz),
+            ));
+        }
         positive("rates.policy_hz", self.rates.policy_hz)?;
+        if self.rates.policy_hz < 0.1 {
+            return Err(Invalid::new(
+                "rates.policy_hz",
+                format!("{} is below 0.1: a chunk would be older than its horizon", self.rates.policy_hz),
+            ));
+        }
         if self.rates.policy_hz > self.rates.control_hz {
             return Err(Invalid::new(
                 "rates.policy_hz",
@@ -470,9 +490,19 @@ impl Validate for RobotConfig {
             topic(&format!("{key}.topics.joint_single"), &a.topics.joint_single)?;
         }
         let s = &self.safety;
-        positive("safety.stale_camera_ms", s.stale_camera_ms)?;
-        positive("safety.stale_joint_state_ms", s.stale_joint_state_ms)?;
-        positive("safety.heartbeat_timeout_ms", s.heartbeat_timeout_ms)?;
+        bounded("safety.stale_camera_ms", s.stale_camera_ms, 5000.0, "a policy would plan on a scene seconds old")?;
+        bounded(
+            "safety.stale_joint_state_ms",
+            s.stale_joint_state_ms,
+            1000.0,
+            "an arm would move on a position a second old",
+        )?;
+        bounded(
+            "safety.heartbeat_timeout_ms",
+            s.heartbeat_timeout_ms,
+            10_000.0,
+            "a stalled policy would keep the arms moving",
+        )?;
         let policy_period_ms = 1000.0 / self.rates.policy_hz;
         if s.heartbeat_timeout_ms <= policy_period_ms {
             return Err(Invalid::new(
@@ -484,14 +514,34 @@ impl Validate for RobotConfig {
                 ),
             ));
         }
-        positive("safety.enable_timeout_ms", s.enable_timeout_ms)?;
-        positive("safety.max_tracking_error", s.max_tracking_error)?;
-        positive("safety.max_gripper_speed", s.max_gripper_speed)?;
-        positive("safety.max_publish_stall_ms", s.max_publish_stall_ms)?;
+        bounded(
+            "safety.enable_timeout_ms",
+            s.enable_timeout_ms,
+            1000.0,
+            "the enable would latch instead of being a dead-man switch",
+        )?;
+        bounded(
+            "safety.max_tracking_error",
+            s.max_tracking_error,
+            0.5,
+            "a blocked arm would push that far before the hold",
+        )?;
+        bounded("safety.max_gripper_speed", s.max_gripper_speed, 20.0, "full strokes per second, beyond any gripper")?;
+        bounded(
+            "safety.max_publish_stall_ms",
+            s.max_publish_stall_ms,
+            1000.0,
+            "a stuck link to the drivers would go unnoticed",
+        )?;
         non_negative("safety.joint_limit_margin", s.joint_limit_margin)?;
         positive("safety.velocity_scale", s.velocity_scale)?;
         fraction("safety.velocity_scale", s.velocity_scale, true)?;
-        positive("safety.max_tool_speed", s.max_tool_speed)?;
+        bounded(
+            "safety.max_tool_speed",
+            s.max_tool_speed,
+            2.0,
+            "metres per second at the tool, beyond what a teleoperator moves",
+        )?;
         positive("safety.max_ik_position_error", s.max_ik_position_error)?;
         positive("safety.max_ik_rotation_error", s.max_ik_rotation_error)?;
         for axis in 0..3 {

@@ -121,4 +121,6 @@ pub enum EpisodeError {
     State { what: &'static str, reason: String },
     #[error("{}: zarr: {message}", .path.display())]
     Zarr { path: PathBuf, message: String },
+    #[error("{}: array `{array}` has no chunk `{chunk}` (deleted or never written): refusing to read it as zeros", .path.display())]
+    MissingChunk { path: PathBuf, array: String, chunk: String },
 }

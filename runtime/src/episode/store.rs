@@ -113,6 +113,15 @@ pub fn replace_json(storage: &Storage, root: &Path, key: &str, value: &serde_jso
     storage.rename(&tmp, &dst).map_err(|e| zarr_err(root, e))
 }
 
+/// Makes a rename in `key`'s folder durable: a rename lives in the directory, and without the
+/// directory's fsync a power cut can bring the old name back (a killed process cannot: the
+/// kernel has the rename). What closing an episode calls for the documents that count it.
+pub fn sync_dir_of(root: &Path, key: &str) -> Result<(), EpisodeError> {
+    let file = root.join(key);
+    let dir = file.parent().unwrap_or(root);
+    std::fs::File::open(dir).and_then(|d| d.sync_all()).map_err(|e| zarr_err(dir, format!("fsync of the folder: {e}")))
+}
+
 /// Stores `array`'s `.zarray` (v2) atomically with [`replace_json`]: what an append calls after
 /// growing the shape. Attributes are not touched (they were written at creation and never change).
 pub fn store_array_shape(storage: &Storage, root: &Path, array: &Array<FilesystemStore>) -> Result<(), EpisodeError> {
@@ -158,7 +167,27 @@ pub fn read_rows<T: ElementOwned>(
 ) -> Result<Vec<T>, EpisodeError> {
     let mut subset: Vec<Range<u64>> = vec![rows];
     subset.extend(array.shape()[1..].iter().map(|&s| 0..s));
-    array.retrieve_array_subset::<Vec<T>>(&subset).map_err(|e| zarr_err(root, e))
+    require_chunks(array, root, &subset)?;
+    array.retrieve_array_subset::<Vec<T>>(&subset).map_err(|e| zarr_err(root, format!("array `{}`: {e}", array.path())))
+}
+
+/// Fails, naming the array and the chunk, when a chunk `subset` touches has no file: zarr reads
+/// a missing chunk as the fill value, and zeros must not pass for data (a training batch of black
+/// images, a replay of zero joints).
+fn require_chunks(array: &Array<FilesystemStore>, root: &Path, subset: &Vec<Range<u64>>) -> Result<(), EpisodeError> {
+    let chunks = array.chunks_in_array_subset(subset).map_err(|e| zarr_err(root, e))?;
+    let Some(chunks) = chunks else { return Ok(()) };
+    for index in &chunks.indices() {
+        let key = array.chunk_key(&index);
+        if !root.join(key.as_str()).is_file() {
+            return Err(EpisodeError::MissingChunk {
+                path: root.to_path_buf(),
+                array: array.path().as_str().trim_start_matches('/').to_owned(),
+                chunk: key.as_str().to_owned(),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Reads a whole array.

@@ -154,6 +154,7 @@ impl EpisodeWriter {
         }
         let t = self.frames;
         let root = self.root.clone();
+        let every_chunk = zarrs::array::CodecOptions::default().with_store_empty_chunks(true);
         for (i, array) in self.arrays.iter_mut().enumerate() {
             let mut shape = array.shape().to_vec();
             shape[0] = t + 1;
@@ -161,15 +162,18 @@ impl EpisodeWriter {
             let mut index = vec![0u64; shape.len()];
             index[0] = t;
             // Chunk first, length second: a reader never sees a length whose chunk is missing.
+            // Every chunk is written, zeros too: readers take a missing chunk for damage, not
+            // for the fill value (zarrs skips chunks of fill values unless told).
+            let opts = &every_chunk;
             let stored = match i {
-                0 => array.store_chunk(&index, frame.rgb),
-                1 => array.store_chunk(&index, frame.depth),
-                2 => array.store_chunk(&index, frame.intrinsics),
-                3 => array.store_chunk(&index, frame.extrinsics),
-                4 => array.store_chunk(&index, frame.joints),
-                5 => array.store_chunk(&index, frame.ee_pose),
-                6 => array.store_chunk(&index, frame.gripper_command),
-                _ => array.store_chunk(&index, frame.ee_command),
+                0 => array.store_chunk_opt(&index, frame.rgb, opts),
+                1 => array.store_chunk_opt(&index, frame.depth, opts),
+                2 => array.store_chunk_opt(&index, frame.intrinsics, opts),
+                3 => array.store_chunk_opt(&index, frame.extrinsics, opts),
+                4 => array.store_chunk_opt(&index, frame.joints, opts),
+                5 => array.store_chunk_opt(&index, frame.ee_pose, opts),
+                6 => array.store_chunk_opt(&index, frame.gripper_command, opts),
+                _ => array.store_chunk_opt(&index, frame.ee_command, opts),
             };
             stored.map_err(|e| zarr_err(&root, e))?;
             store::store_array_shape(&self.storage, &root, array)?;
@@ -192,8 +196,14 @@ impl EpisodeWriter {
         store::replace_json(&self.storage, &self.root, "meta/.zattrs", &attrs)?;
         let e = self.episode_ends.shape()[0];
         self.episode_ends.set_shape(vec![e + 1]).map_err(|err| zarr_err(&self.root, err))?;
-        self.episode_ends.store_chunk(&[e], &[self.frames as i64]).map_err(|err| zarr_err(&self.root, err))?;
+        let every_chunk = zarrs::array::CodecOptions::default().with_store_empty_chunks(true);
+        self.episode_ends
+            .store_chunk_opt(&[e], &[self.frames as i64], &every_chunk)
+            .map_err(|err| zarr_err(&self.root, err))?;
         store::store_array_shape(&self.storage, &self.root, &self.episode_ends)?;
+        // The episode counts once its end is on disk: through a power cut too.
+        store::sync_dir_of(&self.root, "meta/.zattrs")?;
+        store::sync_dir_of(&self.root, "meta/episode_ends/.zarray")?;
         self.open = None;
         Ok(self.frames - start)
     }

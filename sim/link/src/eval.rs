@@ -411,6 +411,9 @@ fn episode(
             cameras_received: &cams[..n_cams],
             enable: Enable::at(now),
             publish_busy_since: None,
+            second_publishers: Default::default(),
+            policy_crashed: false,
+            cameras_unpaired: 0,
         };
         let (commands, status) = ctl.tick(now, &inputs);
         r.ticks += 1;

@@ -104,7 +104,13 @@ pub(crate) struct Builder {
     pub(crate) threads: usize,
     /// How products store their weights: int8 plans 1x1 convolutions as [`ConvInt8`](super::conv_int8::ConvInt8).
     pub(crate) weights: WeightPrecision,
+    /// The first value whose shape overflows or exceeds [`MAX_VALUE_ELEMENTS`] (named, with its
+    /// shape): the planner refuses the node that made it before anything is allocated.
+    pub(crate) oversized: Option<String>,
 }
+
+/// The most elements one planned value may have (2^31: 8 GiB of f32, beyond any policy's tensor).
+pub(crate) const MAX_VALUE_ELEMENTS: usize = 1 << 31;
 
 impl Builder {
     /// An empty builder for a plan on `threads` pool threads with `kind`'s kernels, its products'
@@ -118,10 +124,16 @@ impl Builder {
             kind,
             threads: threads.max(1),
             weights,
+            oversized: None,
         }
     }
 
     pub(crate) fn add(&mut self, name: &str, shape: Vec<usize>, int: bool) -> usize {
+        let elements = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+        if elements.is_none_or(|n| n > MAX_VALUE_ELEMENTS) && self.oversized.is_none() {
+            self.oversized =
+                Some(format!("value `{name}` of shape {shape:?} has more than {MAX_VALUE_ELEMENTS} elements"));
+        }
         let id = self.values.len();
         self.values.push(Value { shape, int, loc: None, alias_of: None, ints: None });
         self.names.insert(name.to_string(), id);

@@ -71,8 +71,13 @@ pub(crate) fn draft(
     let graph = model.graph.as_ref().ok_or_else(|| PlanError::Graph("ONNX model has no graph".into()))?;
     let mut b = Builder::new(kind, threads, weights);
     for t in &graph.initializer {
-        let shape: Vec<usize> = t.dims.iter().map(|&d| d as usize).collect();
+        let shape = t.dims.iter().map(|&d| usize::try_from(d)).collect::<Result<Vec<usize>, _>>().map_err(|_| {
+            PlanError::Graph(format!("initializer `{}` has a negative dimension in {:?}", t.name, t.dims))
+        })?;
         let id = b.add(&t.name, shape, t.data_type == 7);
+        if let Some(why) = b.oversized.take() {
+            return Err(PlanError::Graph(format!("initializer `{}`: {why}", t.name)));
+        }
         match t.data_type {
             1 => {
                 let v = tensor_f32(t).map_err(PlanError::Graph)?;
@@ -99,6 +104,9 @@ pub(crate) fn draft(
     let mut inputs = Vec::new();
     for (name, shape) in input_shapes {
         let id = b.add(name, shape.clone(), false);
+        if let Some(why) = b.oversized.take() {
+            return Err(PlanError::Graph(format!("input `{name}`: {why}")));
+        }
         inputs.push(id);
     }
     let mut fusion = Fusion::new(graph);
@@ -140,7 +148,9 @@ pub(crate) fn draft(
             continue;
         }
         if let Some(&gi) = group_at.get(&i) {
-            if matmul::lower_projections(&mut b, &mut fusion, &groups[gi], graph)? {
+            let grouped = matmul::lower_projections(&mut b, &mut fusion, &groups[gi], graph)?;
+            refuse_oversized(&mut b, node)?;
+            if grouped {
                 continue;
             }
             // Shapes the grouped product does not take: each node where it stands.
@@ -152,6 +162,7 @@ pub(crate) fn draft(
         if let Some(&c) = at_last.get(&i) {
             let chain = &chains[c];
             let fused = chain.lower(&mut b, &mut fusion, node)?;
+            refuse_oversized(&mut b, node)?;
             if !fused {
                 let mut nodes = chain.nodes().to_vec();
                 nodes.sort_unstable();
@@ -186,11 +197,22 @@ pub(crate) fn draft(
 /// no step and are lowered by [`view::lower`].
 fn plan_node(b: &mut Builder, fusion: &mut Fusion<'_>, node: &NodeProto) -> Result<(), PlanError> {
     let n = Node::new(b, node)?;
-    match node.op_type.as_str() {
+    let lowered = match node.op_type.as_str() {
         "Identity" | "Reshape" => view::lower(b, fusion, &n),
         op => match ops::lowering(op) {
             Some(lower) => lower(b, fusion, &n),
             None => Err(PlanError::Unsupported { node: node.name.clone(), op: node.op_type.clone() }),
         },
+    };
+    refuse_oversized(b, node)?;
+    lowered
+}
+
+/// A shape that overflows is refused with the node that made it, before anything is allocated
+/// or any kernel runs.
+fn refuse_oversized(b: &mut Builder, node: &NodeProto) -> Result<(), PlanError> {
+    match b.oversized.take() {
+        Some(why) => Err(PlanError::Graph(format!("node `{}` ({}): {why}", node.name, node.op_type))),
+        None => Ok(()),
     }
 }

@@ -207,6 +207,34 @@ mod tests {
     }
 
     #[test]
+    fn overflowing_or_negative_dimensions_are_refused_naming_the_tensor_before_anything_runs() {
+        let big = |dims: Vec<i64>| {
+            let w = TensorProto { name: "weights/huge".into(), dims, data_type: 1, ..Default::default() };
+            let mut m = model("Neg", vec![]);
+            if let Some(g) = m.graph.as_mut() {
+                g.initializer.push(w);
+            }
+            compile(&m, &[("x".into(), vec![1, 4])], &[], KernelKind::Portable, 1, WeightPrecision::F32).unwrap_err()
+        };
+        // 2^40 x 2^40 overflows 64 bits; 2^32 fits but is beyond any tensor; -1 is no size.
+        for dims in [vec![1 << 40, 1 << 40], vec![1 << 32], vec![4, -1]] {
+            let msg = big(dims.clone()).to_string();
+            assert!(msg.contains("weights/huge"), "{dims:?}: {msg}");
+        }
+        // An input whose shape overflows (the caller's): named too.
+        let err = compile(
+            &model("Neg", vec![]),
+            &[("x".into(), vec![1 << 40, 1 << 40])],
+            &[],
+            KernelKind::Portable,
+            1,
+            WeightPrecision::F32,
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("input `x`"), "{err}");
+    }
+
+    #[test]
     fn an_attribute_without_kernel_is_a_load_error_naming_it() {
         let axis = pb::AttributeProto { name: "axis".into(), i: 0, ..Default::default() };
         let err = compile(

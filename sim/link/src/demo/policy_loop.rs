@@ -112,6 +112,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
             repeat: 1,
             hash,
             wait_for_subscribers: Duration::from_secs(5),
+            to_real_robot: false,
         };
         std::thread::Builder::new().name("demo-replay".into()).spawn(move || {
             let r = flowactor_bridge::jobs::replay::replay(
@@ -132,6 +133,7 @@ pub fn run(root: &Path) -> Result<LoopReport> {
         history_len,
         // The replay waits for the bridge's subscriptions, then plays; a second more shows the hold.
         duration: Some(Duration::from_secs_f64(seconds + 2.0)),
+        insecure: false,
     };
     let run = flowactor_bridge::jobs::run::run(
         &bridge_robot,
