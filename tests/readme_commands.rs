@@ -18,8 +18,12 @@ fn demo_runs_every_check_and_reports_parity() {
     assert!(out.status.success(), "demo failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("configs/aloha-sim.toml"), "{stdout}");
     assert!(stdout.contains("scene-token positions"), "{stdout}");
-    // CI lays shared/ beside the checkout, so the reference case must be found and pass.
-    assert!(stdout.contains("unprojection rel. L2 error"), "reference parity did not run:\n{stdout}");
+    // CI lays shared/ beside the checkout, so the reference case must be found and pass; without
+    // it (outside CI) that part of the demo is reported as not run.
+    let workspace = flowactor_runtime::reference_cases::workspace_of(Path::new(env!("CARGO_MANIFEST_DIR")));
+    if flowactor_runtime::reference_cases::for_test(&workspace, concat!(file!(), ":", line!())).is_some() {
+        assert!(stdout.contains("unprojection rel. L2 error"), "reference parity did not run:\n{stdout}");
+    }
     // The committed policy drove the bridge on recorded frames, and (CI has the simulator's
     // venv) ran one closed-loop episode per task.
     assert!(stdout.contains("policy `assets/sim/compact-128` on the native plan"), "{stdout}");
@@ -45,8 +49,11 @@ fn demo_library_report_is_consistent() {
     assert!(report.cube_tokens >= 1);
     assert!(report.synthetic_invalid_pixels >= 256, "the dead column alone is 256 invalid pixels");
     assert!(report.synthetic_max_error_m < 1e-4);
-    let (pcd, xyz) = report.reference.expect("reference case present");
-    assert!(pcd < 1e-5 && xyz < 1e-5);
+    let workspace = flowactor_runtime::reference_cases::workspace_of(Path::new(env!("CARGO_MANIFEST_DIR")));
+    if flowactor_runtime::reference_cases::for_test(&workspace, concat!(file!(), ":", line!())).is_some() {
+        let (pcd, xyz) = report.reference.expect("reference case present");
+        assert!(pcd < 1e-5 && xyz < 1e-5);
+    }
     let l = report.closed_loop.expect("the loop ran");
     // 401 frames at 50 Hz: the replay published all of them, the policy ran at up to 10 Hz.
     assert_eq!(l.frames_replayed, 401);

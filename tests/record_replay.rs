@@ -71,6 +71,17 @@ print(f"python zarr: {min(lens)} frames, frames 0 and {n - 1} equal to what the 
 
 /// Publishes joint states at 100 Hz and images at 25 Hz until `done`, like the sim drivers.
 fn driver(robot: RobotConfig, session: zenoh::Session, done: Arc<AtomicBool>) -> std::thread::JoinHandle<()> {
+    driver_with(robot, session, done, u32::MAX)
+}
+
+/// As [`driver`]; from image `noisy_from` on the colour images are noise, which no compressor
+/// shrinks (a chunk of 256x256x3 bytes where the pattern's takes a few KiB).
+fn driver_with(
+    robot: RobotConfig,
+    session: zenoh::Session,
+    done: Arc<AtomicBool>,
+    noisy_from: u32,
+) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
         let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
         let names: Vec<String> = robot.arms[0]
@@ -128,7 +139,19 @@ fn driver(robot: RobotConfig, session: zenoh::Session, done: Arc<AtomicBool>) ->
                     height: h,
                     encoding: "rgb8".into(),
                     step: w * 3,
-                    data: rgb_pattern(seq, n * 3),
+                    data: if seq < noisy_from {
+                        rgb_pattern(seq, n * 3)
+                    } else {
+                        let mut x = 0x9e37_79b9_7f4a_7c15u64 ^ u64::from(seq);
+                        (0..n * 3)
+                            .map(|_| {
+                                x ^= x << 13;
+                                x ^= x >> 7;
+                                x ^= x << 17;
+                                (x >> 24) as u8
+                            })
+                            .collect()
+                    },
                     ..Image::default()
                 };
                 let d = Image {
@@ -219,6 +242,43 @@ fn kill_9_during_recording_keeps_every_flushed_frame() {
     let (so, se) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "python zarr check failed:\n{so}\n{se}");
     eprintln!("{so}(killed after {promised} flushed frames)");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_full_disk_while_recording_keeps_every_frame_on_disk_as_a_finished_episode() {
+    // RLIMIT_FSIZE (64 KiB a file) stands in for a full disk: the pattern's chunks fit, the noise
+    // images' do not, and the write fails with EFBIG (SIGXFSZ ignored, as a process that handles
+    // the error does).
+    let dir = temp("record-disk-full");
+    let store = dir.join("episodes.zarr");
+    let port = free_port();
+    let driver_session = session(Some(port), None);
+    let done = Arc::new(AtomicBool::new(false));
+    let feeder = driver_with(sim_robot(), driver_session, done.clone(), 30);
+    let script = format!(
+        "trap '' XFSZ; exec prlimit --fsize=65536 {} record --robot {} --connect tcp/127.0.0.1:{port} --out {} \
+         --instruction 'pick up the cube' --rate 20 --seconds 20 --print-flushed",
+        env!("CARGO_BIN_EXE_flowactor"),
+        root().join("configs/aloha-sim.toml").display(),
+        store.display()
+    );
+    let out = Command::new("sh").args(["-c", &script]).output().unwrap();
+    done.store(true, Ordering::Release);
+    feeder.join().unwrap();
+    let (so, se) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(!out.status.success(), "the recording went on past a full disk:\n{so}\n{se}");
+    assert!(se.contains("kept as a finished episode"), "{se}");
+    let promised: u64 = so.lines().filter_map(|l| l.strip_prefix("flushed ")?.trim().parse().ok()).max().unwrap_or(0);
+    assert!(promised >= 5, "frames were written before the disk filled: {so}");
+    let s = EpisodeStore::open(&store).unwrap();
+    assert_eq!(s.episodes().len(), 1, "the episode was closed");
+    let frames = s.episodes()[0].len() as u64;
+    assert!(frames >= promised, "{frames} frames kept, {promised} reported flushed");
+    for t in 0..frames as usize {
+        assert!(s.rgb(t).is_ok() && s.depth(t).is_ok(), "frame {t} reads back");
+    }
+    eprintln!("disk full after {frames} frames: {}", se.lines().last().unwrap_or(""));
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -4,7 +4,9 @@
 //! iceoryx2, sized from the robot file; a local reader gets every pixel in rgb8 with packed rows
 //! and the capture stamp, and, once the driver's camera info of that size has arrived, its
 //! intrinsics in the frame header. A second camera whose depth is not aligned to its colour is refused,
-//! with the reason, and serves nothing. The driver-to-reader latency is printed (p50, p99).
+//! with the reason, and serves nothing; a third whose driver sends frames larger than its
+//! robot-file size (more than its shared-memory service holds) has each frame counted and skipped,
+//! and the gateway goes on serving the others. The driver-to-reader latency is printed (p50, p99).
 
 mod support;
 
@@ -50,11 +52,14 @@ fn the_gateway_serves_a_realsense_sized_camera_over_shared_memory() {
     good.name = format!("gw{pid}good");
     let mut bad = good.clone();
     bad.name = format!("gw{pid}bad");
-    for c in [&mut good, &mut bad] {
+    // Its service holds a 320x240 frame; the driver publishes 640x480.
+    let mut small = robot.cameras[0].resized(W / 2, H / 2);
+    small.name = format!("gw{pid}small");
+    for c in [&mut good, &mut bad, &mut small] {
         c.topics.color = format!("/{}/color/image_raw", c.name);
         c.topics.depth = format!("/{}/aligned_depth_to_color/image_raw", c.name);
     }
-    robot.cameras = vec![good.clone(), bad.clone()];
+    robot.cameras = vec![good.clone(), bad.clone(), small.clone()];
 
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let ep = format!("tcp/127.0.0.1:{port}");
@@ -89,6 +94,7 @@ fn the_gateway_serves_a_realsense_sized_camera_over_shared_memory() {
         |topic: &str, id: u32| RosPublisher::<Image>::declare(&driver, &keys, topic, id, Delivery::Block).unwrap();
     let (mut gc, mut gd) = (publisher(&good.topics.color, 30), publisher(&good.topics.depth, 31));
     let (mut bc, mut bd) = (publisher(&bad.topics.color, 32), publisher(&bad.topics.depth, 33));
+    let (mut sc, mut sd) = (publisher(&small.topics.color, 35), publisher(&small.topics.depth, 36));
     let mut gi = RosPublisher::<CameraInfo>::declare(&driver, &keys, &good.topics.info, 34, Delivery::Block).unwrap();
     std::thread::sleep(Duration::from_millis(300)); // the gateway's subscribers are declared
     const FRAMES: u64 = 40;
@@ -151,6 +157,8 @@ fn the_gateway_serves_a_realsense_sized_camera_over_shared_memory() {
             gc.publish(&c, 0).unwrap();
             bd.publish(&half, 0).unwrap();
             bc.publish(&c, 0).unwrap();
+            sd.publish(&d, 0).unwrap();
+            sc.publish(&c, 0).unwrap();
             std::thread::sleep(Duration::from_millis(33));
         }
     });
@@ -212,4 +220,9 @@ fn the_gateway_serves_a_realsense_sized_camera_over_shared_memory() {
     assert!(p.refused[1] >= FRAMES * 9 / 10, "{p:?}");
     let reason = p.last_refusal[1].as_deref().unwrap();
     assert!(reason.contains(&bad.name) && reason.contains("320x240 next to a 640x480"), "{reason}");
+    // Oversized frames: each counted and skipped, with the reason; the gateway did not stop.
+    assert_eq!(p.published[2], 0, "{p:?}");
+    assert!(p.refused[2] >= FRAMES * 9 / 10, "{p:?}");
+    let reason = p.last_refusal[2].as_deref().unwrap();
+    assert!(reason.contains(&small.name) && reason.contains("does not fit"), "{reason}");
 }
