@@ -99,6 +99,9 @@ fn a_trailing_joint_stops_at_the_measured_joints_at_once_and_stays_held_until_a_
     let s = rig.tick().0;
     assert!(s.holding && s.reasons.contains(HoldReason::TrackingError), "{:?}", reasons(&s));
     assert!(s.joint_lags[0] < 1e-9, "the cause is gone: {:?}", s.joint_lags);
+    let mut text = String::new();
+    flowactor_bridge::control::status_text(&s, &mut text);
+    assert!(text.ends_with("joint_lags=0.000,0.000"), "the status line carries the lags: {text}");
     // A new rising edge: off, then on; then a new chunk runs the arms.
     rig.operator_enabled = false;
     rig.tick();

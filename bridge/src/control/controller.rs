@@ -775,7 +775,7 @@ pub fn gripper_openness(g: &GripperConfig, joint: f64) -> f64 {
 /// Writes `status` as one line of `key=value` pairs (what the status topic carries), reusing
 /// `out`'s buffer:
 /// `tick=812 time_ns=16240000000 state=hold reasons=joint_state_stale,no_chunk arms=01 cameras=0
-/// interventions=0000,0010 chunks_accepted=80 chunks_refused=1`.
+/// interventions=0000,0010 chunks_accepted=80 chunks_refused=1 joint_lags=0.012,0.031`.
 pub fn status_text(status: &Status, out: &mut String) {
     use std::fmt::Write as _;
     out.clear();
@@ -801,4 +801,13 @@ pub fn status_text(status: &Status, out: &mut String) {
         let _ = write!(out, "{:04x}", iv.bits());
     }
     let _ = write!(out, " chunks_accepted={} chunks_refused={}", status.chunks_accepted, status.chunks_refused);
+    // Each arm's largest lag of a measured joint behind its last command (radians): what
+    // `safety.max_tracking_error` is set from, with margin.
+    out.push_str(" joint_lags=");
+    for (i, lag) in status.joint_lags.iter().enumerate() {
+        if i > 0 {
+            out.push(',');
+        }
+        let _ = write!(out, "{lag:.3}");
+    }
 }
