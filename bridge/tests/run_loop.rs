@@ -14,53 +14,22 @@
 
 mod support;
 
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use flowactor_bridge::clock::MS;
-use flowactor_bridge::codecs::{
-    BoolMsg, Header, Image, JointGroupCommand, JointState, RosMessage, StringMsg, Time, TypeHashMode,
-};
-use flowactor_bridge::control::{ChunkSource, ExecutionChoices, HandAction, PolicyError, TimedChunk};
+use flowactor_bridge::codecs::{BoolMsg, Header, Image, JointState, TypeHashMode};
+use flowactor_bridge::control::ExecutionChoices;
 use flowactor_bridge::jobs::run::{RunSettings, run};
 use flowactor_bridge::kinematics::{ArmKinematics, START_ARM_POSE};
-use flowactor_bridge::observation::RobotObservation;
 use flowactor_bridge::safety::MAX_DT;
 use flowactor_bridge::transport::frames::{FrameData, FramePublisher};
 use flowactor_bridge::transport::gateway::{self, GatewaySettings};
-use flowactor_bridge::transport::robot_io::{ENABLE_TOPIC, STATUS_TOPIC};
+use flowactor_bridge::transport::robot_io::ENABLE_TOPIC;
 use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher, open_session};
 use flowactor_runtime::config::robot::{DepthEncoding, ZenohConfig, ZenohMode};
-use zenoh::Wait;
-
-/// (arm index, joint-group values) as the driver received it.
-type Command = (usize, Vec<f32>);
-
-/// Moves each tool 2 cm up over the chunk from where it is observed.
-struct Lift;
-
-impl ChunkSource for Lift {
-    fn step(&mut self, obs: &RobotObservation<'_>) -> Result<TimedChunk, PolicyError> {
-        let mut actions = heapless::Vec::new();
-        for i in 0..20 {
-            let mut step =
-                [HandAction { position: [0.0; 3], rotation_xyzw: [0.0, 0.0, 0.0, 1.0], gripper_openness: 0.5 }; 2];
-            for (h, pose) in step.iter_mut().zip(&obs.hands) {
-                *h = HandAction::from_hand_pose(pose);
-                h.position[2] += 0.02 * f64::from(i) / 20.0;
-                h.gripper_openness = 0.8;
-            }
-            actions.push(step).map_err(|_| PolicyError::new("horizon"))?;
-        }
-        Ok(TimedChunk { observation_time: obs.time, step: 20 * MS, hands: 2, actions })
-    }
-}
-
-fn stamp() -> Time {
-    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap();
-    Time { sec: t.as_secs() as i32, nanosec: t.subsec_nanos() }
-}
+use support::driver::{Lift, camera_images, joint_names, stamp};
 
 #[test]
 fn the_loop_runs_on_zenoh_inputs_publishes_safe_commands_and_holds_when_joints_stop() {
@@ -141,51 +110,15 @@ fn scenario(source: Frames) {
     let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
 
     // Driver side: every command and status line, in arrival order.
-    let commands: Arc<Mutex<Vec<Command>>> = Arc::default();
-    let statuses: Arc<Mutex<Vec<String>>> = Arc::default();
-    let positions: Arc<Mutex<[Vec<f64>; 2]>> = Arc::new(Mutex::new([0, 1].map(|_| {
-        let mut p = START_ARM_POSE.to_vec();
-        p.extend([0.0, 0.04, -0.04]);
-        p
-    })));
-    let mut subs = Vec::new();
-    for (i, arm) in robot.arms.iter().enumerate() {
-        let (c, pos) = (commands.clone(), positions.clone());
-        let key = keys.subscribe::<JointGroupCommand>(&arm.topics.joint_group).unwrap();
-        subs.push(
-            driver
-                .declare_subscriber(key)
-                .callback(move |s| {
-                    let m = JointGroupCommand::decode(&s.payload().to_bytes()).unwrap();
-                    // An ideal servo: the arm is where it was told to be.
-                    pos.lock().unwrap()[i][..6]
-                        .copy_from_slice(&m.cmd.iter().map(|&x| f64::from(x)).collect::<Vec<_>>());
-                    c.lock().unwrap().push((i, m.cmd));
-                })
-                .wait()
-                .unwrap(),
-        );
-    }
-    let st = statuses.clone();
-    subs.push(
-        driver
-            .declare_subscriber(keys.subscribe::<StringMsg>(STATUS_TOPIC).unwrap())
-            .callback(move |s| st.lock().unwrap().push(StringMsg::decode(&s.payload().to_bytes()).unwrap().data))
-            .wait()
-            .unwrap(),
-    );
+    let side = support::driver::listen(&driver, &keys, &robot);
+    let (commands, statuses, positions) = (side.commands.clone(), side.statuses.clone(), side.positions.clone());
     let stop_joints = Arc::new(AtomicBool::new(false));
     let done = Arc::new(AtomicBool::new(false));
     let driver_thread = {
         let (robot, keys, positions, stop_joints, done) =
             (robot.clone(), keys, positions.clone(), stop_joints.clone(), done.clone());
         std::thread::spawn(move || {
-            let names: Vec<String> = robot.arms[0]
-                .joints
-                .iter()
-                .map(|j| j.name.clone())
-                .chain(["gripper", "left_finger", "right_finger"].map(String::from))
-                .collect();
+            let names = joint_names(&robot);
             let mut js: Vec<_> = robot
                 .arms
                 .iter()
@@ -209,22 +142,7 @@ fn scenario(source: Frames) {
             let mut enable =
                 RosPublisher::<BoolMsg>::declare(&driver, &keys, ENABLE_TOPIC, 22, Delivery::Block).unwrap();
             let (w, h) = (cam.width, cam.height);
-            let mut img_c = Image {
-                width: w,
-                height: h,
-                encoding: "rgb8".into(),
-                step: w * 3,
-                data: vec![90; (w * h * 3) as usize],
-                ..Image::default()
-            };
-            let mut img_d = Image {
-                width: w,
-                height: h,
-                encoding: "32FC1".into(),
-                step: w * 4,
-                data: 0.7f32.to_le_bytes().repeat((w * h) as usize),
-                ..Image::default()
-            };
+            let (mut img_c, mut img_d) = camera_images(cam);
             let mut frames = (source == Frames::Iceoryx2)
                 .then(|| FramePublisher::create(&cam.name, 0, cam.width, cam.height).unwrap());
             let mut tick = 0u64;
@@ -298,7 +216,7 @@ fn scenario(source: Frames) {
             stop.store(true, Ordering::Release);
         })
     };
-    let report = run(&robot, &bridge, Box::new(Lift), &settings, &stop).unwrap();
+    let report = run(&robot, &bridge, Box::new(Lift { metres: 0.02, openness: 0.8 }), &settings, &stop).unwrap();
     phases.join().unwrap();
     done.store(true, Ordering::Release);
     driver_thread.join().unwrap();

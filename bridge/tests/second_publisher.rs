@@ -9,48 +9,19 @@
 
 mod support;
 
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use flowactor_bridge::clock::MS;
-use flowactor_bridge::codecs::TypeHashMode;
-use flowactor_bridge::codecs::{BoolMsg, Header, Image, JointGroupCommand, JointState, RosMessage, StringMsg, Time};
-use flowactor_bridge::control::{ChunkSource, ExecutionChoices, HandAction, PolicyError, TimedChunk};
+use flowactor_bridge::codecs::{BoolMsg, Header, Image, JointState, TypeHashMode};
+use flowactor_bridge::control::ExecutionChoices;
 use flowactor_bridge::jobs::run::{RunSettings, run};
 use flowactor_bridge::kinematics::START_ARM_POSE;
-use flowactor_bridge::observation::RobotObservation;
-use flowactor_bridge::transport::robot_io::{ENABLE_TOPIC, STATUS_TOPIC};
+use flowactor_bridge::transport::robot_io::ENABLE_TOPIC;
 use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, RosPublisher, open_session};
 use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
-use zenoh::Wait;
-
-/// (arm index, joint-group values) as the driver received it.
-type Command = (usize, Vec<f32>);
-
-/// Plans 5 cm up from where the hands are: it would move the arms if anything let it.
-struct Lift;
-
-impl ChunkSource for Lift {
-    fn step(&mut self, obs: &RobotObservation<'_>) -> Result<TimedChunk, PolicyError> {
-        let mut actions = heapless::Vec::new();
-        for i in 0..20 {
-            let mut step =
-                [HandAction { position: [0.0; 3], rotation_xyzw: [0.0, 0.0, 0.0, 1.0], gripper_openness: 0.5 }; 2];
-            for (h, pose) in step.iter_mut().zip(&obs.hands) {
-                *h = HandAction::from_hand_pose(pose);
-                h.position[2] += 0.05 * f64::from(i) / 20.0;
-            }
-            actions.push(step).map_err(|_| PolicyError::new("horizon"))?;
-        }
-        Ok(TimedChunk { observation_time: obs.time, step: 20 * MS, hands: 2, actions })
-    }
-}
-
-fn stamp() -> Time {
-    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap();
-    Time { sec: t.as_secs() as i32, nanosec: t.subsec_nanos() }
-}
+use support::driver::{Lift, camera_images, joint_names, stamp};
 
 fn peer(connect: Vec<String>, listen: Vec<String>) -> zenoh::Session {
     open_session(&ZenohConfig {
@@ -82,46 +53,11 @@ fn a_second_publisher_moves_no_joint_while_the_arms_are_disabled_and_is_reported
     let driver = peer(vec![ep.clone()], vec![]);
     let intruder = peer(vec![ep], vec![]);
     let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
-    let names: Vec<String> = robot.arms[0]
-        .joints
-        .iter()
-        .map(|j| j.name.clone())
-        .chain(["gripper", "left_finger", "right_finger"].map(String::from))
-        .collect();
+    let names = joint_names(&robot);
 
     // The driver: an ideal servo, camera images, and the operator's enable, `false`.
-    let commands: Arc<Mutex<Vec<Command>>> = Arc::default();
-    let statuses: Arc<Mutex<Vec<String>>> = Arc::default();
-    let positions: Arc<Mutex<[Vec<f64>; 2]>> = Arc::new(Mutex::new([0, 1].map(|_| {
-        let mut p = START_ARM_POSE.to_vec();
-        p.extend([0.0, 0.04, -0.04]);
-        p
-    })));
-    let mut subs = Vec::new();
-    for (i, arm) in robot.arms.iter().enumerate() {
-        let (c, pos) = (commands.clone(), positions.clone());
-        let key = keys.subscribe::<JointGroupCommand>(&arm.topics.joint_group).unwrap();
-        subs.push(
-            driver
-                .declare_subscriber(key)
-                .callback(move |s| {
-                    let m = JointGroupCommand::decode(&s.payload().to_bytes()).unwrap();
-                    pos.lock().unwrap()[i][..6]
-                        .copy_from_slice(&m.cmd.iter().map(|&x| f64::from(x)).collect::<Vec<_>>());
-                    c.lock().unwrap().push((i, m.cmd));
-                })
-                .wait()
-                .unwrap(),
-        );
-    }
-    let st = statuses.clone();
-    subs.push(
-        driver
-            .declare_subscriber(keys.subscribe::<StringMsg>(STATUS_TOPIC).unwrap())
-            .callback(move |s| st.lock().unwrap().push(StringMsg::decode(&s.payload().to_bytes()).unwrap().data))
-            .wait()
-            .unwrap(),
-    );
+    let side = support::driver::listen(&driver, &keys, &robot);
+    let (commands, statuses, positions) = (side.commands.clone(), side.statuses.clone(), side.positions.clone());
     let done = Arc::new(AtomicBool::new(false));
     let intrude = Arc::new(AtomicBool::new(false));
     let driver_thread = {
@@ -140,23 +76,7 @@ fn a_second_publisher_moves_no_joint_while_the_arms_are_disabled_and_is_reported
                 RosPublisher::<Image>::declare(&driver, &keys, &cam.topics.depth, 21, Delivery::Drop).unwrap();
             let mut enable =
                 RosPublisher::<BoolMsg>::declare(&driver, &keys, ENABLE_TOPIC, 22, Delivery::Block).unwrap();
-            let (w, h) = (cam.width, cam.height);
-            let mut img_c = Image {
-                width: w,
-                height: h,
-                encoding: "rgb8".into(),
-                step: w * 3,
-                data: vec![90; (w * h * 3) as usize],
-                ..Image::default()
-            };
-            let mut img_d = Image {
-                width: w,
-                height: h,
-                encoding: "32FC1".into(),
-                step: w * 4,
-                data: 0.7f32.to_le_bytes().repeat((w * h) as usize),
-                ..Image::default()
-            };
+            let (mut img_c, mut img_d) = camera_images(cam);
             let mut tick = 0u64;
             while !done.load(Ordering::Acquire) {
                 let header = Header { stamp: stamp(), frame_id: String::new() };
@@ -226,7 +146,7 @@ fn a_second_publisher_moves_no_joint_while_the_arms_are_disabled_and_is_reported
             stop.store(true, Ordering::Release);
         })
     };
-    let report = run(&robot, &bridge, Box::new(Lift), &settings, &stop).unwrap();
+    let report = run(&robot, &bridge, Box::new(Lift { metres: 0.05, openness: 0.5 }), &settings, &stop).unwrap();
     phases.join().unwrap();
     done.store(true, Ordering::Release);
     driver_thread.join().unwrap();

@@ -13,4 +13,5 @@ pub fn sim_robot() -> RobotConfig {
 }
 
 pub mod control;
+pub mod driver;
 pub mod sim;
