@@ -20,13 +20,29 @@ fn dispatch(command: Command) -> Result<()> {
         Command::FramesGateway(a) => robot::frames_gateway(&a),
         Command::Replay(a) => robot::replay(&a),
         Command::Run(a) => robot::run(&a),
+        Command::Enable(a) => robot::enable(&a),
         Command::Demos(a) => flowactor_sim::demos::record_demos(&a.settings()?).map(|_| ()),
         Command::Eval(a) => flowactor_sim::eval::evaluate(&a.settings()?).map(|_| ()),
         Command::BenchTransport(a) => robot::bench_transport(&a),
     }
 }
 
+/// Logs on stderr, ours and Zenoh's, filtered by `RUST_LOG` (default: flowactor's at info,
+/// the libraries' errors; `RUST_LOG=flowactor=info,zenoh=info` shows Zenoh's sessions too).
+fn init_logs() {
+    use std::io::IsTerminal;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("error,flowactor=info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_target(false)
+        .try_init();
+}
+
 fn main() -> ExitCode {
+    init_logs();
     match dispatch(Cli::parse().command) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

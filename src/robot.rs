@@ -13,6 +13,7 @@ use std::ffi::OsString;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use flowactor_bridge::clock::ms_to_nanos;
@@ -26,7 +27,8 @@ use flowactor_bridge::transport::zenoh_io::{Security, open_session, require_secu
 use flowactor_runtime::config::{RobotConfig, load};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use crate::cli::robot::{BenchArgs, GatewayArgs, RecordArgs, ReplayArgs, RunArgs};
+use crate::cli::robot::{BenchArgs, EnableArgs, GatewayArgs, RecordArgs, ReplayArgs, RunArgs};
+use crate::terminal::{KeyEvent, RawMode, on_first_key};
 
 /// Zenoh endpoints that replace the robot file's when given.
 #[derive(Debug, Clone, Default)]
@@ -291,6 +293,96 @@ pub fn run(a: &RunArgs) -> Result<()> {
         Some(Ok(Ok(r))) => println!("recorded {} frames into {}", r.progress.flushed, r.out.display()),
         Some(Ok(Err(e))) => bail!("recording failed: {e}"),
         Some(Err(_)) => bail!("the recorder thread panicked"),
+    }
+    Ok(())
+}
+
+/// `flowactor enable`: the dead-man switch held from this terminal, the bridge's status live.
+pub fn enable(a: &EnableArgs) -> Result<()> {
+    use flowactor_bridge::jobs::enable::{BridgeStatus, EnableSettings, hold_enable, release_channel};
+    let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
+    let period = Duration::from_secs_f64(a.period_ms / 1e3);
+    let timeout_ms = robot.safety.enable_timeout_ms;
+    if a.period_ms <= 0.0 || 3.0 * a.period_ms > timeout_ms {
+        bail!(
+            "enable: --period-ms {} does not fit the robot file's safety.enable_timeout_ms = {timeout_ms}: one lost              sample would hold the arms; give at most a third of it",
+            a.period_ms
+        );
+    }
+    require_secure_start(&robot, a.robot.insecure, "enable")?;
+    let stop = stop_on_signals()?;
+    // A closed window or SSH session hangs the terminal up: let go.
+    signal_hook::flag::register(signal_hook::consts::SIGHUP, stop.clone()).context("cannot handle SIGHUP")?;
+    let session = open_session(&robot.transport.zenoh)?;
+    let raw = RawMode::enter().context("enable")?;
+    let (release, released) = release_channel();
+    let why = Arc::new(std::sync::Mutex::new(None::<String>));
+    let key_done = {
+        let why = why.clone();
+        on_first_key(move |e| {
+            let text = match e {
+                KeyEvent::Key(3) => Some("Ctrl-C".to_owned()),
+                KeyEvent::Key(b) => Some(format!("a key ({:?})", char::from(b))),
+                KeyEvent::Lost(reason) => Some(reason),
+                KeyEvent::Stopped => None,
+            };
+            if let Some(t) = text {
+                *why.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(t);
+                release.now();
+            }
+        })?
+    };
+    println!("enabled on `{}`: the arms may move. Any key lets go (Ctrl-C too).", robot.name);
+    let pb = bar(None, "{spinner} {msg}");
+    let names: Vec<&str> = robot.cameras.iter().map(|c| c.name.as_str()).collect();
+    let mut last: Option<(bool, Vec<String>)> = None;
+    let mut rate = (std::time::Instant::now(), Vec::<u64>::new());
+    let mut fps = vec![0.0f64; names.len()];
+    let settings = EnableSettings { hash: a.robot.ros.into(), period };
+    let report = hold_enable(&robot, &session, &settings, &stop, &released, &mut |s: &BridgeStatus| {
+        let state = (s.holding, s.reasons.clone());
+        if last.as_ref() != Some(&state) {
+            pb.println(if s.holding {
+                format!("tick {}: hold ({})", s.tick, s.reasons.join(", "))
+            } else {
+                format!("tick {}: run", s.tick)
+            });
+            last = Some(state);
+        }
+        let dt = rate.0.elapsed().as_secs_f64();
+        if dt >= 1.0 || rate.1.len() != s.frames.len() {
+            for (i, (&n, f)) in s.frames.iter().zip(fps.iter_mut()).enumerate() {
+                *f = rate.1.get(i).map_or(0.0, |&m| n.saturating_sub(m) as f64 / dt.max(1e-9));
+            }
+            rate = (std::time::Instant::now(), s.frames.clone());
+        }
+        let lags: Vec<String> = s.joint_lags.iter().map(|l| format!("{l:.3}")).collect();
+        let frames: Vec<String> = names.iter().zip(&fps).map(|(n, f)| format!("{n} {f:.1}/s")).collect();
+        pb.set_message(format!(
+            "{} | policy {} | joint lag {} rad | frames {}{}",
+            if s.holding { format!("hold: {}", s.reasons.join(", ")) } else { "run".to_owned() },
+            s.policy_ms.map_or("-".to_owned(), |m| format!("{m:.1} ms")),
+            lags.join(", "),
+            frames.join(", "),
+            if s.insecure { " | security off" } else { "" }
+        ));
+        pb.tick();
+    });
+    key_done.store(true, Ordering::Release);
+    pb.finish_and_clear();
+    drop(raw);
+    let report = report?;
+    let why = why.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
+    println!(
+        "released ({}): `false` sent, the bridge holds with enable_released. {} enables over {:.1} s, {} status lines{}",
+        why.as_deref().unwrap_or("a signal"),
+        report.enables,
+        report.held.as_secs_f64(),
+        report.statuses,
+        if report.statuses == 0 { " (no bridge answered: is `flowactor run` on this robot file?)" } else { "" }
+    );
+    if report.publish_errors > 0 {
+        println!("{} publishes failed", report.publish_errors);
     }
     Ok(())
 }

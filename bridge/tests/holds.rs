@@ -29,7 +29,7 @@ fn a_second_publisher_on_joint_states_moves_no_joint_while_the_operator_has_the_
     let mut rig = running_rig();
     rig.operator_enabled = false;
     let (s, held) = rig.tick();
-    assert!(s.holding && s.reasons.contains(HoldReason::OperatorDisabled));
+    assert!(s.holding && s.reasons.contains(HoldReason::EnableReleased));
     let goal: Vec<_> = held.iter().map(|c| c.command).collect();
     // Another publisher's joint states, believed (as a topic without pinning would): every joint
     // 0.3 rad away from the arm, moving further each tick, for two seconds.

@@ -84,7 +84,7 @@ fn commands_status_and_operator_input_reach_the_other_side() {
     let mut got = None;
     wait_for("the commands", || {
         io.publish_command(&cmd, 0).unwrap();
-        io.publish_status(&Status { tick: 7, holding: true, ..Status::default() }, 0).unwrap();
+        io.publish_status(&Status { tick: 7, holding: true, ..Status::default() }, &Default::default(), 0).unwrap();
         let g = group.latest().read_if_newer(0, |r| r.message.clone());
         let s = single.latest().read_if_newer(0, |r| r.message.clone());
         let t = status.latest().read_if_newer(0, |r| r.message.data.clone());

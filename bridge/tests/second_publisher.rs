@@ -136,7 +136,7 @@ fn a_second_publisher_moves_no_joint_while_the_arms_are_disabled_and_is_reported
             // Held for the operator, commanded: then the intruder speaks.
             wait_for(&|| {
                 commands.lock().unwrap().len() >= 20
-                    && statuses.lock().unwrap().iter().any(|s| s.contains("operator_disabled"))
+                    && statuses.lock().unwrap().iter().any(|s| s.contains("enable_released"))
             });
             intrude.store(true, Ordering::Release);
             wait_for(&|| statuses.lock().unwrap().iter().any(|s| s.contains("second_publisher")));

@@ -122,7 +122,7 @@ fn operator_disable_holds_and_resume_needs_a_chunk_made_after_the_hold() {
     rig.operator_enabled = false;
     let (s, _) = rig.tick();
     let held = rig.now;
-    assert!(s.holding && s.reasons.contains(HoldReason::OperatorDisabled));
+    assert!(s.holding && s.reasons.contains(HoldReason::EnableReleased));
     rig.operator_enabled = true;
     // A chunk observed before the hold is refused: it was planned for a world that moved on.
     assert!(matches!(rig.ctl.offer_chunk(old, rig.now), Err(ChunkError::NotNewer { .. })));

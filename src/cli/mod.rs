@@ -42,6 +42,9 @@ pub enum Command {
     Replay(robot::ReplayArgs),
     /// Run a policy artifact on the robot: inputs, policy thread, safety, commands at the servo rate.
     Run(robot::RunArgs),
+    /// Hold the operator's dead-man switch from this terminal while watching the bridge's status:
+    /// the arms may move while it runs; any key, Ctrl-C or a lost terminal releases it at once.
+    Enable(robot::EnableArgs),
     /// Scripted demonstrations in the simulated ALOHA (lockstep), recorded into an episode store.
     Demos(sim::DemosArgs),
     /// Closed-loop evaluation of a model artifact (or an oracle) in the simulated ALOHA (lockstep).

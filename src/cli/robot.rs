@@ -1,4 +1,4 @@
-//! `record`, `frames-gateway`, `replay`, `run`, `bench-transport`: the robot's commands.
+//! `record`, `frames-gateway`, `replay`, `run`, `enable`, `bench-transport`: the robot's commands.
 //!
 //! What it is for: their flags; [`crate::robot`] turns them into the bridge's jobs. What it must
 //! never do: run anything.
@@ -149,6 +149,16 @@ pub struct RunArgs {
     /// Also record the run's inputs into this new store.
     #[arg(long)]
     pub record: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct EnableArgs {
+    #[command(flatten)]
+    pub robot: RobotArgs,
+    /// Milliseconds between two `true`s (the bridge's `safety.enable_timeout_ms` should be at
+    /// least three of these).
+    #[arg(long, default_value_t = 50.0, value_parser = milliseconds)]
+    pub period_ms: f64,
 }
 
 #[derive(Debug, Args)]

@@ -44,6 +44,7 @@ use crate::safety::{ArmState, Interventions, SafetyError, SafetyLayer, Target, V
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]
 pub enum HoldReason {
+    /// No enable heard yet: the operator has not enabled motion.
     OperatorDisabled = 1 << 0,
     JointStateMissing = 1 << 1,
     JointStateStale = 1 << 2,
@@ -71,10 +72,13 @@ pub enum HoldReason {
     PolicyCrashed = 1 << 16,
     /// A camera's colour images arrive but none pairs with a depth image of its capture.
     CameraUnpaired = 1 << 17,
+    /// The operator's newest enable is `false`: the dead-man switch was let go on purpose (the
+    /// console publishes it when its key is pressed or it stops).
+    EnableReleased = 1 << 18,
 }
 
 impl HoldReason {
-    pub const ALL: [HoldReason; 18] = [
+    pub const ALL: [HoldReason; 19] = [
         HoldReason::OperatorDisabled,
         HoldReason::JointStateMissing,
         HoldReason::JointStateStale,
@@ -93,6 +97,7 @@ impl HoldReason {
         HoldReason::SecondPublisher,
         HoldReason::PolicyCrashed,
         HoldReason::CameraUnpaired,
+        HoldReason::EnableReleased,
     ];
 
     /// The name on the status topic.
@@ -116,6 +121,7 @@ impl HoldReason {
             HoldReason::SecondPublisher => "second_publisher",
             HoldReason::PolicyCrashed => "policy_crashed",
             HoldReason::CameraUnpaired => "camera_unpaired",
+            HoldReason::EnableReleased => "enable_released",
         }
     }
 }
@@ -502,7 +508,8 @@ impl Controller {
                 r.insert(HoldReason::EnableExpired)
             }
             Some(Enable { on: true, .. }) => {}
-            Some(Enable { on: false, .. }) | None => r.insert(HoldReason::OperatorDisabled),
+            Some(Enable { on: false, .. }) => r.insert(HoldReason::EnableReleased),
+            None => r.insert(HoldReason::OperatorDisabled),
         }
         if inputs.publish_busy_since.is_some_and(|t| now.saturating_sub(t) > st.publish_stall) {
             r.insert(HoldReason::CommandLinkStalled);
@@ -585,7 +592,9 @@ impl Controller {
             self.latch_saw_disable = false;
             return reasons;
         }
-        let enabled = !(reasons.contains(HoldReason::OperatorDisabled) || reasons.contains(HoldReason::EnableExpired));
+        let enabled = !(reasons.contains(HoldReason::OperatorDisabled)
+            || reasons.contains(HoldReason::EnableExpired)
+            || reasons.contains(HoldReason::EnableReleased));
         if !enabled {
             self.latch_saw_disable = true;
         } else if self.latch_saw_disable && reasons.latching().is_empty() {

@@ -22,6 +22,8 @@ pub struct LatencyHistogram {
     buckets: [AtomicU64; BUCKETS],
     count: AtomicU64,
     max_ns: AtomicU64,
+    /// The newest duration recorded (what a live display shows).
+    last_ns: AtomicU64,
 }
 
 impl Default for LatencyHistogram {
@@ -30,6 +32,7 @@ impl Default for LatencyHistogram {
             buckets: std::array::from_fn(|_| AtomicU64::new(0)),
             count: AtomicU64::new(0),
             max_ns: AtomicU64::new(0),
+            last_ns: AtomicU64::new(0),
         }
     }
 }
@@ -81,6 +84,12 @@ impl LatencyHistogram {
         self.buckets[bucket(ns)].fetch_add(1, Ordering::Relaxed);
         self.count.fetch_add(1, Ordering::Relaxed);
         self.max_ns.fetch_max(ns, Ordering::Relaxed);
+        self.last_ns.store(ns, Ordering::Relaxed);
+    }
+
+    /// The newest duration recorded (ns; 0 before the first).
+    pub fn last_ns(&self) -> u64 {
+        self.last_ns.load(Ordering::Relaxed)
     }
 
     /// p50, p99 and max of what was recorded so far (zeros when nothing was).

@@ -3,7 +3,8 @@
 //! What it is for: [`run`] (the robot loop: inputs, policy thread, control ticks), [`record`]
 //! (episodes from the robot's topics into the episode store), [`replay`] (a recorded episode
 //! published as the drivers would), [`gateway`] (the drivers' camera images served over
-//! iceoryx2), [`bench`] (transport latency) and [`check`] (configuration files). A job is built
+//! iceoryx2), [`enable`] (the operator's dead-man switch and the status it reads back),
+//! [`bench`] (transport latency) and [`check`] (configuration files). A job is built
 //! from the bridge's rooms (transport, observation, control, safety, kinematics, the store
 //! layout).
 //!
@@ -12,6 +13,7 @@
 
 pub mod bench;
 pub mod check;
+pub mod enable;
 pub mod gateway;
 pub mod record;
 pub mod replay;

@@ -17,9 +17,13 @@
 //! down and one last tick runs, so the last commands go to the measured position and the last
 //! status line says `state=hold reasons=shutdown...`; then the policy thread is joined.
 //!
+//! Every change of state or hold reasons is logged as it happens (`tracing`, target
+//! `flowactor::run`), from a logger thread the control thread hands the change to without waiting
+//! (a full queue drops the message, never the tick).
+//!
 //! What it must never do: publish anything but the controller's commands, stop without the
-//! policy thread joined, or let a publish error stop the loop (it is counted; the watchdogs on the
-//! driver side and ours cover a dead link).
+//! policy thread joined, let a publish error stop the loop (it is counted; the watchdogs on the
+//! driver side and ours cover a dead link), or write a log line on the control thread.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -29,6 +33,7 @@ use flowactor_runtime::config::robot::RobotConfig;
 
 use crate::clock::{Clock, MonotonicClock, Nanos};
 use crate::codecs::TypeHashMode;
+use crate::control::HoldReasons;
 use crate::control::{
     ChunkSource, ControlInputs, ControlSettings, Controller, ExecutionChoices, Feed, FeedFactory, LocalFeed,
     PolicyWorker, WorkerSettings,
@@ -41,7 +46,7 @@ use crate::observation::{
 use crate::safety::SafetyError;
 use crate::transport::command_link::CommandLink;
 use crate::transport::frames::FrameSubscriber;
-use crate::transport::robot_io::{DepthTiming, RobotIo, camera_matrix, pair_newest};
+use crate::transport::robot_io::{DepthTiming, RobotIo, RunStatus, camera_matrix, pair_newest};
 use crate::transport::zenoh_io::{Keys, ZenohError};
 use crate::transport::{Unrunnable, check_runnable};
 
@@ -99,6 +104,64 @@ pub struct RunReport {
     /// Driver topics that heard a second publisher: key, samples dropped, the foreign GID's first
     /// 8 bytes (hex).
     pub second_publishers: Vec<(String, u64, String)>,
+}
+
+/// A change of the loop's state, for the logger thread.
+#[derive(Debug, Clone, Copy)]
+struct StateChange {
+    tick: u64,
+    holding: bool,
+    reasons: HoldReasons,
+}
+
+/// How long a change of reasons within a hold must last to be logged (a held loop's `no_chunk`
+/// comes and goes with every policy step; the status line has every tick).
+const REASONS_SETTLE: Duration = Duration::from_millis(150);
+
+fn log_state(c: &StateChange) {
+    if c.holding {
+        let reasons: Vec<&str> = c.reasons.iter().map(|r| r.name()).collect();
+        tracing::info!(target: "flowactor::run", "tick {}: hold ({})", c.tick, reasons.join(", "));
+    } else {
+        tracing::info!(target: "flowactor::run", "tick {}: run", c.tick);
+    }
+}
+
+/// Logs the state changes the control thread hands over, until the sender is dropped: run to
+/// hold and back at once, a change of reasons within a hold once it lasted [`REASONS_SETTLE`].
+fn spawn_state_logger(rx: std::sync::mpsc::Receiver<StateChange>) -> std::io::Result<std::thread::JoinHandle<()>> {
+    use std::sync::mpsc::RecvTimeoutError;
+    std::thread::Builder::new().name("flowactor-run-log".into()).spawn(move || {
+        let mut logged: Option<(bool, HoldReasons)> = None;
+        let mut pending: Option<StateChange> = None;
+        loop {
+            let next = match pending {
+                Some(_) => rx.recv_timeout(REASONS_SETTLE),
+                None => rx.recv().map_err(|_| RecvTimeoutError::Disconnected),
+            };
+            let settled = match next {
+                Ok(c) if logged.is_none_or(|(holding, _)| holding != c.holding) => {
+                    pending = None;
+                    Some(c)
+                }
+                Ok(c) => {
+                    pending = Some(c);
+                    None
+                }
+                Err(RecvTimeoutError::Timeout) => pending.take(),
+                Err(RecvTimeoutError::Disconnected) => {
+                    if let Some(c) = pending.take().filter(|c| logged != Some((c.holding, c.reasons))) {
+                        log_state(&c);
+                    }
+                    break;
+                }
+            };
+            if let Some(c) = settled.filter(|c| logged != Some((c.holding, c.reasons))) {
+                log_state(&c);
+                logged = Some((c.holding, c.reasons));
+            }
+        }
+    })
 }
 
 /// How long a second publisher stays on the status after its last sample.
@@ -273,6 +336,11 @@ pub fn run(
     let stale_camera = crate::clock::ms_to_nanos(robot.safety.stale_camera_ms);
     let mut report = RunReport::default();
     let mut status_errors = 0u64;
+    let mut extras = RunStatus { cameras: n_cams, ..RunStatus::default() };
+    let mut last_arrival = [0u64; MAX_CAMERAS];
+    let (changes, changes_rx) = std::sync::mpsc::sync_channel::<StateChange>(64);
+    let logger = spawn_state_logger(changes_rx)?;
+    let mut last_state: Option<(bool, HoldReasons)> = None;
     let start = Instant::now();
     let mut next = start;
     let mut last_round = false;
@@ -305,11 +373,16 @@ pub fn run(
             if shm {
                 let t = arrivals[i].load(Ordering::Acquire);
                 cams[i] = (t != 0).then_some(t);
+                if t != last_arrival[i] {
+                    last_arrival[i] = t;
+                    extras.frames[i] += 1;
+                }
             } else if let Some(im) = &c.images
                 && let Some((s, received)) = im.color.latest().try_read(seen_cams[i], |r| r.received)
             {
                 seen_cams[i] = s;
                 cams[i] = Some(received);
+                extras.frames[i] += 1;
             }
         }
         if let Some(e) = io.enable_input() {
@@ -344,7 +417,15 @@ pub fn run(
         for c in &commands {
             link.send(c, unix);
         }
-        if io.publish_status(&status, unix).is_err() {
+        let state = (status.holding, status.reasons);
+        if last_state != Some(state) {
+            last_state = Some(state);
+            // Dropped when the logger is behind: the status line still says it.
+            let _ =
+                changes.try_send(StateChange { tick: status.tick, holding: status.holding, reasons: status.reasons });
+        }
+        extras.policy_step_ns = worker.stats().step_time.last_ns();
+        if io.publish_status(&status, &extras, unix).is_err() {
             status_errors += 1;
         }
         report.ticks += 1;
@@ -362,6 +443,8 @@ pub fn run(
         }
     }
     worker.stop();
+    drop(changes);
+    let _ = logger.join();
     // The last tick's hold commands still go out; a link stuck for longer is left behind.
     let stats = link.stats();
     let _ = link.finish(Duration::from_secs(1));

@@ -23,7 +23,7 @@ use crate::clock::{Clock, Nanos};
 use crate::codecs::{BoolMsg, CameraInfo, Image, JointGroupCommand, JointSingleCommand, JointState, StringMsg};
 use crate::control::{ArmCommand, Enable, SecondPublishers, Status, status_text};
 use crate::handoff::Latest;
-use crate::observation::{DepthPixels, ReceivedFrame};
+use crate::observation::{DepthPixels, MAX_CAMERAS, ReceivedFrame};
 
 /// Our status/heartbeat topic: one `std_msgs/String` line per control tick.
 pub const STATUS_TOPIC: &str = "/flowactor/status";
@@ -81,6 +81,17 @@ impl CommandSink for CommandPublishers {
         arm.single_msg.cmd = c.command.gripper as f32;
         arm.joint_single.publish(&arm.single_msg, unix_ns)
     }
+}
+
+/// What the robot loop adds to the controller's status line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RunStatus {
+    /// The newest policy step's duration, inputs taken to chunk handed over (ns; 0 before the first).
+    pub policy_step_ns: u64,
+    /// Images (colour, or iceoryx2 frames) received per camera so far.
+    pub frames: [u64; MAX_CAMERAS],
+    /// How many of `frames` are the robot file's cameras.
+    pub cameras: usize,
 }
 
 /// All of a robot's topics on one session.
@@ -211,9 +222,20 @@ impl RobotIo {
         self.commands.take()
     }
 
-    /// Publishes the status line.
-    pub fn publish_status(&mut self, status: &Status, unix_ns: i64) -> Result<(), ZenohError> {
+    /// Publishes the status line: the controller's [`Status`], then what the loop around it adds
+    /// (`policy_ms=` the newest policy step, `frames=` each camera's images so far).
+    pub fn publish_status(&mut self, status: &Status, run: &RunStatus, unix_ns: i64) -> Result<(), ZenohError> {
+        use std::fmt::Write as _;
         status_text(status, &mut self.status_msg.data);
+        let out = &mut self.status_msg.data;
+        // Writing to a String cannot fail; after the first lines it does not allocate either.
+        let _ = write!(out, " policy_ms={:.1} frames=", run.policy_step_ns as f64 * 1e-6);
+        for (i, n) in run.frames.iter().take(run.cameras).enumerate() {
+            if i > 0 {
+                out.push(',');
+            }
+            let _ = write!(out, "{n}");
+        }
         if self.insecure {
             self.status_msg.data.push_str(" security=off");
         }
