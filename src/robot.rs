@@ -93,6 +93,13 @@ fn bar(len: Option<u64>, template: &str) -> ProgressBar {
 pub fn record(a: &RecordArgs) -> Result<()> {
     let robot = load_robot(&a.robot.robot, &a.robot.endpoints())?;
     require_secure_start(&robot, a.robot.insecure, "record")?;
+    if a.no_leaders || robot.arms.iter().all(|arm| arm.leader.is_none()) {
+        eprintln!(
+            "warning: record: no leader arms (`arms.leader` in the robot file, or --no-leaders): this recording stores the \
+             measured poses only, and a policy trained on it learns them, which trail and sag below what was \
+             commanded (docs/DATASET.md)"
+        );
+    }
     let stop = stop_on_signals()?;
     let session = open_session(&robot.transport.zenoh)?;
     let settings = RecordSettings {
@@ -103,6 +110,7 @@ pub fn record(a: &RecordArgs) -> Result<()> {
         max_duration: a.seconds,
         hash: TypeHashMode::from(a.robot.ros),
         queue: a.queue,
+        leaders: !a.no_leaders,
     };
     let pb = bar(a.frames, "{spinner} recording {pos} frames on disk [{elapsed_precise}] {msg}");
     let mut last = 0;
@@ -129,6 +137,14 @@ pub fn record(a: &RecordArgs) -> Result<()> {
         p.dropped,
         p.waiting,
         if report.episode_closed { "closed" } else { "empty, not closed" }
+    );
+    println!(
+        "commands: {}",
+        if report.commands {
+            "the leader arms' (ee_command, gripper_command)"
+        } else {
+            "unknown (no leader arms in the robot file): ee_command and gripper_command are NaN"
+        }
     );
     if let Some(why) = &report.last_bad_frame {
         println!("{} camera frames skipped as not matching the robot file; the last: {why}", p.bad_frames);
@@ -242,6 +258,8 @@ pub fn run(a: &RunArgs) -> Result<()> {
                 max_duration: None,
                 hash,
                 queue: 32,
+                // The policy commands the arms, not a leader: its inputs are what is recorded.
+                leaders: false,
             };
             std::thread::Builder::new()
                 .name("flowactor-record".into())

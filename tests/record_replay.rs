@@ -69,7 +69,13 @@ for t in (0, n - 1):
 print(f"python zarr: {min(lens)} frames, frames 0 and {n - 1} equal to what the driver sent")
 "#;
 
-/// Publishes joint states at 100 Hz and images at 25 Hz until `done`, like the sim drivers.
+/// The leaders' gripper angle the stand-in publishes: Mobile ALOHA's leader half open
+/// (openness 0.5 between -0.8 open and -1.65 closed, configs/aloha-sim.toml).
+const LEADER_GRIPPER: f64 = -1.225;
+
+/// Publishes joint states at 100 Hz (the followers' and, as a teleoperator's leader arms, the
+/// leaders': the same joints, the gripper half open) and images at 25 Hz until `done`, like the
+/// sim drivers.
 fn driver(robot: RobotConfig, session: zenoh::Session, done: Arc<AtomicBool>) -> std::thread::JoinHandle<()> {
     driver_with(robot, session, done, u32::MAX)
 }
@@ -105,6 +111,22 @@ fn driver_with(
                 .unwrap()
             })
             .collect();
+        let mut leaders: Vec<_> = robot
+            .arms
+            .iter()
+            .enumerate()
+            .filter_map(|(i, a)| {
+                let l = a.leader.as_ref()?;
+                Some(RosPublisher::<JointState>::declare(
+                    &session,
+                    &keys,
+                    &l.joint_states,
+                    20 + i as u32,
+                    Delivery::Block,
+                ))
+            })
+            .map(Result::unwrap)
+            .collect();
         let cam = &robot.cameras[0];
         let mut color =
             RosPublisher::<Image>::declare(&session, &keys, &cam.topics.color, 10, Delivery::Block).unwrap();
@@ -128,8 +150,13 @@ fn driver_with(
                 let mut position: Vec<f64> = START_ARM_POSE.to_vec();
                 position[0] = 0.001 * f64::from(tick % 100) * if a == 0 { 1.0 } else { -1.0 };
                 position.extend([0.3, 0.04, -0.04]);
-                let m = JointState { header: header.clone(), name: names.clone(), position, ..JointState::default() };
+                let mut m =
+                    JointState { header: header.clone(), name: names.clone(), position, ..JointState::default() };
                 p.publish(&m, 0).unwrap();
+                if let Some(l) = leaders.get_mut(a) {
+                    m.position[6] = LEADER_GRIPPER;
+                    l.publish(&m, 0).unwrap();
+                }
             }
             if tick.is_multiple_of(4) {
                 let seq = tick / 4;
@@ -275,8 +302,24 @@ fn a_full_disk_while_recording_keeps_every_frame_on_disk_as_a_finished_episode()
     assert_eq!(s.episodes().len(), 1, "the episode was closed");
     let frames = s.episodes()[0].len() as u64;
     assert!(frames >= promised, "{frames} frames kept, {promised} reported flushed");
+    let follower = &sim_robot().arms[0];
+    let k = flowactor_bridge::kinematics::ArmKinematics::new(follower, &sim_robot().safety).unwrap();
     for t in 0..frames as usize {
         assert!(s.rgb(t).is_ok() && s.depth(t).is_ok(), "frame {t} reads back");
+        // The leaders' command on every frame: their openness, and the followers' kinematics of
+        // their joints (which the stand-in gives the followers too).
+        assert_eq!(s.gripper_command(t), [0.5f32, 0.5], "frame {t}");
+        let q = &s.joints(t)[..6];
+        let joints = flowactor_bridge::kinematics::Joints::from_fn(|j, _| f64::from(q[j]));
+        let x = k.forward(&joints);
+        let c = &s.ee_command(t)[..8];
+        // Leader and follower states of one tick or two (the waist steps 1 mrad a tick and wraps
+        // every 100): the same pose within the wrap's 6 cm, the other arm's base being 94 cm away.
+        let d = [x[(0, 3)], x[(1, 3)], x[(2, 3)]].iter().zip(c).map(|(w, g)| (w - f64::from(*g)).powi(2)).sum::<f64>();
+        assert!(d.sqrt() < 0.07, "frame {t}: ee_command {c:?}, forward kinematics of the joints {:?}", x.column(3));
+        let q_norm: f32 = c[3..7].iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((q_norm - 1.0).abs() < 1e-5, "frame {t}: {c:?}");
+        assert_eq!(c[7], 0.5, "frame {t}");
     }
     eprintln!("disk full after {frames} frames: {}", se.lines().last().unwrap_or(""));
     std::fs::remove_dir_all(&dir).ok();
@@ -456,6 +499,8 @@ fn replay_over_iceoryx2_records_back_to_the_source_frames() {
                 max_duration: Some(Duration::from_secs(30)),
                 hash: TypeHashMode::Humble,
                 queue: 64,
+                // The replay plays the followers only.
+                leaders: false,
             };
             record(&robot, &rec_session, &settings, &AtomicBool::new(false), &mut |_| {})
         })

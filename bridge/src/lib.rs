@@ -28,7 +28,8 @@
 //!   commands leave through a publisher thread ([`transport::command_link`]);
 //!   [`clock`]: the injectable time base;
 //! - [`store_layout`]: the episode store's layout for a robot file and the rows a timestep is
-//!   stored as;
+//!   stored as; [`teleop`]: what a leader arm's joint state commands its follower (ALOHA's
+//!   teleoperation mapping), which a teleoperated recording stores;
 //! - [`jobs`]: what each robot subcommand runs, one module each: [`jobs::run`] (the robot loop),
 //!   [`jobs::record`] (episodes into the zarr store, on a writer thread), [`jobs::replay`] (a
 //!   recorded episode published as the drivers would), [`jobs::gateway`]
@@ -48,4 +49,5 @@ pub mod kinematics;
 pub mod observation;
 pub mod safety;
 pub mod store_layout;
+pub mod teleop;
 pub mod transport;

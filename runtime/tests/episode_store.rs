@@ -201,3 +201,45 @@ fn a_deleted_or_corrupt_chunk_is_an_error_naming_the_array_and_chunk_never_zeros
     let e = s.depth(1).unwrap_err();
     assert!(e.to_string().contains("data/depth"), "{e}");
 }
+
+#[test]
+fn a_second_recording_appends_its_episode_and_a_store_of_another_layout_or_a_cut_off_episode_is_refused() {
+    let path = scratch("episode_store_append");
+    let mut w = EpisodeWriter::create_or_append(&path, layout()).unwrap();
+    w.begin_episode("first").unwrap();
+    for t in 0..3 {
+        push(&mut w, t);
+    }
+    w.end_episode().unwrap();
+    drop(w);
+    // A second recording into the same folder: its episode comes after the first, nothing moved.
+    let mut w = EpisodeWriter::create_or_append(&path, layout()).unwrap();
+    assert_eq!(w.frames(), 3);
+    w.begin_episode("second").unwrap();
+    for t in 3..5 {
+        push(&mut w, t);
+    }
+    w.end_episode().unwrap();
+    drop(w);
+    let s = EpisodeStore::open(&path).unwrap();
+    assert_eq!(s.episodes(), &[0..3, 3..5]);
+    assert_eq!((s.instruction(0), s.instruction(1)), ("first", "second"));
+    for t in 0..5 {
+        assert_eq!(s.rgb(t).unwrap(), frame(t).rgb, "frame {t}");
+        assert_eq!(s.joints(t), &frame(t).joints[..], "frame {t}");
+    }
+
+    let mut other = layout();
+    other.fps = 5.0;
+    let e = EpisodeWriter::create_or_append(&path, other).unwrap_err();
+    assert!(e.to_string().contains("another layout") && e.to_string().contains("new store"), "{e}");
+
+    // A recording stopped hard leaves frames past the last episode: never written over.
+    let mut w = EpisodeWriter::create_or_append(&path, layout()).unwrap();
+    w.begin_episode("cut off").unwrap();
+    push(&mut w, 5);
+    drop(w);
+    let e = EpisodeWriter::create_or_append(&path, layout()).unwrap_err();
+    assert!(e.to_string().contains("1 frames of an unfinished episode"), "{e}");
+    assert_eq!(EpisodeStore::open(&path).unwrap().unfinished_frames(), 1);
+}

@@ -61,11 +61,15 @@ impl RobotArgs {
 pub struct RecordArgs {
     #[command(flatten)]
     pub robot: RobotArgs,
-    /// The store to create (docs/DATASET.md).
+    /// The store to create, or to append this episode to (docs/DATASET.md).
     #[arg(long)]
     pub out: PathBuf,
     #[arg(long)]
     pub instruction: String,
+    /// Record the followers alone, without the leader arms the robot file names (the commands
+    /// are then unknown, NaN).
+    #[arg(long)]
+    pub no_leaders: bool,
     /// Stop after this many frames.
     #[arg(long)]
     pub frames: Option<u64>,

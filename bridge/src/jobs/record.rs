@@ -16,6 +16,15 @@
 //! finger. A tick is written only when every input is present and none is stale by the robot
 //! file's thresholds; such ticks are counted as `waiting`.
 //!
+//! Teleoperation: when the robot file names each arm's leader (`arms.leader`), the recorder also
+//! subscribes to the leaders' joint states and stores, per frame, the command the followers were
+//! given ([`crate::teleop`]): `gripper_command` the mapped openness, `ee_command` the followers'
+//! forward kinematics of the leader's joints with that openness. Without leaders both are NaN
+//! (unknown) and the report says so: a policy trained on such a store learns the measured poses.
+//!
+//! An existing store at the output path gets the episode appended after its last one
+//! ([`EpisodeWriter::create_or_append`]): one store per task, one `record` per demonstration.
+//!
 //! Durability: [`RecordProgress::flushed`] counts frames whose every chunk and `.zarray` is on
 //! disk; a process killed after that keeps them (the unfinished episode's frames stay in the
 //! arrays and are reported by `EpisodeStore::unfinished_frames`). A clean stop (the stop flag, a
@@ -42,6 +51,7 @@ use crate::codecs::{CameraInfo, Image, JointState, TypeHashMode};
 use crate::kinematics::{ArmKinematics, KinematicsError};
 use crate::observation::{ArmSample, ReceivedFrame, arm_sample_from_joint_state};
 use crate::store_layout::{JOINTS_PER_ARM, LayoutError, ee_row, hwc_to_chw, layout};
+use crate::teleop::{LeaderCommand, follower_command};
 use crate::transport::frames::{FrameError, FrameSubscriber};
 use crate::transport::robot_io::{ImageError, frame_from_images, stamp_ns};
 use crate::transport::zenoh_io::{Keys, LatestSubscriber, ZenohError};
@@ -49,7 +59,7 @@ use crate::transport::zenoh_io::{Keys, LatestSubscriber, ZenohError};
 /// What to record and for how long.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RecordSettings {
-    /// The store to create (must not hold one already).
+    /// The store to create, or to append the episode to.
     pub out: PathBuf,
     pub instruction: String,
     /// Timesteps per second (the layout's `fps`).
@@ -62,6 +72,10 @@ pub struct RecordSettings {
     pub hash: TypeHashMode,
     /// Timesteps the writer may lag behind before the sampler drops them.
     pub queue: usize,
+    /// Record the leaders' commands when the robot file names leader arms (a teleoperated
+    /// demonstration: every frame then waits for the leaders' joint states too). False records
+    /// the followers alone, commands NaN (`run --record`, where the policy commands).
+    pub leaders: bool,
 }
 
 /// Counters, reported to the progress callback after every tick.
@@ -90,6 +104,8 @@ pub struct RecordReport {
     pub elapsed: Duration,
     /// Why the newest skipped camera frame was skipped.
     pub last_bad_frame: Option<String>,
+    /// The leaders' commands were recorded (`ee_command`, `gripper_command`); false: NaN.
+    pub commands: bool,
 }
 
 /// A recording that could not start or could not continue.
@@ -127,6 +143,8 @@ struct Timestep {
     extrinsics: Vec<f32>,
     joints: Vec<f32>,
     ee_pose: Vec<f32>,
+    gripper_command: Vec<f32>,
+    ee_command: Vec<f32>,
 }
 
 /// A received image and when it arrived.
@@ -196,6 +214,17 @@ pub fn record(
             Ok((LatestSubscriber::<JointState>::declare(session, &keys, &a.topics.joint_states, clock.clone())?, 0u64))
         })
         .collect::<Result<Vec<_>, ZenohError>>()?;
+    // The robot file names every arm's leader or none (checked when it loads).
+    let mut leaders = robot
+        .arms
+        .iter()
+        .filter_map(|a| a.leader.as_ref())
+        .map(|l| Ok((LatestSubscriber::<JointState>::declare(session, &keys, &l.joint_states, clock.clone())?, 0u64)))
+        .collect::<Result<Vec<_>, ZenohError>>()?;
+    let teleoperated = settings.leaders && !leaders.is_empty() && leaders.len() == robot.arms.len();
+    if !teleoperated {
+        leaders.clear();
+    }
     let mut cameras = Vec::with_capacity(robot.cameras.len());
     for c in &robot.cameras {
         let source = if robot.transport.shared_memory_frames {
@@ -233,7 +262,7 @@ pub fn record(
         });
     }
 
-    let mut writer = EpisodeWriter::create(&settings.out, layout)
+    let mut writer = EpisodeWriter::create_or_append(&settings.out, layout)
         .map_err(|source| RecordError::Episode { out: settings.out.clone(), source })?;
     writer
         .begin_episode(&settings.instruction)
@@ -247,6 +276,7 @@ pub fn record(
     let period = Duration::from_secs_f64(1.0 / settings.rate_hz);
     let mut p = RecordProgress::default();
     let mut samples: Vec<Option<ArmSample>> = vec![None; robot.arms.len()];
+    let mut commands: Vec<Option<LeaderCommand>> = vec![None; if teleoperated { robot.arms.len() } else { 0 }];
     let start = Instant::now();
     let mut next = start;
     let mut writer_gone = false;
@@ -270,15 +300,27 @@ pub fn record(
                 }
             }
         }
+        for (i, (sub, seen)) in leaders.iter_mut().enumerate() {
+            if let Some((s, command)) =
+                sub.latest().read_if_newer(*seen, |r| follower_command(&r.message, &robot.arms[i], r.received))
+            {
+                *seen = s;
+                // Like a follower's: a malformed leader state ages and trips staleness.
+                if let Ok(c) = command {
+                    commands[i] = Some(c);
+                }
+            }
+        }
         for (i, cam) in cameras.iter_mut().enumerate() {
             update_camera(i, cam, robot, now)?;
         }
         p.bad_frames = cameras.iter().map(|c| c.bad).sum();
-        let arms_ready = samples.iter().all(|s| s.is_some_and(|s| now.saturating_sub(s.received) <= stale_joints));
+        let arms_ready = samples.iter().all(|s| s.is_some_and(|s| now.saturating_sub(s.received) <= stale_joints))
+            && commands.iter().all(|c| c.is_some_and(|c| now.saturating_sub(c.received) <= stale_joints));
         let cams_ready =
             cameras.iter().all(|c| c.newest.as_ref().is_some_and(|f| now.saturating_sub(f.received) <= stale_camera));
         if arms_ready && cams_ready {
-            let step = timestep(&cameras, &samples, &kinematics)?;
+            let step = timestep(&cameras, &samples, &commands, &kinematics)?;
             match tx.try_send(step) {
                 Ok(()) => p.sampled += 1,
                 Err(TrySendError::Full(_)) => p.dropped += 1,
@@ -315,6 +357,7 @@ pub fn record(
         episode_closed: closed,
         elapsed: start.elapsed(),
         last_bad_frame,
+        commands: teleoperated,
     })
 }
 
@@ -409,14 +452,26 @@ fn update_camera(i: usize, cam: &mut CameraInput, robot: &RobotConfig, now: Nano
     Ok(())
 }
 
+/// One timestep's rows; `commands` is empty without leaders (the commands are then NaN).
 fn timestep(
     cameras: &[CameraInput],
     samples: &[Option<ArmSample>],
+    commands: &[Option<LeaderCommand>],
     kinematics: &[ArmKinematics],
 ) -> Result<Timestep, RecordError> {
     let mut poses = Vec::with_capacity(samples.len());
     let mut joints = Vec::with_capacity(samples.len() * JOINTS_PER_ARM);
     let mut ee_pose = Vec::with_capacity(samples.len() * 8);
+    let mut gripper_command = vec![f32::NAN; samples.len()];
+    let mut ee_command = vec![f32::NAN; samples.len() * 8];
+    // The caller checked every leader is present when there are leaders.
+    for (i, (c, k)) in commands.iter().zip(kinematics).enumerate() {
+        let Some(c) = c else { continue };
+        gripper_command[i] = c.openness as f32;
+        let mut row = Vec::with_capacity(8);
+        ee_row(&k.forward(&c.joints), c.openness, &mut row)?;
+        ee_command[i * 8..i * 8 + 8].copy_from_slice(&row);
+    }
     for (s, k) in samples.iter().zip(kinematics) {
         // The caller checked every arm is present.
         let Some(s) = s else { continue };
@@ -440,7 +495,7 @@ fn timestep(
         // Row-major, as the store's (4, 4) arrays.
         extrinsics.extend((0..16).map(|i| e[(i / 4, i % 4)] as f32));
     }
-    Ok(Timestep { frames, intrinsics, extrinsics, joints, ee_pose })
+    Ok(Timestep { frames, intrinsics, extrinsics, joints, ee_pose, gripper_command, ee_command })
 }
 
 /// Converts and appends timesteps until the sampler hangs up; then closes the episode. Returns
@@ -457,8 +512,6 @@ fn spawn_writer(
         let pixels = l.image_size[0] * l.image_size[1];
         let mut rgb = vec![0u8; l.cameras.len() * 3 * pixels];
         let mut depth = vec![f16::ZERO; l.cameras.len() * pixels];
-        let unknown_command = vec![f32::NAN; l.nhand];
-        let unknown_pose = vec![f32::NAN; l.nhand * 8];
         for step in rx {
             for (c, f) in step.frames.iter().enumerate() {
                 hwc_to_chw(&f.rgb, &mut rgb[c * 3 * pixels..(c + 1) * 3 * pixels]);
@@ -471,9 +524,8 @@ fn spawn_writer(
                 extrinsics: &step.extrinsics,
                 joints: &step.joints,
                 ee_pose: &step.ee_pose,
-                // The follower's topics do not say what was commanded.
-                gripper_command: &unknown_command,
-                ee_command: &unknown_pose,
+                gripper_command: &step.gripper_command,
+                ee_command: &step.ee_command,
             };
             if let Err(e) = writer.push(&frame) {
                 // Disk full, a read-only folder: the frames already on disk are kept as a

@@ -221,6 +221,20 @@ pub struct ArmTopics {
     pub joint_single: String,
 }
 
+/// The leader arm a teleoperator moves and this follower mirrors (ALOHA's teleoperation: the
+/// six arm joints one to one, the gripper through the leader's and the follower's normalisation).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LeaderConfig {
+    /// The leader driver's joint states (ALOHA 2: `/leader_left/joint_states`).
+    pub joint_states: String,
+    /// The leader's gripper motor angle when open and closed (radians, `position[6]`): Mobile
+    /// ALOHA's wx250s -0.8 / -1.65, ALOHA 2's 0.8298 / -0.0552, the original ALOHA's 0.3083 /
+    /// -0.6842 (docs/ROBOT.md).
+    pub gripper_joint_open: f64,
+    pub gripper_joint_close: f64,
+}
+
 /// One arm.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -237,6 +251,10 @@ pub struct ArmConfig {
     pub joints: Vec<JointConfig>,
     pub gripper: GripperConfig,
     pub topics: ArmTopics,
+    /// The leader arm that commands this follower when teleoperating: `record` then stores the
+    /// command it gave (none: the recording's commands are unknown, NaN).
+    #[serde(default)]
+    pub leader: Option<LeaderConfig>,
 }
 
 /// Zenoh session settings.
@@ -488,6 +506,32 @@ impl Validate for RobotConfig {
             topic(&format!("{key}.topics.joint_states"), &a.topics.joint_states)?;
             topic(&format!("{key}.topics.joint_group"), &a.topics.joint_group)?;
             topic(&format!("{key}.topics.joint_single"), &a.topics.joint_single)?;
+            if let Some(l) = &a.leader {
+                topic(&format!("{key}.leader.joint_states"), &l.joint_states)?;
+                for (k, v) in
+                    [("gripper_joint_open", l.gripper_joint_open), ("gripper_joint_close", l.gripper_joint_close)]
+                {
+                    if !v.is_finite() {
+                        return Err(Invalid::new(format!("{key}.leader.{k}"), "must be finite"));
+                    }
+                }
+                if l.gripper_joint_open == l.gripper_joint_close {
+                    return Err(Invalid::new(
+                        format!("{key}.leader.gripper_joint_open"),
+                        "open and closed angles must differ",
+                    ));
+                }
+            }
+        }
+        let leaders = self.arms.iter().filter(|a| a.leader.is_some()).count();
+        if leaders != 0 && leaders != self.arms.len() {
+            return Err(Invalid::new(
+                "arms.leader",
+                format!(
+                    "{leaders} of {} arms name a leader: teleoperation records every arm's command or none",
+                    self.arms.len()
+                ),
+            ));
         }
         let s = &self.safety;
         bounded("safety.stale_camera_ms", s.stale_camera_ms, 5000.0, "a policy would plan on a scene seconds old")?;

@@ -55,7 +55,7 @@ pub(crate) fn frame_shapes(l: &EpisodeLayout) -> [(&'static str, Vec<u64>, DType
     ]
 }
 
-/// Writes episodes into a new store.
+/// Writes episodes into a new store, or after the last episode of an existing one.
 #[derive(Debug)]
 pub struct EpisodeWriter {
     root: PathBuf,
@@ -108,6 +108,52 @@ impl EpisodeWriter {
         }
         let episode_ends = store::create_array(&storage, &root, "/meta/episode_ends", &[0], &[1], DType::I64, false)?;
         Ok(Self { root, layout, arrays, episode_ends, meta, storage, instructions: Vec::new(), frames: 0, open: None })
+    }
+
+    /// Opens the store at `path` to add episodes after its last one, or creates it when the
+    /// folder holds none. An existing store must have `layout` (same cameras, image size, arms,
+    /// rate and depth range) and no unfinished episode (the frames of a killed recording are
+    /// kept, not written over: record into a new store, or read them with
+    /// [`EpisodeStore::unfinished_frames`](super::EpisodeStore::unfinished_frames)).
+    pub fn create_or_append(path: impl AsRef<Path>, layout: EpisodeLayout) -> Result<Self, EpisodeError> {
+        let root = path.as_ref().to_path_buf();
+        if !store::is_v2_group(&root) {
+            return Self::create(root, layout);
+        }
+        let existing = super::EpisodeStore::open(&root)?;
+        let refuse = |reason: String| EpisodeError::State { what: "append", reason };
+        if *existing.layout() != layout {
+            return Err(refuse(format!(
+                "{} holds episodes of another layout ({:?}), this recording's is {:?}: record into a new store",
+                root.display(),
+                existing.layout(),
+                layout
+            )));
+        }
+        if existing.unfinished_frames() > 0 {
+            return Err(refuse(format!(
+                "{} ends in {} frames of an unfinished episode (a recording that was stopped hard); appending would                  write over them: record into a new store",
+                root.display(),
+                existing.unfinished_frames()
+            )));
+        }
+        let storage: Storage = store::storage(&root)?;
+        let frames = existing.episodes().last().map_or(0, |e| e.end) as u64;
+        let mut arrays = Vec::new();
+        for (name, per_frame, _) in frame_shapes(&layout) {
+            if !root.join(format!("data/{name}/.zarray")).exists() {
+                return Err(refuse(format!(
+                    "{} has no `data/{name}` (a store of an older recorder): record into a new store",
+                    root.display()
+                )));
+            }
+            let trailing: Vec<Option<u64>> = per_frame.iter().map(|&s| Some(s)).collect();
+            arrays.push(store::open_array(&storage, &root, &format!("/data/{name}"), &trailing)?);
+        }
+        let episode_ends = store::open_array(&storage, &root, "/meta/episode_ends", &[])?;
+        let meta = Group::open(storage.clone(), "/meta").map_err(|e| zarr_err(&root, e))?;
+        let instructions = (0..existing.episodes().len()).map(|e| existing.instruction(e).to_owned()).collect();
+        Ok(Self { root, layout, arrays, episode_ends, meta, storage, instructions, frames, open: None })
     }
 
     /// The layout every frame must follow.
