@@ -22,6 +22,7 @@ fn dispatch(command: Command) -> Result<()> {
         Command::Run(a) => robot::run(&a),
         Command::Enable(a) => robot::enable(&a),
         Command::Demos(a) => flowactor_sim::demos::record_demos(&a.settings()?).map(|_| ()),
+        Command::Teleop(a) => flowactor_sim::teleop::teleoperate(&a.settings()?).map(|_| ()),
         Command::Eval(a) => flowactor_sim::eval::evaluate(&a.settings()?).map(|_| ()),
         Command::BenchTransport(a) => robot::bench_transport(&a),
     }

@@ -239,6 +239,7 @@ class Driver:
         self.events: queue.Queue = queue.Queue()
         self.stop_event = threading.Event()
         self.tick_s: list = []
+        self.worker = None  # real time: the frame worker, the only thread that renders
 
         self.session = zenoh.open(session_config(opts.listen, opts.connect))
         gid = _gid_prefix(self.session)
@@ -342,7 +343,15 @@ class Driver:
         self.pending = {a: set() for a in ARMS}
         # A new stamp for the new state, so nothing pairs it with the previous episode's.
         self.clock_ns += int(round(self.scene.dt * 1e9))
-        return self.publish_all(frame=True)
+        if self.worker is None:
+            return self.publish_all(frame=True)
+        # Real time: only the frame worker's thread holds a GL context; it renders the new state.
+        stamp = self.stamp_ns()
+        self.publish_joint_states(stamp)
+        self.worker.offer(self.scene.data.qpos.copy(), stamp)
+        line = self.episode_line(stamp)
+        self.episode_pub.put(wire.String(line).encode())
+        return line
 
     @staticmethod
     def _int_param(q, name: str, default):
@@ -432,6 +441,7 @@ class Driver:
 
     def _run_realtime(self) -> None:
         worker = _FrameWorker(self) if self.cameras else None
+        self.worker = worker
         dt = self.scene.dt
         frame_period = 1.0 / self.opts.camera_hz if self.opts.camera_hz > 0 else math.inf
         next_tick = time.monotonic()

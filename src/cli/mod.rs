@@ -47,6 +47,9 @@ pub enum Command {
     Enable(robot::EnableArgs),
     /// Scripted demonstrations in the simulated ALOHA (lockstep), recorded into an episode store.
     Demos(sim::DemosArgs),
+    /// Teleoperated demonstrations in the simulated ALOHA (real time): a simulated operator on the
+    /// leader arms, the followers mirroring them, `record` storing the leaders' commands.
+    Teleop(sim::TeleopArgs),
     /// Closed-loop evaluation of a model artifact (or an oracle) in the simulated ALOHA (lockstep).
     Eval(sim::EvalArgs),
     /// One-way latency of 256x256 RGB-D frames over iceoryx2 and Zenoh, next to the raw library floor.

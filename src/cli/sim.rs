@@ -1,4 +1,4 @@
-//! `demos` and `eval`: the simulated ALOHA's commands.
+//! `demos`, `teleop` and `eval`: the simulated ALOHA's commands.
 //!
 //! What it is for: their flags, validated into the sim crate's [`DemoSettings`] and
 //! [`EvalSettings`]. What it must never do: run anything (the sim crate does), or let an
@@ -13,6 +13,7 @@ use flowactor_runtime::artifact::ExecutionSpec;
 use flowactor_sim::demos::DemoSettings;
 use flowactor_sim::eval::{Driver, EvalSettings, OracleSettings};
 use flowactor_sim::expert::{INSERTION_PRESS, ToolNoise};
+use flowactor_sim::teleop::{HumanLag, TeleopSettings};
 use flowactor_sim::with_camera_size;
 
 use super::policy::PolicyArgs;
@@ -126,6 +127,56 @@ impl DemosArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct TeleopArgs {
+    #[command(flatten)]
+    pub sim: SimArgs,
+    /// The store to create, or to append the episodes to (`teleop.json` beside its arrays lists
+    /// each episode's task, seed and outcome).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Episodes per task (failed ones are kept and listed, as a teleoperator's would be).
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u32,
+    #[arg(long, default_value_t = 0)]
+    pub first_seed: u64,
+    /// Camera (and recorded) width and height (default: the robot file's).
+    #[arg(long, value_parser = parse_size)]
+    pub camera_size: Option<[u32; 2]>,
+    /// Frames per second recorded.
+    #[arg(long, default_value_t = 10.0)]
+    pub rate: f64,
+    /// The teleoperator's reaction time (milliseconds).
+    #[arg(long, default_value_t = 100)]
+    pub reaction_ms: u64,
+    /// The teleoperator's hand lag, a first-order time constant (milliseconds).
+    #[arg(long, default_value_t = 60)]
+    pub lag_ms: u64,
+}
+
+impl TeleopArgs {
+    /// The sim crate's settings.
+    pub fn settings(&self) -> Result<TeleopSettings> {
+        if self.reaction_ms > 1000 || self.lag_ms > 1000 {
+            bail!("--reaction-ms and --lag-ms are at most 1000: a slower hand is not teleoperating");
+        }
+        let robot = load_robot(&self.sim.robot, &Endpoints::default())?;
+        Ok(TeleopSettings {
+            root: self.sim.root.clone(),
+            robot: with_camera_size(&robot, self.camera_size),
+            tasks: self.sim.tasks(),
+            episodes: self.episodes,
+            first_seed: self.first_seed,
+            out: self.out.clone(),
+            record_hz: self.rate,
+            lag: HumanLag {
+                reaction: std::time::Duration::from_millis(self.reaction_ms),
+                time_constant: std::time::Duration::from_millis(self.lag_ms),
+            },
+        })
+    }
+}
+
+#[derive(Debug, Args)]
 pub struct EvalArgs {
     #[command(flatten)]
     pub sim: SimArgs,
@@ -145,6 +196,10 @@ pub struct EvalArgs {
     /// against the oracle's and never executed (what the model predicts on the expert's path).
     #[arg(long, requires = "oracle")]
     pub shadow: Option<PathBuf>,
+    /// With --oracle replay: replay the episodes of this teleoperated store (`flowactor teleop`)
+    /// as commanded, each on the seed its teleop.json lists, instead of the expert's own.
+    #[arg(long, requires = "oracle", conflicts_with = "shadow")]
+    pub recording: Option<PathBuf>,
     #[arg(long, default_value_t = 50)]
     pub episodes: u32,
     /// First seed: pick seeds the demonstrations did not use.
@@ -191,7 +246,13 @@ impl EvalArgs {
                     }
                     None => (ORACLE_CAMERA_SIZE, ExecutionSpec::default()),
                 };
-                (Driver::Oracle(o, self.shadow.clone()), size, spec)
+                match &self.recording {
+                    Some(store) if o.kind == flowactor_sim::oracle::OracleKind::Replay => {
+                        (Driver::Recorded(o, store.clone()), size, spec)
+                    }
+                    Some(_) => bail!("--recording replays a store: it takes --oracle replay"),
+                    None => (Driver::Oracle(o, self.shadow.clone()), size, spec),
+                }
             }
             (None, None) => bail!("eval needs --model or --oracle"),
         };

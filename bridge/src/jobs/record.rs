@@ -508,6 +508,8 @@ fn spawn_writer(
 ) -> Result<JoinHandle<Result<bool, RecordError>>, RecordError> {
     let err = move |source| RecordError::Episode { out: out.clone(), source };
     Ok(std::thread::Builder::new().name("flowactor-recorder".into()).spawn(move || {
+        // A store appended to holds earlier recordings' frames: count this one's.
+        let before = writer.frames();
         let l = writer.layout().clone();
         let pixels = l.image_size[0] * l.image_size[1];
         let mut rgb = vec![0u8; l.cameras.len() * 3 * pixels];
@@ -530,7 +532,7 @@ fn spawn_writer(
             if let Err(e) = writer.push(&frame) {
                 // Disk full, a read-only folder: the frames already on disk are kept as a
                 // finished episode when the close can still be written.
-                let kept = writer.frames();
+                let kept = writer.frames() - before;
                 let closed = kept > 0 && writer.end_episode().is_ok();
                 return Err(RecordError::Writer(format!(
                     "{}; {kept} frames were on disk before it, {}",
@@ -538,9 +540,9 @@ fn spawn_writer(
                     if closed { "kept as a finished episode" } else { "and the episode could not be closed" }
                 )));
             }
-            flushed.store(writer.frames(), Ordering::Release);
+            flushed.store(writer.frames() - before, Ordering::Release);
         }
-        if writer.frames() == 0 {
+        if writer.frames() == before {
             return Ok(false);
         }
         writer.end_episode().map_err(&err)?;

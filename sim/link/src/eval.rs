@@ -34,7 +34,7 @@ use flowactor_runtime::config::RobotConfig;
 use flowactor_runtime::policy::Engine;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::oracle::{Oracle, OracleKind, Targets, record_expert};
+use super::oracle::{Oracle, OracleKind, Recording, Targets, record_expert, recording_from_store};
 use super::shadow::ShadowStats;
 use super::strip::Strip;
 use super::{EPISODE_TICKS, SimLink, instruction, quantile, wilson_interval};
@@ -56,6 +56,9 @@ pub enum Driver {
     Model(PathBuf),
     /// An oracle, and a model artifact run beside it whose chunks are measured, not executed.
     Oracle(OracleSettings, Option<PathBuf>),
+    /// The replay oracle on a teleoperated store (`flowactor teleop`): each listed episode of the
+    /// task replayed as commanded on its own seed.
+    Recorded(OracleSettings, PathBuf),
 }
 
 /// The policy of one task's episodes.
@@ -63,6 +66,8 @@ enum TaskPolicy {
     Model(Box<ArtifactPolicy>),
     /// The oracle, the simulator its expert runs on and the model run beside it, if any.
     Oracle(Box<Oracle>, Box<SimLink>, Option<Box<ArtifactPolicy>>),
+    /// The oracle on stored recordings, one per episode in order.
+    Recorded(Box<Oracle>, Vec<(u64, Recording)>),
 }
 
 impl TaskPolicy {
@@ -71,13 +76,14 @@ impl TaskPolicy {
         match self {
             Self::Model(p) => (p.as_mut(), None),
             Self::Oracle(o, _, shadow) => (o.as_mut(), shadow.as_deref_mut()),
+            Self::Recorded(o, _) => (o.as_mut(), None),
         }
     }
 
     fn nhist(&self) -> usize {
         match self {
             Self::Model(p) | Self::Oracle(_, _, Some(p)) => p.nhist(),
-            Self::Oracle(_, _, None) => 1,
+            Self::Oracle(_, _, None) | Self::Recorded(..) => 1,
         }
     }
 }
@@ -260,21 +266,49 @@ pub fn evaluate(s: &EvalSettings) -> Result<Vec<TaskEval>> {
                 };
                 TaskPolicy::Oracle(Box::new(oracle), Box::new(expert), shadow)
             }
+            Driver::Recorded(o, store) => {
+                let oracle = Oracle::new(&s.robot, o.kind, o.targets, o.horizon, s.chunk_step, s.seed)?;
+                let listed = super::teleop::read_episode_list(store)?;
+                let episodes = flowactor_runtime::episode::EpisodeStore::open(store)?;
+                if episodes.episodes().len() != listed.len() {
+                    bail!(
+                        "{}: {} episodes in the store, {} in its teleop.json: they must be the same, in order",
+                        store.display(),
+                        episodes.episodes().len(),
+                        listed.len()
+                    );
+                }
+                let mut recordings = Vec::new();
+                for (e, l) in listed.iter().enumerate().filter(|(_, l)| l.task == *task).take(s.episodes as usize) {
+                    recordings.push((l.seed, recording_from_store(&episodes, e, &s.robot, l.success)?));
+                }
+                if recordings.is_empty() {
+                    bail!("{}: no episode of {task} listed in its teleop.json", store.display());
+                }
+                TaskPolicy::Recorded(Box::new(oracle), recordings)
+            }
+        };
+        let episodes = match &policy {
+            TaskPolicy::Recorded(_, r) => u32::try_from(r.len())?,
+            _ => s.episodes,
         };
         let mut link = SimLink::start(&s.root, &s.robot, task, s.camera_every)?;
-        let mut r = TaskEval { task: task.clone(), episodes: s.episodes, ..TaskEval::default() };
+        let mut r = TaskEval { task: task.clone(), episodes, ..TaskEval::default() };
         if matches!(policy, TaskPolicy::Oracle(_, _, Some(_))) {
             r.shadow = Some(ShadowStats::default());
         }
-        let bar = ProgressBar::with_draw_target(Some(u64::from(s.episodes)), ProgressDrawTarget::stderr());
+        let bar = ProgressBar::with_draw_target(Some(u64::from(episodes)), ProgressDrawTarget::stderr());
         if let Ok(style) =
             ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} episodes {msg} [{elapsed}<{eta}]")
         {
             bar.set_style(style);
         }
         bar.set_prefix(task.clone());
-        for i in 0..s.episodes {
-            let seed = s.first_seed + u64::from(i);
+        for i in 0..episodes {
+            let seed = match &policy {
+                TaskPolicy::Recorded(_, r) => r[i as usize].0,
+                _ => s.first_seed + u64::from(i),
+            };
             let mut strip = (i == 0 && s.strip_dir.is_some()).then(Strip::default);
             let shadow_from = r.shadow.as_ref().map_or(0, |s| s.position_m[1].len());
             let Ending { success, ticks, reward, peg } =
@@ -359,10 +393,17 @@ fn episode(
             }
             Some(rec)
         }
+        TaskPolicy::Recorded(_, recordings) => {
+            let rec = recordings.iter().find(|(s, _)| *s == seed).map(|(_, r)| r.clone());
+            if rec.as_ref().is_some_and(|r| !r.success) {
+                r.expert_failures.push(seed);
+            }
+            rec
+        }
         TaskPolicy::Model(_) => None,
     };
     let reset = link.reset(seed)?;
-    if let (TaskPolicy::Oracle(o, _, _), Some(rec)) = (&mut *task_policy, recording) {
+    if let (TaskPolicy::Oracle(o, _, _) | TaskPolicy::Recorded(o, _), Some(rec)) = (&mut *task_policy, recording) {
         o.begin(rec, reset.stamp()?, seed);
     }
     let (policy, mut shadow) = task_policy.parts();

@@ -1,8 +1,9 @@
 //! flowactor-sim: the simulated ALOHA's Rust side. The MuJoCo driver (Python, `sim/flowactor_sim`)
 //! is driven in lockstep through the bridge: scripted demonstrations (`flowactor demos`,
 //! [`demos`], with the waypoint experts of [`expert`]), closed-loop evaluation of a model artifact
-//! or an oracle (`flowactor eval`, [`eval`], [`oracle`], [`shadow`]) and `flowactor demo`
-//! ([`demo`]). It depends on the runtime and the bridge; neither depends on it.
+//! or an oracle (`flowactor eval`, [`eval`], [`oracle`], [`shadow`]), teleoperated
+//! demonstrations recorded by the bridge's recorder in real time (`flowactor teleop`, [`teleop`])
+//! and `flowactor demo` ([`demo`]). It depends on the runtime and the bridge; neither depends on it.
 //!
 //! What it is for: the whole loop (demonstrations, training data, closed-loop evaluation) on a
 //! machine without a robot. [`SimLink`] starts
@@ -28,6 +29,7 @@ pub mod expert;
 pub mod oracle;
 pub mod shadow;
 mod strip;
+pub mod teleop;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -98,7 +100,7 @@ pub struct EpisodeLine {
 }
 
 impl EpisodeLine {
-    fn parse(line: &str) -> Self {
+    pub(crate) fn parse(line: &str) -> Self {
         let fields = line
             .split_whitespace()
             .filter_map(|kv| kv.split_once('='))
@@ -180,7 +182,7 @@ pub fn sim_python_or_setup(root: &Path) -> Result<PathBuf> {
 
 /// The simulator process, killed when dropped.
 #[derive(Debug)]
-struct Process(Child);
+pub(crate) struct Process(pub(crate) Child);
 
 impl Drop for Process {
     fn drop(&mut self) {

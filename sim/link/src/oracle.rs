@@ -190,6 +190,54 @@ pub fn record_expert(link: &mut SimLink, task: &str, seed: u64) -> Result<Record
     Ok(Recording { commanded, measured, arms: robot.arms.len(), success })
 }
 
+/// A stored episode as a recording: episode `episode` of `store` (a teleoperated recording,
+/// `flowactor teleop`), its commanded poses (`ee_command`) and measured ones (`ee_pose`) held from
+/// frame to frame over the control ticks (frame `j` is tick `j * control_hz / fps`, the first
+/// frame the episode's start). `success` is whether the teleoperation succeeded.
+pub fn recording_from_store(
+    store: &flowactor_runtime::episode::EpisodeStore,
+    episode: usize,
+    robot: &RobotConfig,
+    success: bool,
+) -> Result<Recording> {
+    let Some(frames) = store.episodes().get(episode).cloned() else {
+        bail!("{}: no episode {episode} (it has {})", store.path().display(), store.episodes().len());
+    };
+    let arms = store.layout().nhand;
+    if arms != robot.arms.len() || arms > MAX_ARMS {
+        bail!("{}: {arms} arms, robot `{}` has {}", store.path().display(), robot.name, robot.arms.len());
+    }
+    let per_frame = robot.rates.control_hz / store.layout().fps;
+    let row = |v: &[f32], a: usize| HandAction {
+        position: [f64::from(v[a * 8]), f64::from(v[a * 8 + 1]), f64::from(v[a * 8 + 2])],
+        rotation_xyzw: std::array::from_fn(|i| f64::from(v[a * 8 + 3 + i])),
+        gripper_openness: f64::from(v[a * 8 + 7]),
+    };
+    let at = |k: usize| frames.start + ((k as f64 / per_frame) as usize).min(frames.len() - 1);
+    let (mut commanded, mut measured) = (Vec::new(), Vec::new());
+    for k in 0..=EPISODE_TICKS as usize {
+        let t = at(k);
+        let (c, m) = (store.ee_command(t), store.ee_pose(t));
+        if c.iter().any(|x| !x.is_finite()) {
+            bail!(
+                "{}: episode {episode}, frame {} has no command (ee_command is NaN): a recording without leader arms                  cannot be replayed as commanded",
+                store.path().display(),
+                t - frames.start
+            );
+        }
+        let (mut cs, mut ms) = ([STILL; MAX_ARMS], [STILL; MAX_ARMS]);
+        for a in 0..arms {
+            cs[a] = row(c, a);
+            ms[a] = row(m, a);
+        }
+        if k < EPISODE_TICKS as usize {
+            commanded.push(cs);
+        }
+        measured.push(ms);
+    }
+    Ok(Recording { commanded, measured, arms, success })
+}
+
 /// A random vector whose root mean square norm is `rms` (per-axis sigma rms / sqrt(3)).
 fn random_vector(noise: &mut Rng, rms: f64) -> Vector3<f64> {
     Vector3::new(noise.normal(), noise.normal(), noise.normal()) * (rms / 3f64.sqrt())
