@@ -17,6 +17,7 @@ fn dispatch(command: Command) -> Result<()> {
             Ok(())
         }),
         Command::Record(a) => robot::record(&a),
+        Command::Import(a) => robot::import(&a),
         Command::FramesGateway(a) => robot::frames_gateway(&a),
         Command::Replay(a) => robot::replay(&a),
         Command::Run(a) => robot::run(&a),

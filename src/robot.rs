@@ -27,7 +27,7 @@ use flowactor_bridge::transport::zenoh_io::{Security, open_session, require_secu
 use flowactor_runtime::config::{RobotConfig, load};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use crate::cli::robot::{BenchArgs, EnableArgs, GatewayArgs, RecordArgs, ReplayArgs, RunArgs};
+use crate::cli::robot::{BenchArgs, EnableArgs, GatewayArgs, ImportArgs, RecordArgs, ReplayArgs, RunArgs};
 use crate::terminal::{KeyEvent, RawMode, on_first_key};
 
 /// Zenoh endpoints that replace the robot file's when given.
@@ -149,6 +149,51 @@ pub fn record(a: &RecordArgs) -> Result<()> {
     if let Some(why) = &report.last_bad_frame {
         println!("{} camera frames skipped as not matching the robot file; the last: {why}", p.bad_frames);
     }
+    Ok(())
+}
+
+/// `flowactor import`.
+pub fn import(a: &ImportArgs) -> Result<()> {
+    use flowactor_bridge::jobs::import::{ImportSettings, import_rosbag2};
+    let robot = load_robot(&a.robot, &Endpoints::default())?;
+    let settings = ImportSettings {
+        bag: a.path.clone(),
+        out: a.out.clone(),
+        instruction: a.instruction.clone(),
+        rate_hz: a.rate,
+        leaders: !a.no_leaders,
+    };
+    let pb = bar(None, "{spinner} {pos}/{len} messages [{elapsed_precise}<{eta}]");
+    let report = import_rosbag2(&robot, &settings, &mut |read, total| {
+        pb.set_length(total);
+        pb.set_position(read);
+    })?;
+    pb.finish_and_clear();
+    for (topic, n) in &report.messages {
+        println!("{topic}: {n} messages");
+    }
+    if !report.other_topics.is_empty() {
+        println!("not imported (the robot file does not name them): {}", report.other_topics.join(", "));
+    }
+    if let Some(why) = &report.last_undecodable {
+        println!("{} messages did not decode and were skipped; the last: {why}", report.undecodable);
+    }
+    if let Some(why) = &report.last_bad_frame {
+        println!("{} camera frames skipped as not matching the robot file; the last: {why}", report.bad_frames);
+    }
+    let waited = report.last_waited_for.as_deref().map(|w| format!(" (the last waited for {w})")).unwrap_or_default();
+    if report.frames == 0 {
+        bail!("{}: no timestep had every input fresh, nothing stored{waited}", a.path.display());
+    }
+    println!(
+        "{}: {} frames of `{}` from {:.1} s of bag, {} timesteps waiting for inputs{waited}; commands: {}",
+        a.out.display(),
+        report.frames,
+        a.instruction,
+        report.seconds,
+        report.waiting,
+        if report.commands { "the leader arms'" } else { "unknown (NaN)" }
+    );
     Ok(())
 }
 

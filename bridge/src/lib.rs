@@ -29,7 +29,9 @@
 //!   [`clock`]: the injectable time base;
 //! - [`store_layout`]: the episode store's layout for a robot file and the rows a timestep is
 //!   stored as; [`teleop`]: what a leader arm's joint state commands its follower (ALOHA's
-//!   teleoperation mapping), which a teleoperated recording stores;
+//!   teleoperation mapping), which a teleoperated recording stores; [`timestep`]: the recorder's
+//!   sampler (newest inputs, paired and checked, taken as stored timesteps), which `record` feeds
+//!   from its subscriptions and `import` from a bag;
 //! - [`jobs`]: what each robot subcommand runs, one module each: [`jobs::run`] (the robot loop),
 //!   [`jobs::record`] (episodes into the zarr store, on a writer thread), [`jobs::replay`] (a
 //!   recorded episode published as the drivers would), [`jobs::gateway`]
@@ -50,4 +52,5 @@ pub mod observation;
 pub mod safety;
 pub mod store_layout;
 pub mod teleop;
+pub mod timestep;
 pub mod transport;

@@ -35,6 +35,8 @@ pub enum Command {
     },
     /// Record an episode from the robot's cameras and joint states into a zarr episode store.
     Record(robot::RecordArgs),
+    /// Import data recorded by other tools (a rosbag2 bag of the drivers' topics) as an episode.
+    Import(robot::ImportArgs),
     /// Serve the drivers' Zenoh camera images over iceoryx2 shared memory to every reader on this
     /// host (`run` and `record` with `transport.shared_memory_frames = true`).
     FramesGateway(robot::GatewayArgs),

@@ -1,4 +1,4 @@
-//! `record`, `frames-gateway`, `replay`, `run`, `enable`, `bench-transport`: the robot's commands.
+//! `record`, `import`, `frames-gateway`, `replay`, `run`, `enable`, `bench-transport`: the robot's commands.
 //!
 //! What it is for: their flags; [`crate::robot`] turns them into the bridge's jobs. What it must
 //! never do: run anything.
@@ -153,6 +153,29 @@ pub struct RunArgs {
     /// Also record the run's inputs into this new store.
     #[arg(long)]
     pub record: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct ImportArgs {
+    /// What the data is.
+    #[arg(long, value_enum)]
+    pub from: super::values::ImportFormat,
+    /// The bag (a rosbag2 folder or one .mcap file).
+    pub path: PathBuf,
+    /// The robot file whose topics, cameras and calibration the bag was recorded with.
+    #[arg(long)]
+    pub robot: PathBuf,
+    /// The store to create, or to append the episode to.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub instruction: String,
+    /// Frames per second stored.
+    #[arg(long, default_value_t = 10.0)]
+    pub rate: f64,
+    /// Import without the leader arms the robot file names (the commands are then NaN).
+    #[arg(long)]
+    pub no_leaders: bool,
 }
 
 #[derive(Debug, Args)]

@@ -30,6 +30,13 @@ impl From<RosFlag> for TypeHashMode {
     }
 }
 
+/// `import --from`: the format of the data imported.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ImportFormat {
+    /// A rosbag2 bag of the drivers' topics (MCAP storage).
+    Rosbag2,
+}
+
 /// `--engine`: which executor runs the artifact's graphs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum EngineFlag {

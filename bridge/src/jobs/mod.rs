@@ -1,7 +1,8 @@
 //! The bridge's jobs: what each `flowactor` robot subcommand runs, one module each.
 //!
 //! What it is for: [`run`] (the robot loop: inputs, policy thread, control ticks), [`record`]
-//! (episodes from the robot's topics into the episode store), [`replay`] (a recorded episode
+//! (episodes from the robot's topics into the episode store), [`import`] (a rosbag2 bag of the
+//! same topics into the store, through the recorder's sampler), [`replay`] (a recorded episode
 //! published as the drivers would), [`gateway`] (the drivers' camera images served over
 //! iceoryx2), [`enable`] (the operator's dead-man switch and the status it reads back),
 //! [`bench`] (transport latency) and [`check`] (configuration files). A job is built
@@ -15,6 +16,7 @@ pub mod bench;
 pub mod check;
 pub mod enable;
 pub mod gateway;
+pub mod import;
 pub mod record;
 pub mod replay;
 pub mod run;

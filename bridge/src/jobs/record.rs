@@ -42,18 +42,13 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use flowactor_runtime::config::robot::RobotConfig;
-use flowactor_runtime::episode::{EpisodeError, EpisodeFrame, EpisodeWriter};
-use half::f16;
-use nalgebra::Matrix4;
+use flowactor_runtime::episode::{EpisodeError, EpisodeWriter};
 
-use crate::clock::{Clock, MonotonicClock, Nanos, ms_to_nanos};
+use crate::clock::{Clock, MonotonicClock};
 use crate::codecs::{CameraInfo, Image, JointState, TypeHashMode};
-use crate::kinematics::{ArmKinematics, KinematicsError};
-use crate::observation::{ArmSample, ReceivedFrame, arm_sample_from_joint_state};
-use crate::store_layout::{JOINTS_PER_ARM, LayoutError, ee_row, hwc_to_chw, layout};
-use crate::teleop::{LeaderCommand, follower_command};
+use crate::store_layout::{LayoutError, layout};
+use crate::timestep::{SampleError, Sampler, StepWriter, Timestep};
 use crate::transport::frames::{FrameError, FrameSubscriber};
-use crate::transport::robot_io::{ImageError, frame_from_images, stamp_ns};
 use crate::transport::zenoh_io::{Keys, LatestSubscriber, ZenohError};
 
 /// What to record and for how long.
@@ -106,6 +101,8 @@ pub struct RecordReport {
     pub last_bad_frame: Option<String>,
     /// The leaders' commands were recorded (`ee_command`, `gripper_command`); false: NaN.
     pub commands: bool,
+    /// The input the last waiting tick waited for (its topic), when one did.
+    pub last_waited_for: Option<String>,
 }
 
 /// A recording that could not start or could not continue.
@@ -123,9 +120,7 @@ pub enum RecordError {
         source: EpisodeError,
     },
     #[error(transparent)]
-    Kinematics(#[from] KinematicsError),
-    #[error("robot file: {field}: {reason}")]
-    Robot { field: String, reason: String },
+    Sample(#[from] SampleError),
     #[error(transparent)]
     Layout(#[from] LayoutError),
     #[error("record settings: `{field}`: {reason}")]
@@ -136,53 +131,16 @@ pub enum RecordError {
     Writer(String),
 }
 
-/// One timestep as the sampler took it; the writer converts it.
-struct Timestep {
-    frames: Vec<ReceivedFrame>,
-    intrinsics: Vec<f32>,
-    extrinsics: Vec<f32>,
-    joints: Vec<f32>,
-    ee_pose: Vec<f32>,
-    gripper_command: Vec<f32>,
-    ee_command: Vec<f32>,
-}
-
-/// A received image and when it arrived.
-type Arrived = Option<(Image, Nanos)>;
-
-/// One camera's Zenoh subscriptions and newest images.
-struct ZenohCamera {
-    color: LatestSubscriber<Image>,
-    depth: LatestSubscriber<Image>,
-    /// Sequence numbers of the colour and depth slots last read.
-    seen: (u64, u64),
-    color_newest: Arrived,
-    /// The colour and depth images before the newest: one stream's image of a capture can
-    /// arrive before the other's, and then the other's newest pairs with this one's previous.
-    color_previous: Arrived,
-    depth_newest: Arrived,
-    depth_previous: Arrived,
-}
-
-/// Where each camera's frames come from.
+/// One camera's subscriptions.
 enum CameraSource {
-    Zenoh(Box<ZenohCamera>),
+    Zenoh { color: LatestSubscriber<Image>, depth: LatestSubscriber<Image>, seen: (u64, u64) },
     Iceoryx2(Box<FrameSubscriber>),
 }
 
-/// The sampler's view of one camera.
 struct CameraInput {
     source: CameraSource,
     info: LatestSubscriber<CameraInfo>,
     info_seen: u64,
-    k: [f32; 9],
-    newest: Option<ReceivedFrame>,
-    /// Arm index for a wrist camera.
-    mount_arm: Option<usize>,
-    camera_to_mount: Matrix4<f64>,
-    /// Frames skipped as not matching the robot file, and why the newest was.
-    bad: u64,
-    last_bad: Option<String>,
 }
 
 /// Records one episode until `stop` is set or a limit is reached. The calling thread samples;
@@ -206,7 +164,6 @@ pub fn record(
     let layout = layout(robot, settings.rate_hz)?;
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
     let keys = Keys::new(&robot.transport, settings.hash);
-    let kinematics = robot.arms.iter().map(|a| ArmKinematics::new(a, &robot.safety)).collect::<Result<Vec<_>, _>>()?;
     let mut arms = robot
         .arms
         .iter()
@@ -215,50 +172,30 @@ pub fn record(
         })
         .collect::<Result<Vec<_>, ZenohError>>()?;
     // The robot file names every arm's leader or none (checked when it loads).
+    let teleoperated = settings.leaders && robot.arms.iter().all(|a| a.leader.is_some()) && !robot.arms.is_empty();
     let mut leaders = robot
         .arms
         .iter()
         .filter_map(|a| a.leader.as_ref())
+        .filter(|_| teleoperated)
         .map(|l| Ok((LatestSubscriber::<JointState>::declare(session, &keys, &l.joint_states, clock.clone())?, 0u64)))
         .collect::<Result<Vec<_>, ZenohError>>()?;
-    let teleoperated = settings.leaders && !leaders.is_empty() && leaders.len() == robot.arms.len();
-    if !teleoperated {
-        leaders.clear();
-    }
+    let mut sampler = Sampler::new(robot, teleoperated)?;
     let mut cameras = Vec::with_capacity(robot.cameras.len());
     for c in &robot.cameras {
         let source = if robot.transport.shared_memory_frames {
             CameraSource::Iceoryx2(Box::new(FrameSubscriber::create(&c.name, "recorder")?))
         } else {
-            CameraSource::Zenoh(Box::new(ZenohCamera {
+            CameraSource::Zenoh {
                 color: LatestSubscriber::declare(session, &keys, &c.topics.color, clock.clone())?,
                 depth: LatestSubscriber::declare(session, &keys, &c.topics.depth, clock.clone())?,
                 seen: (0, 0),
-                color_newest: None,
-                color_previous: None,
-                depth_newest: None,
-                depth_previous: None,
-            }))
+            }
         };
-        let mount_arm = if c.mount == "world" {
-            None
-        } else {
-            Some(robot.arms.iter().position(|a| a.name == c.mount).ok_or_else(|| RecordError::Robot {
-                field: format!("cameras.{}.mount", c.name),
-                reason: format!("`{}` is neither `world` nor an arm", c.mount),
-            })?)
-        };
-        let k = c.k();
         cameras.push(CameraInput {
             source,
             info: LatestSubscriber::declare(session, &keys, &c.topics.info, clock.clone())?,
             info_seen: 0,
-            k: std::array::from_fn(|i| k[(i / 3, i % 3)]),
-            newest: None,
-            mount_arm,
-            camera_to_mount: c.camera_to_mount.matrix(),
-            bad: 0,
-            last_bad: None,
         });
     }
 
@@ -271,12 +208,9 @@ pub fn record(
     let (tx, rx) = std::sync::mpsc::sync_channel::<Timestep>(settings.queue);
     let writer_thread = spawn_writer(writer, rx, flushed.clone(), settings.out.clone())?;
 
-    let stale_camera = ms_to_nanos(robot.safety.stale_camera_ms);
-    let stale_joints = ms_to_nanos(robot.safety.stale_joint_state_ms);
     let period = Duration::from_secs_f64(1.0 / settings.rate_hz);
     let mut p = RecordProgress::default();
-    let mut samples: Vec<Option<ArmSample>> = vec![None; robot.arms.len()];
-    let mut commands: Vec<Option<LeaderCommand>> = vec![None; if teleoperated { robot.arms.len() } else { 0 }];
+    let mut waited_for = None;
     let start = Instant::now();
     let mut next = start;
     let mut writer_gone = false;
@@ -289,48 +223,54 @@ pub fn record(
         }
         let now = clock.now();
         for (i, (sub, seen)) in arms.iter_mut().enumerate() {
-            if let Some((s, sample)) = sub
-                .latest()
-                .read_if_newer(*seen, |r| arm_sample_from_joint_state(&r.message, &robot.arms[i], r.received))
+            if let Some((s, ())) = sub.latest().read_if_newer(*seen, |r| sampler.joint_state(i, &r.message, r.received))
             {
                 *seen = s;
-                // A malformed joint state is skipped: the previous one ages and trips staleness.
-                if let Ok(sample) = sample {
-                    samples[i] = Some(sample);
-                }
             }
         }
         for (i, (sub, seen)) in leaders.iter_mut().enumerate() {
-            if let Some((s, command)) =
-                sub.latest().read_if_newer(*seen, |r| follower_command(&r.message, &robot.arms[i], r.received))
+            if let Some((s, ())) =
+                sub.latest().read_if_newer(*seen, |r| sampler.leader_state(i, &r.message, r.received))
             {
                 *seen = s;
-                // Like a follower's: a malformed leader state ages and trips staleness.
-                if let Ok(c) = command {
-                    commands[i] = Some(c);
-                }
             }
         }
         for (i, cam) in cameras.iter_mut().enumerate() {
-            update_camera(i, cam, robot, now)?;
+            match &mut cam.source {
+                CameraSource::Zenoh { color, depth, seen } => {
+                    if let Some((s, c)) = color.latest().read_if_newer(seen.0, |r| (r.message.clone(), r.received)) {
+                        seen.0 = s;
+                        sampler.color(i, c.0, c.1);
+                    }
+                    if let Some((s, d)) = depth.latest().read_if_newer(seen.1, |r| (r.message.clone(), r.received)) {
+                        seen.1 = s;
+                        sampler.depth(i, d.0, d.1);
+                    }
+                }
+                CameraSource::Iceoryx2(sub) => {
+                    if let Some(f) = sub.take_newest(|f| f.to_frame(now, None))? {
+                        sampler.frame(i, f);
+                    }
+                }
+            }
+            if let Some((s, ())) = cam.info.latest().read_if_newer(cam.info_seen, |r| sampler.info(i, &r.message)) {
+                cam.info_seen = s;
+            }
         }
-        p.bad_frames = cameras.iter().map(|c| c.bad).sum();
-        let arms_ready = samples.iter().all(|s| s.is_some_and(|s| now.saturating_sub(s.received) <= stale_joints))
-            && commands.iter().all(|c| c.is_some_and(|c| now.saturating_sub(c.received) <= stale_joints));
-        let cams_ready =
-            cameras.iter().all(|c| c.newest.as_ref().is_some_and(|f| now.saturating_sub(f.received) <= stale_camera));
-        if arms_ready && cams_ready {
-            let step = timestep(&cameras, &samples, &commands, &kinematics)?;
-            match tx.try_send(step) {
+        p.bad_frames = sampler.bad_frames();
+        match sampler.take(now)? {
+            Ok(step) => match tx.try_send(step) {
                 Ok(()) => p.sampled += 1,
                 Err(TrySendError::Full(_)) => p.dropped += 1,
                 Err(TrySendError::Disconnected(_)) => {
                     writer_gone = true;
                     break;
                 }
+            },
+            Err(w) => {
+                p.waiting += 1;
+                waited_for = Some(w);
             }
-        } else {
-            p.waiting += 1;
         }
         p.flushed = flushed.load(Ordering::Acquire);
         progress(&p);
@@ -350,152 +290,15 @@ pub fn record(
     if writer_gone {
         return Err(RecordError::Writer("it closed its queue without an error".into()));
     }
-    let last_bad_frame = cameras.iter().rev().find_map(|c| c.last_bad.clone());
     Ok(RecordReport {
         out: settings.out.clone(),
         progress: p,
         episode_closed: closed,
         elapsed: start.elapsed(),
-        last_bad_frame,
+        last_bad_frame: sampler.last_bad_frame(),
         commands: teleoperated,
+        last_waited_for: waited_for.map(|w| w.describe(robot)),
     })
-}
-
-impl CameraInput {
-    /// Counts a frame that does not match the robot file, keeping why.
-    fn skip(&mut self, why: String) {
-        self.bad += 1;
-        self.last_bad = Some(why);
-    }
-}
-
-/// Takes camera `i`'s newest colour/depth pair (or iceoryx2 frame) and camera info.
-fn update_camera(i: usize, cam: &mut CameraInput, robot: &RobotConfig, now: Nanos) -> Result<(), RecordError> {
-    let cfg = &robot.cameras[i];
-    let index = u16::try_from(i).unwrap_or(u16::MAX);
-    match &mut cam.source {
-        CameraSource::Zenoh(z) => {
-            let mut fresh = false;
-            if let Some((s, c)) = z.color.latest().read_if_newer(z.seen.0, |r| (r.message.clone(), r.received)) {
-                z.seen.0 = s;
-                z.color_previous = z.color_newest.replace(c);
-                fresh = true;
-            }
-            if let Some((s, d)) = z.depth.latest().read_if_newer(z.seen.1, |r| (r.message.clone(), r.received)) {
-                z.seen.1 = s;
-                z.depth_previous = z.depth_newest.replace(d);
-                fresh = true;
-            }
-            // Of the two newest colour and the two newest depth images, the pair captured
-            // closest together (the newer on a tie): colour and depth of one capture, not of two.
-            let mut pair = None;
-            for c in [&z.color_newest, &z.color_previous].into_iter().flatten() {
-                for d in [&z.depth_newest, &z.depth_previous].into_iter().flatten() {
-                    let gap = stamp_ns(&c.0.header).abs_diff(stamp_ns(&d.0.header));
-                    if pair.is_none_or(|(g, _, _)| gap < g) {
-                        pair = Some((gap, c, d));
-                    }
-                }
-            }
-            // Only a pair of one capture: the same stamp, or closer than half the colour stream's
-            // period (then no other depth image can be closer). A colour image whose depth image
-            // has not come yet waits for it rather than pair with the previous capture's.
-            let colour_period = match (&z.color_newest, &z.color_previous) {
-                (Some(n), Some(p)) => Some(stamp_ns(&n.0.header).abs_diff(stamp_ns(&p.0.header))),
-                _ => None,
-            };
-            let same_capture = |gap: u64| gap == 0 || colour_period.is_some_and(|t| 2 * gap <= t);
-            if fresh
-                && let Some((gap, (c, rc), (d, rd))) = pair
-                && same_capture(gap)
-            {
-                match frame_from_images(index, cfg, c, d, (*rc).min(*rd)) {
-                    // The store keeps frames at the robot file's size, which its intrinsics are for.
-                    Ok(f) if (f.width, f.height) != (cfg.width, cfg.height) => cam.skip(format!(
-                        "cameras.{}: the driver publishes {}x{} images, the robot file says {}x{} (set width, \
-                         height and intrinsics to what the camera publishes)",
-                        cfg.name, f.width, f.height, cfg.width, cfg.height
-                    )),
-                    Ok(f) => cam.newest = Some(f),
-                    // One mismatching image is skipped (and counted): the camera ages, the
-                    // episode goes on and keeps every frame it has.
-                    Err(ImageError { camera, what, reason }) => {
-                        cam.skip(format!("cameras.{camera}: {what} image does not match the robot file: {reason}"))
-                    }
-                }
-            }
-        }
-        CameraSource::Iceoryx2(sub) => {
-            if let Some(mut f) = sub.take_newest(|f| f.to_frame(now, None))? {
-                // The writer converts either depth encoding; the size must be the robot file's.
-                if (f.width, f.height) != (cfg.width, cfg.height) {
-                    cam.skip(format!(
-                        "cameras.{}: iceoryx2 frame {}x{} does not match the robot file's {}x{}",
-                        cfg.name, f.width, f.height, cfg.width, cfg.height
-                    ));
-                } else {
-                    f.camera = index;
-                    cam.newest = Some(f);
-                }
-            }
-        }
-    }
-    if let Some((s, k)) = cam.info.latest().read_if_newer(cam.info_seen, |r| {
-        (r.message.width == cfg.width && r.message.height == cfg.height && r.message.k.iter().all(|x| x.is_finite()))
-            .then_some(r.message.k)
-    }) {
-        cam.info_seen = s;
-        if let Some(k) = k {
-            cam.k = k.map(|x| x as f32);
-        }
-    }
-    Ok(())
-}
-
-/// One timestep's rows; `commands` is empty without leaders (the commands are then NaN).
-fn timestep(
-    cameras: &[CameraInput],
-    samples: &[Option<ArmSample>],
-    commands: &[Option<LeaderCommand>],
-    kinematics: &[ArmKinematics],
-) -> Result<Timestep, RecordError> {
-    let mut poses = Vec::with_capacity(samples.len());
-    let mut joints = Vec::with_capacity(samples.len() * JOINTS_PER_ARM);
-    let mut ee_pose = Vec::with_capacity(samples.len() * 8);
-    let mut gripper_command = vec![f32::NAN; samples.len()];
-    let mut ee_command = vec![f32::NAN; samples.len() * 8];
-    // The caller checked every leader is present when there are leaders.
-    for (i, (c, k)) in commands.iter().zip(kinematics).enumerate() {
-        let Some(c) = c else { continue };
-        gripper_command[i] = c.openness as f32;
-        let mut row = Vec::with_capacity(8);
-        ee_row(&k.forward(&c.joints), c.openness, &mut row)?;
-        ee_command[i * 8..i * 8 + 8].copy_from_slice(&row);
-    }
-    for (s, k) in samples.iter().zip(kinematics) {
-        // The caller checked every arm is present.
-        let Some(s) = s else { continue };
-        let pose = k.forward(&s.joints);
-        joints.extend(s.joints.iter().map(|&x| x as f32));
-        joints.push(s.gripper_joint as f32);
-        ee_row(&pose, s.gripper_openness, &mut ee_pose)?;
-        poses.push(pose);
-    }
-    let mut frames = Vec::with_capacity(cameras.len());
-    let mut intrinsics = Vec::with_capacity(cameras.len() * 9);
-    let mut extrinsics = Vec::with_capacity(cameras.len() * 16);
-    for c in cameras {
-        let Some(f) = &c.newest else { continue };
-        frames.push(f.clone());
-        intrinsics.extend(c.k);
-        let e = match c.mount_arm.and_then(|a| poses.get(a)) {
-            Some(tool) => tool * c.camera_to_mount,
-            None => c.camera_to_mount,
-        };
-        // Row-major, as the store's (4, 4) arrays.
-        extrinsics.extend((0..16).map(|i| e[(i / 4, i % 4)] as f32));
-    }
-    Ok(Timestep { frames, intrinsics, extrinsics, joints, ee_pose, gripper_command, ee_command })
 }
 
 /// Converts and appends timesteps until the sampler hangs up; then closes the episode. Returns
@@ -510,26 +313,9 @@ fn spawn_writer(
     Ok(std::thread::Builder::new().name("flowactor-recorder".into()).spawn(move || {
         // A store appended to holds earlier recordings' frames: count this one's.
         let before = writer.frames();
-        let l = writer.layout().clone();
-        let pixels = l.image_size[0] * l.image_size[1];
-        let mut rgb = vec![0u8; l.cameras.len() * 3 * pixels];
-        let mut depth = vec![f16::ZERO; l.cameras.len() * pixels];
+        let mut rows = StepWriter::new(&writer);
         for step in rx {
-            for (c, f) in step.frames.iter().enumerate() {
-                hwc_to_chw(&f.rgb, &mut rgb[c * 3 * pixels..(c + 1) * 3 * pixels]);
-                f.depth.to_f16_metres(&mut depth[c * pixels..(c + 1) * pixels]);
-            }
-            let frame = EpisodeFrame {
-                rgb: &rgb,
-                depth: &depth,
-                intrinsics: &step.intrinsics,
-                extrinsics: &step.extrinsics,
-                joints: &step.joints,
-                ee_pose: &step.ee_pose,
-                gripper_command: &step.gripper_command,
-                ee_command: &step.ee_command,
-            };
-            if let Err(e) = writer.push(&frame) {
+            if let Err(e) = rows.write(&mut writer, &step) {
                 // Disk full, a read-only folder: the frames already on disk are kept as a
                 // finished episode when the close can still be written.
                 let kept = writer.frames() - before;
