@@ -191,7 +191,6 @@ fn scalar(t: Tensor<1>) -> Result<f32, TrainError> {
         .ok_or_else(|| TrainError::Internal("empty scalar".into()))
 }
 
-/// Runs (or continues) the training run described by the training file at `config_path`.
 /// A checkpoint's `state.json`.
 fn read_state(dir: &Path) -> Result<RunState, TrainError> {
     let text = std::fs::read(dir.join("state.json")).map_err(io(dir))?;
@@ -199,6 +198,7 @@ fn read_state(dir: &Path) -> Result<RunState, TrainError> {
         .map_err(|e| TrainError::Checkpoint { path: dir.to_path_buf(), reason: format!("state.json: {e}") })
 }
 
+/// Runs (or continues) the training run described by the training file at `config_path`.
 pub fn train(config_path: &Path, opts: &TrainOptions) -> Result<TrainReport, TrainError> {
     let setup = TrainingSetup::load(config_path)?;
     let cfg = &setup.policy;
