@@ -18,7 +18,7 @@ use std::process::Command;
 use burn::tensor::Device;
 use flowactor_export::train::{TrainOptions, train};
 use flowactor_runtime::episode::EpisodeStore;
-use support::{root, sim_robot, temp};
+use support::{root, sim_python, sim_robot, temp};
 
 /// Writes a bag: `python WRITE_BAG <bag> <skip_topic or ''>`. Image `i` (stamped 100 ms apart)
 /// carries `i` in its first colour bytes and depth 0.5 + i mm; the joint states' waist is
@@ -87,10 +87,7 @@ with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
 "#;
 
 fn write_bag(bag: &Path, skip: &str) {
-    let venv = std::env::var_os("FLOWACTOR_SIM_VENV").map_or_else(|| root().join("sim/.venv"), Into::into);
-    let python = venv.join("bin/python");
-    assert!(python.exists(), "the simulator's Python environment is missing ({}): run sim/setup.sh", python.display());
-    let out = Command::new(python).arg("-c").arg(WRITE_BAG).arg(bag).arg(skip).output().unwrap();
+    let out = Command::new(sim_python()).arg("-c").arg(WRITE_BAG).arg(bag).arg(skip).output().unwrap();
     assert!(out.status.success(), "rosbags could not write the bag: {}", String::from_utf8_lossy(&out.stderr));
 }
 

@@ -12,31 +12,14 @@ mod support;
 
 use std::io::{Read, Write};
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use flowactor_bridge::codecs::{JointGroupCommand, StringMsg, TypeHashMode};
 use flowactor_bridge::transport::robot_io::STATUS_TOPIC;
 use flowactor_bridge::transport::zenoh_io::Keys;
-use support::{collect, free_port, root, session, sim_robot};
-
-/// Killed when dropped, passing or not.
-struct Killed(Child);
-
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn sim_python() -> std::path::PathBuf {
-    let venv = std::env::var_os("FLOWACTOR_SIM_VENV").map_or_else(|| root().join("sim/.venv"), Into::into);
-    let python = venv.join("bin/python");
-    assert!(python.exists(), "the simulator's Python environment is missing ({}): run sim/setup.sh", python.display());
-    python
-}
+use support::{Killed, collect, free_port, root, session, sim_python, sim_robot};
 
 /// A pseudo-terminal: (master, slave).
 fn openpty() -> (OwnedFd, OwnedFd) {

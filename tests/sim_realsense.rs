@@ -19,7 +19,7 @@
 mod support;
 
 use std::io::Read;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -28,30 +28,13 @@ use flowactor_bridge::kinematics::ArmKinematics;
 use flowactor_bridge::safety::MAX_DT;
 use flowactor_bridge::transport::robot_io::STATUS_TOPIC;
 use flowactor_bridge::transport::zenoh_io::Keys;
-use support::{Operator, collect, field, free_port, root, session, temp};
+use support::{Killed, Operator, collect, field, free_port, root, session, sim_python, temp};
 
 /// (arm index, joint-group values) as the arms received them.
 type Commands = Arc<Mutex<Vec<(usize, Vec<f32>)>>>;
 
 /// One simulator at a time: each renders 640x480 on the CPU.
 static SERIAL: Mutex<()> = Mutex::new(());
-
-/// Killed when dropped, passing or not.
-struct Killed(Child);
-
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn sim_python() -> std::path::PathBuf {
-    let venv = std::env::var_os("FLOWACTOR_SIM_VENV").map_or_else(|| root().join("sim/.venv"), Into::into);
-    let python = venv.join("bin/python");
-    assert!(python.exists(), "the simulator's Python environment is missing ({}): run sim/setup.sh", python.display());
-    python
-}
 
 /// configs/aloha-sim.toml with its top camera as a RealSense streams: 640x480, the same 45 degree
 /// vertical lens (fx = fy = 240 / tan(22.5 degrees)), 16UC1 millimetre depth.

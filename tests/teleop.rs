@@ -14,7 +14,7 @@ mod support;
 use std::process::Command;
 
 use flowactor_runtime::episode::EpisodeStore;
-use support::{root, temp};
+use support::{root, sim_python, temp};
 
 fn flowactor(args: &[&str]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_flowactor")).args(args).current_dir(root()).output().unwrap();
@@ -24,10 +24,7 @@ fn flowactor(args: &[&str]) -> (bool, String) {
 
 #[test]
 fn a_teleoperated_recording_stores_the_leaders_commands_and_replays_to_success() {
-    assert!(
-        root().join("sim/.venv/bin/python").exists() || std::env::var_os("FLOWACTOR_SIM_VENV").is_some(),
-        "the simulator's Python environment is missing: run sim/setup.sh"
-    );
+    sim_python();
     let dir = temp("teleop");
     let store = dir.join("teleop.zarr");
     let s = store.to_str().unwrap();

@@ -135,3 +135,22 @@ pub fn field(line: &str, key: &str) -> u64 {
         .find_map(|kv| kv.strip_prefix(&format!("{key}=")).and_then(|v| v.parse().ok()))
         .unwrap_or_else(|| panic!("no {key} in `{line}`"))
 }
+
+/// A child process killed when dropped, passing or not.
+pub struct Killed(pub std::process::Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// The simulator's Python (`$FLOWACTOR_SIM_VENV`, else sim/.venv); a test that needs it fails
+/// without it and says so.
+pub fn sim_python() -> PathBuf {
+    let venv = std::env::var_os("FLOWACTOR_SIM_VENV").map_or_else(|| root().join("sim/.venv"), Into::into);
+    let python = venv.join("bin/python");
+    assert!(python.exists(), "the simulator's Python environment is missing ({}): run sim/setup.sh", python.display());
+    python
+}

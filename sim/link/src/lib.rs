@@ -191,6 +191,62 @@ impl Drop for Process {
     }
 }
 
+/// Starts `python -m flowactor_sim` of `task` in `mode` (its mode's flags) on a free loopback
+/// port, rendering `robot`'s first camera size, episodes [`EPISODE_TICKS`] long, and opens a
+/// session to it: (the process, the session, its endpoint).
+pub(crate) fn start_sim(
+    root: &Path,
+    robot: &RobotConfig,
+    task: &str,
+    mode: &[&str],
+) -> Result<(Process, zenoh::Session, String)> {
+    let python = sim_python(root)?;
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .context("cannot find a free loopback port for the simulator")?
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let cam = robot.cameras.first().ok_or_else(|| anyhow!("robot `{}` has no camera", robot.name))?;
+    let child = Command::new(&python)
+        .args(["-m", "flowactor_sim", "--listen", &endpoint, "--task", task])
+        .args(mode)
+        .args(["--width", &cam.width.to_string(), "--height", &cam.height.to_string()])
+        .args(["--max-ticks", &EPISODE_TICKS.to_string()])
+        .current_dir(root.join("sim"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .with_context(|| format!("cannot start the simulator with {}", python.display()))?;
+    let mut process = Process(child);
+    let cfg = ZenohConfig {
+        mode: ZenohMode::Peer,
+        connect: vec![endpoint.clone()],
+        listen: vec![],
+        multicast_scouting: false,
+        shared_memory: false,
+        config: None,
+    };
+    let started = Instant::now();
+    let session = loop {
+        match open_session(&cfg) {
+            Ok(s) => break s,
+            Err(e) if started.elapsed() > Duration::from_secs(60) => {
+                bail!("cannot connect to the simulator at {endpoint}: {e}")
+            }
+            Err(_) => {
+                if let Some(status) = process.0.try_wait()? {
+                    bail!(
+                        "the simulator exited at start ({status}); run it by hand to see why: {} -m flowactor_sim",
+                        python.display()
+                    );
+                }
+                std::thread::sleep(Duration::from_millis(200));
+            }
+        }
+    };
+    Ok((process, session, endpoint))
+}
+
 /// A lockstep simulator and the bridge's session to it.
 pub struct SimLink {
     robot: RobotConfig,
@@ -215,49 +271,8 @@ impl SimLink {
     /// Starts the simulator of `task` for `robot` (whose camera sizes it renders at) from the
     /// repository `root` and connects to it.
     pub fn start(root: &Path, robot: &RobotConfig, task: &str, camera_every: u32) -> Result<Self> {
-        let python = sim_python(root)?;
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .and_then(|l| l.local_addr())
-            .context("cannot find a free loopback port for the simulator")?
-            .port();
-        let endpoint = format!("tcp/127.0.0.1:{port}");
-        let cam = robot.cameras.first().ok_or_else(|| anyhow!("robot `{}` has no camera", robot.name))?;
-        let child = Command::new(&python)
-            .args(["-m", "flowactor_sim", "--lockstep", "--listen", &endpoint, "--task", task])
-            .args(["--width", &cam.width.to_string(), "--height", &cam.height.to_string()])
-            .args(["--camera-every", &camera_every.to_string(), "--max-ticks", &EPISODE_TICKS.to_string()])
-            .current_dir(root.join("sim"))
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .with_context(|| format!("cannot start the simulator with {}", python.display()))?;
-        let mut process = Process(child);
-        let cfg = ZenohConfig {
-            mode: ZenohMode::Peer,
-            connect: vec![endpoint.clone()],
-            listen: vec![],
-            multicast_scouting: false,
-            shared_memory: false,
-            config: None,
-        };
-        let started = Instant::now();
-        let session = loop {
-            match open_session(&cfg) {
-                Ok(s) => break s,
-                Err(e) if started.elapsed() > Duration::from_secs(60) => {
-                    bail!("cannot connect to the simulator at {endpoint}: {e}")
-                }
-                Err(_) => {
-                    if let Some(status) = process.0.try_wait()? {
-                        bail!(
-                            "the simulator exited at start ({status}); run it by hand to see why: {} -m flowactor_sim",
-                            python.display()
-                        );
-                    }
-                    std::thread::sleep(Duration::from_millis(200));
-                }
-            }
-        };
+        let every = camera_every.to_string();
+        let (process, session, endpoint) = start_sim(root, robot, task, &["--lockstep", "--camera-every", &every])?;
         let keys = Keys::new(&robot.transport, TypeHashMode::Humble);
         let clock = Arc::new(SimClock::default());
         let dyn_clock: Arc<dyn Clock> = clock.clone();

@@ -31,14 +31,13 @@ use flowactor_bridge::jobs::record::{RecordReport, RecordSettings, record};
 use flowactor_bridge::kinematics::{Joints, START_ARM_POSE};
 use flowactor_bridge::safety::{ArmState, SafetyLayer, Target};
 use flowactor_bridge::teleop::{follower_command, leader_gripper_angle};
-use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, LatestSubscriber, RosPublisher, open_session};
+use flowactor_bridge::transport::zenoh_io::{Delivery, Keys, LatestSubscriber, RosPublisher};
 use flowactor_runtime::config::RobotConfig;
-use flowactor_runtime::config::robot::{ZenohConfig, ZenohMode};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use zenoh::Wait;
 
 use super::expert::ScriptedExpert;
-use super::{EPISODE_TICKS, EpisodeLine, Process, instruction, sim_python};
+use super::{EPISODE_TICKS, EpisodeLine, Process, instruction, start_sim};
 
 /// The control period: the leaders' driver publishes and the teleoperation node commands at it.
 const DT: Duration = Duration::from_millis(20);
@@ -120,46 +119,7 @@ struct RealtimeSim {
 
 impl RealtimeSim {
     fn start(root: &Path, robot: &RobotConfig, task: &str) -> Result<Self> {
-        let python = sim_python(root)?;
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .and_then(|l| l.local_addr())
-            .context("cannot find a free loopback port for the simulator")?
-            .port();
-        let endpoint = format!("tcp/127.0.0.1:{port}");
-        let cam = robot.cameras.first().ok_or_else(|| anyhow!("robot `{}` has no camera", robot.name))?;
-        let child = std::process::Command::new(&python)
-            .args(["-m", "flowactor_sim", "--realtime", "--listen", &endpoint, "--task", task])
-            .args(["--width", &cam.width.to_string(), "--height", &cam.height.to_string()])
-            .args(["--camera-hz", "10", "--max-ticks", &EPISODE_TICKS.to_string()])
-            .current_dir(root.join("sim"))
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .with_context(|| format!("cannot start the simulator with {}", python.display()))?;
-        let mut process = Process(child);
-        let cfg = ZenohConfig {
-            mode: ZenohMode::Peer,
-            connect: vec![endpoint.clone()],
-            listen: vec![],
-            multicast_scouting: false,
-            shared_memory: false,
-            config: None,
-        };
-        let started = Instant::now();
-        let session = loop {
-            match open_session(&cfg) {
-                Ok(s) => break s,
-                Err(e) if started.elapsed() > Duration::from_secs(60) => {
-                    bail!("cannot connect to the simulator at {endpoint}: {e}")
-                }
-                Err(_) => {
-                    if let Some(status) = process.0.try_wait()? {
-                        bail!("the simulator exited at start ({status}): {} -m flowactor_sim", python.display());
-                    }
-                    std::thread::sleep(Duration::from_millis(200));
-                }
-            }
-        };
+        let (process, session, _) = start_sim(root, robot, task, &["--realtime", "--camera-hz", "10"])?;
         Ok(Self { _process: process, session })
     }
 
