@@ -28,7 +28,7 @@ use flowactor_runtime::config::{RobotConfig, load};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::cli::robot::{BenchArgs, EnableArgs, GatewayArgs, ImportArgs, RecordArgs, ReplayArgs, RunArgs};
-use crate::terminal::{KeyEvent, RawMode, on_first_key};
+use crate::terminal::{KeyEvent, RawMode, on_first_key, require_terminal};
 
 /// Zenoh endpoints that replace the robot file's when given.
 #[derive(Debug, Clone, Default)]
@@ -373,6 +373,8 @@ pub fn enable(a: &EnableArgs) -> Result<()> {
         );
     }
     require_secure_start(&robot, a.robot.insecure, "enable")?;
+    // Before any session opens: without a terminal there is no key to let go with.
+    require_terminal().context("enable")?;
     let stop = stop_on_signals()?;
     // A closed window or SSH session hangs the terminal up: let go.
     signal_hook::flag::register(signal_hook::consts::SIGHUP, stop.clone()).context("cannot handle SIGHUP")?;

@@ -20,6 +20,17 @@ use anyhow::{Result, bail};
 /// How long one wait for a key lasts before the thread looks at its stop flag.
 const POLL: Duration = Duration::from_millis(50);
 
+/// Refuses when standard input or output is not a terminal (a pipe, a file, no terminal at all).
+pub fn require_terminal() -> Result<()> {
+    if !std::io::stdin().is_terminal() || !std::io::stdout().is_terminal() {
+        bail!(
+            "needs a terminal: it holds the dead-man switch while you watch the bridge and lets go on any key \
+             (standard input and output must be a terminal, not a pipe or a file)"
+        );
+    }
+    Ok(())
+}
+
 /// Standard input in raw mode (no line buffering, no echo, no signals from keys; output
 /// unchanged), restored on drop.
 pub struct RawMode {
@@ -36,12 +47,7 @@ impl std::fmt::Debug for RawMode {
 impl RawMode {
     /// Puts standard input in raw mode; refuses when standard input or output is not a terminal.
     pub fn enter() -> Result<Self> {
-        if !std::io::stdin().is_terminal() || !std::io::stdout().is_terminal() {
-            bail!(
-                "needs a terminal: it holds the dead-man switch while you watch the bridge and lets go on any key \
-                 (standard input and output must be a terminal, not a pipe or a file)"
-            );
-        }
+        require_terminal()?;
         let fd = std::io::stdin().as_raw_fd();
         // SAFETY: an all-zero termios is a valid value of this plain C struct; tcgetattr fills it.
         let mut original: libc::termios = unsafe { std::mem::zeroed() };

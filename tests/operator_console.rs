@@ -181,3 +181,25 @@ fn enable_in_a_terminal_drives_the_sim_in_real_time_and_one_key_holds_within_100
     assert!(out.contains("released (a key ('q'))") && out.contains("enable_released"), "{out}");
     assert!(out.contains(": run"), "the console showed the bridge running: {out}");
 }
+
+#[test]
+fn enable_without_a_terminal_refuses_to_start_and_says_why() {
+    // Standard input and output from pipes: a dead-man switch nobody can let go of by a key.
+    let out = Command::new(env!("CARGO_BIN_EXE_flowactor"))
+        .args(["enable", "--robot"])
+        .arg(root().join("configs/aloha-sim.toml"))
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "enable ran without a terminal: {text}");
+    assert!(text.contains("needs a terminal"), "{text}");
+    // A period that one lost sample would turn into a hold is refused before anything opens.
+    let out = Command::new(env!("CARGO_BIN_EXE_flowactor"))
+        .args(["enable", "--period-ms", "200", "--robot"])
+        .arg(root().join("configs/aloha-sim.toml"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && text.contains("enable_timeout_ms"), "{text}");
+}
