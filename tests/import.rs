@@ -11,6 +11,9 @@
 //! rosbags: without it the test fails and says so.
 
 mod support;
+// The training tests' tiny policy and training file: one step of it shows the store trains.
+#[path = "../export/tests/train_support/mod.rs"]
+mod train_support;
 
 use std::path::Path;
 use std::process::Command;
@@ -96,73 +99,12 @@ fn flowactor(args: &[&str]) -> (bool, String) {
     (out.status.success(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
 }
 
-const TINY_POLICY: &str = r#"
-name = "tiny"
-backbone = "compact"
-embedding_dim = 24
-num_attn_heads = 2
-cameras = ["top"]
-image_size = [64, 64]
-nhand = 2
-nhist = 2
-horizon = 2
-text_dim = 32
-num_vis_instr_attn_layers = 1
-num_shared_attn_layers = 1
-subsampling_factor = 4
-denoising_steps = 5
-dropout = 0.0
-
-[compact_backbone]
-widths = [8, 16, 16]
-
-[quirks]
-tiled_time_index = false
-"#;
-
-const TINY_TRAINING: &str = r#"
-policy = "tiny-policy.toml"
-batch_size = 4
-steps = 1
-seed = 3
-logit_normal_std = 1.5
-workspace_buffer = 0.04
-checkpoint_every = 1
-validate_every = 1
-output_dir = "run"
-
-[dataset]
-path = "imported.zarr"
-layout = "flowactor"
-targets = "trajectory"
-trajectory_interval = 1
-validation_fraction = 0.0
-
-[optimizer]
-learning_rate = 1e-4
-betas = [0.9, 0.95]
-weight_decay = 1e-10
-schedule = "constant"
-warmup_steps = 0
-grad_clip_norm = 10.0
-
-[loss]
-position = 30.0
-rotation = 10.0
-openness = 1.0
-
-[augmentation]
-enabled = false
-scale = [0.75, 1.25]
-probability = 0.8
-"#;
-
 #[test]
 fn a_rosbags_mcap_bag_imports_frame_by_frame_trains_and_replays_and_a_missing_topic_is_named() {
     let dir = temp("import-rosbag2");
     let bag = dir.join("demo_bag");
     write_bag(&bag, "");
-    let store = dir.join("imported.zarr");
+    let store = dir.join("episodes.zarr");
     let robot_file = root().join("configs/aloha-sim.toml");
     let args = |bag: &Path, store: &Path| {
         vec![
@@ -219,8 +161,12 @@ fn a_rosbags_mcap_bag_imports_frame_by_frame_trains_and_replays_and_a_missing_to
     }
 
     // It trains (one step of a tiny policy) ...
-    std::fs::write(dir.join("tiny-policy.toml"), TINY_POLICY).unwrap();
-    std::fs::write(dir.join("train.toml"), TINY_TRAINING).unwrap();
+    std::fs::write(dir.join("tiny-policy.toml"), train_support::TINY_POLICY).unwrap();
+    // One episode: none to hold out for validation.
+    let training = train_support::tiny_train_file(1, 1, 1, 1e-4)
+        .replace("validation_fraction = 0.25", "validation_fraction = 0.0");
+    assert!(training.contains("validation_fraction = 0.0"));
+    std::fs::write(dir.join("train.toml"), training).unwrap();
     let opts = TrainOptions { device: Device::flex(), progress: false, resume: false, stop_at: None };
     let report = train(&dir.join("train.toml"), &opts).unwrap();
     assert!(report.step == 1 && report.losses.iter().all(|l| l.is_finite()), "{report:?}");

@@ -21,6 +21,12 @@ use crate::codecs::JointState;
 use crate::kinematics::Joints;
 use crate::observation::{ObservationError, arm_sample_from_joint_state};
 
+/// Whether a recording of `robot` takes the leaders' commands: `wanted`, and every arm names its
+/// leader (the robot file names all or none).
+pub fn teleoperated(robot: &flowactor_runtime::config::robot::RobotConfig, wanted: bool) -> bool {
+    wanted && !robot.arms.is_empty() && robot.arms.iter().all(|a| a.leader.is_some())
+}
+
 /// What a leader's joint state commands its follower.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LeaderCommand {

@@ -205,7 +205,7 @@ pub fn import_rosbag2(
             }
         }
     }
-    let teleoperated = settings.leaders && !robot.arms.is_empty() && robot.arms.iter().all(|a| a.leader.is_some());
+    let teleoperated = crate::teleop::teleoperated(robot, settings.leaders);
     let wanted = wanted(robot, teleoperated);
     let mut listed: Vec<&String> = present.keys().collect();
     listed.sort();

@@ -172,7 +172,7 @@ pub fn record(
         })
         .collect::<Result<Vec<_>, ZenohError>>()?;
     // The robot file names every arm's leader or none (checked when it loads).
-    let teleoperated = settings.leaders && robot.arms.iter().all(|a| a.leader.is_some()) && !robot.arms.is_empty();
+    let teleoperated = crate::teleop::teleoperated(robot, settings.leaders);
     let mut leaders = robot
         .arms
         .iter()
